@@ -1,0 +1,118 @@
+"""Potential-based reward shaping of Sec. V-C, eq. (25), after Ng et al. (the paper's ref. [29]).
+
+Eq. (25) as printed, ``r_P = x_tar,lon - x_ego,lon``, is a raw distance: it is positive, it is
+largest at the start and it would reward the agent for staying far from the target. Read as the
+paper's own words say ("the potential-based scheme [29]", "the prior knowledge is set as the
+distance to the target"), the distance is the *prior* from which a potential is built, and the
+shaping term is Ng's
+
+    F(s, s') = gamma * Phi(s') - Phi(s),   Phi(s) = -(x_tar - x_ego) / scale,
+
+which leaves the optimal policy unchanged (Ng, Harada, Russell, ICML 1999).
+
+Terminal states. For the discounted sum of F over an episode to telescope to a constant
+(``gamma^T Phi(s_T) - Phi(s_0)`` with ``Phi(s_T) = 0``) the potential of an absorbing state must be
+a constant, here 0. So on ``terminated`` (crash or success) Phi(s') is taken as 0; on ``truncated``
+(time limit) s' is *not* absorbing, SB3 bootstraps from it, and its real potential is used.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, SupportsFloat
+
+import gymnasium as gym
+
+#: ``info`` key of the driving environments' contract: ``x_tar - x_ego`` in metres.
+DISTANCE_KEY = "distance_to_target"
+
+
+class PotentialShaping(gym.Wrapper):
+    """Add the potential-based shaping term r_P of eq. (25) (read as Ng's F) to the env's reward.
+
+    The reward returned is ``reward + weight * (gamma * Phi(s') - Phi(s))`` with
+    ``Phi(s) = -info["distance_to_target"] / scale``. Every step's ``info`` gains
+    ``r_potential`` (the weighted term added), ``potential`` (Phi(s')), ``r_objective`` (the
+    incoming reward, if no inner wrapper set it; eq. (24) b - J) and ``r_total`` (the reward
+    returned); the reset ``info`` gains ``potential`` (Phi(s_0)).
+
+    :param env: environment whose ``info`` carries ``distance_key`` on reset and on every step
+        (the driving scenarios of Sec. V-A do).
+    :param gamma: discount factor of the shaping term, in (0, 1]. It must equal the agent's
+        discount factor for the policy invariance to hold (Table III: gamma = 0.97).
+    :param scale: distance in metres that maps to a potential of -1 (``Phi = -d / scale``), > 0.
+        The paper gives no scale; 100 m makes |F| per step comparable to the bias b = 0.1 of
+        eq. (24) at driving speeds.
+    :param weight: weight of r_P in the total reward of eq. (27) (finite).
+    :param zero_terminal_potential: take Phi = 0 at terminated states (default, required for
+        Ng's invariance). ``False`` uses the real potential there too and changes the optimal
+        policy (a crash far from the target then costs ``gamma * d / scale`` extra).
+    :param distance_key: ``info`` key holding ``x_tar - x_ego`` (eq. (25)).
+    """
+
+    def __init__(
+        self,
+        env: gym.Env,
+        gamma: float = 0.97,
+        scale: float = 100.0,
+        weight: float = 1.0,
+        zero_terminal_potential: bool = True,
+        distance_key: str = DISTANCE_KEY,
+    ) -> None:
+        super().__init__(env)
+        gamma, scale, weight = float(gamma), float(scale), float(weight)
+        if not (0.0 < gamma <= 1.0):
+            raise ValueError(f"PotentialShaping: gamma must lie in (0, 1], got {gamma}")
+        if not (math.isfinite(scale) and scale > 0.0):
+            raise ValueError(f"PotentialShaping: scale must be a finite number > 0, got {scale}")
+        if not math.isfinite(weight):
+            raise ValueError(f"PotentialShaping: weight must be finite, got {weight}")
+        if not isinstance(distance_key, str) or not distance_key:
+            raise ValueError(f"PotentialShaping: distance_key must be a non-empty string, got {distance_key!r}")
+        self.gamma = gamma
+        self.scale = scale
+        self.weight = weight
+        self.zero_terminal_potential = bool(zero_terminal_potential)
+        self.distance_key = distance_key
+        self._last_potential: float | None = None
+
+    def potential(self, info: dict[str, Any]) -> float:
+        """Phi(s) = -(x_tar - x_ego) / scale, from the state's ``info`` (eq. (25) as a prior).
+
+        :param info: ``info`` of the state, carrying ``distance_key``.
+        :return: the potential.
+        """
+        if self.distance_key not in info:
+            raise KeyError(
+                f"PotentialShaping needs info[{self.distance_key!r}] (x_tar - x_ego, metres) on reset "
+                f"and on every step; the env's info has keys {sorted(info)}"
+            )
+        distance = float(info[self.distance_key])
+        if not math.isfinite(distance):
+            raise ValueError(f"PotentialShaping: info[{self.distance_key!r}] is not finite: {distance}")
+        return -distance / self.scale
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict[str, Any]]:
+        obs, info = self.env.reset(seed=seed, options=options)
+        self._last_potential = self.potential(info)
+        info["potential"] = self._last_potential
+        return obs, info
+
+    def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
+        if self._last_potential is None:
+            raise RuntimeError("PotentialShaping: call reset() before step()")
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        # An absorbing state has potential 0, so the discounted sum telescopes (module docstring).
+        if terminated and self.zero_terminal_potential:
+            next_potential = 0.0
+        else:
+            next_potential = self.potential(info)
+        # Ng et al. [29]: F = gamma * Phi(s') - Phi(s), the sound reading of eq. (25).
+        shaping = self.weight * (self.gamma * next_potential - self._last_potential)
+        self._last_potential = next_potential
+        info.setdefault("r_objective", float(reward))  # eq. (24): b - J as it reached the shaping
+        info["r_potential"] = shaping
+        info["potential"] = next_potential
+        total = float(reward) + shaping  # eq. (27): ... + r_P
+        info["r_total"] = total
+        return obs, total, terminated, truncated, info
