@@ -1,0 +1,27 @@
+"""Environment models (Sec. III): batched ensembles, their normalisation and their training.
+
+An ensemble model used by :class:`sb3_uambrl.UAMBRLSAC` provides:
+
+- ``ensemble_size``;
+- ``fit_normalizers(obs, actions, next_obs, rewards)`` on real data;
+- ``forward(obs, actions) -> EnsemblePrediction`` for all members in one call;
+- ``decode(obs, normalized) -> (next_obs, reward)`` for one chosen prediction per row;
+- ``loss(obs, actions, next_obs, rewards, terminals) -> (per-member loss, parts)`` on
+  member-specific ``(N, B, ...)`` batches (eq. 4).
+"""
+
+from sb3_uambrl.models.batched_mlp import BatchedLinear, BatchedMLP
+from sb3_uambrl.models.ensemble_training import FitReport, TransitionData, fit_ensemble
+from sb3_uambrl.models.normalizer import Normalizer
+from sb3_uambrl.models.vector_ensemble import EnsemblePrediction, VectorEnsembleModel
+
+__all__ = [
+    "BatchedLinear",
+    "BatchedMLP",
+    "EnsemblePrediction",
+    "FitReport",
+    "Normalizer",
+    "TransitionData",
+    "VectorEnsembleModel",
+    "fit_ensemble",
+]

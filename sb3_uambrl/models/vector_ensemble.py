@@ -1,0 +1,136 @@
+"""Action-conditioned ensemble environment model for vector observations (Sec. III, eqs. 1-5).
+
+Every member maps ``(s_t, a_t)`` to ``(s_{t+1}, r_t)`` (eq. 1) and, optionally, to the logit of
+"s_{t+1} is terminal". Members predict the standardised state *change* ``s_{t+1} - s_t`` and the
+standardised reward; the means of those targets are what eq. (4) regresses and what eq. (16)
+compares across members.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import NamedTuple
+
+import numpy as np
+import torch as th
+import torch.nn.functional as F
+from gymnasium import spaces
+from torch import nn
+
+from sb3_uambrl.models.batched_mlp import BatchedMLP
+from sb3_uambrl.models.normalizer import Normalizer
+
+
+class EnsemblePrediction(NamedTuple):
+    """What all N members predict for one batch, in one call.
+
+    :param normalized: member means of the standardised targets, ``(N, B, D)``; eqs. (15-16)
+        are computed on these, so the uncertainty is scale-free
+    :param terminal_logits: member logits of "next state is terminal", ``(N, B)``, or ``None``
+    """
+
+    normalized: th.Tensor
+    terminal_logits: th.Tensor | None
+
+
+class VectorEnsembleModel(nn.Module):
+    """N MLP members evaluated as one batched module (no Python loop over members).
+
+    :param observation_space: a ``Box`` observation space (flattened if not 1-D)
+    :param action_space: a ``Box`` action space; actions are the policy's [-1, 1] actions
+    :param ensemble_size: number of members N (eq. 5; the paper uses 5)
+    :param seed: member ``n`` is initialised from its own seed derived from this one (Sec. III-B)
+    :param hidden_sizes: hidden widths of each member MLP
+    :param learn_termination: add a termination head trained with binary cross-entropy on the
+        real terminal flags (the paper does not describe termination inside rollouts)
+    """
+
+    def __init__(
+        self,
+        observation_space: spaces.Space,
+        action_space: spaces.Space,
+        ensemble_size: int = 5,
+        seed: int = 0,
+        hidden_sizes: Sequence[int] = (200, 200, 200),
+        learn_termination: bool = True,
+    ) -> None:
+        super().__init__()
+        if not isinstance(observation_space, spaces.Box) or not isinstance(action_space, spaces.Box):
+            raise ValueError(
+                f"VectorEnsembleModel needs Box observation and action spaces, got {observation_space} and {action_space}"
+            )
+        self.ensemble_size = ensemble_size
+        self.obs_shape = observation_space.shape
+        self.obs_dim = int(np.prod(observation_space.shape))
+        self.action_dim = int(np.prod(action_space.shape))
+        self.learn_termination = learn_termination
+        self.target_dim = self.obs_dim + 1  # eq. (1): next state and reward
+        self.input_normalizer = Normalizer(self.obs_dim + self.action_dim)
+        self.target_normalizer = Normalizer(self.target_dim)
+        self.network = BatchedMLP(
+            ensemble_size,
+            self.obs_dim + self.action_dim,
+            self.target_dim + int(learn_termination),
+            hidden_sizes=hidden_sizes,
+            seed=seed,
+        )
+
+    def _inputs(self, obs: th.Tensor, actions: th.Tensor) -> th.Tensor:
+        flat_obs = obs.reshape(*obs.shape[: obs.dim() - len(self.obs_shape)], self.obs_dim).float()
+        return self.input_normalizer.normalize(th.cat([flat_obs, actions.float()], dim=-1))
+
+    def _targets(self, obs: th.Tensor, next_obs: th.Tensor, rewards: th.Tensor) -> th.Tensor:
+        lead = obs.shape[: obs.dim() - len(self.obs_shape)]
+        delta = (next_obs.float() - obs.float()).reshape(*lead, self.obs_dim)
+        return th.cat([delta, rewards.float().reshape(*lead, 1)], dim=-1)
+
+    @th.no_grad()
+    def fit_normalizers(self, obs: th.Tensor, actions: th.Tensor, next_obs: th.Tensor, rewards: th.Tensor) -> None:
+        """Standardise inputs and targets by the statistics of the real data (batch ``(B, ...)``)."""
+        flat_obs = obs.reshape(len(obs), self.obs_dim).float()
+        self.input_normalizer.fit(th.cat([flat_obs, actions.float()], dim=-1))
+        self.target_normalizer.fit(self._targets(obs, next_obs, rewards))
+
+    def _split(self, outputs: th.Tensor) -> EnsemblePrediction:
+        if self.learn_termination:
+            return EnsemblePrediction(outputs[..., :-1], outputs[..., -1])
+        return EnsemblePrediction(outputs, None)
+
+    def forward(self, obs: th.Tensor, actions: th.Tensor) -> EnsemblePrediction:
+        """:param obs: ``(B, *obs_shape)`` (same batch for all members) or ``(N, B, *obs_shape)``
+        :param actions: ``(B, act_dim)`` or ``(N, B, act_dim)``"""
+        return self._split(self.network(self._inputs(obs, actions)))
+
+    def decode(self, obs: th.Tensor, normalized: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        """Turn one standardised prediction per row ``(B, D)`` into ``(next_obs, reward)``."""
+        raw = self.target_normalizer.denormalize(normalized)
+        next_obs = obs.float() + raw[:, : self.obs_dim].reshape(len(obs), *self.obs_shape)
+        return next_obs, raw[:, self.obs_dim]
+
+    def loss(
+        self,
+        obs: th.Tensor,
+        actions: th.Tensor,
+        next_obs: th.Tensor,
+        rewards: th.Tensor,
+        terminals: th.Tensor,
+    ) -> tuple[th.Tensor, dict[str, th.Tensor]]:
+        """Eq. (4) per member on member-specific batches of shape ``(N, B, ...)``.
+
+        :return: the per-member training loss ``(N,)`` (MSE on standardised state and reward,
+            plus the termination BCE) and its parts, each ``(N,)``
+        """
+        prediction = self(obs, actions)
+        target = self.target_normalizer.normalize(self._targets(obs, next_obs, rewards))
+        squared_error = (prediction.normalized - target) ** 2
+        parts = {
+            "state_mse": squared_error[..., : self.obs_dim].mean(dim=(1, 2)),
+            "reward_mse": squared_error[..., self.obs_dim].mean(dim=1),
+        }
+        total = squared_error.mean(dim=(1, 2))  # eq. (4)
+        if prediction.terminal_logits is not None:
+            parts["terminal_bce"] = F.binary_cross_entropy_with_logits(
+                prediction.terminal_logits, terminals.float(), reduction="none"
+            ).mean(dim=1)
+            total = total + parts["terminal_bce"]
+        return total, parts

@@ -1,0 +1,146 @@
+"""Virtual interaction with the ensemble (Table I, lines 7-12).
+
+A batch of rollouts starts from real states; at every step all members predict in one call,
+the uncertainty sigma^2 of eq. (16) is measured, and each rollout takes the next state from one
+uniformly drawn member (Table I line 11), sampled around its mean with the fixed variance of
+eqs. (2-3). A rollout ends at its horizon k* (eq. 18, from the start state), at the first step
+whose sigma^2 exceeds the threshold (the conclusion's "truncates the prediction when encountering
+high uncertainty"), at a predicted terminal state, or at a non-finite prediction, which is dropped.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import numpy as np
+import torch as th
+
+from sb3_uambrl.uambrl.truncation import adaptive_horizon, ensemble_uncertainty
+
+TerminationFn = Callable[[th.Tensor, th.Tensor, th.Tensor], th.Tensor]
+
+
+@dataclass(frozen=True)
+class Truncation:
+    """How long rollouts run.
+
+    :param horizon: ``"adaptive"`` for eq. (18), or a fixed number of steps (Fig. 10's ablation)
+    :param k_base: eq. (18) baseline horizon
+    :param omega: eq. (18) slope
+    :param k_max: eq. (18) upper clip (and the step cap of adaptive rollouts)
+    :param threshold: a rollout stops before the first step whose sigma^2 exceeds this
+    """
+
+    horizon: str | int
+    k_base: float
+    omega: float
+    k_max: int
+    threshold: float
+
+    @property
+    def max_steps(self) -> int:
+        return self.k_max if self.horizon == "adaptive" else int(self.horizon)
+
+    def start_horizons(self, sigma2: th.Tensor) -> np.ndarray:
+        if self.horizon == "adaptive":
+            return adaptive_horizon(sigma2, self.k_base, self.omega, self.k_max)
+        return np.full(len(sigma2), int(self.horizon), dtype=np.int64)
+
+
+class Rollouts(NamedTuple):
+    """Virtual transitions (rows of all rollouts, all steps) and what truncated them."""
+
+    observations: th.Tensor
+    actions: th.Tensor
+    next_observations: th.Tensor
+    rewards: th.Tensor
+    dones: th.Tensor
+    start_horizons: np.ndarray  # k* per rollout (eq. 18)
+    start_sigma2: np.ndarray  # sigma^2 at the start state per rollout
+    lengths: np.ndarray  # steps actually stored per rollout
+    n_uncertain: int  # rollouts cut by the per-step threshold
+    n_nonfinite: int  # predictions dropped because they were NaN/inf
+    n_terminal: int  # rollouts ended at a predicted terminal state
+
+
+@th.no_grad()
+def generate_rollouts(
+    model,
+    start_observations: th.Tensor,
+    act: Callable[[th.Tensor], th.Tensor],
+    truncation: Truncation,
+    noise_std: float,
+    observation_low: th.Tensor | None = None,
+    observation_high: th.Tensor | None = None,
+    termination_fn: TerminationFn | None = None,
+) -> Rollouts:
+    """Roll the policy ``act`` out in the ensemble ``model`` from ``start_observations``.
+
+    :param model: an ensemble model (see :mod:`sb3_uambrl.models`)
+    :param start_observations: ``(B, *obs_shape)`` real states sampled from D_E (Table I line 8)
+    :param act: policy mapping raw observations to [-1, 1] actions (Table I line 11)
+    :param truncation: horizon rule and per-step threshold
+    :param noise_std: the fixed std of eqs. (2-3), in standardised target units
+    :param observation_low: predicted states are clipped to the observation space
+    :param observation_high: see ``observation_low``
+    :param termination_fn: ``(obs, action, next_obs) -> bool (B,)``; overrides the learned head
+    """
+    n_rollouts = len(start_observations)
+    device = start_observations.device
+    observations = start_observations
+    rows = th.arange(n_rollouts, device=device)
+    lengths = np.zeros(n_rollouts, dtype=np.int64)
+    stored: list[tuple[th.Tensor, ...]] = []
+    n_uncertain = n_nonfinite = n_terminal = 0
+    start_horizons = np.zeros(n_rollouts, dtype=np.int64)
+    start_sigma2 = np.zeros(n_rollouts)
+    horizons = th.zeros(n_rollouts, dtype=th.long, device=device)
+
+    for step in range(truncation.max_steps):
+        if len(observations) == 0:
+            break
+        actions = act(observations)
+        prediction = model(observations, actions)
+        sigma2 = ensemble_uncertainty(prediction.normalized, noise_std**2)
+        if step == 0:
+            start_sigma2 = sigma2.cpu().numpy()
+            start_horizons = truncation.start_horizons(sigma2)  # eq. (18)
+            horizons = th.as_tensor(start_horizons, device=device)
+        # a non-finite sigma^2 (eq. 18 then gives k* = 0) is dropped below and counted as non-finite
+        alive = (step < horizons) | ~th.isfinite(sigma2)
+        certain = sigma2 <= truncation.threshold  # per-step cut (conclusion)
+
+        batch = th.arange(len(observations), device=device)
+        member = th.randint(model.ensemble_size, (len(observations),), device=device)  # Table I line 11
+        chosen = prediction.normalized[member, batch]
+        chosen = chosen + noise_std * th.randn_like(chosen)  # eqs. (2-3): fixed-variance sample
+        next_observations, rewards = model.decode(observations, chosen)
+        if observation_low is not None:
+            next_observations = th.maximum(th.minimum(next_observations, observation_high), observation_low)
+        finite = th.isfinite(next_observations).flatten(1).all(dim=1) & th.isfinite(rewards) & th.isfinite(sigma2)
+        finite &= th.isfinite(actions).flatten(1).all(dim=1)
+        n_nonfinite += int((alive & ~finite).sum())
+        n_uncertain += int((alive & finite & ~certain).sum())
+        keep = alive & certain & finite
+
+        if termination_fn is not None:
+            dones = th.as_tensor(termination_fn(observations, actions, next_observations), device=device).bool()
+        elif prediction.terminal_logits is not None:
+            dones = prediction.terminal_logits[member, batch] > 0.0
+        else:
+            dones = th.zeros(len(observations), dtype=th.bool, device=device)
+        n_terminal += int((keep & dones).sum())
+
+        stored.append((observations[keep], actions[keep], next_observations[keep], rewards[keep], dones[keep].float()))
+        lengths[rows[keep].cpu().numpy()] += 1
+        carry_on = keep & ~dones
+        observations, rows, horizons = next_observations[carry_on], rows[carry_on], horizons[carry_on]
+
+    if stored:
+        columns = [th.cat(column) for column in zip(*stored)]
+    else:
+        empty = start_observations[:0]
+        columns = [empty, th.zeros(0, device=device), empty, th.zeros(0, device=device), th.zeros(0, device=device)]
+    return Rollouts(*columns, start_horizons, start_sigma2, lengths, n_uncertain, n_nonfinite, n_terminal)

@@ -1,0 +1,493 @@
+"""UA-MBRL: uncertainty-aware model-based SAC (Wu, Huang, Lv; Sec. IV, Table I)."""
+
+from __future__ import annotations
+
+import math
+import time
+from typing import Any, ClassVar, TypeVar
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from stable_baselines3 import SAC
+from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.noise import ActionNoise
+from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.preprocessing import is_image_space
+from stable_baselines3.common.save_util import load_from_pkl, save_to_pkl
+from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
+from stable_baselines3.sac.policies import SACPolicy
+
+from sb3_uambrl.models.ensemble_training import TransitionData, draw_bootstrap_counts, fit_ensemble
+from sb3_uambrl.models.vector_ensemble import VectorEnsembleModel
+from sb3_uambrl.uambrl.mixed_sampler import MixedSampler
+from sb3_uambrl.uambrl.model_buffer import ModelReplayBuffer
+from sb3_uambrl.uambrl.rollouts import TerminationFn, Truncation, generate_rollouts
+from sb3_uambrl.uambrl.truncation import ensemble_uncertainty
+
+SelfUAMBRLSAC = TypeVar("SelfUAMBRLSAC", bound="UAMBRLSAC")
+
+
+def _require(condition: bool, message: str) -> None:
+    if not condition:
+        raise ValueError(message)
+
+
+def _is_int(value: Any) -> bool:
+    return isinstance(value, (int, np.integer)) and not isinstance(value, bool)
+
+
+def _is_finite_number(value: Any) -> bool:
+    return isinstance(value, (int, float, np.number)) and not isinstance(value, bool) and math.isfinite(value)
+
+
+def validate_uambrl_arguments(
+    ensemble_size: int,
+    real_ratio: float,
+    k_base: float,
+    omega: float,
+    k_max: int,
+    rollout_horizon: str | int,
+    uncertainty_threshold: float | None,
+    model_learning_rate: float,
+    model_batch_size: int,
+    model_train_freq: int,
+    model_epochs: int,
+    model_holdout_ratio: float,
+    model_patience: int,
+    model_noise_std: float,
+    rollout_freq: int,
+    n_rollouts: int,
+    model_buffer_size: int,
+) -> None:
+    """Raise a ``ValueError`` naming the first unusable UA-MBRL argument."""
+    _require(_is_int(ensemble_size) and ensemble_size >= 2, f"ensemble_size must be an int >= 2 (eq. 16 needs a variance), got {ensemble_size!r}")
+    _require(_is_finite_number(real_ratio) and 0.0 <= real_ratio <= 1.0, f"real_ratio must be in [0, 1], got {real_ratio!r}")
+    for name, value in (("k_base", k_base), ("omega", omega)):
+        _require(_is_finite_number(value) and value >= 0, f"{name} must be a finite number >= 0 (eq. 18), got {value!r}")
+    _require(_is_int(k_max) and k_max >= 0, f"k_max must be an int >= 0 (eq. 18), got {k_max!r}")
+    _require(
+        rollout_horizon == "adaptive" or (_is_int(rollout_horizon) and rollout_horizon >= 0),
+        f"rollout_horizon must be 'adaptive' or an int >= 0, got {rollout_horizon!r}",
+    )
+    _require(
+        uncertainty_threshold is None or (isinstance(uncertainty_threshold, (int, float)) and uncertainty_threshold >= 0),
+        f"uncertainty_threshold must be None or a number >= 0, got {uncertainty_threshold!r}",
+    )
+    _require(_is_finite_number(model_learning_rate) and model_learning_rate > 0, f"model_learning_rate must be > 0, got {model_learning_rate!r}")
+    for name, value in (
+        ("model_batch_size", model_batch_size),
+        ("model_train_freq", model_train_freq),
+        ("model_epochs", model_epochs),
+        ("model_patience", model_patience),
+        ("rollout_freq", rollout_freq),
+        ("n_rollouts", n_rollouts),
+        ("model_buffer_size", model_buffer_size),
+    ):
+        _require(_is_int(value) and value >= 1, f"{name} must be an int >= 1, got {value!r}")
+    _require(
+        _is_finite_number(model_holdout_ratio) and 0.0 <= model_holdout_ratio < 1.0,
+        f"model_holdout_ratio must be in [0, 1), got {model_holdout_ratio!r}",
+    )
+    _require(_is_finite_number(model_noise_std) and model_noise_std >= 0, f"model_noise_std must be a finite number >= 0, got {model_noise_std!r}")
+
+
+class UAMBRLSAC(SAC):
+    """Uncertainty-aware model-based SAC (UA-MBRL).
+
+    "Uncertainty-Aware Model-Based Reinforcement Learning with Application to Autonomous Driving",
+    Wu, Huang, Lv (IEEE T-IV, 2022). SAC (Sec. IV-A) plus an ensemble of action-conditioned environment
+    models (Sec. III) trained on the real buffer D_E, whose rollouts fill a second buffer D_M of virtual
+    transitions; each rollout's length follows the ensemble's uncertainty at its start state (eq. 18),
+    and a running rollout stops at the first step whose uncertainty passes a threshold (Table I).
+
+    The uncertainty sigma^2 of eqs. (16-18) is measured on standardised model outputs (each predicted
+    state change and the reward divided by its std in D_E, then averaged over outputs), so it is unit-free:
+    0 when members agree and about 1 when they disagree by the spread of the real data. ``k_base`` and
+    ``omega`` therefore transfer between tasks; ``uambrl/sigma2_start_mean`` is logged to choose them.
+
+    Arguments shared with :class:`~stable_baselines3.SAC` (``policy`` ... ``_init_setup_model``) mean the
+    same there; the paper's Table III values for driving are in ``hyperparams/uambrl_sac.yml``.
+
+    :param policy: The policy model to use (MlpPolicy, CnnPolicy, ...)
+    :param env: The environment to learn from (if registered in Gym, can be str)
+    :param learning_rate: learning rate of the SAC networks (Table III: 1e-4)
+    :param buffer_size: capacity of the real buffer D_E (Table III's "2e15" is not a usable size)
+    :param learning_starts: env steps collected before SAC updates and the first model fit
+    :param batch_size: SAC mini-batch size, real and virtual rows together (Table III: 64)
+    :param tau: soft update coefficient of the target critics (Table III: 0.005)
+    :param gamma: discount factor (Table III: 0.97)
+    :param train_freq: update the SAC networks every ``train_freq`` steps
+    :param gradient_steps: SAC updates after each rollout (see ``train_freq``)
+    :param action_noise: action noise type (None by default)
+    :param replay_buffer_class: class of D_E
+    :param replay_buffer_kwargs: keyword arguments of D_E
+    :param optimize_memory_usage: memory-efficient D_E
+    :param n_steps: must be 1 (n-step returns are not defined for virtual transitions)
+    :param ent_coef: entropy coefficient alpha (Table III fixes 0.005; "auto" learns it)
+    :param target_update_interval: update the target network every ``target_update_interval`` steps
+    :param target_entropy: target entropy when learning ``ent_coef``
+    :param use_sde: use generalized State Dependent Exploration
+    :param sde_sample_freq: sample a new gSDE noise matrix every n steps
+    :param use_sde_at_warmup: use gSDE instead of uniform sampling during the warm-up
+    :param stats_window_size: window size for the rollout logging
+    :param tensorboard_log: the log location for tensorboard (if None, no logging)
+    :param policy_kwargs: additional arguments to be passed to the policy on creation
+    :param verbose: verbosity level: 0 none, 1 info, 2 debug
+    :param seed: seed of the pseudo random generators (and of the ensemble members and bootstraps)
+    :param device: device (cpu, cuda, ...) for the SAC networks and the ensemble
+    :param _init_setup_model: whether or not to build the networks at the creation of the instance
+    :param ensemble_size: number N of ensemble members (eq. 5; the paper uses 5); at least 2
+    :param model_class: ensemble model class; by default chosen from the observation space (vector
+        observations: :class:`~sb3_uambrl.models.VectorEnsembleModel`). Called as
+        ``model_class(observation_space, action_space, ensemble_size=..., seed=..., **model_kwargs)``
+    :param model_kwargs: keyword arguments of ``model_class`` (e.g. ``hidden_sizes``)
+    :param model_learning_rate: Adam learning rate of the ensemble (Table III: 5e-4)
+    :param model_batch_size: mini-batch size per member when fitting the ensemble (Table III: 128)
+    :param model_train_freq: refit the ensemble on D_E every this many env steps (Table I line 3)
+    :param model_epochs: at most this many epochs over D_E per refit (eq. 4)
+    :param model_holdout_ratio: fraction of D_E (fixed slots) kept out of training to stop refits early;
+        0 disables early stopping
+    :param model_patience: stop a refit after this many epochs without holdout improvement
+    :param model_noise_std: fixed std of the members' Gaussian outputs (eqs. 2-3), in units of the real
+        data's std; virtual transitions are sampled with it and it is the aleatoric term of eq. (16)
+    :param termination_fn: ``(obs, action, next_obs) -> bool tensor`` marking terminal virtual states;
+        None learns a termination head on D_E's terminal flags (time-limit truncations excluded)
+    :param rollout_horizon: ``"adaptive"`` for eq. (18), or a fixed number of steps (Fig. 10's ablation,
+        no uncertainty cut unless ``uncertainty_threshold`` is given)
+    :param k_base: eq. (18) baseline rollout length
+    :param omega: eq. (18) slope: k* = round(-omega * sigma^2 + k_base)
+    :param k_max: eq. (18) k* is clipped to [0, k_max]
+    :param uncertainty_threshold: a running rollout stops before the first step whose sigma^2 exceeds
+        this; None uses k_base / omega, the uncertainty at which eq. (18) gives no rollout at all
+    :param n_rollouts: rollouts M started per injection, from states sampled from D_E (Table I line 7)
+    :param rollout_freq: inject M rollouts every this many env steps (after the first model fit)
+    :param real_ratio: fraction of each SAC mini-batch drawn from D_E; the rest comes from D_M (line 13)
+    :param model_buffer_size: capacity of D_M (virtual transitions; the oldest are overwritten)
+    """
+
+    policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = dict(SAC.policy_aliases)
+    ensemble: th.nn.Module
+    model_optimizer: th.optim.Optimizer
+    model_buffer: ModelReplayBuffer
+
+    def __init__(
+        self,
+        policy: str | type[SACPolicy],
+        env: GymEnv | str,
+        learning_rate: float | Schedule = 3e-4,
+        buffer_size: int = 1_000_000,
+        learning_starts: int = 100,
+        batch_size: int = 256,
+        tau: float = 0.005,
+        gamma: float = 0.99,
+        train_freq: int | tuple[int, str] = 1,
+        gradient_steps: int = 1,
+        action_noise: ActionNoise | None = None,
+        replay_buffer_class: type[ReplayBuffer] | None = None,
+        replay_buffer_kwargs: dict[str, Any] | None = None,
+        optimize_memory_usage: bool = False,
+        n_steps: int = 1,
+        ent_coef: str | float = "auto",
+        target_update_interval: int = 1,
+        target_entropy: str | float = "auto",
+        use_sde: bool = False,
+        sde_sample_freq: int = -1,
+        use_sde_at_warmup: bool = False,
+        stats_window_size: int = 100,
+        tensorboard_log: str | None = None,
+        policy_kwargs: dict[str, Any] | None = None,
+        verbose: int = 0,
+        seed: int | None = None,
+        device: th.device | str = "auto",
+        _init_setup_model: bool = True,
+        ensemble_size: int = 5,
+        model_class: type[th.nn.Module] | None = None,
+        model_kwargs: dict[str, Any] | None = None,
+        model_learning_rate: float = 5e-4,
+        model_batch_size: int = 128,
+        model_train_freq: int = 250,
+        model_epochs: int = 5,
+        model_holdout_ratio: float = 0.1,
+        model_patience: int = 2,
+        model_noise_std: float = 0.01,
+        termination_fn: TerminationFn | None = None,
+        rollout_horizon: str | int = "adaptive",
+        k_base: float = 5.0,
+        omega: float = 20.0,
+        k_max: int = 10,
+        uncertainty_threshold: float | None = None,
+        n_rollouts: int = 400,
+        rollout_freq: int = 10,
+        real_ratio: float = 0.5,
+        model_buffer_size: int = 100_000,
+    ):
+        validate_uambrl_arguments(
+            ensemble_size, real_ratio, k_base, omega, k_max, rollout_horizon, uncertainty_threshold,
+            model_learning_rate, model_batch_size, model_train_freq, model_epochs, model_holdout_ratio,
+            model_patience, model_noise_std, rollout_freq, n_rollouts, model_buffer_size,
+        )  # fmt: skip
+        if n_steps != 1:
+            raise ValueError(f"UAMBRLSAC supports n_steps=1 only (virtual transitions are one-step), got {n_steps}")
+        super().__init__(
+            policy,
+            env,
+            learning_rate=learning_rate,
+            buffer_size=buffer_size,
+            learning_starts=learning_starts,
+            batch_size=batch_size,
+            tau=tau,
+            gamma=gamma,
+            train_freq=train_freq,
+            gradient_steps=gradient_steps,
+            action_noise=action_noise,
+            replay_buffer_class=replay_buffer_class,
+            replay_buffer_kwargs=replay_buffer_kwargs,
+            optimize_memory_usage=optimize_memory_usage,
+            n_steps=n_steps,
+            ent_coef=ent_coef,
+            target_update_interval=target_update_interval,
+            target_entropy=target_entropy,
+            use_sde=use_sde,
+            sde_sample_freq=sde_sample_freq,
+            use_sde_at_warmup=use_sde_at_warmup,
+            stats_window_size=stats_window_size,
+            tensorboard_log=tensorboard_log,
+            policy_kwargs=policy_kwargs,
+            verbose=verbose,
+            seed=seed,
+            device=device,
+            _init_setup_model=False,
+        )
+        self.ensemble_size = ensemble_size
+        self.model_class = model_class
+        self.model_kwargs = model_kwargs or {}
+        self.model_learning_rate = model_learning_rate
+        self.model_batch_size = model_batch_size
+        self.model_train_freq = model_train_freq
+        self.model_epochs = model_epochs
+        self.model_holdout_ratio = model_holdout_ratio
+        self.model_patience = model_patience
+        self.model_noise_std = model_noise_std
+        self.termination_fn = termination_fn
+        self.rollout_horizon = rollout_horizon
+        self.k_base = k_base
+        self.omega = omega
+        self.k_max = k_max
+        self.uncertainty_threshold = uncertainty_threshold
+        self.n_rollouts = n_rollouts
+        self.rollout_freq = rollout_freq
+        self.real_ratio = real_ratio
+        self.model_buffer_size = model_buffer_size
+        # the ensemble's seed is drawn once and saved, so bootstraps and members are rebuilt identically on load
+        self._model_seed = int(seed) if seed is not None else int(np.random.randint(0, 2**31 - 1))
+        self._model_fitted = False
+        self._steps_since_model_fit = 0
+        self._steps_since_rollouts = 0
+        self.model_fits = 0
+        self.counts = {"virtual_transitions": 0, "rollouts": 0, "truncated_uncertainty": 0, "nonfinite_dropped": 0, "terminal": 0}
+        self.time_spent = {"sac_updates": 0.0, "model_fit": 0.0, "rollouts": 0.0}
+        if _init_setup_model:
+            self._setup_model()
+
+    # ------------------------------------------------------------------ setup / save
+    def _make_ensemble(self) -> th.nn.Module:
+        model_class = self.model_class
+        if model_class is None:
+            if isinstance(self.observation_space, spaces.Dict) or is_image_space(self.observation_space):
+                raise ValueError(
+                    "image or Dict observations need an image ensemble: pass model_class "
+                    f"(observation space {self.observation_space})"
+                )
+            model_class = VectorEnsembleModel
+        kwargs = {"learn_termination": self.termination_fn is None, **self.model_kwargs}
+        model = model_class(self.observation_space, self.action_space, ensemble_size=self.ensemble_size, seed=self._model_seed, **kwargs)
+        return model.to(self.device)
+
+    def _setup_model(self) -> None:
+        super()._setup_model()
+        self.ensemble = self._make_ensemble()
+        self.model_optimizer = th.optim.Adam(self.ensemble.parameters(), lr=self.model_learning_rate)
+        self.model_buffer = ModelReplayBuffer(
+            self.model_buffer_size, self.observation_space, self.action_space, device=self.device, handle_timeout_termination=False
+        )
+        # persistent bootstraps and holdout, one entry per slot of D_E (see models/ensemble_training.py)
+        rng = np.random.default_rng(self._model_seed)
+        n_slots = self.replay_buffer.buffer_size * self.n_envs
+        self._bootstrap_counts = draw_bootstrap_counts(rng, n_slots, self.ensemble_size)
+        self._holdout_slots = rng.random(n_slots) < self.model_holdout_ratio
+        threshold = self.uncertainty_threshold
+        if threshold is None:
+            threshold = self.k_base / self.omega if (self.rollout_horizon == "adaptive" and self.omega > 0) else math.inf
+        self._truncation = Truncation(self.rollout_horizon, self.k_base, self.omega, self.k_max, threshold)
+        self._observation_bounds = None
+        if isinstance(self.observation_space, spaces.Box):
+            low, high = (th.as_tensor(bound, dtype=th.float32, device=self.device) for bound in (self.observation_space.low, self.observation_space.high))
+            self._observation_bounds = (low, high)
+
+    def _excluded_save_params(self) -> list[str]:
+        return [
+            *super()._excluded_save_params(),
+            "ensemble",
+            "model_optimizer",
+            "model_buffer",
+            "_bootstrap_counts",
+            "_holdout_slots",
+            "_truncation",
+            "_observation_bounds",
+        ]
+
+    def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
+        state_dicts, variables = super()._get_torch_save_params()
+        return [*state_dicts, "ensemble", "model_optimizer"], variables
+
+    def save_model_buffer(self, path: str) -> None:
+        """Save D_M (left out of ``save()``'s zip) to a pickle file, like ``save_replay_buffer``."""
+        save_to_pkl(path, self.model_buffer, self.verbose)
+
+    def load_model_buffer(self, path: str) -> None:
+        """Load D_M saved by :meth:`save_model_buffer`."""
+        buffer = load_from_pkl(path, self.verbose)
+        if not isinstance(buffer, ModelReplayBuffer):
+            raise ValueError(f"{path} does not hold a ModelReplayBuffer")
+        buffer.device = self.device
+        self.model_buffer = buffer
+
+    # ------------------------------------------------------------------ the Dyna loop (Table I)
+    def _on_step(self) -> None:
+        """Called by SB3 after every real env step: refit the ensemble and inject rollouts."""
+        super()._on_step()
+        if self.num_timesteps < self.learning_starts:
+            return
+        self._steps_since_model_fit += self.n_envs
+        self._steps_since_rollouts += self.n_envs
+        if not self._model_fitted or self._steps_since_model_fit >= self.model_train_freq:
+            self.fit_model()
+        if self._steps_since_rollouts >= self.rollout_freq:
+            self.inject_rollouts()
+
+    def real_transitions(self) -> tuple[TransitionData, np.ndarray]:
+        """All valid transitions of D_E as flat tensors, and their slot indices."""
+        buffer = self.replay_buffer
+        assert buffer is not None
+        n_rows = buffer.buffer_size if buffer.full else buffer.pos
+        rows = np.arange(n_rows)
+        if buffer.optimize_memory_usage:
+            if buffer.full:  # row `pos` pairs new and old data (SB3 never samples it either)
+                rows = rows[rows != buffer.pos]
+            next_obs = buffer.observations[(rows + 1) % buffer.buffer_size]
+        else:
+            next_obs = buffer.next_observations[rows]
+        terminals = buffer.dones[rows] * (1.0 - buffer.timeouts[rows])
+        slots = (rows[:, None] * self.n_envs + np.arange(self.n_envs)).reshape(-1)
+
+        def flat(array: np.ndarray) -> th.Tensor:
+            return th.as_tensor(array.reshape(len(slots), *array.shape[2:]), device=self.device)
+
+        data = TransitionData(
+            flat(buffer.observations[rows]), flat(buffer.actions[rows]), flat(next_obs), flat(buffer.rewards[rows]), flat(terminals)
+        )
+        return data, slots
+
+    def fit_model(self) -> None:
+        """Table I line 3: train the ensemble on D_E (eq. 4), each member on its own bootstrap."""
+        started = time.perf_counter()
+        data, slots = self.real_transitions()
+        self.ensemble.train()
+        self.ensemble.fit_normalizers(data.observations, data.actions, data.next_observations, data.rewards)
+        report = fit_ensemble(
+            self.ensemble,
+            self.model_optimizer,
+            data,
+            self._bootstrap_counts[slots],
+            self._holdout_slots[slots],
+            batch_size=self.model_batch_size,
+            epochs=self.model_epochs,
+            patience=self.model_patience,
+        )
+        self.ensemble.eval()
+        self._model_fitted = True
+        self._steps_since_model_fit = 0
+        self.model_fits += 1
+        with th.no_grad():  # eq. (16) on real (s, a): how much the members still disagree
+            probe = data.select(th.randint(len(data), (min(len(data), 1024),), device=self.device))
+            disagreement = ensemble_uncertainty(self.ensemble(probe.observations, probe.actions).normalized).mean()
+        self.time_spent["model_fit"] += time.perf_counter() - started
+        for name, value in report.train_parts.items():
+            self.logger.record(f"model/{name}", value)
+        self.logger.record("model/holdout_loss", report.holdout_loss)
+        self.logger.record("model/epochs", report.epochs)
+        self.logger.record("model/disagreement", float(disagreement))
+        self.logger.record("model/fits", self.model_fits)
+        self.logger.record("time/model_fit_s", self.time_spent["model_fit"])
+
+    def _rollout_action(self, observations: th.Tensor) -> th.Tensor:
+        """pi_phi(s_t) for virtual states (Table I line 11): the stochastic actor, [-1, 1] actions."""
+        if self._vec_normalize_env is not None:
+            normalized = self._vec_normalize_env.normalize_obs(observations.cpu().numpy())
+            observations = th.as_tensor(normalized, device=self.device)
+        return self.actor(observations, deterministic=False)
+
+    def inject_rollouts(self) -> None:
+        """Table I lines 7-12: M rollouts from real states into D_M, truncated by uncertainty."""
+        started = time.perf_counter()
+        self._steps_since_rollouts = 0
+        self.policy.set_training_mode(False)
+        start = self.replay_buffer.sample(self.n_rollouts).observations  # raw (unnormalised) states
+        low, high = self._observation_bounds or (None, None)
+        rollouts = generate_rollouts(
+            self.ensemble, start, self._rollout_action, self._truncation, self.model_noise_std, low, high, self.termination_fn
+        )
+        self.model_buffer.extend(
+            rollouts.observations, rollouts.next_observations, rollouts.actions, rollouts.rewards, rollouts.dones
+        )
+        self.counts["virtual_transitions"] += len(rollouts.rewards)
+        self.counts["rollouts"] += self.n_rollouts
+        self.counts["truncated_uncertainty"] += rollouts.n_uncertain
+        self.counts["nonfinite_dropped"] += rollouts.n_nonfinite
+        self.counts["terminal"] += rollouts.n_terminal
+        self.time_spent["rollouts"] += time.perf_counter() - started
+        record = self.logger.record
+        record("uambrl/k_star_mean", float(rollouts.start_horizons.mean()))
+        record("uambrl/k_star_min", int(rollouts.start_horizons.min()))
+        record("uambrl/k_star_max", int(rollouts.start_horizons.max()))
+        finite_sigma2 = rollouts.start_sigma2[np.isfinite(rollouts.start_sigma2)]
+        record("uambrl/sigma2_start_mean", float(finite_sigma2.mean()) if len(finite_sigma2) else math.nan)
+        record("uambrl/rollout_length_mean", float(rollouts.lengths.mean()))
+        for name, value in self.counts.items():
+            record(f"uambrl/{name}", value)
+        record("uambrl/model_buffer_size", self.model_buffer.size())
+        record("time/rollouts_s", self.time_spent["rollouts"])
+
+    def train(self, gradient_steps: int, batch_size: int = 64) -> None:
+        """SAC's update (eqs. 9-10) on batches mixing D_E and D_M at ``real_ratio`` (Table I line 13)."""
+        started = time.perf_counter()
+        real_buffer = self.replay_buffer
+        sampler = MixedSampler(real_buffer, self.model_buffer, self.real_ratio)
+        self.replay_buffer = sampler  # type: ignore[assignment]  # SAC.train only calls .sample()
+        try:
+            super().train(gradient_steps, batch_size)
+        finally:
+            self.replay_buffer = real_buffer
+        self.time_spent["sac_updates"] += time.perf_counter() - started
+        self.logger.record("train/real_fraction", sampler.real_rows / max(1, sampler.real_rows + sampler.virtual_rows))
+        self.logger.record("time/sac_updates_s", self.time_spent["sac_updates"])
+
+    def learn(
+        self: SelfUAMBRLSAC,
+        total_timesteps: int,
+        callback: MaybeCallback = None,
+        log_interval: int = 4,
+        tb_log_name: str = "UAMBRLSAC",
+        reset_num_timesteps: bool = True,
+        progress_bar: bool = False,
+    ) -> SelfUAMBRLSAC:
+        return super().learn(
+            total_timesteps=total_timesteps,
+            callback=callback,
+            log_interval=log_interval,
+            tb_log_name=tb_log_name,
+            reset_num_timesteps=reset_num_timesteps,
+            progress_bar=progress_bar,
+        )
+

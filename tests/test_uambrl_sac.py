@@ -1,0 +1,175 @@
+"""UAMBRLSAC end to end on Pendulum-v1: the Dyna loop, mixing, NaN safety, save/load, bad input."""
+
+import math
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch as th
+from stable_baselines3 import SAC
+from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.save_util import load_from_zip_file
+
+from sb3_uambrl import UAMBRLSAC
+from sb3_uambrl.uambrl.mixed_sampler import MixedSampler
+
+TINY = dict(
+    learning_starts=100,
+    buffer_size=2_000,
+    batch_size=32,
+    policy_kwargs=dict(net_arch=[32, 32]),
+    model_kwargs=dict(hidden_sizes=(32, 32)),
+    model_train_freq=100,
+    model_epochs=2,
+    n_rollouts=16,
+    rollout_freq=5,
+    model_buffer_size=1_000,
+    seed=0,
+)
+
+
+@pytest.fixture(scope="module")
+def trained():
+    model = UAMBRLSAC("MlpPolicy", "Pendulum-v1", **TINY)
+    model.learn(300)
+    return model
+
+
+def test_subclasses_sac_and_exposes_ensemble_and_model_buffer(trained):
+    assert isinstance(trained, SAC)
+    assert isinstance(trained.ensemble, th.nn.Module)
+    assert trained.ensemble.ensemble_size == 5
+    assert isinstance(trained.model_buffer, ReplayBuffer)
+
+
+def test_learn_adds_virtual_transitions(trained):
+    assert trained.model_fits == 3  # at 100, 200 and 300 steps
+    assert trained.model_buffer.size() > 0
+    assert trained.counts["virtual_transitions"] >= trained.model_buffer.size()
+    n = trained.model_buffer.size()
+    assert np.isfinite(trained.model_buffer.observations[:n]).all()
+    assert np.isfinite(trained.model_buffer.rewards[:n]).all()
+    # virtual states lie in the observation space (predictions are clipped to it)
+    obs = trained.model_buffer.next_observations[:n, 0]
+    assert np.all(obs <= trained.observation_space.high + 1e-6) and np.all(obs >= trained.observation_space.low - 1e-6)
+    logged = trained.logger.name_to_value
+    for key in ("uambrl/k_star_mean", "uambrl/model_buffer_size", "model/disagreement", "train/real_fraction"):
+        assert key in logged, key
+    assert logged["train/real_fraction"] == pytest.approx(0.5, abs=0.02)
+
+
+def test_mixing_honours_real_ratio():
+    space = gym.spaces.Box(-1, 1, (1,))
+    real, virtual = ReplayBuffer(100, space, space), ReplayBuffer(100, space, space)
+    for buffer, marker in ((real, 0.0), (virtual, 1.0)):
+        for _ in range(20):
+            buffer.add(np.zeros((1, 1)), np.zeros((1, 1)), np.zeros((1, 1)), np.array([marker]), np.array([False]), [{}])
+    for ratio, expected_real in ((0.25, 16), (0.0, 0), (1.0, 64), (0.5, 32)):
+        batch = MixedSampler(real, virtual, ratio).sample(64)
+        assert batch.rewards.shape == (64, 1)
+        assert int((batch.rewards == 0).sum()) == expected_real
+    empty = ReplayBuffer(100, space, space)
+    assert int((MixedSampler(real, empty, 0.1).sample(64).rewards == 0).sum()) == 64  # nothing virtual yet
+
+
+def test_a_nan_member_never_reaches_the_model_buffer():
+    model = UAMBRLSAC("MlpPolicy", "Pendulum-v1", **TINY)
+    model.learn(120)
+    assert model.model_buffer.size() > 0
+    with th.no_grad():
+        model.ensemble.network.layers[-1].bias[2].fill_(math.nan)  # member 2 now predicts NaN
+    size, dropped = model.model_buffer.size(), model.counts["nonfinite_dropped"]
+    model.inject_rollouts()
+    assert model.counts["nonfinite_dropped"] - dropped == model.n_rollouts
+    assert model.model_buffer.size() == size  # nothing stored
+    assert np.isfinite(model.model_buffer.observations).all() and np.isfinite(model.model_buffer.rewards).all()
+    assert model.logger.name_to_value["uambrl/nonfinite_dropped"] >= model.n_rollouts
+
+
+def test_fixed_horizon_ablation():
+    model = UAMBRLSAC("MlpPolicy", "Pendulum-v1", rollout_horizon=2, **TINY)
+    model.learn(110)
+    assert model.logger.name_to_value["uambrl/k_star_min"] == 2 == model.logger.name_to_value["uambrl/k_star_max"]
+    assert model.counts["truncated_uncertainty"] == 0
+
+
+def test_user_termination_fn():
+    model = UAMBRLSAC("MlpPolicy", "Pendulum-v1", termination_fn=lambda o, a, n: th.ones(len(o), dtype=th.bool), **TINY)
+    model.learn(110)
+    n = model.model_buffer.size()
+    assert n == model.counts["rollouts"]  # every rollout ends after one step
+    assert np.all(model.model_buffer.dones[:n] == 1.0)
+    assert model.ensemble.learn_termination is False
+
+
+def test_save_load_round_trip(trained, tmp_path):
+    path = tmp_path / "uambrl.zip"
+    trained.save(path)
+    data, params, _ = load_from_zip_file(path)
+    assert "model_buffer" not in data and "ensemble" in params and "model_optimizer" in params
+    loaded = UAMBRLSAC.load(path, env=make_vec_env("Pendulum-v1", n_envs=1, seed=1))
+    obs = np.random.default_rng(0).uniform(-1, 1, size=(8, 3)).astype(np.float32)
+    np.testing.assert_array_equal(trained.predict(obs, deterministic=True)[0], loaded.predict(obs, deterministic=True)[0])
+    for (name, a), (_, b) in zip(trained.ensemble.state_dict().items(), loaded.ensemble.state_dict().items()):
+        assert th.equal(a, b), name  # weights and normalisation statistics
+    x, u = th.as_tensor(obs), th.zeros(8, 1)
+    assert th.equal(trained.ensemble(x, u).normalized, loaded.ensemble(x, u).normalized)
+    assert loaded.model_optimizer.state_dict()["state"].keys() == trained.model_optimizer.state_dict()["state"].keys()
+    assert np.array_equal(loaded._bootstrap_counts, trained._bootstrap_counts)
+    fits, steps = loaded.model_fits, loaded.num_timesteps
+    loaded.learn(200, reset_num_timesteps=False)
+    assert loaded.num_timesteps == steps + 200 and loaded.model_fits == fits + 2
+    assert loaded.model_buffer.size() > 0
+
+
+def test_model_buffer_save_load(trained, tmp_path):
+    trained.save_model_buffer(tmp_path / "dm.pkl")
+    fresh = UAMBRLSAC("MlpPolicy", "Pendulum-v1", **TINY)
+    fresh.load_model_buffer(tmp_path / "dm.pkl")
+    assert fresh.model_buffer.size() == trained.model_buffer.size()
+    np.testing.assert_array_equal(fresh.model_buffer.observations, trained.model_buffer.observations)
+
+
+def test_vec_env_with_several_envs_and_progress_bar():
+    env = make_vec_env("Pendulum-v1", n_envs=2, seed=0)
+    model = UAMBRLSAC("MlpPolicy", env, **TINY)
+    model.learn(300, progress_bar=True)
+    assert model.num_timesteps == 300
+    assert model.model_fits >= 2 and model.model_buffer.size() > 0
+    data, slots = model.real_transitions()
+    assert len(data) == 300 and len(np.unique(slots)) == 300
+
+
+@pytest.mark.parametrize(
+    "kwargs",
+    [
+        dict(ensemble_size=1),
+        dict(ensemble_size=2.5),
+        dict(real_ratio=1.5),
+        dict(real_ratio=-0.1),
+        dict(real_ratio=float("nan")),
+        dict(k_base=-1.0),
+        dict(omega=-0.5),
+        dict(omega=float("inf")),
+        dict(k_max=-1),
+        dict(k_base=float("nan")),
+        dict(rollout_horizon="long"),
+        dict(rollout_horizon=-2),
+        dict(model_learning_rate=0.0),
+        dict(model_batch_size=0),
+        dict(n_rollouts=0),
+        dict(model_holdout_ratio=1.0),
+        dict(model_noise_std=float("nan")),
+        dict(uncertainty_threshold=-1.0),
+        dict(n_steps=3),
+    ],
+)
+def test_bad_arguments_raise_value_error(kwargs):
+    with pytest.raises(ValueError):
+        UAMBRLSAC("MlpPolicy", "Pendulum-v1", **kwargs)
+
+
+def test_sac_checks_still_apply():
+    with pytest.raises(AssertionError):  # SB3's own check: SAC needs continuous actions
+        UAMBRLSAC("MlpPolicy", "CartPole-v1")
