@@ -119,7 +119,7 @@ def run_episode(env: gym.Env, seed: int, rng: np.random.Generator) -> tuple[dict
 
 def small_ngu(env: gym.Env, **kwargs: Any) -> NGUReward:
     """An NGU wrapper that learns fast enough for a test of a few hundred steps."""
-    params: dict[str, Any] = dict(learning_rate=1e-3, batch_size=16, memory_size=256, seed=0)
+    params: dict[str, Any] = dict(learning_rate=1e-3, batch_size=16, memory_size=256, train_freq=1, seed=0)
     params.update(kwargs)
     return NGUReward(env, **params)
 
@@ -267,7 +267,7 @@ def test_ngu_works_on_box_and_dict(env_kwargs: dict) -> None:
     assert env.observation_space == env.unwrapped.observation_space
     rewards = rollout_rewards(env, 40)
     assert all(math.isfinite(r) for r in rewards)
-    assert env.num_steps == 40 and env.last_loss == env.last_loss  # trained (loss not NaN)
+    assert env.num_steps == 40 and math.isfinite(env.last_loss)  # f(.) was trained
 
 
 def test_ngu_training_off_freezes_state() -> None:
@@ -471,3 +471,58 @@ def test_ngu_needs_an_image() -> None:
 def test_objective_reward_bad_weight() -> None:
     with pytest.raises(ValueError, match="weight"):
         ObjectiveReward(FakeDrivingEnv(), weight=float("nan"))
+
+
+# ---------------------------------------------------------------- the real driving scenarios (sb3_uambrl/envs)
+def make_urban(**kwargs: Any) -> gym.Env:
+    import sb3_uambrl.envs as driving_envs
+
+    driving_envs.register_envs()  # idempotent; ``import sb3_uambrl`` does it too
+    return gym.make("uambrl/Urban-v0", **kwargs)
+
+
+@pytest.mark.parametrize("image_only", [False, True], ids=["dict", "box"])
+def test_on_urban_scenario(image_only: bool) -> None:
+    L = 4.0
+    env = make_shaped_env(
+        make_urban(image_only=image_only), gamma=GAMMA, scale=SCALE,
+        ngu_kwargs={"L": L, "seed": 0, "batch_size": 16, "memory_size": 512},
+    )
+    assert isinstance(env.observation_space, spaces.Box) is image_only
+    rng = np.random.default_rng(0)
+    for episode in range(2):
+        _, reset_info = env.reset(seed=episode)
+        phi_0 = -reset_info["distance_to_target"] / SCALE
+        discounted, t, terminated, truncated = 0.0, 0, False, False
+        while not (terminated or truncated):
+            _, reward, terminated, truncated, info = env.step(rng.uniform(-0.3, 0.3, 1).astype(np.float32))
+            assert math.isfinite(reward) and 1.0 <= info["ngu_bonus"] <= L
+            assert reward == pytest.approx(info["r_objective"] + info["r_potential"] + info["r_ngu"], abs=1e-9)
+            discounted += GAMMA**t * info["r_potential"]
+            t += 1
+        phi_T = 0.0 if terminated else -info["distance_to_target"] / SCALE
+        assert discounted == pytest.approx(GAMMA**t * phi_T - phi_0, abs=1e-10)
+    assert env.num_steps > 0 and math.isfinite(env.last_loss)
+    env.close()
+
+
+def test_urban_scenario_through_rl_zoo3_wrapper_and_vec_env() -> None:
+    wrap = get_wrapper_class(yaml.safe_load(ZOO_YAML))
+    vec_env = make_vec_env(lambda **kw: make_urban(image_only=True, **kw), n_envs=2, seed=0, wrapper_class=wrap)
+    vec_env.reset()
+    rng = np.random.default_rng(1)
+    sums, episodes = np.zeros(2), []
+    for _ in range(150):
+        _, rewards, dones, infos = vec_env.step(rng.uniform(-1.0, 1.0, (2, 1)).astype(np.float32))
+        assert np.all(np.isfinite(rewards))
+        for i, info in enumerate(infos):
+            assert rewards[i] == pytest.approx(info["r_total"], rel=1e-6)
+            sums[i] += info["r_objective"]
+            if dones[i]:  # Monitor sits inside the shaping (make_vec_env's order): it saw b - J only
+                episodes.append((info["episode"]["r"], sums[i]))
+                sums[i] = 0.0
+        if len(episodes) >= 2:
+            break
+    assert len(episodes) >= 2
+    assert all(monitored == pytest.approx(summed, abs=1e-4) for monitored, summed in episodes)
+    vec_env.close()

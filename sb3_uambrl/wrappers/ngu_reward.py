@@ -64,7 +64,9 @@ class NGUReward(gym.Wrapper):
     :param batch_size: mini-batch size of each update of f(.) (Table III's B_RL = 64), >= 1.
     :param memory_size: capacity of the ring memory of visited images (bounded: 64x64 uint8 images
         take 4 KiB each), >= batch_size.
-    :param train_freq: update f(.) every ``train_freq`` env steps, >= 1.
+    :param train_freq: update f(.) every ``train_freq`` env steps, >= 1 (the paper gives none; 4,
+        as SB3's DQN, because one update of batch 64 costs ~10 ms on one CPU core, far more
+        than an env step).
     :param gradient_steps: Adam steps per update, >= 0 (0 freezes f(.)).
     :param learning_starts: images in memory before the first update (default ``batch_size``), >= 1.
     :param features_dim: output features of both networks (Table II: 128), >= 1.
@@ -83,7 +85,7 @@ class NGUReward(gym.Wrapper):
         learning_rate: float = 1e-4,
         batch_size: int = 64,
         memory_size: int = 10_000,
-        train_freq: int = 1,
+        train_freq: int = 4,
         gradient_steps: int = 1,
         learning_starts: int | None = None,
         features_dim: int = 128,
