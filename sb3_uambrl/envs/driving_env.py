@@ -1,0 +1,408 @@
+"""End-to-end lateral-control driving environment on highway-env (paper Section V).
+
+One class, :class:`UrbanDrivingEnv`, implements the interface of Section V-D; the scenarios of
+Fig. 3 (and the straight road of Fig. 8) are configurations of it (:mod:`sb3_uambrl.envs.scenarios`).
+
+* Observation (eq. (28) plus the physical state of Section III):
+  ``Dict(image=Box(0, 255, (1, 64, 64), uint8), physical=Box((3,), float32))``; ``physical`` is
+  ``[yaw, lateral position, lateral velocity]`` in the right-handed road frame (x forward,
+  lateral positive to the left, as in Fig. 8; lateral position measured from the road centreline).
+  With ``image_only=True`` the observation is the image Box alone.
+* Action (eq. (29)): ``Box(-1, 1, (1,))`` scaled to a steering angle δ ∈ [−δ_max, δ_max];
+  negative steers left, positive right.
+* Longitudinal control: the PI controller of eq. (30) (sign corrected, see
+  :mod:`sb3_uambrl.envs.pi_controller`), run at the simulation frequency.
+* Reward: ``r = b − J`` (eq. (24)) with ``J`` of eq. (19) (:mod:`sb3_uambrl.envs.objective`).
+
+Configuration: pass ``config={...}`` to ``gym.make`` / the constructor (keys of
+:meth:`UrbanDrivingEnv.default_config`; unknown keys raise :class:`ValueError`), or
+``reset(options={"config": {...}})``. ``image_only`` may also be passed as a keyword.
+"""
+
+from __future__ import annotations
+
+import copy
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+from highway_env import utils
+from highway_env.envs.common.abstract import AbstractEnv
+
+from sb3_uambrl.envs.ego import EgoVehicle
+from sb3_uambrl.envs.objective import (
+    ObjectiveTerms,
+    ObjectiveWeights,
+    footprint,
+    frontal_and_side_clearance,
+    objective_terms,
+)
+from sb3_uambrl.envs.pedestrian import Pedestrian
+from sb3_uambrl.envs.pi_controller import PIController
+from sb3_uambrl.envs.road import RoadGeometry, make_road
+from sb3_uambrl.envs.semantic_view import COLOUR, GRAY, Camera, SceneObject, SemanticView
+from sb3_uambrl.envs.traffic import StationaryCar, TrafficCar
+
+
+class UrbanDrivingEnv(AbstractEnv):
+    """Lateral control of an ego car on a straight urban road with stationary cars, random
+    pedestrians and optional moving traffic (paper Section V-A, V-B, V-D).
+
+    :param config: configuration overrides (see :meth:`default_config`)
+    :param render_mode: ``None`` or ``"rgb_array"`` (a larger colour frame, drawn with OpenCV)
+    :param image_only: observe only the semantic image (overrides ``config["image_only"]``)
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 20}
+
+    def __init__(
+        self,
+        config: dict | None = None,
+        render_mode: str | None = None,
+        image_only: bool | None = None,
+    ) -> None:
+        config = dict(config or {})
+        if image_only is not None:
+            config["image_only"] = bool(image_only)
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        self._terms: ObjectiveTerms | None = None
+        super().__init__(config=config, render_mode=render_mode)
+
+    # ------------------------------------------------------------------ configuration
+    @classmethod
+    def default_config(cls) -> dict:
+        """Default configuration (scenario (a), :class:`~sb3_uambrl.envs.scenarios.UrbanEnv`).
+
+        Timing: ``simulation_frequency`` [Hz] (a multiple of ``policy_frequency``), ``policy_frequency``
+        [Hz] (20 in the paper), ``duration`` (time limit) [s].
+        Road: ``lanes_count``, ``lane_width`` [m], ``road_length`` [m], ``x_tar`` (success when the
+        ego's x reaches it) [m].
+        Ego: ``ego_x`` [m], ``ego_lane`` (0 = leftmost), ``initial_speed`` [m/s], ``steering_max``
+        (δ_max ≤ π/2) [rad].
+        PI controller (eq. (30)): ``target_speed`` [m/s], ``kp``, ``ki``, ``max_acceleration`` [m/s²].
+        Scene: ``stationary_cars`` (list of ``[x, lane]``), ``pedestrians`` (list of dicts with
+        ``x`` centre of the walking box [m], optional ``half_length`` [m], ``max_speed`` [m/s]),
+        ``pedestrian_sidewalk`` (how far beside the road pedestrians walk) [m], ``moving_cars``
+        (list of dicts ``x``, ``lane``, ``speed``).
+        Objective (eqs. (19)-(24)): ``w_colli``, ``w_jerk``, ``w_lane``, ``reward_bias``,
+        ``front_risk_scale`` [m], ``side_risk_scale`` [m], ``target_lane`` (None: the nearest lane
+        centre is the target of eq. (23); an int fixes the lane).
+        View: ``image_size`` [px], ``view_scale`` [px/m], ``view_behind`` (road shown behind the ego
+        centre) [m], ``image_only``, ``render_size`` [px], ``render_scale`` [px/m].
+        """
+        return {
+            "simulation_frequency": 40,
+            "policy_frequency": 20,
+            "duration": 30.0,
+            "lanes_count": 2,
+            "lane_width": 4.0,
+            "road_length": 200.0,
+            "x_tar": 160.0,
+            "ego_x": 10.0,
+            "ego_lane": 1,
+            "initial_speed": 8.0,
+            "steering_max": np.pi / 6,
+            "target_speed": 8.0,
+            "kp": 2.0,
+            "ki": 1.0,
+            "max_acceleration": 5.0,
+            "stationary_cars": [[45.0, 1], [85.0, 0], [125.0, 1]],
+            "pedestrians": [{"x": 65.0}, {"x": 105.0}],
+            "pedestrian_sidewalk": 1.5,
+            "moving_cars": [],
+            "w_colli": 1.0,
+            "w_jerk": 0.002,
+            "w_lane": 0.02,
+            "reward_bias": 0.1,
+            "front_risk_scale": 2.5,
+            "side_risk_scale": 0.25,
+            "target_lane": None,
+            "image_size": 64,
+            "view_scale": 2.5,
+            "view_behind": 4.0,
+            "image_only": False,
+            "render_size": 384,
+            "render_scale": 8.0,
+        }
+
+    def configure(self, config: dict | None) -> None:
+        """Update the configuration (shallow) and validate it.
+
+        :raises ValueError: unknown keys or invalid values
+        """
+        if not config:
+            self._validate(self.config)
+            return
+        unknown = sorted(set(config) - set(self.default_config()))
+        if unknown:
+            raise ValueError(
+                f"{type(self).__name__}: unknown config keys {unknown}; "
+                f"valid keys are {sorted(self.default_config())}"
+            )
+        new = dict(self.config)
+        new.update(copy.deepcopy(config))
+        self._validate(new)
+        self.config = new
+
+    @staticmethod
+    def _validate(c: dict) -> None:
+        def positive(*keys: str) -> None:
+            for k in keys:
+                if not (isinstance(c[k], (int, float, np.number)) and np.isfinite(c[k]) and c[k] > 0):
+                    raise ValueError(f"config[{k!r}] must be a positive number, got {c[k]!r}")
+
+        positive(
+            "simulation_frequency", "policy_frequency", "duration", "lane_width", "road_length",
+            "x_tar", "target_speed", "max_acceleration", "steering_max", "view_scale",
+            "render_scale", "front_risk_scale", "side_risk_scale",
+        )
+        sim, pol = c["simulation_frequency"], c["policy_frequency"]
+        if int(sim) != sim or int(pol) != pol or int(sim) % int(pol):
+            raise ValueError(
+                f"simulation_frequency ({sim}) must be an integer multiple of policy_frequency ({pol})"
+            )
+        if c["steering_max"] > np.pi / 2:
+            raise ValueError(f"steering_max must be <= pi/2 (eq. 29), got {c['steering_max']}")
+        if c["initial_speed"] < 0:
+            raise ValueError(f"initial_speed must be >= 0, got {c['initial_speed']}")
+        for k in ("kp", "ki", "w_colli", "w_jerk", "w_lane", "view_behind", "pedestrian_sidewalk"):
+            if c[k] < 0:
+                raise ValueError(f"config[{k!r}] must be >= 0, got {c[k]}")
+        if int(c["lanes_count"]) != c["lanes_count"] or c["lanes_count"] < 1:
+            raise ValueError(f"lanes_count must be a positive integer, got {c['lanes_count']}")
+        if int(c["image_size"]) != c["image_size"] or c["image_size"] < 8:
+            raise ValueError(f"image_size must be an integer >= 8, got {c['image_size']}")
+        if int(c["render_size"]) != c["render_size"] or c["render_size"] < 8:
+            raise ValueError(f"render_size must be an integer >= 8, got {c['render_size']}")
+        if not 0 <= c["ego_x"] < c["x_tar"] <= c["road_length"]:
+            raise ValueError("need 0 <= ego_x < x_tar <= road_length")
+        lanes = range(int(c["lanes_count"]))
+        lane_keys = [("ego_lane", c["ego_lane"]), ("target_lane", c["target_lane"])]
+        lane_keys += [("stationary_cars", car[1]) for car in c["stationary_cars"]]
+        lane_keys += [("moving_cars", car["lane"]) for car in c["moving_cars"]]
+        for name, lane in lane_keys:
+            if lane is not None and lane not in lanes:
+                raise ValueError(f"{name}: lane {lane} outside 0..{c['lanes_count'] - 1}")
+        for p in c["pedestrians"]:
+            extra = set(p) - {"x", "half_length", "max_speed"}
+            if "x" not in p or extra:
+                raise ValueError(f"pedestrian spec needs 'x' and allows half_length, max_speed: {p}")
+        for m in c["moving_cars"]:
+            if set(m) != {"x", "lane", "speed"} or m["speed"] < 0:
+                raise ValueError(f"moving car spec needs x, lane, speed >= 0: {m}")
+
+    @property
+    def geometry(self) -> RoadGeometry:
+        """The road geometry of the current configuration."""
+        c = self.config
+        return RoadGeometry(int(c["lanes_count"]), float(c["lane_width"]), float(c["road_length"]))
+
+    # ------------------------------------------------------------------ spaces
+    def define_spaces(self) -> None:
+        """Observation and action spaces of Section V-D (eqs. (28)-(29))."""
+        n = int(self.config["image_size"])
+        image = spaces.Box(0, 255, (1, n, n), np.uint8)
+        if self.config["image_only"]:
+            self.observation_space = image
+        else:
+            physical = spaces.Box(-np.inf, np.inf, (3,), np.float32)
+            self.observation_space = spaces.Dict({"image": image, "physical": physical})
+        self.action_space = spaces.Box(-1.0, 1.0, (1,), np.float32)
+
+    # ------------------------------------------------------------------ scene
+    def _reset(self) -> None:
+        c = self.config
+        g = self.geometry
+        self.road = make_road(g, self.np_random)
+        self._dt = 1.0 / c["simulation_frequency"]
+        self._control_dt = 1.0 / c["policy_frequency"]
+        controller = PIController(
+            c["kp"], c["ki"], c["target_speed"], self._dt, c["max_acceleration"]
+        )
+        ego = EgoVehicle(
+            self.road, np.array([c["ego_x"], g.lane_y(c["ego_lane"])]), 0.0,
+            float(c["initial_speed"]), controller,
+        )
+        ego.check_collisions = True
+        self.road.vehicles.append(ego)
+        self.vehicle = ego
+        for x, lane in c["stationary_cars"]:
+            self.road.objects.append(StationaryCar(self.road, [float(x), g.lane_y(lane)]))
+        for m in c["moving_cars"]:
+            self.road.vehicles.append(
+                TrafficCar(self.road, np.array([float(m["x"]), g.lane_y(m["lane"])]),
+                           float(m["speed"]), float(m["speed"]))
+            )
+        side = float(c["pedestrian_sidewalk"])
+        for p in c["pedestrians"]:
+            half = float(p.get("half_length", 4.0))
+            x_range = (p["x"] - half, p["x"] + half)
+            y_range = (g.y_left - side, g.y_right + side)
+            start = np.array([self.np_random.uniform(*x_range), self.np_random.uniform(*y_range)])
+            self.road.vehicles.append(
+                Pedestrian(self.road, start, self.np_random, x_range, y_range,
+                           max_speed=float(p.get("max_speed", 1.5)))
+            )
+        self.view = SemanticView(
+            g.y_left, g.y_right,
+            [(k + 0.5) * g.lane_width for k in range(g.lanes_count - 1)], g.length,
+        )
+        self._yaw = self._yaw_of(ego)
+        self._yaw_rate = 0.0
+        self._terms = None
+        self._crashed = self._off_road = self._success = False
+
+    @staticmethod
+    def _yaw_of(vehicle) -> float:
+        # road frame: yaw positive to the left (highway-env's heading is positive to the right)
+        return -float(utils.wrap_to_pi(vehicle.heading)) + 0.0  # + 0.0: no negative zero
+
+    # ------------------------------------------------------------------ gym API
+    def reset(
+        self, *, seed: int | None = None, options: dict | None = None
+    ) -> tuple[Any, dict]:
+        """Start an episode from the fixed spawn state; pedestrians are placed by the seeded RNG."""
+        gym.Env.reset(self, seed=seed)
+        if options and "config" in options:
+            self.configure(options["config"])
+            self.define_spaces()
+        self.time = 0.0
+        self.steps = 0
+        self.done = False
+        self._reset()
+        self._evaluate(yaw_acceleration=0.0)
+        obs = self._observe()
+        return obs, self._info()
+
+    def step(self, action: np.ndarray) -> tuple[Any, float, bool, bool, dict]:
+        """Hold δ for one control period, simulate, and return ``r = b − J`` (eq. (24))."""
+        if self.road is None:
+            raise RuntimeError("call reset() before step()")
+        a = float(np.clip(np.asarray(action, dtype=np.float64).reshape(-1)[0], -1.0, 1.0))
+        self.vehicle.steering = a * float(self.config["steering_max"])  # eq. (29): δ = a·δ_max
+        frames = int(self.config["simulation_frequency"]) // int(self.config["policy_frequency"])
+        for _ in range(frames):
+            self.road.act()  # the ego's act() runs the PI controller, eq. (30)
+            self.road.step(self._dt)
+            self.steps += 1
+        self.time += self._control_dt
+        yaw = self._yaw_of(self.vehicle)
+        yaw_rate = float(utils.wrap_to_pi(yaw - self._yaw)) / self._control_dt
+        yaw_acceleration = (yaw_rate - self._yaw_rate) / self._control_dt  # eq. (22): dΩ/dt
+        self._yaw, self._yaw_rate = yaw, yaw_rate
+        self._evaluate(yaw_acceleration)
+        obs = self._observe()
+        terminated = self._is_terminated()
+        truncated = self._is_truncated()
+        return obs, float(self._terms.reward), terminated, truncated, self._info()
+
+    def _evaluate(self, yaw_acceleration: float) -> None:
+        """Crash/off-road/success flags and the cost terms of eqs. (19)-(23)."""
+        g = self.geometry
+        ego = self.vehicle
+        ego_box = footprint(ego.position, ego.heading, ego.LENGTH, ego.WIDTH)
+        others = [
+            footprint(o.position, o.heading, o.LENGTH, o.WIDTH)
+            for o in (*self.road.vehicles, *self.road.objects)
+            if o is not ego
+        ]
+        front, side = frontal_and_side_clearance(ego_box, others, g.y_left, g.y_right)
+        self._off_road = ego_box.y_min <= g.y_left or ego_box.y_max >= g.y_right
+        self._crashed = bool(ego.crashed) or self._off_road
+        self._success = (not self._crashed) and ego.position[0] >= self.config["x_tar"]
+        target_lane = self.config["target_lane"]
+        if target_lane is None:
+            target_lane = g.nearest_lane(ego.position[1])
+        offset = g.lateral(ego.position[1]) - g.lateral(g.lane_y(target_lane))
+        c = self.config
+        weights = ObjectiveWeights(
+            c["w_colli"], c["w_jerk"], c["w_lane"], c["reward_bias"],
+            c["front_risk_scale"], c["side_risk_scale"],
+        )
+        self._terms = objective_terms(
+            weights, front, side, self._crashed, yaw_acceleration, offset, g.lane_width
+        )
+
+    def physical_state(self) -> np.ndarray:
+        """``[yaw, lateral position, lateral velocity]`` of the ego (road frame, left positive)."""
+        ego = self.vehicle
+        g = self.geometry
+        course = ego.heading + ego.slip_angle  # direction of travel of the bicycle model
+        return np.array(
+            [self._yaw, g.lateral(ego.position[1]), -ego.speed * np.sin(course)], dtype=np.float32
+        )
+
+    def _scene(self) -> list[SceneObject]:
+        objs = [SceneObject("vehicle", o.position, o.heading, o.LENGTH, o.WIDTH) for o in self.road.objects]
+        for v in self.road.vehicles:
+            if v is self.vehicle:
+                continue
+            cls = "pedestrian" if isinstance(v, Pedestrian) else "vehicle"
+            objs.append(SceneObject(cls, v.position, v.heading, v.LENGTH, v.WIDTH))
+        ego = self.vehicle
+        objs.append(SceneObject("ego", ego.position, ego.heading, ego.LENGTH, ego.WIDTH))
+        return objs
+
+    def _camera(self, size: int, scale: float) -> Camera:
+        # ego centre on the middle column, `view_behind` metres above the bottom row
+        behind = float(self.config["view_behind"]) * scale
+        return Camera(self.vehicle.position.copy(), float(self.vehicle.heading), scale,
+                      (size, size), ((size - 1) / 2.0, size - 0.5 - behind))
+
+    def semantic_image(self) -> np.ndarray:
+        """The (1, N, N) uint8 semantic view of eq. (28)."""
+        n = int(self.config["image_size"])
+        img = self.view.draw(self._camera(n, float(self.config["view_scale"])), self._scene(), GRAY)
+        return img[None]
+
+    def _observe(self) -> Any:
+        image = self.semantic_image()
+        if self.config["image_only"]:
+            return image
+        return {"image": image, "physical": self.physical_state()}
+
+    def _info(self, obs: Any = None, action: Any = None) -> dict:
+        t = self._terms
+        ego = self.vehicle
+        x = float(ego.position[0])
+        return {
+            "crashed": bool(self._crashed),
+            "off_road": bool(self._off_road),
+            "success": bool(self._success),
+            "physical": self.physical_state(),
+            "x_ego": x,
+            "distance_to_target": float(self.config["x_tar"]) - x,
+            "cost_colli": t.cost_colli,
+            "cost_colli_front": t.cost_colli_front,
+            "cost_colli_side": t.cost_colli_side,
+            "cost_jerk": t.cost_jerk,
+            "cost_lane": t.cost_lane,
+            "objective": t.objective,
+            "speed": float(ego.speed),
+            "yaw_rate": float(self._yaw_rate),
+            "steering": float(ego.steering),
+        }
+
+    def _reward(self, action: Any = None) -> float:
+        return float(self._terms.reward)
+
+    def _is_terminated(self) -> bool:
+        """Collision with a vehicle, a pedestrian or the road boundary, or reaching x_tar."""
+        return bool(self._crashed or self._success)
+
+    def _is_truncated(self) -> bool:
+        """Time limit ``duration``."""
+        return self.time >= float(self.config["duration"]) - 1e-9
+
+    def render(self) -> np.ndarray | None:
+        """A larger ego-centred colour frame (``render_mode="rgb_array"``), drawn with OpenCV."""
+        if self.render_mode is None:
+            gym.logger.warn('render() called without render_mode; use render_mode="rgb_array"')
+            return None
+        size = int(self.config["render_size"])
+        return self.view.draw(self._camera(size, float(self.config["render_scale"])), self._scene(), COLOUR)
+
+    def close(self) -> None:
+        self.done = True
