@@ -111,7 +111,7 @@ def run_episode(env: gym.Env, seed: int, rng: np.random.Generator) -> tuple[dict
     _, reset_info = env.reset(seed=seed)
     infos, terminated, truncated = [], False, False
     while not (terminated or truncated):
-        _, reward, terminated, truncated, info = env.step(env.action_space.sample() if rng is None else rng.uniform(-1, 1, 1))
+        _, reward, terminated, truncated, info = env.step(rng.uniform(-1, 1, 1))
         info["reward"] = reward
         infos.append(info)
     return reset_info, infos, terminated
@@ -157,7 +157,9 @@ def test_potential_shaping_per_step_value() -> None:
 
 
 def test_potential_shaping_raw_terminal_potential_does_not_telescope_to_zero() -> None:
-    env = PotentialShaping(FakeDrivingEnv(x_tar=1e4, crash_step=5), gamma=GAMMA, scale=SCALE, zero_terminal_potential=False)
+    env = PotentialShaping(
+        FakeDrivingEnv(x_tar=1e4, crash_step=5), gamma=GAMMA, scale=SCALE, zero_terminal_potential=False
+    )
     reset_info, infos, terminated = run_episode(env, seed=1, rng=np.random.default_rng(0))
     assert terminated
     phi_0 = -reset_info["distance_to_target"] / SCALE
@@ -259,7 +261,9 @@ def test_ngu_seed_none_follows_torch_global_seed() -> None:
 
 
 @pytest.mark.parametrize(
-    "env_kwargs", [{"image_only": False}, {"image_only": True}, {"image_only": True, "channels_last": True}], ids=["dict", "box", "box-channels-last"]
+    "env_kwargs",
+    [{"image_only": False}, {"image_only": True}, {"image_only": True, "channels_last": True}],
+    ids=["dict", "box", "box-channels-last"],
 )
 def test_ngu_works_on_box_and_dict(env_kwargs: dict) -> None:
     env = small_ngu(FakeDrivingEnv(x_tar=1e4, max_steps=10_000, **env_kwargs))
@@ -312,7 +316,8 @@ def test_make_shaped_env_sums_weighted_terms() -> None:
         FakeDrivingEnv(x_tar=80.0), objective_weight=2.0, potential_weight=0.5, ngu_weight=0.25,
         gamma=GAMMA, scale=SCALE, ngu_kwargs={"seed": 0, "batch_size": 8, "memory_size": 64},
     )
-    assert isinstance(env, NGUReward) and isinstance(env.env, PotentialShaping) and isinstance(env.env.env, ObjectiveReward)
+    assert isinstance(env, NGUReward) and isinstance(env.env, PotentialShaping)
+    assert isinstance(env.env.env, ObjectiveReward)
     _, reset_info = env.reset(seed=2)
     previous = -reset_info["distance_to_target"] / SCALE
     for t in range(20):
@@ -345,7 +350,8 @@ def test_shaping_order_does_not_change_the_total() -> None:
 
 def test_rewards_always_finite_on_constant_images() -> None:
     # one image over and over: the novelty's variance is ~0, the normaliser must not blow up
-    env = make_shaped_env(FakeDrivingEnv(x_tar=1e4, max_steps=10_000), ngu_kwargs={"seed": 0, "batch_size": 4, "memory_size": 32})
+    ngu_kwargs = {"seed": 0, "batch_size": 4, "memory_size": 32}
+    env = make_shaped_env(FakeDrivingEnv(x_tar=1e4, max_steps=10_000), ngu_kwargs=ngu_kwargs)
     env.reset(seed=0)
     for _ in range(60):
         _, reward, _, _, info = env.step(action_for(0))
@@ -355,7 +361,8 @@ def test_rewards_always_finite_on_constant_images() -> None:
 
 def test_inside_monitor_and_dummy_vec_env(tmp_path) -> None:
     def make() -> gym.Env:  # rl-zoo3/make_vec_env order: Monitor inside, shaping outside
-        return make_shaped_env(Monitor(FakeDrivingEnv(x_tar=40.0)), ngu_kwargs={"seed": 0, "batch_size": 8, "memory_size": 64})
+        ngu_kwargs = {"seed": 0, "batch_size": 8, "memory_size": 64}
+        return make_shaped_env(Monitor(FakeDrivingEnv(x_tar=40.0)), ngu_kwargs=ngu_kwargs)
 
     def make_outer() -> gym.Env:  # Monitor outside: it records the shaped return
         return Monitor(make())
@@ -381,6 +388,11 @@ def test_inside_monitor_and_dummy_vec_env(tmp_path) -> None:
         path = tmp_path / f"ngu_{key}.pt"
         vec_env.env_method("save_state", path, indices=[0])  # reachable through the wrapper chain
         assert path.exists()
+        vec_env.env_method("set_wrapper_attr", "training", False)  # e.g. for an evaluation env
+        assert vec_env.env_method("get_wrapper_attr", "training") == [False, False]
+        steps = vec_env.env_method("get_wrapper_attr", "num_steps")
+        vec_env.step(np.stack([action_for(3), action_for(4)]))
+        assert vec_env.env_method("get_wrapper_attr", "num_steps") == steps
         vec_env.close()
 
 
@@ -405,11 +417,14 @@ def test_rl_zoo3_get_wrapper_class_builds_the_chain() -> None:
     assert isinstance(env, NGUReward) and env.L == 3.0 and env.memory_size == 64
     assert isinstance(env.env, PotentialShaping) and env.env.gamma == 0.9 and env.env.scale == 50.0
     # the brief's form: a bare name after one with kwargs
-    wrap = get_wrapper_class({"env_wrapper": [{"sb3_uambrl.wrappers.PotentialShaping": {"gamma": 0.97, "scale": 100.0}}, "sb3_uambrl.wrappers.NGUReward"]})
+    chain = [{"sb3_uambrl.wrappers.PotentialShaping": {"gamma": 0.97, "scale": 100.0}}, "sb3_uambrl.wrappers.NGUReward"]
+    wrap = get_wrapper_class({"env_wrapper": chain})
     env = wrap(FakeDrivingEnv())
     assert isinstance(env, NGUReward) and isinstance(env.env, PotentialShaping) and env.env.gamma == 0.97
     # the helper can be named too; and exp_manager passes the callable to make_vec_env like this
-    wrap = get_wrapper_class({"env_wrapper": {"sb3_uambrl.wrappers.make_shaped_env": {"ngu_weight": 0.5, "ngu_kwargs": {"seed": 0, "batch_size": 8, "memory_size": 64}}}})
+    ngu_kwargs = {"seed": 0, "batch_size": 8, "memory_size": 64}
+    helper = {"sb3_uambrl.wrappers.make_shaped_env": {"ngu_weight": 0.5, "ngu_kwargs": ngu_kwargs}}
+    wrap = get_wrapper_class({"env_wrapper": helper})
     vec_env = make_vec_env(FakeDrivingEnv, n_envs=2, seed=0, wrapper_class=wrap)
     vec_env.reset()
     _, rewards, _, infos = vec_env.step(np.stack([action_for(0), action_for(4)]))

@@ -154,7 +154,8 @@ class NGUReward(gym.Wrapper):
         self._generator = torch.Generator().manual_seed(self.seed + 2)
 
         self.novelty_rms = RunningMeanStd(shape=())  # running mean/std of the novelty distance
-        self._memory = torch.zeros((self.memory_size, *self._image_shape), dtype=torch.uint8 if self._uint8 else torch.float32)
+        memory_dtype = torch.uint8 if self._uint8 else torch.float32
+        self._memory = torch.zeros((self.memory_size, *self._image_shape), dtype=memory_dtype)
         self._memory_pos = 0
         self._memory_fill = 0
         self.num_steps = 0
