@@ -136,8 +136,13 @@ def observation_picture(filename: str) -> None:
 
 if __name__ == "__main__":
     register_envs()
+    print("| env id | scripted-driver success (seeds 0-19) | picture seed |")
+    print("|---|---|---|")
     for env_id in ENV_IDS:
         name = env_id.split("/")[1].split("-")[0].lower()
-        info = layout_picture(env_id, f"layout_{name}.png")
-        print(env_id, "scripted driver:", {k: info[k] for k in ("success", "crashed", "x_ego")})
+        results = [drive(env_id, seed)[1]["success"] for seed in range(20)]
+        # picture: the first seed the scripted driver solves (Straight-v0 has no success: seed 0)
+        seed = results.index(True) if any(results) else 0
+        layout_picture(env_id, f"layout_{name}.png", seed=seed)
+        print(f"| {env_id} | {sum(results)}/20 | {seed} |")
     observation_picture("observation_urban.png")
