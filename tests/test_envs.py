@@ -313,6 +313,12 @@ def test_bad_config_raises(config):
         gym.make("uambrl/Urban-v0", config=config)
 
 
+@pytest.mark.filterwarnings("ignore:.*render_mode")
+def test_bad_render_mode_raises():
+    with pytest.raises(ValueError):
+        gym.make("uambrl/Urban-v0", render_mode="bogus").unwrapped
+
+
 def test_bad_config_on_reset_raises():
     env = make()
     with pytest.raises(ValueError):

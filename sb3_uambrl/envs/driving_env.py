@@ -50,11 +50,12 @@ class UrbanDrivingEnv(AbstractEnv):
     pedestrians and optional moving traffic (paper Section V-A, V-B, V-D).
 
     :param config: configuration overrides (see :meth:`default_config`)
-    :param render_mode: ``None`` or ``"rgb_array"`` (a larger colour frame, drawn with OpenCV)
+    :param render_mode: ``None``, ``"rgb_array"`` (a larger colour frame, drawn with OpenCV) or
+        ``"human"`` (that frame in a pygame window, shown at every step)
     :param image_only: observe only the semantic image (overrides ``config["image_only"]``)
     """
 
-    metadata = {"render_modes": ["rgb_array"], "render_fps": 20}
+    metadata = {"render_modes": ["rgb_array", "human"], "render_fps": 20}
 
     def __init__(
         self,
@@ -65,9 +66,10 @@ class UrbanDrivingEnv(AbstractEnv):
         config = dict(config or {})
         if image_only is not None:
             config["image_only"] = bool(image_only)
-        if render_mode not in (None, "rgb_array"):
-            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        if render_mode not in (None, "rgb_array", "human"):
+            raise ValueError(f"render_mode must be None, 'rgb_array' or 'human', got {render_mode!r}")
         self._terms: ObjectiveTerms | None = None
+        self._window: Any = None
         super().__init__(config=config, render_mode=render_mode)
 
     # ------------------------------------------------------------------ configuration
@@ -274,6 +276,8 @@ class UrbanDrivingEnv(AbstractEnv):
         self._reset()
         self._evaluate(yaw_acceleration=0.0)
         obs = self._observe()
+        if self.render_mode == "human":
+            self.render()
         return obs, self._info()
 
     def step(self, action: np.ndarray) -> tuple[Any, float, bool, bool, dict]:
@@ -296,6 +300,8 @@ class UrbanDrivingEnv(AbstractEnv):
         obs = self._observe()
         terminated = self._is_terminated()
         truncated = self._is_truncated()
+        if self.render_mode == "human":
+            self.render()
         return obs, float(self._terms.reward), terminated, truncated, self._info()
 
     def _evaluate(self, yaw_acceleration: float) -> None:
@@ -397,12 +403,42 @@ class UrbanDrivingEnv(AbstractEnv):
         return self.time >= float(self.config["duration"]) - 1e-9
 
     def render(self) -> np.ndarray | None:
-        """A larger ego-centred colour frame (``render_mode="rgb_array"``), drawn with OpenCV."""
+        """A larger ego-centred colour frame, drawn with OpenCV.
+
+        ``render_mode="rgb_array"`` returns it; ``"human"`` shows it in a pygame window when a
+        display is available (and does nothing, after one warning, when it is not).
+        """
         if self.render_mode is None:
             gym.logger.warn('render() called without render_mode; use render_mode="rgb_array"')
             return None
         size = int(self.config["render_size"])
-        return self.view.draw(self._camera(size, float(self.config["render_scale"])), self._scene(), COLOUR)
+        frame = self.view.draw(self._camera(size, float(self.config["render_scale"])), self._scene(), COLOUR)
+        if self.render_mode == "rgb_array":
+            return frame
+        self._show(frame)
+        return None
+
+    def _show(self, frame: np.ndarray) -> None:
+        if self._window is False:
+            return
+        import pygame
+
+        try:
+            if self._window is None:
+                pygame.display.init()
+                self._window = pygame.display.set_mode(frame.shape[1::-1])
+                pygame.display.set_caption(type(self).__name__)
+            pygame.event.pump()
+            self._window.blit(pygame.surfarray.make_surface(frame.swapaxes(0, 1)), (0, 0))
+            pygame.display.flip()
+        except pygame.error as exc:  # no display: headless machine
+            gym.logger.warn(f'render_mode="human" needs a display ({exc}); use render_mode="rgb_array"')
+            self._window = False
 
     def close(self) -> None:
         self.done = True
+        if self._window not in (None, False):
+            import pygame
+
+            pygame.display.quit()
+        self._window = None
