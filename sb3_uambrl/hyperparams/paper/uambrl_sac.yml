@@ -1,0 +1,39 @@
+# The paper's Table III, verbatim where it gives a usable value, for UA-MBRL on the driving ids.
+#
+#   sb3-uambrl-train --algo uambrl_sac --env uambrl/Urban-v0 -conf paper
+#
+# Table III: model batch 128, model learning rate 5e-4, RL batch 64, RL learning rate 1e-4,
+# temperature alpha 0.005 (fixed), gamma 0.97, tau 0.005, N_epoch 500 episodes; buffers "2e15"
+# (not a usable size: 100k). Ensemble of N = 5 (Sec. III). Reward: eq. (27).
+
+default:
+  n_timesteps: !!float 1e5
+  policy: MlpPolicy
+
+uambrl/Urban-v0: &paper
+  n_timesteps: !!float 2e5  # ~500 episodes of up to 600 steps
+  policy: CnnPolicy
+  learning_rate: !!float 1e-4
+  ent_coef: 0.005
+  batch_size: 64
+  gamma: 0.97
+  tau: 0.005
+  buffer_size: 100000
+  learning_starts: 1000
+  env_wrapper:
+    - sb3_uambrl.wrappers.make_shaped_env:
+        gamma: 0.97
+  ensemble_size: 5
+  model_learning_rate: !!float 5e-4
+  model_batch_size: 128
+  model_buffer_size: 100000
+
+uambrl/UrbanShifted-v0:
+  <<: *paper
+
+uambrl/UrbanDense-v0:
+  <<: *paper
+
+uambrl/Straight-v0:
+  <<: *paper
+  n_timesteps: !!float 5e4

@@ -1,0 +1,50 @@
+# SAC (stable_baselines3.SAC), the model-free baseline of Sec. VI, for rl-zoo3, keyed by env id.
+#
+#   sb3-uambrl-train --algo sac --env uambrl/Urban-v0
+#
+# Every entry has the SAC settings of the same entry in uambrl_sac.yml (tests/test_cli.py
+# checks it); see that file for where the values come from. An env id without an entry uses
+# `default` (SB3's SAC defaults).
+
+default:
+  n_timesteps: !!float 1e5
+  policy: MlpPolicy
+
+Pendulum-v1:
+  n_timesteps: 20000
+  policy: MlpPolicy
+  learning_rate: !!float 1e-3
+
+# MuJoCo (pip install "gymnasium[mujoco]")
+Hopper-v5:
+  n_timesteps: !!float 3e5
+  policy: MlpPolicy
+  learning_starts: 5000
+
+# SB3's SAC refuses "CnnPolicy" on the Dict {image, physical} observation: until the paper's
+# CnnPolicy can be named here, MultiInputPolicy (NatureCNN on the image, 256 features, plus the
+# physical state) with the paper's dense layers after the features.
+uambrl/Urban-v0: &driving
+  n_timesteps: !!float 2e5
+  policy: MultiInputPolicy
+  policy_kwargs: "dict(net_arch=dict(pi=[64], qf=[64, 64]))"
+  learning_rate: !!float 3e-4
+  ent_coef: auto
+  batch_size: 64
+  gamma: 0.97
+  tau: 0.005
+  buffer_size: 100000
+  learning_starts: 1000
+  env_wrapper:
+    - sb3_uambrl.wrappers.make_shaped_env:
+        gamma: 0.97
+
+uambrl/UrbanShifted-v0:
+  <<: *driving
+
+uambrl/UrbanDense-v0:
+  <<: *driving
+
+uambrl/Straight-v0:
+  <<: *driving
+  n_timesteps: !!float 5e4

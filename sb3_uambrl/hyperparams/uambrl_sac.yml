@@ -1,0 +1,60 @@
+# UA-MBRL (sb3_uambrl.UAMBRLSAC) hyperparameters for rl-zoo3, keyed by env id.
+#
+#   sb3-uambrl-train --algo uambrl_sac --env uambrl/Urban-v0
+#
+# The SAC part of every entry is the same as in sac.yml (the model-free baseline); only the
+# UA-MBRL keys (ensemble_size, model_*, and what the library defaults) are extra. An env id
+# without an entry uses `default` (the algorithm's own defaults). Table III of the paper:
+# RL batch 64, learning rate 1e-4, alpha 0.005, gamma 0.97, tau 0.005, model batch 128, model
+# learning rate 5e-4, buffers "2e15" (not a usable size: 100k here). The driving entries keep
+# Table III except learning_rate / ent_coef, which were chosen by measurement
+# (benchmarks/driving_defaults.py, see docs/cli.md); `-conf paper` gives Table III verbatim.
+
+default:
+  n_timesteps: !!float 1e5
+  policy: MlpPolicy
+
+# rl-zoo3's tuned SAC values for Pendulum-v1 (learning rate 1e-3), UA-MBRL library defaults
+Pendulum-v1:
+  n_timesteps: 20000
+  policy: MlpPolicy
+  learning_rate: !!float 1e-3
+
+# MuJoCo (pip install "gymnasium[mujoco]"); MBPO's budget scale, 5k random steps first
+Hopper-v5:
+  n_timesteps: !!float 3e5
+  policy: MlpPolicy
+  learning_starts: 5000
+
+# Scenario (a) of Fig. 3, the training scenario. Reward: eq. (27) = objective (24) + potential
+# shaping (25) + NGU novelty (26), see docs/reward_shaping.md. `-params env_wrapper:None` trains
+# on the objective alone.
+uambrl/Urban-v0: &driving
+  n_timesteps: !!float 2e5  # ~500 episodes (Table III: N_epoch = 500) of up to 600 steps
+  policy: CnnPolicy
+  learning_rate: !!float 3e-4
+  ent_coef: auto
+  batch_size: 64
+  gamma: 0.97
+  tau: 0.005
+  buffer_size: 100000
+  learning_starts: 1000
+  env_wrapper:
+    - sb3_uambrl.wrappers.make_shaped_env:
+        gamma: 0.97
+  ensemble_size: 5
+  model_learning_rate: !!float 5e-4
+  model_batch_size: 128
+  model_buffer_size: 100000
+
+# Scenarios (b) and (c) are test scenarios in the paper; training on them uses the same settings.
+uambrl/UrbanShifted-v0:
+  <<: *driving
+
+uambrl/UrbanDense-v0:
+  <<: *driving
+
+# Straight empty road of Fig. 8 (smoothness)
+uambrl/Straight-v0:
+  <<: *driving
+  n_timesteps: !!float 5e4

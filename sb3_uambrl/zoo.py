@@ -1,0 +1,201 @@
+"""rl-zoo3 integration: register this project's algorithms, then run rl-zoo3's own scripts.
+
+rl-zoo3's ``--algo`` flag takes its choices from ``rl_zoo3.ALGOS`` when the parser is built, before
+``--gym-packages`` is imported, so a plugin cannot add an algorithm through a flag. The entry points
+here add :data:`ALGORITHMS` to that dict (the same object in ``rl_zoo3.train``, ``exp_manager``,
+``enjoy`` and ``record_video``), add :data:`HYPERPARAMS_SAMPLERS` / :data:`HYPERPARAMS_CONVERTERS`
+to rl-zoo3's optuna tables, and then call rl-zoo3's ``train()``, ``enjoy()`` or its
+``record_video`` script unchanged, so every rl-zoo3 flag works.
+
+Two defaults differ from plain rl-zoo3 (an explicit flag always wins):
+
+* ``--algo`` defaults to ``uambrl_sac`` (rl-zoo3: ``ppo``);
+* ``train`` defaults ``-conf`` to this package's ``hyperparams/<algo>.yml`` when it ships one
+  (``uambrl_sac.yml``, ``sac.yml``), found next to this module in an editable and in a normal
+  install; other algorithms keep rl-zoo3's own files. ``-conf NAME`` also accepts the name of a
+  shipped configuration folder, e.g. ``-conf paper`` for ``hyperparams/paper/<algo>.yml``
+  (the paper's Table III values);
+* ``enjoy`` and ``record_video`` default ``-f`` to ``logs`` (rl-zoo3: ``rl-trained-agents``,
+  which downloads from the Hugging Face hub, where this project's algorithms are not).
+
+Adding a baseline is one line in :data:`ALGORITHMS` (plus one in :data:`HYPERPARAMS_SAMPLERS` and
+:data:`HYPERPARAMS_CONVERTERS` if it should be tunable with ``-optimize``), and a
+``hyperparams/<name>.yml``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import runpy
+import sys
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+from stable_baselines3.common.base_class import BaseAlgorithm
+
+from sb3_uambrl.hyperparams_opt import convert_uambrl_sac_params, sample_uambrl_sac_params
+from sb3_uambrl.uambrl import UAMBRLSAC
+
+#: rl-zoo3 ``--algo`` name -> algorithm class (baselines of Sec. VI go here, one line each)
+ALGORITHMS: dict[str, type[BaseAlgorithm]] = {
+    "uambrl_sac": UAMBRLSAC,
+}
+
+#: rl-zoo3 ``--algo`` name -> optuna sampler ``(trial, n_actions, n_envs, additional_args) -> kwargs``
+HYPERPARAMS_SAMPLERS: dict[str, Callable[..., dict[str, Any]]] = {
+    "uambrl_sac": sample_uambrl_sac_params,
+}
+
+#: rl-zoo3 ``--algo`` name -> converter of a stored trial's ``params`` to constructor arguments
+HYPERPARAMS_CONVERTERS: dict[str, Callable[[dict[str, Any]], dict[str, Any]]] = {
+    "uambrl_sac": convert_uambrl_sac_params,
+}
+
+#: the YAML files shipped with the package (``hyperparams/`` at the repository root links here)
+HYPERPARAMS_DIR: Path = Path(__file__).resolve().parent / "hyperparams"
+
+#: ``--algo`` used when the command line gives none
+DEFAULT_ALGO = "uambrl_sac"
+#: ``-f`` of ``enjoy`` / ``record_video`` when the command line gives none (``train``'s default too)
+DEFAULT_LOG_FOLDER = "logs"
+
+SCRIPTS = ("train", "enjoy", "record_video")
+
+
+def register() -> None:
+    """Add :data:`ALGORITHMS` and their optuna samplers/converters to rl-zoo3's tables (idempotent)."""
+    from rl_zoo3 import hyperparams_opt as zoo_opt
+    from rl_zoo3 import utils as zoo_utils
+
+    zoo_utils.ALGOS.update(ALGORITHMS)
+    zoo_opt.HYPERPARAMS_SAMPLER.update(HYPERPARAMS_SAMPLERS)
+    zoo_opt.HYPERPARAMS_CONVERTER.update(HYPERPARAMS_CONVERTERS)
+
+
+def hyperparams_file(algo: str, conf: str | None = None) -> Path | None:
+    """The shipped YAML for ``algo``: ``hyperparams/<algo>.yml``, or ``hyperparams/<conf>/<algo>.yml``.
+
+    :param algo: rl-zoo3 algorithm name
+    :param conf: name of a shipped configuration folder (e.g. ``"paper"``), or None for the defaults
+    :return: the file, or None when this package ships none for that algorithm / name
+    """
+    folder = HYPERPARAMS_DIR if conf is None else HYPERPARAMS_DIR / conf
+    path = folder / f"{algo}.yml"
+    return path if path.is_file() else None
+
+
+def _preparse(argv: Sequence[str]) -> argparse.Namespace:
+    # only the flags this module looks at; everything else is left to rl-zoo3's parser
+    parser = argparse.ArgumentParser(add_help=False)
+    parser.add_argument("--algo", default=None)
+    parser.add_argument("-conf", "--conf-file", dest="conf_file", default=None)
+    parser.add_argument("-f", "--log-folder", "--folder", dest="folder", default=None)
+    parser.add_argument("-optimize", "--optimize-hyperparameters", dest="optimize", action="store_true")
+    namespace, _unknown = parser.parse_known_args(list(argv))
+    return namespace
+
+
+def _replace_option(argv: list[str], names: Sequence[str], value: str) -> list[str]:
+    out: list[str] = []
+    skip = False
+    for arg in argv:
+        if skip:
+            skip = False
+            out.append(value)
+        elif arg in names:
+            skip = True
+            out.append(arg)
+        elif any(arg.startswith(f"{name}=") for name in names):
+            out.append(f"{arg.split('=', 1)[0]}={value}")
+        else:
+            out.append(arg)
+    return out
+
+
+def prepare_argv(script: str, argv: Sequence[str]) -> list[str]:
+    """Apply this project's defaults (module docstring) to an rl-zoo3 command line.
+
+    :param script: ``"train"``, ``"enjoy"`` or ``"record_video"``
+    :param argv: the arguments after the program name
+    :return: the arguments to hand to rl-zoo3
+    :raises SystemExit: ``-optimize`` for an algorithm without a registered sampler
+    """
+    if script not in SCRIPTS:
+        raise ValueError(f"unknown rl-zoo3 script {script!r}, expected one of {SCRIPTS}")
+    argv = list(argv)
+    namespace = _preparse(argv)
+    algo = namespace.algo
+    if algo is None:
+        algo = DEFAULT_ALGO
+        argv = ["--algo", algo, *argv]
+    if script == "train":
+        if namespace.conf_file is None:
+            default = hyperparams_file(algo)
+            if default is not None:
+                argv = [*argv, "-conf", str(default)]
+        elif not Path(namespace.conf_file).exists():
+            named = hyperparams_file(algo, namespace.conf_file)
+            if named is not None:
+                argv = _replace_option(argv, ("-conf", "--conf-file"), str(named))
+        if namespace.optimize:
+            from rl_zoo3.hyperparams_opt import HYPERPARAMS_SAMPLER
+
+            if algo not in HYPERPARAMS_SAMPLER:
+                raise SystemExit(f"-optimize: no optuna sampler registered for {algo!r} (see sb3_uambrl.zoo.HYPERPARAMS_SAMPLERS)")
+    elif namespace.folder is None:
+        argv = [*argv, "-f", DEFAULT_LOG_FOLDER]
+    return argv
+
+
+def run(script: str, argv: Sequence[str] | None = None) -> None:
+    """Register the algorithms, then run rl-zoo3's ``script`` on ``argv`` (default: ``sys.argv[1:]``).
+
+    :param script: ``"train"``, ``"enjoy"`` or ``"record_video"``
+    :param argv: command-line arguments, without the program name
+    """
+    register()
+    args = prepare_argv(script, sys.argv[1:] if argv is None else argv)
+    program = sys.argv[0] if sys.argv else f"sb3-uambrl-{script}"
+    saved_argv = sys.argv
+    sys.argv = [program, *args]
+    try:
+        if script == "train":
+            from rl_zoo3.train import train
+
+            train()
+        elif script == "enjoy":
+            from rl_zoo3.enjoy import enjoy
+
+            enjoy()
+        else:
+            # rl-zoo3's record_video is a script (all of it under ``if __name__ == "__main__"``)
+            runpy.run_module("rl_zoo3.record_video", run_name="__main__", alter_sys=False)
+    finally:
+        sys.argv = saved_argv
+
+
+def train_main() -> None:
+    """Console script ``sb3-uambrl-train``: rl-zoo3's ``train`` with this project's algorithms."""
+    run("train")
+
+
+def enjoy_main() -> None:
+    """Console script ``sb3-uambrl-enjoy``: rl-zoo3's ``enjoy`` with this project's algorithms."""
+    run("enjoy")
+
+
+def record_video_main() -> None:
+    """Console script ``sb3-uambrl-record-video``: rl-zoo3's ``record_video`` with this project's algorithms."""
+    run("record_video")
+
+
+def main() -> None:
+    """``python -m sb3_uambrl.zoo {train,enjoy,record_video} [rl-zoo3 arguments]``."""
+    if len(sys.argv) < 2 or sys.argv[1] not in SCRIPTS:
+        raise SystemExit(f"usage: python -m sb3_uambrl.zoo {{{','.join(SCRIPTS)}}} [rl-zoo3 arguments]")
+    run(sys.argv[1], sys.argv[2:])
+
+
+if __name__ == "__main__":
+    main()
