@@ -1,0 +1,172 @@
+"""Sample efficiency of UA-MBRL against SAC at matched SAC updates per env step (not a test).
+
+Both sides use rl-zoo3's tuned SAC hyperparameters for Pendulum-v1 (learning rate 1e-3, SB3 defaults
+otherwise) and the same ``gradient_steps``; UAMBRLSAC uses its library defaults. Every ``--eval-freq``
+env steps the deterministic policy is evaluated on 10 episodes. Printed per seed: env steps until the
+mean return first reaches ``--threshold``, and the return at the budget; then the median ratio
+SAC / UA-MBRL of those step counts and the wall-clock per env step split into SAC updates, model fitting
+and rollouts (evaluation excluded), in CPU time of the single-threaded process.
+
+    python benchmarks/sample_efficiency.py                     # 3 seeds, gradient_steps 1 and 10
+    python benchmarks/sample_efficiency.py --seeds 0 --gradient-steps 1 --budget 3000
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import time
+from pathlib import Path
+
+import numpy as np
+import torch as th
+from stable_baselines3 import SAC
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.evaluation import evaluate_policy
+
+from sb3_uambrl import UAMBRLSAC
+
+ENV_ID = "Pendulum-v1"
+ZOO_SAC = dict(learning_rate=1e-3)  # rl-zoo3 hyperparams/sac.yml, Pendulum-v1
+
+
+class CpuTimed:
+    """Accumulates this process's CPU time per phase. The machines here are shared, so CPU time of a
+    single-threaded process (torch.set_num_threads(1)) is a steadier cost measure than wall-clock."""
+
+    def _timed(self, phase: str, method, *args, **kwargs):
+        self.cpu_spent = getattr(self, "cpu_spent", {})
+        started = time.process_time()
+        try:
+            return method(*args, **kwargs)
+        finally:
+            self.cpu_spent[phase] = self.cpu_spent.get(phase, 0.0) + time.process_time() - started
+
+
+class TimedSAC(CpuTimed, SAC):
+    def train(self, gradient_steps: int, batch_size: int = 64) -> None:
+        self._timed("sac_updates", super().train, gradient_steps, batch_size)
+
+
+class TimedUAMBRLSAC(CpuTimed, UAMBRLSAC):
+    def train(self, gradient_steps: int, batch_size: int = 64) -> None:
+        self._timed("sac_updates", super().train, gradient_steps, batch_size)
+
+    def fit_model(self) -> None:
+        self._timed("model_fit", super().fit_model)
+
+    def inject_rollouts(self) -> None:
+        self._timed("rollouts", super().inject_rollouts)
+
+
+class Evaluator(BaseCallback):
+    """Evaluate the deterministic policy every ``eval_freq`` env steps; time spent here is excluded."""
+
+    def __init__(self, eval_freq: int, n_episodes: int, seed: int) -> None:
+        super().__init__()
+        self.eval_freq = eval_freq
+        self.n_episodes = n_episodes
+        self.env = make_vec_env(ENV_ID, n_envs=n_episodes, seed=10_000 + seed)
+        self.curve: list[tuple[int, float]] = []
+        self.eval_seconds = 0.0
+        self.eval_cpu_seconds = 0.0
+
+    def _on_step(self) -> bool:
+        if self.num_timesteps % self.eval_freq == 0:
+            started, cpu_started = time.perf_counter(), time.process_time()
+            mean, _ = evaluate_policy(self.model, self.env, n_eval_episodes=self.n_episodes, deterministic=True)
+            self.curve.append((self.num_timesteps, float(mean)))
+            self.eval_seconds += time.perf_counter() - started
+            self.eval_cpu_seconds += time.process_time() - cpu_started
+        return True
+
+
+def run(algo: str, seed: int, gradient_steps: int, budget: int, eval_freq: int, n_episodes: int) -> dict:
+    th.manual_seed(seed)
+    cls = TimedUAMBRLSAC if algo == "uambrl" else TimedSAC
+    model = cls("MlpPolicy", ENV_ID, seed=seed, gradient_steps=gradient_steps, **ZOO_SAC)
+    evaluator = Evaluator(eval_freq, n_episodes, seed)
+    started, cpu_started = time.perf_counter(), time.process_time()
+    model.learn(budget, callback=evaluator)
+    seconds = time.perf_counter() - started - evaluator.eval_seconds
+    cpu_seconds = time.process_time() - cpu_started - evaluator.eval_cpu_seconds
+    spent = dict(model.cpu_spent)
+    result = {
+        "algo": algo,
+        "seed": seed,
+        "gradient_steps": gradient_steps,
+        "curve": evaluator.curve,
+        "wall_seconds_per_step": seconds / budget,
+        "seconds_per_step": cpu_seconds / budget,
+        "split_per_step": {name: value / budget for name, value in spent.items()},
+    }
+    if algo == "uambrl":
+        result["counts"] = dict(model.counts)
+        result["model_fits"] = model.model_fits
+        logged = model.logger.name_to_value
+        result["last_logged"] = {k: float(v) for k, v in logged.items() if k.startswith(("uambrl/", "model/"))}
+    return result
+
+
+def steps_to(curve: list[tuple[int, float]], threshold: float) -> int | None:
+    return next((step for step, value in curve if value >= threshold), None)
+
+
+def main() -> None:
+    th.set_num_threads(1)
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    parser.add_argument("--gradient-steps", type=int, nargs="+", default=[1, 10])
+    parser.add_argument("--budget", type=int, nargs="+", default=None, help="env steps per gradient-steps value (default 6000 at 1, 2500 otherwise)")
+    parser.add_argument("--eval-freq", type=int, default=250)
+    parser.add_argument("--episodes", type=int, default=10)
+    parser.add_argument("--threshold", type=float, default=-200.0)
+    parser.add_argument("--out", type=Path, default=Path("benchmarks/results/sample_efficiency.json"))
+    args = parser.parse_args()
+    budgets = args.budget or [6000 if g == 1 else 2500 for g in args.gradient_steps]
+    if len(budgets) == 1:
+        budgets = budgets * len(args.gradient_steps)
+
+    results = []
+    for gradient_steps, budget in zip(args.gradient_steps, budgets):
+        for seed in args.seeds:
+            for algo in ("sac", "uambrl"):  # side by side, same process
+                result = run(algo, seed, gradient_steps, budget, args.eval_freq, args.episodes)
+                result["budget"] = budget
+                results.append(result)
+                reached = steps_to(result["curve"], args.threshold)
+                print(f"  gs={gradient_steps} seed={seed} {algo:6s}: reaches {args.threshold:g} at {reached}, "
+                      f"final {result['curve'][-1][1]:.0f}, {1000 * result['seconds_per_step']:.1f} CPU ms/step", flush=True)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(results, indent=1))
+
+    print(f"\n{ENV_ID}: env steps until the mean deterministic return (over {args.episodes} episodes, "
+          f"every {args.eval_freq} steps) first reaches {args.threshold:g}; '>B' = not within the budget B (counted as 2B in the ratio)")
+    header = "| gradient_steps | seed | SAC steps | UA-MBRL steps | SAC final | UA-MBRL final |"
+    print(header)
+    print("|" + "---|" * (header.count("|") - 1))
+    summary = []
+    for gradient_steps, budget in zip(args.gradient_steps, budgets):
+        ratios = []
+        for seed in args.seeds:
+            sac, ua = (next(r for r in results if r["algo"] == a and r["seed"] == seed and r["gradient_steps"] == gradient_steps) for a in ("sac", "uambrl"))
+            s, u = steps_to(sac["curve"], args.threshold), steps_to(ua["curve"], args.threshold)
+            ratios.append((s or 2 * budget) / (u or 2 * budget))  # not reached counts as twice the budget
+            fmt = lambda v: str(v) if v is not None else f">{budget}"  # noqa: E731
+            print(f"| {gradient_steps} | {seed} | {fmt(s)} | {fmt(u)} | {sac['curve'][-1][1]:.0f} | {ua['curve'][-1][1]:.0f} |")
+        split = lambda algo, key: np.mean([r["split_per_step"].get(key, 0.0) for r in results if r["algo"] == algo and r["gradient_steps"] == gradient_steps])  # noqa: E731
+        per_step = lambda algo: np.mean([r["seconds_per_step"] for r in results if r["algo"] == algo and r["gradient_steps"] == gradient_steps])  # noqa: E731
+        summary.append((gradient_steps, statistics.median(ratios), per_step("sac"), per_step("uambrl"),
+                        split("sac", "sac_updates"), split("uambrl", "sac_updates"), split("uambrl", "model_fit"), split("uambrl", "rollouts")))
+    print("\nCost per env step in CPU ms (one torch thread; evaluation excluded):")
+    print("| gradient_steps | median steps ratio SAC/UA-MBRL | SAC | UA-MBRL | ratio UA/SAC | SAC updates (SAC / UA) | model fit | rollouts |")
+    print("|---|---|---|---|---|---|---|---|")
+    for g, ratio, sac_t, ua_t, sac_up, ua_up, fit, roll in summary:
+        print(f"| {g} | {ratio:.2f} | {1e3 * sac_t:.2f} | {1e3 * ua_t:.2f} | {ua_t / sac_t:.2f} | {1e3 * sac_up:.2f} / {1e3 * ua_up:.2f} | {1e3 * fit:.2f} | {1e3 * roll:.2f} |")
+    print(f"\nraw results: {args.out}")
+
+
+if __name__ == "__main__":
+    main()
