@@ -83,10 +83,11 @@ class Evaluator(BaseCallback):
         return True
 
 
-def run(algo: str, seed: int, gradient_steps: int, budget: int, eval_freq: int, n_episodes: int) -> dict:
+def run(algo: str, seed: int, gradient_steps: int, budget: int, eval_freq: int, n_episodes: int, uambrl_kwargs: dict | None = None) -> dict:
     th.manual_seed(seed)
     cls = TimedUAMBRLSAC if algo == "uambrl" else TimedSAC
-    model = cls("MlpPolicy", ENV_ID, seed=seed, gradient_steps=gradient_steps, **ZOO_SAC)
+    extra = (uambrl_kwargs or {}) if algo == "uambrl" else {}
+    model = cls("MlpPolicy", ENV_ID, seed=seed, gradient_steps=gradient_steps, **ZOO_SAC, **extra)
     evaluator = Evaluator(eval_freq, n_episodes, seed)
     started, cpu_started = time.perf_counter(), time.process_time()
     model.learn(budget, callback=evaluator)
@@ -123,6 +124,8 @@ def main() -> None:
     parser.add_argument("--eval-freq", type=int, default=250)
     parser.add_argument("--episodes", type=int, default=10)
     parser.add_argument("--threshold", type=float, default=-200.0)
+    parser.add_argument("--uambrl-kwargs", type=json.loads, default={}, help='UAMBRLSAC arguments over its defaults, JSON (e.g. \'{"real_ratio": 0.2}\')')
+    parser.add_argument("--algos", nargs="+", default=["sac", "uambrl"], choices=["sac", "uambrl"])
     parser.add_argument("--out", type=Path, default=Path("benchmarks/results/sample_efficiency.json"))
     args = parser.parse_args()
     budgets = args.budget or [6000 if g == 1 else 2500 for g in args.gradient_steps]
@@ -132,8 +135,8 @@ def main() -> None:
     results = []
     for gradient_steps, budget in zip(args.gradient_steps, budgets):
         for seed in args.seeds:
-            for algo in ("sac", "uambrl"):  # side by side, same process
-                result = run(algo, seed, gradient_steps, budget, args.eval_freq, args.episodes)
+            for algo in args.algos:  # side by side, same process
+                result = run(algo, seed, gradient_steps, budget, args.eval_freq, args.episodes, args.uambrl_kwargs)
                 result["budget"] = budget
                 results.append(result)
                 reached = steps_to(result["curve"], args.threshold)
@@ -141,6 +144,8 @@ def main() -> None:
                       f"final {result['curve'][-1][1]:.0f}, {1000 * result['seconds_per_step']:.1f} CPU ms/step", flush=True)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(results, indent=1))
+    if len(args.algos) < 2:
+        return
 
     print(f"\n{ENV_ID}: env steps until the mean deterministic return (over {args.episodes} episodes, "
           f"every {args.eval_freq} steps) first reaches {args.threshold:g}; '>B' = not within the budget B (counted as 2B in the ratio)")

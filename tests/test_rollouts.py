@@ -6,6 +6,7 @@ import numpy as np
 import torch as th
 
 from sb3_uambrl.models import EnsemblePrediction
+from sb3_uambrl.models.uncertainty import ensemble_uncertainty
 from sb3_uambrl.uambrl.model_buffer import ModelReplayBuffer
 from sb3_uambrl.uambrl.rollouts import Truncation, generate_rollouts
 
@@ -22,6 +23,9 @@ class SpreadModel(th.nn.Module):
     def forward(self, obs, actions):
         signs = th.tensor([-1.0, 1.0, -1.0, 1.0]).reshape(4, 1, 1)
         return EnsemblePrediction(signs * obs[:, :1].unsqueeze(0).expand(4, -1, 2), None)
+
+    def uncertainty(self, prediction, member_variance):
+        return ensemble_uncertainty(prediction.normalized, member_variance)
 
     def decode(self, obs, normalized):
         next_obs = obs + 1.0

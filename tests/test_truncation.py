@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 import torch as th
 
-from sb3_uambrl.uambrl.truncation import adaptive_horizon, ensemble_mean_variance, ensemble_uncertainty
+from sb3_uambrl.models.uncertainty import ensemble_mean_variance, ensemble_uncertainty
+from sb3_uambrl.uambrl.truncation import adaptive_horizon
 
 
 def test_eq15_eq16_match_numpy():

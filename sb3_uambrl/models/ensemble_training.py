@@ -15,6 +15,13 @@ import numpy as np
 import torch as th
 
 
+def select_rows(field: th.Tensor | dict[str, th.Tensor], index: th.Tensor) -> th.Tensor | dict[str, th.Tensor]:
+    """``field[index]`` for a tensor or for every tensor of a Dict observation."""
+    if isinstance(field, dict):
+        return {key: value[index] for key, value in field.items()}
+    return field[index]
+
+
 class TransitionData(NamedTuple):
     """Flat real transitions, one row per transition (already on the model's device)."""
 
@@ -26,7 +33,7 @@ class TransitionData(NamedTuple):
 
     def select(self, index: th.Tensor) -> TransitionData:
         """Rows by an index tensor of any shape (e.g. ``(N, B)`` for member-specific batches)."""
-        return TransitionData(*(field[index] for field in self))
+        return TransitionData(*(select_rows(field, index) for field in self))
 
     def __len__(self) -> int:
         return len(self.rewards)
@@ -35,7 +42,7 @@ class TransitionData(NamedTuple):
 class TrainableEnsemble(Protocol):
     ensemble_size: int
 
-    def loss(self, *batch: th.Tensor) -> tuple[th.Tensor, dict[str, th.Tensor]]: ...
+    def loss(self, *batch) -> tuple[th.Tensor, dict[str, th.Tensor]]: ...
 
     def parameters(self): ...
 
@@ -76,7 +83,7 @@ def member_batch_indices(counts: np.ndarray, n_batches: int, batch_size: int) ->
 
 
 @th.no_grad()
-def evaluate_loss(model: TrainableEnsemble, data: TransitionData, chunk_size: int = 4096) -> float:
+def evaluate_loss(model: TrainableEnsemble, data: TransitionData, chunk_size: int = 1024) -> float:
     """Mean eq. (4) loss of all members on the same rows (the holdout set)."""
     total, count = 0.0, 0
     for start in range(0, len(data), chunk_size):
@@ -97,12 +104,14 @@ def fit_ensemble(
     batch_size: int,
     epochs: int,
     patience: int,
+    max_gradient_steps: int | None = None,
 ) -> FitReport:
     """Train every member on its own bootstrap of the training rows with eq. (4).
 
     One epoch is ``ceil(n_train / batch_size)`` batched gradient steps (all members at once).
-    With a non-empty holdout set, training stops once the holdout loss has not improved for
-    ``patience`` epochs.
+    With a non-empty holdout set (measured on at most ``4 * batch_size`` of its rows, drawn anew at each
+    call), training stops once the holdout loss has not improved for
+    ``patience`` epochs; ``max_gradient_steps`` caps the whole call (image models on large buffers).
 
     :param bootstrap_counts: ``(len(data), N)`` persistent counts of each row (see module doc)
     :param holdout_mask: ``(len(data),)`` True for rows never trained on
@@ -112,8 +121,13 @@ def fit_ensemble(
     holdout_rows = np.flatnonzero(holdout_mask)
     if len(train_rows) == 0:  # too little data for a split: train on everything
         train_rows, holdout_rows = np.arange(len(data)), np.array([], dtype=np.int64)
+    # the holdout loss is a stopping signal: a few batches' worth of rows measure it well enough
+    holdout_rows = np.random.permutation(holdout_rows)[: 4 * batch_size]
     holdout = data.select(th.as_tensor(holdout_rows, device=device)) if len(holdout_rows) else None
     steps_per_epoch = max(1, math.ceil(len(train_rows) / batch_size))
+    if max_gradient_steps is not None:
+        steps_per_epoch = min(steps_per_epoch, max_gradient_steps)
+        epochs = min(epochs, max(1, max_gradient_steps // steps_per_epoch))
 
     best_holdout, epochs_without_improvement = math.inf, 0
     holdout_loss = math.nan

@@ -19,6 +19,7 @@ from torch import nn
 
 from sb3_uambrl.models.batched_mlp import BatchedMLP
 from sb3_uambrl.models.normalizer import Normalizer
+from sb3_uambrl.models.uncertainty import ensemble_uncertainty
 
 
 class EnsemblePrediction(NamedTuple):
@@ -100,6 +101,10 @@ class VectorEnsembleModel(nn.Module):
         """:param obs: ``(B, *obs_shape)`` (same batch for all members) or ``(N, B, *obs_shape)``
         :param actions: ``(B, act_dim)`` or ``(N, B, act_dim)``"""
         return self._split(self.network(self._inputs(obs, actions)))
+
+    def uncertainty(self, prediction: EnsemblePrediction, member_variance: float = 0.0) -> th.Tensor:
+        """sigma^2 of eq. (16) per row, on the standardised state change and reward (``(B,)``)."""
+        return ensemble_uncertainty(prediction.normalized, member_variance)
 
     def decode(self, obs: th.Tensor, normalized: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
         """Turn one standardised prediction per row ``(B, D)`` into ``(next_obs, reward)``."""

@@ -17,7 +17,7 @@ from typing import NamedTuple
 import numpy as np
 import torch as th
 
-from sb3_uambrl.uambrl.truncation import adaptive_horizon, ensemble_uncertainty
+from sb3_uambrl.uambrl.truncation import adaptive_horizon
 
 TerminationFn = Callable[[th.Tensor, th.Tensor, th.Tensor], th.Tensor]
 
@@ -52,9 +52,9 @@ class Truncation:
 class Rollouts(NamedTuple):
     """Virtual transitions (rows of all rollouts, all steps) and what truncated them."""
 
-    observations: th.Tensor
+    observations: th.Tensor | dict[str, th.Tensor]
     actions: th.Tensor
-    next_observations: th.Tensor
+    next_observations: th.Tensor | dict[str, th.Tensor]
     rewards: th.Tensor
     dones: th.Tensor
     start_horizons: np.ndarray  # k* per rollout (eq. 18)
@@ -65,45 +65,74 @@ class Rollouts(NamedTuple):
     n_terminal: int  # rollouts ended at a predicted terminal state
 
 
+Observation = th.Tensor | dict[str, th.Tensor]
+
+
+def _rows(observations: Observation, index: th.Tensor) -> Observation:
+    if isinstance(observations, dict):
+        return {key: value[index] for key, value in observations.items()}
+    return observations[index]
+
+
+def _finite_rows(observations: Observation) -> th.Tensor:
+    values = observations.values() if isinstance(observations, dict) else [observations]
+    return th.stack([th.isfinite(value.float()).flatten(1).all(dim=1) for value in values]).all(dim=0)
+
+
+def _clip(observations: Observation, bounds: tuple[Observation, Observation] | None) -> Observation:
+    if bounds is None:
+        return observations
+    low, high = bounds
+    if isinstance(observations, dict):
+        return {key: th.maximum(th.minimum(value, high[key]), low[key]) for key, value in observations.items()}
+    return th.maximum(th.minimum(observations, high), low)
+
+
+def _concatenate(parts: list[Observation]) -> Observation:
+    if isinstance(parts[0], dict):
+        return {key: th.cat([part[key] for part in parts]) for key in parts[0]}
+    return th.cat(parts)
+
+
 @th.no_grad()
 def generate_rollouts(
     model,
-    start_observations: th.Tensor,
-    act: Callable[[th.Tensor], th.Tensor],
+    start_observations: Observation,
+    act: Callable[[Observation], th.Tensor],
     truncation: Truncation,
     noise_std: float,
-    observation_low: th.Tensor | None = None,
-    observation_high: th.Tensor | None = None,
+    observation_bounds: tuple[Observation, Observation] | None = None,
     termination_fn: TerminationFn | None = None,
 ) -> Rollouts:
     """Roll the policy ``act`` out in the ensemble ``model`` from ``start_observations``.
 
     :param model: an ensemble model (see :mod:`sb3_uambrl.models`)
-    :param start_observations: ``(B, *obs_shape)`` real states sampled from D_E (Table I line 8)
+    :param start_observations: ``(B, *obs_shape)`` real states sampled from D_E (Table I line 8),
+        or a dict of such tensors for Dict observations
     :param act: policy mapping raw observations to [-1, 1] actions (Table I line 11)
     :param truncation: horizon rule and per-step threshold
     :param noise_std: the fixed std of eqs. (2-3), in standardised target units
-    :param observation_low: predicted states are clipped to the observation space
-    :param observation_high: see ``observation_low``
+    :param observation_bounds: ``(low, high)``: predicted states are clipped to the observation space
     :param termination_fn: ``(obs, action, next_obs) -> bool (B,)``; overrides the learned head
     """
-    n_rollouts = len(start_observations)
-    device = start_observations.device
+    first = next(iter(start_observations.values())) if isinstance(start_observations, dict) else start_observations
+    n_rollouts, device = len(first), first.device
     observations = start_observations
     rows = th.arange(n_rollouts, device=device)
     lengths = np.zeros(n_rollouts, dtype=np.int64)
-    stored: list[tuple[th.Tensor, ...]] = []
+    stored: list[tuple] = []
     n_uncertain = n_nonfinite = n_terminal = 0
     start_horizons = np.zeros(n_rollouts, dtype=np.int64)
     start_sigma2 = np.zeros(n_rollouts)
     horizons = th.zeros(n_rollouts, dtype=th.long, device=device)
 
     for step in range(truncation.max_steps):
-        if len(observations) == 0:
+        n_active = len(rows)
+        if n_active == 0:
             break
         actions = act(observations)
         prediction = model(observations, actions)
-        sigma2 = ensemble_uncertainty(prediction.normalized, noise_std**2)
+        sigma2 = model.uncertainty(prediction, noise_std**2)  # eq. (16), scale-free
         if step == 0:
             start_sigma2 = sigma2.cpu().numpy()
             start_horizons = truncation.start_horizons(sigma2)  # eq. (18)
@@ -112,14 +141,13 @@ def generate_rollouts(
         alive = (step < horizons) | ~th.isfinite(sigma2)
         certain = sigma2 <= truncation.threshold  # per-step cut (conclusion)
 
-        batch = th.arange(len(observations), device=device)
-        member = th.randint(model.ensemble_size, (len(observations),), device=device)  # Table I line 11
+        batch = th.arange(n_active, device=device)
+        member = th.randint(model.ensemble_size, (n_active,), device=device)  # Table I line 11
         chosen = prediction.normalized[member, batch]
         chosen = chosen + noise_std * th.randn_like(chosen)  # eqs. (2-3): fixed-variance sample
         next_observations, rewards = model.decode(observations, chosen)
-        if observation_low is not None:
-            next_observations = th.maximum(th.minimum(next_observations, observation_high), observation_low)
-        finite = th.isfinite(next_observations).flatten(1).all(dim=1) & th.isfinite(rewards) & th.isfinite(sigma2)
+        next_observations = _clip(next_observations, observation_bounds)
+        finite = _finite_rows(next_observations) & th.isfinite(rewards) & th.isfinite(sigma2)
         finite &= th.isfinite(actions).flatten(1).all(dim=1)
         n_nonfinite += int((alive & ~finite).sum())
         n_uncertain += int((alive & finite & ~certain).sum())
@@ -130,17 +158,15 @@ def generate_rollouts(
         elif prediction.terminal_logits is not None:
             dones = prediction.terminal_logits[member, batch] > 0.0
         else:
-            dones = th.zeros(len(observations), dtype=th.bool, device=device)
+            dones = th.zeros(n_active, dtype=th.bool, device=device)
         n_terminal += int((keep & dones).sum())
 
-        stored.append((observations[keep], actions[keep], next_observations[keep], rewards[keep], dones[keep].float()))
+        stored.append((_rows(observations, keep), actions[keep], _rows(next_observations, keep), rewards[keep], dones[keep].float()))
         lengths[rows[keep].cpu().numpy()] += 1
         carry_on = keep & ~dones
-        observations, rows, horizons = next_observations[carry_on], rows[carry_on], horizons[carry_on]
+        observations, rows, horizons = _rows(next_observations, carry_on), rows[carry_on], horizons[carry_on]
 
-    if stored:
-        columns = [th.cat(column) for column in zip(*stored)]
-    else:
-        empty = start_observations[:0]
-        columns = [empty, th.zeros(0, device=device), empty, th.zeros(0, device=device), th.zeros(0, device=device)]
+    if not stored:  # no step at all (a fixed horizon of 0)
+        raise ValueError("rollouts need at least one step (max_steps >= 1)")
+    columns = [_concatenate(list(column)) for column in zip(*stored)]
     return Rollouts(*columns, start_horizons, start_sigma2, lengths, n_uncertain, n_nonfinite, n_terminal)

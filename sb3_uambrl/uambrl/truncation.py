@@ -1,38 +1,10 @@
-"""Model-uncertainty-aware rollout truncation (Sec. IV-C, eqs. 15-18)."""
+"""Model-uncertainty-aware rollout horizon (Sec. IV-C, eqs. 17-18); eqs. (15-16) are in
+:mod:`sb3_uambrl.models.uncertainty`."""
 
 from __future__ import annotations
 
 import numpy as np
 import torch as th
-
-
-def ensemble_mean_variance(member_means: th.Tensor, member_variance: float | th.Tensor = 0.0) -> tuple[th.Tensor, th.Tensor]:
-    """Mean and variance of the uniform mixture of the N member Gaussians, per output dimension.
-
-    eq. (15): mu = 1/N sum_n mu_n
-    eq. (16): sigma^2 = 1/N sum_n sigma_n^2 + 1/N sum_n mu_n^2 - mu^2
-
-    :param member_means: ``(N, ...)`` member means
-    :param member_variance: the members' (fixed, eqs. 2-3) variance, broadcastable to ``member_means``
-    :return: ``(mean, variance)`` each of shape ``member_means.shape[1:]``
-    """
-    mean = member_means.mean(dim=0)
-    aleatoric = th.as_tensor(member_variance, dtype=member_means.dtype, device=member_means.device)
-    variance = aleatoric.expand_as(member_means).mean(dim=0) + (member_means**2).mean(dim=0) - mean**2
-    return mean, variance.clamp_min(0.0)  # clamp: round-off can make the difference slightly negative
-
-
-def ensemble_uncertainty(member_means: th.Tensor, member_variance: float | th.Tensor = 0.0) -> th.Tensor:
-    """The scalar sigma^2_M(s_t) of eqs. (17-18) per row.
-
-    Eq. (16) on the *standardised* targets (each output divided by the real data's std, see
-    :class:`~sb3_uambrl.models.Normalizer`), averaged over output dimensions. It is therefore
-    unit-free: 0 when the members agree, about 1 when they disagree by the spread of the data.
-
-    :param member_means: ``(N, B, D)`` standardised member means
-    :return: ``(B,)``
-    """
-    return ensemble_mean_variance(member_means, member_variance)[1].mean(dim=-1)
 
 
 def adaptive_horizon(sigma2: np.ndarray | th.Tensor, k_base: float, omega: float, k_max: int) -> np.ndarray:

@@ -19,13 +19,20 @@ from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedul
 from stable_baselines3.sac.policies import SACPolicy
 
 from sb3_uambrl.models.ensemble_training import TransitionData, draw_bootstrap_counts, fit_ensemble
+from sb3_uambrl.models.image_ensemble import ImageEnsembleModel
 from sb3_uambrl.models.vector_ensemble import VectorEnsembleModel
 from sb3_uambrl.uambrl.mixed_sampler import MixedSampler
-from sb3_uambrl.uambrl.model_buffer import ModelReplayBuffer
+from sb3_uambrl.uambrl.model_buffer import DictModelReplayBuffer, ModelReplayBuffer
+from sb3_uambrl.uambrl.policies import PaperCnnPolicy
 from sb3_uambrl.uambrl.rollouts import TerminationFn, Truncation, generate_rollouts
-from sb3_uambrl.uambrl.truncation import ensemble_uncertainty
 
 SelfUAMBRLSAC = TypeVar("SelfUAMBRLSAC", bound="UAMBRLSAC")
+
+
+def _select_rows(array: np.ndarray | dict[str, np.ndarray], rows: slice | np.ndarray) -> Any:
+    if isinstance(array, dict):
+        return {key: value[rows] for key, value in array.items()}
+    return array[rows]
 
 
 def _require(condition: bool, message: str) -> None:
@@ -55,6 +62,7 @@ def validate_uambrl_arguments(
     model_epochs: int,
     model_holdout_ratio: float,
     model_patience: int,
+    model_max_gradient_steps: int | None,
     model_noise_std: float,
     rollout_freq: int,
     n_rollouts: int,
@@ -65,10 +73,10 @@ def validate_uambrl_arguments(
     _require(_is_finite_number(real_ratio) and 0.0 <= real_ratio <= 1.0, f"real_ratio must be in [0, 1], got {real_ratio!r}")
     for name, value in (("k_base", k_base), ("omega", omega)):
         _require(_is_finite_number(value) and value >= 0, f"{name} must be a finite number >= 0 (eq. 18), got {value!r}")
-    _require(_is_int(k_max) and k_max >= 0, f"k_max must be an int >= 0 (eq. 18), got {k_max!r}")
+    _require(_is_int(k_max) and k_max >= 1, f"k_max must be an int >= 1 (eq. 18), got {k_max!r}")
     _require(
-        rollout_horizon == "adaptive" or (_is_int(rollout_horizon) and rollout_horizon >= 0),
-        f"rollout_horizon must be 'adaptive' or an int >= 0, got {rollout_horizon!r}",
+        rollout_horizon == "adaptive" or (_is_int(rollout_horizon) and rollout_horizon >= 1),
+        f"rollout_horizon must be 'adaptive' or an int >= 1 (use SAC for no rollouts), got {rollout_horizon!r}",
     )
     _require(
         uncertainty_threshold is None or (isinstance(uncertainty_threshold, (int, float)) and uncertainty_threshold >= 0),
@@ -85,6 +93,10 @@ def validate_uambrl_arguments(
         ("model_buffer_size", model_buffer_size),
     ):
         _require(_is_int(value) and value >= 1, f"{name} must be an int >= 1, got {value!r}")
+    _require(
+        model_max_gradient_steps is None or (_is_int(model_max_gradient_steps) and model_max_gradient_steps >= 1),
+        f"model_max_gradient_steps must be None or an int >= 1, got {model_max_gradient_steps!r}",
+    )
     _require(
         _is_finite_number(model_holdout_ratio) and 0.0 <= model_holdout_ratio < 1.0,
         f"model_holdout_ratio must be in [0, 1), got {model_holdout_ratio!r}",
@@ -149,6 +161,8 @@ class UAMBRLSAC(SAC):
     :param model_holdout_ratio: fraction of D_E (fixed slots) kept out of training to stop refits early;
         0 disables early stopping
     :param model_patience: stop a refit after this many epochs without holdout improvement
+    :param model_max_gradient_steps: cap on the gradient steps of one refit (None: no cap); bounds the
+        cost of image ensembles on large buffers
     :param model_noise_std: fixed std of the members' Gaussian outputs (eqs. 2-3), in units of the real
         data's std; virtual transitions are sampled with it and it is the aleatoric term of eq. (16)
     :param termination_fn: ``(obs, action, next_obs) -> bool tensor`` marking terminal virtual states;
@@ -166,7 +180,11 @@ class UAMBRLSAC(SAC):
     :param model_buffer_size: capacity of D_M (virtual transitions; the oldest are overwritten)
     """
 
-    policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = dict(SAC.policy_aliases)
+    policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {
+        **SAC.policy_aliases,
+        "CnnPolicy": PaperCnnPolicy,  # Tables II-III; takes the image Box or Dict(image, physical)
+        "MultiInputPolicy": PaperCnnPolicy,
+    }
     ensemble: th.nn.Module
     model_optimizer: th.optim.Optimizer
     model_buffer: ModelReplayBuffer
@@ -210,6 +228,7 @@ class UAMBRLSAC(SAC):
         model_epochs: int = 5,
         model_holdout_ratio: float = 0.1,
         model_patience: int = 2,
+        model_max_gradient_steps: int | None = None,
         model_noise_std: float = 0.01,
         termination_fn: TerminationFn | None = None,
         rollout_horizon: str | int = "adaptive",
@@ -225,8 +244,10 @@ class UAMBRLSAC(SAC):
         validate_uambrl_arguments(
             ensemble_size, real_ratio, k_base, omega, k_max, rollout_horizon, uncertainty_threshold,
             model_learning_rate, model_batch_size, model_train_freq, model_epochs, model_holdout_ratio,
-            model_patience, model_noise_std, rollout_freq, n_rollouts, model_buffer_size,
+            model_patience, model_max_gradient_steps, model_noise_std, rollout_freq, n_rollouts, model_buffer_size,
         )  # fmt: skip
+        if isinstance(policy, str):  # resolve here: SB3 refuses the string "CnnPolicy" for Dict observations
+            policy = self._get_policy_from_name(policy)
         if n_steps != 1:
             raise ValueError(f"UAMBRLSAC supports n_steps=1 only (virtual transitions are one-step), got {n_steps}")
         super().__init__(
@@ -268,6 +289,7 @@ class UAMBRLSAC(SAC):
         self.model_epochs = model_epochs
         self.model_holdout_ratio = model_holdout_ratio
         self.model_patience = model_patience
+        self.model_max_gradient_steps = model_max_gradient_steps
         self.model_noise_std = model_noise_std
         self.termination_fn = termination_fn
         self.rollout_horizon = rollout_horizon
@@ -293,13 +315,9 @@ class UAMBRLSAC(SAC):
     # ------------------------------------------------------------------ setup / save
     def _make_ensemble(self) -> th.nn.Module:
         model_class = self.model_class
-        if model_class is None:
-            if isinstance(self.observation_space, spaces.Dict) or is_image_space(self.observation_space):
-                raise ValueError(
-                    "image or Dict observations need an image ensemble: pass model_class "
-                    f"(observation space {self.observation_space})"
-                )
-            model_class = VectorEnsembleModel
+        if model_class is None:  # vector states -> MLP members; image or Dict(image, physical) -> Fig. 2 members
+            image_like = isinstance(self.observation_space, spaces.Dict) or is_image_space(self.observation_space)
+            model_class = ImageEnsembleModel if image_like else VectorEnsembleModel
         kwargs = {"learn_termination": self.termination_fn is None, **self.model_kwargs}
         model = model_class(self.observation_space, self.action_space, ensemble_size=self.ensemble_size, seed=self._model_seed, **kwargs)
         return model.to(self.device)
@@ -308,7 +326,8 @@ class UAMBRLSAC(SAC):
         super()._setup_model()
         self.ensemble = self._make_ensemble()
         self.model_optimizer = th.optim.Adam(self.ensemble.parameters(), lr=self.model_learning_rate)
-        self.model_buffer = ModelReplayBuffer(
+        buffer_class = DictModelReplayBuffer if isinstance(self.observation_space, spaces.Dict) else ModelReplayBuffer
+        self.model_buffer = buffer_class(
             self.model_buffer_size, self.observation_space, self.action_space, device=self.device, handle_timeout_termination=False
         )
         # persistent bootstraps and holdout, one entry per slot of D_E (see models/ensemble_training.py)
@@ -320,10 +339,18 @@ class UAMBRLSAC(SAC):
         if threshold is None:
             threshold = self.k_base / self.omega if (self.rollout_horizon == "adaptive" and self.omega > 0) else math.inf
         self._truncation = Truncation(self.rollout_horizon, self.k_base, self.omega, self.k_max, threshold)
-        self._observation_bounds = None
-        if isinstance(self.observation_space, spaces.Box):
-            low, high = (th.as_tensor(bound, dtype=th.float32, device=self.device) for bound in (self.observation_space.low, self.observation_space.high))
-            self._observation_bounds = (low, high)
+        self._observation_bounds = self._bounds(self.observation_space)
+
+    def _bounds(self, space: spaces.Space) -> tuple[Any, Any] | None:
+        """(low, high) tensors that virtual states are clipped to; images are kept in range by the model."""
+        if isinstance(space, spaces.Dict):
+            bounds = {key: self._bounds(subspace) for key, subspace in space.spaces.items()}
+            if any(bound is None for bound in bounds.values()):
+                return None
+            return {key: bound[0] for key, bound in bounds.items()}, {key: bound[1] for key, bound in bounds.items()}
+        if not isinstance(space, spaces.Box):
+            return None
+        return tuple(th.as_tensor(bound, dtype=th.float32, device=self.device) for bound in (space.low, space.high))
 
     def _excluded_save_params(self) -> list[str]:
         return [
@@ -367,26 +394,35 @@ class UAMBRLSAC(SAC):
             self.inject_rollouts()
 
     def real_transitions(self) -> tuple[TransitionData, np.ndarray]:
-        """All valid transitions of D_E as flat tensors, and their slot indices."""
+        """All valid transitions of D_E as flat tensors (views of the buffer on CPU), and their slots."""
         buffer = self.replay_buffer
         assert buffer is not None
         n_rows = buffer.buffer_size if buffer.full else buffer.pos
-        rows = np.arange(n_rows)
-        if buffer.optimize_memory_usage:
+        row_index = np.arange(n_rows)
+        rows: slice | np.ndarray = slice(0, n_rows)  # a slice keeps the arrays as views
+        if buffer.optimize_memory_usage:  # SB3 keeps next_obs in the next row (Box observations only)
             if buffer.full:  # row `pos` pairs new and old data (SB3 never samples it either)
-                rows = rows[rows != buffer.pos]
-            next_obs = buffer.observations[(rows + 1) % buffer.buffer_size]
+                row_index = row_index[row_index != buffer.pos]
+            rows = row_index
+            next_obs = buffer.observations[(row_index + 1) % buffer.buffer_size]
         else:
-            next_obs = buffer.next_observations[rows]
+            next_obs = _select_rows(buffer.next_observations, rows)
+        n_transitions = len(row_index) * self.n_envs
+
+        def flat(array: Any) -> Any:
+            if isinstance(array, dict):
+                return {key: flat(value) for key, value in array.items()}
+            return th.as_tensor(array.reshape(n_transitions, *array.shape[2:]), device=self.device)
+
         terminals = buffer.dones[rows] * (1.0 - buffer.timeouts[rows])
-        slots = (rows[:, None] * self.n_envs + np.arange(self.n_envs)).reshape(-1)
-
-        def flat(array: np.ndarray) -> th.Tensor:
-            return th.as_tensor(array.reshape(len(slots), *array.shape[2:]), device=self.device)
-
         data = TransitionData(
-            flat(buffer.observations[rows]), flat(buffer.actions[rows]), flat(next_obs), flat(buffer.rewards[rows]), flat(terminals)
+            flat(_select_rows(buffer.observations, rows)),
+            flat(buffer.actions[rows]),
+            flat(next_obs),
+            flat(buffer.rewards[rows]),
+            flat(terminals),
         )
+        slots = (row_index[:, None] * self.n_envs + np.arange(self.n_envs)).reshape(-1)
         return data, slots
 
     def fit_model(self) -> None:
@@ -404,14 +440,15 @@ class UAMBRLSAC(SAC):
             batch_size=self.model_batch_size,
             epochs=self.model_epochs,
             patience=self.model_patience,
+            max_gradient_steps=self.model_max_gradient_steps,
         )
         self.ensemble.eval()
         self._model_fitted = True
         self._steps_since_model_fit = 0
         self.model_fits += 1
         with th.no_grad():  # eq. (16) on real (s, a): how much the members still disagree
-            probe = data.select(th.randint(len(data), (min(len(data), 1024),), device=self.device))
-            disagreement = ensemble_uncertainty(self.ensemble(probe.observations, probe.actions).normalized).mean()
+            probe = data.select(th.randint(len(data), (min(len(data), 128),), device=self.device))
+            disagreement = self.ensemble.uncertainty(self.ensemble(probe.observations, probe.actions)).mean()
         self.time_spent["model_fit"] += time.perf_counter() - started
         for name, value in report.train_parts.items():
             self.logger.record(f"model/{name}", value)
@@ -421,11 +458,16 @@ class UAMBRLSAC(SAC):
         self.logger.record("model/fits", self.model_fits)
         self.logger.record("time/model_fit_s", self.time_spent["model_fit"])
 
-    def _rollout_action(self, observations: th.Tensor) -> th.Tensor:
+    def _rollout_action(self, observations: Any) -> th.Tensor:
         """pi_phi(s_t) for virtual states (Table I line 11): the stochastic actor, [-1, 1] actions."""
         if self._vec_normalize_env is not None:
-            normalized = self._vec_normalize_env.normalize_obs(observations.cpu().numpy())
-            observations = th.as_tensor(normalized, device=self.device)
+            as_numpy = {k: v.cpu().numpy() for k, v in observations.items()} if isinstance(observations, dict) else observations.cpu().numpy()
+            normalized = self._vec_normalize_env.normalize_obs(as_numpy)
+            observations = (
+                {k: th.as_tensor(v, device=self.device) for k, v in normalized.items()}
+                if isinstance(normalized, dict)
+                else th.as_tensor(normalized, device=self.device)
+            )
         return self.actor(observations, deterministic=False)
 
     def inject_rollouts(self) -> None:
@@ -434,9 +476,8 @@ class UAMBRLSAC(SAC):
         self._steps_since_rollouts = 0
         self.policy.set_training_mode(False)
         start = self.replay_buffer.sample(self.n_rollouts).observations  # raw (unnormalised) states
-        low, high = self._observation_bounds or (None, None)
         rollouts = generate_rollouts(
-            self.ensemble, start, self._rollout_action, self._truncation, self.model_noise_std, low, high, self.termination_fn
+            self.ensemble, start, self._rollout_action, self._truncation, self.model_noise_std, self._observation_bounds, self.termination_fn
         )
         self.model_buffer.extend(
             rollouts.observations, rollouts.next_observations, rollouts.actions, rollouts.rewards, rollouts.dones

@@ -1,0 +1,205 @@
+"""The paper's networks: CnnPolicy (Tables II-III) and the image + physical ensemble (Table I, Fig. 2)."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch as th
+from torch import nn
+
+import sb3_uambrl  # noqa: F401  (registers the driving ids)
+from sb3_uambrl import UAMBRLSAC
+from sb3_uambrl.models import TransitionData, fit_ensemble
+from sb3_uambrl.models.ensemble_training import draw_bootstrap_counts
+from sb3_uambrl.models.image_ensemble import ImageEnsembleModel
+from sb3_uambrl.uambrl.policies import PaperCnnExtractor, PaperCnnPolicy
+from sb3_uambrl.uambrl.rollouts import Truncation, generate_rollouts
+
+
+def layers(module, kind):
+    return [m for m in module.modules() if isinstance(m, kind)]
+
+
+@pytest.fixture(scope="module")
+def urban():
+    return gym.make("uambrl/Urban-v0")
+
+
+def test_policy_layers_match_tables_ii_and_iii(urban):
+    model = UAMBRLSAC("CnnPolicy", urban, buffer_size=100, seed=0)
+    assert isinstance(model.policy, PaperCnnPolicy)
+    for extractor in (model.actor.features_extractor, model.critic.features_extractor):
+        assert isinstance(extractor, PaperCnnExtractor)
+        convs = layers(extractor.cnn, nn.Conv2d)
+        assert [c.out_channels for c in convs] == [8, 16, 32]
+        assert all(c.kernel_size == (6, 6) and c.stride == (2, 2) for c in convs)
+        assert extractor.linear[0].out_features == 256
+    assert model.actor.features_extractor is not model.critic.features_extractor  # separate CNNs
+    # Table III: dense [256, 64, 1] -> 256 features, then 64, then the Gaussian over the 1-D action
+    assert [l.out_features for l in layers(model.actor.latent_pi, nn.Linear)] == [64]
+    assert model.actor.mu.out_features == 1
+    # Table II: 256 features ++ 64-unit action embedding -> 64 -> 64 -> 1, twin critics
+    assert len(model.critic.q_networks) == 2
+    for q in model.critic.q_networks:
+        assert q.action_embedding[0].in_features == 1 and q.action_embedding[0].out_features == 64
+        assert [(l.in_features, l.out_features) for l in layers(q.head, nn.Linear)] == [(320, 64), (64, 64), (64, 1)]
+    assert type(model.critic_target) is type(model.critic)
+
+
+def test_image_member_layers_match_table_i(urban):
+    model = ImageEnsembleModel(urban.observation_space, urban.action_space, ensemble_size=2)
+    member = model.member(0)
+    convs = layers(member.encoder, nn.Conv2d)
+    assert [c.out_channels for c in convs] == [8, 16, 32, 64]
+    assert [c.kernel_size for c in convs] == [(5, 5)] * 4 and [c.stride[0] for c in convs] == [2, 2, 2, 1]
+    deconvs = layers(member.decoder, nn.ConvTranspose2d)
+    assert [d.out_channels for d in deconvs] == [64, 32, 16, 8]
+    assert [d.kernel_size[0] for d in deconvs] == [4, 5, 6, 6] and [d.stride[0] for d in deconvs] == [1, 2, 2, 2]
+    assert member.physical_embedding[0].out_features == 512 and member.action_embedding[0].out_features == 512
+    assert member.next_physical.out_features == 3
+    assert [l.out_features for l in layers(member.reward_head, nn.Linear)] == [512, 128, 1]
+    image_logits, physical, reward, terminal = member(th.zeros(2, 1, 64, 64), th.zeros(2, 3), th.zeros(2, 1))
+    assert image_logits.shape == (2, 1, 64, 64) and physical.shape == (2, 3) and reward.shape == (2,)
+
+
+def test_batched_image_members_equal_looped_members(urban):
+    model = ImageEnsembleModel(urban.observation_space, urban.action_space, ensemble_size=3, seed=1)
+    generator = th.Generator().manual_seed(0)
+    obs = {"image": th.randint(0, 256, (4, 1, 64, 64), generator=generator).float(), "physical": th.randn(4, 3, generator=generator)}
+    actions = th.rand(4, 1, generator=generator) * 2 - 1
+    batched = model(obs, actions).normalized
+    for n in range(3):
+        member = model.member(n)
+        image_logits, physical, reward, _ = member(obs["image"] / 255.0, model.physical_normalizer.normalize(obs["physical"]), actions)
+        looped = model._normalized(image_logits, physical, reward)
+        assert th.allclose(batched[n], looped, atol=1e-5)
+    assert not th.allclose(batched[0], batched[1])  # members start from different seeds
+
+
+def draw_edge(columns):
+    """Images bright left of a vertical edge at each column."""
+    images = np.zeros((len(columns), 1, 64, 64), dtype=np.float32)
+    for i, c in enumerate(columns):
+        images[i, 0, :, :c] = 255.0
+    return images
+
+
+def moving_block_data(n=64, seed=0):
+    """A bright area whose edge moves sideways with the action; physical = the edge's column."""
+    rng = np.random.default_rng(seed)
+    position = rng.integers(8, 57, size=n)
+    action = rng.uniform(-1, 1, size=(n, 1)).astype(np.float32)
+    next_position = np.clip(position + np.round(6 * action[:, 0]).astype(int), 4, 60)
+    draw = draw_edge
+
+    obs = {"image": th.as_tensor(draw(position)), "physical": th.as_tensor(np.stack([position, position, 0 * position], 1), dtype=th.float32)}
+    next_obs = {"image": th.as_tensor(draw(next_position)), "physical": th.as_tensor(np.stack([next_position, next_position, 0 * position], 1), dtype=th.float32)}
+    reward = th.as_tensor(-np.abs(next_position - 32) / 32.0, dtype=th.float32)
+    return TransitionData(obs, th.as_tensor(action), next_obs, reward, th.zeros(n))
+
+
+@pytest.fixture(scope="module")
+def block_model(urban):
+    """An ensemble trained on the moving-block data, with its first and last fit reports."""
+    th.manual_seed(0)
+    np.random.seed(0)
+    model = ImageEnsembleModel(urban.observation_space, urban.action_space, ensemble_size=2, seed=0)
+    data = moving_block_data(n=96)
+    model.fit_normalizers(data.observations, data.actions, data.next_observations, data.rewards)
+    optimizer = th.optim.Adam(model.parameters(), lr=2e-3)
+    counts = draw_bootstrap_counts(np.random.default_rng(0), len(data), 2)
+    no_holdout = np.zeros(len(data), dtype=bool)
+    first = fit_ensemble(model, optimizer, data, counts, no_holdout, batch_size=16, epochs=1, patience=1)
+    last = fit_ensemble(model, optimizer, data, counts, no_holdout, batch_size=16, epochs=14, patience=1)
+    model.eval()
+    return model, first, last
+
+
+def test_training_reduces_image_physical_and_reward_error(block_model):
+    _, first, last = block_model
+    for part in ("image_mse", "state_mse", "reward_mse"):
+        assert last.train_parts[part] < 0.7 * first.train_parts[part], part
+
+
+def edge_column(images):
+    """Where the edge is, read from the image: the bright fraction of each image times its width."""
+    return images.reshape(len(images), -1).mean(axis=1) / 255.0 * 64
+
+
+def test_fig4c_left_and_right_rollouts_differ(block_model, tmp_path):
+    """Fig. 4(c): from one state, 5 steps under constant left and constant right steering."""
+    model, _, _ = block_model
+    start = {"image": th.as_tensor(draw_edge([32])), "physical": th.tensor([[32.0, 32.0, 0.0]])}
+    five_steps = Truncation(5, 0.0, 0.0, 5, float("inf"))
+    sequences = {}
+    for name, steer in (("left", -1.0), ("right", 1.0)):
+        rollouts = generate_rollouts(model, start, lambda obs, s=steer: th.full((len(obs["image"]), 1), s), five_steps, noise_std=0.0)
+        sequences[name] = rollouts.next_observations["image"][:, 0].numpy()
+    assert sequences["left"].shape == sequences["right"].shape == (5, 64, 64)
+    left, right = edge_column(sequences["left"]), edge_column(sequences["right"])
+    assert left[0] < 31 < 33 < right[0]  # one step already moves the edge the right way
+    assert left[-1] < left[0] - 4 and right[-1] > right[0] + 4  # and it keeps going
+    strip = np.concatenate([np.concatenate(list(sequences[name]), axis=1) for name in ("left", "right")], axis=0)
+    import cv2
+
+    path = tmp_path / "fig4c_strip.png"
+    assert cv2.imwrite(str(path), strip.astype(np.uint8)) and path.stat().st_size > 0
+
+
+@pytest.fixture(scope="module")
+def trained_on_urban(urban):
+    """UAMBRLSAC on the real Urban-v0 with a tiny budget (mechanics, not learning quality)."""
+    model = UAMBRLSAC(
+        "CnnPolicy",
+        urban,
+        seed=0,
+        buffer_size=500,
+        learning_starts=60,
+        batch_size=16,
+        model_batch_size=16,
+        model_train_freq=60,
+        model_max_gradient_steps=4,
+        n_rollouts=8,
+        rollout_freq=20,
+        omega=2.0,  # an ensemble this young disagrees (sigma^2 ~ 0.3): keep k* > 0 for the test
+        model_buffer_size=300,
+    )
+    model.learn(160)
+    return model
+
+
+def test_learn_on_urban_adds_uint8_virtual_images(trained_on_urban):
+    model = trained_on_urban
+    assert isinstance(model.ensemble, ImageEnsembleModel)
+    n = model.model_buffer.size()
+    assert n > 0 and model.counts["virtual_transitions"] > 0
+    images = model.model_buffer.next_observations["image"][:n]
+    real_space = model.observation_space["image"]
+    assert images.dtype == np.uint8 == real_space.dtype and images.shape[2:] == real_space.shape
+    assert images.max() > 0  # not blank
+    assert np.isfinite(model.model_buffer.next_observations["physical"][:n]).all()
+    assert "model/image_mse" in model.logger.name_to_value
+
+
+def test_cnn_save_load_round_trip(trained_on_urban, urban, tmp_path):
+    model = trained_on_urban
+    model.save(tmp_path / "cnn.zip")
+    loaded = UAMBRLSAC.load(tmp_path / "cnn.zip", env=urban)
+    obs, _ = urban.reset(seed=3)
+    np.testing.assert_array_equal(model.predict(obs, deterministic=True)[0], loaded.predict(obs, deterministic=True)[0])
+    for (name, a), b in zip(model.ensemble.state_dict().items(), loaded.ensemble.state_dict().values()):
+        assert th.equal(a, b), name
+    model.policy.save(tmp_path / "policy.pt")  # standalone policy round trip
+    policy = PaperCnnPolicy.load(tmp_path / "policy.pt")
+    assert policy.action_embedding_dim == 64 and policy.share_features_extractor is False
+    np.testing.assert_array_equal(policy.predict(obs, deterministic=True)[0], model.predict(obs, deterministic=True)[0])
+    loaded.learn(40, reset_num_timesteps=False)
+    assert loaded.num_timesteps == model.num_timesteps + 40
+
+
+def test_cnn_policy_on_image_box():
+    env = gym.make("uambrl/Urban-v0", image_only=True)
+    model = UAMBRLSAC("CnnPolicy", env, buffer_size=100, learning_starts=20, batch_size=8, model_batch_size=8,
+                      model_train_freq=20, model_max_gradient_steps=1, n_rollouts=4, rollout_freq=10, rollout_horizon=1, seed=0)
+    model.learn(40)
+    assert isinstance(model.ensemble, ImageEnsembleModel) and not model.ensemble.is_dict
+    assert model.model_buffer.size() > 0 and model.model_buffer.observations.dtype == np.uint8
