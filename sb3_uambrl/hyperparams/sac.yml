@@ -21,13 +21,11 @@ Hopper-v5:
   policy: MlpPolicy
   learning_starts: 5000
 
-# SB3's SAC refuses "CnnPolicy" on the Dict {image, physical} observation: until the paper's
-# CnnPolicy can be named here, MultiInputPolicy (NatureCNN on the image, 256 features, plus the
-# physical state) with the paper's dense layers after the features.
+# The paper's actor/critic (Appendix Tables II-III), the class UAMBRLSAC's "CnnPolicy" names: SB3's
+# SAC refuses the string "CnnPolicy" on the Dict {image, physical} observation, not the class.
 uambrl/Urban-v0: &driving
   n_timesteps: !!float 2e5
-  policy: MultiInputPolicy
-  policy_kwargs: "dict(net_arch=dict(pi=[64], qf=[64, 64]))"
+  policy: sb3_uambrl.uambrl.policies.PaperCnnPolicy
   learning_rate: !!float 3e-4
   ent_coef: auto
   batch_size: 64

@@ -1,5 +1,5 @@
 # The paper's Table III for the SAC baseline on the driving ids (the SAC settings of
-# paper/uambrl_sac.yml; policy as in ../sac.yml).
+# paper/uambrl_sac.yml; the same policy class as ../sac.yml).
 #
 #   sb3-uambrl-train --algo sac --env uambrl/Urban-v0 -conf paper
 
@@ -9,8 +9,7 @@ default:
 
 uambrl/Urban-v0: &paper
   n_timesteps: !!float 2e5
-  policy: MultiInputPolicy
-  policy_kwargs: "dict(net_arch=dict(pi=[64], qf=[64, 64]))"
+  policy: sb3_uambrl.uambrl.policies.PaperCnnPolicy
   learning_rate: !!float 1e-4
   ent_coef: 0.005
   batch_size: 64

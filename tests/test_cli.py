@@ -1,0 +1,335 @@
+"""rl-zoo3 command line (sb3_uambrl.zoo): registration, YAML files, and subprocess runs of the scripts.
+
+The subprocess runs use budgets of a few hundred env steps, tiny buffers and one torch thread.
+"""
+
+from __future__ import annotations
+
+import configparser
+import inspect
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import optuna
+import pytest
+import yaml
+from stable_baselines3 import SAC
+
+import sb3_uambrl
+from sb3_uambrl import UAMBRLSAC, zoo
+from sb3_uambrl.hyperparams_opt import convert_uambrl_sac_params, sample_uambrl_sac_params
+
+REPO = Path(__file__).resolve().parents[1]
+BIN = Path(sys.executable).parent
+DRIVING_IDS = ["uambrl/Urban-v0", "uambrl/UrbanShifted-v0", "uambrl/UrbanDense-v0", "uambrl/Straight-v0"]
+REQUIRED_IDS = [*DRIVING_IDS, "Pendulum-v1", "Hopper-v5", "default"]
+#: keys rl-zoo3 consumes itself instead of passing them to the algorithm's constructor
+ZOO_KEYS = {"n_timesteps", "policy", "env_wrapper", "vec_env_wrapper", "normalize", "n_envs", "frame_stack",
+            "env_kwargs", "callback", "monitor_kwargs", "noise_type", "noise_std"}  # fmt: skip
+#: UAMBRLSAC's own constructor arguments (those SAC does not have)
+UAMBRL_KEYS = set(inspect.signature(UAMBRLSAC.__init__).parameters) - set(inspect.signature(SAC.__init__).parameters)
+THREADS = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+COMMON = ["--seed", "0", "--eval-freq", "-1", "--num-threads", "1"]
+PENDULUM_TINY = ["-params", "buffer_size:500", "learning_starts:50", "batch_size:32", "policy_kwargs:dict(net_arch=[16,16])"]
+UAMBRL_TINY = ["model_train_freq:100", "n_rollouts:20", "model_batch_size:32", "model_buffer_size:1000"]
+URBAN_TINY = ["-params", "buffer_size:200", "learning_starts:40", "batch_size:16"]
+
+
+def script(name: str) -> str:
+    """Path of an installed console script (next to this interpreter, else on PATH)."""
+    path = BIN / name
+    if path.exists():
+        return str(path)
+    found = shutil.which(name)
+    assert found is not None, f"console script {name} is not installed (pip install -e .)"
+    return found
+
+
+def run(command: list[str], cwd: Path, timeout: int = 600) -> str:
+    """Run a command, fail the test with its output if it fails, return stdout + stderr."""
+    result = subprocess.run(
+        command, cwd=cwd, env={**os.environ, **THREADS}, capture_output=True, text=True, timeout=timeout
+    )
+    output = result.stdout + result.stderr
+    assert result.returncode == 0, f"{' '.join(command)} exited with {result.returncode}:\n{output[-6000:]}"
+    return output
+
+
+def run_dir(log_folder: Path, algo: str, env_id: str, exp_id: int = 1) -> Path:
+    """rl-zoo3's experiment folder ``<log>/<algo>/<env-name>_<id>``."""
+    return log_folder / algo / f"{env_id.replace('/', '-')}_{exp_id}"
+
+
+def load_yaml(path: Path) -> dict[str, Any]:
+    with open(path) as f:
+        return yaml.safe_load(f)
+
+
+def load_saved(path: Path) -> dict[str, Any]:
+    """rl-zoo3's ``args.yml`` / ``config.yml`` (OrderedDicts, read as rl-zoo3 reads them)."""
+    with open(path) as f:
+        return dict(yaml.load(f, Loader=yaml.UnsafeLoader))
+
+
+# ----------------------------------------------------------------------------- registration / argv
+def test_register_adds_algorithms_and_samplers_to_rl_zoo3() -> None:
+    import rl_zoo3
+    import rl_zoo3.enjoy
+    import rl_zoo3.exp_manager
+    import rl_zoo3.train
+    from rl_zoo3.hyperparams_opt import HYPERPARAMS_CONVERTER, HYPERPARAMS_SAMPLER
+
+    zoo.register()
+    zoo.register()  # idempotent
+    for module in (rl_zoo3, rl_zoo3.train, rl_zoo3.exp_manager, rl_zoo3.enjoy):
+        assert module.ALGOS["uambrl_sac"] is UAMBRLSAC
+    assert rl_zoo3.ALGOS["sac"] is SAC  # rl-zoo3's own algorithms stay
+    for name, cls in zoo.ALGORITHMS.items():
+        assert rl_zoo3.ALGOS[name] is cls
+    for name in zoo.HYPERPARAMS_SAMPLERS:
+        assert HYPERPARAMS_SAMPLER[name] is zoo.HYPERPARAMS_SAMPLERS[name]
+        assert HYPERPARAMS_CONVERTER[name] is zoo.HYPERPARAMS_CONVERTERS[name]
+
+
+def test_prepare_argv_defaults_algo_and_conf() -> None:
+    argv = zoo.prepare_argv("train", ["--env", "Pendulum-v1"])
+    assert argv[:2] == ["--algo", "uambrl_sac"]
+    conf = Path(argv[argv.index("-conf") + 1])
+    assert conf == zoo.HYPERPARAMS_DIR / "uambrl_sac.yml" and conf.is_file()
+    assert Path(sb3_uambrl.__file__).resolve().parent in conf.parents
+
+    argv = zoo.prepare_argv("train", ["--algo", "sac", "--env", "Pendulum-v1"])
+    assert argv[argv.index("-conf") + 1] == str(zoo.HYPERPARAMS_DIR / "sac.yml")
+    # an algorithm this package ships no YAML for keeps rl-zoo3's own file
+    assert "-conf" not in zoo.prepare_argv("train", ["--algo", "ppo"])
+    # an explicit file is kept, in both spellings
+    assert zoo.prepare_argv("train", ["--algo", "sac", "-conf", "my.yml"]) == ["--algo", "sac", "-conf", "my.yml"]
+    assert zoo.prepare_argv("train", ["--algo=sac", "--conf-file=my.yml"]) == ["--algo=sac", "--conf-file=my.yml"]
+
+
+def test_prepare_argv_named_configuration() -> None:
+    argv = zoo.prepare_argv("train", ["--algo", "uambrl_sac", "-conf", "paper", "--env", "uambrl/Urban-v0"])
+    assert argv[argv.index("-conf") + 1] == str(zoo.HYPERPARAMS_DIR / "paper" / "uambrl_sac.yml")
+    argv = zoo.prepare_argv("train", ["--algo", "sac", "--conf-file=paper"])
+    assert argv[-1] == f"--conf-file={zoo.HYPERPARAMS_DIR / 'paper' / 'sac.yml'}"
+    # not a shipped name: left to rl-zoo3 (a module name, say)
+    assert zoo.prepare_argv("train", ["--algo", "sac", "-conf", "my_pkg.hyperparams"])[-1] == "my_pkg.hyperparams"
+
+
+def test_prepare_argv_enjoy_folder_and_optimize_guard() -> None:
+    assert zoo.prepare_argv("enjoy", ["--env", "Pendulum-v1"]) == ["--algo", "uambrl_sac", "--env", "Pendulum-v1", "-f", "logs"]
+    assert zoo.prepare_argv("record_video", ["--algo", "sac", "-f", "runs"]) == ["--algo", "sac", "-f", "runs"]
+    assert "-conf" not in zoo.prepare_argv("enjoy", ["--algo", "sac"])
+    zoo.register()
+    with pytest.raises(SystemExit, match="no optuna sampler"):
+        zoo.prepare_argv("train", ["--algo", "crossq", "-optimize"])  # rl-zoo3 has no CrossQ sampler
+    with pytest.raises(ValueError):
+        zoo.prepare_argv("plot", [])
+
+
+# ----------------------------------------------------------------------------- YAML files
+def shipped_yaml() -> list[Path]:
+    return sorted(zoo.HYPERPARAMS_DIR.rglob("*.yml"))
+
+
+def test_yaml_files_are_package_data_and_the_root_folder_links_to_them() -> None:
+    parser = configparser.ConfigParser()
+    parser.read(REPO / "setup.cfg")
+    patterns = [p.strip() for p in parser["options.package_data"]["sb3_uambrl"].splitlines() if p.strip()]
+    package = Path(sb3_uambrl.__file__).resolve().parent
+    covered = {path for pattern in patterns for path in package.glob(pattern)}
+    assert shipped_yaml() and set(shipped_yaml()) <= covered
+    root = REPO / "hyperparams"
+    assert root.resolve() == zoo.HYPERPARAMS_DIR  # one copy: the root folder is the package's
+
+
+@pytest.mark.parametrize("algo", ["uambrl_sac", "sac"])
+def test_yaml_has_every_env_id_and_valid_constructor_keys(algo: str) -> None:
+    cls = zoo.ALGORITHMS.get(algo, SAC)
+    accepted = set(inspect.signature(cls.__init__).parameters) - {"self", "policy", "env"}
+    for path in (zoo.hyperparams_file(algo), zoo.hyperparams_file(algo, "paper")):
+        assert path is not None
+        config = load_yaml(path)
+        ids = REQUIRED_IDS if path.parent == zoo.HYPERPARAMS_DIR else [*DRIVING_IDS, "default"]
+        for env_id in ids:
+            entry = config[env_id]
+            assert {"n_timesteps", "policy"} <= set(entry), (path, env_id)
+            unknown = set(entry) - ZOO_KEYS - accepted
+            assert not unknown, f"{path.name}[{env_id}]: {unknown} are not {cls.__name__} arguments"
+        for env_id in DRIVING_IDS:
+            assert config[env_id]["gamma"] == 0.97 and config[env_id]["batch_size"] == 64
+            assert config[env_id]["tau"] == 0.005
+            if algo == "uambrl_sac":
+                assert config[env_id]["policy"] == "CnnPolicy"
+
+
+def test_sac_yaml_has_the_same_sac_settings_as_uambrl_sac() -> None:
+    from rl_zoo3.utils import get_class_by_name
+
+    for conf in (None, "paper"):
+        uambrl, sac = (load_yaml(zoo.hyperparams_file(a, conf)) for a in ("uambrl_sac", "sac"))
+        assert set(sac) == set(uambrl)
+        for env_id, entry in uambrl.items():
+            # on the driving ids SAC names by its class the policy UAMBRLSAC names "CnnPolicy"
+            skip = UAMBRL_KEYS | ({"policy"} if env_id in DRIVING_IDS else set())
+            expected = {k: v for k, v in entry.items() if k not in skip}
+            assert {k: v for k, v in sac[env_id].items() if k not in skip} == expected, (conf, env_id)
+            if env_id in DRIVING_IDS:
+                assert entry["policy"] == "CnnPolicy"
+                assert get_class_by_name(sac[env_id]["policy"]) is UAMBRLSAC.policy_aliases["CnnPolicy"]
+
+
+def test_paper_configuration_is_table_iii() -> None:
+    table_iii = dict(batch_size=64, learning_rate=1e-4, ent_coef=0.005, gamma=0.97, tau=0.005,
+                     model_batch_size=128, model_learning_rate=5e-4, ensemble_size=5)  # fmt: skip
+    config = load_yaml(zoo.hyperparams_file("uambrl_sac", "paper"))
+    for env_id in DRIVING_IDS:
+        assert {k: config[env_id][k] for k in table_iii} == table_iii, env_id
+
+
+def test_driving_env_wrapper_entries_build_the_shaped_reward() -> None:
+    from rl_zoo3.utils import get_wrapper_class
+
+    entry = dict(load_yaml(zoo.hyperparams_file("uambrl_sac"))["uambrl/Urban-v0"])
+    wrap = get_wrapper_class(entry)
+    assert wrap is not None
+    env = wrap(gym.make("uambrl/Urban-v0"))
+    try:
+        env.reset(seed=0)
+        _obs, reward, _terminated, _truncated, info = env.step(np.zeros(1, dtype=np.float32))
+        for key in ("r_objective", "r_potential", "r_ngu", "r_total"):
+            assert key in info
+        assert info["r_ngu"] != 0.0 and reward == pytest.approx(info["r_total"])
+    finally:
+        env.close()
+
+
+# ----------------------------------------------------------------------------- optuna sampler
+def test_uambrl_sampler_samples_only_uambrl_knobs() -> None:
+    params = dict(k_base=3.0, omega=10.0, real_ratio=0.2, rollouts_per_step=4, rollout_freq=10,
+                  model_train_freq=250, model_epochs=5)  # fmt: skip
+    sampled = sample_uambrl_sac_params(optuna.trial.FixedTrial(params), 1, 1, {})
+    assert sampled["n_rollouts"] == 40 and "rollouts_per_step" not in sampled
+    assert set(sampled) <= UAMBRL_KEYS  # no policy, policy_kwargs or SAC setting
+    assert convert_uambrl_sac_params(params) == sampled
+    model = UAMBRLSAC("MlpPolicy", "Pendulum-v1", buffer_size=100, **sampled)
+    assert (model.k_base, model.n_rollouts, model.model_train_freq) == (3.0, 40, 250)
+
+
+# ----------------------------------------------------------------------------- subprocess runs
+@pytest.fixture(scope="module")
+def workdir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return tmp_path_factory.mktemp("cli")
+
+
+@pytest.fixture(scope="module")
+def pendulum_uambrl(workdir: Path) -> Path:
+    run([script("sb3-uambrl-train"), "--algo", "uambrl_sac", "--env", "Pendulum-v1", "-n", "300", *COMMON,
+         *PENDULUM_TINY, *UAMBRL_TINY], workdir)  # fmt: skip
+    return workdir / "logs"
+
+
+def test_train_uambrl_sac_pendulum_writes_a_loadable_zip(pendulum_uambrl: Path) -> None:
+    folder = run_dir(pendulum_uambrl, "uambrl_sac", "Pendulum-v1")
+    model = UAMBRLSAC.load(folder / "Pendulum-v1.zip")
+    assert model.num_timesteps == 300
+    assert model.model_fits >= 1 and model.counts["virtual_transitions"] > 0
+    assert model.lr_schedule(1.0) == pytest.approx(1e-3)  # from hyperparams/uambrl_sac.yml
+    assert (model.buffer_size, model.n_rollouts, model.policy.net_arch) == (500, 20, [16, 16])  # from -params
+    args = load_saved(folder / "Pendulum-v1" / "args.yml")
+    assert Path(args["conf_file"]) == zoo.HYPERPARAMS_DIR / "uambrl_sac.yml"
+
+
+def test_enjoy_and_record_video_on_the_trained_folder(pendulum_uambrl: Path, workdir: Path) -> None:
+    output = run([script("sb3-uambrl-enjoy"), "--env", "Pendulum-v1", "--no-render", "-n", "210", "--num-threads", "1"], workdir)
+    assert "Loading logs/uambrl_sac/Pendulum-v1_1/Pendulum-v1.zip" in output
+    assert "Mean reward" in output  # one full 200-step episode was played
+    run([script("sb3-uambrl-record-video"), "--algo", "uambrl_sac", "--env", "Pendulum-v1", "-n", "20",
+         "-f", str(pendulum_uambrl), "--exp-id", "1"], workdir)  # fmt: skip
+    videos = list((run_dir(pendulum_uambrl, "uambrl_sac", "Pendulum-v1") / "videos").glob("*.mp4"))
+    assert videos and videos[0].stat().st_size > 0
+
+
+def test_python_m_train_sac_pendulum(workdir: Path) -> None:
+    log = workdir / "logs_sac"
+    run([sys.executable, "-m", "sb3_uambrl.train", "--algo", "sac", "--env", "Pendulum-v1", "-n", "200",
+         "-f", str(log), *COMMON, *PENDULUM_TINY], workdir)  # fmt: skip
+    folder = run_dir(log, "sac", "Pendulum-v1")
+    model = SAC.load(folder / "Pendulum-v1.zip")
+    assert type(model) is SAC and model.num_timesteps == 200
+    args = load_saved(folder / "Pendulum-v1" / "args.yml")
+    assert Path(args["conf_file"]) == zoo.HYPERPARAMS_DIR / "sac.yml"
+
+
+def test_env_id_missing_from_yaml_runs_on_defaults(workdir: Path) -> None:
+    env_id = "MountainCarContinuous-v0"
+    assert env_id not in load_yaml(zoo.hyperparams_file("uambrl_sac"))
+    log = workdir / "logs_default"
+    output = run([script("sb3-uambrl-train"), "--env", env_id, "-n", "100", "-f", str(log), *COMMON], workdir)
+    assert "Using 'default' hyperparameters" in output
+    model = UAMBRLSAC.load(run_dir(log, "uambrl_sac", env_id) / f"{env_id}.zip")
+    defaults = {name: p.default for name, p in inspect.signature(UAMBRLSAC.__init__).parameters.items()}
+    for name in ("buffer_size", "batch_size", "gamma", "n_rollouts", "model_train_freq", "k_base", "omega", "real_ratio"):
+        assert getattr(model, name) == defaults[name], name
+
+
+def test_optimize_two_workers_share_one_journal_study(workdir: Path) -> None:
+    storage = workdir / "optuna" / "uambrl.log"
+    command = [script("sb3-uambrl-train"), "--algo", "uambrl_sac", "--env", "Pendulum-v1", "-n", "200",
+               "-optimize", "--n-trials", "1", "--n-evaluations", "1", "--eval-episodes", "1",
+               "--sampler", "random", "--pruner", "none", "--no-optim-plots", "--num-threads", "1",
+               "--storage", str(storage), "--study-name", "pendulum", "-uuid", "-f", str(workdir / "logs_opt"),
+               *PENDULUM_TINY]  # fmt: skip
+    env = {**os.environ, **THREADS}
+    workers = [
+        subprocess.Popen([*command, "--seed", str(seed), "--optimization-log-path", str(workdir / f"opt_{seed}")],
+                         cwd=workdir, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        for seed in (1, 2)
+    ]  # fmt: skip
+    for worker in workers:
+        output, _ = worker.communicate(timeout=600)
+        assert worker.returncode == 0, output[-6000:]
+
+    study = optuna.load_study(
+        study_name="pendulum",
+        storage=optuna.storages.JournalStorage(optuna.storages.journal.JournalFileBackend(str(storage))),
+    )
+    complete = [t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE]
+    assert len(complete) == 2
+    sampler_keys = {"k_base", "omega", "real_ratio", "rollouts_per_step", "rollout_freq", "model_train_freq", "model_epochs"}
+    for trial in complete:
+        assert set(trial.params) == sampler_keys and np.isfinite(trial.value)
+    # each trial's model has the sampled UA-MBRL knobs and keeps the YAML's / -params' policy settings
+    saved = sorted(workdir.glob("opt_*/trial_*/best_model.zip"))
+    assert len(saved) == 2
+    by_k_base = {round(t.params["k_base"], 9): t for t in complete}
+    for path in saved:
+        model = UAMBRLSAC.load(path)
+        trial = by_k_base[round(model.k_base, 9)]
+        assert model.n_rollouts == convert_uambrl_sac_params(trial.params)["n_rollouts"]
+        assert model.policy.net_arch == [16, 16] and model.lr_schedule(1.0) == pytest.approx(1e-3)
+
+
+@pytest.mark.parametrize("algo, cls", [("sac", SAC), ("uambrl_sac", UAMBRLSAC)])
+def test_train_on_urban_writes_a_loadable_zip(algo: str, cls: type, workdir: Path) -> None:
+    log = workdir / f"logs_urban_{algo}"
+    extra = ["model_train_freq:50", "n_rollouts:8", "model_batch_size:16", "model_buffer_size:200"] if algo == "uambrl_sac" else []
+    run([script("sb3-uambrl-train"), "--algo", algo, "--env", "uambrl/Urban-v0", "-n", "120", "-f", str(log),
+         *COMMON, *URBAN_TINY, *extra], workdir)  # fmt: skip
+    folder = run_dir(log, algo, "uambrl/Urban-v0")
+    model = cls.load(folder / "uambrl-Urban-v0.zip")
+    assert type(model) is cls and model.num_timesteps == 120
+    assert isinstance(model.observation_space, gym.spaces.Dict)
+    assert type(model.policy) is UAMBRLSAC.policy_aliases["CnnPolicy"]  # the paper's networks on both sides
+    assert (model.gamma, model.batch_size) == (0.97, 16)
+    config = load_saved(folder / "uambrl-Urban-v0" / "config.yml")
+    assert config["env_wrapper"] == [{"sb3_uambrl.wrappers.make_shaped_env": {"gamma": 0.97}}]
+    output = run([script("sb3-uambrl-enjoy"), "--algo", algo, "--env", "uambrl/Urban-v0", "-f", str(log),
+                  "--no-render", "-n", "50", "--num-threads", "1"], workdir)  # fmt: skip
+    assert "uambrl-Urban-v0.zip" in output
