@@ -1,0 +1,168 @@
+"""Throughput of the batched ensembles against a Python loop over separate members (not a test).
+
+For the vector (MLP) ensemble and the paper's image + physical ensemble (Table I), in one process:
+training steps/s at batch 128 per member (forward + backward of all 5 members) and rollout states/s
+(one prediction step of all members for a batch of states), batched vs looped; then env steps/s of
+SAC + CnnPolicy and of UAMBRLSAC on ``uambrl/Urban-v0``, and the memory per virtual transition.
+
+    python benchmarks/ensemble_throughput.py                 # CPU, and CUDA where available
+    python benchmarks/ensemble_throughput.py --env-steps 0   # ensembles only
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import gymnasium as gym
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from stable_baselines3 import SAC
+
+import sb3_uambrl  # noqa: F401  (registers the driving ids)
+from sb3_uambrl import UAMBRLSAC
+from sb3_uambrl.models import VectorEnsembleModel
+from sb3_uambrl.models.image_ensemble import ImageEnsembleModel
+
+ENSEMBLE_SIZE = 5
+
+
+def seconds_per_call(function, min_seconds: float = 1.0, min_calls: int = 3) -> float:
+    function()  # warm-up
+    if th.cuda.is_available():
+        th.cuda.synchronize()
+    calls, started = 0, time.perf_counter()
+    while calls < min_calls or time.perf_counter() - started < min_seconds:
+        function()
+        calls += 1
+    if th.cuda.is_available():
+        th.cuda.synchronize()
+    return (time.perf_counter() - started) / calls
+
+
+def vector_case(device: str, batch: int):
+    observation_space, action_space = spaces.Box(-np.inf, np.inf, (17,)), spaces.Box(-1, 1, (6,))
+    model = VectorEnsembleModel(observation_space, action_space, ENSEMBLE_SIZE).to(device)
+    members = [model.network.member(n).to(device) for n in range(ENSEMBLE_SIZE)]
+
+    def inputs(lead):
+        return th.randn(*lead, 17, device=device), th.randn(*lead, 6, device=device)
+
+    def batched_train():
+        obs, act = inputs((ENSEMBLE_SIZE, batch))
+        loss, _ = model.loss(obs, act, obs, th.randn(ENSEMBLE_SIZE, batch, device=device), th.zeros(ENSEMBLE_SIZE, batch, device=device))
+        loss.sum().backward()
+
+    def looped_train():
+        total = 0.0
+        for member in members:
+            obs, act = inputs((batch,))
+            total = total + (member(model._inputs(obs, act)) ** 2).mean()
+        total.backward()
+
+    def batched_predict(n):
+        obs, act = inputs((n,))
+        return lambda: model(obs, act)
+
+    def looped_predict(n):
+        obs, act = inputs((n,))
+        return lambda: [member(model._inputs(obs, act)) for member in members]
+
+    return batched_train, looped_train, batched_predict, looped_predict
+
+
+def image_case(device: str, batch: int):
+    env = gym.make("uambrl/Urban-v0")
+    model = ImageEnsembleModel(env.observation_space, env.action_space, ENSEMBLE_SIZE).to(device)
+    members = [model.member(n) for n in range(ENSEMBLE_SIZE)]
+
+    def inputs(lead):
+        image = th.randint(0, 256, (*lead, 1, 64, 64), device=device, dtype=th.uint8).float()
+        return {"image": image, "physical": th.randn(*lead, 3, device=device)}, th.rand(*lead, 1, device=device) * 2 - 1
+
+    def batched_train():
+        obs, act = inputs((ENSEMBLE_SIZE, batch))
+        loss, _ = model.loss(obs, act, obs, th.randn(ENSEMBLE_SIZE, batch, device=device), th.zeros(ENSEMBLE_SIZE, batch, device=device))
+        loss.sum().backward()
+
+    def looped_train():
+        total = 0.0
+        for member in members:
+            obs, act = inputs((batch,))
+            image_logits, physical, reward, terminal = member(obs["image"] / 255.0, obs["physical"], act)
+            total = total + ((th.sigmoid(image_logits) - obs["image"] / 255.0) ** 2).mean() + (physical**2).mean() + (reward**2).mean()
+        total.backward()
+
+    def batched_predict(n):
+        obs, act = inputs((n,))
+        return lambda: model(obs, act)
+
+    def looped_predict(n):
+        obs, act = inputs((n,))
+        return lambda: [member(obs["image"] / 255.0, obs["physical"], act) for member in members]
+
+    return batched_train, looped_train, batched_predict, looped_predict
+
+
+def ensemble_table(device: str, batch: int, rollout_batches: list[int]) -> None:
+    print(f"\n### Ensembles of {ENSEMBLE_SIZE} on {device} ({th.get_num_threads()} torch threads)")
+    print("| ensemble | measure | batched | loop | batched / loop |")
+    print("|---|---|---|---|---|")
+    for name, case in (("vector MLP (17-d state)", vector_case), ("image+physical (Table I)", image_case)):
+        batched_train, looped_train, batched_predict, looped_predict = case(device, batch)
+        b, lo = 1 / seconds_per_call(batched_train), 1 / seconds_per_call(looped_train)
+        print(f"| {name} | training steps/s (batch {batch} per member) | {b:.1f} | {lo:.1f} | {b / lo:.2f} |", flush=True)
+        with th.no_grad():
+            for n in rollout_batches:
+                b, lo = n / seconds_per_call(batched_predict(n)), n / seconds_per_call(looped_predict(n))
+                print(f"| {name} | rollout states/s (batch {n}) | {b:.0f} | {lo:.0f} | {b / lo:.2f} |", flush=True)
+
+
+DRIVING = dict(buffer_size=20_000, learning_starts=100, batch_size=64, learning_rate=3e-4, gamma=0.97, seed=0)
+UAMBRL_DRIVING = dict(model_train_freq=250, model_max_gradient_steps=10, n_rollouts=32, rollout_freq=20, model_buffer_size=20_000)
+
+
+def env_step_table(n_steps: int, device: str) -> None:
+    print(f"\n### Env steps/s on uambrl/Urban-v0 ({n_steps} steps after 100 warm-up steps, {device})")
+    print("| algorithm | env steps/s | ratio to SAC |")
+    print("|---|---|---|")
+    rates = {}
+    for name, build in (
+        ("SAC + CnnPolicy (SB3 NatureCNN)", lambda env: SAC("CnnPolicy", env, device=device, **DRIVING)),
+        ("UAMBRLSAC + CnnPolicy (paper nets)", lambda env: UAMBRLSAC("CnnPolicy", env, device=device, **DRIVING, **UAMBRL_DRIVING)),
+    ):
+        env = gym.make("uambrl/Urban-v0", image_only=name.startswith("SAC"))
+        model = build(env)
+        model.learn(100)
+        started = time.perf_counter()
+        model.learn(n_steps, reset_num_timesteps=False)
+        rates[name] = n_steps / (time.perf_counter() - started)
+        print(f"| {name} | {rates[name]:.1f} | {rates[name] / next(iter(rates.values())):.2f} |", flush=True)
+        if isinstance(model, UAMBRLSAC):
+            buffer = model.model_buffer
+            arrays = [*buffer.observations.values(), *buffer.next_observations.values(), buffer.actions, buffer.rewards, buffer.dones, buffer.timeouts]
+            per_transition = sum(a.nbytes for a in arrays) / buffer.buffer_size
+            print(f"\nmemory per virtual transition in D_M (uint8 images, Dict obs): {per_transition:.0f} bytes "
+                  f"({per_transition * 1e5 / 2**20:.0f} MiB per 100k transitions)")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--batch", type=int, default=128)
+    parser.add_argument("--rollout-batches", type=int, nargs="+", default=[256, 1024])
+    parser.add_argument("--env-steps", type=int, default=300)
+    parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
+    args = parser.parse_args()
+    if args.threads:
+        th.set_num_threads(args.threads)
+    devices = ["cpu"] + (["cuda"] if th.cuda.is_available() else [])
+    for device in devices:
+        ensemble_table(device, args.batch, args.rollout_batches)
+    if args.env_steps:
+        for device in devices:
+            env_step_table(args.env_steps, device)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,83 @@
+"""A short UA-MBRL training on the default driving scenario (the README's main job).
+
+    python -m sb3_uambrl.quickstart                 # 3,000 steps on uambrl/Urban-v0
+    python -m sb3_uambrl.quickstart --steps 20000 --out runs/longer
+
+Trains ``UAMBRLSAC("CnnPolicy", ...)`` — the paper's networks on the Dict(image, physical) observation —
+with Table III's SAC settings and an ensemble refit small enough for a CPU, shows a progress bar and
+SB3's log table, then evaluates the deterministic policy and prints where everything went. This is a
+smoke-sized run: driving well takes ~10^5 steps (``sb3-uambrl-train --algo uambrl_sac --env uambrl/Urban-v0``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import gymnasium as gym
+from stable_baselines3.common.logger import configure
+from stable_baselines3.common.monitor import Monitor
+
+import sb3_uambrl  # noqa: F401  (registers the driving ids)
+from sb3_uambrl import UAMBRLSAC
+
+QUICK_SETTINGS = dict(
+    learning_rate=3e-4,  # Table III's 1e-4 learns far slower with automatic entropy (docs/cli.md)
+    batch_size=64,  # Table III
+    gamma=0.97,  # Table III
+    tau=0.005,  # Table III
+    buffer_size=50_000,
+    learning_starts=500,
+    model_learning_rate=5e-4,  # Table III
+    model_batch_size=128,  # Table III
+    model_train_freq=500,
+    model_max_gradient_steps=20,  # the image ensemble is costly on a CPU
+    n_rollouts=32,
+    rollout_freq=20,
+    model_buffer_size=20_000,
+)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--env", default="uambrl/Urban-v0")
+    parser.add_argument("--steps", type=int, default=3_000)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--eval-episodes", type=int, default=3)
+    parser.add_argument("--out", type=Path, default=None, help="output folder (default runs/quickstart-<time>)")
+    args = parser.parse_args()
+    if args.steps < 1:
+        parser.error("--steps must be >= 1")
+    out = args.out or Path("runs") / f"quickstart-{time.strftime('%Y%m%d-%H%M%S')}"
+    out.mkdir(parents=True, exist_ok=True)
+
+    env = Monitor(gym.make(args.env), str(out / "monitor"))
+    model = UAMBRLSAC("CnnPolicy", env, seed=args.seed, verbose=1, **QUICK_SETTINGS)
+    model.set_logger(configure(str(out), ["stdout", "csv", "tensorboard"]))
+    print(f"UA-MBRL on {args.env} for {args.steps} steps; logs in {out}", flush=True)
+    model.learn(args.steps, progress_bar=True, log_interval=5)
+    model.save(out / "uambrl_sac")
+
+    eval_env = gym.make(args.env)
+    for episode in range(args.eval_episodes):
+        obs, info = eval_env.reset(seed=10_000 + episode)
+        done, total, steps = False, 0.0, 0
+        while not done:
+            action, _ = model.predict(obs, deterministic=True)
+            obs, reward, terminated, truncated, info = eval_env.step(action)
+            total, steps, done = total + float(reward), steps + 1, terminated or truncated
+        print(f"eval episode {episode}: return {total:.2f}, {steps} steps, success={info['success']}, "
+              f"crashed={info['crashed']}, {info['distance_to_target']:.0f} m short of the target")
+
+    print(f"\nvirtual transitions generated: {model.counts['virtual_transitions']}, "
+          f"ensemble refits: {model.model_fits}, mean k* of the last rollouts: "
+          f"{model.logger.name_to_value.get('uambrl/k_star_mean', float('nan')):.2f}")
+    print(f"model:        {out / 'uambrl_sac.zip'}  (UAMBRLSAC.load)")
+    print(f"logs:         {out} (progress.csv, TensorBoard: tensorboard --logdir {out})")
+    print(f"episodes:     {out / 'monitor.monitor.csv'}")
+    print("time spent:   " + ", ".join(f"{k} {v:.0f} s" for k, v in model.time_spent.items()))
+
+
+if __name__ == "__main__":
+    main()
