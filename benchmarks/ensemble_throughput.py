@@ -41,24 +41,20 @@ def seconds_per_call(function, min_seconds: float = 1.0, min_calls: int = 3) -> 
     return (time.perf_counter() - started) / calls
 
 
-def vector_case(device: str, batch: int):
-    observation_space, action_space = spaces.Box(-np.inf, np.inf, (17,)), spaces.Box(-1, 1, (6,))
-    model = VectorEnsembleModel(observation_space, action_space, ENSEMBLE_SIZE).to(device)
-    members = [model.network.member(n).to(device) for n in range(ENSEMBLE_SIZE)]
-
-    def inputs(lead):
-        return th.randn(*lead, 17, device=device), th.randn(*lead, 6, device=device)
+def timed_calls(model, members, inputs, member_loss, member_predict, batch: int, device: str):
+    """The four workloads: batched/looped training step, batched/looped prediction of ``n`` states."""
 
     def batched_train():
         obs, act = inputs((ENSEMBLE_SIZE, batch))
-        loss, _ = model.loss(obs, act, obs, th.randn(ENSEMBLE_SIZE, batch, device=device), th.zeros(ENSEMBLE_SIZE, batch, device=device))
+        zeros = th.zeros(ENSEMBLE_SIZE, batch, device=device)
+        loss, _ = model.loss(obs, act, obs, zeros, zeros)
         loss.sum().backward()
 
     def looped_train():
         total = 0.0
         for member in members:
             obs, act = inputs((batch,))
-            total = total + (member(model._inputs(obs, act)) ** 2).mean()
+            total = total + member_loss(member, obs, act)
         total.backward()
 
     def batched_predict(n):
@@ -67,9 +63,23 @@ def vector_case(device: str, batch: int):
 
     def looped_predict(n):
         obs, act = inputs((n,))
-        return lambda: [member(model._inputs(obs, act)) for member in members]
+        return lambda: [member_predict(member, obs, act) for member in members]
 
     return batched_train, looped_train, batched_predict, looped_predict
+
+
+def vector_case(device: str, batch: int):
+    observation_space, action_space = spaces.Box(-np.inf, np.inf, (17,)), spaces.Box(-1, 1, (6,))
+    model = VectorEnsembleModel(observation_space, action_space, ENSEMBLE_SIZE).to(device)
+    members = [model.network.member(n).to(device) for n in range(ENSEMBLE_SIZE)]
+
+    def inputs(lead):
+        return th.randn(*lead, 17, device=device), th.randn(*lead, 6, device=device)
+
+    def predict(member, obs, act):
+        return member(model._inputs(obs, act))
+
+    return timed_calls(model, members, inputs, lambda m, o, a: (predict(m, o, a) ** 2).mean(), predict, batch, device)
 
 
 def image_case(device: str, batch: int):
@@ -81,28 +91,14 @@ def image_case(device: str, batch: int):
         image = th.randint(0, 256, (*lead, 1, 64, 64), device=device, dtype=th.uint8).float()
         return {"image": image, "physical": th.randn(*lead, 3, device=device)}, th.rand(*lead, 1, device=device) * 2 - 1
 
-    def batched_train():
-        obs, act = inputs((ENSEMBLE_SIZE, batch))
-        loss, _ = model.loss(obs, act, obs, th.randn(ENSEMBLE_SIZE, batch, device=device), th.zeros(ENSEMBLE_SIZE, batch, device=device))
-        loss.sum().backward()
+    def predict(member, obs, act):
+        return member(obs["image"] / 255.0, obs["physical"], act)
 
-    def looped_train():
-        total = 0.0
-        for member in members:
-            obs, act = inputs((batch,))
-            image_logits, physical, reward, terminal = member(obs["image"] / 255.0, obs["physical"], act)
-            total = total + ((th.sigmoid(image_logits) - obs["image"] / 255.0) ** 2).mean() + (physical**2).mean() + (reward**2).mean()
-        total.backward()
+    def loss(member, obs, act):
+        image_logits, physical, reward, _ = predict(member, obs, act)
+        return ((th.sigmoid(image_logits) - obs["image"] / 255.0) ** 2).mean() + (physical**2).mean() + (reward**2).mean()
 
-    def batched_predict(n):
-        obs, act = inputs((n,))
-        return lambda: model(obs, act)
-
-    def looped_predict(n):
-        obs, act = inputs((n,))
-        return lambda: [member(obs["image"] / 255.0, obs["physical"], act) for member in members]
-
-    return batched_train, looped_train, batched_predict, looped_predict
+    return timed_calls(model, members, inputs, loss, predict, batch, device)
 
 
 def ensemble_table(device: str, batch: int, rollout_batches: list[int]) -> None:
