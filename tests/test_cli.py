@@ -165,6 +165,7 @@ def test_yaml_has_every_env_id_and_valid_constructor_keys(algo: str) -> None:
         for env_id in DRIVING_IDS:
             assert config[env_id]["gamma"] == 0.97 and config[env_id]["batch_size"] == 64
             assert config[env_id]["tau"] == 0.005
+            assert config[env_id]["ent_coef"] == 0.005  # Table III's alpha (kept by the measurement)
             if algo == "uambrl_sac":
                 assert config[env_id]["policy"] == "CnnPolicy"
 

@@ -26,8 +26,8 @@ Hopper-v5:
 uambrl/Urban-v0: &driving
   n_timesteps: !!float 2e5
   policy: sb3_uambrl.uambrl.policies.PaperCnnPolicy
-  learning_rate: !!float 3e-4
-  ent_coef: auto
+  learning_rate: !!float 3e-4  # measured: Table III's 1e-4 stalled (docs/cli.md)
+  ent_coef: 0.005  # Table III's fixed alpha
   batch_size: 64
   gamma: 0.97
   tau: 0.005

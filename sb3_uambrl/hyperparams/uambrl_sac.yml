@@ -7,7 +7,7 @@
 # without an entry uses `default` (the algorithm's own defaults). Table III of the paper:
 # RL batch 64, learning rate 1e-4, alpha 0.005, gamma 0.97, tau 0.005, model batch 128, model
 # learning rate 5e-4, buffers "2e15" (not a usable size: 100k here). The driving entries keep
-# Table III except learning_rate / ent_coef, which were chosen by measurement
+# Table III except the learning rate: 3e-4 instead of 1e-4, chosen by measurement
 # (benchmarks/driving_defaults.py, see docs/cli.md); `-conf paper` gives Table III verbatim.
 
 default:
@@ -32,8 +32,8 @@ Hopper-v5:
 uambrl/Urban-v0: &driving
   n_timesteps: !!float 2e5  # ~500 episodes (Table III: N_epoch = 500) of up to 600 steps
   policy: CnnPolicy
-  learning_rate: !!float 3e-4
-  ent_coef: auto
+  learning_rate: !!float 3e-4  # measured: Table III's 1e-4 stalled (docs/cli.md)
+  ent_coef: 0.005  # Table III's fixed alpha
   batch_size: 64
   gamma: 0.97
   tau: 0.005
