@@ -16,6 +16,7 @@ import time
 from pathlib import Path
 
 import gymnasium as gym
+import torch as th
 from stable_baselines3.common.logger import configure
 from stable_baselines3.common.monitor import Monitor
 
@@ -32,7 +33,7 @@ QUICK_SETTINGS = dict(
     model_learning_rate=5e-4,  # Table III
     model_batch_size=128,  # Table III
     model_train_freq=500,
-    model_max_gradient_steps=20,  # the image ensemble is costly on a CPU
+    model_max_gradient_steps=20,  # the image ensemble is costly on a CPU (hyperparams/ uses 50 per 1000 steps)
     n_rollouts=32,
     rollout_freq=20,
     model_buffer_size=20_000,
@@ -45,10 +46,12 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=3_000)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--eval-episodes", type=int, default=3)
+    parser.add_argument("--threads", type=int, default=1, help="torch threads (1: small nets on a shared CPU run faster)")
     parser.add_argument("--out", type=Path, default=None, help="output folder (default runs/quickstart-<time>)")
     args = parser.parse_args()
     if args.steps < 1:
         parser.error("--steps must be >= 1")
+    th.set_num_threads(args.threads)
     out = args.out or Path("runs") / f"quickstart-{time.strftime('%Y%m%d-%H%M%S')}"
     out.mkdir(parents=True, exist_ok=True)
 

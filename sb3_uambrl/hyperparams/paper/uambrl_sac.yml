@@ -26,7 +26,13 @@ uambrl/Urban-v0: &paper
   ensemble_size: 5
   model_learning_rate: !!float 5e-4
   model_batch_size: 128
-  model_buffer_size: 100000
+  # image-ensemble cost on a CPU (measured, README): one refit of at most 50 batched steps per 1000
+  # env steps, 64 rollouts every 25 steps; not in the paper
+  model_train_freq: 1000
+  model_max_gradient_steps: 50
+  n_rollouts: 64
+  rollout_freq: 25
+  model_buffer_size: 50000
 
 uambrl/UrbanShifted-v0:
   <<: *paper
