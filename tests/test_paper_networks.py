@@ -196,6 +196,12 @@ def test_cnn_save_load_round_trip(trained_on_urban, urban, tmp_path):
     assert loaded.num_timesteps == model.num_timesteps + 40
 
 
+def test_dict_without_image_key_is_a_clear_error():
+    space = gym.spaces.Dict({"position": gym.spaces.Box(-1, 1, (3,)), "goal": gym.spaces.Box(-1, 1, (3,))})
+    with pytest.raises(ValueError, match="image"):
+        ImageEnsembleModel(space, gym.spaces.Box(-1, 1, (1,)))
+
+
 def test_cnn_policy_on_image_box():
     env = gym.make("uambrl/Urban-v0", image_only=True)
     model = UAMBRLSAC("CnnPolicy", env, buffer_size=100, learning_starts=20, batch_size=8, model_batch_size=8,

@@ -142,6 +142,8 @@ class ImageEnsembleModel(nn.Module):
     ) -> None:
         super().__init__()
         self.is_dict = isinstance(observation_space, spaces.Dict)
+        if self.is_dict and not {image_key, physical_key} <= set(observation_space.spaces):
+            raise ValueError(f"ImageEnsembleModel needs Dict keys {image_key!r} and {physical_key!r}, got {observation_space}")
         image_space = observation_space[image_key] if self.is_dict else observation_space
         if not isinstance(image_space, spaces.Box) or image_space.shape[1:] != (IMAGE_SIZE, IMAGE_SIZE):
             raise ValueError(f"ImageEnsembleModel needs channel-first {IMAGE_SIZE}x{IMAGE_SIZE} images, got {image_space}")
