@@ -157,12 +157,13 @@ class UAMBRLSAC(SAC):
     :param model_learning_rate: Adam learning rate of the ensemble (Table III: 5e-4)
     :param model_batch_size: mini-batch size per member when fitting the ensemble (Table III: 128)
     :param model_train_freq: refit the ensemble on D_E every this many env steps (Table I line 3)
-    :param model_epochs: at most this many epochs over D_E per refit (eq. 4)
+    :param model_epochs: at most this many epochs over D_E per refit (eq. 4); with the holdout's early
+        stopping a refit trains the (warm-started) ensemble to convergence, as in MBPO
     :param model_holdout_ratio: fraction of D_E (fixed slots) kept out of training to stop refits early;
         0 disables early stopping
     :param model_patience: stop a refit after this many epochs without holdout improvement
     :param model_max_gradient_steps: cap on the gradient steps of one refit (None: no cap); bounds the
-        cost of image ensembles on large buffers
+        cost of a refit on large buffers (one epoch over 128k transitions is 1000 steps)
     :param model_noise_std: fixed std of the members' Gaussian outputs (eqs. 2-3), in units of the real
         data's std; virtual transitions are sampled with it and it is the aleatoric term of eq. (16)
     :param termination_fn: ``(obs, action, next_obs) -> bool tensor`` marking terminal virtual states;
@@ -225,10 +226,10 @@ class UAMBRLSAC(SAC):
         model_learning_rate: float = 5e-4,
         model_batch_size: int = 128,
         model_train_freq: int = 250,
-        model_epochs: int = 5,
+        model_epochs: int = 50,
         model_holdout_ratio: float = 0.1,
-        model_patience: int = 2,
-        model_max_gradient_steps: int | None = None,
+        model_patience: int = 5,
+        model_max_gradient_steps: int | None = 1000,
         model_noise_std: float = 0.01,
         termination_fn: TerminationFn | None = None,
         rollout_horizon: str | int = "adaptive",
