@@ -9,6 +9,7 @@ and rollouts (evaluation excluded), in CPU time of the single-threaded process.
 
     python benchmarks/sample_efficiency.py                     # 3 seeds, gradient_steps 1 and 10
     python benchmarks/sample_efficiency.py --seeds 0 --gradient-steps 1 --budget 3000
+    python benchmarks/sample_efficiency.py --report benchmarks/results/*.json   # merge split runs
 """
 
 from __future__ import annotations
@@ -127,7 +128,11 @@ def main() -> None:
     parser.add_argument("--uambrl-kwargs", type=json.loads, default={}, help='UAMBRLSAC arguments over its defaults, JSON (e.g. \'{"real_ratio": 0.2}\')')
     parser.add_argument("--algos", nargs="+", default=["sac", "uambrl"], choices=["sac", "uambrl"])
     parser.add_argument("--out", type=Path, default=Path("benchmarks/results/sample_efficiency.json"))
+    parser.add_argument("--report", type=Path, nargs="+", help="only print the tables of earlier --out files (runs split over processes)")
     args = parser.parse_args()
+    if args.report:
+        report([r for path in args.report for r in json.loads(path.read_text())], args.threshold, args.eval_freq, args.episodes)
+        return
     budgets = args.budget or [6000 if g == 1 else 2500 for g in args.gradient_steps]
     if len(budgets) == 1:
         budgets = budgets * len(args.gradient_steps)
@@ -144,25 +149,33 @@ def main() -> None:
                       f"final {result['curve'][-1][1]:.0f}, {1000 * result['seconds_per_step']:.1f} CPU ms/step", flush=True)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(results, indent=1))
-    if len(args.algos) < 2:
-        return
+    if len(args.algos) == 2:
+        report(results, args.threshold, args.eval_freq, args.episodes)
+    print(f"\nraw results: {args.out}")
 
-    print(f"\n{ENV_ID}: env steps until the mean deterministic return (over {args.episodes} episodes, "
-          f"every {args.eval_freq} steps) first reaches {args.threshold:g}; '>B' = not within the budget B (counted as 2B in the ratio)")
+
+def report(results: list[dict], threshold: float, eval_freq: int, episodes: int) -> None:
+    """Print the tables for SAC/UA-MBRL pairs (same seed and gradient_steps) in ``results``."""
+    print(f"\n{ENV_ID}: env steps until the mean deterministic return (over {episodes} episodes, "
+          f"every {eval_freq} steps) first reaches {threshold:g}; '>B' = not within the budget B (counted as 2B in the ratio)")
     header = "| gradient_steps | seed | SAC steps | UA-MBRL steps | SAC final | UA-MBRL final |"
     print(header)
     print("|" + "---|" * (header.count("|") - 1))
     summary = []
-    for gradient_steps, budget in zip(args.gradient_steps, budgets):
+    for gradient_steps in sorted({r["gradient_steps"] for r in results}):
+        group = [r for r in results if r["gradient_steps"] == gradient_steps]
         ratios = []
-        for seed in args.seeds:
-            sac, ua = (next(r for r in results if r["algo"] == a and r["seed"] == seed and r["gradient_steps"] == gradient_steps) for a in ("sac", "uambrl"))
-            s, u = steps_to(sac["curve"], args.threshold), steps_to(ua["curve"], args.threshold)
+        for seed in sorted({r["seed"] for r in group}):
+            pair = {r["algo"]: r for r in group if r["seed"] == seed}
+            if set(pair) != {"sac", "uambrl"}:
+                continue
+            sac, ua, budget = pair["sac"], pair["uambrl"], pair["sac"]["budget"]
+            s, u = steps_to(sac["curve"], threshold), steps_to(ua["curve"], threshold)
             ratios.append((s or 2 * budget) / (u or 2 * budget))  # not reached counts as twice the budget
             fmt = lambda v: str(v) if v is not None else f">{budget}"  # noqa: E731
             print(f"| {gradient_steps} | {seed} | {fmt(s)} | {fmt(u)} | {sac['curve'][-1][1]:.0f} | {ua['curve'][-1][1]:.0f} |")
-        split = lambda algo, key: np.mean([r["split_per_step"].get(key, 0.0) for r in results if r["algo"] == algo and r["gradient_steps"] == gradient_steps])  # noqa: E731
-        per_step = lambda algo: np.mean([r["seconds_per_step"] for r in results if r["algo"] == algo and r["gradient_steps"] == gradient_steps])  # noqa: E731
+        split = lambda algo, key: np.mean([r["split_per_step"].get(key, 0.0) for r in group if r["algo"] == algo])  # noqa: E731
+        per_step = lambda algo: np.mean([r["seconds_per_step"] for r in group if r["algo"] == algo])  # noqa: E731
         summary.append((gradient_steps, statistics.median(ratios), per_step("sac"), per_step("uambrl"),
                         split("sac", "sac_updates"), split("uambrl", "sac_updates"), split("uambrl", "model_fit"), split("uambrl", "rollouts")))
     print("\nCost per env step in CPU ms (one torch thread; evaluation excluded):")
@@ -170,7 +183,6 @@ def main() -> None:
     print("|---|---|---|---|---|---|---|---|")
     for g, ratio, sac_t, ua_t, sac_up, ua_up, fit, roll in summary:
         print(f"| {g} | {ratio:.2f} | {1e3 * sac_t:.2f} | {1e3 * ua_t:.2f} | {ua_t / sac_t:.2f} | {1e3 * sac_up:.2f} / {1e3 * ua_up:.2f} | {1e3 * fit:.2f} | {1e3 * roll:.2f} |")
-    print(f"\nraw results: {args.out}")
 
 
 if __name__ == "__main__":
