@@ -1,6 +1,6 @@
 """A short UA-MBRL training on the default driving scenario (the README's main job).
 
-    python -m sb3_uambrl.quickstart                 # 3,000 steps on uambrl/Urban-v0
+    python -m sb3_uambrl.quickstart                 # 2,000 steps on uambrl/Urban-v0
     python -m sb3_uambrl.quickstart --steps 20000 --out runs/longer
 
 Trains ``UAMBRLSAC("CnnPolicy", ...)`` — the paper's networks on the Dict(image, physical) observation —
@@ -43,7 +43,7 @@ QUICK_SETTINGS = dict(
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--env", default="uambrl/Urban-v0")
-    parser.add_argument("--steps", type=int, default=3_000)
+    parser.add_argument("--steps", type=int, default=2_000)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--eval-episodes", type=int, default=3)
     parser.add_argument("--threads", type=int, default=1, help="torch threads (1: small nets on a shared CPU run faster)")
