@@ -156,7 +156,8 @@ class UAMBRLSAC(SAC):
     :param model_kwargs: keyword arguments of ``model_class`` (e.g. ``hidden_sizes``)
     :param model_learning_rate: Adam learning rate of the ensemble (Table III: 5e-4)
     :param model_batch_size: mini-batch size per member when fitting the ensemble (Table III: 128)
-    :param model_train_freq: refit the ensemble on D_E every this many env steps (Table I line 3)
+    :param model_train_freq: refit the ensemble on D_E every this many env steps (Table I line 3); frequent
+        warm-started refits keep the early model, which otherwise misleads SAC, close to the data (README)
     :param model_epochs: at most this many epochs over D_E per refit (eq. 4); with the holdout's early
         stopping a refit trains the (warm-started) ensemble to convergence, as in MBPO
     :param model_holdout_ratio: fraction of D_E (fixed slots) kept out of training to stop refits early;
@@ -178,7 +179,8 @@ class UAMBRLSAC(SAC):
     :param n_rollouts: rollouts M started per injection, from states sampled from D_E (Table I line 7)
     :param rollout_freq: inject M rollouts every this many env steps (after the first model fit)
     :param real_ratio: fraction of each SAC mini-batch drawn from D_E; the rest comes from D_M (line 13)
-    :param model_buffer_size: capacity of D_M (virtual transitions; the oldest are overwritten)
+    :param model_buffer_size: capacity of D_M (virtual transitions; the oldest are overwritten); small, so D_M
+        holds only recent rollouts of the current model and policy (at the defaults, ~25-50 env steps' worth)
     """
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {
@@ -225,7 +227,7 @@ class UAMBRLSAC(SAC):
         model_kwargs: dict[str, Any] | None = None,
         model_learning_rate: float = 5e-4,
         model_batch_size: int = 128,
-        model_train_freq: int = 250,
+        model_train_freq: int = 50,
         model_epochs: int = 50,
         model_holdout_ratio: float = 0.1,
         model_patience: int = 5,
@@ -240,7 +242,7 @@ class UAMBRLSAC(SAC):
         n_rollouts: int = 400,
         rollout_freq: int = 10,
         real_ratio: float = 0.5,
-        model_buffer_size: int = 100_000,
+        model_buffer_size: int = 10_000,
     ):
         validate_uambrl_arguments(
             ensemble_size, real_ratio, k_base, omega, k_max, rollout_horizon, uncertainty_threshold,
