@@ -15,8 +15,8 @@ import numpy as np
 import torch as th
 
 
-def select_rows(field: th.Tensor | dict[str, th.Tensor], index: th.Tensor) -> th.Tensor | dict[str, th.Tensor]:
-    """``field[index]`` for a tensor or for every tensor of a Dict observation."""
+def select_rows(field, index):
+    """``field[index]`` for a tensor or array, or for every entry of a Dict observation."""
     if isinstance(field, dict):
         return {key: value[index] for key, value in field.items()}
     return field[index]

@@ -17,6 +17,7 @@ from typing import NamedTuple
 import numpy as np
 import torch as th
 
+from sb3_uambrl.models.ensemble_training import select_rows
 from sb3_uambrl.uambrl.truncation import adaptive_horizon
 
 TerminationFn = Callable[[th.Tensor, th.Tensor, th.Tensor], th.Tensor]
@@ -66,12 +67,6 @@ class Rollouts(NamedTuple):
 
 
 Observation = th.Tensor | dict[str, th.Tensor]
-
-
-def _rows(observations: Observation, index: th.Tensor) -> Observation:
-    if isinstance(observations, dict):
-        return {key: value[index] for key, value in observations.items()}
-    return observations[index]
 
 
 def _finite_rows(observations: Observation) -> th.Tensor:
@@ -161,10 +156,10 @@ def generate_rollouts(
             dones = th.zeros(n_active, dtype=th.bool, device=device)
         n_terminal += int((keep & dones).sum())
 
-        stored.append((_rows(observations, keep), actions[keep], _rows(next_observations, keep), rewards[keep], dones[keep].float()))
+        stored.append((select_rows(observations, keep), actions[keep], select_rows(next_observations, keep), rewards[keep], dones[keep].float()))
         lengths[rows[keep].cpu().numpy()] += 1
         carry_on = keep & ~dones
-        observations, rows, horizons = _rows(next_observations, carry_on), rows[carry_on], horizons[carry_on]
+        observations, rows, horizons = select_rows(next_observations, carry_on), rows[carry_on], horizons[carry_on]
 
     if not stored:  # no step at all (a fixed horizon of 0)
         raise ValueError("rollouts need at least one step (max_steps >= 1)")

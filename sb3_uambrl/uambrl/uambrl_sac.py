@@ -18,7 +18,7 @@ from stable_baselines3.common.save_util import load_from_pkl, save_to_pkl
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 from stable_baselines3.sac.policies import SACPolicy
 
-from sb3_uambrl.models.ensemble_training import TransitionData, draw_bootstrap_counts, fit_ensemble
+from sb3_uambrl.models.ensemble_training import TransitionData, draw_bootstrap_counts, fit_ensemble, select_rows
 from sb3_uambrl.models.image_ensemble import ImageEnsembleModel
 from sb3_uambrl.models.vector_ensemble import VectorEnsembleModel
 from sb3_uambrl.uambrl.mixed_sampler import MixedSampler
@@ -27,12 +27,6 @@ from sb3_uambrl.uambrl.policies import PaperCnnPolicy
 from sb3_uambrl.uambrl.rollouts import TerminationFn, Truncation, generate_rollouts
 
 SelfUAMBRLSAC = TypeVar("SelfUAMBRLSAC", bound="UAMBRLSAC")
-
-
-def _select_rows(array: np.ndarray | dict[str, np.ndarray], rows: slice | np.ndarray) -> Any:
-    if isinstance(array, dict):
-        return {key: value[rows] for key, value in array.items()}
-    return array[rows]
 
 
 def _require(condition: bool, message: str) -> None:
@@ -409,7 +403,7 @@ class UAMBRLSAC(SAC):
             rows = row_index
             next_obs = buffer.observations[(row_index + 1) % buffer.buffer_size]
         else:
-            next_obs = _select_rows(buffer.next_observations, rows)
+            next_obs = select_rows(buffer.next_observations, rows)
         n_transitions = len(row_index) * self.n_envs
 
         def flat(array: Any) -> Any:
@@ -419,7 +413,7 @@ class UAMBRLSAC(SAC):
 
         terminals = buffer.dones[rows] * (1.0 - buffer.timeouts[rows])
         data = TransitionData(
-            flat(_select_rows(buffer.observations, rows)),
+            flat(select_rows(buffer.observations, rows)),
             flat(buffer.actions[rows]),
             flat(next_obs),
             flat(buffer.rewards[rows]),
