@@ -82,13 +82,18 @@ def vector_case(device: str, batch: int):
     return timed_calls(model, members, inputs, lambda m, o, a: (predict(m, o, a) ** 2).mean(), predict, batch, device)
 
 
-def image_case(device: str, batch: int):
+def image_case(device: str, batch: int, channels_last_members: bool = False):
+    """``channels_last_members``: the loop's members (and their inputs) in the batched model's
+    memory layout, which separates the gain of batching from that of the layout."""
     env = gym.make("uambrl/Urban-v0")
     model = ImageEnsembleModel(env.observation_space, env.action_space, ENSEMBLE_SIZE).to(device)
-    members = [model.member(n) for n in range(ENSEMBLE_SIZE)]
+    layout = th.channels_last if channels_last_members else th.contiguous_format
+    members = [model.member(n).to(memory_format=layout) for n in range(ENSEMBLE_SIZE)]
 
     def inputs(lead):
         image = th.randint(0, 256, (*lead, 1, 64, 64), device=device, dtype=th.uint8).float()
+        if len(lead) == 1:
+            image = image.contiguous(memory_format=layout)
         return {"image": image, "physical": th.randn(*lead, 3, device=device)}, th.rand(*lead, 1, device=device) * 2 - 1
 
     def predict(member, obs, act):
@@ -105,7 +110,11 @@ def ensemble_table(device: str, batch: int, rollout_batches: list[int]) -> None:
     print(f"\n### Ensembles of {ENSEMBLE_SIZE} on {device} ({th.get_num_threads()} torch threads)")
     print("| ensemble | measure | batched | loop | batched / loop |")
     print("|---|---|---|---|---|")
-    for name, case in (("vector MLP (17-d state)", vector_case), ("image+physical (Table I)", image_case)):
+    for name, case in (
+        ("vector MLP (17-d state)", vector_case),
+        ("image+physical (Table I)", image_case),
+        ("image+physical, loop of channels-last members", lambda device, batch: image_case(device, batch, channels_last_members=True)),
+    ):
         batched_train, looped_train, batched_predict, looped_predict = case(device, batch)
         b, lo = 1 / seconds_per_call(batched_train), 1 / seconds_per_call(looped_train)
         print(f"| {name} | training steps/s (batch {batch} per member) | {b:.1f} | {lo:.1f} | {b / lo:.2f} |", flush=True)

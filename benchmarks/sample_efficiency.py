@@ -29,6 +29,11 @@ from stable_baselines3.common.evaluation import evaluate_policy
 
 from sb3_uambrl import UAMBRLSAC
 
+try:
+    from pendulum_oracle import PendulumOracleEnsemble
+except ImportError:  # run as a module from the repository root
+    from benchmarks.pendulum_oracle import PendulumOracleEnsemble
+
 ENV_ID = "Pendulum-v1"
 ZOO_SAC = dict(learning_rate=1e-3)  # rl-zoo3 hyperparams/sac.yml, Pendulum-v1
 
@@ -62,6 +67,16 @@ class TimedUAMBRLSAC(CpuTimed, UAMBRLSAC):
         self._timed("rollouts", super().inject_rollouts)
 
 
+class TimedOracleUAMBRLSAC(TimedUAMBRLSAC):
+    """UA-MBRL's loop with the exact Pendulum equations as its model: the ceiling of the virtual data."""
+
+    def fit_model(self) -> None:
+        self._model_fitted, self._steps_since_model_fit = True, 0
+
+
+ORACLE = dict(model_class=PendulumOracleEnsemble, model_noise_std=0.0)
+
+
 class Evaluator(BaseCallback):
     """Evaluate the deterministic policy every ``eval_freq`` env steps; time spent here is excluded."""
 
@@ -86,8 +101,8 @@ class Evaluator(BaseCallback):
 
 def run(algo: str, seed: int, gradient_steps: int, budget: int, eval_freq: int, n_episodes: int, uambrl_kwargs: dict | None = None) -> dict:
     th.manual_seed(seed)
-    cls = TimedUAMBRLSAC if algo == "uambrl" else TimedSAC
-    extra = (uambrl_kwargs or {}) if algo == "uambrl" else {}
+    cls = {"sac": TimedSAC, "uambrl": TimedUAMBRLSAC, "oracle": TimedOracleUAMBRLSAC}[algo]
+    extra = {"sac": {}, "uambrl": uambrl_kwargs or {}, "oracle": {**(uambrl_kwargs or {}), **ORACLE}}[algo]
     model = cls("MlpPolicy", ENV_ID, seed=seed, gradient_steps=gradient_steps, **ZOO_SAC, **extra)
     evaluator = Evaluator(eval_freq, n_episodes, seed)
     started, cpu_started = time.perf_counter(), time.process_time()
@@ -104,7 +119,7 @@ def run(algo: str, seed: int, gradient_steps: int, budget: int, eval_freq: int, 
         "seconds_per_step": cpu_seconds / budget,
         "split_per_step": {name: value / budget for name, value in spent.items()},
     }
-    if algo == "uambrl":
+    if algo != "sac":
         result["counts"] = dict(model.counts)
         result["model_fits"] = model.model_fits
         logged = model.logger.name_to_value
@@ -126,7 +141,8 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=10)
     parser.add_argument("--threshold", type=float, default=-200.0)
     parser.add_argument("--uambrl-kwargs", type=json.loads, default={}, help='UAMBRLSAC arguments over its defaults, JSON (e.g. \'{"real_ratio": 0.2}\')')
-    parser.add_argument("--algos", nargs="+", default=["sac", "uambrl"], choices=["sac", "uambrl"])
+    parser.add_argument("--algos", nargs="+", default=["sac", "uambrl"], choices=["sac", "uambrl", "oracle"],
+                        help="oracle: UA-MBRL with the exact Pendulum equations as its model (the ceiling of model data)")
     parser.add_argument("--out", type=Path, default=Path("benchmarks/results/sample_efficiency.json"))
     parser.add_argument("--report", type=Path, nargs="+", help="only print the tables of earlier --out files (runs split over processes)")
     args = parser.parse_args()
@@ -149,40 +165,55 @@ def main() -> None:
                       f"final {result['curve'][-1][1]:.0f}, {1000 * result['seconds_per_step']:.1f} CPU ms/step", flush=True)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(results, indent=1))
-    if len(args.algos) == 2:
+    if "sac" in args.algos and len(args.algos) > 1:
         report(results, args.threshold, args.eval_freq, args.episodes)
     print(f"\nraw results: {args.out}")
 
 
+NAMES = {"sac": "SAC", "uambrl": "UA-MBRL", "oracle": "exact-model UA-MBRL"}
+
+
 def report(results: list[dict], threshold: float, eval_freq: int, episodes: int) -> None:
-    """Print the tables for SAC/UA-MBRL pairs (same seed and gradient_steps) in ``results``."""
+    """Print the tables for every algorithm against SAC (same seed and gradient_steps) in ``results``."""
     print(f"\n{ENV_ID}: env steps until the mean deterministic return (over {episodes} episodes, "
           f"every {eval_freq} steps) first reaches {threshold:g}; '>B' = not within the budget B (counted as 2B in the ratio)")
-    header = "| gradient_steps | seed | SAC steps | UA-MBRL steps | SAC final | UA-MBRL final |"
+    algos = [algo for algo in NAMES if any(r["algo"] == algo for r in results)]
+    others = [algo for algo in algos if algo != "sac"]
+    header = "| gradient_steps | seed | " + " | ".join(f"{NAMES[a]} steps" for a in algos) + " | " + " | ".join(f"{NAMES[a]} final" for a in algos) + " |"
     print(header)
     print("|" + "---|" * (header.count("|") - 1))
     summary = []
     for gradient_steps in sorted({r["gradient_steps"] for r in results}):
         group = [r for r in results if r["gradient_steps"] == gradient_steps]
-        ratios = []
+        ratios: dict[str, list[float]] = {algo: [] for algo in others}
         for seed in sorted({r["seed"] for r in group}):
-            pair = {r["algo"]: r for r in group if r["seed"] == seed}
-            if set(pair) != {"sac", "uambrl"}:
+            run_of = {r["algo"]: r for r in group if r["seed"] == seed}
+            if "sac" not in run_of:
                 continue
-            sac, ua, budget = pair["sac"], pair["uambrl"], pair["sac"]["budget"]
-            s, u = steps_to(sac["curve"], threshold), steps_to(ua["curve"], threshold)
-            ratios.append((s or 2 * budget) / (u or 2 * budget))  # not reached counts as twice the budget
-            fmt = lambda v: str(v) if v is not None else f">{budget}"  # noqa: E731
-            print(f"| {gradient_steps} | {seed} | {fmt(s)} | {fmt(u)} | {sac['curve'][-1][1]:.0f} | {ua['curve'][-1][1]:.0f} |")
-        split = lambda algo, key: np.mean([r["split_per_step"].get(key, 0.0) for r in group if r["algo"] == algo])  # noqa: E731
-        per_step = lambda algo: np.mean([r["seconds_per_step"] for r in group if r["algo"] == algo])  # noqa: E731
-        summary.append((gradient_steps, statistics.median(ratios), per_step("sac"), per_step("uambrl"),
-                        split("sac", "sac_updates"), split("uambrl", "sac_updates"), split("uambrl", "model_fit"), split("uambrl", "rollouts")))
+            budget = {algo: r["budget"] for algo, r in run_of.items()}
+            reached = {algo: steps_to(r["curve"], threshold) for algo, r in run_of.items()}
+            for algo in others:
+                if algo in run_of:  # not reached counts as twice the budget
+                    ratios[algo].append((reached["sac"] or 2 * budget["sac"]) / (reached[algo] or 2 * budget[algo]))
+            steps = " | ".join(str(reached[a]) if reached.get(a) else (f">{budget[a]}" if a in run_of else "-") for a in algos)
+            finals = " | ".join(f"{run_of[a]['curve'][-1][1]:.0f}" if a in run_of else "-" for a in algos)
+            print(f"| {gradient_steps} | {seed} | {steps} | {finals} |")
+        def mean_over(algo: str, values) -> float:
+            return float(np.mean([values(r) for r in group if r["algo"] == algo]))
+
+        for algo in others:
+            if ratios[algo]:
+                summary.append((
+                    gradient_steps, NAMES[algo], statistics.median(ratios[algo]),
+                    mean_over("sac", lambda r: r["seconds_per_step"]), mean_over(algo, lambda r: r["seconds_per_step"]),
+                    *(mean_over(who, lambda r, key=key: r["split_per_step"].get(key, 0.0))
+                      for who, key in (("sac", "sac_updates"), (algo, "sac_updates"), (algo, "model_fit"), (algo, "rollouts"))),
+                ))  # fmt: skip
     print("\nCost per env step in CPU ms (one torch thread; evaluation excluded):")
-    print("| gradient_steps | median steps ratio SAC/UA-MBRL | SAC | UA-MBRL | ratio UA/SAC | SAC updates (SAC / UA) | model fit | rollouts |")
-    print("|---|---|---|---|---|---|---|---|")
-    for g, ratio, sac_t, ua_t, sac_up, ua_up, fit, roll in summary:
-        print(f"| {g} | {ratio:.2f} | {1e3 * sac_t:.2f} | {1e3 * ua_t:.2f} | {ua_t / sac_t:.2f} | {1e3 * sac_up:.2f} / {1e3 * ua_up:.2f} | {1e3 * fit:.2f} | {1e3 * roll:.2f} |")
+    print("| gradient_steps | algorithm | median steps ratio SAC/it | SAC | it | ratio it/SAC | SAC updates (SAC / it) | model fit | rollouts |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for g, name, ratio, sac_t, t, sac_up, up, fit, roll in summary:
+        print(f"| {g} | {name} | {ratio:.2f} | {1e3 * sac_t:.2f} | {1e3 * t:.2f} | {t / sac_t:.2f} | {1e3 * sac_up:.2f} / {1e3 * up:.2f} | {1e3 * fit:.2f} | {1e3 * roll:.2f} |")
 
 
 if __name__ == "__main__":

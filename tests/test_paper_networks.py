@@ -75,6 +75,25 @@ def test_batched_image_members_equal_looped_members(urban):
     assert not th.allclose(batched[0], batched[1])  # members start from different seeds
 
 
+def test_member_specific_batches_and_gradients_equal_looped_members(urban):
+    """Training feeds each member its own rows ``(N, B, ...)``; outputs and gradients match a loop."""
+    model = ImageEnsembleModel(urban.observation_space, urban.action_space, ensemble_size=3, seed=2)
+    generator = th.Generator().manual_seed(1)
+    obs = {"image": th.randint(0, 256, (3, 2, 1, 64, 64), generator=generator).float(), "physical": th.randn(3, 2, 3, generator=generator)}
+    actions = th.rand(3, 2, 1, generator=generator) * 2 - 1
+    image_logits, physical, reward, terminal = model._raw_outputs(obs, actions)
+    (image_logits.square().mean() + physical.square().mean() + reward.square().mean() + terminal.square().mean()).backward()
+    for n in range(3):
+        member = model.member(n)
+        outputs = member(obs["image"][n] / 255.0, model.physical_normalizer.normalize(obs["physical"][n]), actions[n])
+        for batched_output, looped_output in zip((image_logits, physical, reward, terminal), outputs):
+            assert th.allclose(batched_output[n], looped_output, atol=1e-5)
+        (outputs[0].square().mean() / 3 + outputs[1].square().mean() / 3 + outputs[2].square().mean() / 3 + outputs[3].square().mean() / 3).backward()
+        for name, parameter in member.named_parameters():
+            batched_grad = model.member_parameters[name.replace(".", ":")].grad[n]
+            assert th.allclose(batched_grad, parameter.grad, atol=1e-5, rtol=1e-4), name
+
+
 def draw_edge(columns):
     """Images bright left of a vertical edge at each column."""
     images = np.zeros((len(columns), 1, 64, 64), dtype=np.float32)

@@ -6,7 +6,10 @@ the image latent together with that code (the posterior of Fig. 2) into the next
 (dense [512, 128, 1]) and an optional termination head read the same posterior.
 
 The N members are held as one stack of parameters (``torch.func.stack_module_state``) and evaluated
-with ``torch.func.vmap`` over ``functional_call``: one batched call, no Python loop over members.
+in one pass with no Python loop over members: convolutions are grouped by member (members stacked on
+the channel axis) in channels-last memory, dense layers are batched matmuls. Channels-last is
+oneDNN's fast layout on CPUs (the transposed convolutions and the 1x1 output convolution are
+1.5-10x faster in it, measured in ``benchmarks/ensemble_throughput.py``).
 
 Choices where the paper is silent or inconsistent (also in the README):
 
@@ -32,7 +35,7 @@ import torch as th
 import torch.nn.functional as F
 from gymnasium import spaces
 from torch import nn
-from torch.func import functional_call, stack_module_state, vmap
+from torch.func import stack_module_state
 
 from sb3_uambrl.models.normalizer import Normalizer
 from sb3_uambrl.models.vector_ensemble import EnsemblePrediction
@@ -116,7 +119,7 @@ class ImageMember(nn.Module):
 
 
 class ImageEnsembleModel(nn.Module):
-    """N :class:`ImageMember` s evaluated in one ``vmap`` call (eq. 5).
+    """N :class:`ImageMember` s evaluated in one grouped pass (eq. 5).
 
     :param observation_space: ``Dict(image=Box(0, 255, (C, 64, 64), uint8), physical=Box((P,)))`` or
         the image Box alone (then the physical branch gets zeros)
@@ -186,13 +189,59 @@ class ImageEnsembleModel(nn.Module):
         return image, physical.float().reshape(*lead, -1)
 
     def _run_members(self, image: th.Tensor, physical: th.Tensor, actions: th.Tensor, shared: bool) -> tuple[th.Tensor, ...]:
+        """All members' :meth:`ImageMember.forward` in one pass: convolutions grouped by member
+        (members stacked on the channel axis, channels-last memory), dense layers as ``baddbmm``."""
+        params, size = self._parameters_by_name(), self.ensemble_size
         template = self._template[0]
+        batch = image.shape[-4]
+        if shared:  # one batch for all members: the first convolution reads the same channels for each
+            physical, actions = physical.expand(size, -1, -1), actions.expand(size, -1, -1)
+        else:  # (N, B, C, H, W) -> (B, N*C, H, W)
+            image = image.transpose(0, 1).flatten(1, 2)
+        maps = self._grouped(template.encoder, "encoder", image.contiguous(memory_format=th.channels_last), params, first_groups=1 if shared else size)
+        latent = maps.reshape(batch, size, -1).transpose(0, 1)  # (N, B, latent), each member's Flatten order
+        code = self._dense(template.physical_embedding, "physical_embedding", physical, params) * self._dense(
+            template.action_embedding, "action_embedding", actions, params
+        )  # ref. [25]: multiplicative
+        posterior = th.cat([latent, code], dim=-1)  # Fig. 2: physical code as posterior of the image
+        seed = self._dense(template.decoder_input, "decoder_input", posterior, params)
+        seed = seed.view(size, batch, template.decoder_seed_channels * 4).transpose(0, 1).reshape(batch, -1, 2, 2)
+        images = self._grouped(template.decoder, "decoder", seed.contiguous(memory_format=th.channels_last), params, first_groups=size)
+        image_logits = images.reshape(batch, size, *self.image_shape).transpose(0, 1)
+        reward = self._dense(template.reward_head, "reward_head", posterior, params).squeeze(-1)
+        if template.termination_head is not None:
+            terminal = self._dense(template.termination_head, "termination_head", posterior, params).squeeze(-1)
+        else:
+            terminal = reward * 0
+        return image_logits, self._dense(template.next_physical, "next_physical", code, params), reward, terminal
 
-        def one_member(params, image, physical, actions):
-            return functional_call(template, params, (image, physical, actions))
+    @staticmethod
+    def _grouped(layers: nn.Sequential, prefix: str, x: th.Tensor, params: dict[str, th.Tensor], first_groups: int) -> th.Tensor:
+        """Run a member's convolution stack for all N members at once (weights ``(N, ...)``)."""
+        groups = first_groups
+        for index, layer in enumerate(layers):
+            if isinstance(layer, nn.ReLU):
+                x = F.relu(x, inplace=True)
+                continue
+            if isinstance(layer, nn.Flatten):
+                continue
+            weight, bias = params[f"{prefix}.{index}.weight"], params[f"{prefix}.{index}.bias"]
+            convolve = F.conv_transpose2d if isinstance(layer, nn.ConvTranspose2d) else F.conv2d
+            x = convolve(x, weight.flatten(0, 1), bias.flatten(), stride=layer.stride, padding=layer.padding, groups=groups)
+            groups = weight.shape[0]  # after the first layer every member reads its own channels
+        return x
 
-        in_dims = (0, None, None, None) if shared else (0, 0, 0, 0)
-        return vmap(one_member, in_dims=in_dims)(self._parameters_by_name(), image, physical, actions)
+    @staticmethod
+    def _dense(layers: nn.Module, prefix: str, x: th.Tensor, params: dict[str, th.Tensor]) -> th.Tensor:
+        """A member's dense layer(s) for all members: ``(N, B, in) -> (N, B, out)``."""
+        modules = layers if isinstance(layers, nn.Sequential) else [layers]
+        for index, layer in enumerate(modules):
+            if isinstance(layer, nn.ReLU):
+                x = F.relu(x)
+                continue
+            name = f"{prefix}.{index}" if isinstance(layers, nn.Sequential) else prefix
+            x = th.baddbmm(params[f"{name}.bias"].unsqueeze(1), x, params[f"{name}.weight"].transpose(1, 2))
+        return x
 
     def _raw_outputs(self, obs, actions: th.Tensor) -> tuple[th.Tensor, ...]:
         image, physical = self._split_obs(obs)

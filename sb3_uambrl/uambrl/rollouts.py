@@ -158,7 +158,7 @@ def generate_rollouts(
 
         stored.append((select_rows(observations, keep), actions[keep], select_rows(next_observations, keep), rewards[keep], dones[keep].float()))
         lengths[rows[keep].cpu().numpy()] += 1
-        carry_on = keep & ~dones
+        carry_on = keep & ~dones & (step + 1 < horizons)  # a rollout at its k* needs no further prediction
         observations, rows, horizons = select_rows(next_observations, carry_on), rows[carry_on], horizons[carry_on]
 
     if not stored:  # no step at all (a fixed horizon of 0)

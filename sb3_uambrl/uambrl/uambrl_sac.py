@@ -152,13 +152,16 @@ class UAMBRLSAC(SAC):
     :param model_batch_size: mini-batch size per member when fitting the ensemble (Table III: 128)
     :param model_train_freq: refit the ensemble on D_E every this many env steps (Table I line 3); frequent
         warm-started refits keep the early model, which otherwise misleads SAC, close to the data (README)
-    :param model_epochs: at most this many epochs over D_E per refit (eq. 4); with the holdout's early
-        stopping a refit trains the (warm-started) ensemble to convergence, as in MBPO
+    :param model_epochs: at most this many epochs over D_E per refit (eq. 4), within
+        ``model_max_gradient_steps``; while D_E is small a refit trains the warm-started ensemble to
+        convergence (holdout early stopping), later the step cap makes refits incremental
     :param model_holdout_ratio: fraction of D_E (fixed slots) kept out of training to stop refits early;
         0 disables early stopping
     :param model_patience: stop a refit after this many epochs without holdout improvement
-    :param model_max_gradient_steps: cap on the gradient steps of one refit (None: no cap); bounds the
-        cost of a refit on large buffers (one epoch over 128k transitions is 1000 steps)
+    :param model_max_gradient_steps: cap on the gradient steps of one refit (None: no cap). With
+        ``model_train_freq`` it sets the model's update-to-data ratio: the defaults (50 per 50 env steps)
+        make at most one batched ensemble step per env step, which keeps the model's cost per env step
+        below one SAC update's (README) while the warm-started ensemble tracks D_E
     :param model_noise_std: fixed std of the members' Gaussian outputs (eqs. 2-3), in units of the real
         data's std; virtual transitions are sampled with it and it is the aleatoric term of eq. (16)
     :param termination_fn: ``(obs, action, next_obs) -> bool tensor`` marking terminal virtual states;
@@ -225,7 +228,7 @@ class UAMBRLSAC(SAC):
         model_epochs: int = 50,
         model_holdout_ratio: float = 0.1,
         model_patience: int = 5,
-        model_max_gradient_steps: int | None = 1000,
+        model_max_gradient_steps: int | None = 50,
         model_noise_std: float = 0.01,
         termination_fn: TerminationFn | None = None,
         rollout_horizon: str | int = "adaptive",
