@@ -142,6 +142,27 @@ def test_vec_env_with_several_envs_and_progress_bar():
 
 
 @pytest.mark.parametrize(
+    ("n_envs", "train_freq", "gradient_steps", "expected"),
+    [(1, 1, 1, 50), (1, 1, 10, 500), (2, 1, 1, 25), (1, 4, 1, 13), (1, 1, -1, 50), (1, (1, "episode"), 5, 50)],
+)
+def test_auto_refit_cap_matches_sac_updates(n_envs, train_freq, gradient_steps, expected):
+    """model_max_gradient_steps="auto": as many model steps per refit as SAC updates between refits."""
+    env = make_vec_env("Pendulum-v1", n_envs=n_envs, seed=0)
+    model = UAMBRLSAC("MlpPolicy", env, train_freq=train_freq, gradient_steps=gradient_steps, model_train_freq=50)
+    assert model.model_gradient_step_cap() == expected
+    assert UAMBRLSAC("MlpPolicy", env, model_max_gradient_steps=7).model_gradient_step_cap() == 7
+
+
+def test_refits_respect_the_gradient_step_cap():
+    model = UAMBRLSAC("MlpPolicy", "Pendulum-v1", learning_starts=200, model_train_freq=20, model_epochs=50, model_patience=50,
+                      model_batch_size=16, n_rollouts=4, batch_size=32, seed=0)
+    model.learn(221)  # one fit at 200 steps (180 training rows: 12 steps per epoch), one at 220
+    assert model.model_fits == 2
+    assert model.logger.name_to_value["model/gradient_steps"] <= 20  # the auto cap: 20 SAC updates per refit
+    assert model.logger.name_to_value["model/gradient_steps"] > 0
+
+
+@pytest.mark.parametrize(
     "kwargs",
     [
         dict(ensemble_size=1),
@@ -156,6 +177,7 @@ def test_vec_env_with_several_envs_and_progress_bar():
         dict(k_max=0),
         dict(rollout_horizon=0),
         dict(model_max_gradient_steps=0),
+        dict(model_max_gradient_steps="fast"),
         dict(k_base=float("nan")),
         dict(rollout_horizon="long"),
         dict(rollout_horizon=-2),

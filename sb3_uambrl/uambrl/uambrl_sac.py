@@ -15,7 +15,7 @@ from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.preprocessing import is_image_space
 from stable_baselines3.common.save_util import load_from_pkl, save_to_pkl
-from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
+from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule, TrainFrequencyUnit
 from stable_baselines3.sac.policies import SACPolicy
 
 from sb3_uambrl.models.ensemble_training import TransitionData, draw_bootstrap_counts, fit_ensemble, select_rows
@@ -56,7 +56,7 @@ def validate_uambrl_arguments(
     model_epochs: int,
     model_holdout_ratio: float,
     model_patience: int,
-    model_max_gradient_steps: int | None,
+    model_max_gradient_steps: int | str | None,
     model_noise_std: float,
     rollout_freq: int,
     n_rollouts: int,
@@ -88,8 +88,8 @@ def validate_uambrl_arguments(
     ):
         _require(_is_int(value) and value >= 1, f"{name} must be an int >= 1, got {value!r}")
     _require(
-        model_max_gradient_steps is None or (_is_int(model_max_gradient_steps) and model_max_gradient_steps >= 1),
-        f"model_max_gradient_steps must be None or an int >= 1, got {model_max_gradient_steps!r}",
+        model_max_gradient_steps in (None, "auto") or (_is_int(model_max_gradient_steps) and model_max_gradient_steps >= 1),
+        f"model_max_gradient_steps must be 'auto', None or an int >= 1, got {model_max_gradient_steps!r}",
     )
     _require(
         _is_finite_number(model_holdout_ratio) and 0.0 <= model_holdout_ratio < 1.0,
@@ -158,10 +158,11 @@ class UAMBRLSAC(SAC):
     :param model_holdout_ratio: fraction of D_E (fixed slots) kept out of training to stop refits early;
         0 disables early stopping
     :param model_patience: stop a refit after this many epochs without holdout improvement
-    :param model_max_gradient_steps: cap on the gradient steps of one refit (None: no cap). With
-        ``model_train_freq`` it sets the model's update-to-data ratio: the defaults (50 per 50 env steps)
-        make at most one batched ensemble step per env step, which keeps the model's cost per env step
-        below one SAC update's (README) while the warm-started ensemble tracks D_E
+    :param model_max_gradient_steps: cap on the gradient steps of one refit; with ``model_train_freq`` it
+        sets the model's update-to-data ratio. ``"auto"`` gives the ensemble as many steps as SAC makes
+        updates between two refits (``model_train_freq`` x SAC updates per real transition, from
+        ``gradient_steps`` and ``train_freq``), so the model's share of the cost stays below SAC's own
+        at any update ratio (README); an int fixes the cap, None removes it
     :param model_noise_std: fixed std of the members' Gaussian outputs (eqs. 2-3), in units of the real
         data's std; virtual transitions are sampled with it and it is the aleatoric term of eq. (16)
     :param termination_fn: ``(obs, action, next_obs) -> bool tensor`` marking terminal virtual states;
@@ -228,7 +229,7 @@ class UAMBRLSAC(SAC):
         model_epochs: int = 50,
         model_holdout_ratio: float = 0.1,
         model_patience: int = 5,
-        model_max_gradient_steps: int | None = 50,
+        model_max_gradient_steps: int | str | None = "auto",
         model_noise_std: float = 0.01,
         termination_fn: TerminationFn | None = None,
         rollout_horizon: str | int = "adaptive",
@@ -440,7 +441,7 @@ class UAMBRLSAC(SAC):
             batch_size=self.model_batch_size,
             epochs=self.model_epochs,
             patience=self.model_patience,
-            max_gradient_steps=self.model_max_gradient_steps,
+            max_gradient_steps=self.model_gradient_step_cap(),
         )
         self.ensemble.eval()
         self._model_fitted = True
@@ -454,9 +455,20 @@ class UAMBRLSAC(SAC):
             self.logger.record(f"model/{name}", value)
         self.logger.record("model/holdout_loss", report.holdout_loss)
         self.logger.record("model/epochs", report.epochs)
+        self.logger.record("model/gradient_steps", report.gradient_steps)
         self.logger.record("model/disagreement", float(disagreement))
         self.logger.record("model/fits", self.model_fits)
         self.logger.record("time/model_fit_s", self.time_spent["model_fit"])
+
+    def model_gradient_step_cap(self) -> int | None:
+        """The gradient-step cap of one refit (``model_max_gradient_steps``, with "auto" resolved)."""
+        if self.model_max_gradient_steps != "auto":
+            return self.model_max_gradient_steps
+        if self.gradient_steps < 0 or self.train_freq.unit != TrainFrequencyUnit.STEP:
+            updates_per_transition = 1.0  # SB3's gradient_steps=-1, or per-episode training: about one per step
+        else:
+            updates_per_transition = self.gradient_steps / (self.train_freq.frequency * self.n_envs)
+        return max(1, math.ceil(self.model_train_freq * updates_per_transition))
 
     def _rollout_action(self, observations: Any) -> th.Tensor:
         """pi_phi(s_t) for virtual states (Table I line 11): the stochastic actor, [-1, 1] actions."""
