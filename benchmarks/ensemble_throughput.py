@@ -41,8 +41,12 @@ def seconds_per_call(function, min_seconds: float = 1.0, min_calls: int = 3) -> 
     return (time.perf_counter() - started) / calls
 
 
-def timed_calls(model, members, inputs, member_loss, member_predict, batch: int, device: str):
-    """The four workloads: batched/looped training step, batched/looped prediction of ``n`` states."""
+def timed_calls(model, members, inputs, member_loss, member_predict, batch: int, device: str, ensemble_predict=None):
+    """The four workloads: batched/looped training step, batched/looped prediction of ``n`` states.
+
+    ``ensemble_predict(obs, act)`` is the batched counterpart of ``member_predict`` (default: the
+    model's forward): both sides compute the same member outputs."""
+    ensemble_predict = ensemble_predict or model
 
     def batched_train():
         obs, act = inputs((ENSEMBLE_SIZE, batch))
@@ -59,7 +63,7 @@ def timed_calls(model, members, inputs, member_loss, member_predict, batch: int,
 
     def batched_predict(n):
         obs, act = inputs((n,))
-        return lambda: model(obs, act)
+        return lambda: ensemble_predict(obs, act)
 
     def looped_predict(n):
         obs, act = inputs((n,))
@@ -103,7 +107,8 @@ def image_case(device: str, batch: int, channels_last_members: bool = False):
         image_logits, physical, reward, _ = predict(member, obs, act)
         return ((th.sigmoid(image_logits) - obs["image"] / 255.0) ** 2).mean() + (physical**2).mean() + (reward**2).mean()
 
-    return timed_calls(model, members, inputs, loss, predict, batch, device)
+    # both sides: every member's raw outputs (the model's forward also builds eq. 16's normalised vector)
+    return timed_calls(model, members, inputs, loss, predict, batch, device, ensemble_predict=model._raw_outputs)
 
 
 def ensemble_table(device: str, batch: int, rollout_batches: list[int]) -> None:
