@@ -28,8 +28,7 @@ from sb3_uambrl.models.image_ensemble import ImageEnsembleModel
 ENSEMBLE_SIZE = 5
 
 
-def seconds_per_call(function, min_seconds: float = 1.0, min_calls: int = 3) -> float:
-    function()  # warm-up
+def seconds_per_call(function, min_seconds: float = 0.5, min_calls: int = 2) -> float:
     if th.cuda.is_available():
         th.cuda.synchronize()
     calls, started = 0, time.perf_counter()
@@ -39,6 +38,14 @@ def seconds_per_call(function, min_seconds: float = 1.0, min_calls: int = 3) -> 
     if th.cuda.is_available():
         th.cuda.synchronize()
     return (time.perf_counter() - started) / calls
+
+
+def best_seconds_per_call(batched, looped, rounds: int = 3) -> tuple[float, float]:
+    """Seconds per call of both, measured in alternating rounds after a warm-up of each; the best
+    round of each counts (one-off costs such as first allocations and a busy neighbour fall out)."""
+    batched(), looped()
+    times = [(seconds_per_call(batched), seconds_per_call(looped)) for _ in range(rounds)]
+    return min(t[0] for t in times), min(t[1] for t in times)
 
 
 def timed_calls(model, members, inputs, member_loss, member_predict, batch: int, device: str, ensemble_predict=None):
@@ -121,11 +128,11 @@ def ensemble_table(device: str, batch: int, rollout_batches: list[int]) -> None:
         ("image+physical, loop of channels-last members", lambda device, batch: image_case(device, batch, channels_last_members=True)),
     ):
         batched_train, looped_train, batched_predict, looped_predict = case(device, batch)
-        b, lo = 1 / seconds_per_call(batched_train), 1 / seconds_per_call(looped_train)
+        b, lo = (1 / seconds for seconds in best_seconds_per_call(batched_train, looped_train))
         print(f"| {name} | training steps/s (batch {batch} per member) | {b:.1f} | {lo:.1f} | {b / lo:.2f} |", flush=True)
         with th.no_grad():
             for n in rollout_batches:
-                b, lo = n / seconds_per_call(batched_predict(n)), n / seconds_per_call(looped_predict(n))
+                b, lo = (n / seconds for seconds in best_seconds_per_call(batched_predict(n), looped_predict(n)))
                 print(f"| {name} | rollout states/s (batch {n}) | {b:.0f} | {lo:.0f} | {b / lo:.2f} |", flush=True)
 
 
