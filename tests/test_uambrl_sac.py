@@ -9,6 +9,7 @@ import torch as th
 from stable_baselines3 import SAC
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.vec_env import VecNormalize
 from stable_baselines3.common.save_util import load_from_zip_file
 
 from sb3_uambrl import UAMBRLSAC
@@ -198,3 +199,20 @@ def test_bad_arguments_raise_value_error(kwargs):
 def test_sac_checks_still_apply():
     with pytest.raises(AssertionError):  # SB3's own check: SAC needs continuous actions
         UAMBRLSAC("MlpPolicy", "CartPole-v1")
+
+
+def test_vec_normalize_keeps_raw_states_and_normalizes_for_the_actor():
+    """Both buffers hold raw states (the model predicts raw dynamics); the actor sees normalised ones."""
+    env = VecNormalize(make_vec_env("Pendulum-v1", n_envs=1, seed=0), norm_reward=False)
+    model = UAMBRLSAC("MlpPolicy", env, **TINY)
+    model.learn(200)
+    virtual = model.model_buffer.observations[: model.model_buffer.size(), 0]
+    assert len(virtual) > 0
+    assert np.abs(virtual[:, :2]).max() <= 1.0 + 1e-6  # cos, sin: raw, not standardised
+    raw = th.as_tensor(virtual[:8])
+    normalized = th.as_tensor(env.normalize_obs(virtual[:8]))
+    assert not th.allclose(raw, normalized)
+    th.manual_seed(0)
+    actions = model._rollout_action(raw)
+    th.manual_seed(0)
+    assert th.allclose(actions, model.actor(normalized, deterministic=False))

@@ -10,9 +10,10 @@ from gymnasium import spaces
 from stable_baselines3.common.buffers import DictReplayBuffer, ReplayBuffer
 
 
-def _to_numpy(array: Any) -> Any:
+def to_numpy(array: Any) -> Any:
+    """Tensors (or a dict of them, a Dict observation) as NumPy arrays on the CPU."""
     if isinstance(array, dict):
-        return {key: _to_numpy(value) for key, value in array.items()}
+        return {key: to_numpy(value) for key, value in array.items()}
     return array.detach().cpu().numpy() if isinstance(array, th.Tensor) else np.asarray(array)
 
 
@@ -38,7 +39,7 @@ class _BatchExtend:
 
         :raises ValueError: if any value is NaN or infinite
         """
-        obs, next_obs, action, reward, done = (_to_numpy(x) for x in (obs, next_obs, action, reward, done))
+        obs, next_obs, action, reward, done = (to_numpy(x) for x in (obs, next_obs, action, reward, done))
         n_new = len(reward)
         if n_new == 0:
             return

@@ -16,13 +16,14 @@ from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.preprocessing import is_image_space
 from stable_baselines3.common.save_util import load_from_pkl, save_to_pkl
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule, TrainFrequencyUnit
+from stable_baselines3.common.utils import obs_as_tensor
 from stable_baselines3.sac.policies import SACPolicy
 
 from sb3_uambrl.models.ensemble_training import TransitionData, draw_bootstrap_counts, fit_ensemble, select_rows
 from sb3_uambrl.models.image_ensemble import ImageEnsembleModel
 from sb3_uambrl.models.vector_ensemble import VectorEnsembleModel
 from sb3_uambrl.uambrl.mixed_sampler import MixedSampler
-from sb3_uambrl.uambrl.model_buffer import DictModelReplayBuffer, ModelReplayBuffer
+from sb3_uambrl.uambrl.model_buffer import DictModelReplayBuffer, ModelReplayBuffer, to_numpy
 from sb3_uambrl.uambrl.policies import PaperCnnPolicy
 from sb3_uambrl.uambrl.rollouts import TerminationFn, Truncation, generate_rollouts
 
@@ -473,13 +474,7 @@ class UAMBRLSAC(SAC):
     def _rollout_action(self, observations: Any) -> th.Tensor:
         """pi_phi(s_t) for virtual states (Table I line 11): the stochastic actor, [-1, 1] actions."""
         if self._vec_normalize_env is not None:
-            as_numpy = {k: v.cpu().numpy() for k, v in observations.items()} if isinstance(observations, dict) else observations.cpu().numpy()
-            normalized = self._vec_normalize_env.normalize_obs(as_numpy)
-            observations = (
-                {k: th.as_tensor(v, device=self.device) for k, v in normalized.items()}
-                if isinstance(normalized, dict)
-                else th.as_tensor(normalized, device=self.device)
-            )
+            observations = obs_as_tensor(self._vec_normalize_env.normalize_obs(to_numpy(observations)), self.device)
         return self.actor(observations, deterministic=False)
 
     def inject_rollouts(self) -> None:
