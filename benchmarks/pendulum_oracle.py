@@ -1,7 +1,7 @@
 """An exact "ensemble" for Pendulum-v1: the simulator's own equations, for benchmarks only.
 
-UAMBRLSAC with this model (``model_class=PendulumOracleEnsemble``, no refits, no noise) is Dyna-SAC with
-a perfect model: the ceiling of what virtual data can add at a given number of SAC updates. All members
+:class:`ExactModelAgent` mixed into UAMBRLSAC with this model (``model_class=PendulumOracleEnsemble``,
+``model_noise_std=0``) is Dyna-SAC with a perfect model: the ceiling of what virtual data can add at a given number of SAC updates. All members
 agree, so sigma^2 = 0 and eq. (18) gives k* = k_base.
 """
 
@@ -16,6 +16,13 @@ from torch import nn
 from sb3_uambrl.models.vector_ensemble import EnsemblePrediction
 
 GRAVITY, MASS, LENGTH, DT, MAX_SPEED, MAX_TORQUE = 10.0, 1.0, 1.0, 0.05, 8.0, 2.0  # gymnasium Pendulum-v1
+
+
+class ExactModelAgent:
+    """Mixin for a UAMBRLSAC subclass whose model is exact: there is nothing to fit."""
+
+    def fit_model(self) -> None:
+        self._model_fitted, self._steps_since_model_fit = True, 0
 
 
 class PendulumOracleEnsemble(nn.Module):

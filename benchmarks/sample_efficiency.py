@@ -30,9 +30,9 @@ from stable_baselines3.common.evaluation import evaluate_policy
 from sb3_uambrl import UAMBRLSAC
 
 try:
-    from pendulum_oracle import PendulumOracleEnsemble
+    from pendulum_oracle import ExactModelAgent, PendulumOracleEnsemble
 except ImportError:  # run as a module from the repository root
-    from benchmarks.pendulum_oracle import PendulumOracleEnsemble
+    from benchmarks.pendulum_oracle import ExactModelAgent, PendulumOracleEnsemble
 
 ENV_ID = "Pendulum-v1"
 ZOO_SAC = dict(learning_rate=1e-3)  # rl-zoo3 hyperparams/sac.yml, Pendulum-v1
@@ -67,11 +67,8 @@ class TimedUAMBRLSAC(CpuTimed, UAMBRLSAC):
         self._timed("rollouts", super().inject_rollouts)
 
 
-class TimedOracleUAMBRLSAC(TimedUAMBRLSAC):
+class TimedOracleUAMBRLSAC(ExactModelAgent, TimedUAMBRLSAC):
     """UA-MBRL's loop with the exact Pendulum equations as its model: the ceiling of the virtual data."""
-
-    def fit_model(self) -> None:
-        self._model_fitted, self._steps_since_model_fit = True, 0
 
 
 ORACLE = dict(model_class=PendulumOracleEnsemble, model_noise_std=0.0)

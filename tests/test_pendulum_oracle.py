@@ -9,7 +9,7 @@ import numpy as np
 import torch as th
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-from pendulum_oracle import PendulumOracleEnsemble
+from pendulum_oracle import ExactModelAgent, PendulumOracleEnsemble
 
 from sb3_uambrl import UAMBRLSAC
 
@@ -34,9 +34,11 @@ def test_oracle_matches_the_simulator():
 
 
 def test_uambrl_runs_with_the_oracle_and_stores_exact_transitions():
-    model = UAMBRLSAC("MlpPolicy", "Pendulum-v1", model_class=PendulumOracleEnsemble, model_noise_std=0.0,
-                      learning_starts=50, n_rollouts=8, rollout_freq=5, batch_size=32, seed=0)
-    model.fit_model = lambda: setattr(model, "_model_fitted", True)  # nothing to fit
+    class ExactModelUAMBRLSAC(ExactModelAgent, UAMBRLSAC):
+        pass
+
+    model = ExactModelUAMBRLSAC("MlpPolicy", "Pendulum-v1", model_class=PendulumOracleEnsemble, model_noise_std=0.0,
+                                learning_starts=50, n_rollouts=8, rollout_freq=5, batch_size=32, seed=0)
     model.learn(80)
     buffer = model.model_buffer
     n = buffer.size()
