@@ -5,6 +5,7 @@ An ensemble model used by :class:`sb3_uambrl.UAMBRLSAC` provides:
 - ``ensemble_size``;
 - ``fit_normalizers(obs, actions, next_obs, rewards)`` on real data;
 - ``forward(obs, actions) -> EnsemblePrediction`` for all members in one call;
+- ``uncertainty(prediction, member_variance) -> (B,)``, the scale-free sigma^2 of eq. (16);
 - ``decode(obs, normalized) -> (next_obs, reward)`` for one chosen prediction per row;
 - ``loss(obs, actions, next_obs, rewards, terminals) -> (per-member loss, parts)`` on
   member-specific ``(N, B, ...)`` batches (eq. 4).
