@@ -7,7 +7,7 @@ here add :data:`ALGORITHMS` to that dict (the same object in ``rl_zoo3.train``, 
 to rl-zoo3's optuna tables, and then call rl-zoo3's ``train()``, ``enjoy()`` or its
 ``record_video`` script unchanged, so every rl-zoo3 flag works.
 
-Two defaults differ from plain rl-zoo3 (an explicit flag always wins):
+Three defaults differ from plain rl-zoo3 (an explicit flag always wins):
 
 * ``--algo`` defaults to ``uambrl_sac`` (rl-zoo3: ``ppo``);
 * ``train`` defaults ``-conf`` to this package's ``hyperparams/<algo>.yml`` when it ships one
@@ -141,7 +141,7 @@ def prepare_argv(script: str, argv: Sequence[str]) -> list[str]:
         if namespace.optimize:
             from rl_zoo3.hyperparams_opt import HYPERPARAMS_SAMPLER
 
-            if algo not in HYPERPARAMS_SAMPLER:
+            if algo not in HYPERPARAMS_SAMPLER and algo not in HYPERPARAMS_SAMPLERS:  # registered or not yet
                 raise SystemExit(f"-optimize: no optuna sampler registered for {algo!r} (see sb3_uambrl.zoo.HYPERPARAMS_SAMPLERS)")
     elif namespace.folder is None:
         argv = [*argv, "-f", DEFAULT_LOG_FOLDER]

@@ -122,10 +122,16 @@ def test_prepare_argv_named_configuration() -> None:
     assert zoo.prepare_argv("train", ["--algo", "sac", "-conf", "my_pkg.hyperparams"])[-1] == "my_pkg.hyperparams"
 
 
-def test_prepare_argv_enjoy_folder_and_optimize_guard() -> None:
+def test_prepare_argv_enjoy_folder_and_optimize_guard(monkeypatch) -> None:
     assert zoo.prepare_argv("enjoy", ["--env", "Pendulum-v1"]) == ["--algo", "uambrl_sac", "--env", "Pendulum-v1", "-f", "logs"]
     assert zoo.prepare_argv("record_video", ["--algo", "sac", "-f", "runs"]) == ["--algo", "sac", "-f", "runs"]
+    assert zoo.prepare_argv("record_video", ["--env", "Pendulum-v1"])[-2:] == ["-f", "logs"]
     assert "-conf" not in zoo.prepare_argv("enjoy", ["--algo", "sac"])
+    import rl_zoo3.hyperparams_opt
+
+    unregistered = {k: v for k, v in rl_zoo3.hyperparams_opt.HYPERPARAMS_SAMPLER.items() if k not in zoo.HYPERPARAMS_SAMPLERS}
+    monkeypatch.setattr(rl_zoo3.hyperparams_opt, "HYPERPARAMS_SAMPLER", unregistered)  # a fresh process, before register()
+    assert "-optimize" in zoo.prepare_argv("train", ["--env", "Pendulum-v1", "-optimize"])
     zoo.register()
     with pytest.raises(SystemExit, match="no optuna sampler"):
         zoo.prepare_argv("train", ["--algo", "crossq", "-optimize"])  # rl-zoo3 has no CrossQ sampler
