@@ -33,13 +33,11 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import torch as th
-from gymnasium import spaces
 from stable_baselines3 import SAC
 from stable_baselines3.common.callbacks import BaseCallback
-from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
-from torch import nn
 
 import sb3_uambrl  # noqa: F401  (registers the driving ids)
+from sb3_uambrl.uambrl.policies import PaperCnnExtractor
 
 ENV_ID = "uambrl/Urban-v0"
 
@@ -55,31 +53,7 @@ CONFIGS: dict[str, dict[str, Any]] = {
 COMMON: dict[str, Any] = dict(batch_size=64, gamma=0.97, tau=0.005, buffer_size=50_000, learning_starts=1_000)
 
 
-class PaperCNN(BaseFeaturesExtractor):
-    """Conv 8/16/32 channels, kernel 6, stride 2 (Appendix Tables II-III), then a dense layer.
-
-    :param observation_space: channel-first uint8 image space
-    :param features_dim: width of the dense layer after the convolutions (256 in the paper)
-    """
-
-    def __init__(self, observation_space: spaces.Box, features_dim: int = 256) -> None:
-        super().__init__(observation_space, features_dim)
-        channels = observation_space.shape[0]
-        self.cnn = nn.Sequential(
-            nn.Conv2d(channels, 8, 6, 2), nn.ReLU(),
-            nn.Conv2d(8, 16, 6, 2), nn.ReLU(),
-            nn.Conv2d(16, 32, 6, 2), nn.ReLU(),
-            nn.Flatten(),
-        )  # fmt: skip
-        with th.no_grad():
-            n_flat = self.cnn(th.zeros(1, *observation_space.shape)).shape[1]
-        self.linear = nn.Sequential(nn.Linear(n_flat, features_dim), nn.ReLU())
-
-    def forward(self, observations: th.Tensor) -> th.Tensor:
-        return self.linear(self.cnn(observations))
-
-
-POLICY_KWARGS: dict[str, Any] = dict(features_extractor_class=PaperCNN, net_arch=dict(pi=[64], qf=[64, 64]))
+POLICY_KWARGS: dict[str, Any] = dict(features_extractor_class=PaperCnnExtractor, net_arch=dict(pi=[64], qf=[64, 64]))
 
 
 def cars_passed(x_ego: float, car_xs: list[float], margin: float = 5.0) -> int:
