@@ -190,6 +190,18 @@ def summarize(record: dict[str, Any], window: int) -> dict[str, Any]:
     )
 
 
+def binned(record: dict[str, Any], bin_steps: int) -> dict[str, Any]:
+    """Success rate / mean cars passed of the training episodes ending in each ``bin_steps`` window."""
+    row: dict[str, Any] = {"config": record["config"], "seed": record["seed"]}
+    for start in range(0, max((e["step"] for e in record["episodes"]), default=0) + 1, bin_steps):
+        window = [e for e in record["episodes"] if start <= e["step"] < start + bin_steps]
+        if window:
+            row[f"{start // 1000}k-{(start + bin_steps) // 1000}k"] = (
+                f"{np.mean([e['success'] for e in window]):.2f} / {np.mean([e['cars'] for e in window]):.2f}"
+            )
+    return row
+
+
 def print_table(rows: list[dict[str, Any]]) -> None:
     """Print the summary rows as a Markdown table."""
     if not rows:
@@ -221,11 +233,15 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
     parser.add_argument("--out", type=Path, default=Path("benchmarks/results"))
     parser.add_argument("--summarize", nargs="+", type=Path, help="only print the table of saved records")
+    parser.add_argument("--bins", type=int, default=None, help="with --summarize: also success / cars per window of this many steps")
     args = parser.parse_args()
 
     if args.summarize:
         records = [json.loads(path.read_text()) for path in args.summarize]
         print_table([summarize(r, args.window) for r in records])
+        if args.bins:
+            print()
+            print_table([binned(r, args.bins) for r in records])
         return
 
     th.set_num_threads(args.threads)

@@ -39,8 +39,7 @@ def convert_uambrl_sac_params(sampled_params: dict[str, Any]) -> dict[str, Any]:
     hyperparams = dict(sampled_params)
     rollouts_per_step = hyperparams.pop("rollouts_per_step", None)
     if rollouts_per_step is not None:
-        rollout_freq = int(hyperparams.get("rollout_freq", 1))
-        hyperparams["n_rollouts"] = max(1, int(round(float(rollouts_per_step) * rollout_freq)))
+        hyperparams["n_rollouts"] = max(1, int(round(float(rollouts_per_step) * int(hyperparams["rollout_freq"]))))
     return hyperparams
 
 
@@ -70,5 +69,5 @@ def sample_uambrl_sac_params(
         "model_epochs": trial.suggest_categorical("model_epochs", MODEL_EPOCHS),
     }
     hyperparams = convert_uambrl_sac_params(params)
-    trial.set_user_attr("n_rollouts", hyperparams["n_rollouts"])
+    trial.set_user_attr("n_rollouts", hyperparams["n_rollouts"])  # shown with the trial in optuna's tools
     return hyperparams

@@ -4,7 +4,8 @@
     python -m sb3_uambrl.quickstart --steps 20000 --out runs/longer
 
 Trains ``UAMBRLSAC("CnnPolicy", ...)`` — the paper's networks on the Dict(image, physical) observation —
-with Table III's SAC settings and an ensemble refit small enough for a CPU, shows a progress bar and
+with Table III's batch size, gamma and tau, SB3's learned entropy coefficient, learning rate 3e-4
+(docs/cli.md) and an ensemble refit small enough for a CPU, shows a progress bar and
 SB3's log table, then evaluates the deterministic policy and prints where everything went. This is a
 smoke-sized run: driving well takes ~10^5 steps (``sb3-uambrl-train --algo uambrl_sac --env uambrl/Urban-v0``).
 """
@@ -24,7 +25,7 @@ import sb3_uambrl  # noqa: F401  (registers the driving ids)
 from sb3_uambrl import UAMBRLSAC
 
 QUICK_SETTINGS = dict(
-    learning_rate=3e-4,  # Table III's 1e-4 learns far slower with automatic entropy (docs/cli.md)
+    learning_rate=3e-4,  # Table III's 1e-4 stalled in our driving runs (docs/cli.md)
     batch_size=64,  # Table III
     gamma=0.97,  # Table III
     tau=0.005,  # Table III

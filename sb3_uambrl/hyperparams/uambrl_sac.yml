@@ -45,8 +45,9 @@ uambrl/Urban-v0: &driving
   ensemble_size: 5
   model_learning_rate: !!float 5e-4
   model_batch_size: 128
-  # image-ensemble cost on a CPU (measured, README): one refit of at most 50 batched steps per 1000
-  # env steps, 64 rollouts every 25 steps; not in the paper
+  # sized for the image ensemble's cost on a CPU (~0.8 s per batched refit step, README's
+  # ensemble_throughput table): a refit of at most 50 steps per 1000 env steps, 64 rollouts every
+  # 25 steps; not in the paper, and not tuned for learning
   model_train_freq: 1000
   model_max_gradient_steps: 50
   n_rollouts: 64
