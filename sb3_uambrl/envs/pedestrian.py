@@ -70,6 +70,4 @@ class Pedestrian(Vehicle):
             y = float(np.clip(y, *self.y_range))
         self.heading = float(np.arctan2(s, c))
         self.position[0], self.position[1] = x, y
-        # lane bookkeeping of highway-env (other vehicles' IDM uses it to see the pedestrian)
-        self.lane_index = self.road.network.get_closest_lane_index(self.position, self.heading)
-        self.lane = self.road.network.get_lane(self.lane_index)
+        self.on_state_update()  # highway-env's lane bookkeeping: other vehicles' IDM sees the pedestrian

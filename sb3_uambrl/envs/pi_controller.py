@@ -41,10 +41,6 @@ class PIController:
         self.max_acceleration = float(max_acceleration)
         self.integral = 0.0
 
-    def reset(self) -> None:
-        """Clear the integrator (start of an episode)."""
-        self.integral = 0.0
-
     def __call__(self, speed: float) -> float:
         """Return the commanded acceleration for the current longitudinal speed.
 
@@ -56,5 +52,6 @@ class PIController:
         acc = self.kp * error + self.ki * integral
         if abs(acc) <= self.max_acceleration or self.ki == 0.0:
             self.integral = integral  # anti wind-up: integrate only while not saturated
-        acc = self.kp * error + self.ki * self.integral
+        else:
+            acc = self.kp * error + self.ki * self.integral
         return float(min(max(acc, -self.max_acceleration), self.max_acceleration))

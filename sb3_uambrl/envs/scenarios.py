@@ -17,10 +17,6 @@ class UrbanEnv(UrbanDrivingEnv):
     """Scenario (a), training: three stationary cars (right, left, right lane: the ego changes
     lanes left, right, left) and two random pedestrians between them; x_tar = 160 m."""
 
-    @classmethod
-    def default_config(cls) -> dict:
-        return super().default_config()
-
 
 class UrbanShiftedEnv(UrbanDrivingEnv):
     """Scenario (b), test only: the same road, an unseen arrangement: the first car blocks the
