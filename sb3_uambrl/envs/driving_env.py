@@ -216,10 +216,14 @@ class UrbanDrivingEnv(AbstractEnv):
     # ------------------------------------------------------------------ scene
     def _reset(self) -> None:
         c = self.config
-        g = self.geometry
+        g = self._geometry = self.geometry  # the episode's road: a configure() applies from the next reset
         self.road = make_road(g, self.np_random)
         self._dt = 1.0 / c["simulation_frequency"]
         self._control_dt = 1.0 / c["policy_frequency"]
+        self._frames = int(c["simulation_frequency"]) // int(c["policy_frequency"])
+        self._weights = ObjectiveWeights(
+            c["w_colli"], c["w_jerk"], c["w_lane"], c["reward_bias"], c["front_risk_scale"], c["side_risk_scale"]
+        )
         controller = PIController(
             c["kp"], c["ki"], c["target_speed"], self._dt, c["max_acceleration"]
         )
@@ -278,7 +282,7 @@ class UrbanDrivingEnv(AbstractEnv):
         obs = self._observe()
         if self.render_mode == "human":
             self.render()
-        return obs, self._info()
+        return obs, self._info(obs)
 
     def step(self, action: np.ndarray) -> tuple[Any, float, bool, bool, dict]:
         """Hold δ for one control period, simulate, and return ``r = b − J`` (eq. (24))."""
@@ -286,8 +290,7 @@ class UrbanDrivingEnv(AbstractEnv):
             raise RuntimeError("call reset() before step()")
         a = float(np.clip(np.asarray(action, dtype=np.float64).reshape(-1)[0], -1.0, 1.0))
         self.vehicle.steering = a * float(self.config["steering_max"])  # eq. (29): δ = a·δ_max
-        frames = int(self.config["simulation_frequency"]) // int(self.config["policy_frequency"])
-        for _ in range(frames):
+        for _ in range(self._frames):
             self.road.act()  # the ego's act() runs the PI controller, eq. (30)
             self.road.step(self._dt)
             self.steps += 1
@@ -302,11 +305,11 @@ class UrbanDrivingEnv(AbstractEnv):
         truncated = self._is_truncated()
         if self.render_mode == "human":
             self.render()
-        return obs, float(self._terms.reward), terminated, truncated, self._info()
+        return obs, float(self._terms.reward), terminated, truncated, self._info(obs)
 
     def _evaluate(self, yaw_acceleration: float) -> None:
         """Crash/off-road/success flags and the cost terms of eqs. (19)-(23)."""
-        g = self.geometry
+        g = self._geometry
         ego = self.vehicle
         ego_box = footprint(ego.position, ego.heading, ego.LENGTH, ego.WIDTH)
         others = [
@@ -322,19 +325,14 @@ class UrbanDrivingEnv(AbstractEnv):
         if target_lane is None:
             target_lane = g.nearest_lane(ego.position[1])
         offset = g.lateral(ego.position[1]) - g.lateral(g.lane_y(target_lane))
-        c = self.config
-        weights = ObjectiveWeights(
-            c["w_colli"], c["w_jerk"], c["w_lane"], c["reward_bias"],
-            c["front_risk_scale"], c["side_risk_scale"],
-        )
         self._terms = objective_terms(
-            weights, front, side, self._crashed, yaw_acceleration, offset, g.lane_width
+            self._weights, front, side, self._crashed, yaw_acceleration, offset, g.lane_width
         )
 
     def physical_state(self) -> np.ndarray:
         """``[yaw, lateral position, lateral velocity]`` of the ego (road frame, left positive)."""
         ego = self.vehicle
-        g = self.geometry
+        g = self._geometry
         course = ego.heading + ego.slip_angle  # direction of travel of the bicycle model
         return np.array(
             [self._yaw, g.lateral(ego.position[1]), -ego.speed * np.sin(course)], dtype=np.float32
@@ -377,7 +375,7 @@ class UrbanDrivingEnv(AbstractEnv):
             "crashed": bool(self._crashed),
             "off_road": bool(self._off_road),
             "success": bool(self._success),
-            "physical": self.physical_state(),
+            "physical": obs["physical"].copy() if isinstance(obs, dict) else self.physical_state(),
             "x_ego": x,
             "distance_to_target": float(self.config["x_tar"]) - x,
             "cost_colli": t.cost_colli,
