@@ -139,23 +139,22 @@ class SemanticView:
             road = np.array([[x0, self.y_left], [x1, self.y_left], [x1, self.y_right], [x0, self.y_right]])
             cv2.fillPoly(img, [camera.to_pixels(road)], palette["road"], cv2.LINE_8, _SHIFT)
             period = self.dash[0] + self.dash[1]
-            k0, k1 = int(np.floor(x0 / period)), int(np.ceil(x1 / period))
-            starts = np.arange(k0, k1) * period
-            for y in self.lane_lines_y:  # striped lines between lanes
-                for xs in starts:
-                    a, b = max(xs, x0), min(xs + self.dash[0], x1)
-                    if b > a:
-                        p = camera.to_pixels(np.array([[a, y], [b, y]]))
-                        cv2.line(img, tuple(p[0]), tuple(p[1]), palette["lane_marking"], thickness, cv2.LINE_8, _SHIFT)
-            for y in (self.y_left, self.y_right):  # continuous road boundaries
-                p = camera.to_pixels(np.array([[x0, y], [x1, y]]))
-                cv2.line(img, tuple(p[0]), tuple(p[1]), palette["boundary"], thickness, cv2.LINE_8, _SHIFT)
-        polys: dict[str, list[np.ndarray]] = {}
-        for o in objects:
-            polys.setdefault(o.cls, []).append(
-                camera.to_pixels(rectangle(o.position, o.heading, o.length, o.width))
-            )
-        for cls in ("vehicle", "pedestrian", "ego"):
-            if cls in polys:
-                cv2.fillPoly(img, polys[cls], palette[cls], cv2.LINE_8, _SHIFT)
+            starts = np.arange(int(np.floor(x0 / period)), int(np.ceil(x1 / period))) * period
+            a, b = np.maximum(starts, x0), np.minimum(starts + self.dash[0], x1)
+            a, b = a[b > a], b[b > a]
+            # all striped dashes, then the two continuous road boundaries, in one transform
+            segments = [[[ai, y], [bi, y]] for y in self.lane_lines_y for ai, bi in zip(a, b)]
+            segments += [[[x0, y], [x1, y]] for y in (self.y_left, self.y_right)]
+            pixels = camera.to_pixels(np.asarray(segments, dtype=np.float64).reshape(-1, 2)).reshape(-1, 2, 2)
+            n_dashes = len(pixels) - 2
+            for index, (p, q) in enumerate(pixels):
+                value = palette["lane_marking"] if index < n_dashes else palette["boundary"]
+                cv2.line(img, tuple(p), tuple(q), value, thickness, cv2.LINE_8, _SHIFT)
+        if objects:
+            corners = np.stack([rectangle(o.position, o.heading, o.length, o.width) for o in objects])
+            pixels = camera.to_pixels(corners.reshape(-1, 2)).reshape(-1, 4, 2)
+            for cls in ("vehicle", "pedestrian", "ego"):  # later classes painted on top
+                polygons = [p for p, o in zip(pixels, objects) if o.cls == cls]
+                if polygons:
+                    cv2.fillPoly(img, polygons, palette[cls], cv2.LINE_8, _SHIFT)
         return img
