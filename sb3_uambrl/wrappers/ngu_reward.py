@@ -37,6 +37,7 @@ from stable_baselines3.common.preprocessing import is_image_space_channels_first
 from stable_baselines3.common.running_mean_std import RunningMeanStd
 
 from sb3_uambrl.wrappers.ngu_networks import NGUEmbeddingNet
+from sb3_uambrl.wrappers.reward_terms import add_reward_term
 
 _STATE_VERSION = 1
 
@@ -250,12 +251,9 @@ class NGUReward(gym.Wrapper):
                 self._train()
         bonus = self.bonus(float(novelty[0]))
         term = self.weight * bonus
-        info.setdefault("r_objective", float(reward))  # eq. (24): b - J as it reached the shaping
-        info["r_ngu"] = term
         info["ngu_bonus"] = bonus
         info["ngu_novelty"] = float(novelty[0])
-        total = float(reward) + term  # eq. (27): ... + r_NGU
-        info["r_total"] = total
+        total = add_reward_term(info, float(reward), "r_ngu", term)  # eq. (27): ... + r_NGU
         return obs, total, terminated, truncated, info
 
     # ------------------------------------------------------------------ save / restore

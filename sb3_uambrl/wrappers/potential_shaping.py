@@ -23,6 +23,8 @@ from typing import Any, SupportsFloat
 
 import gymnasium as gym
 
+from sb3_uambrl.wrappers.reward_terms import add_reward_term
+
 #: ``info`` key of the driving environments' contract: ``x_tar - x_ego`` in metres.
 DISTANCE_KEY = "distance_to_target"
 
@@ -110,9 +112,6 @@ class PotentialShaping(gym.Wrapper):
         # Ng et al. [29]: F = gamma * Phi(s') - Phi(s), the sound reading of eq. (25).
         shaping = self.weight * (self.gamma * next_potential - self._last_potential)
         self._last_potential = next_potential
-        info.setdefault("r_objective", float(reward))  # eq. (24): b - J as it reached the shaping
-        info["r_potential"] = shaping
         info["potential"] = next_potential
-        total = float(reward) + shaping  # eq. (27): ... + r_P
-        info["r_total"] = total
+        total = add_reward_term(info, float(reward), "r_potential", shaping)  # eq. (27): ... + r_P
         return obs, total, terminated, truncated, info
