@@ -190,7 +190,7 @@ def test_ngu_novelty_falls_on_revisited_state(image_only: bool) -> None:
     obs_a, _ = env.reset(seed=0)
     env.unwrapped._pattern = 3  # noqa: SLF001 - build the unseen image B without visiting it
     obs_b = env.unwrapped._obs()  # noqa: SLF001
-    novelty_a0, novelty_b0 = env.novelty(obs_a), env.novelty(obs_b)
+    novelty_a0 = env.novelty(obs_a)
     bonuses = []
     for _ in range(200):  # revisit image A
         _, _, _, _, info = env.step(action_for(0))
@@ -267,7 +267,6 @@ def test_ngu_seed_none_follows_torch_global_seed() -> None:
 )
 def test_ngu_works_on_box_and_dict(env_kwargs: dict) -> None:
     env = small_ngu(FakeDrivingEnv(x_tar=1e4, max_steps=10_000, **env_kwargs))
-    obs, _ = env.reset(seed=0)
     assert env.observation_space == env.unwrapped.observation_space
     rewards = rollout_rewards(env, 40)
     assert all(math.isfinite(r) for r in rewards)
@@ -279,10 +278,12 @@ def test_ngu_training_off_freezes_state() -> None:
     rollout_rewards(env, 30)
     before = {k: v.clone() for k, v in env.predictor_net.state_dict().items()}
     mean, steps = float(env.novelty_rms.mean), env.num_steps
+    memory, fill, pos = env._memory.clone(), env._memory_fill, env._memory_pos  # noqa: SLF001
     env.training = False
     rollout_rewards(env, 30)
     assert all(torch.equal(before[k], v) for k, v in env.predictor_net.state_dict().items())
     assert float(env.novelty_rms.mean) == mean and env.num_steps == steps
+    assert torch.equal(env._memory, memory) and (env._memory_fill, env._memory_pos) == (fill, pos)  # noqa: SLF001
 
 
 def test_ngu_save_restore_round_trips(tmp_path) -> None:
