@@ -231,7 +231,6 @@ class UrbanDrivingEnv(AbstractEnv):
             self.road, np.array([c["ego_x"], g.lane_y(c["ego_lane"])]), 0.0,
             float(c["initial_speed"]), controller,
         )
-        ego.check_collisions = True
         self.road.vehicles.append(ego)
         self.vehicle = ego
         for x, lane in c["stationary_cars"]:

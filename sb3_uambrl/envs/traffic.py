@@ -25,13 +25,11 @@ class TrafficCar(IDMVehicle):
     """
 
     def __init__(self, road: Road, position, speed: float, target_speed: float) -> None:
-        lane_index = road.network.get_closest_lane_index(position, 0.0)
-        super().__init__(
+        super().__init__(  # target lane: highway-env's default, the lane the car starts in
             road,
             position,
             heading=0.0,
             speed=speed,
-            target_lane_index=lane_index,
             target_speed=target_speed,
             enable_lane_change=False,
         )
