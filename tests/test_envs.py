@@ -73,7 +73,7 @@ def test_spaces_and_info_keys():
         np.testing.assert_array_equal(info["physical"], obs["physical"])
         assert info["distance_to_target"] == pytest.approx(env.unwrapped.config["x_tar"] - info["x_ego"])
         assert info["objective"] == pytest.approx(
-            1.0 * info["cost_colli"] + 0.002 * info["cost_jerk"] + 0.02 * info["cost_lane"]
+            0.04 * info["cost_colli"] + 0.0005 * info["cost_jerk"] + 0.005 * info["cost_lane"]
         )
         obs, reward, *_, info = env.step(ZERO)
         assert reward == pytest.approx(0.1 - info["objective"])  # eq. (24)

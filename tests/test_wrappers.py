@@ -131,7 +131,7 @@ def small_ngu(env: gym.Env, **kwargs: Any) -> NGUReward:
     ids=["success", "time-limit", "crash"],
 )
 def test_potential_shaping_telescopes(env_kwargs: dict, ends_terminated: bool) -> None:
-    env = PotentialShaping(FakeDrivingEnv(**env_kwargs), gamma=GAMMA, scale=SCALE)
+    env = PotentialShaping(FakeDrivingEnv(**env_kwargs), gamma=GAMMA, scale=SCALE, zero_terminal_potential=True)
     reset_info, infos, terminated = run_episode(env, seed=3, rng=np.random.default_rng(0))
     assert terminated is ends_terminated
     phi_0 = -reset_info["distance_to_target"] / SCALE
@@ -157,9 +157,8 @@ def test_potential_shaping_per_step_value() -> None:
 
 
 def test_potential_shaping_raw_terminal_potential_does_not_telescope_to_zero() -> None:
-    env = PotentialShaping(
-        FakeDrivingEnv(x_tar=1e4, crash_step=5), gamma=GAMMA, scale=SCALE, zero_terminal_potential=False
-    )
+    env = PotentialShaping(FakeDrivingEnv(x_tar=1e4, crash_step=5), gamma=GAMMA, scale=SCALE)  # the default
+    assert env.zero_terminal_potential is False
     reset_info, infos, terminated = run_episode(env, seed=1, rng=np.random.default_rng(0))
     assert terminated
     phi_0 = -reset_info["distance_to_target"] / SCALE
@@ -516,7 +515,7 @@ def test_on_urban_scenario(image_only: bool) -> None:
             assert reward == pytest.approx(info["r_objective"] + info["r_potential"] + info["r_ngu"], abs=1e-9)
             discounted += GAMMA**t * info["r_potential"]
             t += 1
-        phi_T = 0.0 if terminated else -info["distance_to_target"] / SCALE
+        phi_T = -info["distance_to_target"] / SCALE  # the real terminal potential (the default)
         assert discounted == pytest.approx(GAMMA**t * phi_T - phi_0, abs=1e-10)
     assert env.num_steps > 0 and math.isfinite(env.last_loss)
     env.close()

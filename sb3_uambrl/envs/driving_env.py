@@ -34,9 +34,9 @@ from sb3_uambrl.envs.ego import EgoVehicle
 from sb3_uambrl.envs.objective import (
     ObjectiveTerms,
     ObjectiveWeights,
-    footprint,
     frontal_and_side_clearance,
     objective_terms,
+    rectangle,
 )
 from sb3_uambrl.envs.pedestrian import Pedestrian
 from sb3_uambrl.envs.pi_controller import PIController
@@ -89,7 +89,8 @@ class UrbanDrivingEnv(AbstractEnv):
         ``pedestrian_sidewalk`` (how far beside the road pedestrians walk) [m], ``moving_cars``
         (list of dicts ``x``, ``lane``, ``speed``).
         Objective (eqs. (19)-(24)): ``w_colli``, ``w_jerk``, ``w_lane``, ``reward_bias``,
-        ``front_risk_scale`` [m], ``side_risk_scale`` [m], ``target_lane`` (None: the nearest lane
+        ``front_risk_scale`` [m], ``side_risk_scale`` [m], ``crash_cost`` (C_colli on a crash),
+        ``success_reward`` (added on the step reaching x_tar; paper silent), ``target_lane`` (None: the nearest lane
         centre is the target of eq. (23); an int fixes the lane).
         View: ``image_size`` [px], ``view_scale`` [px/m], ``view_behind`` (road shown behind the ego
         centre) [m], ``image_only``, ``render_size`` [px], ``render_scale`` [px/m].
@@ -114,12 +115,14 @@ class UrbanDrivingEnv(AbstractEnv):
             "pedestrians": [{"x": 65.0}, {"x": 105.0}],
             "pedestrian_sidewalk": 1.5,
             "moving_cars": [],
-            "w_colli": 1.0,
-            "w_jerk": 0.002,
-            "w_lane": 0.02,
+            "w_colli": 0.04,
+            "w_jerk": 0.0005,
+            "w_lane": 0.005,
             "reward_bias": 0.1,
             "front_risk_scale": 2.5,
             "side_risk_scale": 0.25,
+            "crash_cost": 500.0,
+            "success_reward": 5.0,
             "target_lane": None,
             "image_size": 64,
             "view_scale": 2.5,
@@ -169,7 +172,8 @@ class UrbanDrivingEnv(AbstractEnv):
             raise ValueError(f"steering_max must be <= pi/2 (eq. 29), got {c['steering_max']}")
         if c["initial_speed"] < 0:
             raise ValueError(f"initial_speed must be >= 0, got {c['initial_speed']}")
-        for k in ("kp", "ki", "w_colli", "w_jerk", "w_lane", "view_behind", "pedestrian_sidewalk"):
+        for k in ("kp", "ki", "w_colli", "w_jerk", "w_lane", "view_behind", "pedestrian_sidewalk",
+                  "crash_cost", "success_reward"):
             if c[k] < 0:
                 raise ValueError(f"config[{k!r}] must be >= 0, got {c[k]}")
         if int(c["lanes_count"]) != c["lanes_count"] or c["lanes_count"] < 1:
@@ -222,7 +226,8 @@ class UrbanDrivingEnv(AbstractEnv):
         self._control_dt = 1.0 / c["policy_frequency"]
         self._frames = int(c["simulation_frequency"]) // int(c["policy_frequency"])
         self._weights = ObjectiveWeights(
-            c["w_colli"], c["w_jerk"], c["w_lane"], c["reward_bias"], c["front_risk_scale"], c["side_risk_scale"]
+            c["w_colli"], c["w_jerk"], c["w_lane"], c["reward_bias"], c["front_risk_scale"],
+            c["side_risk_scale"], c["crash_cost"], c["success_reward"],
         )
         controller = PIController(
             c["kp"], c["ki"], c["target_speed"], self._dt, c["max_acceleration"]
@@ -310,14 +315,14 @@ class UrbanDrivingEnv(AbstractEnv):
         """Crash/off-road/success flags and the cost terms of eqs. (19)-(23)."""
         g = self._geometry
         ego = self.vehicle
-        ego_box = footprint(ego.position, ego.heading, ego.LENGTH, ego.WIDTH)
+        ego_box = rectangle(ego.position, ego.heading, ego.LENGTH, ego.WIDTH)
         others = [
-            footprint(o.position, o.heading, o.LENGTH, o.WIDTH)
+            rectangle(o.position, o.heading, o.LENGTH, o.WIDTH)
             for o in (*self.road.vehicles, *self.road.objects)
             if o is not ego
         ]
         front, side = frontal_and_side_clearance(ego_box, others, g.y_left, g.y_right)
-        self._off_road = ego_box.y_min <= g.y_left or ego_box.y_max >= g.y_right
+        self._off_road = ego_box[:, 1].min() <= g.y_left or ego_box[:, 1].max() >= g.y_right
         self._crashed = bool(ego.crashed) or self._off_road
         self._success = (not self._crashed) and ego.position[0] >= self.config["x_tar"]
         target_lane = self.config["target_lane"]
@@ -325,7 +330,7 @@ class UrbanDrivingEnv(AbstractEnv):
             target_lane = g.nearest_lane(ego.position[1])
         offset = g.lateral(ego.position[1]) - g.lateral(g.lane_y(target_lane))
         self._terms = objective_terms(
-            self._weights, front, side, self._crashed, yaw_acceleration, offset, g.lane_width
+            self._weights, front, side, self._crashed, self._success, yaw_acceleration, offset, g.lane_width
         )
 
     def physical_state(self) -> np.ndarray:

@@ -10,10 +10,15 @@ shaping term is Ng's
 
 which leaves the optimal policy unchanged (Ng, Harada, Russell, ICML 1999).
 
-Terminal states. For the discounted sum of F over an episode to telescope to a constant
-(``gamma^T Phi(s_T) - Phi(s_0)`` with ``Phi(s_T) = 0``) the potential of an absorbing state must be
-a constant, here 0. So on ``terminated`` (crash or success) Phi(s') is taken as 0; on ``truncated``
-(time limit) s' is *not* absorbing, SB3 bootstraps from it, and its real potential is used.
+Terminal states (chosen by measurement, ``benchmarks/reward_ranking.py``, docs/reward_shaping.md).
+By default Phi of a terminal state is its real potential, so the discounted sum of F over an
+episode is ``gamma^T Phi(s_T) - Phi(s_0)``: a crash at distance d costs ``gamma^T d / scale``,
+a success (d ≈ 0) nothing, and the crash step earns the same F as any other step. Ng's strict
+invariance needs a constant potential at absorbing states (``zero_terminal_potential=True``, Phi = 0
+there); but then every termination collects ``+d / scale`` at once, so the crash step was the best
+step of an episode (+1.2 of the +1.27 when driving into the first car) and a learned model had to
+predict a jump that depends on x_ego, which the image does not show. On ``truncated`` (time limit)
+s' is not absorbing and its real potential is used in both modes.
 """
 
 from __future__ import annotations
@@ -46,9 +51,10 @@ class PotentialShaping(gym.Wrapper):
         The paper gives no scale; 100 m makes |F| per step comparable to the bias b = 0.1 of
         eq. (24) at driving speeds.
     :param weight: weight of r_P in the total reward of eq. (27) (finite).
-    :param zero_terminal_potential: take Phi = 0 at terminated states (default, required for
-        Ng's invariance). ``False`` uses the real potential there too and changes the optimal
-        policy (a crash far from the target then costs ``gamma * d / scale`` extra).
+    :param zero_terminal_potential: ``False`` (default) keeps the real potential at terminated
+        states: ending nearer the target is better (the paper's distance prior of eq. (25)) and a
+        crash earns no jump. ``True`` takes Phi = 0 there (Ng's strict invariance), which pays
+        ``+d / scale`` on every termination, crashes included.
     :param distance_key: ``info`` key holding ``x_tar - x_ego`` (eq. (25)).
     """
 
@@ -58,7 +64,7 @@ class PotentialShaping(gym.Wrapper):
         gamma: float = 0.97,
         scale: float = 100.0,
         weight: float = 1.0,
-        zero_terminal_potential: bool = True,
+        zero_terminal_potential: bool = False,
         distance_key: str = DISTANCE_KEY,
     ) -> None:
         super().__init__(env)
@@ -104,7 +110,7 @@ class PotentialShaping(gym.Wrapper):
         if self._last_potential is None:
             raise RuntimeError("PotentialShaping: call reset() before step()")
         obs, reward, terminated, truncated, info = self.env.step(action)
-        # An absorbing state has potential 0, so the discounted sum telescopes (module docstring).
+        # zero_terminal_potential: an absorbing state has potential 0 (module docstring).
         if terminated and self.zero_terminal_potential:
             next_potential = 0.0
         else:
