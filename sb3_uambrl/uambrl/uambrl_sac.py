@@ -311,6 +311,8 @@ class UAMBRLSAC(SAC):
         self.model_fits = 0
         self.counts = {"virtual_transitions": 0, "rollouts": 0, "truncated_uncertainty": 0, "nonfinite_dropped": 0, "terminal": 0}
         self.time_spent = {"sac_updates": 0.0, "model_fit": 0.0, "rollouts": 0.0}
+        #: k* (eq. 18), sigma^2 at the start states and lengths of the last injection (diagnostics, Fig. 9)
+        self.last_rollouts: dict[str, Any] = {}
         if _init_setup_model:
             self._setup_model()
 
@@ -364,6 +366,7 @@ class UAMBRLSAC(SAC):
             "_holdout_slots",
             "_truncation",
             "_observation_bounds",
+            "last_rollouts",
         ]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
@@ -495,6 +498,10 @@ class UAMBRLSAC(SAC):
         self.counts["nonfinite_dropped"] += rollouts.n_nonfinite
         self.counts["terminal"] += rollouts.n_terminal
         self.time_spent["rollouts"] += time.perf_counter() - started
+        self.last_rollouts = {
+            "k_star": rollouts.start_horizons, "start_sigma2": rollouts.start_sigma2,
+            "lengths": rollouts.lengths, "cut_by_uncertainty": rollouts.n_uncertain,
+        }
         record = self.logger.record
         record("uambrl/k_star_mean", float(rollouts.start_horizons.mean()))
         record("uambrl/k_star_min", int(rollouts.start_horizons.min()))

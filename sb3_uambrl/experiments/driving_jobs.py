@@ -1,0 +1,509 @@
+"""The driving job runner: one job = (algorithm, env id, seed, budget, tag) -> one small JSON file.
+
+Every experiment of Sec. VI (the learning-efficiency comparison of Fig. 5, the test scenarios of
+Figs. 6-7, the smoothness test of Fig. 8, the model diagnostics of Figs. 4 and 9) is made of these
+jobs, and every table or figure is drawn from their files alone. A job whose file exists is never
+run again, so later sessions add seeds instead of repeating them.
+
+The two sides differ only in the model: ``sac`` is SB3's :class:`~stable_baselines3.SAC` with the
+settings of this package's ``hyperparams/sac.yml`` entry (the paper networks, ``PaperCnnPolicy``);
+``uambrl_sac`` is :class:`~sb3_uambrl.UAMBRLSAC` with its ``uambrl_sac.yml`` entry, whose SAC part
+is the same (tests/test_cli.py checks it). Both train on the same eq. (27) reward wrappers (the
+YAML's ``env_wrapper``), with the same seeds, ``train_freq`` and ``gradient_steps``.
+
+A result file holds:
+
+* ``episodes``: every training episode (env step at its end, length, objective return of eq. (24),
+  shaped return of eq. (27), success, crash, progress = distance driven / (x_tar - x_0), cars
+  passed) — read from the step ``info``, so the reward wrappers decide nothing about it;
+* ``evals``: a deterministic evaluation every ``eval_freq`` steps on the unshaped scenario
+  (success rate, mean progress, mean objective return);
+* ``final``: the trained policy on the three urban scenarios with and without Gaussian action
+  noise (std 10% of the control range, Fig. 7) — episode duration, success, progress — and one
+  deterministic drive on ``uambrl/Straight-v0`` with its lateral position, lateral velocity and
+  yaw-rate traces and their mean absolute values (Fig. 8);
+* ``model``: for UA-MBRL, per refit the holdout MSE of image, physical state and reward and the
+  ensemble's disagreement σ² (Fig. 4); per injection the k* distribution (eq. 18) and the number of
+  rollouts cut by uncertainty; k* and σ² at the spawn state at every episode's first step (Fig. 9);
+* ``cpu_s``: CPU seconds of the whole job and of SAC updates, model fits and rollouts (process
+  time, measured the same way on both sides).
+
+Command line (also ``benchmarks/driving_efficiency.py``)::
+
+    python -m sb3_uambrl.experiments.driving_jobs run --algo sac uambrl_sac --seeds 1 2 3 --steps 20000
+    python -m sb3_uambrl.experiments.driving_jobs summarize benchmarks/results/driving
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import math
+import os
+import platform
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+import gymnasium as gym
+import numpy as np
+import torch as th
+import yaml
+from stable_baselines3 import SAC
+from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.callbacks import BaseCallback
+
+import sb3_uambrl  # noqa: F401  (registers the driving ids)
+from sb3_uambrl.uambrl import UAMBRLSAC
+from sb3_uambrl.wrappers import make_shaped_env
+from sb3_uambrl.zoo import hyperparams_file
+
+ALGORITHMS: dict[str, type[BaseAlgorithm]] = {"sac": SAC, "uambrl_sac": UAMBRLSAC}
+RESULTS_DIR = Path("benchmarks/results/driving")
+URBAN_TESTS = ("uambrl/Urban-v0", "uambrl/UrbanShifted-v0", "uambrl/UrbanDense-v0")
+STRAIGHT = "uambrl/Straight-v0"
+#: std of the evaluation action noise of Fig. 7: 10% of the control range [-1, 1]
+ACTION_NOISE_STD = 0.2
+FORMAT_VERSION = 1
+
+
+# ---------------------------------------------------------------------------------- settings
+def job_name(algo: str, env_id: str, seed: int, steps: int, tag: str = "") -> str:
+    """File stem of a job: ``{algo}[-{tag}]_{scenario}_s{seed}_{steps}``."""
+    scenario = env_id.split("/")[-1]
+    return f"{algo}{'-' + tag if tag else ''}_{scenario}_s{seed}_{steps}"
+
+
+def yaml_hyperparams(algo: str, env_id: str) -> dict[str, Any]:
+    """The shipped rl-zoo3 entry of ``env_id`` for ``algo`` (``hyperparams/<algo>.yml``)."""
+    path = hyperparams_file(algo)
+    if path is None:
+        raise ValueError(f"no shipped hyperparameter file for {algo!r}")
+    with open(path) as f:
+        entries = yaml.safe_load(f)
+    if env_id not in entries:
+        raise ValueError(f"{path} has no entry for {env_id!r}; entries: {sorted(entries)}")
+    return dict(entries[env_id])
+
+
+def _resolve(dotted: str) -> Any:
+    module, _, name = dotted.rpartition(".")
+    return getattr(importlib.import_module(module), name)
+
+
+def make_training_env(env_id: str, wrappers: list, env_config: dict | None, shaping: dict | None) -> gym.Env:
+    """The scenario with the YAML's reward wrappers (eq. (27)); ``shaping`` overrides their arguments."""
+    env = gym.make(env_id, config=env_config or {})
+    for entry in wrappers or []:
+        name, kwargs = next(iter(entry.items())) if isinstance(entry, dict) else (entry, {})
+        kwargs = {**(kwargs or {}), **(shaping or {})}
+        if name == "sb3_uambrl.wrappers.make_shaped_env":
+            env = make_shaped_env(env, **kwargs)
+        else:
+            env = _resolve(name)(env, **kwargs)
+    return env
+
+
+def algorithm_kwargs(algo: str, env_id: str, seed: int, overrides: dict | None) -> tuple[dict, list]:
+    """Constructor arguments from the YAML entry (policy resolved, no zoo-only keys) and its wrappers."""
+    params = yaml_hyperparams(algo, env_id)
+    wrappers = params.pop("env_wrapper", [])
+    for key in ("n_timesteps", "normalize", "frame_stack", "callback", "env_kwargs", "vec_env_wrapper"):
+        params.pop(key, None)
+    params.update(overrides or {})
+    policy = params.pop("policy")
+    if "." in policy:
+        policy = _resolve(policy)
+    return {"policy": policy, "seed": seed, **params}, wrappers
+
+
+# ---------------------------------------------------------------------------------- measurement
+def cars_passed(info: dict, car_xs: list[float], margin: float = 5.0) -> int:
+    """Parked cars whose centre the ego's centre has passed by ``margin`` metres."""
+    return int(sum(info["x_ego"] > x + margin for x in car_xs))
+
+
+def drive(model: BaseAlgorithm | None, env: gym.Env, seed: int, noise_std: float = 0.0,
+          trace: bool = False, policy: Callable | None = None) -> dict[str, Any]:
+    """One episode of the deterministic policy (plus Gaussian action noise) on an unshaped scenario."""
+    obs, info = env.reset(seed=seed)
+    x0, x_tar = info["x_ego"], env.unwrapped.config["x_tar"]
+    rng = np.random.default_rng(seed)
+    objective, steps, physical, yaw_rate = 0.0, 0, [], []
+    while True:
+        action = policy(env) if policy is not None else model.predict(obs, deterministic=True)[0]
+        if noise_std:
+            action = np.clip(action + rng.normal(0.0, noise_std, np.shape(action)), -1.0, 1.0)
+        obs, reward, terminated, truncated, info = env.step(np.asarray(action, dtype=np.float32))
+        objective += float(reward)
+        steps += 1
+        if trace:
+            physical.append(info["physical"].tolist())
+            yaw_rate.append(info["yaw_rate"])
+        if terminated or truncated:
+            break
+    out = {
+        "steps": steps, "duration_s": steps / env.unwrapped.config["policy_frequency"],
+        "success": bool(info["success"]), "crashed": bool(info["crashed"]),
+        "progress": float((info["x_ego"] - x0) / (x_tar - x0)), "objective": objective,
+    }
+    if trace:
+        p = np.array(physical)
+        out["trace"] = {"lateral_position": p[:, 1].round(4).tolist(), "lateral_velocity": p[:, 2].round(4).tolist(),
+                        "yaw_rate": np.round(yaw_rate, 4).tolist()}
+        out["mean_abs"] = {"lateral_velocity": float(np.abs(p[:, 2]).mean()), "yaw_rate": float(np.abs(yaw_rate).mean()),
+                           "lateral_position_offset": float(np.abs(p[:, 1] - p[0, 1]).mean())}
+    return out
+
+
+def final_evaluation(model: BaseAlgorithm, episodes: int, env_kwargs: dict | None = None) -> dict[str, Any]:
+    """Figs. 6-8 of the trained policy: the urban scenarios with and without noise, the straight road."""
+    final: dict[str, Any] = {}
+    image_only = bool((env_kwargs or {}).get("image_only", False))
+    for env_id in URBAN_TESTS:
+        env = gym.make(env_id, image_only=image_only)
+        for label, noise in (("clean", 0.0), ("noise", ACTION_NOISE_STD)):
+            final[f"{env_id}|{label}"] = [drive(model, env, 1000 + k, noise) for k in range(episodes)]
+        env.close()
+    env = gym.make(STRAIGHT, image_only=image_only)
+    final[STRAIGHT] = drive(model, env, 1000, trace=True)
+    env.close()
+    return final
+
+
+class JobRecorder(BaseCallback):
+    """Records training episodes, periodic evaluations and (UA-MBRL) model diagnostics."""
+
+    def __init__(self, env_id: str, eval_freq: int, eval_episodes: int, env_config: dict | None) -> None:
+        super().__init__()
+        self.env_id = env_id
+        self.eval_freq = eval_freq
+        self.eval_episodes = eval_episodes
+        self.eval_env = gym.make(env_id, config=env_config or {})
+        self.car_xs = [float(x) for x, _ in self.eval_env.unwrapped.config["stationary_cars"]]
+        self.x_tar = float(self.eval_env.unwrapped.config["x_tar"])
+        self.x0 = float(self.eval_env.unwrapped.config["ego_x"])
+        self.episodes: list[dict] = []
+        self.evals: list[dict] = []
+        self.spawn: list[dict] = []
+        self._objective = self._shaped = 0.0
+        self._length = 0
+        self._new_episode = True
+
+    def _spawn_horizon(self) -> None:
+        """k* (eq. 18) and σ² at the spawn state of the episode that starts now (Fig. 9)."""
+        model = self.model
+        if not isinstance(model, UAMBRLSAC) or not model._model_fitted:
+            return
+        obs = self.locals["new_obs"] if "new_obs" in self.locals else None
+        if obs is None:
+            return
+        with th.no_grad():
+            tensor, _ = model.policy.obs_to_tensor(obs)
+            action = model._rollout_action(tensor)
+            sigma2 = model.ensemble.uncertainty(model.ensemble(tensor, action))
+        k = int(model._truncation.start_horizons(sigma2)[0])
+        self.spawn.append({"step": self.num_timesteps, "episode": len(self.episodes), "k_star": k,
+                           "sigma2": float(sigma2[0])})
+
+    def _on_step(self) -> bool:
+        info = self.locals["infos"][0]
+        self._objective += float(info.get("r_objective", 0.0))
+        self._shaped += float(self.locals["rewards"][0])
+        self._length += 1
+        if self.locals["dones"][0]:
+            self.episodes.append({
+                "step": self.num_timesteps, "length": self._length,
+                "objective": round(self._objective, 4), "shaped": round(self._shaped, 4),
+                "success": bool(info["success"]), "crashed": bool(info["crashed"]),
+                "progress": round((info["x_ego"] - self.x0) / (self.x_tar - self.x0), 4),
+                "cars_passed": cars_passed(info, self.car_xs),
+            })
+            self._objective = self._shaped = 0.0
+            self._length = 0
+            self._spawn_horizon()
+        if self.eval_freq and self.num_timesteps % self.eval_freq == 0:
+            runs = [drive(self.model, self.eval_env, 500 + k) for k in range(self.eval_episodes)]
+            self.evals.append({
+                "step": self.num_timesteps,
+                "success_rate": float(np.mean([r["success"] for r in runs])),
+                "progress": float(np.mean([r["progress"] for r in runs])),
+                "objective": float(np.mean([r["objective"] for r in runs])),
+            })
+        return True
+
+
+class PartTimer:
+    """Accumulates process CPU seconds spent in some methods of a model (the same on both sides)."""
+
+    def __init__(self, model: BaseAlgorithm, parts: dict[str, str], after: dict[str, Callable] | None = None) -> None:
+        self.seconds = {part: 0.0 for part in parts}
+        for part, method in parts.items():
+            setattr(model, method, self._timed(part, getattr(model, method), (after or {}).get(part)))
+
+    def _timed(self, part: str, function: Callable, after: Callable | None) -> Callable:
+        def timed(*args: Any, **kwargs: Any) -> Any:
+            started = time.process_time()
+            result = function(*args, **kwargs)
+            self.seconds[part] += time.process_time() - started
+            if after is not None:
+                after()
+            return result
+
+        return timed
+
+
+def holdout_diagnostics(model: UAMBRLSAC, max_rows: int = 256) -> dict[str, float]:
+    """Holdout MSE per output (eq. (4) parts) and σ² (eq. 16) on held-out real transitions (Fig. 4)."""
+    data, slots = model.real_transitions()
+    rows = np.flatnonzero(model._holdout_slots[slots])[:max_rows]
+    if len(rows) == 0:
+        return {}
+    batch = data.select(th.as_tensor(rows, device=model.device))
+    with th.no_grad():
+        expanded = data.select(th.as_tensor(rows, device=model.device).unsqueeze(0).expand(model.ensemble_size, -1))
+        _, parts = model.ensemble.loss(*expanded)
+        sigma2 = model.ensemble.uncertainty(model.ensemble(batch.observations, batch.actions))
+    out = {f"holdout_{name}": float(value.mean()) for name, value in parts.items()}
+    out["sigma2"] = float(sigma2.mean())
+    return out
+
+
+# ---------------------------------------------------------------------------------- one job
+def run_job(
+    algo: str,
+    env_id: str,
+    seed: int,
+    steps: int,
+    out_dir: str | os.PathLike = RESULTS_DIR,
+    tag: str = "",
+    overrides: dict | None = None,
+    env_config: dict | None = None,
+    shaping: dict | None = None,
+    eval_freq: int = 2000,
+    eval_episodes: int = 3,
+    final_episodes: int = 5,
+    device: str = "auto",
+) -> Path:
+    """Train one job and write its result file; return the path. An existing file is kept as is.
+
+    :param algo: a key of :data:`ALGORITHMS`
+    :param env_id: training scenario
+    :param seed: seed of the algorithm (and of its envs)
+    :param steps: env steps of training
+    :param out_dir: folder of the result files
+    :param tag: variant name (part of the file name), e.g. ``"raw-sigma"``
+    :param overrides: constructor arguments over the YAML entry (same keys as the YAML)
+    :param env_config: scenario config overrides (reward weights, ...)
+    :param shaping: arguments of the YAML's reward wrapper over its own
+    :param eval_freq: env steps between deterministic evaluations (0: none)
+    :param eval_episodes: episodes per evaluation
+    :param final_episodes: episodes per scenario and noise level in the final evaluation
+    :param device: torch device
+    """
+    if algo not in ALGORITHMS:
+        raise ValueError(f"algo must be one of {sorted(ALGORITHMS)}, got {algo!r}")
+    path = Path(out_dir) / f"{job_name(algo, env_id, seed, steps, tag)}.json"
+    if path.exists():
+        return path
+    th.set_num_threads(1)
+    started_wall, started_cpu = time.perf_counter(), time.process_time()
+    kwargs, wrappers = algorithm_kwargs(algo, env_id, seed, overrides)
+    env = make_training_env(env_id, wrappers, env_config, shaping)
+    env.reset(seed=seed)
+    model = ALGORITHMS[algo](env=env, device=device, verbose=0, **kwargs)
+    refits: list[dict] = []
+    injections: list[dict] = []
+    parts = {"sac_updates": "train"}
+    after: dict[str, Callable] = {}
+    if isinstance(model, UAMBRLSAC):
+        parts.update(model_fits="fit_model", rollouts="inject_rollouts")
+
+        def after_fit() -> None:
+            refits.append({"step": model.num_timesteps, **holdout_diagnostics(model)})
+
+        def after_rollouts() -> None:
+            last = model.last_rollouts
+            injections.append({
+                "step": model.num_timesteps,
+                "k_star_counts": np.bincount(last["k_star"], minlength=model.k_max + 1).tolist(),
+                "mean_length": float(np.mean(last["lengths"])),
+                "cut_by_uncertainty": int(last["cut_by_uncertainty"]),
+                "sigma2": float(np.nanmean(last["start_sigma2"])),
+            })
+
+        after = {"model_fits": after_fit, "rollouts": after_rollouts}
+    timer = PartTimer(model, parts, after)
+    recorder = JobRecorder(env_id, eval_freq, eval_episodes, env_config)
+    model.learn(steps, callback=recorder)
+    train_cpu = time.process_time() - started_cpu
+    final = final_evaluation(model, final_episodes)
+    result = {
+        "format": FORMAT_VERSION,
+        "job": {"algo": algo, "env_id": env_id, "seed": seed, "steps": steps, "tag": tag,
+                "overrides": overrides or {}, "env_config": env_config or {}, "shaping": shaping or {}},
+        "hyperparams": {k: (v if isinstance(v, (int, float, str, bool, type(None))) else repr(v)) for k, v in kwargs.items()},
+        "train_freq": repr(model.train_freq), "gradient_steps": model.gradient_steps,
+        "episodes": recorder.episodes,
+        "evals": recorder.evals,
+        "final": final,
+        "model": {"refits": refits, "injections": injections, "spawn": recorder.spawn},
+        "cpu_s": {"train_total": train_cpu, **timer.seconds},
+        "wall_s": time.perf_counter() - started_wall,
+        "machine": {"python": platform.python_version(), "torch": th.__version__, "device": str(model.device),
+                    "threads": th.get_num_threads()},
+    }
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    with open(tmp, "w") as f:
+        json.dump(result, f, separators=(",", ":"))
+    os.replace(tmp, path)  # a cut-off job leaves no half-written result
+    return path
+
+
+# ---------------------------------------------------------------------------------- summary
+def smoothed(values: list[float], window: int) -> np.ndarray:
+    """Trailing mean over the last ``window`` episodes (fewer at the start)."""
+    v = np.asarray(values, dtype=float)
+    c = np.concatenate([[0.0], np.cumsum(v)])
+    idx = np.arange(1, len(v) + 1)
+    lo = np.maximum(0, idx - window)
+    return (c[idx] - c[lo]) / (idx - lo)
+
+
+def first_reach(curve: np.ndarray, level: float) -> int | None:
+    """1-based index of the first value ≥ ``level`` (None if never)."""
+    hits = np.flatnonzero(curve >= level)
+    return int(hits[0]) + 1 if len(hits) else None
+
+
+def load_results(folder: str | os.PathLike) -> list[dict]:
+    """Every result file in ``folder``."""
+    out = []
+    for path in sorted(Path(folder).glob("*.json")):
+        with open(path) as f:
+            result = json.load(f)
+        result["file"] = path.name
+        out.append(result)
+    return out
+
+
+def side_name(result: dict) -> str:
+    job = result["job"]
+    return job["algo"] + (f"-{job['tag']}" if job["tag"] else "")
+
+
+def summarize(results: list[dict], baseline: str = "sac", window: int = 10, env_id: str = "uambrl/Urban-v0") -> str:
+    """The learning-efficiency table (Fig. 5's metric) from result files alone.
+
+    Level = the baseline's final level: the mean over its last 10% of training episodes (averaged
+    over its seeds) of progress, training return (eq. 27) and success. Per seed: the episode (and
+    env step) at which the trailing ``window``-episode mean first reaches it. Ratio = median
+    baseline episodes / median episodes of the side (> 1: the side is faster).
+    """
+    results = [r for r in results if r["job"]["env_id"] == env_id]
+    sides: dict[str, list[dict]] = {}
+    for r in results:
+        sides.setdefault(side_name(r), []).append(r)
+    if baseline not in sides:
+        return f"no {baseline} results for {env_id}"
+    metrics = {"progress": "progress", "return": "shaped", "success": "success"}
+    levels = {}
+    for name, key in metrics.items():
+        finals = []
+        for r in sides[baseline]:
+            values = [float(e[key]) for e in r["episodes"]]
+            finals.append(np.mean(values[-max(1, len(values) // 10):]))
+        levels[name] = float(np.mean(finals))
+
+    def reach(r: dict, name: str) -> tuple[int | None, int | None]:
+        eps = r["episodes"]
+        k = first_reach(smoothed([float(e[metrics[name]]) for e in eps], window), levels[name])
+        return k, (eps[k - 1]["step"] if k else None)
+
+    lines = [f"# {env_id}: episodes until the trailing {window}-episode mean reaches {baseline}'s final level",
+             f"levels ({baseline}, mean of its last 10% of episodes over its seeds): "
+             + ", ".join(f"{k} {v:.3f}" for k, v in levels.items()), "",
+             "| side | seed | steps | episodes | progress: episodes (steps) | return: episodes | success: episodes "
+             "| first success (episode) | final eval success | CPU ms/step (SAC / fit / rollouts) |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    medians: dict[str, dict[str, float]] = {}
+    for side, runs in sorted(sides.items()):
+        per_metric: dict[str, list[float]] = {name: [] for name in metrics}
+        for r in sorted(runs, key=lambda r: r["job"]["seed"]):
+            eps = r["episodes"]
+            reached = {name: reach(r, name) for name in metrics}
+            for name, (k, _) in reached.items():
+                per_metric[name].append(k if k is not None else math.inf)
+            first_success = next((i + 1 for i, e in enumerate(eps) if e["success"]), None)
+            final_clean = r["final"].get(f"{env_id}|clean", [])
+            final_success = np.mean([d["success"] for d in final_clean]) if final_clean else math.nan
+            steps = r["job"]["steps"]
+            cpu = r["cpu_s"]
+            ms = lambda part: 1000 * cpu.get(part, 0.0) / steps  # noqa: E731
+            fmt = lambda k: "never" if k is None else str(k)  # noqa: E731
+            lines.append(
+                f"| {side} | {r['job']['seed']} | {steps} | {len(eps)} | {fmt(reached['progress'][0])} "
+                f"({fmt(reached['progress'][1])}) | {fmt(reached['return'][0])} | {fmt(reached['success'][0])} "
+                f"| {fmt(first_success)} | {final_success:.2f} | {1000 * cpu['train_total'] / steps:.1f} "
+                f"({ms('sac_updates'):.1f} / {ms('model_fits'):.1f} / {ms('rollouts'):.1f}) |")
+        medians[side] = {name: float(np.median(v)) for name, v in per_metric.items()}
+        medians[side]["cpu"] = float(np.median([r["cpu_s"]["train_total"] / r["job"]["steps"] for r in runs]))
+    lines.append("")
+    lines.append("| side | seeds | ratio progress | ratio return | ratio success | CPU per step vs " + baseline + " |")
+    lines.append("|---|---|---|---|---|---|")
+    base = medians[baseline]
+    ratio = lambda a, b: (a / b) if math.isfinite(a) and math.isfinite(b) and b > 0 else math.nan  # noqa: E731
+    for side, m in sorted(medians.items()):
+        lines.append(f"| {side} | {len(sides[side])} | {ratio(base['progress'], m['progress']):.2f} "
+                     f"| {ratio(base['return'], m['return']):.2f} | {ratio(base['success'], m['success']):.2f} "
+                     f"| {m['cpu'] / base['cpu']:.2f} |")
+    lines.append("")
+    for side, m in sorted(medians.items()):
+        if side != baseline:
+            lines.append(f"median episodes ratio SAC/{side}: {ratio(base['progress'], m['progress']):.2f}")
+    return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------------------- command line
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(prog="python -m sb3_uambrl.experiments.driving_jobs", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    run = sub.add_parser("run", help="run jobs (skips those whose result file exists)")
+    run.add_argument("--algo", nargs="+", default=["sac", "uambrl_sac"], choices=sorted(ALGORITHMS))
+    run.add_argument("--env", default="uambrl/Urban-v0")
+    run.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3])
+    run.add_argument("--steps", type=int, default=20000)
+    run.add_argument("--tag", default="")
+    run.add_argument("--params", type=json.loads, default=None, help="constructor overrides (JSON)")
+    run.add_argument("--env-config", type=json.loads, default=None, help="scenario config overrides (JSON)")
+    run.add_argument("--shaping", type=json.loads, default=None, help="reward-wrapper overrides (JSON)")
+    run.add_argument("--eval-freq", type=int, default=2000)
+    run.add_argument("--eval-episodes", type=int, default=3)
+    run.add_argument("--final-episodes", type=int, default=5)
+    run.add_argument("--out", default=str(RESULTS_DIR))
+    run.add_argument("--device", default="auto")
+    summary = sub.add_parser("summarize", help="print the efficiency table from result files")
+    summary.add_argument("folder", nargs="?", default=str(RESULTS_DIR))
+    summary.add_argument("--env", default="uambrl/Urban-v0")
+    summary.add_argument("--baseline", default="sac")
+    summary.add_argument("--window", type=int, default=10)
+    args = parser.parse_args(argv)
+    if args.command == "summarize":
+        print(summarize(load_results(args.folder), args.baseline, args.window, args.env))
+        return
+    for seed in args.seeds:
+        for algo in args.algo:
+            name = job_name(algo, args.env, seed, args.steps, args.tag)
+            if (Path(args.out) / f"{name}.json").exists():
+                print(f"{name}: result exists, skipped", flush=True)
+                continue
+            print(f"{name}: running", flush=True)
+            path = run_job(algo, args.env, seed, args.steps, args.out, args.tag, args.params, args.env_config,
+                           args.shaping, args.eval_freq, args.eval_episodes, args.final_episodes, args.device)
+            print(f"{name}: wrote {path}", flush=True)
+
+
+if __name__ == "__main__":
+    main()
