@@ -2,8 +2,8 @@
 
 Run from the repository root: ``python docs/img/make_pictures.py``. It writes, into ``docs/img/``,
 one top-down layout per scenario (like Fig. 3: SC = surrounding cars, P = pedestrian walking
-areas, EC = ego car, blue dotted line = a feasible trajectory driven by a simple scripted
-lane-changing controller) and an example 64x64 semantic observation.
+areas, EC = ego car, blue dotted line = a feasible trajectory driven by
+:class:`~sb3_uambrl.envs.scripted_driver.ScriptedDriver`) and an example 64x64 semantic observation.
 """
 
 from __future__ import annotations
@@ -22,43 +22,9 @@ import numpy as np  # noqa: E402
 import sb3_uambrl  # noqa: E402,F401  (registers the ids)
 from sb3_uambrl.envs import ENV_IDS, register_envs  # noqa: E402
 from sb3_uambrl.envs.pedestrian import Pedestrian  # noqa: E402
+from sb3_uambrl.envs.scripted_driver import ScriptedDriver  # noqa: E402
 
 OUT = os.path.dirname(os.path.abspath(__file__))
-
-
-def scripted_action(env: gym.Env, state: dict) -> np.ndarray:
-    """A lane-changing controller with privileged access to the scene (for pictures and checks).
-
-    It keeps a target lane and switches to the lane whose nearest object ahead is farther, then steers
-    with a two-loop proportional law on lateral error and heading.
-    """
-    u = env.unwrapped
-    g = u.geometry
-    ego = u.vehicle
-    x, y = ego.position
-
-    def gap(lane: int) -> float:
-        """Distance to the nearest object ahead in ``lane`` (inf if none within 25 m)."""
-        yc = g.lane_y(lane)
-        nearest = np.inf
-        for o in (*u.road.vehicles, *u.road.objects):
-            if o is ego:
-                continue
-            margin = 1.0 if isinstance(o, Pedestrian) else 0.0
-            dx = o.position[0] - x
-            if -4.0 < dx < 25.0 and abs(o.position[1] - yc) < g.lane_width / 2 + margin:
-                nearest = min(nearest, dx)
-        return nearest
-
-    lane = state.setdefault("lane", g.nearest_lane(y))
-    gaps = [gap(k) for k in range(g.lanes_count)]
-    if np.isfinite(gaps[lane]):
-        best = int(np.argmax(gaps))
-        if gaps[best] > gaps[lane] + 3.0:  # hysteresis
-            state["lane"] = lane = best
-    heading_ref = np.clip(0.25 * (g.lane_y(lane) - y), -0.35, 0.35)
-    delta = 2.0 * (heading_ref - ego.heading)
-    return np.array([np.clip(delta / u.config["steering_max"], -1.0, 1.0)], dtype=np.float32)
 
 
 def drive(env_id: str, seed: int) -> tuple[list[np.ndarray], dict, list]:
@@ -67,9 +33,9 @@ def drive(env_id: str, seed: int) -> tuple[list[np.ndarray], dict, list]:
     u = env.unwrapped
     peds = [(p.x_range, p.y_range) for p in u.road.vehicles if isinstance(p, Pedestrian)]
     path = [u.vehicle.position.copy()]
-    state: dict = {}
+    driver = ScriptedDriver()
     while True:
-        _, _, term, trunc, info = env.step(scripted_action(env, state))
+        _, _, term, trunc, info = env.step(driver(env))
         path.append(u.vehicle.position.copy())
         if term or trunc:
             break
@@ -125,9 +91,9 @@ def layout_picture(env_id: str, filename: str, seed: int = 0) -> dict:
 def observation_picture(filename: str) -> None:
     env = gym.make("uambrl/Urban-v0", render_mode="rgb_array")
     env.reset(seed=0)
-    state: dict = {}
+    driver = ScriptedDriver()
     for _ in range(40):  # 2 s: the first stationary car is in view, ego changing lanes
-        obs, *_ = env.step(scripted_action(env, state))
+        obs, *_ = env.step(driver(env))
     big = cv2.resize(obs["image"][0], (256, 256), interpolation=cv2.INTER_NEAREST)
     frame = cv2.resize(env.render(), (256, 256), interpolation=cv2.INTER_AREA)
     both = np.concatenate([np.repeat(big[..., None], 3, axis=2), np.full((256, 8, 3), 255, np.uint8), frame], 1)
