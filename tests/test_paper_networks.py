@@ -180,6 +180,7 @@ def trained_on_urban(urban):
         n_rollouts=8,
         rollout_freq=20,
         omega=2.0,  # an ensemble this young disagrees (sigma^2 ~ 0.3): keep k* > 0 for the test
+        uncertainty="disagreement",  # mechanics: a 4-step model must roll out (calibrated it gets k* = 0)
         model_buffer_size=300,
     )
     model.learn(160)

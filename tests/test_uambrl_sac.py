@@ -26,6 +26,7 @@ TINY = dict(
     n_rollouts=16,
     rollout_freq=5,
     model_buffer_size=1_000,
+    uncertainty="disagreement",  # the loop's mechanics: a 2-epoch model must still roll out (calibrated: k* = 0)
     seed=0,
 )
 

@@ -270,14 +270,27 @@ class ImageEnsembleModel(nn.Module):
         image_logits, physical, reward, terminal = self._raw_outputs(obs, actions)
         return EnsemblePrediction(self._normalized(image_logits, physical, reward), terminal if self.learn_termination else None)
 
-    def uncertainty(self, prediction: EnsemblePrediction, member_variance: float = 0.0) -> th.Tensor:
-        """sigma^2 of eq. (16) per row: mean over the image, physical and reward groups of each
-        group's mean standardised variance (see the module docstring)."""
-        variance = ensemble_mean_variance(prediction.normalized, member_variance)[1]
-        groups = [variance[..., : self.n_pixels], variance[..., self.n_pixels : -1], variance[..., -1:]]
+    def _group_mean(self, per_output: th.Tensor) -> th.Tensor:
+        """Mean over the image, physical and reward groups of each group's mean (``(..., D) -> (...)``)."""
+        groups = [per_output[..., : self.n_pixels], per_output[..., self.n_pixels : -1], per_output[..., -1:]]
         if self.physical_dim == 0:
             groups.pop(1)
         return th.stack([group.mean(dim=-1) for group in groups]).mean(dim=0)
+
+    def uncertainty(self, prediction: EnsemblePrediction, member_variance: float = 0.0) -> th.Tensor:
+        """sigma^2 of eq. (16) per row: mean over the image, physical and reward groups of each
+        group's mean standardised variance (see the module docstring)."""
+        return self._group_mean(ensemble_mean_variance(prediction.normalized, member_variance)[1])
+
+    def prediction_error(self, prediction: EnsemblePrediction, obs, next_obs, rewards: th.Tensor) -> th.Tensor:
+        """Squared error of the ensemble mean (eq. 15) per row, in the units of :meth:`uncertainty` (``(B,)``)."""
+        _, physical = self._split_obs(obs)
+        next_image, next_physical = self._split_obs(next_obs)
+        change = self.target_normalizer.normalize(th.cat([next_physical - physical, rewards.float().reshape(-1, 1)], dim=-1))
+        image = (next_image.float() / 255.0).flatten(1) / self.image_scale
+        n_change = prediction.normalized.shape[-1] - self.n_pixels  # image-only: the reward alone
+        target = th.cat([image, change[..., change.shape[-1] - n_change :]], dim=-1)
+        return self._group_mean((prediction.normalized.mean(dim=0) - target) ** 2)
 
     def decode(self, obs, normalized: th.Tensor) -> tuple[dict[str, th.Tensor] | th.Tensor, th.Tensor]:
         """One standardised prediction per row -> next observation (uint8-valued image) and reward."""

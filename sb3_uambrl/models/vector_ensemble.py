@@ -106,6 +106,11 @@ class VectorEnsembleModel(nn.Module):
         """sigma^2 of eq. (16) per row, on the standardised state change and reward (``(B,)``)."""
         return ensemble_uncertainty(prediction.normalized, member_variance)
 
+    def prediction_error(self, prediction: EnsemblePrediction, obs: th.Tensor, next_obs: th.Tensor, rewards: th.Tensor) -> th.Tensor:
+        """Squared error of the ensemble mean (eq. 15) per row, in the units of :meth:`uncertainty` (``(B,)``)."""
+        target = self.target_normalizer.normalize(self._targets(obs, next_obs, rewards))
+        return ((prediction.normalized.mean(dim=0) - target) ** 2).mean(dim=-1)
+
     def decode(self, obs: th.Tensor, normalized: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
         """Turn one standardised prediction per row ``(B, D)`` into ``(next_obs, reward)``."""
         raw = self.target_normalizer.denormalize(normalized)

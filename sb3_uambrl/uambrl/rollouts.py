@@ -32,6 +32,8 @@ class Truncation:
     :param omega: eq. (18) slope
     :param k_max: eq. (18) upper clip (and the step cap of adaptive rollouts)
     :param threshold: a rollout stops before the first step whose sigma^2 exceeds this
+    :param scale: calibration factor applied to the ensemble's sigma^2 before eq. (18) and the
+        threshold (1: the paper's raw disagreement; see :mod:`sb3_uambrl.uambrl.calibration`)
     """
 
     horizon: str | int
@@ -39,6 +41,7 @@ class Truncation:
     omega: float
     k_max: int
     threshold: float
+    scale: float = 1.0
 
     @property
     def max_steps(self) -> int:
@@ -127,7 +130,7 @@ def generate_rollouts(
             break
         actions = act(observations)
         prediction = model(observations, actions)
-        sigma2 = model.uncertainty(prediction, noise_std**2)  # eq. (16), scale-free
+        sigma2 = truncation.scale * model.uncertainty(prediction, noise_std**2)  # eq. (16), calibrated
         if step == 0:
             start_sigma2 = sigma2.cpu().numpy()
             start_horizons = truncation.start_horizons(sigma2)  # eq. (18)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from typing import Any, ClassVar, TypeVar
@@ -22,12 +23,15 @@ from stable_baselines3.sac.policies import SACPolicy
 from sb3_uambrl.models.ensemble_training import TransitionData, draw_bootstrap_counts, fit_ensemble, select_rows
 from sb3_uambrl.models.image_ensemble import ImageEnsembleModel
 from sb3_uambrl.models.vector_ensemble import VectorEnsembleModel
+from sb3_uambrl.uambrl.calibration import Calibration, calibrate
 from sb3_uambrl.uambrl.mixed_sampler import MixedSampler
 from sb3_uambrl.uambrl.model_buffer import DictModelReplayBuffer, ModelReplayBuffer, to_numpy
 from sb3_uambrl.uambrl.policies import PaperCnnPolicy
 from sb3_uambrl.uambrl.rollouts import TerminationFn, Truncation, generate_rollouts
 
 SelfUAMBRLSAC = TypeVar("SelfUAMBRLSAC", bound="UAMBRLSAC")
+#: sigma^2 of eqs. (17-18): calibrated to the holdout error (default) or the paper's raw disagreement
+UNCERTAINTY_MODES = ("calibrated", "disagreement")
 
 
 def _require(condition: bool, message: str) -> None:
@@ -51,6 +55,7 @@ def validate_uambrl_arguments(
     k_max: int,
     rollout_horizon: str | int,
     uncertainty_threshold: float | None,
+    uncertainty: str,
     model_learning_rate: float,
     model_batch_size: int,
     model_train_freq: int,
@@ -76,6 +81,11 @@ def validate_uambrl_arguments(
     _require(
         uncertainty_threshold is None or (isinstance(uncertainty_threshold, (int, float)) and uncertainty_threshold >= 0),
         f"uncertainty_threshold must be None or a number >= 0, got {uncertainty_threshold!r}",
+    )
+    _require(
+        uncertainty in UNCERTAINTY_MODES,
+        f"uncertainty must be one of {UNCERTAINTY_MODES} ('calibrated': scaled to the holdout error; "
+        f"'disagreement': the paper's raw eq. (16)), got {uncertainty!r}",
     )
     _require(_is_finite_number(model_learning_rate) and model_learning_rate > 0, f"model_learning_rate must be > 0, got {model_learning_rate!r}")
     for name, value in (
@@ -109,9 +119,13 @@ class UAMBRLSAC(SAC):
     and a running rollout stops at the first step whose uncertainty passes a threshold (Table I).
 
     The uncertainty sigma^2 of eqs. (16-18) is measured on standardised model outputs (each predicted
-    state change and the reward divided by its std in D_E, then averaged over outputs), so it is unit-free:
-    0 when members agree and about 1 when they disagree by the spread of the real data. ``k_base`` and
-    ``omega`` therefore transfer between tasks; ``uambrl/sigma2_start_mean`` is logged to choose them.
+    state change and the reward divided by its std in D_E, then averaged over outputs). Raw disagreement
+    is not error (untrained members agree while all being wrong), so by default (``uncertainty=
+    "calibrated"``) sigma^2 is scaled after every refit by holdout error / holdout disagreement
+    (:mod:`sb3_uambrl.uambrl.calibration`): its mean is then the model's squared error in data-std
+    units, k* (eq. 18) is 0 for a model no better than the data's mean and reaches ``k_base`` as the
+    error vanishes, with the same ``k_base``/``omega`` on every task. ``uncertainty="disagreement"`` is
+    the paper's raw eq. (16).
 
     Arguments shared with :class:`~stable_baselines3.SAC` (``policy`` ... ``_init_setup_model``) mean the
     same there; the paper's Table III values for driving are in ``hyperparams/uambrl_sac.yml``.
@@ -174,7 +188,10 @@ class UAMBRLSAC(SAC):
     :param omega: eq. (18) slope: k* = round(-omega * sigma^2 + k_base)
     :param k_max: eq. (18) k* is clipped to [0, k_max]
     :param uncertainty_threshold: a running rollout stops before the first step whose sigma^2 exceeds
-        this; None uses k_base / omega, the uncertainty at which eq. (18) gives no rollout at all
+        this; None uses (k_base - 0.5) / omega, above which eq. (18) (rounded) starts no rollout at all
+    :param uncertainty: sigma^2 of eqs. (17-18): ``"calibrated"`` (default) scales eq. (16)'s
+        disagreement by holdout error / holdout disagreement at every refit; ``"disagreement"`` is the
+        paper's raw eq. (16)
     :param n_rollouts: rollouts M started per injection, from states sampled from D_E (Table I line 7)
     :param rollout_freq: inject M rollouts every this many env steps (after the first model fit)
     :param real_ratio: fraction of each SAC mini-batch drawn from D_E; the rest comes from D_M (line 13)
@@ -238,13 +255,14 @@ class UAMBRLSAC(SAC):
         omega: float = 20.0,
         k_max: int = 10,
         uncertainty_threshold: float | None = None,
+        uncertainty: str = "calibrated",
         n_rollouts: int = 400,
         rollout_freq: int = 10,
         real_ratio: float = 0.5,
         model_buffer_size: int = 10_000,
     ):
         validate_uambrl_arguments(
-            ensemble_size, real_ratio, k_base, omega, k_max, rollout_horizon, uncertainty_threshold,
+            ensemble_size, real_ratio, k_base, omega, k_max, rollout_horizon, uncertainty_threshold, uncertainty,
             model_learning_rate, model_batch_size, model_train_freq, model_epochs, model_holdout_ratio,
             model_patience, model_max_gradient_steps, model_noise_std, rollout_freq, n_rollouts, model_buffer_size,
         )  # fmt: skip
@@ -299,6 +317,9 @@ class UAMBRLSAC(SAC):
         self.omega = omega
         self.k_max = k_max
         self.uncertainty_threshold = uncertainty_threshold
+        self.uncertainty = uncertainty
+        #: factor applied to sigma^2 (holdout error / holdout disagreement at the last refit; 1 for "disagreement")
+        self.uncertainty_calibration = 1.0
         self.n_rollouts = n_rollouts
         self.rollout_freq = rollout_freq
         self.real_ratio = real_ratio
@@ -341,8 +362,12 @@ class UAMBRLSAC(SAC):
         self._holdout_slots = rng.random(n_slots) < self.model_holdout_ratio
         threshold = self.uncertainty_threshold
         if threshold is None:
-            threshold = self.k_base / self.omega if (self.rollout_horizon == "adaptive" and self.omega > 0) else math.inf
-        self._truncation = Truncation(self.rollout_horizon, self.k_base, self.omega, self.k_max, threshold)
+            # eq. (18) rounds k* to 0 above (k_base - 0.5) / omega: a running rollout stops where a new one would not start
+            adaptive = self.rollout_horizon == "adaptive" and self.omega > 0
+            threshold = max(self.k_base - 0.5, 0.0) / self.omega if adaptive else math.inf
+        self._truncation = Truncation(
+            self.rollout_horizon, self.k_base, self.omega, self.k_max, threshold, self.uncertainty_calibration
+        )
         self._observation_bounds = self._bounds(self.observation_space)
 
     def _bounds(self, space: spaces.Space) -> tuple[Any, Any] | None:
@@ -448,21 +473,35 @@ class UAMBRLSAC(SAC):
             max_gradient_steps=self.model_gradient_step_cap(),
         )
         self.ensemble.eval()
+        calibration = self.calibrate_uncertainty(data, slots)
         self._model_fitted = True
         self._steps_since_model_fit = 0
         self.model_fits += 1
-        with th.no_grad():  # eq. (16) on real (s, a): how much the members still disagree
-            probe = data.select(th.randint(len(data), (min(len(data), 128),), device=self.device))
-            disagreement = self.ensemble.uncertainty(self.ensemble(probe.observations, probe.actions)).mean()
         self.time_spent["model_fit"] += time.perf_counter() - started
         for name, value in report.train_parts.items():
             self.logger.record(f"model/{name}", value)
         self.logger.record("model/holdout_loss", report.holdout_loss)
         self.logger.record("model/epochs", report.epochs)
         self.logger.record("model/gradient_steps", report.gradient_steps)
-        self.logger.record("model/disagreement", float(disagreement))
         self.logger.record("model/fits", self.model_fits)
+        # eq. (16) raw disagreement next to the actual squared error, both on held-out real transitions
+        self.logger.record("model/disagreement", calibration.disagreement)
+        self.logger.record("model/holdout_error", calibration.error)
+        self.logger.record("model/calibration_factor", self.uncertainty_calibration)
         self.logger.record("time/model_fit_s", self.time_spent["model_fit"])
+
+    def calibrate_uncertainty(self, data: TransitionData, slots: np.ndarray, max_rows: int = 1024) -> Calibration:
+        """Holdout error and disagreement of the ensemble; with ``uncertainty="calibrated"`` their ratio
+        becomes the factor on sigma^2 (:mod:`sb3_uambrl.uambrl.calibration`)."""
+        rows = np.flatnonzero(self._holdout_slots[slots])
+        if len(rows) == 0:  # no holdout (ratio 0 or a tiny D_E): the training rows, an optimistic error
+            rows = np.arange(len(slots))
+        rows = np.random.permutation(rows)[:max_rows]
+        calibration = calibrate(self.ensemble, data.select(th.as_tensor(rows, device=self.device)), self.model_noise_std**2)
+        if self.uncertainty == "calibrated":
+            self.uncertainty_calibration = calibration.factor
+            self._truncation = dataclasses.replace(self._truncation, scale=calibration.factor)
+        return calibration
 
     def model_gradient_step_cap(self) -> int | None:
         """The gradient-step cap of one refit (``model_max_gradient_steps``, with "auto" resolved)."""

@@ -1,0 +1,54 @@
+"""Calibrated uncertainty for eqs. (17-18): the members' disagreement scaled to the model's error.
+
+Eq. (16)'s disagreement is not error: members that start from small random output weights agree
+while all being wrong (Pendulum-v1, untrained: σ² ≈ 0.001 at a squared error of 1.0), so raw
+disagreement gives the worst model the longest rollouts. After every refit the factor
+
+    c = mean squared error of the ensemble mean / mean disagreement σ²,
+
+both measured on the held-out real transitions of D_E (never trained on), rescales σ² so that
+its mean matches the error the model actually makes there. Eq. (18) then reads the horizon off a
+quantity in units of squared error: k* is 0 for a model that predicts no better than the data's
+mean (error ≈ 1) and reaches k_base as the error vanishes. The ranking of transitions is the
+disagreement's own (a global factor does not change it).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import torch as th
+
+from sb3_uambrl.models.ensemble_training import TransitionData
+
+MAX_FACTOR = 1e6
+
+
+class Calibration(NamedTuple):
+    """Holdout error, disagreement and their ratio (the factor applied to σ²)."""
+
+    factor: float
+    error: float
+    disagreement: float
+
+
+@th.no_grad()
+def calibrate(ensemble, data: TransitionData, member_variance: float, chunk_size: int = 256) -> Calibration:
+    """Mean prediction error and mean σ² (eq. 16) of ``ensemble`` on ``data``, and their ratio.
+
+    :param ensemble: an ensemble model (``forward``, ``uncertainty``, ``prediction_error``)
+    :param data: held-out real transitions
+    :param member_variance: the members' fixed variance (the aleatoric term of eq. 16)
+    :param chunk_size: rows per forward pass
+    """
+    error_sum = disagreement_sum = 0.0
+    n = len(data)
+    for start in range(0, n, chunk_size):
+        rows = th.arange(start, min(start + chunk_size, n), device=data.rewards.device)
+        batch = data.select(rows)
+        prediction = ensemble(batch.observations, batch.actions)
+        error_sum += float(ensemble.prediction_error(prediction, batch.observations, batch.next_observations, batch.rewards).sum())
+        disagreement_sum += float(ensemble.uncertainty(prediction, member_variance).sum())
+    error, disagreement = error_sum / max(n, 1), disagreement_sum / max(n, 1)
+    factor = min(error / disagreement, MAX_FACTOR) if disagreement > 0 else (MAX_FACTOR if error > 0 else 1.0)
+    return Calibration(factor, error, disagreement)
