@@ -70,7 +70,28 @@ def test_training_reduces_loss_and_members_stay_distinct():
     with th.no_grad():
         outputs = model(data.observations[:100], data.actions[:100]).normalized
     assert outputs.shape == (5, 100, 4)
-    assert (outputs.var(dim=0).mean() > 0).item()  # different bootstraps -> members still differ
+
+
+def test_each_member_fits_its_own_bootstrap():
+    """Members trained on their own bootstraps fit their in-bag rows better than the rows their
+    bootstrap left out, and the left-out rows differ between members: the bootstraps keep them apart."""
+    th.manual_seed(0)
+    np.random.seed(0)
+    box = spaces.Box(-1, 1, (3,))
+    model = VectorEnsembleModel(box, spaces.Box(-1, 1, (1,)), ensemble_size=5, seed=0, hidden_sizes=(64, 64))
+    data = _synthetic_data(n=150)
+    model.fit_normalizers(data.observations, data.actions, data.next_observations, data.rewards)
+    counts = draw_bootstrap_counts(np.random.default_rng(1), len(data), 5)
+    optimizer = th.optim.Adam(model.parameters(), lr=3e-3)
+    no_holdout = np.zeros(len(data), dtype=bool)
+    fit_ensemble(model, optimizer, data, counts, no_holdout, batch_size=32, epochs=300, patience=5)
+    with th.no_grad():
+        prediction = model(data.observations, data.actions).normalized
+        target = model.target_normalizer.normalize(model._targets(data.observations, data.next_observations, data.rewards))
+        error = ((prediction - target) ** 2).mean(dim=-1).numpy()  # (members, rows)
+    for n in range(5):
+        in_bag, out_of_bag = counts[:, n] > 0, counts[:, n] == 0
+        assert error[n, out_of_bag].mean() > 2.0 * error[n, in_bag].mean()
 
 
 def test_decode_inverts_the_target_standardisation():

@@ -143,7 +143,8 @@ class UAMBRLSAC(SAC):
     :param action_noise: action noise type (None by default)
     :param replay_buffer_class: class of D_E
     :param replay_buffer_kwargs: keyword arguments of D_E
-    :param optimize_memory_usage: memory-efficient D_E
+    :param optimize_memory_usage: must be False: SB3's memory-efficient D_E overwrites the next
+        observation of every episode's last transition with the next reset observation
     :param n_steps: must be 1 (n-step returns are not defined for virtual transitions)
     :param ent_coef: entropy coefficient alpha (Table III fixes 0.005; "auto" learns it)
     :param target_update_interval: update the target network every ``target_update_interval`` steps
@@ -266,6 +267,13 @@ class UAMBRLSAC(SAC):
             model_learning_rate, model_batch_size, model_train_freq, model_epochs, model_holdout_ratio,
             model_patience, model_max_gradient_steps, model_noise_std, rollout_freq, n_rollouts, model_buffer_size,
         )  # fmt: skip
+        if optimize_memory_usage:
+            raise ValueError(
+                "UAMBRLSAC does not support optimize_memory_usage=True: SB3 then keeps each next observation in "
+                "the following row, which the next episode's reset observation overwrites, so the model would "
+                "learn 'last state -> next episode's first state' transitions (flagged terminal, time limits "
+                "included). Use optimize_memory_usage=False."
+            )
         if isinstance(policy, str):  # resolve here: SB3 refuses the string "CnnPolicy" for Dict observations
             policy = self._get_policy_from_name(policy)
         if n_steps != 1:
@@ -429,14 +437,8 @@ class UAMBRLSAC(SAC):
         assert buffer is not None
         n_rows = buffer.buffer_size if buffer.full else buffer.pos
         row_index = np.arange(n_rows)
-        rows: slice | np.ndarray = slice(0, n_rows)  # a slice keeps the arrays as views
-        if buffer.optimize_memory_usage:  # SB3 keeps next_obs in the next row (Box observations only)
-            if buffer.full:  # row `pos` pairs new and old data (SB3 never samples it either)
-                row_index = row_index[row_index != buffer.pos]
-            rows = row_index
-            next_obs = buffer.observations[(row_index + 1) % buffer.buffer_size]
-        else:
-            next_obs = select_rows(buffer.next_observations, rows)
+        rows = slice(0, n_rows)  # a slice keeps the arrays as views
+        next_obs = select_rows(buffer.next_observations, rows)  # optimize_memory_usage is refused in __init__
         n_transitions = len(row_index) * self.n_envs
 
         def flat(array: Any) -> Any:
