@@ -229,3 +229,18 @@ def test_cnn_policy_on_image_box():
     model.learn(40)
     assert isinstance(model.ensemble, ImageEnsembleModel) and not model.ensemble.is_dict
     assert model.model_buffer.size() > 0 and model.model_buffer.observations.dtype == np.uint8
+
+
+def test_virtual_images_are_pixels_that_resemble_the_real_next_image(block_model):
+    """decode() turns a prediction into a valid uint8-valued image close to the real next frame."""
+    model, _, _ = block_model
+    data = moving_block_data(n=32, seed=1)  # unseen rows
+    with th.no_grad():
+        prediction = model(data.observations, data.actions)
+        next_obs, _ = model.decode(data.observations, prediction.normalized.mean(dim=0))
+    image = next_obs["image"].numpy()
+    assert image.min() >= 0 and image.max() <= 255 and np.array_equal(image, np.round(image))
+    real = data.next_observations["image"].numpy()
+    error = np.abs(image - real).mean()
+    assert error < 0.25 * np.abs(real - real.mean()).mean()  # far better than the mean frame
+    assert np.abs(edge_column(image) - edge_column(real)).mean() < 3.0  # the edge is where it moved to

@@ -19,8 +19,9 @@ class UrbanEnv(UrbanDrivingEnv):
 
 
 class UrbanShiftedEnv(UrbanDrivingEnv):
-    """Scenario (b), test only: the same road, an unseen arrangement: the first car blocks the
-    *left* lane, a pedestrian crossing comes first, and the last car sits next to a pedestrian."""
+    """Scenario (b), test only: the same road, an unseen arrangement: a pedestrian comes first
+    (38 m), then cars at 60 m (right lane), 98 m and 140 m (both in the left lane, so the ego stays
+    right for two cars), and a pedestrian at 122 m between them; x_tar = 170 m."""
 
     @classmethod
     def default_config(cls) -> dict:

@@ -1,0 +1,209 @@
+"""Does σ² (eqs. 16-18) track the model's real error? Raw disagreement vs the calibrated σ² (not a test).
+
+Trains UAMBRLSAC (``uncertainty="calibrated"``, the default) and, at several points of training,
+measures the ensemble on real transitions it has never seen: the next ``--window`` transitions the
+agent collects after a refit (they reach D_E only after the model is measured on them), and before
+the first refit the untrained ensemble (normalisers fitted) on the first transitions of D_E. Per
+point, for the raw disagreement σ² and the calibrated one (raw × the factor fitted at that refit on
+D_E's holdout slots):
+
+* calibration (magnitude): mean σ² / mean squared error of the ensemble mean, in the same units
+  (data-std units; target [0.5, 2]);
+* discrimination (ranking): Spearman correlation between σ² and the per-transition one-step error
+  (the same for raw and calibrated: a global factor does not change a ranking), and for vector tasks
+  between σ² at the start and the error after ``--k`` open-loop steps along the real actions
+  (target ≥ 0.5);
+* k* (eq. 18) at those states with the policy's action, raw and calibrated (Fig. 9's shape:
+  ≤ 1 before the first refit, near ``k_base`` once the error is small).
+
+    python benchmarks/uncertainty_calibration.py --task pendulum --steps 3000
+    python benchmarks/uncertainty_calibration.py --task urban --steps 6000
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch as th
+from stable_baselines3.common.callbacks import BaseCallback
+
+import sb3_uambrl  # noqa: F401  (registers the driving ids)
+from sb3_uambrl import UAMBRLSAC
+from sb3_uambrl.experiments.driving_jobs import algorithm_kwargs, make_training_env
+from sb3_uambrl.models.ensemble_training import TransitionData
+from sb3_uambrl.uambrl.calibration import calibrate
+from sb3_uambrl.uambrl.truncation import adaptive_horizon
+
+
+def spearman(a: np.ndarray, b: np.ndarray) -> float:
+    """Spearman rank correlation (ties broken by order; enough for continuous values)."""
+    if len(a) < 3:
+        return float("nan")
+    ra, rb = np.argsort(np.argsort(a)), np.argsort(np.argsort(b))
+    return float(np.corrcoef(ra, rb)[0, 1])
+
+
+def stack(observations: list[Any]) -> Any:
+    if isinstance(observations[0], dict):
+        return {k: th.as_tensor(np.stack([o[k] for o in observations])) for k in observations[0]}
+    return th.as_tensor(np.stack(observations))
+
+
+class CalibrationProbe(BaseCallback):
+    """Collects the real transitions after chosen refits and measures the then-current ensemble on them."""
+
+    def __init__(self, starts: list[int], window: int, k: int) -> None:
+        super().__init__()
+        self.starts, self.window, self.k = sorted(starts), window, k
+        self.rows: list[dict] = []
+        self._pending: list[tuple] | None = None
+        self._chunks: list[dict] = []
+        self._episode = 0
+
+    def _on_training_start(self) -> None:
+        model = self.model
+        fit = model.fit_model
+
+        def fit_and_probe() -> None:
+            if model.model_fits == 0:
+                self.measure_untrained()
+            fit()
+
+        model.fit_model = fit_and_probe
+
+    def measure_untrained(self) -> None:
+        """Before the first refit: the fresh ensemble, normalisers fitted, on D_E (never trained on)."""
+        model = self.model
+        data, slots = model.real_transitions()
+        model.ensemble.fit_normalizers(data.observations, data.actions, data.next_observations, data.rewards)
+        factor = calibrate(model.ensemble, data.select(th.as_tensor(np.flatnonzero(model._holdout_slots[slots]))), model.model_noise_std**2).factor
+        episodes = np.cumsum(np.r_[0, model.replay_buffer.dones[: len(data) - 1, 0]]).astype(np.int64)
+        self.rows.append(self.summarize([self.measure(data, episodes, factor)], "before first refit"))
+
+    def _on_step(self) -> bool:
+        model = self.model
+        # a window opens right after a refit (the model is then fixed until the next one)
+        if self._pending is None and self.starts and model.model_fits > 0 and self.num_timesteps >= self.starts[0] \
+                and model._steps_since_model_fit == 0:
+            self.starts.pop(0)
+            self._pending, self._chunks = [], []
+        if self._pending is not None:
+            info = self.locals["infos"][0]
+            done = bool(self.locals["dones"][0])
+            next_obs = info["terminal_observation"] if done else _first(self.locals["new_obs"])
+            terminal = done and not info.get("TimeLimit.truncated", False)
+            self._pending.append((_first(model._last_obs), self.locals["buffer_actions"][0], next_obs,
+                                  float(self.locals["rewards"][0]), float(terminal), self._episode))
+            collected = len(self._pending) + sum(len(c["raw"]) for c in self._chunks)
+            refit_now = model._steps_since_model_fit + model.n_envs >= model.model_train_freq
+            if collected >= self.window or refit_now:  # measure this chunk with the model that saw none of it
+                self.measure_pending()
+                if collected >= self.window:
+                    self.rows.append(self.summarize(self._chunks, f"after refit {model.model_fits}"))
+                    self._pending = None
+        if self.locals["dones"][0]:
+            self._episode += 1
+        return True
+
+    def measure_pending(self) -> None:
+        obs, actions, next_obs, rewards, terminals, episodes = zip(*self._pending)
+        data = TransitionData(stack(list(obs)), th.as_tensor(np.stack(actions)), stack(list(next_obs)),
+                              th.as_tensor(rewards, dtype=th.float32), th.as_tensor(terminals))
+        self._chunks.append(self.measure(data, np.array(episodes), self.model.uncertainty_calibration))
+        self._pending = []
+
+    @th.no_grad()
+    def measure(self, data: TransitionData, episodes: np.ndarray, factor: float) -> dict:
+        """Per-transition raw σ², error, σ² at the policy's action and k-step pairs under the current model."""
+        model = self.model
+        ensemble = model.ensemble
+        prediction = ensemble(data.observations, data.actions)
+        raw = ensemble.uncertainty(prediction, model.model_noise_std**2).numpy()
+        error = ensemble.prediction_error(prediction, data.observations, data.next_observations, data.rewards).numpy()
+        policy_actions = model._rollout_action(data.observations)
+        raw_policy = ensemble.uncertainty(ensemble(data.observations, policy_actions), model.model_noise_std**2).numpy()
+        k_raw, k_error = self.kstep_errors(data, episodes, raw)
+        return {"raw": raw, "error": error, "raw_policy": raw_policy, "factor": np.full(len(raw), factor),
+                "k_raw": k_raw, "k_error": k_error}
+
+    def summarize(self, chunks: list[dict], label: str) -> dict:
+        model = self.model
+        c = {key: np.concatenate([chunk[key] for chunk in chunks]) for key in chunks[0]}
+        calibrated = c["factor"] * c["raw"]
+        k = lambda s2: float(adaptive_horizon(s2, model.k_base, model.omega, model.k_max).mean())  # noqa: E731
+        row = {
+            "label": label, "step": self.num_timesteps, "fits": model.model_fits, "n": len(c["error"]),
+            "error": float(c["error"].mean()), "raw_sigma2": float(c["raw"].mean()), "factor": float(c["factor"].mean()),
+            "ratio_raw": float(c["raw"].mean() / c["error"].mean()),
+            "ratio_calibrated": float(calibrated.mean() / c["error"].mean()),
+            "spearman_1step": spearman(c["raw"], c["error"]), "spearman_kstep": spearman(c["k_raw"], c["k_error"]),
+            "k_star_raw": k(c["raw_policy"]), "k_star_calibrated": k(c["factor"] * c["raw_policy"]),
+        }
+        print(" | ".join(f"{k}={v:.3g}" if isinstance(v, float) else f"{k}={v}" for k, v in row.items()), flush=True)
+        return row
+
+    @th.no_grad()
+    def kstep_errors(self, data: TransitionData, episodes: np.ndarray, raw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """σ² at each start and the error after k open-loop steps of the ensemble mean along the real
+        actions, in units of the states' std (vector states; empty for images)."""
+        empty = (np.zeros(0), np.zeros(0))
+        ensemble = self.model.ensemble
+        if isinstance(data.observations, dict) or len(episodes) <= self.k:
+            return empty
+        starts = np.array([t for t in range(len(episodes) - self.k) if episodes[t + self.k - 1] == episodes[t]])
+        if len(starts) == 0:
+            return empty
+        obs = data.observations[starts]
+        for step in range(self.k):
+            mean = ensemble(obs, data.actions[starts + step]).normalized.mean(dim=0)
+            obs, _ = ensemble.decode(obs, mean)
+        std = data.observations.float().std(dim=0).clamp_min(1e-6)
+        error = (((obs - data.next_observations[starts + self.k - 1].float()) / std) ** 2).mean(dim=-1).numpy()
+        return raw[starts], error
+
+
+def _first(batched: Any) -> Any:
+    if isinstance(batched, dict):
+        return {k: v[0] for k, v in batched.items()}
+    return batched[0]
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--task", choices=["pendulum", "urban"], default="pendulum")
+    parser.add_argument("--steps", type=int, default=3000)
+    parser.add_argument("--starts", type=int, nargs="+", default=None, help="env steps after which to measure")
+    parser.add_argument("--window", type=int, default=300, help="real transitions per measurement")
+    parser.add_argument("--k", type=int, default=5)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", default=None)
+    args = parser.parse_args()
+    th.set_num_threads(1)
+    if args.task == "pendulum":
+        model = UAMBRLSAC("MlpPolicy", "Pendulum-v1", learning_rate=1e-3, seed=args.seed)
+        starts = args.starts or [150, 300, 600, 1200, 2400]
+    else:
+        kwargs, wrappers = algorithm_kwargs("uambrl_sac", "uambrl/Urban-v0", args.seed, None)
+        model = UAMBRLSAC(env=make_training_env("uambrl/Urban-v0", wrappers, None, None), **kwargs)
+        starts = args.starts or [1000, 2000, 3000, 4000, 5000]
+    probe = CalibrationProbe(starts, args.window, args.k)
+    model.learn(args.steps, callback=probe)
+    out = Path(args.out or f"benchmarks/results/uncertainty_calibration_{args.task}_s{args.seed}.json")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps({"task": args.task, "steps": args.steps, "seed": args.seed, "rows": probe.rows}, indent=1))
+    print(f"\n| {args.task} | step | fits | error | raw σ² | factor | σ²/error raw | σ²/error calibrated | Spearman 1-step | Spearman {args.k}-step | k* raw | k* calibrated |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    for r in probe.rows:
+        print(f"| {r['label']} | {r['step']} | {r['fits']} | {r['error']:.3f} | {r['raw_sigma2']:.4f} | {r['factor']:.1f} "
+              f"| {r['ratio_raw']:.3f} | {r['ratio_calibrated']:.2f} | {r['spearman_1step']:.2f} | {r['spearman_kstep']:.2f} "
+              f"| {r['k_star_raw']:.2f} | {r['k_star_calibrated']:.2f} |")
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()

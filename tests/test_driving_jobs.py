@@ -1,0 +1,79 @@
+"""The driving job runner: a job writes one complete result file, is never re-run, and the summary
+table is built from result files alone."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from sb3_uambrl.experiments import driving_jobs
+from sb3_uambrl.experiments.driving_jobs import job_name, run_job, summarize
+
+SMOKE = {"learning_starts": 60, "buffer_size": 400, "batch_size": 16}
+UAMBRL_SMOKE = {**SMOKE, "model_train_freq": 60, "model_max_gradient_steps": 2, "model_batch_size": 16,
+                "n_rollouts": 8, "rollout_freq": 20, "model_buffer_size": 200, "uncertainty": "disagreement"}
+
+
+@pytest.fixture(scope="module")
+def smoke_results(tmp_path_factory):
+    out = tmp_path_factory.mktemp("driving")
+    paths = {}
+    for algo, params in (("sac", SMOKE), ("uambrl_sac", UAMBRL_SMOKE)):
+        paths[algo] = run_job(algo, "uambrl/Urban-v0", 0, 150, out, overrides=params,
+                              eval_freq=75, eval_episodes=1, final_episodes=1)
+    return out, paths
+
+
+def test_smoke_jobs_write_complete_result_files(smoke_results):
+    _, paths = smoke_results
+    for algo, path in paths.items():
+        assert path.name == job_name(algo, "uambrl/Urban-v0", 0, 150) + ".json"
+        result = json.loads(path.read_text())
+        assert result["job"]["algo"] == algo and result["job"]["steps"] == 150
+        episodes = result["episodes"]
+        assert episodes and all(set(e) >= {"step", "length", "objective", "shaped", "success", "progress", "cars_passed"} for e in episodes)
+        assert sum(e["length"] for e in episodes) <= 150 and episodes[-1]["step"] <= 150
+        assert [e["step"] for e in result["evals"]] == [75, 150]
+        final = result["final"]
+        for env_id in driving_jobs.URBAN_TESTS:
+            assert len(final[f"{env_id}|clean"]) == len(final[f"{env_id}|noise"]) == 1
+        trace = final[driving_jobs.STRAIGHT]["trace"]
+        assert len(trace["yaw_rate"]) == final[driving_jobs.STRAIGHT]["steps"] == len(trace["lateral_velocity"])
+        assert result["cpu_s"]["train_total"] > result["cpu_s"]["sac_updates"] > 0
+        assert result["hyperparams"]["gamma"] == 0.97  # the shipped YAML entry
+    model = json.loads(paths["uambrl_sac"].read_text())["model"]
+    assert model["refits"] and {"holdout_image_mse", "holdout_state_mse", "holdout_reward_mse", "sigma2"} <= set(model["refits"][0])
+    assert model["injections"] and sum(model["injections"][0]["k_star_counts"]) == 8
+    assert json.loads(paths["sac"].read_text())["model"]["refits"] == []
+
+
+def test_a_finished_job_is_not_run_again(smoke_results, monkeypatch):
+    out, paths = smoke_results
+    before = paths["sac"].read_bytes()
+
+    def fail(*args, **kwargs):
+        raise AssertionError("a job with a result file must not train")
+
+    monkeypatch.setattr(driving_jobs, "make_training_env", fail)
+    assert run_job("sac", "uambrl/Urban-v0", 0, 150, out, overrides=SMOKE) == paths["sac"]
+    assert paths["sac"].read_bytes() == before
+
+
+def fixture_result(algo: str, seed: int, progress: list[float]) -> dict:
+    episodes = [{"step": 100 * (i + 1), "length": 100, "objective": p, "shaped": 10 * p, "success": p >= 1.0,
+                 "crashed": p < 1.0, "progress": p, "cars_passed": 0} for i, p in enumerate(progress)]
+    return {"job": {"algo": algo, "env_id": "uambrl/Urban-v0", "seed": seed, "steps": 100 * len(progress), "tag": ""},
+            "episodes": episodes, "final": {"uambrl/Urban-v0|clean": [{"success": True}]},
+            "cpu_s": {"train_total": 10.0 if algo == "sac" else 15.0, "sac_updates": 8.0}}
+
+
+def test_summarize_prints_the_ratio_table_from_files():
+    slow = [0.1] * 30 + [0.5] * 10  # SAC: its last 10% of episodes (4) at 0.5
+    fast = [0.1] * 5 + [0.5] * 35
+    table = summarize([fixture_result("sac", 1, slow), fixture_result("uambrl_sac", 1, fast)], window=1)
+    assert "progress 0.500" in table
+    # SAC reaches 0.5 at episode 31, UA-MBRL at episode 6
+    assert "| sac | 1 | 4000 | 40 | 31 (3100)" in table and "| uambrl_sac | 1 | 4000 | 40 | 6 (600)" in table
+    assert table.strip().endswith(f"median episodes ratio SAC/uambrl_sac: {31 / 6:.2f}")
+    assert "| uambrl_sac | 1 | 5.17 |" in table and "| 1.50 |" in table  # CPU per step vs SAC
