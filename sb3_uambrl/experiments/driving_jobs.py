@@ -22,8 +22,8 @@ A result file holds:
   noise (std 10% of the control range, Fig. 7) — episode duration, success, progress — and one
   deterministic drive on ``uambrl/Straight-v0`` with its lateral position, lateral velocity and
   yaw-rate traces and their mean absolute values (Fig. 8);
-* ``model``: for UA-MBRL, per refit the holdout MSE of image, physical state and reward and the
-  ensemble's disagreement σ² (Fig. 4); per injection the k* distribution (eq. 18) and the number of
+* ``model``: for UA-MBRL, per refit the holdout MSE of image, physical state and reward, the
+  ensemble's raw disagreement σ² (Fig. 4), the squared error of its mean and the calibration factor; per injection the k* distribution (eq. 18) and the number of
   rollouts cut by uncertainty; k* and σ² at the spawn state at every episode's first step (Fig. 9);
 * ``cpu_s``: CPU seconds of the whole job and of SAC updates, model fits and rollouts (process
   time, measured the same way on both sides).
@@ -264,9 +264,11 @@ def holdout_diagnostics(model: UAMBRLSAC, max_rows: int = 256) -> dict[str, floa
     with th.no_grad():
         expanded = data.select(th.as_tensor(rows, device=model.device).unsqueeze(0).expand(model.ensemble_size, -1))
         _, parts = model.ensemble.loss(*expanded)
-        sigma2 = model.ensemble.uncertainty(model.ensemble(batch.observations, batch.actions))
+        prediction = model.ensemble(batch.observations, batch.actions)
+        sigma2 = model.ensemble.uncertainty(prediction, model.model_noise_std**2)
+        error = model.ensemble.prediction_error(prediction, batch.observations, batch.next_observations, batch.rewards)
     out = {f"holdout_{name}": float(value.mean()) for name, value in parts.items()}
-    out["sigma2"] = float(sigma2.mean())
+    out.update(sigma2=float(sigma2.mean()), error=float(error.mean()), calibration_factor=model.uncertainty_calibration)
     return out
 
 
