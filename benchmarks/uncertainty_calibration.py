@@ -17,7 +17,9 @@ D_E's holdout slots):
   ≤ 1 before the first refit, near ``k_base`` once the error is small).
 
     python benchmarks/uncertainty_calibration.py --task pendulum --steps 3000
-    python benchmarks/uncertainty_calibration.py --task urban --steps 6000
+    python benchmarks/uncertainty_calibration.py --task urban --steps 4400 --starts 1000 2000 3000 4000
+    python benchmarks/uncertainty_calibration.py --task urban --steps 4400 --starts 1000 2000 3000 4000 \
+        --params '{"model_kwargs": {"residual_image": true}}' --tag residual
 """
 
 from __future__ import annotations
@@ -181,21 +183,24 @@ def main() -> None:
     parser.add_argument("--window", type=int, default=300, help="real transitions per measurement")
     parser.add_argument("--k", type=int, default=5)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--params", type=json.loads, default=None, help="UAMBRLSAC arguments over the task's (JSON)")
+    parser.add_argument("--tag", default="", help="suffix of the result file")
     parser.add_argument("--out", default=None)
     args = parser.parse_args()
     th.set_num_threads(1)
     if args.task == "pendulum":
-        model = UAMBRLSAC("MlpPolicy", "Pendulum-v1", learning_rate=1e-3, seed=args.seed)
+        model = UAMBRLSAC("MlpPolicy", "Pendulum-v1", learning_rate=1e-3, seed=args.seed, **(args.params or {}))
         starts = args.starts or [150, 300, 600, 1200, 2400]
     else:
-        kwargs, wrappers = algorithm_kwargs("uambrl_sac", "uambrl/Urban-v0", args.seed, None)
+        kwargs, wrappers = algorithm_kwargs("uambrl_sac", "uambrl/Urban-v0", args.seed, args.params)
         model = UAMBRLSAC(env=make_training_env("uambrl/Urban-v0", wrappers, None, None), **kwargs)
         starts = args.starts or [1000, 2000, 3000, 4000, 5000]
     probe = CalibrationProbe(starts, args.window, args.k)
     model.learn(args.steps, callback=probe)
-    out = Path(args.out or f"benchmarks/results/uncertainty_calibration_{args.task}_s{args.seed}.json")
+    out = Path(args.out or f"benchmarks/results/uncertainty_calibration_{args.task}{'-' + args.tag if args.tag else ''}_s{args.seed}.json")
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"task": args.task, "steps": args.steps, "seed": args.seed, "rows": probe.rows}, indent=1))
+    out.write_text(json.dumps({"task": args.task, "steps": args.steps, "seed": args.seed, "params": args.params,
+                               "rows": probe.rows}, indent=1))
     print(f"\n| {args.task} | step | fits | error | raw σ² | factor | σ²/error raw | σ²/error calibrated | Spearman 1-step | Spearman {args.k}-step | k* raw | k* calibrated |")
     print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in probe.rows:

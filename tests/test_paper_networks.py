@@ -244,3 +244,28 @@ def test_virtual_images_are_pixels_that_resemble_the_real_next_image(block_model
     error = np.abs(image - real).mean()
     assert error < 0.25 * np.abs(real - real.mean()).mean()  # far better than the mean frame
     assert np.abs(edge_column(image) - edge_column(real)).mean() < 3.0  # the edge is where it moved to
+
+
+def test_residual_image_starts_from_the_current_frame(urban):
+    """residual_image=True: an untrained member predicts about the current frame (no change), so its
+    error on real driving transitions is far below the paper decoder's gray first guess."""
+    frames = []
+    obs, _ = urban.reset(seed=0)
+    for _ in range(17):
+        next_obs, reward, *_ = urban.step(np.zeros(1, np.float32))
+        frames.append((obs, next_obs, reward))
+        obs = next_obs
+    batch = {k: th.as_tensor(np.stack([f[0][k] for f in frames])) for k in ("image", "physical")}
+    next_batch = {k: th.as_tensor(np.stack([f[1][k] for f in frames])) for k in ("image", "physical")}
+    data = TransitionData(batch, th.zeros(len(frames), 1), next_batch, th.as_tensor([f[2] for f in frames], dtype=th.float32), th.zeros(len(frames)))
+    errors = {}
+    for residual in (False, True):
+        model = ImageEnsembleModel(urban.observation_space, urban.action_space, ensemble_size=2, seed=0, residual_image=residual)
+        model.fit_normalizers(data.observations, data.actions, data.next_observations, data.rewards)
+        with th.no_grad():
+            prediction = model(data.observations, data.actions)
+            image, _ = model.decode(data.observations, prediction.normalized[0])
+        errors[residual] = np.abs(image["image"].numpy() - next_batch["image"].numpy()).mean()
+        if residual:
+            assert np.abs(image["image"].numpy() - batch["image"].numpy()).mean() < 8.0  # about the current frame
+    assert errors[True] < 0.25 * errors[False]

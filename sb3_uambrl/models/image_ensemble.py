@@ -19,7 +19,11 @@ Choices where the paper is silent or inconsistent (also in the README):
 - Combining physical and action embeddings: elementwise product, the multiplicative action
   conditioning of the action-conditioned video prediction the paper builds on (its ref. [25]).
 - Targets: the next image in [0, 1] (sigmoid output), the standardised change of the physical state,
-  the standardised reward.
+  the standardised reward. ``residual_image=True`` (ours, off by default) adds the logit of the
+  current image to the decoder's output, so an untrained member predicts "no change" instead of a
+  gray frame: at 20 Hz the view moves by about one pixel per step, so the current frame is a far
+  better first guess than the decoder's (untrained Urban-v0 models: squared error 9.8 data-std
+  units without it, see ``benchmarks/uncertainty_calibration.py``).
 - Uncertainty (eq. 16) on a normalised scale: the image group is divided by the real images' mean
   per-pixel std, physical and reward by their std; sigma^2 is the mean of the three groups' mean
   variances, so 4096 pixels do not drown the 3 physical states and the reward.
@@ -42,6 +46,8 @@ from sb3_uambrl.models.vector_ensemble import EnsemblePrediction
 from sb3_uambrl.models.uncertainty import ensemble_mean_variance
 
 IMAGE_SIZE = 64
+#: pixels are clamped to [eps, 1 - eps] before their logit (residual_image): 0 and 255 stay finite
+RESIDUAL_EPS = 0.005
 
 
 class ImageMember(nn.Module):
@@ -129,6 +135,8 @@ class ImageEnsembleModel(nn.Module):
     :param learn_termination: add a termination head
     :param image_key: key of the image in a Dict observation
     :param physical_key: key of the physical state in a Dict observation
+    :param residual_image: predict the next image's logits as the current image's logits plus the
+        decoder output (ours; the paper's Table I decodes the frame outright)
     :param member_kwargs: further :class:`ImageMember` arguments (layer sizes)
     """
 
@@ -141,9 +149,11 @@ class ImageEnsembleModel(nn.Module):
         learn_termination: bool = True,
         image_key: str = "image",
         physical_key: str = "physical",
+        residual_image: bool = False,
         **member_kwargs,
     ) -> None:
         super().__init__()
+        self.residual_image = bool(residual_image)
         self.is_dict = isinstance(observation_space, spaces.Dict)
         if self.is_dict and not {image_key, physical_key} <= set(observation_space.spaces):
             raise ValueError(f"ImageEnsembleModel needs Dict keys {image_key!r} and {physical_key!r}, got {observation_space}")
@@ -248,7 +258,10 @@ class ImageEnsembleModel(nn.Module):
         shared = image.dim() == 4  # (B, C, H, W): the same batch for every member
         image = image.float() / 255.0
         physical = self.physical_normalizer.normalize(physical)
-        return self._run_members(image, physical, actions.float(), shared)
+        image_logits, *rest = self._run_members(image, physical, actions.float(), shared)
+        if self.residual_image:  # the decoder predicts the change of the frame, in logit space
+            image_logits = image_logits + th.logit(image.clamp(RESIDUAL_EPS, 1.0 - RESIDUAL_EPS))
+        return (image_logits, *rest)
 
     def _normalized(self, image_logits: th.Tensor, physical: th.Tensor, reward: th.Tensor) -> th.Tensor:
         """Concatenate [image / image_scale, physical, reward] into the (..., D) standardised vector."""
