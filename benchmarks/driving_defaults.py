@@ -37,6 +37,7 @@ from stable_baselines3 import SAC
 from stable_baselines3.common.callbacks import BaseCallback
 
 import sb3_uambrl  # noqa: F401  (registers the driving ids)
+from sb3_uambrl.experiments.driving_jobs import cars_passed
 from sb3_uambrl.uambrl.policies import PaperCnnExtractor
 
 ENV_ID = "uambrl/Urban-v0"
@@ -54,11 +55,6 @@ COMMON: dict[str, Any] = dict(batch_size=64, gamma=0.97, tau=0.005, buffer_size=
 
 
 POLICY_KWARGS: dict[str, Any] = dict(features_extractor_class=PaperCnnExtractor, net_arch=dict(pi=[64], qf=[64, 64]))
-
-
-def cars_passed(x_ego: float, car_xs: list[float], margin: float = 5.0) -> int:
-    """Number of parked cars whose centre the ego's centre has passed by ``margin`` metres."""
-    return sum(x_ego > x + margin for x in car_xs)
 
 
 class DrivingProgress(BaseCallback):

@@ -56,6 +56,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 
 import sb3_uambrl  # noqa: F401  (registers the driving ids)
 from sb3_uambrl.uambrl import UAMBRLSAC
+from sb3_uambrl.uambrl.calibration import calibrate
 from sb3_uambrl.wrappers import make_shaped_env
 from sb3_uambrl.zoo import hyperparams_file
 
@@ -119,9 +120,9 @@ def algorithm_kwargs(algo: str, env_id: str, seed: int, overrides: dict | None) 
 
 
 # ---------------------------------------------------------------------------------- measurement
-def cars_passed(info: dict, car_xs: list[float], margin: float = 5.0) -> int:
+def cars_passed(x_ego: float, car_xs: list[float], margin: float = 5.0) -> int:
     """Parked cars whose centre the ego's centre has passed by ``margin`` metres."""
-    return int(sum(info["x_ego"] > x + margin for x in car_xs))
+    return int(sum(x_ego > x + margin for x in car_xs))
 
 
 def drive(model: BaseAlgorithm | None, env: gym.Env, seed: int, noise_std: float = 0.0,
@@ -218,7 +219,7 @@ class JobRecorder(BaseCallback):
                 "objective": round(self._objective, 4), "shaped": round(self._shaped, 4),
                 "success": bool(info["success"]), "crashed": bool(info["crashed"]),
                 "progress": round((info["x_ego"] - self.x0) / (self.x_tar - self.x0), 4),
-                "cars_passed": cars_passed(info, self.car_xs),
+                "cars_passed": cars_passed(info["x_ego"], self.car_xs),
             })
             self._objective = self._shaped = 0.0
             self._length = 0
@@ -260,15 +261,12 @@ def holdout_diagnostics(model: UAMBRLSAC, max_rows: int = 256) -> dict[str, floa
     rows = np.flatnonzero(model._holdout_slots[slots])[:max_rows]
     if len(rows) == 0:
         return {}
-    batch = data.select(th.as_tensor(rows, device=model.device))
+    index = th.as_tensor(rows, device=model.device)
     with th.no_grad():
-        expanded = data.select(th.as_tensor(rows, device=model.device).unsqueeze(0).expand(model.ensemble_size, -1))
-        _, parts = model.ensemble.loss(*expanded)
-        prediction = model.ensemble(batch.observations, batch.actions)
-        sigma2 = model.ensemble.uncertainty(prediction, model.model_noise_std**2)
-        error = model.ensemble.prediction_error(prediction, batch.observations, batch.next_observations, batch.rewards)
+        _, parts = model.ensemble.loss(*data.select(index.unsqueeze(0).expand(model.ensemble_size, -1)))
+    calibration = calibrate(model.ensemble, data.select(index), model.model_noise_std**2)
     out = {f"holdout_{name}": float(value.mean()) for name, value in parts.items()}
-    out.update(sigma2=float(sigma2.mean()), error=float(error.mean()), calibration_factor=model.uncertainty_calibration)
+    out.update(sigma2=calibration.disagreement, error=calibration.error, calibration_factor=model.uncertainty_calibration)
     return out
 
 
