@@ -48,7 +48,8 @@ class PendulumOracleEnsemble(nn.Module):
     def uncertainty(self, prediction: EnsemblePrediction, member_variance: float = 0.0) -> th.Tensor:
         return th.zeros(prediction.normalized.shape[1], device=prediction.normalized.device)
 
-    def prediction_error(self, prediction: EnsemblePrediction, obs: th.Tensor, next_obs: th.Tensor, rewards: th.Tensor) -> th.Tensor:
+    def prediction_error(self, prediction: EnsemblePrediction, obs: th.Tensor, next_obs: th.Tensor, rewards: th.Tensor,
+                         terminals: th.Tensor | None = None) -> th.Tensor:
         return th.zeros(len(obs), device=obs.device)  # exact
 
     def decode(self, obs: th.Tensor, normalized: th.Tensor) -> tuple[th.Tensor, th.Tensor]:

@@ -82,7 +82,7 @@ class CalibrationProbe(BaseCallback):
         """Before the first refit: the fresh ensemble, normalisers fitted, on D_E (never trained on)."""
         model = self.model
         data, slots = model.real_transitions()
-        model.ensemble.fit_normalizers(data.observations, data.actions, data.next_observations, data.rewards)
+        model.ensemble.fit_normalizers(*data)
         factor = calibrate(model.ensemble, data.select(th.as_tensor(np.flatnonzero(model._holdout_slots[slots]))), model.model_noise_std**2).factor
         episodes = np.cumsum(np.r_[0, model.replay_buffer.dones[: len(data) - 1, 0]]).astype(np.int64)
         self.rows.append(self.summarize([self.measure(data, episodes, factor)], "before first refit"))
@@ -126,7 +126,8 @@ class CalibrationProbe(BaseCallback):
         ensemble = model.ensemble
         prediction = ensemble(data.observations, data.actions)
         raw = ensemble.uncertainty(prediction, model.model_noise_std**2).numpy()
-        error = ensemble.prediction_error(prediction, data.observations, data.next_observations, data.rewards).numpy()
+        error = ensemble.prediction_error(prediction, data.observations, data.next_observations, data.rewards,
+                                          terminals=data.terminals).numpy()
         policy_actions = model._rollout_action(data.observations)
         raw_policy = ensemble.uncertainty(ensemble(data.observations, policy_actions), model.model_noise_std**2).numpy()
         k_raw, k_error = self.kstep_errors(data, episodes, raw)
@@ -139,10 +140,17 @@ class CalibrationProbe(BaseCallback):
         ensemble = self.model.ensemble
         if not hasattr(ensemble, "group_names"):
             return {}
-        errors = ensemble.prediction_error(prediction, data.observations, data.next_observations, data.rewards, by_group=True)
+        errors = ensemble.prediction_error(prediction, data.observations, data.next_observations, data.rewards, by_group=True,
+                                           terminals=data.terminals)
         _, predicted_reward = ensemble.decode(data.observations, prediction.normalized.mean(dim=0))
+        ended = np.zeros(len(data), dtype=np.float32)
+        if prediction.terminal_logits is not None:  # the chance that a rollout's drawn member ends the step
+            ended = (prediction.terminal_logits > 0).float().mean(dim=0).numpy()
+        if prediction.terminal_rewards is not None:  # what a virtual step costs where it ends
+            terminal = data.terminals.numpy() > 0.5
+            predicted_reward = np.where(terminal, prediction.terminal_rewards.mean(dim=0).numpy(), predicted_reward.numpy())
         return {**{f"error_{name}": values.numpy() for name, values in zip(ensemble.group_names(), errors)},
-                "reward_true": data.rewards.numpy(), "reward_predicted": predicted_reward.numpy()}
+                "reward_true": data.rewards.numpy(), "reward_predicted": np.asarray(predicted_reward), "predicted_end": ended}
 
     def summarize(self, chunks: list[dict], label: str) -> dict:
         model = self.model
@@ -167,6 +175,8 @@ class CalibrationProbe(BaseCallback):
             row["terminal_reward_predicted"] = float(c["reward_predicted"][c["terminal"]].mean())
             row["nonterminal_reward_true"] = float(c["reward_true"][~c["terminal"]].mean())
             row["nonterminal_reward_predicted"] = float(c["reward_predicted"][~c["terminal"]].mean())
+            row["terminal_predicted_end"] = float(c["predicted_end"][c["terminal"]].mean())  # crashes the model ends
+            row["nonterminal_predicted_end"] = float(c["predicted_end"][~c["terminal"]].mean())
         for key in [key for key in c if key.startswith("error_")]:  # the image model's groups
             row[key] = float(c[key].mean())
             row[f"{key}_nonterminal"] = float(c[key][~c["terminal"]].mean())

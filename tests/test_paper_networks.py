@@ -59,8 +59,9 @@ def test_image_member_layers_match_table_i(urban):
     assert member.next_physical.out_features == 3
     assert [l.out_features for l in layers(member.reward_head, nn.Linear)] == [512, 128, 1]
     assert [c.padding for c in convs] == [(0, 0)] * 4 and member.seed_shapes == [(2, 2)] and member.crops == [(0, 0)]
-    (image_logits,), physical, reward, terminal = member([th.zeros(2, 1, 64, 64)], th.zeros(2, 3), th.zeros(2, 1))
+    (image_logits,), physical, reward, terminal, terminal_reward = member([th.zeros(2, 1, 64, 64)], th.zeros(2, 3), th.zeros(2, 1))
     assert image_logits.shape == (2, 1, 64, 64) and physical.shape == (2, 3) and reward.shape == (2,)
+    assert terminal.shape == terminal_reward.shape == (2,) and member.termination_head.out_features == 2
 
 
 def test_batched_image_members_equal_looped_members(urban):
@@ -71,7 +72,7 @@ def test_batched_image_members_equal_looped_members(urban):
     batched = model(obs, actions).normalized
     for n in range(3):
         member = model.member(n)
-        image_logits, physical, reward, _ = member([obs["image"] / 255.0], model.physical_normalizer.normalize(obs["physical"]), actions)
+        image_logits, physical, reward, *_ = member([obs["image"] / 255.0], model.physical_normalizer.normalize(obs["physical"]), actions)
         looped = model._normalized(image_logits, physical, reward)
         assert th.allclose(batched[n], looped, atol=1e-5)
     assert not th.allclose(batched[0], batched[1])  # members start from different seeds
@@ -83,15 +84,16 @@ def test_member_specific_batches_and_gradients_equal_looped_members(urban):
     generator = th.Generator().manual_seed(1)
     obs = {"image": th.randint(0, 256, (3, 2, 1, 64, 64), generator=generator).float(), "physical": th.randn(3, 2, 3, generator=generator)}
     actions = th.rand(3, 2, 1, generator=generator) * 2 - 1
-    image_logits, physical, reward, terminal = model._raw_outputs(obs, actions)
-    (image_logits[0].square().mean() + physical.square().mean() + reward.square().mean() + terminal.square().mean()).backward()
+    image_logits, physical, reward, terminal, terminal_reward = model._raw_outputs(obs, actions)
+    batched_outputs = (image_logits[0], physical, reward, terminal, terminal_reward)
+    sum(output.square().mean() for output in batched_outputs).backward()
     for n in range(3):
         member = model.member(n)
         outputs = member([obs["image"][n] / 255.0], model.physical_normalizer.normalize(obs["physical"][n]), actions[n])
         outputs = (outputs[0][0], *outputs[1:])
-        for batched_output, looped_output in zip((image_logits[0], physical, reward, terminal), outputs):
+        for batched_output, looped_output in zip(batched_outputs, outputs, strict=True):
             assert th.allclose(batched_output[n], looped_output, atol=1e-5)
-        (outputs[0].square().mean() / 3 + outputs[1].square().mean() / 3 + outputs[2].square().mean() / 3 + outputs[3].square().mean() / 3).backward()
+        sum(output.square().mean() / 3 for output in outputs).backward()
         for name, parameter in member.named_parameters():
             batched_grad = model.member_parameters[name.replace(".", ":")].grad[n]
             assert th.allclose(batched_grad, parameter.grad, atol=1e-5, rtol=1e-4), name

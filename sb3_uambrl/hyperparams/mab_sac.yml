@@ -45,6 +45,8 @@ uambrl/Urban-v0: &driving
   model_batch_size: 128
   model_train_freq: 1000
   model_max_gradient_steps: 50
+  model_kwargs:
+    residual_image: true  # as uambrl_sac.yml: the decoder predicts the frame's change
   # Fig. 5: MAB-SAC (1) with 5-step rollouts (2: -params rollout_horizon:10); 4 rollouts from the
   # current state every step (~20 image-model predictions per step)
   rollout_horizon: 5

@@ -48,12 +48,15 @@ uambrl/Urban-v0: &driving
   # sized for the image ensemble's cost on a CPU (~0.8 s per batched refit step, README's
   # ensemble_throughput table): a refit of at most 50 steps per 1000 env steps, 64 rollouts every
   # 25 steps; not in the paper, and not tuned for learning
-  # sigma^2 is calibrated to the holdout error (the default `uncertainty: calibrated`): at this
-  # budget the paper's image model stays worse than the data's mean in 4400 steps, so k* = 0 (no
-  # rollouts; README "Uncertainty calibration"); `model_kwargs: {residual_image: true}` lowers its
-  # error 4-7x; `uncertainty: disagreement` is the paper's raw eq. (16)
+  # sigma^2 is calibrated to the holdout error (the default `uncertainty: calibrated`;
+  # `uncertainty: disagreement` is the paper's raw eq. (16)). The decoder predicts the frame's change
+  # (`residual_image`, ours): Table I's decoder (`-params model_kwargs:"dict(residual_image=False)"`)
+  # stays worse than the data's mean in 4400 steps, so k* = 0 and no rollouts; the residual one has a
+  # 4-7x lower error (README "Uncertainty calibration")
   model_train_freq: 1000
   model_max_gradient_steps: 50
+  model_kwargs:
+    residual_image: true
   n_rollouts: 64
   rollout_freq: 25
   model_buffer_size: 50000

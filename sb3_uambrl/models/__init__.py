@@ -3,10 +3,10 @@
 An ensemble model used by :class:`sb3_uambrl.UAMBRLSAC` provides:
 
 - ``ensemble_size``;
-- ``fit_normalizers(obs, actions, next_obs, rewards)`` on real data;
+- ``fit_normalizers(obs, actions, next_obs, rewards, terminals)`` on real data;
 - ``forward(obs, actions) -> EnsemblePrediction`` for all members in one call;
 - ``uncertainty(prediction, member_variance) -> (B,)``, the standardised sigma^2 of eq. (16);
-- ``prediction_error(prediction, obs, next_obs, rewards) -> (B,)``, the squared error of the
+- ``prediction_error(prediction, obs, next_obs, rewards, terminals=None) -> (B,)``, the squared error of the
   ensemble mean in the same units (what calibrates sigma^2, :mod:`sb3_uambrl.uambrl.calibration`);
 - ``decode(obs, normalized) -> (next_obs, reward)`` for one chosen prediction per row;
 - ``loss(obs, actions, next_obs, rewards, terminals) -> (per-member loss, parts)`` on

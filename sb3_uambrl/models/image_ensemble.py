@@ -24,6 +24,16 @@ Choices where the paper is silent or inconsistent (also in the README):
   gray frame: at 20 Hz the view moves by about one pixel per step, so the current frame is a far
   better first guess than the decoder's (untrained Urban-v0 models: squared error 9.8 data-std
   units without it, see ``benchmarks/uncertainty_calibration.py``).
+- Terminal-aware reward (ours; the paper has one reward head and no termination): eq. (27)'s
+  reward is heavy-tailed, a crash costs about -19 where a continuing step earns about 1 (std 0.11
+  over continuing steps, 1.06 over all), and one regression head fitted to both predicts crashes at
+  -5..+1 (``benchmarks/uncertainty_calibration.py``), so virtual crashes teach SAC that crashing is
+  cheap. With a termination head, Table I's reward head regresses the reward of *continuing*
+  transitions only (standardised by their own statistics) and the termination head has a second
+  output, the reward of a *terminal* transition, fitted on the terminal rows only (centred on their
+  mean, in units of the std of all rewards). A virtual step that the termination decision ends takes
+  the terminal reward (:attr:`EnsemblePrediction.terminal_rewards`); sigma^2 and the error cover the
+  continuation reward, as rollouts only continue through continuing steps.
 - Uncertainty (eq. 16) on a normalised scale: the image group is divided by the real images' mean
   per-pixel std, physical and reward by their std; sigma^2 is the mean of the three groups' mean
   variances, so 4096 pixels do not drown the 3 physical states and the reward.
@@ -111,7 +121,8 @@ class ImageMember(nn.Module):
     :param decoder_strides: Table I deconvolution strides [1, 2, 2, 2]
     :param embedding_dim: Table I physical and action embeddings (512)
     :param reward_hidden: Table I reward head hidden widths [512, 128] (then 1)
-    :param learn_termination: add a termination logit head
+    :param learn_termination: add a termination head: the logit of "next state is terminal" and the
+        standardised reward of a terminal transition (module docstring)
     """
 
     def __init__(
@@ -169,7 +180,7 @@ class ImageMember(nn.Module):
         for width_in, width_out in zip(widths[:-1], widths[1:]):
             reward_layers += [nn.Linear(width_in, width_out), nn.ReLU()]
         self.reward_head = nn.Sequential(*reward_layers, nn.Linear(widths[-1], 1))
-        self.termination_head = nn.Linear(posterior_dim, 1) if learn_termination else None
+        self.termination_head = nn.Linear(posterior_dim, 2) if learn_termination else None  # logit, terminal reward
 
     def crop(self, index: int, maps: th.Tensor) -> th.Tensor:
         """The centre H x W of decoder ``index``'s output (all of it at Table I's 64x64)."""
@@ -181,7 +192,8 @@ class ImageMember(nn.Module):
         """:param images: one ``(B, C, H, W)`` tensor in [0, 1] per image input; ``physical``, ``action``
             standardised / [-1, 1]
         :return: next-image logits per image input ``[(B, C_pred, H, W)]``, standardised physical
-            change ``(B, P)``, standardised reward ``(B,)``, termination logit ``(B,)`` (zeros without the head)"""
+            change ``(B, P)``, standardised (continuation) reward ``(B,)``, termination logit and
+            standardised terminal reward ``(B,)`` each (zeros without the head)"""
         code = self.physical_embedding(physical) * self.action_embedding(action)  # ref. [25]: multiplicative
         posterior = th.cat([encoder(image) for encoder, image in zip(self.encoders, images)] + [code], dim=1)  # Fig. 2
         image_logits = []
@@ -189,8 +201,8 @@ class ImageMember(nn.Module):
             seed = decoder_input(posterior).view(-1, self.decoder_seed_channels, *self.seed_shapes[index])
             image_logits.append(self.crop(index, decoder(seed)))
         reward = self.reward_head(posterior).squeeze(-1)
-        terminal = self.termination_head(posterior).squeeze(-1) if self.termination_head is not None else reward * 0
-        return image_logits, self.next_physical(code), reward, terminal
+        terminal = self.termination_head(posterior) if self.termination_head is not None else th.zeros_like(reward).unsqueeze(-1).expand(-1, 2)
+        return image_logits, self.next_physical(code), reward, terminal[..., 0], terminal[..., 1]
 
 
 class ImageEnsembleModel(nn.Module):
@@ -261,7 +273,8 @@ class ImageEnsembleModel(nn.Module):
         stacked, _ = stack_module_state(members)
         self.member_parameters = nn.ParameterDict({name.replace(".", ":"): nn.Parameter(value) for name, value in stacked.items()})
         self.physical_normalizer = Normalizer(max(self.physical_dim, 1))
-        self.target_normalizer = Normalizer(max(self.physical_dim, 1) + 1)  # physical change, reward
+        self.target_normalizer = Normalizer(max(self.physical_dim, 1) + 1)  # physical change, (continuation) reward
+        self.terminal_reward_normalizer = Normalizer(1)  # reward of terminal transitions (module docstring)
         self.register_buffer("image_scale", th.ones(()))  # mean per-pixel std of real images, in [0, 1] units
         self.pixel_counts = [int(np.prod(shape)) for shape in self.predicted_shapes]
         self.n_pixels = sum(self.pixel_counts)
@@ -319,10 +332,11 @@ class ImageEnsembleModel(nn.Module):
             image_logits.append(maps.reshape(batch, size, *self.predicted_shapes[index]).transpose(0, 1))
         reward = self._dense(template.reward_head, "reward_head", posterior, params).squeeze(-1)
         if template.termination_head is not None:
-            terminal = self._dense(template.termination_head, "termination_head", posterior, params).squeeze(-1)
+            terminal = self._dense(template.termination_head, "termination_head", posterior, params)
         else:
-            terminal = reward * 0
-        return image_logits, self._dense(template.next_physical, "next_physical", code, params), reward, terminal
+            terminal = th.zeros_like(reward).unsqueeze(-1).expand(-1, -1, 2)
+        physical_change = self._dense(template.next_physical, "next_physical", code, params)
+        return image_logits, physical_change, reward, terminal[..., 0], terminal[..., 1]
 
     @staticmethod
     def _grouped(layers: nn.Sequential, prefix: str, x: th.Tensor, params: dict[str, th.Tensor], first_groups: int) -> th.Tensor:
@@ -375,19 +389,39 @@ class ImageEnsembleModel(nn.Module):
 
     # ------------------------------------------------------------------ the ensemble-model interface
     @th.no_grad()
-    def fit_normalizers(self, obs, actions: th.Tensor, next_obs, rewards: th.Tensor) -> None:
-        """Statistics of the real data: physical states, their changes, rewards, pixel spread."""
+    def fit_normalizers(self, obs, actions: th.Tensor, next_obs, rewards: th.Tensor, terminals: th.Tensor | None = None) -> None:
+        """Statistics of the real data: physical states, their changes, rewards, pixel spread; with
+        ``terminals`` and a termination head, the continuation reward's from the continuing rows and the
+        terminal reward's from the terminal rows (module docstring)."""
         _, physical = self._split_obs(obs)
         _, next_physical = self._split_obs(next_obs)
+        rewards = rewards.float().reshape(-1)
         self.physical_normalizer.fit(physical)
-        self.target_normalizer.fit(th.cat([next_physical - physical, rewards.float().reshape(-1, 1)], dim=1))
+        self.target_normalizer.fit(th.cat([next_physical - physical, rewards.unsqueeze(1)], dim=1))
+        self.terminal_reward_normalizer.fit(rewards.unsqueeze(1))
+        terminal = self._terminal_rows(terminals, rewards)
+        if terminal.any() and (~terminal).any():
+            continuing = rewards[~terminal]
+            self.target_normalizer.mean[-1] = continuing.mean()
+            self.target_normalizer.std[-1] = continuing.std(unbiased=False).clamp_min(self.target_normalizer.min_std)
+            self.terminal_reward_normalizer.mean.fill_(float(rewards[terminal].mean()))  # unit: the std of all rewards
         rows = th.randperm(len(rewards), device=rewards.device)[:4096]
         sample = self._target_pixels({key: value[rows] for key, value in next_obs.items()} if self.is_dict else next_obs[rows])
         self.image_scale.copy_(sample.std(dim=0, unbiased=False).mean().clamp_min(1e-3))
 
+    def _terminal_rows(self, terminals: th.Tensor | None, rewards: th.Tensor) -> th.Tensor:
+        """Rows whose reward the terminal head models (none without the head or the flags)."""
+        if terminals is None or not self.learn_termination:
+            return th.zeros(rewards.shape, dtype=th.bool, device=rewards.device)
+        return terminals.reshape(rewards.shape) > 0.5
+
     def forward(self, obs, actions: th.Tensor) -> EnsemblePrediction:
-        image_logits, physical, reward, terminal = self._raw_outputs(obs, actions)
-        return EnsemblePrediction(self._normalized(image_logits, physical, reward), terminal if self.learn_termination else None)
+        image_logits, physical, reward, terminal_logits, terminal_reward = self._raw_outputs(obs, actions)
+        normalized = self._normalized(image_logits, physical, reward)
+        if not self.learn_termination:
+            return EnsemblePrediction(normalized, None)
+        terminal_rewards = self.terminal_reward_normalizer.denormalize(terminal_reward.unsqueeze(-1)).squeeze(-1)
+        return EnsemblePrediction(normalized, terminal_logits, terminal_rewards)
 
     def group_names(self) -> list[str]:
         """Names of the output groups sigma^2 and the error average over (physical only with vector keys)."""
@@ -414,13 +448,20 @@ class ImageEnsembleModel(nn.Module):
         _, next_physical = self._split_obs(next_obs)
         return self.target_normalizer.normalize(th.cat([next_physical - physical, rewards.float().unsqueeze(-1)], dim=-1))
 
-    def prediction_error(self, prediction: EnsemblePrediction, obs, next_obs, rewards: th.Tensor, by_group: bool = False) -> th.Tensor:
+    def prediction_error(self, prediction: EnsemblePrediction, obs, next_obs, rewards: th.Tensor, by_group: bool = False,
+                         terminals: th.Tensor | None = None) -> th.Tensor:
         """Squared error of the ensemble mean (eq. 15) per row, in the units of :meth:`uncertainty` (``(B,)``;
-        ``by_group``: per group of :meth:`group_names`, ``(G, B)``)."""
+        ``by_group``: per group of :meth:`group_names`, ``(G, B)``). With ``terminals``, the reward of a
+        terminal row is scored against the terminal-reward output, in its own units."""
         change = self._change_target(obs, next_obs, rewards)
         n_change = prediction.normalized.shape[-1] - self.n_pixels  # no vector keys: the reward alone
         target = th.cat([self._target_pixels(next_obs) / self.image_scale, change[..., change.shape[-1] - n_change :]], dim=-1)
         squared = (prediction.normalized.mean(dim=0) - target) ** 2
+        terminal = self._terminal_rows(terminals, rewards.float())
+        if terminal.any():
+            normalize = lambda r: self.terminal_reward_normalizer.normalize(r.unsqueeze(-1)).squeeze(-1)  # noqa: E731
+            terminal_error = (normalize(prediction.terminal_rewards.mean(dim=0)) - normalize(rewards.float())) ** 2
+            squared[..., -1] = th.where(terminal, terminal_error, squared[..., -1])
         return self._group_means(squared) if by_group else self._group_mean(squared)
 
     def decode(self, obs, normalized: th.Tensor) -> tuple[dict[str, th.Tensor] | th.Tensor, th.Tensor]:
@@ -448,19 +489,25 @@ class ImageEnsembleModel(nn.Module):
         return {key: next_obs[key] for key in obs}, reward
 
     def loss(self, obs, actions: th.Tensor, next_obs, rewards: th.Tensor, terminals: th.Tensor) -> tuple[th.Tensor, dict[str, th.Tensor]]:
-        """Eq. (4) per member on ``(N, B, ...)`` batches: image, physical and reward MSE (+ BCE)."""
-        image_logits, physical_change, reward, terminal = self._raw_outputs(obs, actions)
+        """Eq. (4) per member on ``(N, B, ...)`` batches: image, physical and reward MSE (+ BCE); with the
+        termination head the reward MSE covers the continuing rows and ``terminal_reward_mse`` the terminal ones."""
+        image_logits, physical_change, reward, terminal_logits, terminal_reward = self._raw_outputs(obs, actions)
         target = self._change_target(obs, next_obs, rewards)
         predicted = th.cat([th.sigmoid(logits).flatten(-3) for logits in image_logits], dim=-1)
+        terminal = self._terminal_rows(terminals, rewards.float()).float()
+        continuing = 1.0 - terminal
+        masked_mean = lambda values, mask: (values * mask).sum(dim=1) / mask.sum(dim=1).clamp_min(1.0)  # noqa: E731
         parts = {
             "image_mse": ((predicted - self._target_pixels(next_obs)) ** 2).mean(dim=(1, 2)),
-            "reward_mse": ((reward - target[..., -1]) ** 2).mean(dim=1),
+            "reward_mse": masked_mean((reward - target[..., -1]) ** 2, continuing),
         }
         total = parts["image_mse"] / self.image_scale**2 + parts["reward_mse"]
         if self.physical_dim:
             parts["state_mse"] = ((physical_change - target[..., :-1]) ** 2).mean(dim=(1, 2))
             total = total + parts["state_mse"]
         if self.learn_termination:
-            parts["terminal_bce"] = F.binary_cross_entropy_with_logits(terminal, terminals.float(), reduction="none").mean(dim=1)
-            total = total + parts["terminal_bce"]
+            parts["terminal_bce"] = F.binary_cross_entropy_with_logits(terminal_logits, terminals.float(), reduction="none").mean(dim=1)
+            terminal_target = self.terminal_reward_normalizer.normalize(rewards.float().unsqueeze(-1)).squeeze(-1)
+            parts["terminal_reward_mse"] = masked_mean((terminal_reward - terminal_target) ** 2, terminal)
+            total = total + parts["terminal_bce"] + parts["terminal_reward_mse"]
         return total, parts

@@ -28,10 +28,14 @@ class EnsemblePrediction(NamedTuple):
     :param normalized: member means of the standardised targets, ``(N, B, D)``; eqs. (15-16)
         are computed on these, so the uncertainty is scale-free
     :param terminal_logits: member logits of "next state is terminal", ``(N, B)``, or ``None``
+    :param terminal_rewards: member predictions of the reward of a *terminal* transition, in reward
+        units ``(N, B)``, used where a virtual step ends (``None``: the reward in ``normalized`` is used
+        for every step; see :class:`~sb3_uambrl.models.ImageEnsembleModel`)
     """
 
     normalized: th.Tensor
     terminal_logits: th.Tensor | None
+    terminal_rewards: th.Tensor | None = None
 
 
 class VectorEnsembleModel(nn.Module):
@@ -86,8 +90,10 @@ class VectorEnsembleModel(nn.Module):
         return th.cat([delta, rewards.float().reshape(*lead, 1)], dim=-1)
 
     @th.no_grad()
-    def fit_normalizers(self, obs: th.Tensor, actions: th.Tensor, next_obs: th.Tensor, rewards: th.Tensor) -> None:
-        """Standardise inputs and targets by the statistics of the real data (batch ``(B, ...)``)."""
+    def fit_normalizers(self, obs: th.Tensor, actions: th.Tensor, next_obs: th.Tensor, rewards: th.Tensor,
+                        terminals: th.Tensor | None = None) -> None:
+        """Standardise inputs and targets by the statistics of the real data (batch ``(B, ...)``);
+        ``terminals`` is part of the models' interface and unused here (one reward head for all rows)."""
         flat_obs = obs.reshape(len(obs), self.obs_dim).float()
         self.input_normalizer.fit(th.cat([flat_obs, actions.float()], dim=-1))
         self.target_normalizer.fit(self._targets(obs, next_obs, rewards))
@@ -106,8 +112,10 @@ class VectorEnsembleModel(nn.Module):
         """sigma^2 of eq. (16) per row, on the standardised state change and reward (``(B,)``)."""
         return ensemble_uncertainty(prediction.normalized, member_variance)
 
-    def prediction_error(self, prediction: EnsemblePrediction, obs: th.Tensor, next_obs: th.Tensor, rewards: th.Tensor) -> th.Tensor:
-        """Squared error of the ensemble mean (eq. 15) per row, in the units of :meth:`uncertainty` (``(B,)``)."""
+    def prediction_error(self, prediction: EnsemblePrediction, obs: th.Tensor, next_obs: th.Tensor, rewards: th.Tensor,
+                         terminals: th.Tensor | None = None) -> th.Tensor:
+        """Squared error of the ensemble mean (eq. 15) per row, in the units of :meth:`uncertainty` (``(B,)``;
+        ``terminals`` unused: one reward head for all rows)."""
         target = self.target_normalizer.normalize(self._targets(obs, next_obs, rewards))
         return ((prediction.normalized.mean(dim=0) - target) ** 2).mean(dim=-1)
 

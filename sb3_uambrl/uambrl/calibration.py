@@ -11,6 +11,11 @@ its mean matches the error the model actually makes there. Eq. (18) then reads t
 quantity in units of squared error: k* is 0 for a model that predicts no better than the data's
 mean (error ≈ 1) and reaches k_base as the error vanishes. The ranking of transitions is the
 disagreement's own (a global factor does not change it).
+
+Only *continuing* holdout transitions count (all of them if there is no other): a rollout goes on
+only through continuing steps, and on eq. (27)'s driving reward the 1-6% crash rows, whose reward
+is a different head's (:class:`~sb3_uambrl.models.ImageEnsembleModel`), set most of an all-rows
+factor and over-stated the continuing rows' error up to 2.4× (``benchmarks/uncertainty_calibration.py``).
 """
 
 from __future__ import annotations
@@ -37,10 +42,13 @@ def calibrate(ensemble, data: TransitionData, member_variance: float, chunk_size
     """Mean prediction error and mean σ² (eq. 16) of ``ensemble`` on ``data``, and their ratio.
 
     :param ensemble: an ensemble model (``forward``, ``uncertainty``, ``prediction_error``)
-    :param data: held-out real transitions
+    :param data: held-out real transitions (the terminal ones are left out, module docstring)
     :param member_variance: the members' fixed variance (the aleatoric term of eq. 16)
     :param chunk_size: rows per forward pass
     """
+    continuing = th.nonzero(data.terminals.reshape(-1) < 0.5).squeeze(1)
+    if 0 < len(continuing) < len(data):
+        data = data.select(continuing)
     error_sum = disagreement_sum = 0.0
     n = len(data)
     for start in range(0, n, chunk_size):

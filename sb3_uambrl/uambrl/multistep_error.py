@@ -103,6 +103,7 @@ def multistep_error(model, buffer: ReplayBuffer, truncation: Truncation, noise_s
     actions = _gather(buffer.actions, rows, columns, device).float()
     next_observations = _gather(buffer.next_observations, rows, columns, device)
     rewards = _gather(buffer.rewards, rows, columns, device).float()
+    terminals = th.as_tensor(buffer.dones[rows, columns] * (1.0 - buffer.timeouts[rows, columns]), device=device)
     alive = th.ones(len(envs), dtype=th.bool, device=device)
     errors, kept = [], []
     for step in range(length):
@@ -111,7 +112,8 @@ def multistep_error(model, buffer: ReplayBuffer, truncation: Truncation, noise_s
         if step == 0:
             horizons = th.as_tensor(truncation.start_horizons(sigma2), device=device)
         alive &= (step < horizons) & (sigma2 <= truncation.threshold) & th.isfinite(sigma2)
-        error = model.prediction_error(prediction, observations, select_rows(next_observations, (slice(None), step)), rewards[:, step])
+        error = model.prediction_error(prediction, observations, select_rows(next_observations, (slice(None), step)), rewards[:, step],
+                                       terminals=terminals[:, step])
         alive &= th.isfinite(error)  # a non-finite prediction is dropped, as in the rollouts
         kept.append(float(alive.float().mean()))
         errors.append(float(error[alive].mean()) if bool(alive.any()) else float("nan"))

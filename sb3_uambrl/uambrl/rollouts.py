@@ -115,8 +115,9 @@ def sample_transition(
     """One virtual step from the members' ``prediction``: each row from one uniformly drawn member
     (Table I line 11), sampled around its mean with the fixed std of eqs. (2-3).
 
-    :return: next observations (clipped to the bounds), rewards, terminal flags (``termination_fn``,
-        else the chosen member's learned head, else none) and which rows are finite
+    :return: next observations (clipped to the bounds), rewards (the chosen member's terminal reward
+        where the step ends, if the model predicts one), terminal flags (``termination_fn``, else the
+        chosen member's learned head, else none) and which rows are finite
     """
     n_rows = len(actions)
     batch = th.arange(n_rows, device=actions.device)
@@ -132,6 +133,9 @@ def sample_transition(
         dones = prediction.terminal_logits[member, batch] > 0.0
     else:
         dones = th.zeros(n_rows, dtype=th.bool, device=actions.device)
+    if prediction.terminal_rewards is not None:  # a virtual crash costs what the model learned crashes cost
+        rewards = th.where(dones, prediction.terminal_rewards[member, batch], rewards)
+        finite &= th.isfinite(rewards)
     return next_observations, rewards, dones, finite
 
 

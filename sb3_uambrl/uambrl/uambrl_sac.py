@@ -543,7 +543,7 @@ class UAMBRLSAC(SAC):
         started = time.perf_counter()
         data, slots = self.real_transitions()
         self.ensemble.train()
-        self.ensemble.fit_normalizers(data.observations, data.actions, data.next_observations, data.rewards)
+        self.ensemble.fit_normalizers(data.observations, data.actions, data.next_observations, data.rewards, data.terminals)
         report = fit_ensemble(
             self.ensemble,
             self.model_optimizer,
