@@ -143,14 +143,16 @@ class CalibrationProbe(BaseCallback):
         errors = ensemble.prediction_error(prediction, data.observations, data.next_observations, data.rewards, by_group=True,
                                            terminals=data.terminals)
         _, predicted_reward = ensemble.decode(data.observations, prediction.normalized.mean(dim=0))
-        ended = np.zeros(len(data), dtype=np.float32)
-        if prediction.terminal_logits is not None:  # the chance that a rollout's drawn member ends the step
-            ended = (prediction.terminal_logits > 0).float().mean(dim=0).numpy()
+        ended = confident = np.zeros(len(data), dtype=np.float32)
+        if prediction.terminal_logits is not None:  # the chance that a rollout's step ends (drawn member, drawn end)
+            ended = th.sigmoid(prediction.terminal_logits).mean(dim=0).numpy()
+            confident = (prediction.terminal_logits > 0).float().mean(dim=0).numpy()  # members with p > 0.5
         if prediction.terminal_rewards is not None:  # what a virtual step costs where it ends
             terminal = data.terminals.numpy() > 0.5
             predicted_reward = np.where(terminal, prediction.terminal_rewards.mean(dim=0).numpy(), predicted_reward.numpy())
         return {**{f"error_{name}": values.numpy() for name, values in zip(ensemble.group_names(), errors)},
-                "reward_true": data.rewards.numpy(), "reward_predicted": np.asarray(predicted_reward), "predicted_end": ended}
+                "reward_true": data.rewards.numpy(), "reward_predicted": np.asarray(predicted_reward), "predicted_end": ended,
+                "predicted_end_above_half": confident}
 
     def summarize(self, chunks: list[dict], label: str) -> dict:
         model = self.model
@@ -177,6 +179,7 @@ class CalibrationProbe(BaseCallback):
             row["nonterminal_reward_predicted"] = float(c["reward_predicted"][~c["terminal"]].mean())
             row["terminal_predicted_end"] = float(c["predicted_end"][c["terminal"]].mean())  # crashes the model ends
             row["nonterminal_predicted_end"] = float(c["predicted_end"][~c["terminal"]].mean())
+            row["terminal_predicted_end_above_half"] = float(c["predicted_end_above_half"][c["terminal"]].mean())
         for key in [key for key in c if key.startswith("error_")]:  # the image model's groups
             row[key] = float(c[key].mean())
             row[f"{key}_nonterminal"] = float(c[key][~c["terminal"]].mean())

@@ -114,7 +114,7 @@ def test_virtual_terminal_steps_take_the_terminal_reward():
     rows = 6
     normalized = th.zeros(3, rows, 2)
     normalized[..., 1] = 1.0  # every member's continuation reward: 1
-    logits = th.tensor([10.0, -10.0] * 3).expand(3, -1)  # rows 0, 2, 4 end
+    logits = th.tensor([40.0, -40.0] * 3).expand(3, -1)  # rows 0, 2, 4 end (probability 1 in float32)
     terminal_rewards = th.full((3, rows), CRASH_REWARD)
     prediction = EnsemblePrediction(normalized, logits, terminal_rewards)
     _, rewards, dones, finite = sample_transition(Decoder(), prediction, th.zeros(rows, 1), th.zeros(rows, 1), noise_std=0.0)
@@ -124,6 +124,24 @@ def test_virtual_terminal_steps_take_the_terminal_reward():
     terminal_rewards[:, 0] = float("nan")
     _, _, _, finite = sample_transition(Decoder(), prediction, th.zeros(rows, 1), th.zeros(rows, 1), noise_std=0.0)
     assert finite.tolist() == [False] + [True] * 5
+
+
+def test_learned_termination_is_drawn_with_its_probability():
+    class Decoder:
+        ensemble_size = 2
+
+        def decode(self, obs, normalized):
+            return obs, normalized[:, 0]
+
+    rows = 4000
+    probability = th.tensor([1e-4, 0.1, 0.5, 0.9999]).repeat(rows // 4)
+    logits = th.logit(probability).expand(2, -1)
+    prediction = EnsemblePrediction(th.zeros(2, rows, 1), logits)
+    th.manual_seed(0)
+    _, _, dones, _ = sample_transition(Decoder(), prediction, th.zeros(rows, 1), th.zeros(rows, 1), noise_std=0.0)
+    frequency = dones.float().reshape(-1, 4).mean(dim=0)
+    assert frequency[0] == 0.0 and frequency[3] == 1.0
+    assert abs(float(frequency[1]) - 0.1) < 0.03 and abs(float(frequency[2]) - 0.5) < 0.05
 
 
 def test_calibration_counts_only_continuing_transitions(spaces):

@@ -5,7 +5,8 @@ the uncertainty sigma^2 of eq. (16) is measured, and each rollout takes the next
 uniformly drawn member (Table I line 11), sampled around its mean with the fixed variance of
 eqs. (2-3). A rollout ends at its horizon k* (eq. 18, from the start state), at the first step
 whose sigma^2 exceeds the threshold (the conclusion's "truncates the prediction when encountering
-high uncertainty"), at a predicted terminal state, or at a non-finite prediction, which is dropped.
+high uncertainty"), at a predicted terminal state (drawn with the learned probability), or at a
+non-finite prediction, which is dropped.
 """
 
 from __future__ import annotations
@@ -113,7 +114,10 @@ def sample_transition(
     termination_fn: TerminationFn | None = None,
 ) -> tuple[Observation, th.Tensor, th.Tensor, th.Tensor]:
     """One virtual step from the members' ``prediction``: each row from one uniformly drawn member
-    (Table I line 11), sampled around its mean with the fixed std of eqs. (2-3).
+    (Table I line 11), sampled around its mean with the fixed std of eqs. (2-3). A learned termination
+    is sampled too, with the chosen member's probability: a cut at 0.5 never ended a virtual crash
+    while the head was unsure (Urban-v0 after 1-2 refits: 0 of 18 real crashes have p > 0.5, so
+    rollouts drove through obstacles; ``benchmarks/uncertainty_calibration.py``).
 
     :return: next observations (clipped to the bounds), rewards (the chosen member's terminal reward
         where the step ends, if the model predicts one), terminal flags (``termination_fn``, else the
@@ -129,8 +133,8 @@ def sample_transition(
     finite = finite_rows(next_observations, rewards, actions)
     if termination_fn is not None:
         dones = th.as_tensor(termination_fn(observations, actions, next_observations), device=actions.device).bool()
-    elif prediction.terminal_logits is not None:
-        dones = prediction.terminal_logits[member, batch] > 0.0
+    elif prediction.terminal_logits is not None:  # "next state is terminal" ~ Bernoulli(sigmoid(logit))
+        dones = th.rand(n_rows, device=actions.device) < th.sigmoid(prediction.terminal_logits[member, batch])
     else:
         dones = th.zeros(n_rows, dtype=th.bool, device=actions.device)
     if prediction.terminal_rewards is not None:  # a virtual crash costs what the model learned crashes cost
