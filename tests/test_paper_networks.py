@@ -9,7 +9,7 @@ from torch import nn
 
 import sb3_uambrl  # noqa: F401  (registers the driving ids)
 from sb3_uambrl import UAMBRLSAC
-from sb3_uambrl.models import TransitionData, fit_ensemble
+from sb3_uambrl.models import EnsemblePrediction, TransitionData, fit_ensemble
 from sb3_uambrl.models.ensemble_training import draw_bootstrap_counts
 from sb3_uambrl.models.image_ensemble import ImageEnsembleModel
 from sb3_uambrl.uambrl.policies import PaperCnnExtractor, PaperCnnPolicy
@@ -286,3 +286,19 @@ def test_residual_image_starts_from_the_current_frame(urban):
         if residual:
             assert np.abs(image["image"].numpy() - batch["image"].numpy()).mean() < 8.0  # about the current frame
     assert errors[True] < 0.25 * errors[False]
+
+
+def test_predicting_the_mean_image_scores_one_in_the_image_group(urban):
+    """The image group's unit: the data's mean frame has a squared error of 1, as the mean does for
+    the physical and reward groups (so calibrated sigma^2 = 1 means "no better than the mean")."""
+    model = ImageEnsembleModel(urban.observation_space, urban.action_space, ensemble_size=2)
+    data = moving_block_data(n=64)
+    model.fit_normalizers(*data)
+    mean_frame = data.next_observations["image"].float().flatten(1).mean(dim=0) / 255.0
+    n_rows = len(data)
+    normalized = th.cat([(mean_frame / model.image_scale).expand(n_rows, -1), th.zeros(n_rows, 4)], dim=1)
+    prediction = EnsemblePrediction(normalized.expand(2, -1, -1), None)
+    image, physical, reward = model.prediction_error(prediction, data.observations, data.next_observations, data.rewards, by_group=True)
+    assert float(image.mean()) == pytest.approx(1.0, rel=1e-4)
+    assert float(physical.mean()) == pytest.approx(2 / 3, rel=1e-4)  # the third physical state is constant (std floor)
+    assert float(reward.mean()) == pytest.approx(1.0, rel=1e-4)

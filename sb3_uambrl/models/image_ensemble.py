@@ -34,9 +34,13 @@ Choices where the paper is silent or inconsistent (also in the README):
   mean, in units of the std of all rewards). A virtual step that the termination decision ends takes
   the terminal reward (:attr:`EnsemblePrediction.terminal_rewards`); sigma^2 and the error cover the
   continuation reward, as rollouts only continue through continuing steps.
-- Uncertainty (eq. 16) on a normalised scale: the image group is divided by the real images' mean
-  per-pixel std, physical and reward by their std; sigma^2 is the mean of the three groups' mean
-  variances, so 4096 pixels do not drown the 3 physical states and the reward.
+- Uncertainty (eq. 16) on a normalised scale: pixels are divided by the root of the real images' mean
+  per-pixel variance, physical and reward by their std, so in every group a prediction of the data's
+  mean has a squared error of 1; sigma^2 is the mean of the three groups' mean variances, so 4096
+  pixels do not drown the 3 physical states and the reward. (Dividing pixels by their mean per-pixel
+  std instead put that point at E[var] / E[std]^2, 2.9 on Urban-v0's sparse semantic frames, where
+  copying the current frame already scores 1.8: calibrated sigma^2 then read a model better than
+  copying as useless and gave k* = 0.)
 
 Other observation spaces (ours; the paper has only its 64x64 view and 3 physical states):
 
@@ -275,7 +279,7 @@ class ImageEnsembleModel(nn.Module):
         self.physical_normalizer = Normalizer(max(self.physical_dim, 1))
         self.target_normalizer = Normalizer(max(self.physical_dim, 1) + 1)  # physical change, (continuation) reward
         self.terminal_reward_normalizer = Normalizer(1)  # reward of terminal transitions (module docstring)
-        self.register_buffer("image_scale", th.ones(()))  # mean per-pixel std of real images, in [0, 1] units
+        self.register_buffer("image_scale", th.ones(()))  # root mean per-pixel variance of real images, in [0, 1] units
         self.pixel_counts = [int(np.prod(shape)) for shape in self.predicted_shapes]
         self.n_pixels = sum(self.pixel_counts)
 
@@ -407,7 +411,7 @@ class ImageEnsembleModel(nn.Module):
             self.terminal_reward_normalizer.mean.fill_(float(rewards[terminal].mean()))  # unit: the std of all rewards
         rows = th.randperm(len(rewards), device=rewards.device)[:4096]
         sample = self._target_pixels({key: value[rows] for key, value in next_obs.items()} if self.is_dict else next_obs[rows])
-        self.image_scale.copy_(sample.std(dim=0, unbiased=False).mean().clamp_min(1e-3))
+        self.image_scale.copy_(sample.var(dim=0, unbiased=False).mean().sqrt().clamp_min(1e-3))  # mean prediction: error 1
 
     def _terminal_rows(self, terminals: th.Tensor | None, rewards: th.Tensor) -> th.Tensor:
         """Rows whose reward the terminal head models (none without the head or the flags)."""
