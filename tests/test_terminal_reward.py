@@ -1,4 +1,5 @@
-"""The image model's terminal-aware reward: continuing and terminal rewards from separate outputs."""
+"""Terminal transitions in the models: the image model's terminal-aware reward (continuing and terminal
+rewards from separate outputs) and when a learned termination is drawn."""
 
 import gymnasium as gym
 import numpy as np
@@ -6,7 +7,7 @@ import pytest
 import torch as th
 
 import sb3_uambrl  # noqa: F401  (registers the driving ids)
-from sb3_uambrl.models import EnsemblePrediction, TransitionData, fit_ensemble
+from sb3_uambrl.models import EnsemblePrediction, TransitionData, VectorEnsembleModel, fit_ensemble
 from sb3_uambrl.models.ensemble_training import draw_bootstrap_counts
 from sb3_uambrl.models.image_ensemble import ImageEnsembleModel
 from sb3_uambrl.uambrl.calibration import calibrate
@@ -152,3 +153,19 @@ def test_calibration_counts_only_continuing_transitions(spaces):
     assert calibrate(model, data, 0.01) == calibrate(model, continuing, 0.01)
     all_terminal = data.select(th.nonzero(data.terminals > 0).squeeze(1))
     assert calibrate(model, all_terminal, 0.01).error > 0  # no continuing row: all rows count
+
+
+def test_a_model_predicts_termination_only_once_real_data_held_a_terminal(spaces):
+    box = gym.spaces.Box(-1.0, 1.0, (3,))
+    vector = VectorEnsembleModel(box, box, ensemble_size=2)
+    obs, actions = th.zeros(8, 3), th.zeros(8, 3)
+    never, once = th.zeros(8), th.tensor([0.0] * 7 + [1.0])
+    for model, data in ((vector, (obs, actions, obs, th.zeros(8))), (ImageEnsembleModel(*spaces, ensemble_size=2), tuple(crash_data()[:4]))):
+        n_rows = len(data[3])
+        model.fit_normalizers(*data, never[:1].expand(n_rows))  # a task that never ended (Pendulum)
+        prediction = model(data[0], data[1])
+        assert prediction.terminal_logits is None and prediction.terminal_rewards is None
+        model.fit_normalizers(*data, once.repeat(n_rows // 8 + 1)[:n_rows])
+        assert model(data[0], data[1]).terminal_logits is not None
+        _, parts = model.loss(*TransitionData(*data, never[:1].expand(n_rows)).select(th.arange(n_rows).expand(2, -1)))
+        assert "terminal_bce" in parts  # the head trains from the start either way

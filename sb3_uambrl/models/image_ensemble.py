@@ -218,7 +218,8 @@ class ImageEnsembleModel(nn.Module):
     :param action_space: ``Box`` action space ([-1, 1] policy actions)
     :param ensemble_size: N (the paper: 5)
     :param seed: member ``n`` is initialised under ``torch.manual_seed(seed + n)``
-    :param learn_termination: add a termination head
+    :param learn_termination: add a termination head (the chance of a terminal next state and the
+        reward of a terminal transition); it predicts once D_E holds a terminal transition
     :param residual_image: predict the next image's logits as the current image's logits plus the
         decoder output (ours; the paper's Table I decodes the frame outright)
     :param frame_stack: frames stacked on the channel axis of every image (newest last, as SB3's
@@ -279,6 +280,7 @@ class ImageEnsembleModel(nn.Module):
         self.physical_normalizer = Normalizer(max(self.physical_dim, 1))
         self.target_normalizer = Normalizer(max(self.physical_dim, 1) + 1)  # physical change, (continuation) reward
         self.terminal_reward_normalizer = Normalizer(1)  # reward of terminal transitions (module docstring)
+        self.register_buffer("terminals_seen", th.zeros((), dtype=th.bool))  # D_E held a terminal transition
         self.register_buffer("image_scale", th.ones(()))  # root mean per-pixel variance of real images, in [0, 1] units
         self.pixel_counts = [int(np.prod(shape)) for shape in self.predicted_shapes]
         self.n_pixels = sum(self.pixel_counts)
@@ -404,6 +406,7 @@ class ImageEnsembleModel(nn.Module):
         self.target_normalizer.fit(th.cat([next_physical - physical, rewards.unsqueeze(1)], dim=1))
         self.terminal_reward_normalizer.fit(rewards.unsqueeze(1))
         terminal = self._terminal_rows(terminals, rewards)
+        self.terminals_seen.fill_(bool(terminal.any()))
         if terminal.any() and (~terminal).any():
             continuing = rewards[~terminal]
             self.target_normalizer.mean[-1] = continuing.mean()
@@ -422,7 +425,7 @@ class ImageEnsembleModel(nn.Module):
     def forward(self, obs, actions: th.Tensor) -> EnsemblePrediction:
         image_logits, physical, reward, terminal_logits, terminal_reward = self._raw_outputs(obs, actions)
         normalized = self._normalized(image_logits, physical, reward)
-        if not self.learn_termination:
+        if not (self.learn_termination and self.terminals_seen):  # no terminal in D_E yet: none predicted
             return EnsemblePrediction(normalized, None)
         terminal_rewards = self.terminal_reward_normalizer.denormalize(terminal_reward.unsqueeze(-1)).squeeze(-1)
         return EnsemblePrediction(normalized, terminal_logits, terminal_rewards)

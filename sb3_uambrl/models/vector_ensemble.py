@@ -47,7 +47,8 @@ class VectorEnsembleModel(nn.Module):
     :param seed: member ``n`` is initialised from its own seed derived from this one (Sec. III-B)
     :param hidden_sizes: hidden widths of each member MLP
     :param learn_termination: add a termination head trained with binary cross-entropy on the
-        real terminal flags (the paper does not describe termination inside rollouts)
+        real terminal flags (the paper does not describe termination inside rollouts); it predicts
+        once D_E holds a terminal transition (before that, rollouts would only draw round-off ends)
     """
 
     def __init__(
@@ -72,6 +73,7 @@ class VectorEnsembleModel(nn.Module):
         self.target_dim = self.obs_dim + 1  # eq. (1): next state and reward
         self.input_normalizer = Normalizer(self.obs_dim + self.action_dim)
         self.target_normalizer = Normalizer(self.target_dim)
+        self.register_buffer("terminals_seen", th.zeros((), dtype=th.bool))  # D_E held a terminal transition
         self.network = BatchedMLP(
             ensemble_size,
             self.obs_dim + self.action_dim,
@@ -93,14 +95,15 @@ class VectorEnsembleModel(nn.Module):
     def fit_normalizers(self, obs: th.Tensor, actions: th.Tensor, next_obs: th.Tensor, rewards: th.Tensor,
                         terminals: th.Tensor | None = None) -> None:
         """Standardise inputs and targets by the statistics of the real data (batch ``(B, ...)``);
-        ``terminals`` is part of the models' interface and unused here (one reward head for all rows)."""
+        ``terminals``: whether the termination head predicts (class docstring)."""
         flat_obs = obs.reshape(len(obs), self.obs_dim).float()
         self.input_normalizer.fit(th.cat([flat_obs, actions.float()], dim=-1))
         self.target_normalizer.fit(self._targets(obs, next_obs, rewards))
+        self.terminals_seen.fill_(terminals is not None and bool((terminals > 0.5).any()))
 
     def _split(self, outputs: th.Tensor) -> EnsemblePrediction:
         if self.learn_termination:
-            return EnsemblePrediction(outputs[..., :-1], outputs[..., -1])
+            return EnsemblePrediction(outputs[..., :-1], outputs[..., -1] if self.terminals_seen else None)
         return EnsemblePrediction(outputs, None)
 
     def forward(self, obs: th.Tensor, actions: th.Tensor) -> EnsemblePrediction:
@@ -138,17 +141,15 @@ class VectorEnsembleModel(nn.Module):
         :return: the per-member training loss ``(N,)`` (MSE on standardised state and reward,
             plus the termination BCE) and its parts, each ``(N,)``
         """
-        prediction = self(obs, actions)
+        outputs = self.network(self._inputs(obs, actions))
         target = self.target_normalizer.normalize(self._targets(obs, next_obs, rewards))
-        squared_error = (prediction.normalized - target) ** 2
+        squared_error = (outputs[..., : self.target_dim] - target) ** 2
         parts = {
             "state_mse": squared_error[..., : self.obs_dim].mean(dim=(1, 2)),
             "reward_mse": squared_error[..., self.obs_dim].mean(dim=1),
         }
         total = squared_error.mean(dim=(1, 2))  # eq. (4)
-        if prediction.terminal_logits is not None:
-            parts["terminal_bce"] = F.binary_cross_entropy_with_logits(
-                prediction.terminal_logits, terminals.float(), reduction="none"
-            ).mean(dim=1)
+        if self.learn_termination:
+            parts["terminal_bce"] = F.binary_cross_entropy_with_logits(outputs[..., -1], terminals.float(), reduction="none").mean(dim=1)
             total = total + parts["terminal_bce"]
         return total, parts
