@@ -302,3 +302,18 @@ def test_predicting_the_mean_image_scores_one_in_the_image_group(urban):
     assert float(image.mean()) == pytest.approx(1.0, rel=1e-4)
     assert float(physical.mean()) == pytest.approx(2 / 3, rel=1e-4)  # the third physical state is constant (std floor)
     assert float(reward.mean()) == pytest.approx(1.0, rel=1e-4)
+
+
+def test_training_loss_weighs_pixels_by_their_mean_std(urban):
+    """Eq. (4) keeps the pixel MSE in units of the mean per-pixel std (the decoder learned half as much
+    in the variance unit of sigma^2); the two scales differ on sparse frames."""
+    model = ImageEnsembleModel(urban.observation_space, urban.action_space, ensemble_size=2, learn_termination=False)
+    data = moving_block_data(n=64)
+    model.fit_normalizers(*data)
+    pixels = data.next_observations["image"].float().flatten(1) / 255.0
+    assert float(model.image_loss_scale) == pytest.approx(float(pixels.std(dim=0, unbiased=False).mean()), rel=1e-5)
+    assert float(model.image_scale) == pytest.approx(float(pixels.var(dim=0, unbiased=False).mean().sqrt()), rel=1e-5)
+    assert float(model.image_scale) > 1.05 * float(model.image_loss_scale)
+    total, parts = model.loss(*data.select(th.arange(len(data)).expand(2, -1)))
+    expected = parts["image_mse"] / model.image_loss_scale**2 + parts["reward_mse"] + parts["state_mse"]
+    assert th.allclose(total, expected)

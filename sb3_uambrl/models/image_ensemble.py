@@ -40,7 +40,9 @@ Choices where the paper is silent or inconsistent (also in the README):
   pixels do not drown the 3 physical states and the reward. (Dividing pixels by their mean per-pixel
   std instead put that point at E[var] / E[std]^2, 2.9 on Urban-v0's sparse semantic frames, where
   copying the current frame already scores 1.8: calibrated sigma^2 then read a model better than
-  copying as useless and gave k* = 0.)
+  copying as useless and gave k* = 0.) The training loss (eq. 4) keeps the pixel MSE in units of
+  the mean per-pixel std: weighting it in the variance unit halved what the image decoder learned
+  (Urban-v0, 4 refits: error 0.51-0.75 against 0.27-0.37, copying the frame: 0.61).
 
 Other observation spaces (ours; the paper has only its 64x64 view and 3 physical states):
 
@@ -282,6 +284,7 @@ class ImageEnsembleModel(nn.Module):
         self.terminal_reward_normalizer = Normalizer(1)  # reward of terminal transitions (module docstring)
         self.register_buffer("terminals_seen", th.zeros((), dtype=th.bool))  # D_E held a terminal transition
         self.register_buffer("image_scale", th.ones(()))  # root mean per-pixel variance of real images, in [0, 1] units
+        self.register_buffer("image_loss_scale", th.ones(()))  # mean per-pixel std: the pixel MSE's unit in eq. (4)
         self.pixel_counts = [int(np.prod(shape)) for shape in self.predicted_shapes]
         self.n_pixels = sum(self.pixel_counts)
 
@@ -415,6 +418,7 @@ class ImageEnsembleModel(nn.Module):
         rows = th.randperm(len(rewards), device=rewards.device)[:4096]
         sample = self._target_pixels({key: value[rows] for key, value in next_obs.items()} if self.is_dict else next_obs[rows])
         self.image_scale.copy_(sample.var(dim=0, unbiased=False).mean().sqrt().clamp_min(1e-3))  # mean prediction: error 1
+        self.image_loss_scale.copy_(sample.std(dim=0, unbiased=False).mean().clamp_min(1e-3))
 
     def _terminal_rows(self, terminals: th.Tensor | None, rewards: th.Tensor) -> th.Tensor:
         """Rows whose reward the terminal head models (none without the head or the flags)."""
@@ -508,7 +512,7 @@ class ImageEnsembleModel(nn.Module):
             "image_mse": ((predicted - self._target_pixels(next_obs)) ** 2).mean(dim=(1, 2)),
             "reward_mse": masked_mean((reward - target[..., -1]) ** 2, continuing),
         }
-        total = parts["image_mse"] / self.image_scale**2 + parts["reward_mse"]
+        total = parts["image_mse"] / self.image_loss_scale**2 + parts["reward_mse"]
         if self.physical_dim:
             parts["state_mse"] = ((physical_change - target[..., :-1]) ** 2).mean(dim=(1, 2))
             total = total + parts["state_mse"]
