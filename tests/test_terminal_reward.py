@@ -165,6 +165,10 @@ def test_a_model_predicts_termination_only_once_real_data_held_a_terminal(spaces
         model.fit_normalizers(*data, never[:1].expand(n_rows))  # a task that never ended (Pendulum)
         prediction = model(data[0], data[1])
         assert prediction.terminal_logits is None and prediction.terminal_rewards is None
+        # a first real crash after that fit is scored like any other row (one reward output so far)
+        first_crash = once.repeat(n_rows // 8 + 1)[:n_rows]
+        assert th.equal(model.prediction_error(prediction, data[0], data[2], data[3], terminals=first_crash),
+                        model.prediction_error(prediction, data[0], data[2], data[3]))
         model.fit_normalizers(*data, once.repeat(n_rows // 8 + 1)[:n_rows])
         assert model(data[0], data[1]).terminal_logits is not None
         _, parts = model.loss(*TransitionData(*data, never[:1].expand(n_rows)).select(th.arange(n_rows).expand(2, -1)))

@@ -51,8 +51,8 @@ uambrl/Urban-v0: &driving
   # sigma^2 is calibrated to the holdout error (the default `uncertainty: calibrated`;
   # `uncertainty: disagreement` is the paper's raw eq. (16)). The decoder predicts the frame's change
   # (`residual_image`, ours): Table I's decoder (`-params model_kwargs:"dict(residual_image=False)"`)
-  # stays worse than the data's mean in 4400 steps, so k* = 0 and no rollouts; the residual one has a
-  # 4-7x lower error (README "Uncertainty calibration")
+  # keeps a squared error of 2.0-2.3 after 2-4 refits, so k* = 0 and no rollouts; the residual one's is
+  # 4-7x lower (README "Uncertainty calibration")
   model_train_freq: 1000
   model_max_gradient_steps: 50
   model_kwargs:

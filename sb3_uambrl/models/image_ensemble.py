@@ -469,7 +469,7 @@ class ImageEnsembleModel(nn.Module):
         target = th.cat([self._target_pixels(next_obs) / self.image_scale, change[..., change.shape[-1] - n_change :]], dim=-1)
         squared = (prediction.normalized.mean(dim=0) - target) ** 2
         terminal = self._terminal_rows(terminals, rewards.float())
-        if terminal.any():
+        if terminal.any() and prediction.terminal_rewards is not None:  # none before D_E held a terminal
             normalize = lambda r: self.terminal_reward_normalizer.normalize(r.unsqueeze(-1)).squeeze(-1)  # noqa: E731
             terminal_error = (normalize(prediction.terminal_rewards.mean(dim=0)) - normalize(rewards.float())) ** 2
             squared[..., -1] = th.where(terminal, terminal_error, squared[..., -1])
