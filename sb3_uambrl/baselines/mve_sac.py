@@ -25,6 +25,8 @@ How it is built, and the choices SAC and this package forced:
   MVE limits imagination by its depth H alone); an expansion ends early at a predicted termination
   (later terms are zero) or at a non-finite prediction (the last finite state is the bootstrap).
 - alpha inside the reward sums is SAC's current coefficient, detached.
+- An imagined reward is the model's plus, with an NGU wrapper in the env, the wrapper's current novelty
+  of the imagined state (``novelty_reward="recompute"``, :mod:`sb3_uambrl.uambrl.virtual_novelty`).
 """
 
 from __future__ import annotations
@@ -68,6 +70,7 @@ class _ValueExpansionSampler:
         real = agent.replay_buffer_real.sample(batch_size)  # raw observations: the model's units
         gamma, horizon = agent.gamma, agent.mve_horizon
         alpha = th.exp(agent.log_ent_coef.detach()) if agent.ent_coef_optimizer is not None else agent.ent_coef_tensor
+        novelty = agent.virtual_novelty()  # eq. (26) of imagined states from the live wrapper (UAMBRLSAC)
         states, actions, rewards, log_probs = [real.observations], [real.actions], [real.rewards.flatten()], []
         alive = real.dones.flatten() == 0  # a real terminal transition has nothing to expand
         live_steps = [th.ones_like(alive)]  # row t exists for this sample
@@ -78,7 +81,8 @@ class _ValueExpansionSampler:
             log_probs.append(log_prob.flatten())
             prediction = agent.ensemble(state, action)
             next_state, reward, done, finite = sample_transition(
-                agent.ensemble, prediction, state, action, agent.model_noise_std, agent._observation_bounds, agent.termination_fn
+                agent.ensemble, prediction, state, action, agent.model_noise_std, agent._observation_bounds, agent.termination_fn,
+                reward_term=novelty,
             )
             step_alive = alive & finite
             states.append(state)

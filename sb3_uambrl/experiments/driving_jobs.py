@@ -388,6 +388,7 @@ def run_job(
                 "mean_length": float(np.mean(last["lengths"])),
                 "cut_by_uncertainty": int(last["cut_by_uncertainty"]),
                 "sigma2": float(np.nanmean(last["start_sigma2"])),
+                **{key: last[key] for key in ("novelty_term_mean", "real_novelty_term_mean") if key in last},
             })
 
         after = {"model_fits": after_fit, "rollouts": after_rollouts}

@@ -39,17 +39,14 @@ from stable_baselines3.common.vec_env import VecEnvWrapper, VecMonitor, VecNorma
 from sb3_uambrl.uambrl import UAMBRLSAC
 from sb3_uambrl.models.ensemble_training import select_rows
 from sb3_uambrl.uambrl.model_buffer import stack_observations
+from sb3_uambrl.uambrl.virtual_novelty import find_novelty_wrapper
 from sb3_uambrl.wrappers import NGUReward
 
 
 def _below_novelty(env: gym.Env) -> tuple[gym.Env, NGUReward | None]:
     """The part of a wrapper chain that is copied, and the NGU wrapper above it (if any)."""
-    outer = env
-    while isinstance(outer, gym.Wrapper):
-        if isinstance(outer, NGUReward):
-            return outer.env, outer
-        outer = outer.env
-    return env, None
+    novelty = find_novelty_wrapper(env)
+    return (env, None) if novelty is None else (novelty.env, novelty)
 
 
 class SimulatorSnapshots:

@@ -79,7 +79,7 @@ def _gather(array, rows: np.ndarray, envs: np.ndarray, device) -> th.Tensor | di
 def multistep_error(model, buffer: ReplayBuffer, truncation: Truncation, noise_std: float, n: int = 64,
                     max_steps: int = 10, rng: np.random.Generator | None = None,
                     start_slots: np.ndarray | None = None, device: th.device | str = "cpu",
-                    observation_bounds=None) -> MultistepError | None:
+                    observation_bounds=None, rewards: np.ndarray | None = None) -> MultistepError | None:
     """The k-step error of kept rollouts (module docstring) on ``n`` real sub-trajectories of ``buffer``.
 
     :param model: an ensemble model
@@ -92,6 +92,8 @@ def multistep_error(model, buffer: ReplayBuffer, truncation: Truncation, noise_s
     :param start_slots: flat slots allowed as first transitions (e.g. the holdout slots)
     :param device: torch device of the model
     :param observation_bounds: ``(low, high)`` that predicted states are clipped to, as in the rollouts
+    :param rewards: the reward targets the model is fitted on, shaped like ``buffer.rewards`` (default:
+        ``buffer.rewards``; UAMBRLSAC's model leaves out the novelty term, see ``UAMBRLSAC.model_rewards``)
     """
     length = max(1, min(max_steps, truncation.max_steps))
     sample = sample_subtrajectories(buffer, length, n, rng or np.random.default_rng(), start_slots)
@@ -102,7 +104,7 @@ def multistep_error(model, buffer: ReplayBuffer, truncation: Truncation, noise_s
     observations = _gather(buffer.observations, rows[:, 0], envs, device)
     actions = _gather(buffer.actions, rows, columns, device).float()
     next_observations = _gather(buffer.next_observations, rows, columns, device)
-    rewards = _gather(buffer.rewards, rows, columns, device).float()
+    rewards = _gather(buffer.rewards if rewards is None else rewards, rows, columns, device).float()
     terminals = th.as_tensor(buffer.dones[rows, columns] * (1.0 - buffer.timeouts[rows, columns]), device=device)
     alive = th.ones(len(envs), dtype=th.bool, device=device)
     errors, kept = [], []

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch as th
@@ -22,6 +22,8 @@ from sb3_uambrl.models.ensemble_training import select_rows
 from sb3_uambrl.uambrl.truncation import adaptive_horizon
 
 TerminationFn = Callable[[th.Tensor, th.Tensor, th.Tensor], th.Tensor]
+#: a reward term the model does not predict, computed from the virtual next state (the NGU novelty, eq. 26)
+RewardTermFn = Callable[[Any], th.Tensor]
 
 
 @dataclass(frozen=True)
@@ -112,6 +114,7 @@ def sample_transition(
     noise_std: float,
     observation_bounds: tuple[Observation, Observation] | None = None,
     termination_fn: TerminationFn | None = None,
+    reward_term: RewardTermFn | None = None,
 ) -> tuple[Observation, th.Tensor, th.Tensor, th.Tensor]:
     """One virtual step from the members' ``prediction``: each row from one uniformly drawn member
     (Table I line 11), sampled around its mean with the fixed std of eqs. (2-3). A learned termination
@@ -119,8 +122,10 @@ def sample_transition(
     while the head was unsure (Urban-v0 after 1-2 refits: 0 of 18 real crashes have p > 0.5, so
     rollouts drove through obstacles; ``benchmarks/uncertainty_calibration.py``).
 
+    :param reward_term: ``next_observations -> (B,)`` reward added to the model's (e.g. the current NGU
+        novelty of eq. (26), which the model does not predict)
     :return: next observations (clipped to the bounds), rewards (the chosen member's terminal reward
-        where the step ends, if the model predicts one), terminal flags (``termination_fn``, else the
+        where the step ends, if the model predicts one, plus ``reward_term``), terminal flags (``termination_fn``, else the
         chosen member's learned head, else none) and which rows are finite
     """
     n_rows = len(actions)
@@ -140,6 +145,8 @@ def sample_transition(
     if prediction.terminal_rewards is not None:  # a virtual crash costs what the model learned crashes cost
         rewards = th.where(dones, prediction.terminal_rewards[member, batch], rewards)
         finite &= th.isfinite(rewards)
+    if reward_term is not None:  # eq. (27): the novelty of the virtual next state, as the real env would add it
+        rewards = rewards + reward_term(next_observations).to(rewards)
     return next_observations, rewards, dones, finite
 
 
@@ -152,6 +159,7 @@ def generate_rollouts(
     noise_std: float,
     observation_bounds: tuple[Observation, Observation] | None = None,
     termination_fn: TerminationFn | None = None,
+    reward_term: RewardTermFn | None = None,
 ) -> Rollouts:
     """Roll the policy ``act`` out in the ensemble ``model`` from ``start_observations``.
 
@@ -163,6 +171,7 @@ def generate_rollouts(
     :param noise_std: the fixed std of eqs. (2-3), in standardised target units
     :param observation_bounds: ``(low, high)``: predicted states are clipped to the observation space
     :param termination_fn: ``(obs, action, next_obs) -> bool (B,)``; overrides the learned head
+    :param reward_term: ``next_obs -> (B,)`` added to the model's reward (:func:`sample_transition`)
     """
     first = next(iter(start_observations.values())) if isinstance(start_observations, dict) else start_observations
     n_rollouts, device = len(first), first.device
@@ -191,7 +200,7 @@ def generate_rollouts(
         certain = sigma2 <= truncation.threshold  # per-step cut (conclusion)
 
         next_observations, rewards, dones, finite = sample_transition(
-            model, prediction, observations, actions, noise_std, observation_bounds, termination_fn
+            model, prediction, observations, actions, noise_std, observation_bounds, termination_fn, reward_term
         )
         finite &= th.isfinite(sigma2)
         n_nonfinite += int((alive & ~finite).sum())

@@ -34,6 +34,7 @@ from sb3_uambrl.uambrl.multistep_error import MultistepError, multistep_error
 from sb3_uambrl.uambrl.model_buffer import DictModelReplayBuffer, ModelReplayBuffer, to_numpy
 from sb3_uambrl.uambrl.policies import PaperCnnPolicy
 from sb3_uambrl.uambrl.rollouts import TerminationFn, Truncation, finite_rows, generate_rollouts
+from sb3_uambrl.uambrl.virtual_novelty import NOVELTY_REWARD_MODES, VirtualNovelty, record_novelty, rewards_without_novelty
 
 SelfUAMBRLSAC = TypeVar("SelfUAMBRLSAC", bound="UAMBRLSAC")
 #: sigma^2 of eqs. (17-18): calibrated to the holdout error (default) or the paper's raw disagreement
@@ -240,6 +241,13 @@ class UAMBRLSAC(SAC):
         (:class:`~sb3_uambrl.uambrl.mixed_sampler.MixedSampler`)
     :param model_buffer_size: capacity of D_M (virtual transitions; the oldest are overwritten); small, so D_M
         holds only recent rollouts of the current model and policy (at the defaults, ~25-50 env steps' worth)
+    :param novelty_reward: where the NGU novelty term of eq. (27) (an :class:`~sb3_uambrl.wrappers.NGUReward`
+        in the env) comes from in virtual transitions. ``"recompute"`` (default): the model fits the reward
+        without it (eq. 24 + 25, recorded per step from ``info["r_ngu"]``) and each virtual next state gets
+        the live wrapper's current novelty, as the real env would pay now; the stored novelty is the one at
+        the visit, which NGU's learning makes stale (:mod:`sb3_uambrl.uambrl.virtual_novelty`).
+        ``"model"``: the model predicts the stored total reward (Table I as printed). No effect without an
+        NGU wrapper
     """
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {
@@ -305,12 +313,18 @@ class UAMBRLSAC(SAC):
         real_ratio: float = 0.5,
         model_buffer_size: int = 10_000,
         mixing: str = "proportional",
+        novelty_reward: str = "recompute",
     ):
         validate_uambrl_arguments(
             ensemble_size, real_ratio, k_base, omega, k_max, rollout_horizon, uncertainty_threshold, uncertainty,
             model_learning_rate, model_batch_size, model_train_freq, model_epochs, model_holdout_ratio,
             model_patience, model_max_gradient_steps, model_noise_std, rollout_freq, n_rollouts, model_buffer_size,
         )  # fmt: skip
+        if novelty_reward not in NOVELTY_REWARD_MODES:
+            raise ValueError(
+                f"novelty_reward must be one of {NOVELTY_REWARD_MODES} ('recompute': the NGU term of virtual states from "
+                f"the live wrapper; 'model': predicted with the reward), got {novelty_reward!r}"
+            )
         if mixing not in MIXING_RULES:
             raise ValueError(f"mixing must be one of {MIXING_RULES} (how batches split between D_E and D_M), got {mixing!r}")
         if optimize_memory_usage:
@@ -379,6 +393,8 @@ class UAMBRLSAC(SAC):
         self.real_ratio = real_ratio
         self.mixing = mixing
         self.model_buffer_size = model_buffer_size
+        self.novelty_reward = novelty_reward
+        self._novelty_source: tuple[Any, VirtualNovelty | None] | None = None  # (env, its novelty), see virtual_novelty()
         # the ensemble's seed is drawn once and saved, so bootstraps and members are rebuilt identically on load
         self._model_seed = int(seed) if seed is not None else int(np.random.randint(0, 2**31 - 1))
         self._model_fitted = False
@@ -399,6 +415,7 @@ class UAMBRLSAC(SAC):
         self.last_multistep: MultistepError | None = None
         if _init_setup_model:
             self._setup_model()
+        self.virtual_novelty()  # a SubprocVecEnv with an NGU wrapper is refused here
 
     # ------------------------------------------------------------------ setup / save
     def _make_ensemble(self) -> th.nn.Module:
@@ -466,6 +483,7 @@ class UAMBRLSAC(SAC):
             "last_rollouts",
             "last_multistep",
             "_mixing_rng",
+            "_novelty_source",
         ]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
@@ -505,6 +523,26 @@ class UAMBRLSAC(SAC):
         if self._steps_since_rollouts >= self.rollout_freq:
             self.inject_rollouts()
 
+    def virtual_novelty(self) -> VirtualNovelty | None:
+        """The NGU term virtual transitions get (``novelty_reward="recompute"`` and an NGU wrapper in the env), or None."""
+        if self.novelty_reward != "recompute" or self.env is None:
+            return None
+        if self._novelty_source is None or self._novelty_source[0] is not self.env:  # looked up again after set_env
+            self._novelty_source = (self.env, VirtualNovelty.from_vec_env(self.env, self.device))
+        return self._novelty_source[1]
+
+    def _store_transition(self, replay_buffer: ReplayBuffer, buffer_action: np.ndarray, new_obs: Any, reward: np.ndarray,
+                          dones: np.ndarray, infos: list[dict[str, Any]]) -> None:
+        record_novelty(replay_buffer, infos)  # the NGU term of this row, at buffer.pos before SB3 writes it
+        super()._store_transition(replay_buffer, buffer_action, new_obs, reward, dones, infos)
+
+    def model_rewards(self) -> np.ndarray:
+        """The reward targets of the model, shaped like D_E's ``rewards``: the stored rewards, minus the
+        recorded NGU term when virtual states get it from the live wrapper (``novelty_reward``)."""
+        if self.virtual_novelty() is None:
+            return self.replay_buffer.rewards
+        return rewards_without_novelty(self.replay_buffer)
+
     def real_transitions(self) -> tuple[TransitionData, np.ndarray]:
         """All valid transitions of D_E as flat tensors (views of the buffer on CPU), and their slots.
 
@@ -527,7 +565,7 @@ class UAMBRLSAC(SAC):
             flat(select_rows(buffer.observations, rows)),
             flat(buffer.actions[rows]),
             flat(next_obs),
-            flat(buffer.rewards[rows]),
+            flat(self.model_rewards()[rows]),
             flat(terminals),
         )
         slots = (row_index[:, None] * self.n_envs + np.arange(self.n_envs)).reshape(-1)
@@ -562,7 +600,7 @@ class UAMBRLSAC(SAC):
             self.last_multistep = multistep_error(
                 self.ensemble, self.replay_buffer, self._truncation, self.model_noise_std, max_steps=self._truncation.max_steps,
                 rng=np.random.default_rng(self._model_seed + self.model_fits), start_slots=holdout if len(holdout) else None,
-                device=self.device, observation_bounds=self._observation_bounds,
+                device=self.device, observation_bounds=self._observation_bounds, rewards=self.model_rewards(),
             )
         self._model_fitted = True
         self._steps_since_model_fit = 0
@@ -632,8 +670,10 @@ class UAMBRLSAC(SAC):
         started = time.perf_counter()
         self._steps_since_rollouts = 0
         self.policy.set_training_mode(False)
+        novelty = self.virtual_novelty()
         rollouts = generate_rollouts(
-            self.ensemble, self.rollout_start_states(), self._rollout_action, self._truncation, self.model_noise_std, self._observation_bounds, self.termination_fn
+            self.ensemble, self.rollout_start_states(), self._rollout_action, self._truncation, self.model_noise_std,
+            self._observation_bounds, self.termination_fn, reward_term=novelty,
         )
         self.model_buffer.extend(
             rollouts.observations, rollouts.next_observations, rollouts.actions, rollouts.rewards, rollouts.dones
@@ -658,6 +698,13 @@ class UAMBRLSAC(SAC):
         finite_sigma2 = rollouts.start_sigma2[np.isfinite(rollouts.start_sigma2)]
         record("uambrl/sigma2_start_mean", float(finite_sigma2.mean()) if len(finite_sigma2) else math.nan)
         record("uambrl/rollout_length_mean", float(rollouts.lengths.mean()))
+        if novelty is not None:  # eq. (26) on virtual next states next to the real ones' recent terms
+            position = self.replay_buffer.pos
+            recent = self.replay_buffer.novelty_rewards[max(0, position - self.rollout_freq) : position]
+            self.last_rollouts["novelty_term_mean"] = novelty.pop_mean()
+            self.last_rollouts["real_novelty_term_mean"] = float(recent.mean()) if recent.size else math.nan
+            record("uambrl/virtual_novelty_mean", self.last_rollouts["novelty_term_mean"])
+            record("uambrl/real_novelty_mean", self.last_rollouts["real_novelty_term_mean"])
         for name, value in self.counts.items():
             record(f"uambrl/{name}", value)
         record("uambrl/model_buffer_size", self.model_buffer.size())

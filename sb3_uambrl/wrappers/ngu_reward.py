@@ -213,16 +213,37 @@ class NGUReward(gym.Wrapper, gym.utils.RecordConstructorArgs):
         """
         return float(self._novelty_of(self._images(obs))[0])
 
-    def bonus(self, novelty: float) -> float:
-        """r_NGU of eq. (26) for a raw novelty, under the current normaliser.
+    def bonus(self, novelty: float | np.ndarray) -> float | np.ndarray:
+        """r_NGU of eq. (26) for a raw novelty (or an array of them), under the current normaliser.
 
-        :param novelty: raw novelty distance.
-        :return: ``min([(novelty - mean) / std]^+ + 1, L)`` (minus 1 if ``centered``).
+        :param novelty: raw novelty distance(s).
+        :return: ``min([(novelty - mean) / std]^+ + 1, L)`` (minus 1 if ``centered``), a float for a float.
         """
         std = math.sqrt(float(self.novelty_rms.var)) + 1e-8
-        z = (novelty - float(self.novelty_rms.mean)) / std  # normalised by the distance's own running stats
-        r_ngu = min(max(z, 0.0) + 1.0, self.L)  # eq. (26): min([z]^+ + 1, L)
-        return r_ngu - 1.0 if self.centered else r_ngu
+        z = (np.asarray(novelty, dtype=np.float64) - float(self.novelty_rms.mean)) / std  # the distance's own running stats
+        r_ngu = np.minimum(np.maximum(z, 0.0) + 1.0, self.L)  # eq. (26): min([z]^+ + 1, L)
+        r_ngu = r_ngu - 1.0 if self.centered else r_ngu
+        return float(r_ngu) if r_ngu.ndim == 0 else r_ngu
+
+    def reward_terms(self, observations: Any) -> np.ndarray:
+        """The term this wrapper would add, ``weight * r_NGU(s)``, for a batch of observations, under the
+        current networks and normaliser and without side effects (the virtual states of a model's
+        rollouts get it this way; see ``UAMBRLSAC(novelty_reward=...)``).
+
+        :param observations: a batch ``(B, *image_shape)`` of images (array or tensor, uint8-valued), or a
+            Dict batch holding one under ``image_key``; a frame stack along the channel axis is cut to its
+            newest frame.
+        :return: ``(B,)`` float64 array.
+        """
+        images = observations[self.image_key] if isinstance(observations, dict) else observations
+        images = torch.as_tensor(np.asarray(images) if not isinstance(images, torch.Tensor) else images)
+        if not self._channels_first:
+            images = images.movedim(-1, 1)
+        channels = self._image_shape[0]
+        if images.ndim != 4 or images.shape[2:] != self._image_shape[1:] or images.shape[1] % channels:
+            raise ValueError(f"NGUReward.reward_terms: expected a batch of {self._image_shape} images, got {tuple(images.shape)}")
+        images = images[:, -channels:]  # VecFrameStack puts the newest frame last
+        return self.weight * np.atleast_1d(self.bonus(self._novelty_of(images)))
 
     # ------------------------------------------------------------------ online training of f(.)
     def _remember(self, images: torch.Tensor) -> None:
