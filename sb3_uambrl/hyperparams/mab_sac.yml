@@ -47,6 +47,7 @@ uambrl/Urban-v0: &driving
   model_max_gradient_steps: 50
   model_kwargs:
     residual_image: true  # as uambrl_sac.yml: the decoder predicts the frame's change
+  termination_fn: sb3_uambrl.envs.semantic_crash.semantic_crash  # as uambrl_sac.yml
   # Fig. 5: MAB-SAC (1) with 5-step rollouts (2: -params rollout_horizon:10); 4 rollouts from the
   # current state every step (~20 image-model predictions per step)
   rollout_horizon: 5

@@ -44,6 +44,7 @@ uambrl/Urban-v0: &driving
   model_max_gradient_steps: 50
   model_kwargs:
     residual_image: true  # as uambrl_sac.yml: the decoder predicts the frame's change
+  termination_fn: sb3_uambrl.envs.semantic_crash.semantic_crash  # as uambrl_sac.yml
   # Fig. 5: MVE-SAC with a 10-step prediction. Cost: every SAC batch of 64 is expanded by 10 image-model
   # steps (640 predictions of all 5 members, ~1.5 s on one CPU core estimated from the README's ~450 states/s): a GPU job
   mve_horizon: 10

@@ -57,6 +57,10 @@ uambrl/Urban-v0: &driving
   model_max_gradient_steps: 50
   model_kwargs:
     residual_image: true
+  # a virtual step ends where the predicted frame shows the ego touching a car, pedestrian or off-road
+  # pixel (the scenarios' own crash rule, read from eq. (28)'s view; ours): the learned head gave crashes
+  # p = 0.07 against 0.04 elsewhere, so virtual cars drove through parked ones (README)
+  termination_fn: sb3_uambrl.envs.semantic_crash.semantic_crash
   n_rollouts: 64
   rollout_freq: 25
   model_buffer_size: 50000

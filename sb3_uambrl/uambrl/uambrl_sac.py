@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import importlib
 import io
 import math
 import pathlib
@@ -138,6 +139,19 @@ def _require_ensemble_in_zip(path: str | pathlib.Path | io.BufferedIOBase) -> No
         )
 
 
+def resolve_termination_fn(termination_fn: TerminationFn | str | None) -> TerminationFn | None:
+    """A ``termination_fn`` given as an import path (``"package.module.function"``) -> the function."""
+    if termination_fn is None or callable(termination_fn):
+        return termination_fn
+    module_name, _, name = str(termination_fn).replace(":", ".").rpartition(".")
+    try:
+        function = getattr(importlib.import_module(module_name), name)
+    except (ImportError, AttributeError, ValueError) as error:
+        raise ValueError(f"termination_fn {termination_fn!r} is not an importable function ({error})") from error
+    _require(callable(function), f"termination_fn {termination_fn!r} is not callable")
+    return function
+
+
 #: consecutive injections without a virtual transition before UAMBRLSAC warns (once)
 EMPTY_INJECTIONS_WARNING = 10
 
@@ -218,8 +232,11 @@ class UAMBRLSAC(SAC):
         at any update ratio (README); an int fixes the cap, None removes it
     :param model_noise_std: fixed std of the members' Gaussian outputs (eqs. 2-3), in units of the real
         data's std; virtual transitions are sampled with it and it is the aleatoric term of eq. (16)
-    :param termination_fn: ``(obs, action, next_obs) -> bool tensor`` marking terminal virtual states;
-        None learns a termination head on D_E's terminal flags (time-limit truncations excluded)
+    :param termination_fn: ``(obs, action, next_obs) -> bool tensor`` marking terminal virtual states, or its
+        import path (``"package.module.function"``, for YAML files; the driving entries name
+        :func:`~sb3_uambrl.envs.semantic_crash.semantic_crash`); None learns a termination head on D_E's
+        terminal flags (time-limit truncations excluded). The image model learns the head either way: its
+        second output is the reward of a terminal step, used where ``termination_fn`` ends one
     :param rollout_horizon: ``"adaptive"`` for eq. (18), or a fixed number of steps (Fig. 10's ablation,
         no uncertainty cut unless ``uncertainty_threshold`` is given)
     :param k_base: eq. (18) baseline rollout length
@@ -379,7 +396,7 @@ class UAMBRLSAC(SAC):
         self.model_patience = model_patience
         self.model_max_gradient_steps = model_max_gradient_steps
         self.model_noise_std = model_noise_std
-        self.termination_fn = termination_fn
+        self.termination_fn = resolve_termination_fn(termination_fn)
         self.rollout_horizon = rollout_horizon
         self.k_base = k_base
         self.omega = omega
@@ -425,6 +442,7 @@ class UAMBRLSAC(SAC):
             image_like = isinstance(self.observation_space, spaces.Dict) or is_image_space(self.observation_space)
             model_class = ImageEnsembleModel if image_like else VectorEnsembleModel
         if isinstance(model_class, type) and issubclass(model_class, ImageEnsembleModel):
+            kwargs["learn_termination"] = True  # its head also prices terminal steps, whoever decides them
             if "frame_stack" in self.model_kwargs:
                 self.frame_stack = self.model_kwargs["frame_stack"]
             elif self.frame_stack is None:  # read once from the env, then saved with the model

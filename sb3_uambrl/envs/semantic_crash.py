@@ -1,0 +1,57 @@
+"""A crash read from the semantic frame: the driving scenarios' termination, as a ``termination_fn``.
+
+The scenarios end an episode when the ego's box touches another road user or leaves the road
+(:class:`~sb3_uambrl.envs.driving_env.DrivingEnv`). The semantic view (eq. 28) draws the ego last, at a
+fixed place, so a contact shows as an off-road, vehicle or pedestrian pixel right next to the ego's
+pixels. :func:`semantic_crash` checks exactly that on the newest frame of a (virtual) next state,
+the way MBPO hands its models each task's known termination function.
+
+Measured on 4,000 real steps of a noisy random steering driver on ``uambrl/Urban-v0`` (115 crashes):
+a contact pixel within one pixel of the ego (8-neighbourhood) flags 100% of the crash frames and 4.7%
+of the others, half of which are the step just before a crash. The learned termination head (a linear
+map of Table I's posterior) gave crash transitions a probability of 0.07 against 0.04 for the others
+after 4 refits (``benchmarks/uncertainty_calibration.py``): a virtual car drove through parked cars.
+
+It sees crashes only: a successful arrival (x >= x_tar) is not in the frame, so a virtual rollout
+does not end there (rollouts are a few steps long; real episodes still do).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch as th
+import torch.nn.functional as F
+
+from sb3_uambrl.envs.semantic_view import GRAY
+
+#: classes whose contact with the ego ends an episode
+CONTACT_CLASSES = ("off_road", "vehicle", "pedestrian")
+
+
+def _nearest_class(frames: th.Tensor) -> th.Tensor:
+    """Index (into the sorted gray values) of each pixel's nearest semantic class."""
+    grays = th.tensor(sorted(GRAY.values()), dtype=th.float32, device=frames.device)
+    return (frames.float().unsqueeze(-1) - grays).abs().argmin(dim=-1)
+
+
+def semantic_crash(observations: Any, actions: th.Tensor, next_observations: Any, image_key: str = "image") -> th.Tensor:
+    """``termination_fn`` of the driving scenarios: True where the newest frame of ``next_observations``
+    shows an off-road, vehicle or pedestrian pixel in the 8-neighbourhood of the ego's pixels.
+
+    :param observations: current states (unused; the ``termination_fn`` signature)
+    :param actions: actions (unused)
+    :param next_observations: ``(B, C, 64, 64)`` uint8-valued semantic frames (newest last) or a Dict
+        batch holding them under ``image_key``
+    :param image_key: the image's key in a Dict observation
+    :return: ``(B,)`` bool tensor; a frame without ego pixels is not a crash
+    """
+    frames = next_observations[image_key] if isinstance(next_observations, dict) else next_observations
+    classes = _nearest_class(frames[:, -1])  # (B, H, W), the newest frame
+    grays = sorted(GRAY.values())
+    ego = (classes == grays.index(GRAY["ego"])).float().unsqueeze(1)
+    contact = th.zeros_like(classes, dtype=th.bool)
+    for name in CONTACT_CLASSES:
+        contact |= classes == grays.index(GRAY[name])
+    beside_ego = (F.max_pool2d(ego, kernel_size=3, stride=1, padding=1) > 0).squeeze(1) & (ego.squeeze(1) == 0)
+    return (beside_ego & contact).flatten(1).any(dim=1)
