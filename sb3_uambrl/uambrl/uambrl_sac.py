@@ -717,8 +717,8 @@ class UAMBRLSAC(SAC):
         record("uambrl/sigma2_start_mean", float(finite_sigma2.mean()) if len(finite_sigma2) else math.nan)
         record("uambrl/rollout_length_mean", float(rollouts.lengths.mean()))
         if novelty is not None:  # eq. (26) on virtual next states next to the real ones' recent terms
-            position = self.replay_buffer.pos
-            recent = self.replay_buffer.novelty_rewards[max(0, position - self.rollout_freq) : position]
+            position, terms = self.replay_buffer.pos, getattr(self.replay_buffer, "novelty_rewards", None)
+            recent = terms[max(0, position - self.rollout_freq) : position] if terms is not None else np.zeros(0)
             self.last_rollouts["novelty_term_mean"] = novelty.pop_mean()
             self.last_rollouts["real_novelty_term_mean"] = float(recent.mean()) if recent.size else math.nan
             record("uambrl/virtual_novelty_mean", self.last_rollouts["novelty_term_mean"])
