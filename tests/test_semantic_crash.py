@@ -66,11 +66,21 @@ def test_contact_needs_a_contact_class_next_to_the_ego():
     assert not semantic_crash(None, None, th.zeros(1, 1, 64, 64))[0]  # no ego pixels: no crash
 
 
+def save_and_path(model: UAMBRLSAC) -> str:
+    import tempfile
+
+    path = f"{tempfile.mkdtemp()}/agent.zip"
+    model.save(path)
+    return path
+
+
 def test_termination_fn_by_import_path_keeps_the_terminal_reward_head():
     model = UAMBRLSAC("CnnPolicy", "uambrl/Urban-v0", termination_fn=PATH, ensemble_size=2, buffer_size=100,
                       learning_starts=10, batch_size=8)
     assert model.termination_fn is semantic_crash
     assert model.ensemble.learn_termination  # its second output prices the steps semantic_crash ends
+    loaded = UAMBRLSAC.load(save_and_path(model), env=model.env, termination_fn=PATH)  # rl-zoo3's -i passes YAML keys
+    assert loaded.termination_fn is semantic_crash
     with pytest.raises(ValueError, match="importable"):
         UAMBRLSAC("CnnPolicy", "uambrl/Urban-v0", termination_fn="sb3_uambrl.envs.no_such_function", ensemble_size=2)
 

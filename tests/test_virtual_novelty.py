@@ -99,8 +99,12 @@ def test_virtual_rewards_add_the_live_novelty_of_the_predicted_state(trained):
         assert th.equal(plain.next_observations[key], with_novelty.next_observations[key])
     expected = plain.rewards + th.as_tensor(novelty.wrapper.reward_terms(plain.next_observations), dtype=th.float32)
     th.testing.assert_close(with_novelty.rewards, expected)
+    model._truncation = truncation  # store every step, whatever sigma^2 says
     model.inject_rollouts()
-    assert model.last_rollouts["novelty_term_mean"] >= 1.0  # every virtual row got r_NGU >= 1 (eq. 26)
+    assert model.last_rollouts["lengths"].sum() > 0
+    assert model.last_rollouts["novelty_term_mean"] >= 1.0  # every stored virtual row got r_NGU >= 1 (eq. 26)
+    assert model.last_rollouts["real_novelty_term_mean"] == pytest.approx(
+        model.replay_buffer.novelty_rewards[model.replay_buffer.pos - model.rollout_freq : model.replay_buffer.pos].mean())
 
 
 def test_model_mode_keeps_the_stored_reward():
@@ -112,23 +116,66 @@ def test_model_mode_keeps_the_stored_reward():
     assert "novelty_term_mean" not in model.last_rollouts
 
 
-def test_novelty_reward_is_checked_and_saved(tmp_path, trained):
+def test_the_novelty_record_travels_with_the_saved_buffer(tmp_path, trained):
     with pytest.raises(ValueError, match="novelty_reward"):
         UAMBRLSAC("CnnPolicy", shaped_urban(), novelty_reward="predict", **TINY)
     model, _ = trained
     model.save(tmp_path / "agent.zip")
     model.save_replay_buffer(tmp_path / "buffer.pkl")
     loaded = UAMBRLSAC.load(tmp_path / "agent.zip", env=DummyVecEnv([shaped_urban]))
-    assert loaded.novelty_reward == "recompute" and loaded.virtual_novelty() is not None
+    assert loaded.virtual_novelty() is not None and loaded.virtual_novelty().wrapper is find_novelty_wrapper(loaded.env.envs[0])
     loaded.load_replay_buffer(tmp_path / "buffer.pkl")
     np.testing.assert_array_equal(loaded.model_rewards(), model.model_rewards())
+    assert not np.array_equal(loaded.model_rewards(), loaded.replay_buffer.rewards)
 
 
-def test_an_ngu_wrapper_in_another_process_is_refused():
+def test_an_ngu_wrapper_in_another_process_is_refused_unless_the_model_predicts_it(tmp_path):
     env = SubprocVecEnv([shaped_urban], start_method="fork")
     try:
         with pytest.raises(ValueError, match="DummyVecEnv"):
             UAMBRLSAC("CnnPolicy", env, **TINY)
-        UAMBRLSAC("CnnPolicy", env, novelty_reward="model", **TINY)  # the paper's reward target needs no wrapper here
+        model = UAMBRLSAC("CnnPolicy", env, novelty_reward="model", **TINY)  # Table I's target needs no wrapper here
+        model.save(tmp_path / "agent.zip")
+        loaded = UAMBRLSAC.load(tmp_path / "agent.zip", env=env)  # the saved mode, not the default, is checked
+        assert loaded.novelty_reward == "model" and loaded.virtual_novelty() is None
+        with pytest.raises(ValueError, match="DummyVecEnv"):
+            UAMBRLSAC.load(tmp_path / "agent.zip", env=env, novelty_reward="recompute")
+        with pytest.raises(ValueError, match="novelty_reward"):
+            UAMBRLSAC.load(tmp_path / "agent.zip", env=env, novelty_reward="predict")
     finally:
         env.close()
+
+
+class ChannelLastImages(gym.Env):
+    """Random (64, 64, 1) uint8 frames: a channel-last image env."""
+
+    observation_space = gym.spaces.Box(0, 255, (64, 64, 1), np.uint8)
+    action_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        return self.observation_space.sample(), {}
+
+    def step(self, action):
+        return self.observation_space.sample(), 0.0, False, False, {}
+
+
+def test_reward_terms_read_channel_last_images_and_the_newest_frame_of_a_stack():
+    from sb3_uambrl.wrappers import NGUReward
+
+    ngu = NGUReward(ChannelLastImages(), seed=0)
+    ngu.reset(seed=0)
+    for _ in range(20):
+        ngu.step(np.zeros(1, dtype=np.float32))
+    images = np.stack([ngu.observation_space.sample() for _ in range(5)])  # (5, 64, 64, 1)
+    expected = [ngu.weight * ngu.bonus(ngu.novelty(image)) for image in images]
+    np.testing.assert_allclose(ngu.reward_terms(images), expected, rtol=1e-6)
+    older = np.stack([ngu.observation_space.sample() for _ in range(5)])
+    stacked = np.concatenate([older, images], axis=-1)  # VecFrameStack: the newest frame last
+    np.testing.assert_allclose(ngu.reward_terms(stacked), expected, rtol=1e-6)
+    # through SB3's VecTransposeImage the agent sees (5, 1, 64, 64): VirtualNovelty turns it back
+    model = UAMBRLSAC("CnnPolicy", NGUReward(ChannelLastImages(), seed=0), **TINY)
+    novelty = model.virtual_novelty()
+    assert novelty is not None and novelty.transposed
+    channel_first = th.as_tensor(images).movedim(-1, 1)
+    np.testing.assert_allclose(novelty(channel_first).numpy(), novelty.wrapper.reward_terms(images), rtol=1e-6)

@@ -6,11 +6,18 @@ fixed place, so a contact shows as an off-road, vehicle or pedestrian pixel righ
 pixels. :func:`semantic_crash` checks exactly that on the newest frame of a (virtual) next state,
 the way MBPO hands its models each task's known termination function.
 
-Measured on 4,000 real steps of a noisy random steering driver on ``uambrl/Urban-v0`` (115 crashes):
-a contact pixel within one pixel of the ego (8-neighbourhood) flags 100% of the crash frames and 4.7%
-of the others, half of which are the step just before a crash. The learned termination head (a linear
-map of Table I's posterior) gave crash transitions a probability of 0.07 against 0.04 for the others
-after 4 refits (``benchmarks/uncertainty_calibration.py``): a virtual car drove through parked cars.
+Measured with ``benchmarks/termination_detection.py --steps 5100 --seed 1``
+(``benchmarks/results/termination_detection_urban_s1.json``): on 4,000 real steps of a noisy random
+steering driver (127 crashes) the rule flags 99% of the crash frames and 4.9% of the others (about
+half of those the step just before a crash). On the ensemble's predicted frames of D_E's held-out
+transitions after refits 2-5 it flags 75-82% of the crashes at 1.7-2.8% of the other steps (8-11
+crashes per point), while the learned termination head (a linear map of Table I's posterior) gave
+crashes a mean probability of 0.03-0.05 against 0.02 for the others: drawn from the head, a virtual step into a parked car ends
+with a chance of about 4%, so virtual cars mostly drive through them.
+
+The gray values of the pedestrian and vehicle classes lie between road and ego, so a blurred ego edge
+reads as contact: a blurrier model ends more virtual steps than it should (a pessimistic error). The
+residual decoder keeps the ego crisp: its false-positive rate is below the rule's on real frames.
 
 It sees crashes only: a successful arrival (x >= x_tar) is not in the frame, so a virtual rollout
 does not end there (rollouts are a few steps long; real episodes still do).

@@ -139,6 +139,14 @@ def _require_ensemble_in_zip(path: str | pathlib.Path | io.BufferedIOBase) -> No
         )
 
 
+def _check_novelty_reward(novelty_reward: str) -> None:
+    _require(
+        novelty_reward in NOVELTY_REWARD_MODES,
+        f"novelty_reward must be one of {NOVELTY_REWARD_MODES} ('recompute': the NGU term of virtual states from "
+        f"the live wrapper; 'model': predicted with the reward), got {novelty_reward!r}",
+    )
+
+
 def resolve_termination_fn(termination_fn: TerminationFn | str | None) -> TerminationFn | None:
     """A ``termination_fn`` given as an import path (``"package.module.function"``) -> the function."""
     if termination_fn is None or callable(termination_fn):
@@ -264,7 +272,7 @@ class UAMBRLSAC(SAC):
         the live wrapper's current novelty, as the real env would pay now; the stored novelty is the one at
         the visit, which NGU's learning makes stale (:mod:`sb3_uambrl.uambrl.virtual_novelty`).
         ``"model"``: the model predicts the stored total reward (Table I as printed). No effect without an
-        NGU wrapper
+        NGU wrapper; with several envs in a ``DummyVecEnv`` (each its own NGU) the first env's wrapper scores them
     """
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {
@@ -318,7 +326,7 @@ class UAMBRLSAC(SAC):
         model_patience: int = 5,
         model_max_gradient_steps: int | str | None = "auto",
         model_noise_std: float = 0.01,
-        termination_fn: TerminationFn | None = None,
+        termination_fn: TerminationFn | str | None = None,
         rollout_horizon: str | int = "adaptive",
         k_base: float = 5.0,
         omega: float = 20.0,
@@ -337,11 +345,7 @@ class UAMBRLSAC(SAC):
             model_learning_rate, model_batch_size, model_train_freq, model_epochs, model_holdout_ratio,
             model_patience, model_max_gradient_steps, model_noise_std, rollout_freq, n_rollouts, model_buffer_size,
         )  # fmt: skip
-        if novelty_reward not in NOVELTY_REWARD_MODES:
-            raise ValueError(
-                f"novelty_reward must be one of {NOVELTY_REWARD_MODES} ('recompute': the NGU term of virtual states from "
-                f"the live wrapper; 'model': predicted with the reward), got {novelty_reward!r}"
-            )
+        _check_novelty_reward(novelty_reward)
         if mixing not in MIXING_RULES:
             raise ValueError(f"mixing must be one of {MIXING_RULES} (how batches split between D_E and D_M), got {mixing!r}")
         if optimize_memory_usage:
@@ -432,7 +436,6 @@ class UAMBRLSAC(SAC):
         self.last_multistep: MultistepError | None = None
         if _init_setup_model:
             self._setup_model()
-        self.virtual_novelty()  # a SubprocVecEnv with an NGU wrapper is refused here
 
     # ------------------------------------------------------------------ setup / save
     def _make_ensemble(self) -> th.nn.Module:
@@ -454,6 +457,11 @@ class UAMBRLSAC(SAC):
         return model.to(self.device)
 
     def _setup_model(self) -> None:
+        # load() sets saved and keyword attributes after __init__: checked and resolved here too
+        self.termination_fn = resolve_termination_fn(self.termination_fn)
+        _check_novelty_reward(self.novelty_reward)
+        self._novelty_source = None
+        self.virtual_novelty()  # a SubprocVecEnv with an NGU wrapper is refused here
         super()._setup_model()
         self.ensemble = self._make_ensemble()
         self.model_optimizer = th.optim.Adam(self.ensemble.parameters(), lr=self.model_learning_rate)
@@ -716,17 +724,26 @@ class UAMBRLSAC(SAC):
         finite_sigma2 = rollouts.start_sigma2[np.isfinite(rollouts.start_sigma2)]
         record("uambrl/sigma2_start_mean", float(finite_sigma2.mean()) if len(finite_sigma2) else math.nan)
         record("uambrl/rollout_length_mean", float(rollouts.lengths.mean()))
-        if novelty is not None:  # eq. (26) on virtual next states next to the real ones' recent terms
-            position, terms = self.replay_buffer.pos, getattr(self.replay_buffer, "novelty_rewards", None)
-            recent = terms[max(0, position - self.rollout_freq) : position] if terms is not None else np.zeros(0)
-            self.last_rollouts["novelty_term_mean"] = novelty.pop_mean()
-            self.last_rollouts["real_novelty_term_mean"] = float(recent.mean()) if recent.size else math.nan
+        if novelty is not None:  # eq. (26) of the stored virtual next states next to the real ones' recent terms
+            stored = novelty(rollouts.next_observations) if len(rollouts.rewards) else th.zeros(0)
+            self.last_rollouts["novelty_term_mean"] = float(stored.mean()) if len(stored) else math.nan
+            self.last_rollouts["real_novelty_term_mean"] = self._recent_real_novelty()
             record("uambrl/virtual_novelty_mean", self.last_rollouts["novelty_term_mean"])
             record("uambrl/real_novelty_mean", self.last_rollouts["real_novelty_term_mean"])
         for name, value in self.counts.items():
             record(f"uambrl/{name}", value)
         record("uambrl/model_buffer_size", self.model_buffer.size())
         record("time/rollouts_s", self.time_spent["rollouts"])
+
+    def _recent_real_novelty(self) -> float:
+        """Mean NGU term of the real transitions since the last injection (NaN without a record)."""
+        buffer = self.replay_buffer
+        terms = getattr(buffer, "novelty_rewards", None)
+        n_rows = min(max(1, self.rollout_freq // self.n_envs), buffer.size())
+        if terms is None or n_rows == 0:
+            return math.nan
+        rows = (buffer.pos - 1 - np.arange(n_rows)) % buffer.buffer_size  # wraps with the ring
+        return float(terms[rows].mean())
 
     def _warn_if_no_virtual_data(self, n_stored: int, start_sigma2: np.ndarray) -> None:
         """Warn once when injections keep storing nothing: SAC then trains on real data alone."""

@@ -56,8 +56,6 @@ class VirtualNovelty:
         self.wrapper = wrapper
         self.transposed = transposed
         self.device = device
-        self.total = 0.0  # sum and count of the terms handed out, for the agent's logs
-        self.count = 0
 
     @classmethod
     def from_vec_env(cls, venv: VecEnv, device: th.device | str) -> VirtualNovelty | None:
@@ -71,7 +69,10 @@ class VirtualNovelty:
             venv = venv.venv
         if isinstance(venv, DummyVecEnv):
             wrapper = find_novelty_wrapper(venv.envs[0])
-            return None if wrapper is None else cls(wrapper, transposed, device)
+            if wrapper is None:
+                return None
+            # VecTransposeImage turns exactly the channel-last image spaces channel-first
+            return cls(wrapper, transposed and not wrapper._channels_first, device)
         if any(venv.env_is_wrapped(NGUReward)):
             raise ValueError(
                 f"novelty_reward='recompute' needs the NGUReward wrapper in this process, but the env is a "
@@ -84,15 +85,7 @@ class VirtualNovelty:
         if self.transposed:  # back to the env's channel-last layout
             images = images.movedim(1, -1)
         terms = self.wrapper.reward_terms(images.detach().cpu() if isinstance(images, th.Tensor) else images)
-        self.total += float(terms.sum())
-        self.count += len(terms)
         return th.as_tensor(terms, dtype=th.float32, device=self.device)
-
-    def pop_mean(self) -> float:
-        """Mean term handed out since the last call (NaN if none)."""
-        mean = self.total / self.count if self.count else float("nan")
-        self.total, self.count = 0.0, 0
-        return mean
 
 
 def record_novelty(buffer: ReplayBuffer, infos: list[dict[str, Any]]) -> None:
