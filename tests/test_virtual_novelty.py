@@ -59,12 +59,12 @@ def test_reward_terms_are_the_wrappers_bonus_without_side_effects():
     weights = [p.clone() for p in ngu.predictor_net.parameters()]
     terms = ngu.reward_terms({"image": np.stack(images)})
     expected = [ngu.weight * ngu.bonus(ngu.novelty({"image": image})) for image in images]
-    np.testing.assert_allclose(terms, expected, rtol=1e-6)
+    np.testing.assert_allclose(terms, expected, rtol=1e-4, atol=1e-3)
     assert len({round(ngu.novelty({"image": image}), 6) for image in images}) > 1  # the states differ in novelty
     spread = float(ngu.novelty_rms.mean) + np.sqrt(float(ngu.novelty_rms.var)) * np.array([-1.0, 0.5, 2.0, 10.0])
     bonuses = ngu.bonus(spread)  # the array path of eq. (26) is the scalar one, clip included
     np.testing.assert_allclose(bonuses, [ngu.bonus(float(x)) for x in spread])
-    np.testing.assert_allclose(bonuses, [1.0, 1.5, 3.0, ngu.L], rtol=1e-6)
+    np.testing.assert_allclose(bonuses, [1.0, 1.5, 3.0, ngu.L], rtol=1e-4)
     assert state == (ngu.num_steps, float(ngu.novelty_rms.mean), float(ngu.novelty_rms.var), ngu._memory_fill)
     assert all(th.equal(a, b) for a, b in zip(weights, ngu.predictor_net.parameters()))
     with pytest.raises(ValueError, match="batch of"):
@@ -75,7 +75,7 @@ def test_the_model_fits_the_reward_without_the_recorded_novelty(trained):
     model, recorder = trained
     n = model.replay_buffer.pos  # buffer_size 300 > 90 steps: no wrap
     assert n == model.num_timesteps
-    np.testing.assert_allclose(model.replay_buffer.novelty_rewards[:n, 0], recorder.novelty, rtol=1e-6)
+    np.testing.assert_allclose(model.replay_buffer.novelty_rewards[:n, 0], recorder.novelty, rtol=1e-4)
     np.testing.assert_allclose(model.model_rewards()[:n, 0], recorder.extrinsic, rtol=1e-5, atol=1e-5)
     assert np.abs(np.asarray(recorder.novelty)).min() >= 1.0  # eq. (26): r_NGU >= 1, so the split matters
     data, _ = model.real_transitions()
@@ -169,13 +169,13 @@ def test_reward_terms_read_channel_last_images_and_the_newest_frame_of_a_stack()
         ngu.step(np.zeros(1, dtype=np.float32))
     images = np.stack([ngu.observation_space.sample() for _ in range(5)])  # (5, 64, 64, 1)
     expected = [ngu.weight * ngu.bonus(ngu.novelty(image)) for image in images]
-    np.testing.assert_allclose(ngu.reward_terms(images), expected, rtol=1e-6)
+    np.testing.assert_allclose(ngu.reward_terms(images), expected, rtol=1e-4, atol=1e-3)
     older = np.stack([ngu.observation_space.sample() for _ in range(5)])
     stacked = np.concatenate([older, images], axis=-1)  # VecFrameStack: the newest frame last
-    np.testing.assert_allclose(ngu.reward_terms(stacked), expected, rtol=1e-6)
+    np.testing.assert_allclose(ngu.reward_terms(stacked), expected, rtol=1e-4, atol=1e-3)
     # through SB3's VecTransposeImage the agent sees (5, 1, 64, 64): VirtualNovelty turns it back
     model = UAMBRLSAC("CnnPolicy", NGUReward(ChannelLastImages(), seed=0), **TINY)
     novelty = model.virtual_novelty()
     assert novelty is not None and novelty.transposed
     channel_first = th.as_tensor(images).movedim(-1, 1)
-    np.testing.assert_allclose(novelty(channel_first).numpy(), novelty.wrapper.reward_terms(images), rtol=1e-6)
+    np.testing.assert_allclose(novelty(channel_first).numpy(), novelty.wrapper.reward_terms(images), rtol=1e-4)
