@@ -34,11 +34,14 @@ from sb3_uambrl.envs.semantic_view import GRAY
 
 #: classes whose contact with the ego ends an episode
 CONTACT_CLASSES = ("off_road", "vehicle", "pedestrian")
+_GRAYS = sorted(GRAY.values())  # class index = position in this list
+_EGO = _GRAYS.index(GRAY["ego"])
+_CONTACT = [_GRAYS.index(GRAY[name]) for name in CONTACT_CLASSES]
 
 
 def _nearest_class(frames: th.Tensor) -> th.Tensor:
-    """Index (into the sorted gray values) of each pixel's nearest semantic class."""
-    grays = th.tensor(sorted(GRAY.values()), dtype=th.float32, device=frames.device)
+    """Index (into :data:`_GRAYS`) of each pixel's nearest semantic class."""
+    grays = th.tensor(_GRAYS, dtype=th.float32, device=frames.device)
     return (frames.float().unsqueeze(-1) - grays).abs().argmin(dim=-1)
 
 
@@ -55,10 +58,7 @@ def semantic_crash(observations: Any, actions: th.Tensor, next_observations: Any
     """
     frames = next_observations[image_key] if isinstance(next_observations, dict) else next_observations
     classes = _nearest_class(frames[:, -1])  # (B, H, W), the newest frame
-    grays = sorted(GRAY.values())
-    ego = (classes == grays.index(GRAY["ego"])).float().unsqueeze(1)
-    contact = th.zeros_like(classes, dtype=th.bool)
-    for name in CONTACT_CLASSES:
-        contact |= classes == grays.index(GRAY[name])
-    beside_ego = (F.max_pool2d(ego, kernel_size=3, stride=1, padding=1) > 0).squeeze(1) & (ego.squeeze(1) == 0)
-    return (beside_ego & contact).flatten(1).any(dim=1)
+    ego = classes == _EGO
+    contact = th.isin(classes, th.tensor(_CONTACT, device=classes.device))
+    near_ego = F.max_pool2d(ego.float().unsqueeze(1), kernel_size=3, stride=1, padding=1).squeeze(1) > 0
+    return (near_ego & ~ego & contact).flatten(1).any(dim=1)
