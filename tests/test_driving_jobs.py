@@ -74,10 +74,11 @@ def test_a_finished_job_is_not_run_again(smoke_results, monkeypatch):
     assert paths["sac"].read_bytes() == before
 
 
-def fixture_result(algo: str, seed: int, progress: list[float]) -> dict:
+def fixture_result(algo: str, seed: int, progress: list[float], tag: str = "", gradient_steps: int = 1) -> dict:
     episodes = [{"step": 100 * (i + 1), "length": 100, "objective": p, "shaped": 10 * p, "success": p >= 1.0,
                  "crashed": p < 1.0, "progress": p, "cars_passed": 0} for i, p in enumerate(progress)]
-    return {"job": {"algo": algo, "env_id": "uambrl/Urban-v0", "seed": seed, "steps": 100 * len(progress), "tag": ""},
+    return {"job": {"algo": algo, "env_id": "uambrl/Urban-v0", "seed": seed, "steps": 100 * len(progress), "tag": tag},
+            "train_freq": "TrainFreq(frequency=1, unit=<TrainFrequencyUnit.STEP: 'step'>)", "gradient_steps": gradient_steps,
             "episodes": episodes, "final": {"uambrl/Urban-v0|clean": [{"success": True}]},
             "cpu_s": {"train_total": 10.0 if algo == "sac" else 15.0, "sac_updates": 8.0}}
 
@@ -91,3 +92,17 @@ def test_summarize_prints_the_ratio_table_from_files():
     assert "| sac | 1 | 4000 | 40 | 31 (3100)" in table and "| uambrl_sac | 1 | 4000 | 40 | 6 (600)" in table
     assert table.strip().endswith(f"median episodes ratio SAC/uambrl_sac: {31 / 6:.2f}")
     assert "| uambrl_sac | 1 | 5.17 |" in table and "| 1.50 |" in table  # CPU per step vs SAC
+
+
+def test_summarize_compares_only_at_matched_updates():
+    """A side is measured against the baseline with the same budget, train_freq and gradient_steps."""
+    sac, ua = [0.1] * 30 + [0.5] * 10, [0.1] * 5 + [0.5] * 35
+    sac_gs2, ua_gs2 = [0.1] * 20 + [0.9] * 20, [0.1] * 10 + [0.9] * 30  # level 0.9 (up to round-off): episodes 21 and 11
+    table = summarize([fixture_result("sac", 1, sac), fixture_result("uambrl_sac", 1, ua),
+                       fixture_result("sac", 1, sac_gs2, "gs2", 2), fixture_result("uambrl_sac", 1, ua_gs2, "gs2", 2),
+                       fixture_result("uambrl_sac", 1, ua, "lonely", 3)], window=1)
+    assert "4000 env steps, train_freq 1 step, gradient_steps 2" in table and "progress 0.900" in table
+    assert f"median episodes ratio SAC/uambrl_sac-gs2: {21 / 11:.2f}" in table
+    assert "uambrl_sac-lonely: no sac at 4000 env steps, train_freq 1 step, gradient_steps 3" in table
+    # the untagged comparison comes last: the table still ends with its headline
+    assert table.strip().endswith(f"median episodes ratio SAC/uambrl_sac: {31 / 6:.2f}")

@@ -34,6 +34,10 @@ Command line (also ``benchmarks/driving_efficiency.py``)::
 
     python -m sb3_uambrl.experiments.driving_jobs run --algo sac uambrl_sac --seeds 1 2 3 --steps 20000
     python -m sb3_uambrl.experiments.driving_jobs summarize benchmarks/results/driving
+
+``summarize`` compares a side only with SAC runs of the same budget, ``train_freq`` and
+``gradient_steps`` (one table per setting; e.g. ``--params '{"gradient_steps": 2}' --tag gs2`` on both
+sides gives a second table at two updates per env step).
 """
 
 from __future__ import annotations
@@ -45,6 +49,7 @@ import json
 import math
 import os
 import platform
+import re
 import time
 from pathlib import Path
 from typing import Any, Callable
@@ -445,8 +450,8 @@ def smoothed(values: list[float], window: int) -> np.ndarray:
 
 
 def first_reach(curve: np.ndarray, level: float) -> int | None:
-    """1-based index of the first value ≥ ``level`` (None if never)."""
-    hits = np.flatnonzero(curve >= level)
+    """1-based index of the first value ≥ ``level`` (None if never), up to float round-off of the means."""
+    hits = np.flatnonzero(curve >= level - 1e-9 * max(1.0, abs(level)))
     return int(hits[0]) + 1 if len(hits) else None
 
 
@@ -494,27 +499,61 @@ def episodes_ratio(baseline_runs: list[dict], runs: list[dict], key: str = "prog
     return base / side if math.isfinite(base) and math.isfinite(side) and side > 0 else math.nan
 
 
+def update_setting(result: dict) -> str:
+    """Budget and SAC update schedule of a job: only jobs with the same one are compared (matched updates)."""
+    match = re.search(r"frequency=(\d+), unit=<TrainFrequencyUnit\.(\w+)", str(result.get("train_freq", "")))
+    train_freq = f"{match.group(1)} {match.group(2).lower()}" if match else str(result.get("train_freq", "1 step"))
+    return f"{result['job']['steps']} env steps, train_freq {train_freq}, gradient_steps {result.get('gradient_steps', 1)}"
+
+
 def summarize(results: list[dict], baseline: str = "sac", window: int = 10, env_id: str = "uambrl/Urban-v0") -> str:
-    """The learning-efficiency table (Fig. 5's metric) from result files alone.
+    """The learning-efficiency table (Fig. 5's metric) from result files alone, one per update setting.
+
+    Sides (algorithm and tag) are compared only with the ``baseline`` algorithm's runs of the same
+    budget, ``train_freq`` and ``gradient_steps`` (:func:`update_setting`; matched updates, DESIGN §5).
+    A setting with one baseline side is summarised by :func:`summarize_setting`; the setting of the
+    untagged baseline comes last, so the output ends with its ``median episodes ratio`` line.
+    """
+    results = [r for r in results if r["job"]["env_id"] == env_id]
+    settings: dict[str, list[dict]] = {}
+    for r in results:
+        settings.setdefault(update_setting(r), []).append(r)
+    blocks, notes = [], []
+    for setting, runs in settings.items():
+        baselines = sorted({side_name(r) for r in runs if r["job"]["algo"] == baseline})
+        others = sorted({side_name(r) for r in runs if r["job"]["algo"] != baseline})
+        if len(baselines) != 1:
+            problem = f"no {baseline}" if not baselines else f"several {baseline} sides ({', '.join(baselines)})"
+            notes += [f"{side}: {problem} at {setting}" for side in others]
+            continue
+        tag = baselines[0][len(baseline):]  # "" or "-<tag>": the UA-MBRL side of the same tag is the headline
+        blocks.append((tag == "", summarize_setting(runs, baselines[0], window, env_id, setting, baseline.upper(), "uambrl_sac" + tag)))
+    if not blocks:
+        return "\n".join(notes) if notes else f"no {baseline} results for {env_id}"
+    blocks.sort(key=lambda block: block[0])  # the untagged baseline's setting last
+    return "\n\n".join([*(["\n".join(notes)] if notes else []), *(text for _, text in blocks)])
+
+
+def summarize_setting(results: list[dict], baseline: str, window: int, env_id: str, setting: str, label: str,
+                      headline: str) -> str:
+    """The table of one update setting: every side against the ``baseline`` side (see :func:`summarize`).
 
     Level = the baseline's final level: the mean over its last 10% of training episodes (averaged
     over its seeds) of progress, training return (eq. 27) and success. Per seed: the episode (and
     env step) at which the trailing ``window``-episode mean first reaches it. Ratio = median
-    baseline episodes / median episodes of the side (> 1: the side is faster).
+    baseline episodes / median episodes of the side (> 1: the side is faster). The ``headline``
+    side's ratio line (``median episodes ratio {label}/{headline}``) comes last.
     """
-    results = [r for r in results if r["job"]["env_id"] == env_id]
     sides: dict[str, list[dict]] = {}
     for r in results:
         sides.setdefault(side_name(r), []).append(r)
-    if baseline not in sides:
-        return f"no {baseline} results for {env_id}"
     metrics = EFFICIENCY_METRICS
     levels = {name: final_level(sides[baseline], key) for name, key in metrics.items()}
 
     def reach(r: dict, name: str) -> tuple[int | None, int | None]:
         return episodes_to_level(r, metrics[name], levels[name], window)
 
-    lines = [f"# {env_id}: episodes until the trailing {window}-episode mean reaches {baseline}'s final level",
+    lines = [f"# {env_id}, {setting}: episodes until the trailing {window}-episode mean reaches {baseline}'s final level",
              f"levels ({baseline}, mean of its last 10% of episodes over its seeds): "
              + ", ".join(f"{k} {v:.3f}" for k, v in levels.items()), "",
              "| side | seed | steps | episodes | progress: episodes (steps) | return: episodes | success: episodes "
@@ -552,9 +591,9 @@ def summarize(results: list[dict], baseline: str = "sac", window: int = 10, env_
                      f"| {ratio(base['return'], m['return']):.2f} | {ratio(base['success'], m['success']):.2f} "
                      f"| {m['cpu'] / base['cpu']:.2f} |")
     lines.append("")
-    for side, m in sorted(medians.items()):
+    for side, m in sorted(medians.items(), key=lambda item: (item[0] == headline, item[0])):  # the headline last
         if side != baseline:
-            lines.append(f"median episodes ratio SAC/{side}: {ratio(base['progress'], m['progress']):.2f}")
+            lines.append(f"median episodes ratio {label}/{side}: {ratio(base['progress'], m['progress']):.2f}")
     return "\n".join(lines)
 
 
