@@ -13,6 +13,8 @@ D_E's holdout slots):
   (the same for raw and calibrated: a global factor does not change a ranking), and for vector tasks
   between σ² at the start and the error after ``--k`` open-loop steps along the real actions
   (target ≥ 0.5);
+* the same magnitude and ranking where rollouts start: on D_E's continuing held-out rows, the factor
+  fitted on one half of them (as a refit does on all) and measured on the other half;
 * k* (eq. 18) at those states with the policy's action, raw and calibrated (Fig. 9's shape:
   ≤ 1 before the first refit, near ``k_base`` once the error is small).
 
@@ -66,6 +68,7 @@ class CalibrationProbe(BaseCallback):
         self._pending: list[tuple] | None = None
         self._chunks: list[dict] = []
         self._episode = 0
+        self._split: dict[str, float] = {}
 
     def _on_training_start(self) -> None:
         model = self.model
@@ -85,7 +88,32 @@ class CalibrationProbe(BaseCallback):
         model.ensemble.fit_normalizers(*data)
         factor = calibrate(model.ensemble, data.select(th.as_tensor(np.flatnonzero(model._holdout_slots[slots]))), model.model_noise_std**2).factor
         episodes = np.cumsum(np.r_[0, model.replay_buffer.dones[: len(data) - 1, 0]]).astype(np.int64)
+        self._split = self.measure_holdout_split()
         self.rows.append(self.summarize([self.measure(data, episodes, factor)], "before first refit"))
+
+    @th.no_grad()
+    def measure_holdout_split(self, max_rows: int = 2048) -> dict[str, float]:
+        """Calibration where rollouts start: D_E's continuing holdout rows (never trained on) split in
+        two, the factor fitted on one half as the refit fits it, σ² and error measured on the other."""
+        model = self.model
+        data, slots = model.real_transitions()
+        rows = np.flatnonzero(model._holdout_slots[slots] & (data.terminals.cpu().numpy().reshape(-1) < 0.5))
+        rows = rows[np.random.default_rng(0).permutation(len(rows))[:max_rows]]
+        if len(rows) < 8:
+            return {}
+        fit_half, test_half = data.select(th.as_tensor(rows[0::2])), data.select(th.as_tensor(rows[1::2]))
+        factor = calibrate(model.ensemble, fit_half, model.model_noise_std**2).factor
+        raw, error = [], []
+        for start in range(0, len(test_half), 256):
+            batch = test_half.select(th.arange(start, min(start + 256, len(test_half))))
+            prediction = model.ensemble(batch.observations, batch.actions)
+            raw.append(model.ensemble.uncertainty(prediction, model.model_noise_std**2).numpy())
+            error.append(model.ensemble.prediction_error(prediction, batch.observations, batch.next_observations,
+                                                         batch.rewards, terminals=batch.terminals).numpy())
+        raw, error = np.concatenate(raw), np.concatenate(error)
+        return {"holdout_n": len(error), "holdout_error": float(error.mean()),
+                "ratio_calibrated_holdout": float(factor * raw.mean() / error.mean()),
+                "spearman_1step_holdout": spearman(raw, error)}
 
     def _on_step(self) -> bool:
         model = self.model
@@ -94,6 +122,7 @@ class CalibrationProbe(BaseCallback):
                 and model._steps_since_model_fit == 0:
             self.starts.pop(0)
             self._pending, self._chunks = [], []
+            self._split = self.measure_holdout_split()
         if self._pending is not None:
             info = self.locals["infos"][0]
             done = bool(self.locals["dones"][0])
@@ -171,6 +200,7 @@ class CalibrationProbe(BaseCallback):
             "error_terminal": float(c["error"][c["terminal"]].mean()) if c["terminal"].any() else float("nan"),
             "error_nonterminal": float(c["error"][~c["terminal"]].mean()),
             "ratio_calibrated_nonterminal": float(calibrated[~c["terminal"]].mean() / c["error"][~c["terminal"]].mean()),
+            **self._split,  # the same measures on D_E's held-out rows (measure_holdout_split)
         }
         if "reward_true" in c and c["terminal"].any():  # what a virtual crash costs against a real one
             row["terminal_reward_true"] = float(c["reward_true"][c["terminal"]].mean())
@@ -238,12 +268,14 @@ def main() -> None:
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({"task": args.task, "steps": args.steps, "seed": args.seed, "params": args.params,
                                "rows": probe.rows}, indent=1))
-    print(f"\n| {args.task} | step | fits | error | raw σ² | factor | σ²/error raw | σ²/error calibrated | Spearman 1-step | Spearman {args.k}-step | k* raw | k* calibrated |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print(f"\n| {args.task} | step | fits | error | raw σ² | factor | σ²/error raw | σ²/error calibrated | Spearman 1-step | Spearman {args.k}-step | k* raw | k* calibrated "
+          "| D_E holdout: error | σ²/error calibrated | Spearman 1-step |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in probe.rows:
         print(f"| {r['label']} | {r['step']} | {r['fits']} | {r['error']:.3f} | {r['raw_sigma2']:.4f} | {r['factor']:.1f} "
               f"| {r['ratio_raw']:.3f} | {r['ratio_calibrated']:.2f} | {r['spearman_1step']:.2f} | {r['spearman_kstep']:.2f} "
-              f"| {r['k_star_raw']:.2f} | {r['k_star_calibrated']:.2f} |")
+              f"| {r['k_star_raw']:.2f} | {r['k_star_calibrated']:.2f} | {r.get('holdout_error', float('nan')):.3f} "
+              f"| {r.get('ratio_calibrated_holdout', float('nan')):.2f} | {r.get('spearman_1step_holdout', float('nan')):.2f} |")
     print(f"wrote {out}")
 
 
