@@ -8,7 +8,7 @@ import json
 import pytest
 
 from sb3_uambrl.experiments import driving_jobs
-from sb3_uambrl.experiments.driving_jobs import job_name, run_job, summarize
+from sb3_uambrl.experiments.driving_jobs import bootstrap_ratio_interval, job_name, run_job, summarize
 
 SMOKE = {"learning_starts": 60, "buffer_size": 400, "batch_size": 16}
 UAMBRL_SMOKE = {**SMOKE, "model_train_freq": 60, "model_max_gradient_steps": 2, "model_batch_size": 16,
@@ -91,7 +91,7 @@ def test_summarize_prints_the_ratio_table_from_files():
     # SAC reaches 0.5 at episode 31, UA-MBRL at episode 6
     assert "| sac | 1 | 4000 | 40 | 31 (3100)" in table and "| uambrl_sac | 1 | 4000 | 40 | 6 (600)" in table
     assert table.strip().endswith(f"median episodes ratio SAC/uambrl_sac: {31 / 6:.2f}")
-    assert "| uambrl_sac | 1 | 5.17 |" in table and "| 1.50 |" in table  # CPU per step vs SAC
+    assert "| uambrl_sac | 1 | 5.17 | 5.17-5.17 |" in table  # one seed a side: the interval is the point and "| 1.50 |" in table  # CPU per step vs SAC
 
 
 def test_summarize_compares_only_at_matched_updates():
@@ -106,3 +106,12 @@ def test_summarize_compares_only_at_matched_updates():
     assert "uambrl_sac-lonely: no sac at 4000 env steps, train_freq 1 step, gradient_steps 3" in table
     # the untagged comparison comes last: the table still ends with its headline
     assert table.strip().endswith(f"median episodes ratio SAC/uambrl_sac: {31 / 6:.2f}")
+
+
+def test_bootstrap_interval_of_the_episodes_ratio():
+    assert bootstrap_ratio_interval([100.0] * 3, [50.0] * 3) == (2.0, 2.0)
+    # a side whose resampled median is a seed that never got there has ratio 0
+    low, high = bootstrap_ratio_interval([100.0, 100.0, 100.0], [50.0, 50.0, float("inf")])
+    assert (low, high) == (0.0, 2.0)
+    low, high = bootstrap_ratio_interval([90.0, 100.0, 110.0], [40.0, 50.0, 60.0])
+    assert 90 / 60 <= low < 2.0 < high <= 110 / 40

@@ -506,6 +506,20 @@ def update_setting(result: dict) -> str:
     return f"{result['job']['steps']} env steps, train_freq {train_freq}, gradient_steps {result.get('gradient_steps', 1)}"
 
 
+def bootstrap_ratio_interval(baseline_episodes: list[float], episodes: list[float], draws: int = 10000,
+                             seed: int = 0) -> tuple[float, float]:
+    """95% interval of the median episodes ratio when the seeds of both sides are resampled with
+    replacement (a seed that never reached the level counts as infinitely many episodes)."""
+    rng = np.random.default_rng(seed)
+    base, side = np.asarray(baseline_episodes, dtype=float), np.asarray(episodes, dtype=float)
+    base_medians = np.median(rng.choice(base, (draws, len(base))), axis=1)
+    side_medians = np.median(rng.choice(side, (draws, len(side))), axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        ratios = np.where(np.isinf(side_medians), 0.0, base_medians / side_medians)  # never reached: ratio 0
+    ratios = np.nan_to_num(ratios, nan=0.0)
+    return float(np.quantile(ratios, 0.025, method="nearest")), float(np.quantile(ratios, 0.975, method="nearest"))
+
+
 def summarize(results: list[dict], baseline: str = "sac", window: int = 10, env_id: str = "uambrl/Urban-v0") -> str:
     """The learning-efficiency table (Fig. 5's metric) from result files alone, one per update setting.
 
@@ -560,6 +574,7 @@ def summarize_setting(results: list[dict], baseline: str, window: int, env_id: s
              "| first success (episode) | final eval success | CPU ms/step (SAC / fit / rollouts) |",
              "|---|---|---|---|---|---|---|---|---|---|"]
     medians: dict[str, dict[str, float]] = {}
+    episodes_per_seed: dict[str, list[float]] = {}
     for side, runs in sorted(sides.items()):
         per_metric: dict[str, list[float]] = {name: [] for name in metrics}
         for r in sorted(runs, key=lambda r: r["job"]["seed"]):
@@ -579,15 +594,18 @@ def summarize_setting(results: list[dict], baseline: str, window: int, env_id: s
                 f"({fmt(reached['progress'][1])}) | {fmt(reached['return'][0])} | {fmt(reached['success'][0])} "
                 f"| {fmt(first_success)} | {final_success:.2f} | {1000 * cpu['train_total'] / steps:.1f} "
                 f"({ms('sac_updates'):.1f} / {ms('model_fits'):.1f} / {ms('rollouts'):.1f}) |")
+        episodes_per_seed[side] = per_metric["progress"]
         medians[side] = {name: float(np.median(v)) for name, v in per_metric.items()}
         medians[side]["cpu"] = float(np.median([r["cpu_s"]["train_total"] / r["job"]["steps"] for r in runs]))
     lines.append("")
-    lines.append("| side | seeds | ratio progress | ratio return | ratio success | CPU per step vs " + baseline + " |")
-    lines.append("|---|---|---|---|---|---|")
+    lines.append("| side | seeds | ratio progress | 95% interval (seed bootstrap) | ratio return | ratio success | CPU per step vs "
+                 + baseline + " |")
+    lines.append("|---|---|---|---|---|---|---|")
     base = medians[baseline]
     ratio = lambda a, b: (a / b) if math.isfinite(a) and math.isfinite(b) and b > 0 else math.nan  # noqa: E731
     for side, m in sorted(medians.items()):
-        lines.append(f"| {side} | {len(sides[side])} | {ratio(base['progress'], m['progress']):.2f} "
+        low, high = bootstrap_ratio_interval(episodes_per_seed[baseline], episodes_per_seed[side])
+        lines.append(f"| {side} | {len(sides[side])} | {ratio(base['progress'], m['progress']):.2f} | {low:.2f}-{high:.2f} "
                      f"| {ratio(base['return'], m['return']):.2f} | {ratio(base['success'], m['success']):.2f} "
                      f"| {m['cpu'] / base['cpu']:.2f} |")
     lines.append("")
