@@ -42,6 +42,7 @@ from sb3_uambrl.experiments.driving_jobs import algorithm_kwargs, make_training_
 from sb3_uambrl.models.ensemble_training import TransitionData
 from sb3_uambrl.uambrl.calibration import calibrate
 from sb3_uambrl.uambrl.truncation import adaptive_horizon
+from sb3_uambrl.uambrl.virtual_novelty import NOVELTY_INFO_KEY
 
 
 def spearman(a: np.ndarray, b: np.ndarray) -> float:
@@ -128,8 +129,11 @@ class CalibrationProbe(BaseCallback):
             done = bool(self.locals["dones"][0])
             next_obs = info["terminal_observation"] if done else _first(self.locals["new_obs"])
             terminal = done and not info.get("TimeLimit.truncated", False)
+            reward = float(self.locals["rewards"][0])
+            if model.virtual_novelty() is not None:  # the model's target leaves NGU's term out (model_rewards)
+                reward -= float(info.get(NOVELTY_INFO_KEY, 0.0))
             self._pending.append((_first(model._last_obs), self.locals["buffer_actions"][0], next_obs,
-                                  float(self.locals["rewards"][0]), float(terminal), self._episode))
+                                  reward, float(terminal), self._episode))
             collected = len(self._pending) + sum(len(c["raw"]) for c in self._chunks)
             refit_now = model._steps_since_model_fit + model.n_envs >= model.model_train_freq
             if collected >= self.window or refit_now:  # measure this chunk with the model that saw none of it
