@@ -6,7 +6,7 @@ otherwise) and the same ``gradient_steps``; UAMBRLSAC and the Fig. 5 baselines (
 each taken with probability sigma_hat^2, to the ``gradient_steps`` real ones, as its Algorithm 1 does). Every ``--eval-freq``
 env steps the deterministic policy is evaluated on 10 episodes. Printed per seed: env steps until the
 mean return first reaches ``--threshold``, and the return at the budget; then the median ratio
-SAC / UA-MBRL of those step counts and the wall-clock per env step split into SAC updates, model fitting
+SAC / UA-MBRL of those step counts, the mean evaluation return over the run (paired seeds) and the wall-clock per env step split into SAC updates, model fitting
 and rollouts (evaluation excluded), in CPU time of the single-threaded process.
 
     python benchmarks/sample_efficiency.py                     # SAC, UA-MBRL, MAB-SAC (5, 10), MVE-SAC (10): 3 seeds, gradient_steps 1 and 10
@@ -146,6 +146,12 @@ def run(algo: str, seed: int, gradient_steps: int, budget: int, eval_freq: int, 
     return result
 
 
+def mean_return(result: dict) -> float:
+    """Mean of the evaluation curve over the run (the area under it per evaluation): all of learning
+    counts, not only the first evaluation past the threshold."""
+    return float(np.mean([value for _, value in result["curve"]]))
+
+
 def steps_to(curve: list[tuple[int, float]], threshold: float) -> int | None:
     return next((step for step, value in curve if value >= threshold), None)
 
@@ -207,6 +213,7 @@ def report(results: list[dict], threshold: float, eval_freq: int, episodes: int)
     for gradient_steps in sorted({r["gradient_steps"] for r in results}):
         group = [r for r in results if r["gradient_steps"] == gradient_steps]
         ratios: dict[str, list[float]] = {algo: [] for algo in others}
+        areas: dict[str, list[tuple[float, float]]] = {algo: [] for algo in others}  # (SAC, it) per shared seed
         for seed in sorted({r["seed"] for r in group}):
             run_of = {r["algo"]: r for r in group if r["seed"] == seed}
             if "sac" not in run_of:
@@ -216,6 +223,7 @@ def report(results: list[dict], threshold: float, eval_freq: int, episodes: int)
             for algo in others:
                 if algo in run_of:  # not reached counts as twice the budget
                     ratios[algo].append((reached["sac"] or 2 * budget["sac"]) / (reached[algo] or 2 * budget[algo]))
+                    areas[algo].append((mean_return(run_of["sac"]), mean_return(run_of[algo])))
             steps = " | ".join(str(reached[a]) if reached.get(a) else (f">{budget[a]}" if a in run_of else "-") for a in algos)
             finals = " | ".join(f"{run_of[a]['curve'][-1][1]:.0f}" if a in run_of else "-" for a in algos)
             print(f"| {gradient_steps} | {seed} | {steps} | {finals} |")
@@ -225,16 +233,17 @@ def report(results: list[dict], threshold: float, eval_freq: int, episodes: int)
         for algo in others:
             if ratios[algo]:
                 summary.append((
-                    gradient_steps, NAMES[algo], statistics.median(ratios[algo]),
+                    gradient_steps, NAMES[algo], statistics.median(ratios[algo]), *np.mean(areas[algo], axis=0),
                     mean_over("sac", lambda r: r["seconds_per_step"]), mean_over(algo, lambda r: r["seconds_per_step"]),
                     *(mean_over(who, lambda r, key=key: r["split_per_step"].get(key, 0.0))
                       for who, key in (("sac", "sac_updates"), (algo, "sac_updates"), (algo, "model_fit"), (algo, "rollouts"))),
                 ))  # fmt: skip
     print("\nCost per env step in CPU ms (one torch thread; evaluation excluded):")
-    print("| gradient_steps | algorithm | median steps ratio SAC/it | SAC | it | ratio it/SAC | SAC updates (SAC / it) | model fit | rollouts |")
-    print("|---|---|---|---|---|---|---|---|---|")
-    for g, name, ratio, sac_t, t, sac_up, up, fit, roll in summary:
-        print(f"| {g} | {name} | {ratio:.2f} | {1e3 * sac_t:.2f} | {1e3 * t:.2f} | {t / sac_t:.2f} | {1e3 * sac_up:.2f} / {1e3 * up:.2f} | {1e3 * fit:.2f} | {1e3 * roll:.2f} |")
+    print("| gradient_steps | algorithm | median steps ratio SAC/it | mean eval return (SAC / it) | SAC | it | ratio it/SAC "
+          "| SAC updates (SAC / it) | model fit | rollouts |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for g, name, ratio, sac_area, area, sac_t, t, sac_up, up, fit, roll in summary:
+        print(f"| {g} | {name} | {ratio:.2f} | {sac_area:.0f} / {area:.0f} | {1e3 * sac_t:.2f} | {1e3 * t:.2f} | {t / sac_t:.2f} | {1e3 * sac_up:.2f} / {1e3 * up:.2f} | {1e3 * fit:.2f} | {1e3 * roll:.2f} |")
 
 
 if __name__ == "__main__":
