@@ -91,7 +91,8 @@ def test_summarize_prints_the_ratio_table_from_files():
     # SAC reaches 0.5 at episode 31, UA-MBRL at episode 6
     assert "| sac | 1 | 4000 | 40 | 31 (3100)" in table and "| uambrl_sac | 1 | 4000 | 40 | 6 (600)" in table
     assert table.strip().endswith(f"median episodes ratio SAC/uambrl_sac: {31 / 6:.2f}")
-    assert "| uambrl_sac | 1 | 5.17 | 5.17-5.17 |" in table  # one seed a side: the interval is the point and "| 1.50 |" in table  # CPU per step vs SAC
+    # one seed a side: the interval is the point; 1.05 x the level (0.525) is never reached
+    assert "| uambrl_sac | 1 | 5.17 | 5.17-5.17 | 5.17 / nan |" in table and "| 1.50 |" in table  # CPU per step vs SAC
 
 
 def test_summarize_compares_only_at_matched_updates():

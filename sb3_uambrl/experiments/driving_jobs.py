@@ -598,14 +598,22 @@ def summarize_setting(results: list[dict], baseline: str, window: int, env_id: s
         medians[side] = {name: float(np.median(v)) for name, v in per_metric.items()}
         medians[side]["cpu"] = float(np.median([r["cpu_s"]["train_total"] / r["job"]["steps"] for r in runs]))
     lines.append("")
-    lines.append("| side | seeds | ratio progress | 95% interval (seed bootstrap) | ratio return | ratio success | CPU per step vs "
-                 + baseline + " |")
-    lines.append("|---|---|---|---|---|---|---|")
+    lines.append("| side | seeds | ratio progress | 95% interval (seed bootstrap) | at 0.95 / 1.05 × the level | ratio return "
+                 "| ratio success | CPU per step vs " + baseline + " |")
+    lines.append("|---|---|---|---|---|---|---|---|")
     base = medians[baseline]
     ratio = lambda a, b: (a / b) if math.isfinite(a) and math.isfinite(b) and b > 0 else math.nan  # noqa: E731
+
+    def progress_ratio_at(side: str, scale: float) -> float:
+        """The progress ratio with the level scaled: how much the first-reach metric hangs on the exact level."""
+        median = lambda runs: float(np.median([episodes_to_level(r, "progress", scale * levels["progress"], window)[0]  # noqa: E731
+                                               or math.inf for r in runs]))
+        return ratio(median(sides[baseline]), median(sides[side]))
+
     for side, m in sorted(medians.items()):
         low, high = bootstrap_ratio_interval(episodes_per_seed[baseline], episodes_per_seed[side])
         lines.append(f"| {side} | {len(sides[side])} | {ratio(base['progress'], m['progress']):.2f} | {low:.2f}-{high:.2f} "
+                     f"| {progress_ratio_at(side, 0.95):.2f} / {progress_ratio_at(side, 1.05):.2f} "
                      f"| {ratio(base['return'], m['return']):.2f} | {ratio(base['success'], m['success']):.2f} "
                      f"| {m['cpu'] / base['cpu']:.2f} |")
     lines.append("")
