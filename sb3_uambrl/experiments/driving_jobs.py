@@ -491,9 +491,11 @@ def episodes_to_level(result: dict, key: str, level: float, window: int = 10) ->
     return k, (episodes[k - 1]["step"] if k else None)
 
 
-def episodes_ratio(baseline_runs: list[dict], runs: list[dict], key: str = "progress", window: int = 10) -> float:
-    """Median episodes of the baseline to its final level / median episodes of ``runs`` (> 1: faster; nan if never)."""
-    level = final_level(baseline_runs, key)
+def episodes_ratio(baseline_runs: list[dict], runs: list[dict], key: str = "progress", window: int = 10,
+                   level_scale: float = 1.0) -> float:
+    """Median episodes of the baseline to its final level (times ``level_scale``) / median episodes of
+    ``runs`` (> 1: faster; nan if never)."""
+    level = level_scale * final_level(baseline_runs, key)
     median = lambda rs: float(np.median([episodes_to_level(r, key, level, window)[0] or math.inf for r in rs]))  # noqa: E731
     base, side = median(baseline_runs), median(runs)
     return base / side if math.isfinite(base) and math.isfinite(side) and side > 0 else math.nan
@@ -603,13 +605,8 @@ def summarize_setting(results: list[dict], baseline: str, window: int, env_id: s
     lines.append("|---|---|---|---|---|---|---|---|")
     base = medians[baseline]
     ratio = lambda a, b: (a / b) if math.isfinite(a) and math.isfinite(b) and b > 0 else math.nan  # noqa: E731
-
-    def progress_ratio_at(side: str, scale: float) -> float:
-        """The progress ratio with the level scaled: how much the first-reach metric hangs on the exact level."""
-        median = lambda runs: float(np.median([episodes_to_level(r, "progress", scale * levels["progress"], window)[0]  # noqa: E731
-                                               or math.inf for r in runs]))
-        return ratio(median(sides[baseline]), median(sides[side]))
-
+    # the ratio with the level scaled: how much the first-reach metric hangs on the exact level
+    progress_ratio_at = lambda side, scale: episodes_ratio(sides[baseline], sides[side], "progress", window, scale)  # noqa: E731
     for side, m in sorted(medians.items()):
         low, high = bootstrap_ratio_interval(episodes_per_seed[baseline], episodes_per_seed[side])
         lines.append(f"| {side} | {len(sides[side])} | {ratio(base['progress'], m['progress']):.2f} | {low:.2f}-{high:.2f} "
