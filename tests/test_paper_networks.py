@@ -59,7 +59,7 @@ def test_image_member_layers_match_table_i(urban):
     assert member.next_physical.out_features == 3
     assert [l.out_features for l in layers(member.reward_head, nn.Linear)] == [512, 128, 1]
     assert [c.padding for c in convs] == [(0, 0)] * 4 and member.seed_shapes == [(2, 2)] and member.crops == [(0, 0)]
-    (image_logits,), physical, reward, terminal, terminal_reward = member([th.zeros(2, 1, 64, 64)], th.zeros(2, 3), th.zeros(2, 1))
+    (image_logits,), physical, reward, terminal, terminal_reward, _ = member([th.zeros(2, 1, 64, 64)], th.zeros(2, 3), th.zeros(2, 1))
     assert image_logits.shape == (2, 1, 64, 64) and physical.shape == (2, 3) and reward.shape == (2,)
     assert terminal.shape == terminal_reward.shape == (2,) and member.termination_head.out_features == 2
 
@@ -84,13 +84,13 @@ def test_member_specific_batches_and_gradients_equal_looped_members(urban):
     generator = th.Generator().manual_seed(1)
     obs = {"image": th.randint(0, 256, (3, 2, 1, 64, 64), generator=generator).float(), "physical": th.randn(3, 2, 3, generator=generator)}
     actions = th.rand(3, 2, 1, generator=generator) * 2 - 1
-    image_logits, physical, reward, terminal, terminal_reward = model._raw_outputs(obs, actions)
+    image_logits, physical, reward, terminal, terminal_reward, _ = model._raw_outputs(obs, actions)
     batched_outputs = (image_logits[0], physical, reward, terminal, terminal_reward)
     sum(output.square().mean() for output in batched_outputs).backward()
     for n in range(3):
         member = model.member(n)
         outputs = member([obs["image"][n] / 255.0], model.physical_normalizer.normalize(obs["physical"][n]), actions[n])
-        outputs = (outputs[0][0], *outputs[1:])
+        outputs = (outputs[0][0], *outputs[1:5])
         for batched_output, looped_output in zip(batched_outputs, outputs, strict=True):
             assert th.allclose(batched_output[n], looped_output, atol=1e-5)
         sum(output.square().mean() / 3 for output in outputs).backward()

@@ -77,7 +77,7 @@ from torch import nn
 from torch.func import stack_module_state
 
 from sb3_uambrl.models.normalizer import Normalizer
-from sb3_uambrl.models.uncertainty import ensemble_mean_variance
+from sb3_uambrl.models.uncertainty import bounded_log_variance, ensemble_mean_variance
 from sb3_uambrl.models.vector_ensemble import EnsemblePrediction
 
 #: the paper's image size (Table I)
@@ -129,6 +129,9 @@ class ImageMember(nn.Module):
     :param reward_hidden: Table I reward head hidden widths [512, 128] (then 1)
     :param learn_termination: add a termination head: the logit of "next state is terminal" and the
         standardised reward of a terminal transition (module docstring)
+    :param learn_variance: add a variance head (ours): the raw log-variance of the image, physical and
+        reward groups, read from the *detached* posterior (see :class:`ImageEnsembleModel`)
+    :param variance_hidden: hidden width of the variance head
     """
 
     def __init__(
@@ -146,6 +149,8 @@ class ImageMember(nn.Module):
         embedding_dim: int = 512,
         reward_hidden: Sequence[int] = (512, 128),
         learn_termination: bool = True,
+        learn_variance: bool = False,
+        variance_hidden: int = 128,
     ) -> None:
         super().__init__()
         self.image_shapes = [tuple(int(d) for d in shape) for shape in image_shapes]
@@ -187,6 +192,9 @@ class ImageMember(nn.Module):
             reward_layers += [nn.Linear(width_in, width_out), nn.ReLU()]
         self.reward_head = nn.Sequential(*reward_layers, nn.Linear(widths[-1], 1))
         self.termination_head = nn.Linear(posterior_dim, 2) if learn_termination else None  # logit, terminal reward
+        # built last, so the layers above draw the same initial weights with or without it
+        self.variance_head = nn.Sequential(nn.Linear(posterior_dim, variance_hidden), nn.ReLU(), nn.Linear(variance_hidden, 3)) \
+            if learn_variance else None
 
     def crop(self, index: int, maps: th.Tensor) -> th.Tensor:
         """The centre H x W of decoder ``index``'s output (all of it at Table I's 64x64)."""
@@ -199,7 +207,8 @@ class ImageMember(nn.Module):
             standardised / [-1, 1]
         :return: next-image logits per image input ``[(B, C_pred, H, W)]``, standardised physical
             change ``(B, P)``, standardised (continuation) reward ``(B,)``, termination logit and
-            standardised terminal reward ``(B,)`` each (zeros without the head)"""
+            standardised terminal reward ``(B,)`` each (zeros without the head), and the raw
+            log-variances of the image, physical and reward groups ``(B, 3)`` (``None`` without the head)"""
         code = self.physical_embedding(physical) * self.action_embedding(action)  # ref. [25]: multiplicative
         posterior = th.cat([encoder(image) for encoder, image in zip(self.encoders, images)] + [code], dim=1)  # Fig. 2
         image_logits = []
@@ -208,7 +217,8 @@ class ImageMember(nn.Module):
             image_logits.append(self.crop(index, decoder(seed)))
         reward = self.reward_head(posterior).squeeze(-1)
         terminal = self.termination_head(posterior) if self.termination_head is not None else th.zeros_like(reward).unsqueeze(-1).expand(-1, 2)
-        return image_logits, self.next_physical(code), reward, terminal[..., 0], terminal[..., 1]
+        log_variance = self.variance_head(posterior.detach()) if self.variance_head is not None else None
+        return image_logits, self.next_physical(code), reward, terminal[..., 0], terminal[..., 1], log_variance
 
 
 class ImageEnsembleModel(nn.Module):
@@ -226,6 +236,11 @@ class ImageEnsembleModel(nn.Module):
         decoder output (ours; the paper's Table I decodes the frame outright)
     :param frame_stack: frames stacked on the channel axis of every image (newest last, as SB3's
         ``VecFrameStack``): members predict the newest frame only and the stack is shifted
+    :param learn_variance: learn each member's variance sigma_n^2 of eq. (16) per output group (ours;
+        the paper fixes it, Sec. III-B): a head on the member's detached posterior predicts the log of
+        the group's mean squared residual, trained by the Gaussian negative log-likelihood of the
+        detached residual, so the means train by eq. (4) exactly as without it. :meth:`uncertainty`
+        then adds the learned variances to each group's disagreement in place of the fixed variance
     :param member_kwargs: further :class:`ImageMember` arguments (layer sizes)
     """
 
@@ -238,9 +253,12 @@ class ImageEnsembleModel(nn.Module):
         learn_termination: bool = True,
         residual_image: bool = False,
         frame_stack: int = 1,
+        learn_variance: bool = False,
         **member_kwargs,
     ) -> None:
         super().__init__()
+        if not isinstance(learn_variance, bool):
+            raise ValueError(f"learn_variance must be True or False, got {learn_variance!r}")
         self.residual_image = bool(residual_image)
         self.is_dict = isinstance(observation_space, spaces.Dict)
         subspaces = dict(observation_space.spaces) if self.is_dict else {None: observation_space}
@@ -274,7 +292,7 @@ class ImageEnsembleModel(nn.Module):
             th.manual_seed(seed + member)  # Sec. III-B: each member from its own random seed
             members.append(ImageMember(
                 self.image_shapes, [shape[0] for shape in self.predicted_shapes], max(self.physical_dim, 1), action_dim,
-                learn_termination=learn_termination, **member_kwargs,
+                learn_termination=learn_termination, learn_variance=learn_variance, **member_kwargs,
             ))
         self._template = [copy.deepcopy(members[0]).to("meta")]  # stateless skeleton, kept out of state_dict
         stacked, _ = stack_module_state(members)
@@ -345,7 +363,10 @@ class ImageEnsembleModel(nn.Module):
         else:
             terminal = th.zeros_like(reward).unsqueeze(-1).expand(-1, -1, 2)
         physical_change = self._dense(template.next_physical, "next_physical", code, params)
-        return image_logits, physical_change, reward, terminal[..., 0], terminal[..., 1]
+        log_variance = None
+        if template.variance_head is not None:  # detached: the residual's variance does not train the means
+            log_variance = self._dense(template.variance_head, "variance_head", posterior.detach(), params)
+        return image_logits, physical_change, reward, terminal[..., 0], terminal[..., 1], log_variance
 
     @staticmethod
     def _grouped(layers: nn.Sequential, prefix: str, x: th.Tensor, params: dict[str, th.Tensor], first_groups: int) -> th.Tensor:
@@ -426,13 +447,28 @@ class ImageEnsembleModel(nn.Module):
             return th.zeros(rewards.shape, dtype=th.bool, device=rewards.device)
         return terminals.reshape(rewards.shape) > 0.5
 
+    def _terminal_rewards(self, terminal_reward: th.Tensor) -> th.Tensor | None:
+        """The terminal head's output in reward units (``None`` until D_E held a terminal)."""
+        if not (self.learn_termination and self.terminals_seen):
+            return None
+        return self.terminal_reward_normalizer.denormalize(terminal_reward.unsqueeze(-1)).squeeze(-1)
+
+    def _group_log_variances(self, raw: th.Tensor | None) -> th.Tensor | None:
+        """The variance head's ``(..., 3)`` output bounded, one column per group of :meth:`group_names`."""
+        if raw is None:
+            return None
+        bounded = bounded_log_variance(raw)
+        return bounded if self.physical_dim else bounded[..., [0, 2]]
+
     def forward(self, obs, actions: th.Tensor) -> EnsemblePrediction:
-        image_logits, physical, reward, terminal_logits, terminal_reward = self._raw_outputs(obs, actions)
+        """All members' predictions; ``log_variances`` (``learn_variance``) are per output group ``(N, B, G)``."""
+        image_logits, physical, reward, terminal_logits, terminal_reward, log_variance = self._raw_outputs(obs, actions)
         normalized = self._normalized(image_logits, physical, reward)
-        if not (self.learn_termination and self.terminals_seen):  # no terminal in D_E yet: none predicted
-            return EnsemblePrediction(normalized, None)
-        terminal_rewards = self.terminal_reward_normalizer.denormalize(terminal_reward.unsqueeze(-1)).squeeze(-1)
-        return EnsemblePrediction(normalized, terminal_logits, terminal_rewards)
+        log_variances = self._group_log_variances(log_variance)
+        terminal_rewards = self._terminal_rewards(terminal_reward)
+        if terminal_rewards is None:  # no terminal in D_E yet: none predicted
+            return EnsemblePrediction(normalized, None, log_variances=log_variances)
+        return EnsemblePrediction(normalized, terminal_logits, terminal_rewards, log_variances)
 
     def group_names(self) -> list[str]:
         """Names of the output groups sigma^2 and the error average over (physical only with vector keys)."""
@@ -451,8 +487,12 @@ class ImageEnsembleModel(nn.Module):
 
     def uncertainty(self, prediction: EnsemblePrediction, member_variance: float = 0.0) -> th.Tensor:
         """sigma^2 of eq. (16) per row: mean over the image, physical and reward groups of each
-        group's mean standardised variance (see the module docstring)."""
-        return self._group_mean(ensemble_mean_variance(prediction.normalized, member_variance)[1])
+        group's mean standardised variance (see the module docstring); learned variances
+        (``learn_variance``) replace the fixed ``member_variance``."""
+        if prediction.log_variances is None:
+            return self._group_mean(ensemble_mean_variance(prediction.normalized, member_variance)[1])
+        disagreement = self._group_means(ensemble_mean_variance(prediction.normalized)[1])  # (G, B)
+        return (disagreement + prediction.log_variances.exp().mean(dim=0).T).mean(dim=0)
 
     def _change_target(self, obs, next_obs, rewards: th.Tensor) -> th.Tensor:
         _, physical = self._split_obs(obs)
@@ -464,16 +504,24 @@ class ImageEnsembleModel(nn.Module):
         """Squared error of the ensemble mean (eq. 15) per row, in the units of :meth:`uncertainty` (``(B,)``;
         ``by_group``: per group of :meth:`group_names`, ``(G, B)``). With ``terminals``, the reward of a
         terminal row is scored against the terminal-reward output, in its own units."""
-        change = self._change_target(obs, next_obs, rewards)
-        n_change = prediction.normalized.shape[-1] - self.n_pixels  # no vector keys: the reward alone
-        target = th.cat([self._target_pixels(next_obs) / self.image_scale, change[..., change.shape[-1] - n_change :]], dim=-1)
-        squared = (prediction.normalized.mean(dim=0) - target) ** 2
-        terminal = self._terminal_rows(terminals, rewards.float())
-        if terminal.any() and prediction.terminal_rewards is not None:  # none before D_E held a terminal
-            normalize = lambda r: self.terminal_reward_normalizer.normalize(r.unsqueeze(-1)).squeeze(-1)  # noqa: E731
-            terminal_error = (normalize(prediction.terminal_rewards.mean(dim=0)) - normalize(rewards.float())) ** 2
-            squared[..., -1] = th.where(terminal, terminal_error, squared[..., -1])
+        terminal_rewards = None if prediction.terminal_rewards is None else prediction.terminal_rewards.mean(dim=0)
+        squared = self._squared_residuals(prediction.normalized.mean(dim=0), terminal_rewards, obs, next_obs, rewards, terminals)
         return self._group_means(squared) if by_group else self._group_mean(squared)
+
+    def _squared_residuals(self, normalized: th.Tensor, terminal_rewards: th.Tensor | None, obs, next_obs, rewards: th.Tensor,
+                           terminals: th.Tensor | None) -> th.Tensor:
+        """Per-output squared error of a standardised prediction ``(..., B, D)`` (the ensemble mean, or
+        each member's on its own rows), a terminal row's reward against ``terminal_rewards`` in its units."""
+        change = self._change_target(obs, next_obs, rewards)
+        n_change = normalized.shape[-1] - self.n_pixels  # no vector keys: the reward alone
+        target = th.cat([self._target_pixels(next_obs) / self.image_scale, change[..., change.shape[-1] - n_change :]], dim=-1)
+        squared = (normalized - target) ** 2
+        terminal = self._terminal_rows(terminals, rewards.float())
+        if terminal.any() and terminal_rewards is not None:  # none before D_E held a terminal
+            normalize = lambda r: self.terminal_reward_normalizer.normalize(r.unsqueeze(-1)).squeeze(-1)  # noqa: E731
+            terminal_error = (normalize(terminal_rewards) - normalize(rewards.float())) ** 2
+            squared[..., -1] = th.where(terminal, terminal_error, squared[..., -1])
+        return squared
 
     def decode(self, obs, normalized: th.Tensor) -> tuple[dict[str, th.Tensor] | th.Tensor, th.Tensor]:
         """One standardised prediction per row -> next observation (uint8-valued images, stacks shifted
@@ -502,7 +550,7 @@ class ImageEnsembleModel(nn.Module):
     def loss(self, obs, actions: th.Tensor, next_obs, rewards: th.Tensor, terminals: th.Tensor) -> tuple[th.Tensor, dict[str, th.Tensor]]:
         """Eq. (4) per member on ``(N, B, ...)`` batches: image, physical and reward MSE (+ BCE); with the
         termination head the reward MSE covers the continuing rows and ``terminal_reward_mse`` the terminal ones."""
-        image_logits, physical_change, reward, terminal_logits, terminal_reward = self._raw_outputs(obs, actions)
+        image_logits, physical_change, reward, terminal_logits, terminal_reward, log_variance = self._raw_outputs(obs, actions)
         target = self._change_target(obs, next_obs, rewards)
         predicted = th.cat([th.sigmoid(logits).flatten(-3) for logits in image_logits], dim=-1)
         terminal = self._terminal_rows(terminals, rewards.float()).float()
@@ -521,4 +569,12 @@ class ImageEnsembleModel(nn.Module):
             terminal_target = self.terminal_reward_normalizer.normalize(rewards.float().unsqueeze(-1)).squeeze(-1)
             parts["terminal_reward_mse"] = masked_mean((terminal_reward - terminal_target) ** 2, terminal)
             total = total + parts["terminal_bce"] + parts["terminal_reward_mse"]
+        if log_variance is not None:  # Gaussian NLL of each group's detached mean squared residual
+            with th.no_grad():
+                squared = self._squared_residuals(self._normalized(image_logits, physical_change, reward),
+                                                  self._terminal_rewards(terminal_reward), obs, next_obs, rewards, terminals)
+                residual = self._group_means(squared).permute(1, 2, 0)  # (N, B, G)
+            log_variances = self._group_log_variances(log_variance)
+            parts["variance_nll"] = 0.5 * (log_variances + residual * th.exp(-log_variances)).mean(dim=(1, 2))
+            total = total + parts["variance_nll"]
         return total, parts

@@ -3,6 +3,16 @@
 from __future__ import annotations
 
 import torch as th
+import torch.nn.functional as F
+
+#: soft bounds of learned log-variances, in standardised units (PETS-style, Chua et al. 2018)
+MIN_LOG_VARIANCE, MAX_LOG_VARIANCE = -20.0, 4.0
+
+
+def bounded_log_variance(raw: th.Tensor, low: float = MIN_LOG_VARIANCE, high: float = MAX_LOG_VARIANCE) -> th.Tensor:
+    """A network's raw log-variance output smoothly clamped into ``[low, high]`` (softplus on both sides)."""
+    below_high = high - F.softplus(high - raw)
+    return low + F.softplus(below_high - low)
 
 
 def ensemble_mean_variance(member_means: th.Tensor, member_variance: float | th.Tensor = 0.0) -> tuple[th.Tensor, th.Tensor]:

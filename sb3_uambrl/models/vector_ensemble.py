@@ -4,6 +4,11 @@ Every member maps ``(s_t, a_t)`` to ``(s_{t+1}, r_t)`` (eq. 1) and, optionally, 
 "s_{t+1} is terminal". Members predict the standardised state *change* ``s_{t+1} - s_t`` and the
 standardised reward; the means of those targets are what eq. (4) regresses and what eq. (16)
 compares across members.
+
+With ``learn_variance`` each member also has a learned variance sigma_n^2 of its outputs (the paper
+fixes it, Sec. III-B), fitted by its own network to the member's residuals. Members that share an
+error (a bias all of them make, e.g. at the kink of Pendulum's angle-wrapped reward) agree with each
+other, so eq. (16)'s disagreement cannot see it; their residuals can.
 """
 
 from __future__ import annotations
@@ -19,7 +24,7 @@ from torch import nn
 
 from sb3_uambrl.models.batched_mlp import BatchedMLP
 from sb3_uambrl.models.normalizer import Normalizer
-from sb3_uambrl.models.uncertainty import ensemble_uncertainty
+from sb3_uambrl.models.uncertainty import MAX_LOG_VARIANCE, MIN_LOG_VARIANCE, bounded_log_variance, ensemble_uncertainty
 
 
 class EnsemblePrediction(NamedTuple):
@@ -31,11 +36,14 @@ class EnsemblePrediction(NamedTuple):
     :param terminal_rewards: member predictions of the reward of a *terminal* transition, in reward
         units ``(N, B)``, used where a virtual step ends (``None``: the reward in ``normalized`` is used
         for every step; see :class:`~sb3_uambrl.models.ImageEnsembleModel`)
+    :param log_variances: member log-variances of the standardised targets ``(N, B, D)`` where they are
+        learned (``learn_variance``), else ``None`` (the fixed variance of eqs. 2-3)
     """
 
     normalized: th.Tensor
     terminal_logits: th.Tensor | None
     terminal_rewards: th.Tensor | None = None
+    log_variances: th.Tensor | None = None
 
 
 class VectorEnsembleModel(nn.Module):
@@ -49,7 +57,16 @@ class VectorEnsembleModel(nn.Module):
     :param learn_termination: add a termination head trained with binary cross-entropy on the
         real terminal flags (the paper does not describe termination inside rollouts); it predicts
         once D_E holds a terminal transition (before that, rollouts would only draw round-off ends)
+    :param learn_variance: learn each member's variance sigma_n^2 of eq. (16) per input and output
+        dimension (ours; the paper fixes it, Sec. III-B) with a second batched MLP of
+        ``variance_hidden_sizes``, trained by the Gaussian negative log-likelihood of the member's
+        *detached* residual. The means are then fitted by eq. (4) exactly as without it (the same
+        weights, bit for bit), and :meth:`uncertainty` uses the learned variances in place of the
+        fixed one. Rollouts still sample with the fixed ``model_noise_std`` (eqs. 2-3)
+    :param variance_hidden_sizes: hidden widths of the variance network (``learn_variance``)
     """
+
+    min_log_variance, max_log_variance = MIN_LOG_VARIANCE, MAX_LOG_VARIANCE  # of the learned variances
 
     def __init__(
         self,
@@ -59,12 +76,16 @@ class VectorEnsembleModel(nn.Module):
         seed: int = 0,
         hidden_sizes: Sequence[int] = (200, 200, 200),
         learn_termination: bool = True,
+        learn_variance: bool = False,
+        variance_hidden_sizes: Sequence[int] = (64, 64),
     ) -> None:
         super().__init__()
         if not isinstance(observation_space, spaces.Box) or not isinstance(action_space, spaces.Box):
             raise ValueError(
                 f"VectorEnsembleModel needs Box observation and action spaces, got {observation_space} and {action_space}"
             )
+        if not isinstance(learn_variance, bool):
+            raise ValueError(f"learn_variance must be True or False, got {learn_variance!r}")
         self.ensemble_size = ensemble_size
         self.obs_shape = observation_space.shape
         self.obs_dim = int(np.prod(observation_space.shape))
@@ -81,6 +102,10 @@ class VectorEnsembleModel(nn.Module):
             hidden_sizes=hidden_sizes,
             seed=seed,
         )
+        # its own seeds (BatchedLinear draws from private generators): the mean network is unchanged
+        self.variance_network = BatchedMLP(
+            ensemble_size, self.obs_dim + self.action_dim, self.target_dim, hidden_sizes=variance_hidden_sizes, seed=seed + 500,
+        ) if learn_variance else None
 
     def _inputs(self, obs: th.Tensor, actions: th.Tensor) -> th.Tensor:
         flat_obs = obs.reshape(*obs.shape[: obs.dim() - len(self.obs_shape)], self.obs_dim).float()
@@ -101,18 +126,28 @@ class VectorEnsembleModel(nn.Module):
         self.target_normalizer.fit(self._targets(obs, next_obs, rewards))
         self.terminals_seen.fill_(terminals is not None and bool((terminals > 0.5).any()))
 
-    def _split(self, outputs: th.Tensor) -> EnsemblePrediction:
+    def _log_variances(self, inputs: th.Tensor) -> th.Tensor | None:
+        if self.variance_network is None:
+            return None
+        return bounded_log_variance(self.variance_network(inputs), self.min_log_variance, self.max_log_variance)
+
+    def _split(self, outputs: th.Tensor, log_variances: th.Tensor | None) -> EnsemblePrediction:
         if self.learn_termination:
-            return EnsemblePrediction(outputs[..., :-1], outputs[..., -1] if self.terminals_seen else None)
-        return EnsemblePrediction(outputs, None)
+            return EnsemblePrediction(outputs[..., :-1], outputs[..., -1] if self.terminals_seen else None,
+                                      log_variances=log_variances)
+        return EnsemblePrediction(outputs, None, log_variances=log_variances)
 
     def forward(self, obs: th.Tensor, actions: th.Tensor) -> EnsemblePrediction:
         """:param obs: ``(B, *obs_shape)`` (same batch for all members) or ``(N, B, *obs_shape)``
         :param actions: ``(B, act_dim)`` or ``(N, B, act_dim)``"""
-        return self._split(self.network(self._inputs(obs, actions)))
+        inputs = self._inputs(obs, actions)
+        return self._split(self.network(inputs), self._log_variances(inputs))
 
     def uncertainty(self, prediction: EnsemblePrediction, member_variance: float = 0.0) -> th.Tensor:
-        """sigma^2 of eq. (16) per row, on the standardised state change and reward (``(B,)``)."""
+        """sigma^2 of eq. (16) per row, on the standardised state change and reward (``(B,)``); with
+        learned variances (``learn_variance``) they replace the fixed ``member_variance``."""
+        if prediction.log_variances is not None:
+            return ensemble_uncertainty(prediction.normalized, prediction.log_variances.exp())
         return ensemble_uncertainty(prediction.normalized, member_variance)
 
     def prediction_error(self, prediction: EnsemblePrediction, obs: th.Tensor, next_obs: th.Tensor, rewards: th.Tensor,
@@ -139,9 +174,10 @@ class VectorEnsembleModel(nn.Module):
         """Eq. (4) per member on member-specific batches of shape ``(N, B, ...)``.
 
         :return: the per-member training loss ``(N,)`` (MSE on standardised state and reward,
-            plus the termination BCE) and its parts, each ``(N,)``
+            plus the termination BCE and, with ``learn_variance``, the variance NLL) and its parts, each ``(N,)``
         """
-        outputs = self.network(self._inputs(obs, actions))
+        inputs = self._inputs(obs, actions)
+        outputs = self.network(inputs)
         target = self.target_normalizer.normalize(self._targets(obs, next_obs, rewards))
         squared_error = (outputs[..., : self.target_dim] - target) ** 2
         parts = {
@@ -152,4 +188,8 @@ class VectorEnsembleModel(nn.Module):
         if self.learn_termination:
             parts["terminal_bce"] = F.binary_cross_entropy_with_logits(outputs[..., -1], terminals.float(), reduction="none").mean(dim=1)
             total = total + parts["terminal_bce"]
+        if self.variance_network is not None:  # Gaussian NLL of the detached residual: trains the variances only
+            log_variances = self._log_variances(inputs)
+            parts["variance_nll"] = 0.5 * (log_variances + squared_error.detach() * th.exp(-log_variances)).mean(dim=(1, 2))
+            total = total + parts["variance_nll"]
         return total, parts

@@ -1,0 +1,157 @@
+"""Learned member variances (``VectorEnsembleModel(learn_variance=True)``): eq. (16)'s sigma_n^2 fitted
+to each member's residuals instead of fixed, so sigma^2 sees the error all members share."""
+
+import numpy as np
+import pytest
+import torch as th
+from gymnasium import spaces
+
+from sb3_uambrl import UAMBRLSAC
+from sb3_uambrl.models import TransitionData, VectorEnsembleModel, fit_ensemble
+from sb3_uambrl.models.image_ensemble import ImageEnsembleModel
+from sb3_uambrl.models.ensemble_training import draw_bootstrap_counts
+
+BOX, ACTION = spaces.Box(-1, 1, (2,)), spaces.Box(-1, 1, (1,))
+
+
+def _noisy_half(n=3000, seed=0):
+    """Smooth dynamics; the reward carries noise of std 0.5 where obs[0] > 0 and none elsewhere."""
+    generator = th.Generator().manual_seed(seed)
+    obs = th.rand(n, 2, generator=generator) * 2 - 1
+    actions = th.rand(n, 1, generator=generator) * 2 - 1
+    next_obs = obs + 0.1 * th.cat([actions, obs[:, :1] * actions], dim=1)
+    noise = 0.5 * th.randn(n, generator=generator) * (obs[:, 0] > 0).float()
+    rewards = obs[:, 1] + noise
+    return TransitionData(obs, actions, next_obs, rewards, th.zeros(n))
+
+
+def _fit(learn_variance: bool, data: TransitionData, epochs: int = 30) -> VectorEnsembleModel:
+    th.manual_seed(0)
+    np.random.seed(0)
+    model = VectorEnsembleModel(BOX, ACTION, ensemble_size=5, seed=0, hidden_sizes=(64, 64),
+                                learn_termination=False, learn_variance=learn_variance)
+    model.fit_normalizers(data.observations, data.actions, data.next_observations, data.rewards)
+    counts = draw_bootstrap_counts(np.random.default_rng(0), len(data), 5)
+    holdout = np.zeros(len(data), dtype=bool)
+    holdout[:300] = True
+    optimizer = th.optim.Adam(model.parameters(), lr=1e-3)
+    fit_ensemble(model, optimizer, data, counts, holdout, batch_size=128, epochs=epochs, patience=1000)
+    return model
+
+
+def test_the_variance_net_leaves_the_mean_fit_of_eq4_unchanged():
+    """The variance is fitted on the detached residual by its own network: the member means are
+    those of the model without it, to the bit, so only sigma^2 changes."""
+    data = _noisy_half(800)
+    with_variance, without = _fit(True, data, epochs=5), _fit(False, data, epochs=5)
+    with th.no_grad():
+        a = with_variance(data.observations, data.actions)
+        b = without(data.observations, data.actions)
+    assert th.equal(a.normalized, b.normalized)
+    assert a.log_variances is not None and a.log_variances.shape == a.normalized.shape
+    assert b.log_variances is None
+
+
+def test_learned_variance_finds_the_noise_the_members_agree_on():
+    data = _noisy_half()
+    model = _fit(True, data)
+    test = _noisy_half(1000, seed=1)
+    noisy = test.observations[:, 0] > 0
+    with th.no_grad():
+        prediction = model(test.observations, test.actions)
+        sigma2 = model.uncertainty(prediction)
+        reward_variance = prediction.log_variances.exp().mean(dim=0)[:, -1]
+    # the reward's noise variance in the model's standardised units
+    expected = 0.25 / float(model.target_normalizer.std[-1]) ** 2
+    assert 0.5 * expected < float(reward_variance[noisy].mean()) < 2.0 * expected
+    assert float(reward_variance[~noisy].mean()) < 0.1 * expected
+    assert float(sigma2[noisy].mean()) > 5 * float(sigma2[~noisy].mean())
+
+
+def test_uncertainty_uses_the_learned_variances_in_place_of_the_fixed_one():
+    model = VectorEnsembleModel(BOX, ACTION, ensemble_size=3, seed=0, hidden_sizes=(8,), learn_termination=False,
+                                learn_variance=True)
+    with th.no_grad():
+        prediction = model(th.zeros(4, 2), th.zeros(4, 1))
+        member_variance = prediction.log_variances.exp()
+        expected = member_variance.mean(dim=0) + prediction.normalized.var(dim=0, unbiased=False)
+        assert th.allclose(model.uncertainty(prediction, member_variance=123.0), expected.mean(dim=-1), atol=1e-6)
+
+
+def test_log_variance_stays_inside_its_bounds():
+    model = VectorEnsembleModel(BOX, ACTION, ensemble_size=2, seed=0, hidden_sizes=(8,), learn_termination=False,
+                                learn_variance=True)
+    with th.no_grad():
+        for layer in model.variance_network.layers:
+            layer.weight.mul_(1e4)
+        log_variances = model(th.randn(256, 2), th.randn(256, 1)).log_variances
+    assert float(log_variances.min()) >= model.min_log_variance - 1e-4
+    assert float(log_variances.max()) <= model.max_log_variance + 1e-4
+
+
+def test_uambrl_sac_trains_and_round_trips_a_learned_variance_ensemble(tmp_path):
+    agent = UAMBRLSAC("MlpPolicy", "Pendulum-v1", learning_starts=50, model_train_freq=50, rollout_freq=25, n_rollouts=8,
+                      model_kwargs={"hidden_sizes": (32, 32), "learn_variance": True}, seed=0)
+    agent.learn(120)
+    assert agent.model_fits >= 1
+    assert np.isfinite(agent.logger.name_to_value["model/variance_nll"])  # logged with the fit's other parts
+    obs = th.as_tensor(agent.replay_buffer.observations[:16, 0])
+    actions = th.as_tensor(agent.replay_buffer.actions[:16, 0])
+    agent.save(tmp_path / "agent")
+    loaded = UAMBRLSAC.load(tmp_path / "agent")
+    with th.no_grad():
+        before, after = agent.ensemble(obs, actions), loaded.ensemble(obs, actions)
+    assert th.equal(before.log_variances, after.log_variances)
+    assert th.equal(agent.ensemble.uncertainty(before), loaded.ensemble.uncertainty(after))
+
+
+def test_learn_variance_needs_a_boolean():
+    with pytest.raises(ValueError, match="learn_variance"):
+        VectorEnsembleModel(BOX, ACTION, learn_variance="yes")
+
+
+# ---------------------------------------------------------------- the image model (Fig. 2 members)
+def _block_data(n: int, seed: int) -> TransitionData:
+    """test_paper_networks' moving edge; the reward carries noise of std 0.5 where the edge starts right of centre."""
+    from tests.test_paper_networks import moving_block_data
+
+    data = moving_block_data(n=n, seed=seed)
+    generator = th.Generator().manual_seed(seed)
+    noisy = data.observations["physical"][:, 0] > 32
+    rewards = data.rewards + 0.5 * th.randn(n, generator=generator) * noisy.float()
+    return TransitionData(data.observations, data.actions, data.next_observations, rewards, data.terminals)
+
+
+def _fit_image(learn_variance: bool, data: TransitionData, epochs: int) -> ImageEnsembleModel:
+    th.manual_seed(0)
+    np.random.seed(0)
+    observation_space = spaces.Dict({"image": spaces.Box(0, 255, (1, 64, 64), np.uint8), "physical": spaces.Box(-np.inf, np.inf, (3,))})
+    model = ImageEnsembleModel(observation_space, ACTION, ensemble_size=2, seed=0, learn_variance=learn_variance)
+    model.fit_normalizers(data.observations, data.actions, data.next_observations, data.rewards)
+    optimizer = th.optim.Adam(model.parameters(), lr=2e-3)
+    counts = draw_bootstrap_counts(np.random.default_rng(0), len(data), 2)
+    fit_ensemble(model, optimizer, data, counts, np.zeros(len(data), dtype=bool), batch_size=32, epochs=epochs, patience=1000)
+    return model.eval()
+
+
+def test_image_model_variance_head_leaves_the_means_unchanged():
+    data = _block_data(64, seed=0)
+    with_variance, without = _fit_image(True, data, epochs=2), _fit_image(False, data, epochs=2)
+    with th.no_grad():
+        a = with_variance(data.observations, data.actions)
+        b = without(data.observations, data.actions)
+    assert th.equal(a.normalized, b.normalized) and b.log_variances is None
+    assert a.log_variances.shape == (2, 64, 3)  # image, physical, reward
+
+
+def test_image_model_variance_head_finds_the_noise():
+    model = _fit_image(True, _block_data(256, seed=0), epochs=12)
+    test = _block_data(256, seed=1)
+    with th.no_grad():
+        prediction = model(test.observations, test.actions)
+        sigma2 = model.uncertainty(prediction)
+        disagreement = model._group_means(prediction.normalized.var(dim=0, unbiased=False))  # (G, B)
+    assert th.allclose(sigma2, (disagreement + prediction.log_variances.exp().mean(dim=0).T).mean(dim=0), atol=1e-6)
+    noisy = test.observations["physical"][:, 0] > 32
+    reward_variance = prediction.log_variances.exp().mean(dim=0)[:, 2]
+    assert float(reward_variance[noisy].mean()) > 3 * float(reward_variance[~noisy].mean())
