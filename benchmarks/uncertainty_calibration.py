@@ -40,7 +40,7 @@ import sb3_uambrl  # noqa: F401  (registers the driving ids)
 from sb3_uambrl import UAMBRLSAC
 from sb3_uambrl.experiments.driving_jobs import algorithm_kwargs, make_training_env
 from sb3_uambrl.models.ensemble_training import TransitionData
-from sb3_uambrl.uambrl.calibration import calibrate
+from sb3_uambrl.uambrl.calibration import calibrate, sigma2_and_error
 from sb3_uambrl.uambrl.truncation import adaptive_horizon
 from sb3_uambrl.uambrl.virtual_novelty import NOVELTY_INFO_KEY
 
@@ -104,14 +104,7 @@ class CalibrationProbe(BaseCallback):
             return {}
         fit_half, test_half = data.select(th.as_tensor(rows[0::2])), data.select(th.as_tensor(rows[1::2]))
         factor = calibrate(model.ensemble, fit_half, model.model_noise_std**2).factor
-        raw, error = [], []
-        for start in range(0, len(test_half), 256):
-            batch = test_half.select(th.arange(start, min(start + 256, len(test_half))))
-            prediction = model.ensemble(batch.observations, batch.actions)
-            raw.append(model.ensemble.uncertainty(prediction, model.model_noise_std**2).numpy())
-            error.append(model.ensemble.prediction_error(prediction, batch.observations, batch.next_observations,
-                                                         batch.rewards, terminals=batch.terminals).numpy())
-        raw, error = np.concatenate(raw), np.concatenate(error)
+        raw, error = (values.numpy() for values in sigma2_and_error(model.ensemble, test_half, model.model_noise_std**2))
         return {"holdout_n": len(error), "holdout_error": float(error.mean()),
                 "ratio_calibrated_holdout": float(factor * raw.mean() / error.mean()),
                 "spearman_1step_holdout": spearman(raw, error)}

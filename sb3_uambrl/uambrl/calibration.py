@@ -38,6 +38,27 @@ class Calibration(NamedTuple):
 
 
 @th.no_grad()
+def sigma2_and_error(ensemble, data: TransitionData, member_variance: float, chunk_size: int = 256) -> tuple[th.Tensor, th.Tensor]:
+    """Per row of ``data``: σ² (eq. 16) and the squared error of the ensemble mean (eq. 15), in the same units.
+
+    :param ensemble: an ensemble model (``forward``, ``uncertainty``, ``prediction_error``)
+    :param data: real transitions
+    :param member_variance: the members' fixed variance (the aleatoric term of eq. 16)
+    :param chunk_size: rows per forward pass
+    :return: ``(sigma2, error)``, each ``(len(data),)``
+    """
+    sigma2, error = [], []
+    for start in range(0, len(data), chunk_size):
+        rows = th.arange(start, min(start + chunk_size, len(data)), device=data.rewards.device)
+        batch = data.select(rows)
+        prediction = ensemble(batch.observations, batch.actions)
+        sigma2.append(ensemble.uncertainty(prediction, member_variance))
+        error.append(ensemble.prediction_error(prediction, batch.observations, batch.next_observations, batch.rewards))
+    if not sigma2:
+        return th.zeros(0), th.zeros(0)
+    return th.cat(sigma2), th.cat(error)
+
+
 def calibrate(ensemble, data: TransitionData, member_variance: float, chunk_size: int = 256) -> Calibration:
     """Mean prediction error and mean σ² (eq. 16) of ``ensemble`` on ``data``, and their ratio.
 
@@ -49,14 +70,8 @@ def calibrate(ensemble, data: TransitionData, member_variance: float, chunk_size
     continuing = th.nonzero(data.terminals.reshape(-1) < 0.5).squeeze(1)
     if 0 < len(continuing) < len(data):
         data = data.select(continuing)
-    error_sum = disagreement_sum = 0.0
-    n = len(data)
-    for start in range(0, n, chunk_size):
-        rows = th.arange(start, min(start + chunk_size, n), device=data.rewards.device)
-        batch = data.select(rows)
-        prediction = ensemble(batch.observations, batch.actions)
-        error_sum += float(ensemble.prediction_error(prediction, batch.observations, batch.next_observations, batch.rewards).sum())
-        disagreement_sum += float(ensemble.uncertainty(prediction, member_variance).sum())
-    error, disagreement = error_sum / max(n, 1), disagreement_sum / max(n, 1)
+    sigma2, errors = sigma2_and_error(ensemble, data, member_variance, chunk_size)
+    n = len(errors)
+    error, disagreement = float(errors.sum()) / max(n, 1), float(sigma2.sum()) / max(n, 1)
     factor = min(error / disagreement, MAX_FACTOR) if disagreement > 0 else (MAX_FACTOR if error > 0 else 1.0)
     return Calibration(factor, error, disagreement)
