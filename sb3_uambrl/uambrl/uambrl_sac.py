@@ -222,7 +222,9 @@ class UAMBRLSAC(SAC):
         :class:`~sb3_uambrl.models.image_ensemble.ImageEnsembleModel`, Fig. 2, which also gets
         ``frame_stack`` from a ``VecFrameStack`` around the env, kept in the attribute ``frame_stack``).
         Called as ``model_class(observation_space, action_space, ensemble_size=..., seed=..., **model_kwargs)``
-    :param model_kwargs: keyword arguments of ``model_class`` (e.g. ``hidden_sizes``)
+    :param model_kwargs: keyword arguments of ``model_class`` (e.g. ``hidden_sizes``; ``learn_variance=True``
+        learns the members' variances sigma_n^2 of eq. (16) per input instead of fixing them, README
+        "Learned member variances")
     :param model_learning_rate: Adam learning rate of the ensemble (Table III: 5e-4)
     :param model_batch_size: mini-batch size per member when fitting the ensemble (Table III: 128)
     :param model_train_freq: refit the ensemble on D_E every this many env steps (Table I line 3); frequent
