@@ -162,10 +162,15 @@ class CalibrationProbe(BaseCallback):
                 **self.group_errors(prediction, data)}
 
     def group_errors(self, prediction, data: TransitionData) -> dict[str, np.ndarray]:
-        """The image model's error per output group (image, physical, reward), per transition."""
+        """The image model's error per output group (image, physical, reward), per transition; the vector
+        model's squared error and disagreement per output (state change dimensions, then the reward)."""
         ensemble = self.model.ensemble
         if not hasattr(ensemble, "group_names"):
-            return {}
+            target = ensemble.target_normalizer.normalize(ensemble._targets(data.observations, data.next_observations, data.rewards))
+            error = (prediction.normalized.mean(dim=0) - target) ** 2
+            spread = prediction.normalized.var(dim=0, unbiased=False)
+            return {**{f"output_error_{i}": error[:, i].numpy() for i in range(error.shape[1])},
+                    **{f"output_disagreement_{i}": spread[:, i].numpy() for i in range(spread.shape[1])}}
         errors = ensemble.prediction_error(prediction, data.observations, data.next_observations, data.rewards, by_group=True,
                                            terminals=data.terminals)
         _, predicted_reward = ensemble.decode(data.observations, prediction.normalized.mean(dim=0))
@@ -207,6 +212,8 @@ class CalibrationProbe(BaseCallback):
             row["terminal_predicted_end"] = float(c["predicted_end"][c["terminal"]].mean())  # crashes the model ends
             row["nonterminal_predicted_end"] = float(c["predicted_end"][~c["terminal"]].mean())
             row["terminal_predicted_end_above_half"] = float(c["predicted_end_above_half"][c["terminal"]].mean())
+        for key in [key for key in c if key.startswith("output_")]:  # the vector model's outputs
+            row[key] = float(c[key].mean())
         for key in [key for key in c if key.startswith("error_")]:  # the image model's groups
             row[key] = float(c[key].mean())
             row[f"{key}_nonterminal"] = float(c[key][~c["terminal"]].mean())
