@@ -118,7 +118,7 @@ def image_case(device: str, batch: int, channels_last_members: bool = False, sha
         return member([image / 255.0], physical, act)
 
     def loss(member, obs, act):
-        (image_logits,), physical, reward, _ = predict(member, obs, act)
+        (image_logits,), physical, reward, *_ = predict(member, obs, act)
         image = obs["image"] if paper else obs
         target = image[..., image.shape[-3] - image_logits.shape[-3]:, :, :] / 255.0
         return ((th.sigmoid(image_logits) - target) ** 2).mean() + (physical**2).mean() + (reward**2).mean()

@@ -11,6 +11,8 @@ from sb3_uambrl.models import TransitionData, VectorEnsembleModel, fit_ensemble
 from sb3_uambrl.models.image_ensemble import ImageEnsembleModel
 from sb3_uambrl.models.ensemble_training import draw_bootstrap_counts
 
+from image_data import moving_block_data
+
 BOX, ACTION = spaces.Box(-1, 1, (2,)), spaces.Box(-1, 1, (1,))
 
 
@@ -25,7 +27,7 @@ def _noisy_half(n=3000, seed=0):
     return TransitionData(obs, actions, next_obs, rewards, th.zeros(n))
 
 
-def _fit(learn_variance: bool, data: TransitionData, epochs: int = 30) -> VectorEnsembleModel:
+def _fit(learn_variance: bool, data: TransitionData, epochs: int = 30, patience: int = 1000, report: list | None = None) -> VectorEnsembleModel:
     th.manual_seed(0)
     np.random.seed(0)
     model = VectorEnsembleModel(BOX, ACTION, ensemble_size=5, seed=0, hidden_sizes=(64, 64),
@@ -35,7 +37,9 @@ def _fit(learn_variance: bool, data: TransitionData, epochs: int = 30) -> Vector
     holdout = np.zeros(len(data), dtype=bool)
     holdout[:300] = True
     optimizer = th.optim.Adam(model.parameters(), lr=1e-3)
-    fit_ensemble(model, optimizer, data, counts, holdout, batch_size=128, epochs=epochs, patience=1000)
+    fitted = fit_ensemble(model, optimizer, data, counts, holdout, batch_size=128, epochs=epochs, patience=patience)
+    if report is not None:
+        report.append(fitted)
     return model
 
 
@@ -50,6 +54,17 @@ def test_the_variance_net_leaves_the_mean_fit_of_eq4_unchanged():
     assert th.equal(a.normalized, b.normalized)
     assert a.log_variances is not None and a.log_variances.shape == a.normalized.shape
     assert b.log_variances is None
+
+
+def test_early_stopping_reads_eq4_not_the_variance_nll():
+    """With patience 1 the fit stops on eq. (4)'s holdout loss alone: same epoch, same loss, same means."""
+    data = _noisy_half(800)
+    reports: list = []
+    with_variance = _fit(True, data, epochs=40, patience=1, report=reports)
+    without = _fit(False, data, epochs=40, patience=1, report=reports)
+    assert reports[0].epochs == reports[1].epochs < 40  # it did stop early
+    assert reports[0].holdout_loss == reports[1].holdout_loss
+    assert th.equal(with_variance(data.observations, data.actions).normalized, without(data.observations, data.actions).normalized)
 
 
 def test_learned_variance_finds_the_noise_the_members_agree_on():
@@ -92,9 +107,11 @@ def test_log_variance_stays_inside_its_bounds():
 def test_uambrl_sac_trains_and_round_trips_a_learned_variance_ensemble(tmp_path):
     agent = UAMBRLSAC("MlpPolicy", "Pendulum-v1", learning_starts=50, model_train_freq=50, rollout_freq=25, n_rollouts=8,
                       model_kwargs={"hidden_sizes": (32, 32), "learn_variance": True}, seed=0)
+    untrained = VectorEnsembleModel(agent.observation_space, agent.action_space, seed=agent._model_seed, hidden_sizes=(32, 32),
+                                    learn_variance=True, learn_termination=agent.ensemble.learn_termination)
     agent.learn(120)
     assert agent.model_fits >= 1
-    assert np.isfinite(agent.logger.name_to_value["model/variance_nll"])  # logged with the fit's other parts
+    assert not th.equal(agent.ensemble.variance_network.layers[0].weight, untrained.variance_network.layers[0].weight)
     obs = th.as_tensor(agent.replay_buffer.observations[:16, 0])
     actions = th.as_tensor(agent.replay_buffer.actions[:16, 0])
     agent.save(tmp_path / "agent")
@@ -113,8 +130,6 @@ def test_learn_variance_needs_a_boolean():
 # ---------------------------------------------------------------- the image model (Fig. 2 members)
 def _block_data(n: int, seed: int) -> TransitionData:
     """test_paper_networks' moving edge; the reward carries noise of std 0.5 where the edge starts right of centre."""
-    from tests.test_paper_networks import moving_block_data
-
     data = moving_block_data(n=n, seed=seed)
     generator = th.Generator().manual_seed(seed)
     noisy = data.observations["physical"][:, 0] > 32
@@ -122,11 +137,13 @@ def _block_data(n: int, seed: int) -> TransitionData:
     return TransitionData(data.observations, data.actions, data.next_observations, rewards, data.terminals)
 
 
+IMAGE_SPACE = spaces.Dict({"image": spaces.Box(0, 255, (1, 64, 64), np.uint8), "physical": spaces.Box(-np.inf, np.inf, (3,))})
+
+
 def _fit_image(learn_variance: bool, data: TransitionData, epochs: int) -> ImageEnsembleModel:
     th.manual_seed(0)
     np.random.seed(0)
-    observation_space = spaces.Dict({"image": spaces.Box(0, 255, (1, 64, 64), np.uint8), "physical": spaces.Box(-np.inf, np.inf, (3,))})
-    model = ImageEnsembleModel(observation_space, ACTION, ensemble_size=2, seed=0, learn_variance=learn_variance)
+    model = ImageEnsembleModel(IMAGE_SPACE, ACTION, ensemble_size=2, seed=0, learn_variance=learn_variance)
     model.fit_normalizers(data.observations, data.actions, data.next_observations, data.rewards)
     optimizer = th.optim.Adam(model.parameters(), lr=2e-3)
     counts = draw_bootstrap_counts(np.random.default_rng(0), len(data), 2)
@@ -142,6 +159,44 @@ def test_image_model_variance_head_leaves_the_means_unchanged():
         b = without(data.observations, data.actions)
     assert th.equal(a.normalized, b.normalized) and b.log_variances is None
     assert a.log_variances.shape == (2, 64, 3)  # image, physical, reward
+    th.manual_seed(5)
+    ImageEnsembleModel(IMAGE_SPACE, ACTION, ensemble_size=2, seed=0, learn_variance=True)
+    after_with = th.rand(3)
+    th.manual_seed(5)
+    ImageEnsembleModel(IMAGE_SPACE, ACTION, ensemble_size=2, seed=0)
+    assert th.equal(after_with, th.rand(3))  # the head leaves the global generator as it found it
+
+
+def test_image_variance_head_batched_equals_member_and_round_trips():
+    model = ImageEnsembleModel(IMAGE_SPACE, ACTION, ensemble_size=2, seed=3, learn_variance=True)
+    data = _block_data(8, seed=2)
+    model.fit_normalizers(data.observations, data.actions, data.next_observations, data.rewards)
+    with th.no_grad():
+        batched = model._raw_outputs(data.observations, data.actions)[-1]  # (N, B, 3) raw log-variances
+        for n in range(2):
+            member = model.member(n)
+            looped = member([data.observations["image"] / 255.0], model.physical_normalizer.normalize(data.observations["physical"]),
+                            data.actions)[-1]
+            assert th.allclose(batched[n], looped, atol=1e-5)
+        copy = ImageEnsembleModel(IMAGE_SPACE, ACTION, ensemble_size=2, seed=9, learn_variance=True)
+        copy.load_state_dict(model.state_dict())
+        assert th.equal(copy(data.observations, data.actions).log_variances, model(data.observations, data.actions).log_variances)
+
+
+def test_image_variance_nll_leaves_terminal_rewards_out():
+    """A crash's reward is the terminal head's business: the reward group's variance fits continuing rows only."""
+    model = ImageEnsembleModel(IMAGE_SPACE, ACTION, ensemble_size=2, seed=0, learn_variance=True)
+    data = _block_data(16, seed=3)
+    terminals = (th.arange(16) % 4 == 0).float()
+    model.fit_normalizers(data.observations, data.actions, data.next_observations, data.rewards, terminals)
+    batch = [field.unsqueeze(0).expand(2, *field.shape) if isinstance(field, th.Tensor)
+             else {k: v.unsqueeze(0).expand(2, *v.shape) for k, v in field.items()} for field in data]
+    crash_rewards = th.where(terminals > 0.5, th.full_like(data.rewards, -20.0), data.rewards).expand(2, -1)
+    with th.no_grad():
+        _, parts = model.loss(batch[0], batch[1], batch[2], data.rewards.expand(2, -1), terminals.expand(2, -1))
+        _, crash_parts = model.loss(batch[0], batch[1], batch[2], crash_rewards, terminals.expand(2, -1))
+    assert th.allclose(parts["variance_nll"], crash_parts["variance_nll"])
+    assert not th.allclose(parts["terminal_reward_mse"], crash_parts["terminal_reward_mse"])  # the terminal head does see them
 
 
 def test_image_model_variance_head_finds_the_noise():

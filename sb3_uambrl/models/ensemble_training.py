@@ -84,15 +84,15 @@ def member_batch_indices(counts: np.ndarray, n_batches: int, batch_size: int) ->
 
 @th.no_grad()
 def evaluate_loss(model: TrainableEnsemble, data: TransitionData, chunk_size: int = 1024) -> float:
-    """Mean eq. (4) loss of all members on the same rows (the holdout set). A learned variance's NLL
-    (``VectorEnsembleModel(learn_variance=True)``) is left out: the means stop where they would without it."""
+    """Mean eq. (4) loss of all members on the same rows (the holdout set). A model that learns its
+    variances (``learn_variance``) reports its eq. (4) part as ``parts["eq4_loss"]``: early stopping
+    reads that, so the means stop where they would without the variances."""
     total, count = 0.0, 0
     for start in range(0, len(data), chunk_size):
         rows = th.arange(start, min(start + chunk_size, len(data)), device=data.rewards.device)
         batch = data.select(rows.unsqueeze(0).expand(model.ensemble_size, -1))
         loss, parts = model.loss(*batch)
-        if "variance_nll" in parts:
-            loss = loss - parts["variance_nll"]
+        loss = parts.get("eq4_loss", loss)
         total += float(loss.mean()) * len(rows)
         count += len(rows)
     return total / max(count, 1)

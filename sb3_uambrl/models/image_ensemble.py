@@ -192,9 +192,10 @@ class ImageMember(nn.Module):
             reward_layers += [nn.Linear(width_in, width_out), nn.ReLU()]
         self.reward_head = nn.Sequential(*reward_layers, nn.Linear(widths[-1], 1))
         self.termination_head = nn.Linear(posterior_dim, 2) if learn_termination else None  # logit, terminal reward
-        # built last, so the layers above draw the same initial weights with or without it
-        self.variance_head = nn.Sequential(nn.Linear(posterior_dim, variance_hidden), nn.ReLU(), nn.Linear(variance_hidden, 3)) \
-            if learn_variance else None
+        self.variance_head = None
+        if learn_variance:  # built last and from a forked generator: everything else draws as without it
+            with th.random.fork_rng(devices=[]):
+                self.variance_head = nn.Sequential(nn.Linear(posterior_dim, variance_hidden), nn.ReLU(), nn.Linear(variance_hidden, 3))
 
     def crop(self, index: int, maps: th.Tensor) -> th.Tensor:
         """The centre H x W of decoder ``index``'s output (all of it at Table I's 64x64)."""
@@ -570,11 +571,16 @@ class ImageEnsembleModel(nn.Module):
             parts["terminal_reward_mse"] = masked_mean((terminal_reward - terminal_target) ** 2, terminal)
             total = total + parts["terminal_bce"] + parts["terminal_reward_mse"]
         if log_variance is not None:  # Gaussian NLL of each group's detached mean squared residual
+            parts["eq4_loss"] = total  # what early stopping reads (evaluate_loss)
             with th.no_grad():
-                squared = self._squared_residuals(self._normalized(image_logits, physical_change, reward),
-                                                  self._terminal_rewards(terminal_reward), obs, next_obs, rewards, terminals)
+                squared = self._squared_residuals(self._normalized(image_logits, physical_change, reward), None, obs, next_obs,
+                                                  rewards, None)
                 residual = self._group_means(squared).permute(1, 2, 0)  # (N, B, G)
             log_variances = self._group_log_variances(log_variance)
-            parts["variance_nll"] = 0.5 * (log_variances + residual * th.exp(-log_variances)).mean(dim=(1, 2))
+            nll = 0.5 * (log_variances + residual * th.exp(-log_variances))
+            # the reward group covers continuing rows only, as the continuation reward and calibration do
+            weight = th.ones_like(nll)
+            weight[..., -1] = continuing
+            parts["variance_nll"] = (nll * weight).sum(dim=(1, 2)) / weight.sum(dim=(1, 2))
             total = total + parts["variance_nll"]
         return total, parts

@@ -10,7 +10,13 @@ MIN_LOG_VARIANCE, MAX_LOG_VARIANCE = -20.0, 4.0
 
 
 def bounded_log_variance(raw: th.Tensor, low: float = MIN_LOG_VARIANCE, high: float = MAX_LOG_VARIANCE) -> th.Tensor:
-    """A network's raw log-variance output smoothly clamped into ``[low, high]`` (softplus on both sides)."""
+    """A network's raw log-variance output smoothly clamped into ``[low, high]`` (softplus on both sides).
+
+    :param raw: unbounded log-variances
+    :param low: lower bound
+    :param high: upper bound
+    :return: log-variances in ``[low, high]``, close to ``raw`` well inside the bounds
+    """
     below_high = high - F.softplus(high - raw)
     return low + F.softplus(below_high - low)
 

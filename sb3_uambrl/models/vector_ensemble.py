@@ -36,8 +36,10 @@ class EnsemblePrediction(NamedTuple):
     :param terminal_rewards: member predictions of the reward of a *terminal* transition, in reward
         units ``(N, B)``, used where a virtual step ends (``None``: the reward in ``normalized`` is used
         for every step; see :class:`~sb3_uambrl.models.ImageEnsembleModel`)
-    :param log_variances: member log-variances of the standardised targets ``(N, B, D)`` where they are
-        learned (``learn_variance``), else ``None`` (the fixed variance of eqs. 2-3)
+    :param log_variances: member log-variances of the standardised targets where they are learned
+        (``learn_variance``): per output ``(N, B, D)`` for :class:`VectorEnsembleModel`, per output group
+        ``(N, B, G)`` for :class:`~sb3_uambrl.models.ImageEnsembleModel`; else ``None`` (the fixed
+        variance of eqs. 2-3)
     """
 
     normalized: th.Tensor
@@ -189,6 +191,7 @@ class VectorEnsembleModel(nn.Module):
             parts["terminal_bce"] = F.binary_cross_entropy_with_logits(outputs[..., -1], terminals.float(), reduction="none").mean(dim=1)
             total = total + parts["terminal_bce"]
         if self.variance_network is not None:  # Gaussian NLL of the detached residual: trains the variances only
+            parts["eq4_loss"] = total  # what early stopping reads (evaluate_loss)
             log_variances = self._log_variances(inputs)
             parts["variance_nll"] = 0.5 * (log_variances + squared_error.detach() * th.exp(-log_variances)).mean(dim=(1, 2))
             total = total + parts["variance_nll"]

@@ -43,7 +43,8 @@ def sigma2_and_error(ensemble, data: TransitionData, member_variance: float, chu
 
     :param ensemble: an ensemble model (``forward``, ``uncertainty``, ``prediction_error``)
     :param data: real transitions
-    :param member_variance: the members' fixed variance (the aleatoric term of eq. 16)
+    :param member_variance: the members' fixed variance (the aleatoric term of eq. 16; a model with
+        learned variances uses its own)
     :param chunk_size: rows per forward pass
     :return: ``(sigma2, error)``, each ``(len(data),)``
     """
@@ -55,7 +56,7 @@ def sigma2_and_error(ensemble, data: TransitionData, member_variance: float, chu
         sigma2.append(ensemble.uncertainty(prediction, member_variance))
         error.append(ensemble.prediction_error(prediction, batch.observations, batch.next_observations, batch.rewards))
     if not sigma2:
-        return th.zeros(0), th.zeros(0)
+        return data.rewards.new_zeros(0), data.rewards.new_zeros(0)
     return th.cat(sigma2), th.cat(error)
 
 
@@ -64,7 +65,8 @@ def calibrate(ensemble, data: TransitionData, member_variance: float, chunk_size
 
     :param ensemble: an ensemble model (``forward``, ``uncertainty``, ``prediction_error``)
     :param data: held-out real transitions (the terminal ones are left out, module docstring)
-    :param member_variance: the members' fixed variance (the aleatoric term of eq. 16)
+    :param member_variance: the members' fixed variance (the aleatoric term of eq. 16; a model with
+        learned variances uses its own)
     :param chunk_size: rows per forward pass
     """
     continuing = th.nonzero(data.terminals.reshape(-1) < 0.5).squeeze(1)

@@ -47,7 +47,8 @@ class Truncation:
     scale: float = 1.0
 
     def sigma2(self, model, prediction, noise_std: float) -> th.Tensor:
-        """The sigma^2 the rule acts on: eq. (16) with the members' fixed variance, times ``scale``."""
+        """The sigma^2 the rule acts on: eq. (16) with the members' fixed variance (their learned ones
+        where the model has them, ``learn_variance``), times ``scale``."""
         return self.scale * model.uncertainty(prediction, noise_std**2)
 
     @property
