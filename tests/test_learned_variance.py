@@ -9,6 +9,7 @@ from gymnasium import spaces
 from sb3_uambrl import UAMBRLSAC
 from sb3_uambrl.models import TransitionData, VectorEnsembleModel, fit_ensemble
 from sb3_uambrl.models.image_ensemble import ImageEnsembleModel
+from sb3_uambrl.models.uncertainty import MAX_LOG_VARIANCE, MIN_LOG_VARIANCE
 from sb3_uambrl.models.ensemble_training import draw_bootstrap_counts
 
 from image_data import moving_block_data
@@ -100,8 +101,8 @@ def test_log_variance_stays_inside_its_bounds():
         for layer in model.variance_network.layers:
             layer.weight.mul_(1e4)
         log_variances = model(th.randn(256, 2), th.randn(256, 1)).log_variances
-    assert float(log_variances.min()) >= model.min_log_variance - 1e-4
-    assert float(log_variances.max()) <= model.max_log_variance + 1e-4
+    assert float(log_variances.min()) >= MIN_LOG_VARIANCE - 1e-4
+    assert float(log_variances.max()) <= MAX_LOG_VARIANCE + 1e-4
 
 
 def test_uambrl_sac_trains_and_round_trips_a_learned_variance_ensemble(tmp_path):

@@ -77,7 +77,7 @@ from torch import nn
 from torch.func import stack_module_state
 
 from sb3_uambrl.models.normalizer import Normalizer
-from sb3_uambrl.models.uncertainty import bounded_log_variance, ensemble_mean_variance
+from sb3_uambrl.models.uncertainty import bounded_log_variance, ensemble_mean_variance, variance_nll
 from sb3_uambrl.models.vector_ensemble import EnsemblePrediction
 
 #: the paper's image size (Table I)
@@ -577,7 +577,7 @@ class ImageEnsembleModel(nn.Module):
                                                   rewards, None)
                 residual = self._group_means(squared).permute(1, 2, 0)  # (N, B, G)
             log_variances = self._group_log_variances(log_variance)
-            nll = 0.5 * (log_variances + residual * th.exp(-log_variances))
+            nll = variance_nll(log_variances, residual)
             # the reward group covers continuing rows only, as the continuation reward and calibration do
             weight = th.ones_like(nll)
             weight[..., -1] = continuing

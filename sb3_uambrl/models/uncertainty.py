@@ -21,6 +21,12 @@ def bounded_log_variance(raw: th.Tensor, low: float = MIN_LOG_VARIANCE, high: fl
     return low + F.softplus(below_high - low)
 
 
+def variance_nll(log_variances: th.Tensor, squared_residuals: th.Tensor) -> th.Tensor:
+    """Gaussian negative log-likelihood (constant dropped) of detached squared residuals under learned
+    log-variances, elementwise: minimised where ``exp(log_variances)`` is the expected squared residual."""
+    return 0.5 * (log_variances + squared_residuals.detach() * th.exp(-log_variances))
+
+
 def ensemble_mean_variance(member_means: th.Tensor, member_variance: float | th.Tensor = 0.0) -> tuple[th.Tensor, th.Tensor]:
     """Mean and variance of the uniform mixture of the N member Gaussians, per output dimension.
 

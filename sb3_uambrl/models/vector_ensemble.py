@@ -7,8 +7,8 @@ compares across members.
 
 With ``learn_variance`` each member also has a learned variance sigma_n^2 of its outputs (the paper
 fixes it, Sec. III-B), fitted by its own network to the member's residuals. Members that share an
-error (a bias all of them make, e.g. at the kink of Pendulum's angle-wrapped reward) agree with each
-other, so eq. (16)'s disagreement cannot see it; their residuals can.
+error (a bias all of them make, as on Pendulum's reward: README "Learned member variances") agree
+with each other, so eq. (16)'s disagreement cannot see it; their residuals can.
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ from torch import nn
 
 from sb3_uambrl.models.batched_mlp import BatchedMLP
 from sb3_uambrl.models.normalizer import Normalizer
-from sb3_uambrl.models.uncertainty import MAX_LOG_VARIANCE, MIN_LOG_VARIANCE, bounded_log_variance, ensemble_uncertainty
+from sb3_uambrl.models.uncertainty import bounded_log_variance, ensemble_uncertainty, variance_nll
 
 
 class EnsemblePrediction(NamedTuple):
@@ -67,8 +67,6 @@ class VectorEnsembleModel(nn.Module):
         fixed one. Rollouts still sample with the fixed ``model_noise_std`` (eqs. 2-3)
     :param variance_hidden_sizes: hidden widths of the variance network (``learn_variance``)
     """
-
-    min_log_variance, max_log_variance = MIN_LOG_VARIANCE, MAX_LOG_VARIANCE  # of the learned variances
 
     def __init__(
         self,
@@ -131,7 +129,7 @@ class VectorEnsembleModel(nn.Module):
     def _log_variances(self, inputs: th.Tensor) -> th.Tensor | None:
         if self.variance_network is None:
             return None
-        return bounded_log_variance(self.variance_network(inputs), self.min_log_variance, self.max_log_variance)
+        return bounded_log_variance(self.variance_network(inputs))
 
     def _split(self, outputs: th.Tensor, log_variances: th.Tensor | None) -> EnsemblePrediction:
         if self.learn_termination:
@@ -193,6 +191,6 @@ class VectorEnsembleModel(nn.Module):
         if self.variance_network is not None:  # Gaussian NLL of the detached residual: trains the variances only
             parts["eq4_loss"] = total  # what early stopping reads (evaluate_loss)
             log_variances = self._log_variances(inputs)
-            parts["variance_nll"] = 0.5 * (log_variances + squared_error.detach() * th.exp(-log_variances)).mean(dim=(1, 2))
+            parts["variance_nll"] = variance_nll(log_variances, squared_error).mean(dim=(1, 2))
             total = total + parts["variance_nll"]
         return total, parts
