@@ -105,9 +105,12 @@ class CalibrationProbe(BaseCallback):
         fit_half, test_half = data.select(th.as_tensor(rows[0::2])), data.select(th.as_tensor(rows[1::2]))
         factor = calibrate(model.ensemble, fit_half, model.model_noise_std**2).factor
         raw, error = (values.numpy() for values in sigma2_and_error(model.ensemble, test_half, model.model_noise_std**2))
+        members = self.member_errors(model.ensemble(test_half.observations, test_half.actions), test_half)
         return {"holdout_n": len(error), "holdout_error": float(error.mean()),
                 "ratio_calibrated_holdout": float(factor * raw.mean() / error.mean()),
-                "spearman_1step_holdout": spearman(raw, error)}
+                "spearman_1step_holdout": spearman(raw, error),
+                "spearman_member_shared_holdout": float(np.mean([spearman(others, own) for others, own in
+                                                                 zip(members["others_error"].T, members["member_error"].T)]))}
 
     def _on_step(self) -> bool:
         model = self.model
@@ -159,7 +162,24 @@ class CalibrationProbe(BaseCallback):
         k_raw, k_error = self.kstep_errors(data, episodes, raw)
         return {"raw": raw, "error": error, "raw_policy": raw_policy, "factor": np.full(len(raw), factor),
                 "k_raw": k_raw, "k_error": k_error, "terminal": data.terminals.numpy().astype(bool),
-                **self.group_errors(prediction, data)}
+                **self.group_errors(prediction, data), **self.member_errors(prediction, data)}
+
+    def member_errors(self, prediction, data: TransitionData) -> dict[str, np.ndarray]:
+        """Each member's own error and the error of the mean of the other N-1 members, per transition,
+        ``(B, N)`` each: how much of one fit's error other fits of the same data share (a reference for
+        the ranking; a σ² can only rank what is predictable without the true next state)."""
+        ensemble, n = self.model.ensemble, prediction.normalized.shape[0]
+
+        def error_of(members: list[int]) -> np.ndarray:
+            part = prediction._replace(
+                normalized=prediction.normalized[members],
+                terminal_rewards=None if prediction.terminal_rewards is None else prediction.terminal_rewards[members])
+            return ensemble.prediction_error(part, data.observations, data.next_observations, data.rewards,
+                                             terminals=data.terminals).numpy()
+
+        own = np.stack([error_of([m]) for m in range(n)], axis=1)
+        others = np.stack([error_of([o for o in range(n) if o != m]) for m in range(n)], axis=1)
+        return {"member_error": own, "others_error": others}
 
     def group_errors(self, prediction, data: TransitionData) -> dict[str, np.ndarray]:
         """The image model's error per output group (image, physical, reward), per transition; the vector
@@ -202,6 +222,11 @@ class CalibrationProbe(BaseCallback):
             "error_terminal": float(c["error"][c["terminal"]].mean()) if c["terminal"].any() else float("nan"),
             "error_nonterminal": float(c["error"][~c["terminal"]].mean()),
             "ratio_calibrated_nonterminal": float(calibrated[~c["terminal"]].mean() / c["error"][~c["terminal"]].mean()),
+            # the ranking reference, per member and averaged: σ² vs the member's error, and the other
+            # members' error vs it (the error that fits of the same data share; member_errors)
+            "spearman_member_sigma2": float(np.mean([spearman(c["raw"], own) for own in c["member_error"].T])),
+            "spearman_member_shared": float(np.mean([spearman(others, own) for others, own in
+                                                     zip(c["others_error"].T, c["member_error"].T)])),
             **self._split,  # the same measures on D_E's held-out rows (measure_holdout_split)
         }
         if "reward_true" in c and c["terminal"].any():  # what a virtual crash costs against a real one
@@ -273,13 +298,15 @@ def main() -> None:
     out.write_text(json.dumps({"task": args.task, "steps": args.steps, "seed": args.seed, "params": args.params,
                                "rows": probe.rows}, indent=1))
     print(f"\n| {args.task} | step | fits | error | raw σ² | factor | σ²/error raw | σ²/error calibrated | Spearman 1-step | Spearman {args.k}-step | k* raw | k* calibrated "
-          "| D_E holdout: error | σ²/error calibrated | Spearman 1-step |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+          "| D_E holdout: error | σ²/error calibrated | Spearman 1-step | per member: Spearman σ² | shared error (holdout) |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in probe.rows:
         print(f"| {r['label']} | {r['step']} | {r['fits']} | {r['error']:.3f} | {r['raw_sigma2']:.4f} | {r['factor']:.1f} "
               f"| {r['ratio_raw']:.3f} | {r['ratio_calibrated']:.2f} | {r['spearman_1step']:.2f} | {r['spearman_kstep']:.2f} "
               f"| {r['k_star_raw']:.2f} | {r['k_star_calibrated']:.2f} | {r.get('holdout_error', float('nan')):.3f} "
-              f"| {r.get('ratio_calibrated_holdout', float('nan')):.2f} | {r.get('spearman_1step_holdout', float('nan')):.2f} |")
+              f"| {r.get('ratio_calibrated_holdout', float('nan')):.2f} | {r.get('spearman_1step_holdout', float('nan')):.2f} "
+              f"| {r['spearman_member_sigma2']:.2f} | {r['spearman_member_shared']:.2f} "
+              f"({r.get('spearman_member_shared_holdout', float('nan')):.2f}) |")
     print(f"wrote {out}")
 
 

@@ -1,6 +1,8 @@
 """Learned member variances (``VectorEnsembleModel(learn_variance=True)``): eq. (16)'s sigma_n^2 fitted
 to each member's residuals instead of fixed, so sigma^2 sees the error all members share."""
 
+import math
+
 import numpy as np
 import pytest
 import torch as th
@@ -126,6 +128,108 @@ def test_uambrl_sac_trains_and_round_trips_a_learned_variance_ensemble(tmp_path)
 def test_learn_variance_needs_a_boolean():
     with pytest.raises(ValueError, match="learn_variance"):
         VectorEnsembleModel(BOX, ACTION, learn_variance="yes")
+
+
+@pytest.mark.parametrize("model_class, space", [(VectorEnsembleModel, BOX), (ImageEnsembleModel, None)])
+def test_variance_rows_must_be_known(model_class, space):
+    space = space or IMAGE_SPACE
+    with pytest.raises(ValueError, match="variance_rows"):
+        model_class(space, ACTION, ensemble_size=2, learn_variance=True, variance_rows="holdout")
+    assert model_class(space, ACTION, ensemble_size=2).variance_rows is None  # no variance learned: no rows
+
+
+# ---------------------------------------------------------------- out-of-bag variances
+def _noisy_rewards(n: int, seed: int) -> TransitionData:
+    """Smooth dynamics, a reward of noise std 0.5 everywhere: a small net memorises its training rows."""
+    generator = th.Generator().manual_seed(seed)
+    obs = th.rand(n, 2, generator=generator) * 2 - 1
+    actions = th.rand(n, 1, generator=generator) * 2 - 1
+    next_obs = obs + 0.1 * th.cat([actions, obs[:, :1] * actions], dim=1)
+    return TransitionData(obs, actions, next_obs, obs[:, 1] + 0.5 * th.randn(n, generator=generator), th.zeros(n))
+
+
+def _fit_rows(variance_rows: str | None, data: TransitionData, epochs: int, counts: np.ndarray,
+              holdout: np.ndarray) -> VectorEnsembleModel:
+    th.manual_seed(0)
+    np.random.seed(0)
+    model = VectorEnsembleModel(BOX, ACTION, ensemble_size=counts.shape[1], seed=0, hidden_sizes=(64, 64), learn_termination=False,
+                                learn_variance=variance_rows is not None, variance_rows=variance_rows or "in_bag")
+    model.fit_normalizers(data.observations, data.actions, data.next_observations, data.rewards)
+    optimizer = th.optim.Adam(model.parameters(), lr=3e-3)
+    fit_ensemble(model, optimizer, data, counts, holdout, batch_size=32, epochs=epochs, patience=1000)
+    return model
+
+
+def test_out_of_bag_variances_learn_the_error_on_unseen_rows_not_the_in_sample_one():
+    """200 noisy rows, 150 epochs: a member's error on its own rows falls below its error on new ones.
+    Fitted on its training residuals the variance learns the in-sample error and under-states the
+    error on new inputs; fitted on its out-of-bag rows it learns the error on rows its mean never saw."""
+    data, test = _noisy_rewards(200, seed=0), _noisy_rewards(1000, seed=1)
+    counts = draw_bootstrap_counts(np.random.default_rng(0), len(data), 3)
+    no_holdout = np.zeros(len(data), dtype=bool)
+    learned = {}
+    for rows in ("in_bag", "out_of_bag"):
+        model = _fit_rows(rows, data, 150, counts, no_holdout)
+        with th.no_grad():
+            prediction = model(test.observations, test.actions)
+            target = model.target_normalizer.normalize(model._targets(test.observations, test.next_observations, test.rewards))
+            member_error = float(((prediction.normalized[..., -1] - target[:, -1]) ** 2).mean())  # the same for both
+            learned[rows] = float(prediction.log_variances.exp()[..., -1].mean())
+    assert learned["in_bag"] < 0.75 * member_error
+    assert 0.75 * member_error < learned["out_of_bag"] < 2.0 * member_error
+    assert learned["out_of_bag"] > 1.5 * learned["in_bag"]
+
+
+def test_out_of_bag_variances_see_only_rows_outside_the_members_bootstrap_and_leave_the_means_alone():
+    data = _noisy_rewards(300, seed=2)
+    data = TransitionData(th.cat([data.observations[:, :1], th.arange(300.0).unsqueeze(1) / 300], dim=1), *data[1:])  # row ids
+    counts = draw_bootstrap_counts(np.random.default_rng(1), len(data), 3)
+    holdout = np.zeros(len(data), dtype=bool)
+    holdout[::10] = True
+    model = _fit_rows("out_of_bag", data, 3, counts, holdout)
+    seen: list[th.Tensor] = []
+    fit_variances = model.variance_loss
+
+    def spy(obs, *rest):
+        seen.append(th.round(obs[..., 1] * 300).long())  # (N, B) row ids
+        return fit_variances(obs, *rest)
+
+    model.variance_loss = spy
+    optimizer = th.optim.Adam(model.parameters(), lr=3e-3)
+    fit_ensemble(model, optimizer, data, counts, holdout, batch_size=32, epochs=2, patience=1000)
+    assert len(seen) == 2 * math.ceil(270 / 32)  # one variance batch per mean step
+    rows = th.cat(seen, dim=1)  # (N, steps * B)
+    for member in range(3):
+        assert (counts[rows[member].numpy(), member] == 0).all()  # never in the member's bootstrap
+    assert not holdout[rows.numpy()].any()  # the holdout stays for early stopping and calibration
+    # the variance batches come from their own generator: the means train as without a variance
+    without, fresh = _fit_rows(None, data, 3, counts, holdout), _fit_rows("out_of_bag", data, 3, counts, holdout)
+    with th.no_grad():
+        assert th.equal(fresh(data.observations, data.actions).normalized, without(data.observations, data.actions).normalized)
+
+
+def test_image_model_out_of_bag_variances_leave_the_means_unchanged():
+    data = _block_data(64, seed=0)
+    in_bag = _fit_image(True, data, epochs=2)
+    th.manual_seed(0)
+    np.random.seed(0)
+    model = ImageEnsembleModel(IMAGE_SPACE, ACTION, ensemble_size=2, seed=0, learn_variance=True, variance_rows="out_of_bag")
+    model.fit_normalizers(data.observations, data.actions, data.next_observations, data.rewards)
+    head = [p.detach().clone() for name, p in model.member_parameters.items() if name.startswith("variance_head")]
+    counts = draw_bootstrap_counts(np.random.default_rng(0), len(data), 2)
+    _, parts = _fit_parts(model, data, counts)
+    assert parts["variance_nll"] > 0
+    with th.no_grad():
+        a, b = model.eval()(data.observations, data.actions), in_bag(data.observations, data.actions)
+    assert th.equal(a.normalized, b.normalized)
+    after = [p for name, p in model.member_parameters.items() if name.startswith("variance_head")]
+    assert all(not th.equal(x, y) for x, y in zip(head, after))  # the head did train
+
+
+def _fit_parts(model, data: TransitionData, counts: np.ndarray):
+    optimizer = th.optim.Adam(model.parameters(), lr=2e-3)
+    report = fit_ensemble(model, optimizer, data, counts, np.zeros(len(data), dtype=bool), batch_size=32, epochs=2, patience=1000)
+    return report, report.train_parts
 
 
 # ---------------------------------------------------------------- the image model (Fig. 2 members)

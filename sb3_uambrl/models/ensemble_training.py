@@ -44,6 +44,8 @@ class TrainableEnsemble(Protocol):
 
     def loss(self, *batch) -> tuple[th.Tensor, dict[str, th.Tensor]]: ...
 
+    def variance_loss(self, *batch) -> th.Tensor: ...  # only where variance_rows == "out_of_bag"
+
     def parameters(self): ...
 
 
@@ -61,23 +63,25 @@ def draw_bootstrap_counts(rng: np.random.Generator, n_slots: int, ensemble_size:
     return np.minimum(rng.poisson(1.0, size=(n_slots, ensemble_size)), 255).astype(np.uint8)
 
 
-def member_batch_indices(counts: np.ndarray, n_batches: int, batch_size: int) -> np.ndarray:
+def member_batch_indices(counts: np.ndarray, n_batches: int, batch_size: int, rng: np.random.Generator | None = None) -> np.ndarray:
     """For each member, ``n_batches * batch_size`` rows drawn from its bootstrap.
 
     Drawing uniformly from the multiset in which row ``i`` appears ``counts[i, n]`` times.
 
     :param counts: ``(M, N)`` bootstrap counts of the candidate rows
+    :param rng: where the draws come from (default: NumPy's global generator)
     :return: ``(n_batches, N, batch_size)`` row indices
     """
+    randint = np.random.randint if rng is None else rng.integers
     n_rows, ensemble_size = counts.shape
     cumulative = counts.astype(np.int64).cumsum(axis=0)
     indices = np.empty((n_batches, ensemble_size, batch_size), dtype=np.int64)
     for member in range(ensemble_size):  # index bookkeeping only; the model itself is never looped
         total = int(cumulative[-1, member])
         if total == 0:  # a tiny data set whose bootstrap drew nothing: fall back to all rows
-            indices[:, member] = np.random.randint(0, n_rows, size=(n_batches, batch_size))
+            indices[:, member] = randint(0, n_rows, size=(n_batches, batch_size))
         else:
-            draws = np.random.randint(0, total, size=(n_batches, batch_size))
+            draws = randint(0, total, size=(n_batches, batch_size))
             indices[:, member] = np.searchsorted(cumulative[:, member], draws, side="right")
     return indices
 
@@ -108,6 +112,7 @@ def fit_ensemble(
     epochs: int,
     patience: int,
     max_gradient_steps: int | None = None,
+    out_of_bag_rng: np.random.Generator | None = None,
 ) -> FitReport:
     """Train every member on its own bootstrap of the training rows with eq. (4).
 
@@ -118,6 +123,10 @@ def fit_ensemble(
 
     :param bootstrap_counts: ``(len(data), N)`` persistent counts of each row (see module doc)
     :param holdout_mask: ``(len(data),)`` True for rows never trained on
+    :param out_of_bag_rng: where a model with ``variance_rows == "out_of_bag"`` draws the rows that fit
+        its variances: each member's own out-of-bag training rows (bootstrap count 0), as many per step
+        as its mean trains on. A generator of their own, so the mean batches are those without them
+        (default: ``np.random.default_rng(0)``)
     """
     device = data.rewards.device
     train_rows = np.flatnonzero(~holdout_mask)
@@ -132,6 +141,11 @@ def fit_ensemble(
         steps_per_epoch = min(steps_per_epoch, max_gradient_steps)
         epochs = min(epochs, max(1, max_gradient_steps // steps_per_epoch))
 
+    out_of_bag = getattr(model, "variance_rows", None) == "out_of_bag"
+    if out_of_bag:
+        out_of_bag_rng = out_of_bag_rng or np.random.default_rng(0)
+        out_of_bag_counts = (bootstrap_counts[train_rows] == 0).astype(np.uint8)
+
     best_holdout, epochs_without_improvement = math.inf, 0
     holdout_loss = math.nan
     parts_sum: dict[str, float] = {}
@@ -139,9 +153,15 @@ def fit_ensemble(
     for epoch in range(1, epochs + 1):
         local = member_batch_indices(bootstrap_counts[train_rows], steps_per_epoch, batch_size)
         batches = th.as_tensor(train_rows[local], device=device)
+        if out_of_bag:
+            variance_batches = th.as_tensor(
+                train_rows[member_batch_indices(out_of_bag_counts, steps_per_epoch, batch_size, out_of_bag_rng)], device=device)
         parts_sum = {}
         for step in range(steps_per_epoch):
             loss, parts = model.loss(*data.select(batches[step]))
+            if out_of_bag:  # the variances learn the error on rows the member's mean never saw
+                parts["variance_nll"] = model.variance_loss(*data.select(variance_batches[step]))
+                loss = loss + parts["variance_nll"]
             optimizer.zero_grad()
             loss.sum().backward()  # members are independent: the sum trains each on its own loss
             optimizer.step()

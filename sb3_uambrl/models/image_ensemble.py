@@ -77,7 +77,7 @@ from torch import nn
 from torch.func import stack_module_state
 
 from sb3_uambrl.models.normalizer import Normalizer
-from sb3_uambrl.models.uncertainty import bounded_log_variance, ensemble_mean_variance, variance_nll
+from sb3_uambrl.models.uncertainty import bounded_log_variance, checked_variance_rows, ensemble_mean_variance, variance_nll
 from sb3_uambrl.models.vector_ensemble import EnsemblePrediction
 
 #: the paper's image size (Table I)
@@ -242,6 +242,9 @@ class ImageEnsembleModel(nn.Module):
         the group's mean squared residual, trained by the Gaussian negative log-likelihood of the
         detached residual, so the means train by eq. (4) exactly as without it. :meth:`uncertainty`
         then adds the learned variances to each group's disagreement in place of the fixed variance
+    :param variance_rows: which residuals fit a member's variance (``learn_variance``; ours): ``"in_bag"``,
+        those of its own training batches; ``"out_of_bag"``, those of rows its bootstrap left out, which
+        its mean never trained on (see :class:`~sb3_uambrl.models.VectorEnsembleModel`)
     :param member_kwargs: further :class:`ImageMember` arguments (layer sizes)
     """
 
@@ -255,11 +258,13 @@ class ImageEnsembleModel(nn.Module):
         residual_image: bool = False,
         frame_stack: int = 1,
         learn_variance: bool = False,
+        variance_rows: str = "in_bag",
         **member_kwargs,
     ) -> None:
         super().__init__()
         if not isinstance(learn_variance, bool):
             raise ValueError(f"learn_variance must be True or False, got {learn_variance!r}")
+        self.variance_rows = checked_variance_rows(variance_rows) if learn_variance else None
         self.residual_image = bool(residual_image)
         self.is_dict = isinstance(observation_space, spaces.Dict)
         subspaces = dict(observation_space.spaces) if self.is_dict else {None: observation_space}
@@ -570,17 +575,30 @@ class ImageEnsembleModel(nn.Module):
             terminal_target = self.terminal_reward_normalizer.normalize(rewards.float().unsqueeze(-1)).squeeze(-1)
             parts["terminal_reward_mse"] = masked_mean((terminal_reward - terminal_target) ** 2, terminal)
             total = total + parts["terminal_bce"] + parts["terminal_reward_mse"]
-        if log_variance is not None:  # Gaussian NLL of each group's detached mean squared residual
+        if log_variance is not None:
             parts["eq4_loss"] = total  # what early stopping reads (evaluate_loss)
-            with th.no_grad():
-                squared = self._squared_residuals(self._normalized(image_logits, physical_change, reward), None, obs, next_obs,
-                                                  rewards, None)
-                residual = self._group_means(squared).permute(1, 2, 0)  # (N, B, G)
-            log_variances = self._group_log_variances(log_variance)
-            nll = variance_nll(log_variances, residual)
-            # the reward group covers continuing rows only, as the continuation reward and calibration do
-            weight = th.ones_like(nll)
-            weight[..., -1] = continuing
-            parts["variance_nll"] = (nll * weight).sum(dim=(1, 2)) / weight.sum(dim=(1, 2))
-            total = total + parts["variance_nll"]
+            if self.variance_rows == "in_bag":
+                parts["variance_nll"] = self._group_variance_nll(image_logits, physical_change, reward, log_variance, obs, next_obs,
+                                                                 rewards, continuing)
+                total = total + parts["variance_nll"]
         return total, parts
+
+    def variance_loss(self, obs, actions: th.Tensor, next_obs, rewards: th.Tensor, terminals: th.Tensor) -> th.Tensor:
+        """The variance head's Gaussian NLL of the members' (detached) group residuals on ``(N, B, ...)``
+        rows, per member ``(N,)``: with ``variance_rows="out_of_bag"``, rows each member never trained on."""
+        image_logits, physical_change, reward, _, _, log_variance = self._raw_outputs(obs, actions)
+        continuing = 1.0 - self._terminal_rows(terminals, rewards.float()).float()
+        return self._group_variance_nll(image_logits, physical_change, reward, log_variance, obs, next_obs, rewards, continuing)
+
+    def _group_variance_nll(self, image_logits, physical_change, reward, log_variance, obs, next_obs, rewards: th.Tensor,
+                            continuing: th.Tensor) -> th.Tensor:
+        """Gaussian NLL of each group's detached mean squared residual, per member ``(N,)``; the reward
+        group covers continuing rows only, as the continuation reward and calibration do."""
+        with th.no_grad():
+            squared = self._squared_residuals(self._normalized(image_logits, physical_change, reward), None, obs, next_obs,
+                                              rewards, None)
+            residual = self._group_means(squared).permute(1, 2, 0)  # (N, B, G)
+        nll = variance_nll(self._group_log_variances(log_variance), residual)
+        weight = th.ones_like(nll)
+        weight[..., -1] = continuing
+        return (nll * weight).sum(dim=(1, 2)) / weight.sum(dim=(1, 2))

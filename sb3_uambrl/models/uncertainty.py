@@ -21,6 +21,17 @@ def bounded_log_variance(raw: th.Tensor, low: float = MIN_LOG_VARIANCE, high: fl
     return low + F.softplus(below_high - low)
 
 
+#: which residuals fit the learned variances (``variance_rows`` of the ensembles)
+VARIANCE_ROWS = ("in_bag", "out_of_bag")
+
+
+def checked_variance_rows(variance_rows: str) -> str:
+    """``variance_rows`` if it is one of :data:`VARIANCE_ROWS`, else a ``ValueError``."""
+    if variance_rows not in VARIANCE_ROWS:
+        raise ValueError(f"variance_rows must be one of {VARIANCE_ROWS}, got {variance_rows!r}")
+    return variance_rows
+
+
 def variance_nll(log_variances: th.Tensor, squared_residuals: th.Tensor) -> th.Tensor:
     """Gaussian negative log-likelihood (constant dropped) of detached squared residuals under learned
     log-variances, elementwise: minimised where ``exp(log_variances)`` is the expected squared residual."""

@@ -24,7 +24,7 @@ from torch import nn
 
 from sb3_uambrl.models.batched_mlp import BatchedMLP
 from sb3_uambrl.models.normalizer import Normalizer
-from sb3_uambrl.models.uncertainty import bounded_log_variance, ensemble_uncertainty, variance_nll
+from sb3_uambrl.models.uncertainty import bounded_log_variance, checked_variance_rows, ensemble_uncertainty, variance_nll
 
 
 class EnsemblePrediction(NamedTuple):
@@ -66,6 +66,10 @@ class VectorEnsembleModel(nn.Module):
         weights, bit for bit), and :meth:`uncertainty` uses the learned variances in place of the
         fixed one. Rollouts still sample with the fixed ``model_noise_std`` (eqs. 2-3)
     :param variance_hidden_sizes: hidden widths of the variance network (``learn_variance``)
+    :param variance_rows: which residuals fit a member's variance (``learn_variance``; ours):
+        ``"in_bag"``, those of its own training batches; ``"out_of_bag"``, those of rows its bootstrap
+        left out (Poisson count 0), which its mean never trained on, so the variance learns the error
+        on unseen inputs rather than the fit's in-sample error (see :func:`~sb3_uambrl.models.fit_ensemble`)
     """
 
     def __init__(
@@ -78,6 +82,7 @@ class VectorEnsembleModel(nn.Module):
         learn_termination: bool = True,
         learn_variance: bool = False,
         variance_hidden_sizes: Sequence[int] = (64, 64),
+        variance_rows: str = "in_bag",
     ) -> None:
         super().__init__()
         if not isinstance(observation_space, spaces.Box) or not isinstance(action_space, spaces.Box):
@@ -86,6 +91,7 @@ class VectorEnsembleModel(nn.Module):
             )
         if not isinstance(learn_variance, bool):
             raise ValueError(f"learn_variance must be True or False, got {learn_variance!r}")
+        self.variance_rows = checked_variance_rows(variance_rows) if learn_variance else None
         self.ensemble_size = ensemble_size
         self.obs_shape = observation_space.shape
         self.obs_dim = int(np.prod(observation_space.shape))
@@ -188,9 +194,19 @@ class VectorEnsembleModel(nn.Module):
         if self.learn_termination:
             parts["terminal_bce"] = F.binary_cross_entropy_with_logits(outputs[..., -1], terminals.float(), reduction="none").mean(dim=1)
             total = total + parts["terminal_bce"]
-        if self.variance_network is not None:  # Gaussian NLL of the detached residual: trains the variances only
+        if self.variance_network is not None:
             parts["eq4_loss"] = total  # what early stopping reads (evaluate_loss)
-            log_variances = self._log_variances(inputs)
-            parts["variance_nll"] = variance_nll(log_variances, squared_error).mean(dim=(1, 2))
-            total = total + parts["variance_nll"]
+            if self.variance_rows == "in_bag":
+                parts["variance_nll"] = variance_nll(self._log_variances(inputs), squared_error).mean(dim=(1, 2))
+                total = total + parts["variance_nll"]
         return total, parts
+
+    def variance_loss(self, obs: th.Tensor, actions: th.Tensor, next_obs: th.Tensor, rewards: th.Tensor,
+                      terminals: th.Tensor) -> th.Tensor:
+        """The variance network's Gaussian NLL of the members' (detached) residuals on ``(N, B, ...)``
+        rows, per member ``(N,)``: with ``variance_rows="out_of_bag"``, rows each member never trained on."""
+        inputs = self._inputs(obs, actions)
+        with th.no_grad():
+            outputs = self.network(inputs)[..., : self.target_dim]
+        target = self.target_normalizer.normalize(self._targets(obs, next_obs, rewards))
+        return variance_nll(self._log_variances(inputs), (outputs - target) ** 2).mean(dim=(1, 2))

@@ -620,6 +620,7 @@ class UAMBRLSAC(SAC):
             epochs=self.model_epochs,
             patience=self.model_patience,
             max_gradient_steps=self.model_gradient_step_cap(),
+            out_of_bag_rng=np.random.default_rng([self._model_seed, self.model_fits]),
         )
         self.ensemble.eval()
         calibration = self.calibrate_uncertainty(data, slots)
