@@ -135,7 +135,9 @@ def test_variance_rows_must_be_known(model_class, space):
     space = space or IMAGE_SPACE
     with pytest.raises(ValueError, match="variance_rows"):
         model_class(space, ACTION, ensemble_size=2, learn_variance=True, variance_rows="holdout")
-    assert model_class(space, ACTION, ensemble_size=2).variance_rows is None  # no variance learned: no rows
+    with pytest.raises(ValueError, match="variance_rows"):  # checked even where no variance is learned
+        model_class(space, ACTION, ensemble_size=2, variance_rows="out-of-bag")
+    assert model_class(space, ACTION, ensemble_size=2, variance_rows="out_of_bag").variance_rows is None  # none learned
 
 
 # ---------------------------------------------------------------- out-of-bag variances
@@ -217,13 +219,28 @@ def test_image_model_out_of_bag_variances_leave_the_means_unchanged():
     model.fit_normalizers(data.observations, data.actions, data.next_observations, data.rewards)
     head = [p.detach().clone() for name, p in model.member_parameters.items() if name.startswith("variance_head")]
     counts = draw_bootstrap_counts(np.random.default_rng(0), len(data), 2)
+    batch = data.select(th.arange(8).unsqueeze(0).expand(2, -1))
+    assert "variance_nll" not in model.loss(*batch)[1]  # the out-of-bag rows fit it, in fit_ensemble
     _, parts = _fit_parts(model, data, counts)
-    assert parts["variance_nll"] > 0
+    assert np.isfinite(parts["variance_nll"])
     with th.no_grad():
         a, b = model.eval()(data.observations, data.actions), in_bag(data.observations, data.actions)
     assert th.equal(a.normalized, b.normalized)
-    after = [p for name, p in model.member_parameters.items() if name.startswith("variance_head")]
-    assert all(not th.equal(x, y) for x, y in zip(head, after))  # the head did train
+    after = {name: p for name, p in model.member_parameters.items() if name.startswith("variance_head")}
+    assert all(not th.equal(x, y) for x, y in zip(head, after.values()))  # the head did train
+    in_bag_head = {name: p for name, p in in_bag.member_parameters.items() if name.startswith("variance_head")}
+    assert not all(th.equal(after[name], in_bag_head[name]) for name in after)  # on other rows than the in-bag fit
+
+
+def test_a_member_with_no_out_of_bag_row_fits_no_variance():
+    data = _noisy_rewards(40, seed=3)
+    counts = np.ones((40, 2), dtype=np.uint8)
+    counts[:10, 1] = 0  # member 0's bootstrap holds every row, member 1 left ten out
+    model = _fit_rows("out_of_bag", data, 1, counts, np.zeros(40, dtype=bool))
+    untrained = VectorEnsembleModel(BOX, ACTION, ensemble_size=2, seed=0, hidden_sizes=(64, 64), learn_termination=False,
+                                    learn_variance=True)
+    trained, initial = model.variance_network.layers[0].weight, untrained.variance_network.layers[0].weight
+    assert th.equal(trained[0], initial[0]) and not th.equal(trained[1], initial[1])
 
 
 def _fit_parts(model, data: TransitionData, counts: np.ndarray):
@@ -277,7 +294,7 @@ def test_image_variance_head_batched_equals_member_and_round_trips():
     data = _block_data(8, seed=2)
     model.fit_normalizers(data.observations, data.actions, data.next_observations, data.rewards)
     with th.no_grad():
-        batched = model._raw_outputs(data.observations, data.actions)[-1]  # (N, B, 3) raw log-variances
+        batched = model._variance_head(model._raw_outputs(data.observations, data.actions)[-1])  # (N, B, 3) raw log-variances
         for n in range(2):
             member = model.member(n)
             looped = member([data.observations["image"] / 255.0], model.physical_normalizer.normalize(data.observations["physical"]),

@@ -78,7 +78,7 @@ def member_batch_indices(counts: np.ndarray, n_batches: int, batch_size: int, rn
     indices = np.empty((n_batches, ensemble_size, batch_size), dtype=np.int64)
     for member in range(ensemble_size):  # index bookkeeping only; the model itself is never looped
         total = int(cumulative[-1, member])
-        if total == 0:  # a tiny data set whose bootstrap drew nothing: fall back to all rows
+        if total == 0:  # a tiny data set where the counts select nothing: fall back to all rows
             indices[:, member] = randint(0, n_rows, size=(n_batches, batch_size))
         else:
             draws = randint(0, total, size=(n_batches, batch_size))
@@ -126,7 +126,7 @@ def fit_ensemble(
     :param out_of_bag_rng: where a model with ``variance_rows == "out_of_bag"`` draws the rows that fit
         its variances: each member's own out-of-bag training rows (bootstrap count 0), as many per step
         as its mean trains on. A generator of their own, so the mean batches are those without them
-        (default: ``np.random.default_rng(0)``)
+        (default: ``np.random.default_rng(0)``). A member with no out-of-bag row fits no variance
     """
     device = data.rewards.device
     train_rows = np.flatnonzero(~holdout_mask)
@@ -145,6 +145,8 @@ def fit_ensemble(
     if out_of_bag:
         out_of_bag_rng = out_of_bag_rng or np.random.default_rng(0)
         out_of_bag_counts = (bootstrap_counts[train_rows] == 0).astype(np.uint8)
+        # a member whose bootstrap left no row out (tiny data) fits no variance: the fallback rows are in-bag
+        has_out_of_bag = th.as_tensor(out_of_bag_counts.any(axis=0), dtype=th.float32, device=device)
 
     best_holdout, epochs_without_improvement = math.inf, 0
     holdout_loss = math.nan
@@ -160,7 +162,7 @@ def fit_ensemble(
         for step in range(steps_per_epoch):
             loss, parts = model.loss(*data.select(batches[step]))
             if out_of_bag:  # the variances learn the error on rows the member's mean never saw
-                parts["variance_nll"] = model.variance_loss(*data.select(variance_batches[step]))
+                parts["variance_nll"] = model.variance_loss(*data.select(variance_batches[step])) * has_out_of_bag
                 loss = loss + parts["variance_nll"]
             optimizer.zero_grad()
             loss.sum().backward()  # members are independent: the sum trains each on its own loss

@@ -244,7 +244,8 @@ class ImageEnsembleModel(nn.Module):
         then adds the learned variances to each group's disagreement in place of the fixed variance
     :param variance_rows: which residuals fit a member's variance (``learn_variance``; ours): ``"in_bag"``,
         those of its own training batches; ``"out_of_bag"``, those of rows its bootstrap left out, which
-        its mean never trained on (see :class:`~sb3_uambrl.models.VectorEnsembleModel`)
+        its mean never trained on, drawn by :func:`~sb3_uambrl.models.fit_ensemble` (a training loop of
+        your own must call :meth:`variance_loss` on them; see :class:`~sb3_uambrl.models.VectorEnsembleModel`)
     :param member_kwargs: further :class:`ImageMember` arguments (layer sizes)
     """
 
@@ -264,7 +265,8 @@ class ImageEnsembleModel(nn.Module):
         super().__init__()
         if not isinstance(learn_variance, bool):
             raise ValueError(f"learn_variance must be True or False, got {learn_variance!r}")
-        self.variance_rows = checked_variance_rows(variance_rows) if learn_variance else None
+        checked_variance_rows(variance_rows)
+        self.variance_rows = variance_rows if learn_variance else None
         self.residual_image = bool(residual_image)
         self.is_dict = isinstance(observation_space, spaces.Dict)
         subspaces = dict(observation_space.spaces) if self.is_dict else {None: observation_space}
@@ -369,10 +371,14 @@ class ImageEnsembleModel(nn.Module):
         else:
             terminal = th.zeros_like(reward).unsqueeze(-1).expand(-1, -1, 2)
         physical_change = self._dense(template.next_physical, "next_physical", code, params)
-        log_variance = None
-        if template.variance_head is not None:  # detached: the residual's variance does not train the means
-            log_variance = self._dense(template.variance_head, "variance_head", posterior.detach(), params)
-        return image_logits, physical_change, reward, terminal[..., 0], terminal[..., 1], log_variance
+        return image_logits, physical_change, reward, terminal[..., 0], terminal[..., 1], posterior
+
+    def _variance_head(self, posterior: th.Tensor) -> th.Tensor | None:
+        """The members' raw group log-variances ``(N, B, 3)`` from their posteriors (``None`` without the
+        head); detached: the residual's variance does not train the means."""
+        if self._template[0].variance_head is None:
+            return None
+        return self._dense(self._template[0].variance_head, "variance_head", posterior.detach(), self._parameters_by_name())
 
     @staticmethod
     def _grouped(layers: nn.Sequential, prefix: str, x: th.Tensor, params: dict[str, th.Tensor], first_groups: int) -> th.Tensor:
@@ -468,9 +474,9 @@ class ImageEnsembleModel(nn.Module):
 
     def forward(self, obs, actions: th.Tensor) -> EnsemblePrediction:
         """All members' predictions; ``log_variances`` (``learn_variance``) are per output group ``(N, B, G)``."""
-        image_logits, physical, reward, terminal_logits, terminal_reward, log_variance = self._raw_outputs(obs, actions)
+        image_logits, physical, reward, terminal_logits, terminal_reward, posterior = self._raw_outputs(obs, actions)
         normalized = self._normalized(image_logits, physical, reward)
-        log_variances = self._group_log_variances(log_variance)
+        log_variances = self._group_log_variances(self._variance_head(posterior))
         terminal_rewards = self._terminal_rewards(terminal_reward)
         if terminal_rewards is None:  # no terminal in D_E yet: none predicted
             return EnsemblePrediction(normalized, None, log_variances=log_variances)
@@ -555,8 +561,11 @@ class ImageEnsembleModel(nn.Module):
 
     def loss(self, obs, actions: th.Tensor, next_obs, rewards: th.Tensor, terminals: th.Tensor) -> tuple[th.Tensor, dict[str, th.Tensor]]:
         """Eq. (4) per member on ``(N, B, ...)`` batches: image, physical and reward MSE (+ BCE); with the
-        termination head the reward MSE covers the continuing rows and ``terminal_reward_mse`` the terminal ones."""
-        image_logits, physical_change, reward, terminal_logits, terminal_reward, log_variance = self._raw_outputs(obs, actions)
+        termination head the reward MSE covers the continuing rows and ``terminal_reward_mse`` the terminal ones.
+        With ``learn_variance`` and ``variance_rows="in_bag"`` it adds the variance NLL on the same rows;
+        out-of-bag variances train in :func:`~sb3_uambrl.models.fit_ensemble` through :meth:`variance_loss`."""
+        image_logits, physical_change, reward, terminal_logits, terminal_reward, posterior = self._raw_outputs(obs, actions)
+        log_variance = self._variance_head(posterior)
         target = self._change_target(obs, next_obs, rewards)
         predicted = th.cat([th.sigmoid(logits).flatten(-3) for logits in image_logits], dim=-1)
         terminal = self._terminal_rows(terminals, rewards.float()).float()
@@ -586,9 +595,11 @@ class ImageEnsembleModel(nn.Module):
     def variance_loss(self, obs, actions: th.Tensor, next_obs, rewards: th.Tensor, terminals: th.Tensor) -> th.Tensor:
         """The variance head's Gaussian NLL of the members' (detached) group residuals on ``(N, B, ...)``
         rows, per member ``(N,)``: with ``variance_rows="out_of_bag"``, rows each member never trained on."""
-        image_logits, physical_change, reward, _, _, log_variance = self._raw_outputs(obs, actions)
+        with th.no_grad():  # the means' outputs only feed the detached residual
+            image_logits, physical_change, reward, _, _, posterior = self._raw_outputs(obs, actions)
         continuing = 1.0 - self._terminal_rows(terminals, rewards.float()).float()
-        return self._group_variance_nll(image_logits, physical_change, reward, log_variance, obs, next_obs, rewards, continuing)
+        return self._group_variance_nll(image_logits, physical_change, reward, self._variance_head(posterior), obs, next_obs,
+                                        rewards, continuing)
 
     def _group_variance_nll(self, image_logits, physical_change, reward, log_variance, obs, next_obs, rewards: th.Tensor,
                             continuing: th.Tensor) -> th.Tensor:

@@ -69,7 +69,8 @@ class VectorEnsembleModel(nn.Module):
     :param variance_rows: which residuals fit a member's variance (``learn_variance``; ours):
         ``"in_bag"``, those of its own training batches; ``"out_of_bag"``, those of rows its bootstrap
         left out (Poisson count 0), which its mean never trained on, so the variance learns the error
-        on unseen inputs rather than the fit's in-sample error (see :func:`~sb3_uambrl.models.fit_ensemble`)
+        on unseen inputs rather than the fit's in-sample error; :func:`~sb3_uambrl.models.fit_ensemble`
+        draws them (a training loop of your own must call :meth:`variance_loss` on them)
     """
 
     def __init__(
@@ -91,7 +92,8 @@ class VectorEnsembleModel(nn.Module):
             )
         if not isinstance(learn_variance, bool):
             raise ValueError(f"learn_variance must be True or False, got {learn_variance!r}")
-        self.variance_rows = checked_variance_rows(variance_rows) if learn_variance else None
+        checked_variance_rows(variance_rows)
+        self.variance_rows = variance_rows if learn_variance else None
         self.ensemble_size = ensemble_size
         self.obs_shape = observation_space.shape
         self.obs_dim = int(np.prod(observation_space.shape))
@@ -180,7 +182,9 @@ class VectorEnsembleModel(nn.Module):
         """Eq. (4) per member on member-specific batches of shape ``(N, B, ...)``.
 
         :return: the per-member training loss ``(N,)`` (MSE on standardised state and reward,
-            plus the termination BCE and, with ``learn_variance``, the variance NLL) and its parts, each ``(N,)``
+            plus the termination BCE and, with ``learn_variance`` and ``variance_rows="in_bag"``, the variance
+            NLL on the same rows) and its parts, each ``(N,)``; out-of-bag variances train in
+            :func:`~sb3_uambrl.models.fit_ensemble` through :meth:`variance_loss`
         """
         inputs = self._inputs(obs, actions)
         outputs = self.network(inputs)

@@ -223,7 +223,8 @@ class UAMBRLSAC(SAC):
         ``frame_stack`` from a ``VecFrameStack`` around the env, kept in the attribute ``frame_stack``).
         Called as ``model_class(observation_space, action_space, ensemble_size=..., seed=..., **model_kwargs)``
     :param model_kwargs: keyword arguments of ``model_class`` (e.g. ``hidden_sizes``; ``learn_variance=True``
-        learns the members' variances sigma_n^2 of eq. (16) per input instead of fixing them, README
+        learns the members' variances sigma_n^2 of eq. (16) per input instead of fixing them, and
+        ``variance_rows="out_of_bag"`` fits them on the rows each member's bootstrap left out; README
         "Learned member variances")
     :param model_learning_rate: Adam learning rate of the ensemble (Table III: 5e-4)
     :param model_batch_size: mini-batch size per member when fitting the ensemble (Table III: 128)
