@@ -53,6 +53,12 @@ def spearman(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.corrcoef(ra, rb)[0, 1])
 
 
+def shared_error_spearman(others_error: np.ndarray, member_error: np.ndarray) -> float:
+    """Mean over members of the Spearman between the other members' error and the member's own, both
+    ``(B, N)`` (:meth:`CalibrationProbe.member_errors`)."""
+    return float(np.mean([spearman(others, own) for others, own in zip(others_error.T, member_error.T)]))
+
+
 def stack(observations: list[Any]) -> Any:
     if isinstance(observations[0], dict):
         return {k: th.as_tensor(np.stack([o[k] for o in observations])) for k in observations[0]}
@@ -109,8 +115,7 @@ class CalibrationProbe(BaseCallback):
         return {"holdout_n": len(error), "holdout_error": float(error.mean()),
                 "ratio_calibrated_holdout": float(factor * raw.mean() / error.mean()),
                 "spearman_1step_holdout": spearman(raw, error),
-                "spearman_member_shared_holdout": float(np.mean([spearman(others, own) for others, own in
-                                                                 zip(members["others_error"].T, members["member_error"].T)]))}
+                "spearman_member_shared_holdout": shared_error_spearman(members["others_error"], members["member_error"])}
 
     def _on_step(self) -> bool:
         model = self.model
@@ -225,8 +230,7 @@ class CalibrationProbe(BaseCallback):
             # the ranking reference, per member and averaged: σ² vs the member's error, and the other
             # members' error vs it (the error that fits of the same data share; member_errors)
             "spearman_member_sigma2": float(np.mean([spearman(c["raw"], own) for own in c["member_error"].T])),
-            "spearman_member_shared": float(np.mean([spearman(others, own) for others, own in
-                                                     zip(c["others_error"].T, c["member_error"].T)])),
+            "spearman_member_shared": shared_error_spearman(c["others_error"], c["member_error"]),
             **self._split,  # the same measures on D_E's held-out rows (measure_holdout_split)
         }
         if "reward_true" in c and c["terminal"].any():  # what a virtual crash costs against a real one

@@ -143,7 +143,7 @@ def fit_ensemble(
 
     out_of_bag = getattr(model, "variance_rows", None) == "out_of_bag"
     if out_of_bag:
-        out_of_bag_rng = out_of_bag_rng or np.random.default_rng(0)
+        out_of_bag_rng = np.random.default_rng(0) if out_of_bag_rng is None else out_of_bag_rng
         out_of_bag_counts = (bootstrap_counts[train_rows] == 0).astype(np.uint8)
         # a member whose bootstrap left no row out (tiny data) fits no variance: the fallback rows are in-bag
         has_out_of_bag = th.as_tensor(out_of_bag_counts.any(axis=0), dtype=th.float32, device=device)

@@ -265,7 +265,7 @@ class ImageEnsembleModel(nn.Module):
         super().__init__()
         if not isinstance(learn_variance, bool):
             raise ValueError(f"learn_variance must be True or False, got {learn_variance!r}")
-        checked_variance_rows(variance_rows)
+        variance_rows = checked_variance_rows(variance_rows)  # checked even where no variance is learned
         self.variance_rows = variance_rows if learn_variance else None
         self.residual_image = bool(residual_image)
         self.is_dict = isinstance(observation_space, spaces.Dict)

@@ -92,7 +92,7 @@ class VectorEnsembleModel(nn.Module):
             )
         if not isinstance(learn_variance, bool):
             raise ValueError(f"learn_variance must be True or False, got {learn_variance!r}")
-        checked_variance_rows(variance_rows)
+        variance_rows = checked_variance_rows(variance_rows)  # checked even where no variance is learned
         self.variance_rows = variance_rows if learn_variance else None
         self.ensemble_size = ensemble_size
         self.obs_shape = observation_space.shape
