@@ -27,6 +27,7 @@ D_E's holdout slots):
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 from pathlib import Path
 from typing import Any
@@ -40,7 +41,8 @@ import sb3_uambrl  # noqa: F401  (registers the driving ids)
 from sb3_uambrl import UAMBRLSAC
 from sb3_uambrl.experiments.driving_jobs import algorithm_kwargs, make_training_env
 from sb3_uambrl.models.ensemble_training import TransitionData
-from sb3_uambrl.uambrl.calibration import calibrate, sigma2_and_error
+from sb3_uambrl.models.error_model import member_errors, members_prediction
+from sb3_uambrl.uambrl.calibration import calibrate, sigma2_and_error, uncalibrated_sigma2
 from sb3_uambrl.uambrl.truncation import adaptive_horizon
 from sb3_uambrl.uambrl.virtual_novelty import NOVELTY_INFO_KEY
 
@@ -68,9 +70,11 @@ def stack(observations: list[Any]) -> Any:
 class CalibrationProbe(BaseCallback):
     """Collects the real transitions after chosen refits and measures the then-current ensemble on them."""
 
-    def __init__(self, starts: list[int], window: int, k: int) -> None:
+    def __init__(self, starts: list[int], window: int, k: int, snapshots: Path | None = None) -> None:
         super().__init__()
         self.starts, self.window, self.k = sorted(starts), window, k
+        self.snapshots = snapshots
+        self._snapshot: dict | None = None
         self.rows: list[dict] = []
         self._pending: list[tuple] | None = None
         self._chunks: list[dict] = []
@@ -93,7 +97,8 @@ class CalibrationProbe(BaseCallback):
         model = self.model
         data, slots = model.real_transitions()
         model.ensemble.fit_normalizers(*data)
-        factor = calibrate(model.ensemble, data.select(th.as_tensor(np.flatnonzero(model._holdout_slots[slots]))), model.model_noise_std**2).factor
+        factor = calibrate(model.ensemble, data.select(th.as_tensor(np.flatnonzero(model._holdout_slots[slots]))), model.model_noise_std**2,
+                           error_model=model.error_model).factor
         episodes = np.cumsum(np.r_[0, model.replay_buffer.dones[: len(data) - 1, 0]]).astype(np.int64)
         self._split = self.measure_holdout_split()
         self.rows.append(self.summarize([self.measure(data, episodes, factor)], "before first refit"))
@@ -109,8 +114,9 @@ class CalibrationProbe(BaseCallback):
         if len(rows) < 8:
             return {}
         fit_half, test_half = data.select(th.as_tensor(rows[0::2])), data.select(th.as_tensor(rows[1::2]))
-        factor = calibrate(model.ensemble, fit_half, model.model_noise_std**2).factor
-        raw, error = (values.numpy() for values in sigma2_and_error(model.ensemble, test_half, model.model_noise_std**2))
+        factor = calibrate(model.ensemble, fit_half, model.model_noise_std**2, error_model=model.error_model).factor
+        raw, error = (values.numpy() for values in sigma2_and_error(model.ensemble, test_half, model.model_noise_std**2,
+                                                                    error_model=model.error_model))
         members = self.member_errors(model.ensemble(test_half.observations, test_half.actions), test_half)
         return {"holdout_n": len(error), "holdout_error": float(error.mean()),
                 "ratio_calibrated_holdout": float(factor * raw.mean() / error.mean()),
@@ -125,6 +131,8 @@ class CalibrationProbe(BaseCallback):
             self.starts.pop(0)
             self._pending, self._chunks = [], []
             self._split = self.measure_holdout_split()
+            if self.snapshots is not None:
+                self.open_snapshot()
         if self._pending is not None:
             info = self.locals["infos"][0]
             done = bool(self.locals["dones"][0])
@@ -152,6 +160,21 @@ class CalibrationProbe(BaseCallback):
                               th.as_tensor(rewards, dtype=th.float32), th.as_tensor(terminals))
         self._chunks.append(self.measure(data, np.array(episodes), self.model.uncertainty_calibration))
         self._pending = []
+        if self._snapshot is not None:  # the first chunk: the transitions the snapshot's model never saw
+            self._snapshot["next"] = data
+            th.save(self._snapshot, self.snapshots / f"step{self._snapshot['step']}.pt")
+            self._snapshot = None
+
+    def open_snapshot(self) -> None:
+        """What an offline study of σ² candidates needs at this point (``--snapshots``): the ensemble
+        as it is now, D_E with its holdout slots and bootstrap counts; the next real transitions
+        are added once measured (:meth:`measure_pending`)."""
+        model = self.model
+        data, slots = model.real_transitions()
+        self._snapshot = {"step": self.num_timesteps, "fits": model.model_fits, "ensemble": copy.deepcopy(model.ensemble),
+                          "observation_space": model.observation_space, "d_e": data, "holdout": model._holdout_slots[slots].copy(),
+                          "counts": model._bootstrap_counts[slots].copy(), "member_variance": model.model_noise_std**2,
+                          "factor": model.uncertainty_calibration}
 
     @th.no_grad()
     def measure(self, data: TransitionData, episodes: np.ndarray, factor: float) -> dict:
@@ -159,15 +182,20 @@ class CalibrationProbe(BaseCallback):
         model = self.model
         ensemble = model.ensemble
         prediction = ensemble(data.observations, data.actions)
-        raw = ensemble.uncertainty(prediction, model.model_noise_std**2).numpy()
+        raw = self.sigma2(prediction, data.observations, data.actions).numpy()
         error = ensemble.prediction_error(prediction, data.observations, data.next_observations, data.rewards,
                                           terminals=data.terminals).numpy()
         policy_actions = model._rollout_action(data.observations)
-        raw_policy = ensemble.uncertainty(ensemble(data.observations, policy_actions), model.model_noise_std**2).numpy()
+        raw_policy = self.sigma2(ensemble(data.observations, policy_actions), data.observations, policy_actions).numpy()
         k_raw, k_error = self.kstep_errors(data, episodes, raw)
         return {"raw": raw, "error": error, "raw_policy": raw_policy, "factor": np.full(len(raw), factor),
                 "k_raw": k_raw, "k_error": k_error, "terminal": data.terminals.numpy().astype(bool),
                 **self.group_errors(prediction, data), **self.member_errors(prediction, data)}
+
+    def sigma2(self, prediction, observations, actions: th.Tensor) -> th.Tensor:
+        """The agent's uncalibrated σ²: eq. (16), or its error model's prediction (``uncertainty="error_model"``)."""
+        model = self.model
+        return uncalibrated_sigma2(model.ensemble, prediction, observations, actions, model.model_noise_std**2, model.error_model)
 
     def member_errors(self, prediction, data: TransitionData) -> dict[str, np.ndarray]:
         """Each member's own error and the error of the mean of the other N-1 members, per transition,
@@ -176,15 +204,11 @@ class CalibrationProbe(BaseCallback):
         ensemble, n = self.model.ensemble, prediction.normalized.shape[0]
 
         def error_of(members: list[int]) -> np.ndarray:
-            part = prediction._replace(
-                normalized=prediction.normalized[members],
-                terminal_rewards=None if prediction.terminal_rewards is None else prediction.terminal_rewards[members])
-            return ensemble.prediction_error(part, data.observations, data.next_observations, data.rewards,
-                                             terminals=data.terminals).numpy()
+            return ensemble.prediction_error(members_prediction(prediction, members), data.observations, data.next_observations,
+                                             data.rewards, terminals=data.terminals).numpy()
 
-        own = np.stack([error_of([m]) for m in range(n)], axis=1)
         others = np.stack([error_of([o for o in range(n) if o != m]) for m in range(n)], axis=1)
-        return {"member_error": own, "others_error": others}
+        return {"member_error": member_errors(ensemble, prediction, data).numpy(), "others_error": others}
 
     def group_errors(self, prediction, data: TransitionData) -> dict[str, np.ndarray]:
         """The image model's error per output group (image, physical, reward), per transition; the vector
@@ -286,6 +310,8 @@ def main() -> None:
     parser.add_argument("--params", type=json.loads, default=None, help="UAMBRLSAC arguments over the task's (JSON)")
     parser.add_argument("--tag", default="", help="suffix of the result file")
     parser.add_argument("--out", default=None)
+    parser.add_argument("--snapshots", type=Path, default=None,
+                        help="a folder to save, at each point after a refit, the ensemble, D_E and the next transitions (torch.save)")
     args = parser.parse_args()
     th.set_num_threads(1)
     if args.task == "pendulum":
@@ -295,7 +321,9 @@ def main() -> None:
         kwargs, wrappers = algorithm_kwargs("uambrl_sac", "uambrl/Urban-v0", args.seed, args.params)
         model = UAMBRLSAC(env=make_training_env("uambrl/Urban-v0", wrappers, None, None), **kwargs)
         starts = args.starts or [1000, 2000, 3000, 4000, 5000]
-    probe = CalibrationProbe(starts, args.window, args.k)
+    if args.snapshots is not None:
+        args.snapshots.mkdir(parents=True, exist_ok=True)
+    probe = CalibrationProbe(starts, args.window, args.k, args.snapshots)
     model.learn(args.steps, callback=probe)
     out = Path(args.out or f"benchmarks/results/uncertainty_calibration_{args.task}{'-' + args.tag if args.tag else ''}_s{args.seed}.json")
     out.parent.mkdir(parents=True, exist_ok=True)

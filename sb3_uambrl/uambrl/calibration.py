@@ -12,6 +12,10 @@ quantity in units of squared error: k* is 0 for a model that predicts no better 
 mean (error ≈ 1) and reaches k_base as the error vanishes. The ranking of transitions is the
 disagreement's own (a global factor does not change it).
 
+With ``uncertainty="error_model"`` the same factor scales the error model's predicted error
+(:mod:`sb3_uambrl.models.error_model`), which ranks transitions by their error rather than by
+disagreement; the factor then only corrects its magnitude.
+
 Only *continuing* holdout transitions count (all of them if there is no other): a rollout goes on
 only through continuing steps, and on eq. (27)'s driving reward the 1-6% crash rows, whose reward
 is a different head's (:class:`~sb3_uambrl.models.ImageEnsembleModel`), set most of an all-rows
@@ -25,6 +29,7 @@ from typing import NamedTuple
 import torch as th
 
 from sb3_uambrl.models.ensemble_training import TransitionData
+from sb3_uambrl.models.error_model import ErrorModel
 
 MAX_FACTOR = 1e6
 
@@ -37,15 +42,33 @@ class Calibration(NamedTuple):
     disagreement: float
 
 
+def uncalibrated_sigma2(ensemble, prediction, observations, actions: th.Tensor, member_variance: float,
+                        error_model: ErrorModel | None = None) -> th.Tensor:
+    """σ² per row before the calibration factor: eq. (16), or the error model's prediction (which reads it).
+
+    :param prediction: ``ensemble(observations, actions)``
+    :param member_variance: the members' fixed variance (the aleatoric term of eq. 16; a model with
+        learned variances uses its own)
+    :param error_model: an :class:`~sb3_uambrl.models.error_model.ErrorModel` (``uncertainty="error_model"``)
+    """
+    disagreement = ensemble.uncertainty(prediction, member_variance)
+    if error_model is None:
+        return disagreement
+    return error_model.sigma2(observations, actions, disagreement)
+
+
 @th.no_grad()
-def sigma2_and_error(ensemble, data: TransitionData, member_variance: float, chunk_size: int = 256) -> tuple[th.Tensor, th.Tensor]:
-    """Per row of ``data``: σ² (eq. 16) and the squared error of the ensemble mean (eq. 15), in the same units.
+def sigma2_and_error(ensemble, data: TransitionData, member_variance: float, chunk_size: int = 256,
+                     error_model: ErrorModel | None = None) -> tuple[th.Tensor, th.Tensor]:
+    """Per row of ``data``: uncalibrated σ² (eq. 16, or the error model's) and the squared error of the
+    ensemble mean (eq. 15), in the same units.
 
     :param ensemble: an ensemble model (``forward``, ``uncertainty``, ``prediction_error``)
     :param data: real transitions
     :param member_variance: the members' fixed variance (the aleatoric term of eq. 16; a model with
         learned variances uses its own)
     :param chunk_size: rows per forward pass
+    :param error_model: σ² from this error model instead of eq. (16) (:func:`uncalibrated_sigma2`)
     :return: ``(sigma2, error)``, each ``(len(data),)``
     """
     sigma2, error = [], []
@@ -53,14 +76,15 @@ def sigma2_and_error(ensemble, data: TransitionData, member_variance: float, chu
         rows = th.arange(start, min(start + chunk_size, len(data)), device=data.rewards.device)
         batch = data.select(rows)
         prediction = ensemble(batch.observations, batch.actions)
-        sigma2.append(ensemble.uncertainty(prediction, member_variance))
+        sigma2.append(uncalibrated_sigma2(ensemble, prediction, batch.observations, batch.actions, member_variance, error_model))
         error.append(ensemble.prediction_error(prediction, batch.observations, batch.next_observations, batch.rewards))
     if not sigma2:
         return data.rewards.new_zeros(0), data.rewards.new_zeros(0)
     return th.cat(sigma2), th.cat(error)
 
 
-def calibrate(ensemble, data: TransitionData, member_variance: float, chunk_size: int = 256) -> Calibration:
+def calibrate(ensemble, data: TransitionData, member_variance: float, chunk_size: int = 256,
+              error_model: ErrorModel | None = None) -> Calibration:
     """Mean prediction error and mean σ² (eq. 16) of ``ensemble`` on ``data``, and their ratio.
 
     :param ensemble: an ensemble model (``forward``, ``uncertainty``, ``prediction_error``)
@@ -68,11 +92,12 @@ def calibrate(ensemble, data: TransitionData, member_variance: float, chunk_size
     :param member_variance: the members' fixed variance (the aleatoric term of eq. 16; a model with
         learned variances uses its own)
     :param chunk_size: rows per forward pass
+    :param error_model: calibrate the error model's σ² instead of eq. (16)'s
     """
     continuing = th.nonzero(data.terminals.reshape(-1) < 0.5).squeeze(1)
     if 0 < len(continuing) < len(data):
         data = data.select(continuing)
-    sigma2, errors = sigma2_and_error(ensemble, data, member_variance, chunk_size)
+    sigma2, errors = sigma2_and_error(ensemble, data, member_variance, chunk_size, error_model)
     n = len(errors)
     error, disagreement = float(errors.sum()) / max(n, 1), float(sigma2.sum()) / max(n, 1)
     factor = min(error / disagreement, MAX_FACTOR) if disagreement > 0 else (MAX_FACTOR if error > 0 else 1.0)

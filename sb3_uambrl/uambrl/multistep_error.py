@@ -110,7 +110,7 @@ def multistep_error(model, buffer: ReplayBuffer, truncation: Truncation, noise_s
     errors, kept = [], []
     for step in range(length):
         prediction = model(observations, actions[:, step])
-        sigma2 = truncation.sigma2(model, prediction, noise_std)
+        sigma2 = truncation.sigma2(model, prediction, noise_std, observations, actions[:, step])
         if step == 0:
             horizons = th.as_tensor(truncation.start_horizons(sigma2), device=device)
         alive &= (step < horizons) & (sigma2 <= truncation.threshold) & th.isfinite(sigma2)

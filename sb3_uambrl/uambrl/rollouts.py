@@ -19,6 +19,7 @@ import numpy as np
 import torch as th
 
 from sb3_uambrl.models.ensemble_training import select_rows
+from sb3_uambrl.uambrl.calibration import uncalibrated_sigma2
 from sb3_uambrl.uambrl.truncation import adaptive_horizon
 
 TerminationFn = Callable[[th.Tensor, th.Tensor, th.Tensor], th.Tensor]
@@ -37,6 +38,8 @@ class Truncation:
     :param threshold: a rollout stops before the first step whose sigma^2 exceeds this
     :param scale: calibration factor applied to the ensemble's sigma^2 before eq. (18) and the
         threshold (1: the paper's raw disagreement; see :mod:`sb3_uambrl.uambrl.calibration`)
+    :param error_model: an :class:`~sb3_uambrl.models.error_model.ErrorModel` whose predicted error
+        replaces eq. (16)'s disagreement (``uncertainty="error_model"``), or ``None``
     """
 
     horizon: str | int
@@ -45,11 +48,12 @@ class Truncation:
     k_max: int
     threshold: float
     scale: float = 1.0
+    error_model: Any = None
 
-    def sigma2(self, model, prediction, noise_std: float) -> th.Tensor:
+    def sigma2(self, model, prediction, noise_std: float, observations: Any, actions: th.Tensor) -> th.Tensor:
         """The sigma^2 the rule acts on: eq. (16) with the members' fixed variance (their learned ones
-        where the model has them, ``learn_variance``), times ``scale``."""
-        return self.scale * model.uncertainty(prediction, noise_std**2)
+        where the model has them, ``learn_variance``), or the error model's prediction, times ``scale``."""
+        return self.scale * uncalibrated_sigma2(model, prediction, observations, actions, noise_std**2, self.error_model)
 
     @property
     def max_steps(self) -> int:
@@ -191,7 +195,7 @@ def generate_rollouts(
             break
         actions = act(observations)
         prediction = model(observations, actions)
-        sigma2 = truncation.sigma2(model, prediction, noise_std)  # eq. (16), calibrated
+        sigma2 = truncation.sigma2(model, prediction, noise_std, observations, actions)  # eq. (16), calibrated
         if step == 0:
             start_sigma2 = sigma2.cpu().numpy()
             start_horizons = truncation.start_horizons(sigma2)  # eq. (18)

@@ -19,7 +19,7 @@ from stable_baselines3 import SAC
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.policies import BasePolicy
-from stable_baselines3.common.preprocessing import is_image_space
+from stable_baselines3.common.preprocessing import get_action_dim, is_image_space
 from stable_baselines3.common.save_util import load_from_pkl, open_path, save_to_pkl
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule, TrainFrequencyUnit
 from stable_baselines3.common.utils import obs_as_tensor
@@ -27,6 +27,7 @@ from stable_baselines3.common.vec_env import VecFrameStack, unwrap_vec_wrapper
 from stable_baselines3.sac.policies import SACPolicy
 
 from sb3_uambrl.models.ensemble_training import TransitionData, draw_bootstrap_counts, fit_ensemble, select_rows
+from sb3_uambrl.models.error_model import ErrorModel, error_model_settings, out_of_bag_targets
 from sb3_uambrl.models.image_ensemble import ImageEnsembleModel
 from sb3_uambrl.models.vector_ensemble import VectorEnsembleModel
 from sb3_uambrl.uambrl.calibration import Calibration, calibrate
@@ -38,8 +39,9 @@ from sb3_uambrl.uambrl.rollouts import TerminationFn, Truncation, finite_rows, g
 from sb3_uambrl.uambrl.virtual_novelty import NOVELTY_REWARD_MODES, VirtualNovelty, record_novelty, rewards_without_novelty
 
 SelfUAMBRLSAC = TypeVar("SelfUAMBRLSAC", bound="UAMBRLSAC")
-#: sigma^2 of eqs. (17-18): calibrated to the holdout error (default) or the paper's raw disagreement
-UNCERTAINTY_MODES = ("calibrated", "disagreement")
+#: sigma^2 of eqs. (17-18): calibrated to the holdout error (default), the paper's raw disagreement, or
+#: an explicit error model's prediction, calibrated the same way (sb3_uambrl/models/error_model.py)
+UNCERTAINTY_MODES = ("calibrated", "disagreement", "error_model")
 
 
 def _require(condition: bool, message: str) -> None:
@@ -93,7 +95,7 @@ def validate_uambrl_arguments(
     _require(
         uncertainty in UNCERTAINTY_MODES,
         f"uncertainty must be one of {UNCERTAINTY_MODES} ('calibrated': scaled to the holdout error; "
-        f"'disagreement': the paper's raw eq. (16)), got {uncertainty!r}",
+        f"'disagreement': the paper's raw eq. (16); 'error_model': a learned error predictor, calibrated), got {uncertainty!r}",
     )
     _require(_is_finite_number(model_learning_rate) and model_learning_rate > 0, f"model_learning_rate must be > 0, got {model_learning_rate!r}")
     for name, value in (
@@ -257,7 +259,14 @@ class UAMBRLSAC(SAC):
         this; None uses (k_base - 0.5) / omega, above which eq. (18) (rounded) starts no rollout at all
     :param uncertainty: sigma^2 of eqs. (17-18): ``"calibrated"`` (default) scales eq. (16)'s
         disagreement by holdout error / holdout disagreement at every refit; ``"disagreement"`` is the
-        paper's raw eq. (16)
+        paper's raw eq. (16); ``"error_model"`` (ours) replaces the disagreement by an MLP that predicts
+        the ensemble's error from the state, the action and eq. (16), trained at every refit on the errors
+        of the members whose bootstrap left a row out, and calibrated like ``"calibrated"``
+        (:mod:`sb3_uambrl.models.error_model`)
+    :param error_model_kwargs: with ``uncertainty="error_model"``: ``hidden_sizes``, ``pooled_size`` (images
+        are average-pooled to it), and per refit ``gradient_steps``, ``batch_size``, ``learning_rate`` and
+        ``max_rows`` (training rows of D_E whose out-of-bag errors it fits); defaults in
+        :data:`~sb3_uambrl.models.error_model.ERROR_MODEL_DEFAULTS`
     :param n_rollouts: rollouts M started per injection, from states sampled from D_E (Table I line 7)
     :param rollout_freq: inject M rollouts every this many env steps (after the first model fit)
     :param real_ratio: fraction of each SAC mini-batch drawn from D_E; the rest comes from D_M (line 13).
@@ -336,6 +345,7 @@ class UAMBRLSAC(SAC):
         k_max: int = 10,
         uncertainty_threshold: float | None = None,
         uncertainty: str = "calibrated",
+        error_model_kwargs: dict[str, Any] | None = None,
         n_rollouts: int = 400,
         rollout_freq: int = 10,
         real_ratio: float = 0.5,
@@ -349,6 +359,9 @@ class UAMBRLSAC(SAC):
             model_patience, model_max_gradient_steps, model_noise_std, rollout_freq, n_rollouts, model_buffer_size,
         )  # fmt: skip
         _check_novelty_reward(novelty_reward)
+        error_model_settings(error_model_kwargs)
+        if error_model_kwargs and uncertainty != "error_model":
+            raise ValueError(f"error_model_kwargs apply only with uncertainty='error_model', got uncertainty={uncertainty!r}")
         if mixing not in MIXING_RULES:
             raise ValueError(f"mixing must be one of {MIXING_RULES} (how batches split between D_E and D_M), got {mixing!r}")
         if optimize_memory_usage:
@@ -410,6 +423,7 @@ class UAMBRLSAC(SAC):
         self.k_max = k_max
         self.uncertainty_threshold = uncertainty_threshold
         self.uncertainty = uncertainty
+        self.error_model_kwargs = error_model_kwargs or {}
         #: factor applied to sigma^2 (holdout error / holdout disagreement at the last refit; 1 for "disagreement")
         self.uncertainty_calibration = 1.0
         self.n_rollouts = n_rollouts
@@ -468,6 +482,7 @@ class UAMBRLSAC(SAC):
         super()._setup_model()
         self.ensemble = self._make_ensemble()
         self.model_optimizer = th.optim.Adam(self.ensemble.parameters(), lr=self.model_learning_rate)
+        self._make_error_model()
         buffer_class = DictModelReplayBuffer if isinstance(self.observation_space, spaces.Dict) else ModelReplayBuffer
         self.model_buffer = buffer_class(
             self.model_buffer_size, self.observation_space, self.action_space, device=self.device, handle_timeout_termination=False
@@ -483,7 +498,7 @@ class UAMBRLSAC(SAC):
             adaptive = self.rollout_horizon == "adaptive" and self.omega > 0
             threshold = max(self.k_base - 0.5, 0.0) / self.omega if adaptive else math.inf
         self._truncation = Truncation(
-            self.rollout_horizon, self.k_base, self.omega, self.k_max, threshold, self.uncertainty_calibration
+            self.rollout_horizon, self.k_base, self.omega, self.k_max, threshold, self.uncertainty_calibration, self.error_model
         )
         self._observation_bounds = self._bounds(self.observation_space)
         self._mixing_rng = np.random.default_rng(self._model_seed + 1)  # binomial splits of "proportional" mixing
@@ -499,11 +514,27 @@ class UAMBRLSAC(SAC):
             return None
         return tuple(th.as_tensor(bound, dtype=th.float32, device=self.device) for bound in (space.low, space.high))
 
+    def _make_error_model(self) -> None:
+        """The error model and its optimiser with ``uncertainty="error_model"``, else ``None``; its weights
+        drawn from a generator of their own, so the rest of the setup draws what it would without it."""
+        self.error_model, self.error_model_optimizer = None, None
+        if self.uncertainty != "error_model":
+            return
+        settings = error_model_settings(self.error_model_kwargs)
+        with th.random.fork_rng(devices=[]):
+            th.manual_seed(self._model_seed + 2)
+            self.error_model = ErrorModel(self.observation_space, get_action_dim(self.action_space), settings["hidden_sizes"],
+                                          settings["pooled_size"]).to(self.device)
+        self.error_model.eval()
+        self.error_model_optimizer = th.optim.Adam(self.error_model.parameters(), lr=settings["learning_rate"])
+
     def _excluded_save_params(self) -> list[str]:
         return [
             *super()._excluded_save_params(),
             "ensemble",
             "model_optimizer",
+            "error_model",
+            "error_model_optimizer",
             "model_buffer",
             "_bootstrap_counts",
             "_holdout_slots",
@@ -517,7 +548,8 @@ class UAMBRLSAC(SAC):
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         state_dicts, variables = super()._get_torch_save_params()
-        return [*state_dicts, "ensemble", "model_optimizer"], variables
+        extra = ["error_model", "error_model_optimizer"] if self.error_model is not None else []
+        return [*state_dicts, "ensemble", "model_optimizer", *extra], variables
 
     @classmethod
     def load(cls, path: str | pathlib.Path | io.BufferedIOBase, env: GymEnv | None = None, device: th.device | str = "auto",
@@ -624,6 +656,8 @@ class UAMBRLSAC(SAC):
             out_of_bag_rng=np.random.default_rng([self._model_seed, self.model_fits]),
         )
         self.ensemble.eval()
+        if self.error_model is not None:
+            self.fit_error_model(data, slots)
         calibration = self.calibrate_uncertainty(data, slots)
         if self.measures_rollout_error:
             holdout = np.flatnonzero(self._holdout_slots)
@@ -643,8 +677,9 @@ class UAMBRLSAC(SAC):
         self.logger.record("model/epochs", report.epochs)
         self.logger.record("model/gradient_steps", report.gradient_steps)
         self.logger.record("model/fits", self.model_fits)
-        # eq. (16) raw disagreement next to the actual squared error, both on held-out real transitions
-        self.logger.record("model/disagreement", calibration.disagreement)
+        # uncalibrated sigma^2 (eq. 16's disagreement, or the error model's) next to the actual squared error,
+        # both on held-out real transitions
+        self.logger.record("model/predicted_error" if self.error_model is not None else "model/disagreement", calibration.disagreement)
         self.logger.record("model/holdout_error", calibration.error)
         self.logger.record("model/calibration_factor", self.uncertainty_calibration)
         if self.last_multistep is not None:  # k-step error of the rollouts truncation would keep (real sub-trajectories)
@@ -653,15 +688,39 @@ class UAMBRLSAC(SAC):
                 self.logger.record(f"model/k_step_kept_{k}", kept)
         self.logger.record("time/model_fit_s", self.time_spent["model_fit"])
 
+    def fit_error_model(self, data: TransitionData, slots: np.ndarray) -> None:
+        """Train the error model on the out-of-bag errors of D_E's continuing training rows (the holdout
+        rows calibrate it; :mod:`sb3_uambrl.models.error_model`)."""
+        settings = error_model_settings(self.error_model_kwargs)
+        rng = np.random.default_rng([self._model_seed, self.model_fits, 2])
+        training = ~self._holdout_slots[slots]
+        continuing = data.terminals.cpu().numpy().reshape(-1) < 0.5
+        rows = np.flatnonzero(training & continuing)
+        if len(rows) == 0:  # no continuing training row yet: every training row (or every row, as the fit does)
+            rows = np.flatnonzero(training) if training.any() else np.arange(len(slots))
+        rows = rng.permutation(rows)[: settings["max_rows"]]
+        features, log_errors = out_of_bag_targets(self.ensemble, self.error_model, data.select(th.as_tensor(rows, device=self.device)),
+                                                  self._bootstrap_counts[slots][rows], self.model_noise_std**2)
+        self.logger.record("model/error_model_rows", len(log_errors))
+        if len(log_errors) == 0:  # no member left any of these rows out (tiny D_E): the model stays as it is
+            return
+        self.error_model.train()
+        loss = self.error_model.fit(self.error_model_optimizer, features, log_errors, settings["gradient_steps"],
+                                    settings["batch_size"], rng)
+        self.error_model.eval()
+        self.logger.record("model/error_model_loss", loss)
+
     def calibrate_uncertainty(self, data: TransitionData, slots: np.ndarray, max_rows: int = 1024) -> Calibration:
-        """Holdout error and disagreement of the ensemble; with ``uncertainty="calibrated"`` their ratio
-        becomes the factor on sigma^2 (:mod:`sb3_uambrl.uambrl.calibration`)."""
+        """Holdout error and uncalibrated sigma^2 (eq. 16's disagreement, or the error model's prediction);
+        except with ``uncertainty="disagreement"`` their ratio becomes the factor on sigma^2
+        (:mod:`sb3_uambrl.uambrl.calibration`)."""
         rows = np.flatnonzero(self._holdout_slots[slots])
         if len(rows) == 0:  # no holdout (ratio 0 or a tiny D_E): the training rows, an optimistic error
             rows = np.arange(len(slots))
         rows = np.random.permutation(rows)[:max_rows]
-        calibration = calibrate(self.ensemble, data.select(th.as_tensor(rows, device=self.device)), self.model_noise_std**2)
-        if self.uncertainty == "calibrated":
+        calibration = calibrate(self.ensemble, data.select(th.as_tensor(rows, device=self.device)), self.model_noise_std**2,
+                                error_model=self.error_model)
+        if self.uncertainty != "disagreement":
             self.uncertainty_calibration = calibration.factor
             self._truncation = dataclasses.replace(self._truncation, scale=calibration.factor)
         return calibration

@@ -1,0 +1,168 @@
+"""An explicit model of the ensemble's error: a σ² for eqs. (17-18) that ranks transitions (ours).
+
+Eq. (16)'s disagreement is the part of the error that the members do *not* share. On held-out real
+transitions most of the error is shared: the other members' error ranks one member's at 0.6-0.99,
+while the disagreement ranks it at −0.3 to 0.5 (``benchmarks/uncertainty_calibration.py``). The error
+model learns the shared part directly: a small MLP regresses the log squared error the ensemble
+makes on transitions it never trained on.
+
+Where the targets come from: bootstraps are persistent Poisson(1) counts
+(:mod:`~sb3_uambrl.models.ensemble_training`), so a row of D_E is left out (count 0) by about 37% of
+the members. Those members predict it as they would an unseen transition; the mean of their own
+squared errors (in the units of :meth:`prediction_error`, the units of σ²) is the row's target.
+D_E's holdout rows are never fitted: they calibrate the magnitude (:mod:`sb3_uambrl.uambrl.calibration`),
+so only the error model's ranking matters.
+
+Features: the observation (images average-pooled to ``pooled_size`` squared, every other part
+flattened), the action, and log σ² of eq. (16); standardised on each refit's rows.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import torch as th
+import torch.nn.functional as F
+from gymnasium import spaces
+from torch import nn
+
+from sb3_uambrl.models.ensemble_training import TransitionData
+from sb3_uambrl.models.normalizer import Normalizer
+
+#: floor inside the logs of the targets and of the disagreement feature
+LOG_FLOOR = 1e-10
+#: ``error_model_kwargs`` of :class:`~sb3_uambrl.UAMBRLSAC`: the network, and how each refit trains it
+ERROR_MODEL_DEFAULTS: dict[str, Any] = {"hidden_sizes": (64, 64), "pooled_size": 16, "gradient_steps": 500,
+                                        "batch_size": 256, "learning_rate": 1e-3, "max_rows": 2048}
+
+
+def error_model_settings(kwargs: dict[str, Any] | None) -> dict[str, Any]:
+    """:data:`ERROR_MODEL_DEFAULTS` updated by ``kwargs``; a ``ValueError`` for an unknown key or a bad value."""
+    kwargs = dict(kwargs or {})
+    unknown = sorted(set(kwargs) - set(ERROR_MODEL_DEFAULTS))
+    if unknown:
+        raise ValueError(f"unknown error_model_kwargs {unknown}; known: {sorted(ERROR_MODEL_DEFAULTS)}")
+    settings = {**ERROR_MODEL_DEFAULTS, **kwargs}
+    for name in ("gradient_steps", "batch_size", "max_rows"):
+        value = settings[name]
+        if not (isinstance(value, (int, np.integer)) and not isinstance(value, bool) and value >= 1):
+            raise ValueError(f"error_model_kwargs[{name!r}] must be an int >= 1, got {value!r}")
+    rate = settings["learning_rate"]
+    if not (isinstance(rate, (int, float)) and np.isfinite(rate) and rate > 0):
+        raise ValueError(f"error_model_kwargs['learning_rate'] must be a number > 0, got {rate!r}")
+    settings["hidden_sizes"] = tuple(settings["hidden_sizes"])
+    return settings
+
+
+def members_prediction(prediction: Any, members: list[int]) -> Any:
+    """The part of an ``EnsemblePrediction`` made by ``members`` (every per-member field indexed along its first axis)."""
+    return prediction._replace(**{name: value[members] for name, value in prediction._asdict().items() if isinstance(value, th.Tensor)})
+
+
+def member_errors(ensemble, prediction: Any, data: TransitionData) -> th.Tensor:
+    """Each member's own squared error per row, ``(B, N)``, in the units of the ensemble's
+    ``prediction_error`` (the units of σ²)."""
+    return th.stack([ensemble.prediction_error(members_prediction(prediction, [m]), data.observations, data.next_observations,
+                                               data.rewards, terminals=data.terminals)
+                     for m in range(prediction.normalized.shape[0])], dim=1)
+
+
+def _is_image(space: spaces.Space) -> bool:
+    return isinstance(space, spaces.Box) and len(space.shape) == 3
+
+
+class ErrorModel(nn.Module):
+    """Predicts log of the ensemble mean's squared error per transition (module docstring).
+
+    :param observation_space: the env's observation space (a Box, or a Dict of Boxes; 3-d Boxes are images)
+    :param action_dim: size of the (flat) action
+    :param hidden_sizes: widths of the MLP's hidden layers
+    :param pooled_size: images are average-pooled to ``pooled_size x pooled_size`` per channel
+    """
+
+    def __init__(self, observation_space: spaces.Space, action_dim: int, hidden_sizes: tuple[int, ...] = (64, 64),
+                 pooled_size: int = 16) -> None:
+        super().__init__()
+        parts = dict(observation_space.spaces) if isinstance(observation_space, spaces.Dict) else {None: observation_space}
+        if not all(isinstance(space, spaces.Box) for space in parts.values()):
+            raise ValueError(f"the error model reads Box observations (or a Dict of them), got {observation_space}")
+        if not (isinstance(pooled_size, int) and pooled_size >= 1):
+            raise ValueError(f"pooled_size must be an int >= 1, got {pooled_size!r}")
+        if not (len(hidden_sizes) >= 1 and all(isinstance(h, int) and h >= 1 for h in hidden_sizes)):
+            raise ValueError(f"hidden_sizes must be ints >= 1, got {hidden_sizes!r}")
+        self.keys = list(parts)
+        self.pooled_size = pooled_size
+        self.image_keys = {key for key, space in parts.items() if _is_image(space)}
+        sizes = [space.shape[0] * min(pooled_size, space.shape[1]) * min(pooled_size, space.shape[2]) if key in self.image_keys
+                 else int(np.prod(space.shape)) for key, space in parts.items()]
+        feature_dim = sum(sizes) + action_dim + 1  # + log sigma^2 of eq. (16)
+        self.normalizer = Normalizer(feature_dim)
+        layers: list[nn.Module] = []
+        for width_in, width_out in zip([feature_dim, *hidden_sizes], hidden_sizes):
+            layers += [nn.Linear(width_in, width_out), nn.SiLU()]
+        self.network = nn.Sequential(*layers, nn.Linear(hidden_sizes[-1], 1))
+
+    def features(self, observations: Any, actions: th.Tensor, disagreement: th.Tensor) -> th.Tensor:
+        """``(B, feature_dim)``: pooled images, flattened vectors, the action and log σ² (eq. 16)."""
+        columns = []
+        for key in self.keys:
+            value = observations if key is None else observations[key]
+            if key in self.image_keys:
+                size = (min(self.pooled_size, value.shape[-2]), min(self.pooled_size, value.shape[-1]))
+                value = F.adaptive_avg_pool2d(value.float() / 255.0 if value.dtype == th.uint8 else value.float(), size)
+            columns.append(value.reshape(len(value), -1).float())
+        columns += [actions.reshape(len(actions), -1).float(), th.log(disagreement.float().clamp_min(LOG_FLOOR)).unsqueeze(-1)]
+        return th.cat(columns, dim=-1)
+
+    def forward(self, features: th.Tensor) -> th.Tensor:
+        """Predicted log squared error ``(B,)`` from :meth:`features`."""
+        return self.network(self.normalizer.normalize(features)).squeeze(-1)
+
+    def sigma2(self, observations: Any, actions: th.Tensor, disagreement: th.Tensor) -> th.Tensor:
+        """The predicted squared error ``(B,)`` (uncalibrated)."""
+        return self(self.features(observations, actions, disagreement)).exp()
+
+    def fit(self, optimizer: th.optim.Optimizer, features: th.Tensor, log_errors: th.Tensor, gradient_steps: int,
+            batch_size: int, rng: np.random.Generator) -> float:
+        """Refit the normaliser on ``features`` and take ``gradient_steps`` Adam steps of MSE on ``log_errors``
+        (warm-started: the network keeps what earlier refits learned).
+
+        :return: the mean training loss of the last 10% of the steps
+        """
+        self.normalizer.fit(features)
+        losses = []
+        for _ in range(gradient_steps):
+            rows = th.as_tensor(rng.integers(0, len(features), size=min(batch_size, len(features))), device=features.device)
+            loss = F.mse_loss(self(features[rows]), log_errors[rows])
+            optimizer.zero_grad()
+            loss.backward()
+            optimizer.step()
+            losses.append(float(loss.detach()))
+        tail = losses[-max(1, len(losses) // 10):]
+        return float(np.mean(tail)) if tail else float("nan")
+
+
+@th.no_grad()
+def out_of_bag_targets(ensemble, error_model: ErrorModel, data: TransitionData, counts: np.ndarray, member_variance: float,
+                       chunk_size: int = 256) -> tuple[th.Tensor, th.Tensor]:
+    """Features and log targets of the rows of ``data`` that some member left out of its bootstrap.
+
+    :param data: training rows of D_E (no holdout row: those calibrate)
+    :param counts: ``(len(data), N)`` their bootstrap counts
+    :param member_variance: the members' fixed variance of eq. (16) (the disagreement feature)
+    :return: ``(features, log errors)``, one row per row with a count-0 member
+    """
+    left_out = np.flatnonzero((counts == 0).any(axis=1))
+    features, targets = [], []
+    for start in range(0, len(left_out), chunk_size):
+        rows = th.as_tensor(left_out[start : start + chunk_size], device=data.rewards.device)
+        batch = data.select(rows)
+        prediction = ensemble(batch.observations, batch.actions)
+        out_of_bag = th.as_tensor(counts[left_out[start : start + chunk_size]] == 0, device=rows.device).float()
+        error = (member_errors(ensemble, prediction, batch) * out_of_bag).sum(dim=1) / out_of_bag.sum(dim=1)
+        features.append(error_model.features(batch.observations, batch.actions, ensemble.uncertainty(prediction, member_variance)))
+        targets.append(th.log(error.clamp_min(LOG_FLOOR)))
+    if not features:
+        return data.rewards.new_zeros((0, error_model.normalizer.mean.shape[0])), data.rewards.new_zeros(0)
+    return th.cat(features), th.cat(targets)

@@ -1,0 +1,187 @@
+"""The explicit error model (``uncertainty="error_model"``): σ² from a regressor of the ensemble's
+out-of-bag error, so that it ranks transitions by the error the members share."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch as th
+from gymnasium import spaces
+
+from sb3_uambrl import UAMBRLSAC
+from sb3_uambrl.models import TransitionData, VectorEnsembleModel
+from sb3_uambrl.models.error_model import (
+    ERROR_MODEL_DEFAULTS,
+    ErrorModel,
+    error_model_settings,
+    member_errors,
+    members_prediction,
+    out_of_bag_targets,
+)
+from sb3_uambrl.models.image_ensemble import ImageEnsembleModel
+from sb3_uambrl.uambrl.calibration import calibrate, uncalibrated_sigma2
+
+from image_data import moving_block_data
+from test_calibration import SMALL
+
+BOX, ACTION = spaces.Box(-1, 1, (2,)), spaces.Box(-1, 1, (1,))
+
+
+def _spearman(a: np.ndarray, b: np.ndarray) -> float:
+    ra, rb = np.argsort(np.argsort(a)), np.argsort(np.argsort(b))
+    return float(np.corrcoef(ra, rb)[0, 1])
+
+
+def _vector_data(n: int = 64, seed: int = 0) -> TransitionData:
+    generator = th.Generator().manual_seed(seed)
+    obs = th.rand(n, 2, generator=generator) * 2 - 1
+    actions = th.rand(n, 1, generator=generator) * 2 - 1
+    return TransitionData(obs, actions, obs + 0.1 * actions, obs[:, 0] * actions[:, 0], th.zeros(n))
+
+
+def test_settings_fill_defaults_and_refuse_unknown_or_bad_values():
+    assert error_model_settings(None) == {**ERROR_MODEL_DEFAULTS, "hidden_sizes": (64, 64)}
+    assert error_model_settings({"gradient_steps": 7})["gradient_steps"] == 7
+    with pytest.raises(ValueError, match="unknown error_model_kwargs"):
+        error_model_settings({"steps": 7})
+    for key, value in (("gradient_steps", 0), ("batch_size", 2.5), ("max_rows", True), ("learning_rate", -1.0)):
+        with pytest.raises(ValueError, match=key):
+            error_model_settings({key: value})
+    with pytest.raises(ValueError, match="hidden_sizes"):
+        ErrorModel(BOX, 1, hidden_sizes=(0,))
+    with pytest.raises(ValueError, match="Box observations"):
+        ErrorModel(spaces.Discrete(3), 1)
+
+
+def test_the_agent_refuses_error_model_kwargs_without_the_error_model():
+    with pytest.raises(ValueError, match="only with uncertainty='error_model'"):
+        UAMBRLSAC("MlpPolicy", "Pendulum-v1", error_model_kwargs={"gradient_steps": 10})
+    with pytest.raises(ValueError, match="unknown error_model_kwargs"):
+        UAMBRLSAC("MlpPolicy", "Pendulum-v1", uncertainty="error_model", error_model_kwargs={"width": 10})
+
+
+def test_features_pool_images_flatten_vectors_and_append_action_and_log_disagreement():
+    space = spaces.Dict({"image": spaces.Box(0, 255, (1, 64, 64), np.uint8), "physical": spaces.Box(-1, 1, (3,))})
+    model = ErrorModel(space, 2, pooled_size=8)
+    image = th.zeros(4, 1, 64, 64, dtype=th.uint8)
+    image[:, :, :, :32] = 255  # left half bright
+    physical, actions = th.arange(12.0).reshape(4, 3), th.ones(4, 2)
+    features = model.features({"image": image, "physical": physical}, actions, th.full((4,), np.e))
+    assert features.shape == (4, 64 + 3 + 2 + 1) == (4, model.normalizer.mean.shape[0])
+    pooled = features[:, :64].reshape(4, 8, 8)
+    assert th.equal(pooled[:, :, :4], th.ones(4, 8, 4)) and th.equal(pooled[:, :, 4:], th.zeros(4, 8, 4))
+    assert th.equal(features[:, 64:67], physical) and th.equal(features[:, 67:69], actions)
+    assert th.allclose(features[:, -1], th.ones(4))  # log(e)
+
+
+def test_members_prediction_and_member_errors_are_each_members_own():
+    model = VectorEnsembleModel(BOX, ACTION, ensemble_size=3, seed=0, hidden_sizes=(16,), learn_termination=False)
+    data = _vector_data()
+    model.fit_normalizers(data.observations, data.actions, data.next_observations, data.rewards)
+    with th.no_grad():
+        prediction = model(data.observations, data.actions)
+        errors = member_errors(model, prediction, data)
+        target = model.target_normalizer.normalize(model._targets(data.observations, data.next_observations, data.rewards))
+    expected = ((prediction.normalized - target) ** 2).mean(dim=-1).T
+    assert errors.shape == (64, 3) and th.allclose(errors, expected)
+    assert th.equal(members_prediction(prediction, [0, 2]).normalized, prediction.normalized[[0, 2]])
+
+
+def test_out_of_bag_targets_average_the_members_that_left_a_row_out():
+    model = VectorEnsembleModel(BOX, ACTION, ensemble_size=3, seed=0, hidden_sizes=(16,), learn_termination=False)
+    data = _vector_data(6)
+    model.fit_normalizers(data.observations, data.actions, data.next_observations, data.rewards)
+    error_model = ErrorModel(BOX, 1)
+    counts = np.array([[0, 1, 1], [0, 0, 1], [1, 1, 1], [0, 0, 0], [2, 0, 1], [1, 2, 1]], dtype=np.uint8)
+    features, log_errors = out_of_bag_targets(model, error_model, data, counts, member_variance=1e-4)
+    with th.no_grad():
+        prediction = model(data.observations, data.actions)
+        own = member_errors(model, prediction, data)
+    expected = th.stack([own[0, 0], own[1, :2].mean(), own[3].mean(), own[4, 1]])  # rows 2 and 5: no member left them out
+    assert th.allclose(log_errors, th.log(expected))
+    disagreement = model.uncertainty(prediction, 1e-4)[[0, 1, 3, 4]]
+    assert th.equal(features, error_model.features(data.observations[[0, 1, 3, 4]], data.actions[[0, 1, 3, 4]], disagreement))
+
+
+def test_the_error_model_learns_to_rank_an_input_dependent_error():
+    """log error = 3 * x0 (x0 uniform in [-1, 1]) plus noise: after fitting, its predictions rank fresh rows."""
+    generator = th.Generator().manual_seed(0)
+    x = th.rand(2000, 2, generator=generator) * 2 - 1
+    actions = th.rand(2000, 1, generator=generator) * 2 - 1
+    log_errors = 3 * x[:, 0] + 0.3 * th.randn(2000, generator=generator)
+    th.manual_seed(0)
+    model = ErrorModel(BOX, 1)
+    features = model.features(x, actions, th.ones(2000))
+    optimizer = th.optim.Adam(model.parameters(), lr=1e-3)
+    loss = model.fit(optimizer, features[:1500], log_errors[:1500], 1500, 256, np.random.default_rng(0))
+    with th.no_grad():
+        predicted = model.sigma2(x[1500:], actions[1500:], th.ones(500))
+    assert loss < 0.2
+    assert _spearman(predicted.numpy(), log_errors[1500:].numpy()) > 0.9
+
+
+def _error_model_agent(**kwargs) -> UAMBRLSAC:
+    settings = {**SMALL, "uncertainty": "error_model", "error_model_kwargs": {"gradient_steps": 50}, **kwargs}
+    return UAMBRLSAC("MlpPolicy", "Pendulum-v1", **settings)
+
+
+def test_an_error_model_agent_starts_like_a_calibrated_one():
+    """The error model's weights come from a generator of their own: SAC's networks and the ensemble
+    are those of the same seed without it."""
+    plain, with_model = UAMBRLSAC("MlpPolicy", "Pendulum-v1", **SMALL), _error_model_agent()
+    for a, b in zip(plain.policy.parameters(), with_model.policy.parameters()):
+        assert th.equal(a, b)
+    for a, b in zip(plain.ensemble.parameters(), with_model.ensemble.parameters()):
+        assert th.equal(a, b)
+    assert plain.error_model is None and with_model._truncation.error_model is with_model.error_model
+
+
+def test_a_refit_trains_the_error_model_and_calibrates_its_prediction(tmp_path):
+    agent = _error_model_agent()
+    agent.learn(400)  # random actions into D_E, no fit (learning_starts)
+    agent.model_epochs, agent.model_max_gradient_steps = 2, None
+    before = [p.detach().clone() for p in agent.error_model.parameters()]
+    agent.fit_model()
+    assert any(not th.equal(a, b) for a, b in zip(before, agent.error_model.parameters()))
+    assert agent.logger.name_to_value["model/error_model_rows"] > 0
+    # the factor maps the error model's mean prediction on the holdout rows to their mean error
+    data, slots = agent.real_transitions()
+    holdout = data.select(th.as_tensor(np.flatnonzero(agent._holdout_slots[slots])))
+    result = calibrate(agent.ensemble, holdout, agent.model_noise_std**2, error_model=agent.error_model)
+    assert agent.uncertainty_calibration == pytest.approx(result.factor)
+    assert result.factor * result.disagreement == pytest.approx(result.error)
+    # truncation reads the error model's sigma^2, times that factor
+    obs, actions = holdout.observations[:8], holdout.actions[:8]
+    with th.no_grad():
+        prediction = agent.ensemble(obs, actions)
+        expected = agent.uncertainty_calibration * agent.error_model.sigma2(obs, actions, agent.ensemble.uncertainty(prediction, 1e-4))
+        assert th.allclose(agent._truncation.sigma2(agent.ensemble, prediction, agent.model_noise_std, obs, actions), expected)
+        assert th.allclose(uncalibrated_sigma2(agent.ensemble, prediction, obs, actions, 1e-4), agent.ensemble.uncertainty(prediction, 1e-4))
+    # save/load round-trips the error model, its optimiser and the factor exactly
+    agent.save(tmp_path / "agent")
+    loaded = UAMBRLSAC.load(tmp_path / "agent")
+    assert loaded.uncertainty == "error_model" and loaded.error_model_kwargs == {"gradient_steps": 50}
+    for a, b in zip(agent.error_model.state_dict().values(), loaded.error_model.state_dict().values()):
+        assert th.equal(a, b)
+    assert agent.error_model_optimizer.state_dict()["state"].keys() == loaded.error_model_optimizer.state_dict()["state"].keys()
+    assert loaded._truncation.error_model is loaded.error_model and loaded._truncation.scale == agent.uncertainty_calibration
+    with th.no_grad():
+        assert th.equal(loaded._truncation.sigma2(loaded.ensemble, loaded.ensemble(obs, actions), loaded.model_noise_std, obs, actions),
+                        agent._truncation.sigma2(agent.ensemble, prediction, agent.model_noise_std, obs, actions))
+
+
+def test_rollouts_and_a_refit_run_with_the_image_model():
+    data = moving_block_data(96)
+    space = spaces.Dict({"image": spaces.Box(0, 255, (1, 64, 64), np.uint8), "physical": spaces.Box(-100, 100, (3,))})
+    model = ImageEnsembleModel(space, ACTION, ensemble_size=2, seed=0, residual_image=True)
+    model.fit_normalizers(data.observations, data.actions, data.next_observations, data.rewards, data.terminals)
+    error_model = ErrorModel(space, 1, pooled_size=8)
+    counts = np.zeros((96, 2), dtype=np.uint8)
+    counts[::2, 0] = 1  # member 0 trained on the even rows, member 1 on none
+    features, log_errors = out_of_bag_targets(model, error_model, data, counts, member_variance=1e-4)
+    assert features.shape == (96, 64 + 3 + 1 + 1) and th.isfinite(log_errors).all()
+    optimizer = th.optim.Adam(error_model.parameters(), lr=1e-3)
+    error_model.fit(optimizer, features, log_errors, 20, 32, np.random.default_rng(0))
+    with th.no_grad():
+        sigma2 = uncalibrated_sigma2(model, model(data.observations, data.actions), data.observations, data.actions, 1e-4, error_model)
+    assert sigma2.shape == (96,) and bool((sigma2 > 0).all())
