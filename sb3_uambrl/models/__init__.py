@@ -11,10 +11,13 @@ An ensemble model used by :class:`sb3_uambrl.UAMBRLSAC` provides:
 - ``decode(obs, normalized) -> (next_obs, reward)`` for one chosen prediction per row;
 - ``loss(obs, actions, next_obs, rewards, terminals) -> (per-member loss, parts)`` on
   member-specific ``(N, B, ...)`` batches (eq. 4).
+
+:class:`ErrorModel` predicts such a model's error per transition (``uncertainty="error_model"``).
 """
 
 from sb3_uambrl.models.batched_mlp import BatchedLinear, BatchedMLP
 from sb3_uambrl.models.ensemble_training import FitReport, TransitionData, fit_ensemble
+from sb3_uambrl.models.error_model import ErrorModel
 from sb3_uambrl.models.normalizer import Normalizer
 from sb3_uambrl.models.vector_ensemble import EnsemblePrediction, VectorEnsembleModel
 
@@ -22,6 +25,7 @@ __all__ = [
     "BatchedLinear",
     "BatchedMLP",
     "EnsemblePrediction",
+    "ErrorModel",
     "FitReport",
     "Normalizer",
     "TransitionData",

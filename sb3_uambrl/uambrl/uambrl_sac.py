@@ -182,7 +182,10 @@ class UAMBRLSAC(SAC):
     (:mod:`sb3_uambrl.uambrl.calibration`): its mean is then the model's squared error in data-std
     units, k* (eq. 18) is 0 for a model no better than the data's mean and reaches ``k_base`` as the
     error vanishes, with the same ``k_base``/``omega`` on every task. ``uncertainty="disagreement"`` is
-    the paper's raw eq. (16).
+    the paper's raw eq. (16). A global factor cannot change which transitions look uncertain, and the
+    disagreement ranks the error poorly (most of the error is shared by the members);
+    ``uncertainty="error_model"`` predicts the error itself from the state, action and eq. (16) with a
+    small MLP fitted to out-of-bag errors (:mod:`sb3_uambrl.models.error_model`), calibrated the same way.
 
     Arguments shared with :class:`~stable_baselines3.SAC` (``policy`` ... ``_init_setup_model``) mean the
     same there; the paper's Table III values for driving are in ``hyperparams/uambrl_sac.yml``.
@@ -295,6 +298,8 @@ class UAMBRLSAC(SAC):
     measures_rollout_error: ClassVar[bool] = True
     ensemble: th.nn.Module
     model_optimizer: th.optim.Optimizer
+    error_model: ErrorModel | None  # uncertainty="error_model" only
+    error_model_optimizer: th.optim.Optimizer | None
     model_buffer: ModelReplayBuffer
 
     def __init__(
