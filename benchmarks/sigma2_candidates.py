@@ -84,7 +84,7 @@ def study(path: str, gradient_steps: int) -> dict:
     error_model.fit(optimizer, features, log_errors, gradient_steps, ERROR_MODEL_DEFAULTS["batch_size"], np.random.default_rng(0))
     train = measure(ensemble, error_model, train_data, member_variance)
     sets = {"holdout": d_e.select(th.as_tensor(test_rows)) if len(test_rows) >= 8 else None, "next": snap["next"]}
-    row: dict = {"file": str(path), "step": snap["step"], "fits": snap["fits"], "train_rows": len(train_rows),
+    row: dict = {"file": Path(path).name, "step": snap["step"], "fits": snap["fits"], "train_rows": len(train_rows),
                  "out_of_bag_rows": len(log_errors)}
     for name, data in sets.items():
         if data is None:
