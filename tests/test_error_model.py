@@ -185,3 +185,16 @@ def test_rollouts_and_a_refit_run_with_the_image_model():
     with th.no_grad():
         sigma2 = uncalibrated_sigma2(model, model(data.observations, data.actions), data.observations, data.actions, 1e-4, error_model)
     assert sigma2.shape == (96,) and bool((sigma2 > 0).all())
+
+
+def test_the_driving_runner_records_the_error_models_prediction_per_refit():
+    from sb3_uambrl.experiments.driving_jobs import holdout_diagnostics
+
+    agent = _error_model_agent(model_holdout_ratio=0.3)
+    agent.learn(200)
+    agent.model_epochs, agent.model_max_gradient_steps = 1, None
+    assert "predicted_error" not in holdout_diagnostics(UAMBRLSAC("MlpPolicy", "Pendulum-v1", **SMALL).learn(200))
+    agent.fit_model()
+    record = holdout_diagnostics(agent)
+    assert record["predicted_error"] > 0 and record["calibration_factor"] == agent.uncertainty_calibration
+    assert record["predicted_error"] * agent.uncertainty_calibration == pytest.approx(record["error"], rel=1e-4)  # the same holdout rows

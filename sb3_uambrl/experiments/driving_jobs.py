@@ -274,7 +274,8 @@ class PartTimer:
 
 
 def holdout_diagnostics(model: UAMBRLSAC, max_rows: int = 256) -> dict[str, float]:
-    """Holdout MSE per output (eq. (4) parts) and σ² (eq. 16) on held-out real transitions (Fig. 4)."""
+    """Holdout MSE per output (eq. (4) parts) and σ² (eq. 16) on held-out real transitions (Fig. 4); with
+    ``uncertainty="error_model"`` also the error model's mean prediction there (``predicted_error``)."""
     data, slots = model.real_transitions()
     rows = np.flatnonzero(model._holdout_slots[slots])[:max_rows]
     if len(rows) == 0:
@@ -285,6 +286,8 @@ def holdout_diagnostics(model: UAMBRLSAC, max_rows: int = 256) -> dict[str, floa
     calibration = calibrate(model.ensemble, data.select(index), model.model_noise_std**2)
     out = {f"holdout_{name}": float(value.mean()) for name, value in parts.items()}
     out.update(sigma2=calibration.disagreement, error=calibration.error, calibration_factor=model.uncertainty_calibration)
+    if model.error_model is not None:  # uncertainty="error_model": the uncalibrated σ² the rollouts read
+        out["predicted_error"] = calibrate(model.ensemble, data.select(index), model.model_noise_std**2, error_model=model.error_model).disagreement
     if model.last_multistep is not None:  # k-step error and kept fraction of rollouts, k = 1..K
         out.update(k_step_error=model.last_multistep.error, k_step_kept=model.last_multistep.kept)
     return out
