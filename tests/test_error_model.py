@@ -198,3 +198,21 @@ def test_the_driving_runner_records_the_error_models_prediction_per_refit():
     record = holdout_diagnostics(agent)
     assert record["predicted_error"] > 0 and record["calibration_factor"] == agent.uncertainty_calibration
     assert record["predicted_error"] * agent.uncertainty_calibration == pytest.approx(record["error"], rel=1e-4)  # the same holdout rows
+
+
+def test_a_non_finite_member_error_never_becomes_a_target_and_sigma2_stays_finite():
+    model = VectorEnsembleModel(BOX, ACTION, ensemble_size=3, seed=0, hidden_sizes=(16,), learn_termination=False)
+    data = _vector_data(8)
+    model.fit_normalizers(data.observations, data.actions, data.next_observations, data.rewards)
+    with th.no_grad():
+        model.network.layers[-1].bias[1] = float("nan")  # member 1 diverged: NaN for every row
+    counts = np.ones((8, 3), dtype=np.uint8)
+    counts[:4, 1] = 0  # rows 0-3: only member 1 left them out
+    counts[4:, 0] = 0  # rows 4-7: only member 0
+    error_model = ErrorModel(BOX, 1)
+    features, log_errors = out_of_bag_targets(model, error_model, data, counts, member_variance=1e-4)
+    assert len(log_errors) == 0  # member 1's rows have NaN targets, and its NaN enters every row's eq. (16) feature
+    with th.no_grad():
+        error_model.network[-1].bias.fill_(1e6)  # an exploding error model
+        sigma2 = error_model.sigma2(data.observations, data.actions, th.ones(8))
+    assert th.isfinite(sigma2).all() and float(sigma2.max()) <= np.exp(4.0) + 1e-3

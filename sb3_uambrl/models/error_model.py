@@ -29,6 +29,7 @@ from torch import nn
 
 from sb3_uambrl.models.ensemble_training import TransitionData
 from sb3_uambrl.models.normalizer import Normalizer
+from sb3_uambrl.models.uncertainty import bounded_log_variance
 
 #: floor inside the logs of the targets and of the disagreement feature
 LOG_FLOOR = 1e-10
@@ -116,8 +117,9 @@ class ErrorModel(nn.Module):
         return th.cat(columns, dim=-1)
 
     def forward(self, features: th.Tensor) -> th.Tensor:
-        """Predicted log squared error ``(B,)`` from :meth:`features`."""
-        return self.network(self.normalizer.normalize(features)).squeeze(-1)
+        """Predicted log squared error ``(B,)`` from :meth:`features`, softly bounded to [-20, 4] (σ² up to
+        e⁴ ≈ 55 data variances: far past eq. (18)'s k* = 0, and ``exp`` cannot overflow)."""
+        return bounded_log_variance(self.network(self.normalizer.normalize(features)).squeeze(-1))
 
     def sigma2(self, observations: Any, actions: th.Tensor, disagreement: th.Tensor) -> th.Tensor:
         """The predicted squared error ``(B,)`` (uncalibrated)."""
@@ -151,7 +153,7 @@ def out_of_bag_targets(ensemble, error_model: ErrorModel, data: TransitionData, 
     :param data: training rows of D_E (no holdout row: those calibrate)
     :param counts: ``(len(data), N)`` their bootstrap counts
     :param member_variance: the members' fixed variance of eq. (16) (the disagreement feature)
-    :return: ``(features, log errors)``, one row per row with a count-0 member
+    :return: ``(features, log errors)``, one row per row with a count-0 member (and finite values)
     """
     left_out = np.flatnonzero((counts == 0).any(axis=1))
     features, targets = [], []
@@ -161,8 +163,10 @@ def out_of_bag_targets(ensemble, error_model: ErrorModel, data: TransitionData, 
         prediction = ensemble(batch.observations, batch.actions)
         out_of_bag = th.as_tensor(counts[left_out[start : start + chunk_size]] == 0, device=rows.device).float()
         error = (member_errors(ensemble, prediction, batch) * out_of_bag).sum(dim=1) / out_of_bag.sum(dim=1)
-        features.append(error_model.features(batch.observations, batch.actions, ensemble.uncertainty(prediction, member_variance)))
-        targets.append(th.log(error.clamp_min(LOG_FLOOR)))
+        row_features = error_model.features(batch.observations, batch.actions, ensemble.uncertainty(prediction, member_variance))
+        finite = th.isfinite(error) & th.isfinite(row_features).all(dim=1)  # a diverged member's row teaches nothing
+        features.append(row_features[finite])
+        targets.append(th.log(error[finite].clamp_min(LOG_FLOOR)))
     if not features:
         return data.rewards.new_zeros((0, error_model.normalizer.mean.shape[0])), data.rewards.new_zeros(0)
     return th.cat(features), th.cat(targets)
