@@ -163,14 +163,17 @@ def test_a_refit_trains_the_error_model_and_calibrates_its_prediction(tmp_path):
     assert loaded.uncertainty == "error_model" and loaded.error_model_kwargs == {"gradient_steps": 50}
     for a, b in zip(agent.error_model.state_dict().values(), loaded.error_model.state_dict().values()):
         assert th.equal(a, b)
-    assert agent.error_model_optimizer.state_dict()["state"].keys() == loaded.error_model_optimizer.state_dict()["state"].keys()
+    saved_state, loaded_state = agent.error_model_optimizer.state_dict()["state"], loaded.error_model_optimizer.state_dict()["state"]
+    assert saved_state.keys() == loaded_state.keys() and len(saved_state) > 0
+    for index, moments in saved_state.items():
+        assert all(th.equal(moments[name], loaded_state[index][name]) for name in ("exp_avg", "exp_avg_sq"))
     assert loaded._truncation.error_model is loaded.error_model and loaded._truncation.scale == agent.uncertainty_calibration
     with th.no_grad():
         assert th.equal(loaded._truncation.sigma2(loaded.ensemble, loaded.ensemble(obs, actions), loaded.model_noise_std, obs, actions),
                         agent._truncation.sigma2(agent.ensemble, prediction, agent.model_noise_std, obs, actions))
 
 
-def test_rollouts_and_a_refit_run_with_the_image_model():
+def test_out_of_bag_targets_a_fit_and_sigma2_run_with_the_image_model():
     data = moving_block_data(96)
     space = spaces.Dict({"image": spaces.Box(0, 255, (1, 64, 64), np.uint8), "physical": spaces.Box(-100, 100, (3,))})
     model = ImageEnsembleModel(space, ACTION, ensemble_size=2, seed=0, residual_image=True)

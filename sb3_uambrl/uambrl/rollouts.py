@@ -13,7 +13,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, NamedTuple
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 import torch as th
@@ -21,6 +21,9 @@ import torch as th
 from sb3_uambrl.models.ensemble_training import select_rows
 from sb3_uambrl.uambrl.calibration import uncalibrated_sigma2
 from sb3_uambrl.uambrl.truncation import adaptive_horizon
+
+if TYPE_CHECKING:
+    from sb3_uambrl.models.error_model import ErrorModel
 
 TerminationFn = Callable[[th.Tensor, th.Tensor, th.Tensor], th.Tensor]
 #: a reward term the model does not predict, computed from the virtual next state (the NGU novelty, eq. 26)
@@ -48,7 +51,7 @@ class Truncation:
     k_max: int
     threshold: float
     scale: float = 1.0
-    error_model: Any = None
+    error_model: ErrorModel | None = None
 
     def sigma2(self, model, prediction, noise_std: float, observations: Any, actions: th.Tensor) -> th.Tensor:
         """The sigma^2 the rule acts on: eq. (16) with the members' fixed variance (their learned ones
