@@ -74,6 +74,17 @@ def test_a_finished_job_is_not_run_again(smoke_results, monkeypatch):
     assert paths["sac"].read_bytes() == before
 
 
+def test_the_command_line_prints_one_progress_line_per_evaluation(tmp_path, capsys):
+    driving_jobs.main(["run", "--algo", "sac", "--seeds", "0", "--steps", "100", "--params", json.dumps(SMOKE), "--eval-freq", "50",
+                       "--eval-episodes", "1", "--final-episodes", "1", "--out", str(tmp_path)])
+    name = job_name("sac", "uambrl/Urban-v0", 0, 100)
+    lines = capsys.readouterr().out.splitlines()
+    progress = [line for line in lines if line.startswith(f"{name}: step")]
+    assert [line.split(",")[0] for line in progress] == [f"{name}: step 50/100", f"{name}: step 100/100"]
+    assert all("episodes, progress (last 10)" in line and "eval success" in line for line in progress)
+    assert lines[-1] == f"{name}: wrote {tmp_path / (name + '.json')}"
+
+
 def fixture_result(algo: str, seed: int, progress: list[float], tag: str = "", gradient_steps: int = 1) -> dict:
     episodes = [{"step": 100 * (i + 1), "length": 100, "objective": p, "shaped": 10 * p, "success": p >= 1.0,
                  "crashed": p < 1.0, "progress": p, "cars_passed": 0} for i, p in enumerate(progress)]

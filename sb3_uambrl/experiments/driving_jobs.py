@@ -192,9 +192,10 @@ def final_evaluation(model: BaseAlgorithm, episodes: int, env_kwargs: dict | Non
 class JobRecorder(BaseCallback):
     """Records training episodes, periodic evaluations and (UA-MBRL) model diagnostics."""
 
-    def __init__(self, env_id: str, eval_freq: int, eval_episodes: int, env_config: dict | None) -> None:
+    def __init__(self, env_id: str, eval_freq: int, eval_episodes: int, env_config: dict | None, report: str = "") -> None:
         super().__init__()
         self.env_id = env_id
+        self.report = report  # job name: print one progress line per evaluation ("" = silent)
         self.eval_freq = eval_freq
         self.eval_episodes = eval_episodes
         self.eval_env = gym.make(env_id, config=env_config or {})
@@ -250,7 +251,18 @@ class JobRecorder(BaseCallback):
                 "progress": float(np.mean([r["progress"] for r in runs])),
                 "objective": float(np.mean([r["objective"] for r in runs])),
             })
+            if self.report:
+                print(self.progress_line(), flush=True)
         return True
+
+    def progress_line(self) -> str:
+        """Where the job stands: episodes, smoothed training progress, the last evaluation and k* at the spawn state."""
+        recent = [e["progress"] for e in self.episodes[-10:]]
+        line = (f"{self.report}: step {self.num_timesteps}/{self.model._total_timesteps}, {len(self.episodes)} episodes, "
+                f"progress (last 10) {np.mean(recent) if recent else float('nan'):.2f}, "
+                f"eval success {self.evals[-1]['success_rate']:.2f}")
+        spawn = [s["k_star"] for s in self.spawn if s["episode"] > len(self.episodes) - 10]
+        return line + (f", k* at spawn (last 10) {np.mean(spawn):.1f}" if spawn else "")
 
 
 class PartTimer:
@@ -346,6 +358,7 @@ def run_job(
     final_episodes: int = 5,
     device: str = "auto",
     progress_bar: bool = False,
+    report: bool = False,
 ) -> Path:
     """Train one job and write its result file; return the path. An existing file is kept as is.
 
@@ -363,6 +376,7 @@ def run_job(
     :param final_episodes: episodes per scenario and noise level in the final evaluation
     :param device: torch device
     :param progress_bar: show SB3's progress bar while training
+    :param report: print one progress line per evaluation (the command line does)
     """
     if algo not in ALGORITHMS:
         raise ValueError(f"algo must be one of {sorted(ALGORITHMS)}, got {algo!r}")
@@ -403,7 +417,7 @@ def run_job(
         if isinstance(model, ExactModelUAMBRLSAC):
             parts["snapshots"] = "take_snapshot"
     timer = PartTimer(model, parts, after)
-    recorder = JobRecorder(env_id, eval_freq, eval_episodes, env_config)
+    recorder = JobRecorder(env_id, eval_freq, eval_episodes, env_config, path.stem if report else "")
     model.learn(steps, callback=recorder, progress_bar=progress_bar)
     train_cpu = time.process_time() - started_cpu
     final = final_evaluation(model, final_episodes)
@@ -658,7 +672,7 @@ def main(argv: list[str] | None = None) -> None:
                 continue
             print(f"{name}: running", flush=True)
             path = run_job(algo, args.env, seed, args.steps, args.out, args.tag, args.params, args.env_config,
-                           args.shaping, args.eval_freq, args.eval_episodes, args.final_episodes, args.device)
+                           args.shaping, args.eval_freq, args.eval_episodes, args.final_episodes, args.device, report=True)
             print(f"{name}: wrote {path}", flush=True)
 
 
