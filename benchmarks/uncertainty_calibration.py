@@ -12,7 +12,8 @@ D_E's holdout slots):
 * discrimination (ranking): Spearman correlation between σ² and the per-transition one-step error
   (the same for raw and calibrated: a global factor does not change a ranking), and for vector tasks
   between σ² at the start and the error after ``--k`` open-loop steps along the real actions
-  (target ≥ 0.5);
+  (target ≥ 0.5), and between σ² summed over those steps (at the predicted states, as the per-step
+  cut sees them) and that error;
 * the same magnitude and ranking where rollouts start: on D_E's continuing held-out rows, the factor
   fitted on one half of them (as a refit does on all) and measured on the other half;
 * k* (eq. 18) at those states with the policy's action, raw and calibrated (Fig. 9's shape:
@@ -187,9 +188,9 @@ class CalibrationProbe(BaseCallback):
                                           terminals=data.terminals).numpy()
         policy_actions = model._rollout_action(data.observations)
         raw_policy = self.sigma2(ensemble(data.observations, policy_actions), data.observations, policy_actions).numpy()
-        k_raw, k_error = self.kstep_errors(data, episodes, raw)
+        k_raw, k_accumulated, k_error = self.kstep_errors(data, episodes, raw)
         return {"raw": raw, "error": error, "raw_policy": raw_policy, "factor": np.full(len(raw), factor),
-                "k_raw": k_raw, "k_error": k_error, "terminal": data.terminals.numpy().astype(bool),
+                "k_raw": k_raw, "k_accumulated": k_accumulated, "k_error": k_error, "terminal": data.terminals.numpy().astype(bool),
                 **self.group_errors(prediction, data), **self.member_errors(prediction, data)}
 
     def sigma2(self, prediction, observations, actions: th.Tensor) -> th.Tensor:
@@ -245,6 +246,7 @@ class CalibrationProbe(BaseCallback):
             "ratio_raw": float(c["raw"].mean() / c["error"].mean()),
             "ratio_calibrated": float(calibrated.mean() / c["error"].mean()),
             "spearman_1step": spearman(c["raw"], c["error"]), "spearman_kstep": spearman(c["k_raw"], c["k_error"]),
+            "spearman_kstep_accumulated": spearman(c["k_accumulated"], c["k_error"]),
             "k_star_raw": k(c["raw_policy"]), "k_star_calibrated": k(c["factor"] * c["raw_policy"]),
             # terminal transitions (crashes) carry the reward's heavy tail: the error split by them
             "n_terminal": int(c["terminal"].sum()),
@@ -274,10 +276,11 @@ class CalibrationProbe(BaseCallback):
         return row
 
     @th.no_grad()
-    def kstep_errors(self, data: TransitionData, episodes: np.ndarray, raw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """σ² at each start and the error after k open-loop steps of the ensemble mean along the real
-        actions, in units of the states' std (vector states; empty for images)."""
-        empty = (np.zeros(0), np.zeros(0))
+    def kstep_errors(self, data: TransitionData, episodes: np.ndarray, raw: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """σ² at each start, σ² summed over the k open-loop steps of the ensemble mean along the real
+        actions (at the predicted states: what the per-step cut sees), and the error after those k steps,
+        in units of the states' std (vector states; empty for images)."""
+        empty = (np.zeros(0), np.zeros(0), np.zeros(0))
         ensemble = self.model.ensemble
         if isinstance(data.observations, dict) or len(episodes) <= self.k:
             return empty
@@ -285,12 +288,15 @@ class CalibrationProbe(BaseCallback):
         if len(starts) == 0:
             return empty
         obs = data.observations[starts]
+        accumulated = th.zeros(len(starts))
         for step in range(self.k):
-            mean = ensemble(obs, data.actions[starts + step]).normalized.mean(dim=0)
-            obs, _ = ensemble.decode(obs, mean)
+            actions = data.actions[starts + step]
+            prediction = ensemble(obs, actions)
+            accumulated += self.sigma2(prediction, obs, actions).cpu()
+            obs, _ = ensemble.decode(obs, prediction.normalized.mean(dim=0))
         std = data.observations.float().std(dim=0).clamp_min(1e-6)
         error = (((obs - data.next_observations[starts + self.k - 1].float()) / std) ** 2).mean(dim=-1).numpy()
-        return raw[starts], error
+        return raw[starts], accumulated.numpy(), error
 
 
 def _first(batched: Any) -> Any:
@@ -329,12 +335,12 @@ def main() -> None:
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({"task": args.task, "steps": args.steps, "seed": args.seed, "params": args.params,
                                "rows": probe.rows}, indent=1))
-    print(f"\n| {args.task} | step | fits | error | raw σ² | factor | σ²/error raw | σ²/error calibrated | Spearman 1-step | Spearman {args.k}-step | k* raw | k* calibrated "
+    print(f"\n| {args.task} | step | fits | error | raw σ² | factor | σ²/error raw | σ²/error calibrated | Spearman 1-step | Spearman {args.k}-step | Spearman {args.k}-step, summed σ² | k* raw | k* calibrated "
           "| D_E holdout: error | σ²/error calibrated | Spearman 1-step | per member: Spearman σ² | shared error (holdout) |")
     print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in probe.rows:
         print(f"| {r['label']} | {r['step']} | {r['fits']} | {r['error']:.3f} | {r['raw_sigma2']:.4f} | {r['factor']:.1f} "
-              f"| {r['ratio_raw']:.3f} | {r['ratio_calibrated']:.2f} | {r['spearman_1step']:.2f} | {r['spearman_kstep']:.2f} "
+              f"| {r['ratio_raw']:.3f} | {r['ratio_calibrated']:.2f} | {r['spearman_1step']:.2f} | {r['spearman_kstep']:.2f} | {r['spearman_kstep_accumulated']:.2f} "
               f"| {r['k_star_raw']:.2f} | {r['k_star_calibrated']:.2f} | {r.get('holdout_error', float('nan')):.3f} "
               f"| {r.get('ratio_calibrated_holdout', float('nan')):.2f} | {r.get('spearman_1step_holdout', float('nan')):.2f} "
               f"| {r['spearman_member_sigma2']:.2f} | {r['spearman_member_shared']:.2f} "
