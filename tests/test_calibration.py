@@ -9,7 +9,7 @@ import torch as th
 from gymnasium import spaces
 
 from sb3_uambrl import UAMBRLSAC
-from sb3_uambrl.models import VectorEnsembleModel
+from sb3_uambrl.models import TransitionData, VectorEnsembleModel
 from sb3_uambrl.uambrl.calibration import calibrate
 from sb3_uambrl.uambrl.truncation import adaptive_horizon
 from test_ensemble import _synthetic_data
@@ -50,6 +50,17 @@ def _horizons_after_fit(model: UAMBRLSAC, epochs: int, max_steps: int | None) ->
     model.fit_model()
     model.inject_rollouts()
     return model.last_rollouts["k_star"], model.last_rollouts["lengths"]
+
+
+def test_a_non_finite_holdout_row_does_not_poison_the_factor(monkeypatch):
+    from sb3_uambrl.uambrl import calibration
+
+    data = TransitionData(th.zeros(3, 2), th.zeros(3, 1), th.zeros(3, 2), th.zeros(3), th.zeros(3))
+    rows = {"sigma2": th.tensor([0.1, float("nan"), 0.3]), "error": th.tensor([0.4, 0.5, float("inf")])}
+    monkeypatch.setattr(calibration, "sigma2_and_error", lambda *args: (rows["sigma2"], rows["error"]))
+    assert calibrate(None, data, 1e-4) == pytest.approx((4.0, 0.4, 0.1))  # only row 0 is finite in both
+    rows.update(sigma2=th.full((3,), float("nan")))
+    assert calibrate(None, data, 1e-4).factor == calibration.MAX_FACTOR  # nothing to trust: k* = 0
 
 
 def test_truncation_shortens_rollouts_of_an_untrained_model_and_lengthens_them_once_trained(pendulum_data):

@@ -74,6 +74,26 @@ def test_features_pool_images_flatten_vectors_and_append_action_and_log_disagree
     assert th.allclose(features[:, -1], th.ones(4))  # log(e)
 
 
+def test_a_decoded_float_frame_gets_the_features_of_the_same_uint8_frame():
+    """Rollout steps after the first read the image model's decoded frames: float tensors valued 0..255."""
+    space = spaces.Dict({"image": spaces.Box(0, 255, (1, 64, 64), np.uint8), "physical": spaces.Box(-1, 1, (3,))})
+    model = ErrorModel(space, 1, pooled_size=8)
+    image = th.randint(0, 256, (4, 1, 64, 64), generator=th.Generator().manual_seed(0), dtype=th.uint8)
+    physical, actions, disagreement = th.zeros(4, 3), th.zeros(4, 1), th.ones(4)
+    features = model.features({"image": image, "physical": physical}, actions, disagreement)
+    decoded = model.features({"image": image.float(), "physical": physical}, actions, disagreement)
+    assert th.allclose(features, decoded) and float(features[:, :64].max()) <= 1.0
+
+
+def test_a_column_constant_on_the_fitted_rows_does_not_blow_up_a_small_change():
+    model = ErrorModel(BOX, 1)
+    features = th.cat([th.zeros(32, 1), th.randn(32, 3, generator=th.Generator().manual_seed(0))], dim=1)
+    model.normalizer.fit(features)
+    moved = features[:1].clone()
+    moved[0, 0] = 1.0 / 255.0  # a one-grey-level change where the fitted rows were all the same
+    assert float(model.normalizer.normalize(moved)[0, 0]) < 1.0
+
+
 def test_members_prediction_and_member_errors_are_each_members_own():
     model = VectorEnsembleModel(BOX, ACTION, ensemble_size=3, seed=0, hidden_sizes=(16,), learn_termination=False)
     data = _vector_data()

@@ -13,8 +13,8 @@ squared errors (in the units of :meth:`prediction_error`, the units of σ²) is 
 D_E's holdout rows are never fitted: they calibrate the magnitude (:mod:`sb3_uambrl.uambrl.calibration`),
 so only the error model's ranking matters.
 
-Features: the observation (images average-pooled to ``pooled_size`` squared, every other part
-flattened), the action, and log σ² of eq. (16); standardised on each refit's rows.
+Features: the observation (uint8 parts divided by 255, images average-pooled to ``pooled_size`` squared,
+every other part flattened), the action, and log σ² of eq. (16); standardised on each refit's rows.
 """
 
 from __future__ import annotations
@@ -33,6 +33,8 @@ from sb3_uambrl.models.uncertainty import bounded_log_variance
 
 #: floor inside the logs of the targets and of the disagreement feature
 LOG_FLOOR = 1e-10
+#: floor on each feature's std (features: pixels in [0, 1], actions in [-1, 1], log σ², the vector parts)
+FEATURE_MIN_STD = 1e-2
 #: ``error_model_kwargs`` of :class:`~sb3_uambrl.UAMBRLSAC`: the network, and how each refit trains it
 ERROR_MODEL_DEFAULTS: dict[str, Any] = {"hidden_sizes": (64, 64), "pooled_size": 16, "gradient_steps": 500,
                                         "batch_size": 256, "learning_rate": 1e-3, "max_rows": 2048}
@@ -95,10 +97,14 @@ class ErrorModel(nn.Module):
         self.keys = list(parts)
         self.pooled_size = pooled_size
         self.image_keys = {key for key, space in parts.items() if _is_image(space)}
+        # scaled by the space, not the tensor: the image model's decode gives float frames valued 0..255
+        self.uint8_keys = {key for key, space in parts.items() if space.dtype == np.uint8}
         sizes = [space.shape[0] * min(pooled_size, space.shape[1]) * min(pooled_size, space.shape[2]) if key in self.image_keys
                  else int(np.prod(space.shape)) for key, space in parts.items()]
         feature_dim = sum(sizes) + action_dim + 1  # + log sigma^2 of eq. (16)
-        self.normalizer = Normalizer(feature_dim)
+        # a column constant on the fitted rows (a static pooled patch) must not turn a rollout's
+        # one-grey-level change into hundreds of stds: its std is floored at 0.01
+        self.normalizer = Normalizer(feature_dim, min_std=FEATURE_MIN_STD)
         layers: list[nn.Module] = []
         for width_in, width_out in zip([feature_dim, *hidden_sizes], hidden_sizes):
             layers += [nn.Linear(width_in, width_out), nn.SiLU()]
@@ -109,10 +115,11 @@ class ErrorModel(nn.Module):
         columns = []
         for key in self.keys:
             value = observations if key is None else observations[key]
+            value = value.float() / 255.0 if key in self.uint8_keys else value.float()
             if key in self.image_keys:
                 size = (min(self.pooled_size, value.shape[-2]), min(self.pooled_size, value.shape[-1]))
-                value = F.adaptive_avg_pool2d(value.float() / 255.0 if value.dtype == th.uint8 else value.float(), size)
-            columns.append(value.reshape(len(value), -1).float())
+                value = F.adaptive_avg_pool2d(value, size)
+            columns.append(value.reshape(len(value), -1))
         columns += [actions.reshape(len(actions), -1).float(), th.log(disagreement.float().clamp_min(LOG_FLOOR)).unsqueeze(-1)]
         return th.cat(columns, dim=-1)
 

@@ -85,7 +85,8 @@ def sigma2_and_error(ensemble, data: TransitionData, member_variance: float, chu
 
 def calibrate(ensemble, data: TransitionData, member_variance: float, chunk_size: int = 256,
               error_model: ErrorModel | None = None) -> Calibration:
-    """Mean prediction error and mean σ² (eq. 16) of ``ensemble`` on ``data``, and their ratio.
+    """Mean prediction error and mean σ² (eq. 16, or the error model's) of ``ensemble`` on ``data``, and their
+    ratio, over the rows where both are finite (none: the largest factor, so no rollout starts).
 
     :param ensemble: an ensemble model (``forward``, ``uncertainty``, ``prediction_error``)
     :param data: held-out real transitions (the terminal ones are left out, module docstring)
@@ -98,7 +99,10 @@ def calibrate(ensemble, data: TransitionData, member_variance: float, chunk_size
     if 0 < len(continuing) < len(data):
         data = data.select(continuing)
     sigma2, errors = sigma2_and_error(ensemble, data, member_variance, chunk_size, error_model)
-    n = len(errors)
-    error, disagreement = float(errors.sum()) / max(n, 1), float(sigma2.sum()) / max(n, 1)
+    finite = th.isfinite(sigma2) & th.isfinite(errors)  # a diverged row must not poison the factor
+    if len(errors) and not bool(finite.any()):  # nothing finite to calibrate on: no rollout (k* = 0)
+        return Calibration(MAX_FACTOR, float("nan"), float("nan"))
+    n = int(finite.sum())
+    error, disagreement = float(errors[finite].sum()) / max(n, 1), float(sigma2[finite].sum()) / max(n, 1)
     factor = min(error / disagreement, MAX_FACTOR) if disagreement > 0 else (MAX_FACTOR if error > 0 else 1.0)
     return Calibration(factor, error, disagreement)
