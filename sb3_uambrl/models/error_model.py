@@ -10,7 +10,7 @@ Where the targets come from: bootstraps are persistent Poisson(1) counts
 (:mod:`~sb3_uambrl.models.ensemble_training`), so a row of D_E is left out (count 0) by about 37% of
 the members. Those members predict it as they would an unseen transition; the mean of their own
 squared errors (in the units of :meth:`prediction_error`, the units of σ²) is the row's target.
-D_E's holdout rows are never fitted: they calibrate the magnitude (:mod:`sb3_uambrl.uambrl.calibration`),
+D_E's holdout rows are not fitted (unless D_E holds no other row yet): they calibrate the magnitude (:mod:`sb3_uambrl.uambrl.calibration`),
 so only the error model's ranking matters.
 
 Features: the observation (uint8 parts divided by 255, images average-pooled to ``pooled_size`` squared,
@@ -76,7 +76,8 @@ def _is_image(space: spaces.Space) -> bool:
 
 
 class ErrorModel(nn.Module):
-    """Predicts log of the ensemble mean's squared error per transition (module docstring).
+    """Predicts the log squared error per transition: the mean of the out-of-bag members' own errors,
+    which the holdout calibration turns into the ensemble mean's error (module docstring).
 
     :param observation_space: the env's observation space (a Box, or a Dict of Boxes; 3-d Boxes are images)
     :param action_dim: size of the (flat) action
@@ -168,8 +169,9 @@ def out_of_bag_targets(ensemble, error_model: ErrorModel, data: TransitionData, 
         rows = th.as_tensor(left_out[start : start + chunk_size], device=data.rewards.device)
         batch = data.select(rows)
         prediction = ensemble(batch.observations, batch.actions)
-        out_of_bag = th.as_tensor(counts[left_out[start : start + chunk_size]] == 0, device=rows.device).float()
-        error = (member_errors(ensemble, prediction, batch) * out_of_bag).sum(dim=1) / out_of_bag.sum(dim=1)
+        out_of_bag = th.as_tensor(counts[left_out[start : start + chunk_size]] == 0, device=rows.device)
+        own = th.where(out_of_bag, member_errors(ensemble, prediction, batch), 0.0)  # an in-bag member's inf stays out
+        error = own.sum(dim=1) / out_of_bag.sum(dim=1)
         row_features = error_model.features(batch.observations, batch.actions, ensemble.uncertainty(prediction, member_variance))
         finite = th.isfinite(error) & th.isfinite(row_features).all(dim=1)  # a diverged member's row teaches nothing
         features.append(row_features[finite])

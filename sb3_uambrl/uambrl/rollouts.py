@@ -1,7 +1,7 @@
 """Virtual interaction with the ensemble (Table I, lines 7-12).
 
 A batch of rollouts starts from real states; at every step all members predict in one call,
-the uncertainty sigma^2 of eq. (16) is measured, and each rollout takes the next state from one
+the uncertainty sigma^2 (eq. 16, or the error model's prediction; calibrated) is measured, and each rollout takes the next state from one
 uniformly drawn member (Table I line 11), sampled around its mean with the fixed variance of
 eqs. (2-3). A rollout ends at its horizon k* (eq. 18, from the start state), at the first step
 whose sigma^2 exceeds the threshold (the conclusion's "truncates the prediction when encountering
@@ -198,7 +198,7 @@ def generate_rollouts(
             break
         actions = act(observations)
         prediction = model(observations, actions)
-        sigma2 = truncation.sigma2(model, prediction, noise_std, observations, actions)  # eq. (16), calibrated
+        sigma2 = truncation.sigma2(model, prediction, noise_std, observations, actions)  # eq. (16) or the error model, calibrated
         if step == 0:
             start_sigma2 = sigma2.cpu().numpy()
             start_horizons = truncation.start_horizons(sigma2)  # eq. (18)
