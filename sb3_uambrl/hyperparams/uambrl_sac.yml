@@ -50,7 +50,7 @@ uambrl/Urban-v0: &driving
   # 25 steps; not in the paper, and not tuned for learning
   # sigma^2 is calibrated to the holdout error (the default `uncertainty: calibrated`;
   # `uncertainty: disagreement` is the paper's raw eq. (16); `uncertainty: error_model` predicts the
-  # error itself and ranks held-out rows at 0.60-0.71 against 0.44-0.48, not yet run on this comparison). The decoder predicts the frame's change
+  # error itself and ranks held-out rows at 0.60-0.71 against 0.44-0.48, but reached SAC's level later on seeds 1-2: README). The decoder predicts the frame's change
   # (`residual_image`, ours): Table I's decoder (`-params model_kwargs:"dict(residual_image=False)"`)
   # keeps a squared error of 2.0-2.3 after 2-4 refits, so k* = 0 and no rollouts; the residual one's is
   # 4-7x lower (README "Uncertainty calibration")
