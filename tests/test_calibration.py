@@ -10,6 +10,7 @@ from gymnasium import spaces
 
 from sb3_uambrl import UAMBRLSAC
 from sb3_uambrl.models import TransitionData, VectorEnsembleModel
+from sb3_uambrl.uambrl import calibration
 from sb3_uambrl.uambrl.calibration import calibrate
 from sb3_uambrl.uambrl.truncation import adaptive_horizon
 from test_ensemble import _synthetic_data
@@ -53,8 +54,6 @@ def _horizons_after_fit(model: UAMBRLSAC, epochs: int, max_steps: int | None) ->
 
 
 def test_a_non_finite_holdout_row_does_not_poison_the_factor(monkeypatch):
-    from sb3_uambrl.uambrl import calibration
-
     data = TransitionData(th.zeros(3, 2), th.zeros(3, 1), th.zeros(3, 2), th.zeros(3), th.zeros(3))
     rows = {"sigma2": th.tensor([0.1, float("nan"), 0.3]), "error": th.tensor([0.4, 0.5, float("inf")])}
     monkeypatch.setattr(calibration, "sigma2_and_error", lambda *args: (rows["sigma2"], rows["error"]))

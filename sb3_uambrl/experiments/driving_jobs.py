@@ -192,10 +192,10 @@ def final_evaluation(model: BaseAlgorithm, episodes: int, env_kwargs: dict | Non
 class JobRecorder(BaseCallback):
     """Records training episodes, periodic evaluations and (UA-MBRL) model diagnostics."""
 
-    def __init__(self, env_id: str, eval_freq: int, eval_episodes: int, env_config: dict | None, report: str = "") -> None:
+    def __init__(self, env_id: str, eval_freq: int, eval_episodes: int, env_config: dict | None, job: str = "") -> None:
         super().__init__()
         self.env_id = env_id
-        self.report = report  # job name: print one progress line per evaluation ("" = silent)
+        self.job = job  # a job name: print one progress line per evaluation ("": silent)
         self.eval_freq = eval_freq
         self.eval_episodes = eval_episodes
         self.eval_env = gym.make(env_id, config=env_config or {})
@@ -251,17 +251,17 @@ class JobRecorder(BaseCallback):
                 "progress": float(np.mean([r["progress"] for r in runs])),
                 "objective": float(np.mean([r["objective"] for r in runs])),
             })
-            if self.report:
+            if self.job:
                 print(self.progress_line(), flush=True)
         return True
 
     def progress_line(self) -> str:
         """Where the job stands: episodes, smoothed training progress, the last evaluation and k* at the spawn state."""
         recent = [e["progress"] for e in self.episodes[-10:]]
-        line = (f"{self.report}: step {self.num_timesteps}/{self.model._total_timesteps}, {len(self.episodes)} episodes, "
+        line = (f"{self.job}: step {self.num_timesteps}/{self.model._total_timesteps}, {len(self.episodes)} episodes, "
                 f"progress (last 10) {np.mean(recent) if recent else float('nan'):.2f}, "
                 f"eval success {self.evals[-1]['success_rate']:.2f}")
-        spawn = [s["k_star"] for s in self.spawn if s["episode"] > len(self.episodes) - 10]
+        spawn = [s["k_star"] for s in self.spawn[-10:]]  # one per episode once the model is fitted
         return line + (f", k* at spawn (last 10) {np.mean(spawn):.1f}" if spawn else "")
 
 
