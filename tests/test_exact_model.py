@@ -47,6 +47,37 @@ def test_virtual_transitions_equal_the_real_envs(trained):
         observation = next_obs
 
 
+def test_frozen_image_keeps_the_start_frame_and_the_exact_physical_state(trained):
+    model = trained
+    below, novelty = _below_novelty(model._live_env())
+    novelty.training = False
+    start = {key: value[0] for key, value in model._last_obs.items()}
+    model.frozen_image = True
+    try:
+        frozen = model.simulate([copy.deepcopy((below, start))], np.array([4]))
+    finally:
+        model.frozen_image = False
+    exact = model.simulate([copy.deepcopy((below, start))], np.array([4]))
+    n = int(frozen["lengths"][0])
+    assert n >= 2
+    for t in range(n):
+        np.testing.assert_array_equal(frozen["obs"]["image"][t], start["image"])
+        np.testing.assert_array_equal(frozen["next_obs"]["image"][t], start["image"])
+    # the stochastic actor acts on other frames, so compare the first step, whose action both drew
+    # from the same start observation: the simulator's physical state does not depend on the frame
+    env = copy.deepcopy(below)
+    next_obs, _, terminated, _, _ = env.step(model.policy.unscale_action(frozen["actions"][0]))
+    np.testing.assert_array_equal(frozen["next_obs"]["physical"][0], next_obs["physical"])
+    assert frozen["dones"][0] == float(terminated)
+    last = int(exact["lengths"][0]) - 1
+    assert not np.array_equal(exact["next_obs"]["image"][last], start["image"])  # the real frame moves
+
+
+def test_frozen_image_needs_an_image_key():
+    with pytest.raises(ValueError, match="frozen_image needs a Dict observation"):
+        ExactModelUAMBRLSAC("MlpPolicy", "Pendulum-v1", frozen_image=True, **TINY)
+
+
 def test_rollouts_fill_the_model_buffer_at_k_base(trained):
     model = trained
     assert model.snapshots.seen == model.num_timesteps and len(model.snapshots.snapshots) == 30

@@ -19,6 +19,12 @@ updating it (its networks, memory and normaliser take ~40 MB, and they are what 
 use at this moment). So a virtual transition is exactly the transition the real env would produce
 from that state with that action, reward included.
 
+``frozen_image=True`` is the ablation that asks what the learned image model's error costs: every
+virtual observation keeps the rollout's start frame while the physical state, reward and termination
+stay the simulator's (the image model's held-out pixel error is about that of predicting no change:
+README "UA-MBRL vs SAC on scenario (a)"). The policy acts on, and D_M stores, the frozen frames, and the
+novelty term reads them, as it reads the learned model's predicted frames.
+
 This is a benchmark instrument (the ceiling of what virtual data can add at the same number of SAC
 updates, as ``benchmarks/pendulum_oracle.py`` is for Pendulum), not an algorithm: it needs the
 simulator, which a real car does not have.
@@ -91,10 +97,14 @@ class ExactModelUAMBRLSAC(UAMBRLSAC):
 
     :param snapshot_capacity: simulator copies kept as rollout starts (a reservoir over all real
         states; 2000 copies take ~50 MB on the driving scenarios)
+    :param frozen_image: keep every virtual observation's ``"image"`` at the rollout's start frame
+        (the physical state, reward and termination stay exact): what virtual data is worth when the
+        frames predict no change
     """
 
-    def __init__(self, *args: Any, snapshot_capacity: int = 2000, **kwargs: Any) -> None:
+    def __init__(self, *args: Any, snapshot_capacity: int = 2000, frozen_image: bool = False, **kwargs: Any) -> None:
         self.snapshot_capacity = snapshot_capacity
+        self.frozen_image = bool(frozen_image)
         super().__init__(*args, **kwargs)
         if self.env is not None:
             if self.n_envs != 1:
@@ -105,6 +115,9 @@ class ExactModelUAMBRLSAC(UAMBRLSAC):
                     raise ValueError(f"ExactModelUAMBRLSAC cannot snapshot through {type(wrapper).__name__}: "
                                      "the copies' observations would not be the buffer's")
                 wrapper = wrapper.venv
+        if self.frozen_image and not (isinstance(self.observation_space, gym.spaces.Dict) and "image" in self.observation_space.spaces):
+            raise ValueError("frozen_image needs a Dict observation with an 'image' key (the driving envs'), "
+                             f"got {self.observation_space}")
 
     def _setup_model(self) -> None:
         super()._setup_model()
@@ -153,6 +166,8 @@ class ExactModelUAMBRLSAC(UAMBRLSAC):
             still: list[int] = []
             for i, action in zip(active, actions):
                 next_obs, reward, terminated, truncated, _ = envs[i].step(self.policy.unscale_action(action))
+                if self.frozen_image:  # the frame predicts no change; the rest stays exact
+                    next_obs = {**next_obs, "image": observations[i]["image"]}
                 if novelty is not None:  # eq. (26) from the live wrapper, no update
                     reward = float(reward) + novelty.weight * novelty.bonus(novelty.novelty(next_obs))
                 rows["obs"].append(observations[i])
