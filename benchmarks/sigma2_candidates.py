@@ -93,7 +93,7 @@ def study(path: str, gradient_steps: int) -> dict:
         with th.no_grad():
             candidates = {"disagreement": m["sigma2"], "change": m["change"],
                           "knn": knn_distance(train["features"][:, :-1], m["features"][:, :-1]),
-                          "error_model": error_model(m["features"])}
+                          "error_model": error_model(m["features"])[:, 0]}
         row[f"{name}_n"] = len(m["error"])
         for candidate, values in candidates.items():
             row[f"{name}_{candidate}"] = spearman(values.numpy(), m["error"].numpy())

@@ -239,3 +239,88 @@ def test_a_non_finite_member_error_never_becomes_a_target_and_sigma2_stays_finit
         error_model.network[-1].bias.fill_(1e6)  # an exploding error model
         sigma2 = error_model.sigma2(data.observations, data.actions, th.ones(8))
     assert th.isfinite(sigma2).all() and float(sigma2.max()) <= np.exp(4.0) + 1e-3
+
+
+def test_a_k_step_error_model_fits_its_known_steps_and_its_first_output_is_sigma2():
+    generator = th.Generator().manual_seed(0)
+    x, actions = th.rand(1000, 2, generator=generator) * 2 - 1, th.zeros(1000, 1)
+    steps = th.arange(1, 4).float()
+    log_errors = x[:, :1] * steps - 3.0  # step k's log error: k * x0 - 3
+    log_errors[::2, 2] = float("nan")  # half the rows' episodes ended before step 3
+    th.manual_seed(0)
+    model = ErrorModel(BOX, 1, horizon=3)
+    features = model.features(x, actions, th.ones(1000))
+    loss = model.fit(th.optim.Adam(model.parameters(), lr=1e-3), features, log_errors, 1500, 256, np.random.default_rng(0))
+    assert np.isfinite(loss) and loss < 0.05
+    with th.no_grad():
+        step_sigma2 = model.step_sigma2(x, actions, th.ones(1000))
+        assert step_sigma2.shape == (1000, 3)
+        assert th.equal(model.sigma2(x, actions, th.ones(1000)), step_sigma2[:, 0])
+        assert float((step_sigma2.log() - th.nan_to_num(log_errors, nan=0.0))[1::2].abs().mean()) < 0.2
+    with pytest.raises(ValueError, match="horizon"):
+        ErrorModel(BOX, 1, horizon=0)
+
+
+def _agent_buffer(agent: UAMBRLSAC):
+    """(slots, counts) of D_E's continuing training rows, as fit_error_model reads them."""
+    data, slots = agent.real_transitions()
+    rows = np.flatnonzero(~agent._holdout_slots[slots] & (data.terminals.numpy().reshape(-1) < 0.5))
+    return slots[rows], agent._bootstrap_counts[slots][rows]
+
+
+def test_k_step_targets_are_the_left_out_members_open_loop_errors():
+    from sb3_uambrl.uambrl.multistep_error import open_loop_errors, out_of_bag_run_targets, real_runs
+
+    agent = _error_model_agent(error_model_kwargs={"horizon": 3})
+    agent.learn(400)
+    slots, counts = _agent_buffer(agent)
+    counts = np.ones_like(counts)
+    counts[:, 1] = 0  # member 1 alone left every row out
+    counts[:5] = 1  # and no member the first five
+    features, log_errors = out_of_bag_run_targets(agent.ensemble, agent.error_model, agent.replay_buffer, slots, counts,
+                                                  agent.model_noise_std**2, agent.model_rewards())
+    assert log_errors.shape == (len(slots) - 5, 3) and features.shape[0] == len(slots) - 5
+    runs = real_runs(agent.replay_buffer, slots[5:], 3, rewards=agent.model_rewards())
+    member_1 = th.zeros(len(slots) - 5, agent.ensemble_size)
+    member_1[:, 1] = 1.0
+    expected = open_loop_errors(agent.ensemble, runs, member_1)
+    assert th.allclose(log_errors, th.log(expected), equal_nan=True)
+    # step 1 of member 1's rollout is member 1's own one-step error
+    data = TransitionData(runs.observations, runs.actions[:, 0], runs.next_observations[:, 0], runs.rewards[:, 0], runs.terminals[:, 0])
+    with th.no_grad():
+        own = member_errors(agent.ensemble, agent.ensemble(data.observations, data.actions), data)[:, 1]
+    assert th.allclose(log_errors[:, 0], th.log(own))
+
+
+def test_a_k_step_error_model_sets_the_horizon_and_round_trips(tmp_path):
+    agent = _error_model_agent(error_model_kwargs={"gradient_steps": 50, "horizon": 3}, k_base=5)
+    agent.learn(400)
+    agent.model_epochs, agent.model_max_gradient_steps = 2, None
+    agent.fit_model()
+    factors = agent.step_uncertainty_calibration
+    assert len(factors) == 3 and all(np.isfinite(f) and f > 0 for f in factors)
+    assert agent._truncation.step_scales == tuple(factors) and agent._truncation.reads_step_errors
+    assert agent.logger.name_to_value["model/step_calibration_factor_3"] == factors[2]
+    data, slots = agent.real_transitions()
+    obs, actions = data.observations[:64], data.actions[:64]
+    with th.no_grad():
+        prediction = agent.ensemble(obs, actions)
+        step_sigma2 = agent._truncation.step_sigma2(agent.ensemble, prediction, agent.model_noise_std, obs, actions)
+        expected = th.as_tensor(factors) * agent.error_model.step_sigma2(obs, actions, agent.ensemble.uncertainty(prediction, 1e-4))
+        assert th.allclose(step_sigma2, expected)
+        horizons = agent._truncation.horizons_at(agent.ensemble, prediction, agent.model_noise_std, obs, actions, th.zeros(64))
+    threshold = agent._truncation.threshold
+    within = (step_sigma2 <= threshold).numpy()
+    assert horizons.max() <= 3 and (horizons == np.cumprod(within, axis=1).sum(axis=1)).all()  # at most K = 3 < k_base
+    agent.inject_rollouts()
+    assert agent.last_rollouts["k_star"].max() <= 3 and agent.last_rollouts["lengths"].max() <= 3
+    agent.save(tmp_path / "agent")
+    loaded = UAMBRLSAC.load(tmp_path / "agent")
+    assert loaded.error_model.horizon == 3 and loaded._truncation.step_scales == tuple(factors)
+    with th.no_grad():
+        assert th.equal(loaded._truncation.step_sigma2(loaded.ensemble, prediction, loaded.model_noise_std, obs, actions), step_sigma2)
+
+
+def test_a_k_step_error_model_needs_the_adaptive_horizon():
+    with pytest.raises(ValueError, match="rollout_horizon='adaptive'"):
+        _error_model_agent(error_model_kwargs={"horizon": 3}, rollout_horizon=3)

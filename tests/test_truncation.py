@@ -49,3 +49,11 @@ def test_eq18_clips_at_k_max_and_accepts_tensors():
     k_star = adaptive_horizon(th.tensor([0.0, 0.1]), k_base=12.0, omega=10.0, k_max=8)
     assert k_star.tolist() == [8, 8]
     assert k_star.dtype == np.int64
+
+
+def test_the_step_error_horizon_counts_the_leading_steps_within_the_budget():
+    from sb3_uambrl.uambrl.truncation import step_error_horizon
+
+    step_sigma2 = np.array([[0.1, 0.1, 0.3], [0.3, 0.1, 0.1], [0.1, np.nan, 0.1], [0.0, 0.0, 0.0]])
+    assert step_error_horizon(step_sigma2, threshold=0.2, k_cap=3).tolist() == [2, 0, 1, 3]
+    assert step_error_horizon(th.as_tensor(step_sigma2), threshold=0.2, k_cap=1).tolist() == [1, 0, 1, 1]

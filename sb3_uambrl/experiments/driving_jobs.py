@@ -223,7 +223,7 @@ class JobRecorder(BaseCallback):
             prediction = model.ensemble(tensor, action)
             raw = model.ensemble.uncertainty(prediction, model.model_noise_std**2)  # eq. (16)
             sigma2 = model._truncation.sigma2(model.ensemble, prediction, model.model_noise_std, tensor, action)  # what the rollouts use
-        k = int(model._truncation.start_horizons(sigma2)[0])
+        k = int(model._truncation.horizons_at(model.ensemble, prediction, model.model_noise_std, tensor, action, sigma2)[0])
         self.spawn.append({"step": self.num_timesteps, "episode": len(self.episodes), "k_star": k,
                            "sigma2": float(sigma2[0]), "raw_sigma2": float(raw[0])})
 

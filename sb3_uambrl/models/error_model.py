@@ -15,6 +15,15 @@ so only the error model's ranking matters.
 
 Features: the observation (uint8 parts divided by 255, images average-pooled to ``pooled_size`` squared,
 every other part flattened), the action, and log σ² of eq. (16); standardised on each refit's rows.
+
+With ``horizon`` K > 1 (ours, not the paper's) the network has K outputs, the log squared error of
+step k = 1..K of an open-loop rollout from the state along real actions: the out-of-bag members' mean
+is rolled along the run of D_E that starts at the row (:func:`~sb3_uambrl.uambrl.multistep_error.out_of_bag_run_targets`; a step the
+episode did not reach has no target). Eq. (18)'s horizon is then read from those K predictions
+(:class:`~sb3_uambrl.uambrl.rollouts.Truncation`): the one-step σ² ranks the k-step error poorly
+(Spearman −0.05 to 0.61 on Pendulum, README "An explicit error model"). Only the start state is out of
+the members' bootstraps; the later real rows of a run may be in them (a slightly optimistic target,
+which the per-step holdout calibration corrects in magnitude).
 """
 
 from __future__ import annotations
@@ -37,7 +46,7 @@ LOG_FLOOR = 1e-10
 FEATURE_MIN_STD = 1e-2
 #: ``error_model_kwargs`` of :class:`~sb3_uambrl.UAMBRLSAC`: the network, and how each refit trains it
 ERROR_MODEL_DEFAULTS: dict[str, Any] = {"hidden_sizes": (64, 64), "pooled_size": 16, "gradient_steps": 500,
-                                        "batch_size": 256, "learning_rate": 1e-3, "max_rows": 2048}
+                                        "batch_size": 256, "learning_rate": 1e-3, "max_rows": 2048, "horizon": 1}
 
 
 def error_model_settings(kwargs: dict[str, Any] | None) -> dict[str, Any]:
@@ -47,7 +56,7 @@ def error_model_settings(kwargs: dict[str, Any] | None) -> dict[str, Any]:
     if unknown:
         raise ValueError(f"unknown error_model_kwargs {unknown}; known: {sorted(ERROR_MODEL_DEFAULTS)}")
     settings = {**ERROR_MODEL_DEFAULTS, **kwargs}
-    for name in ("gradient_steps", "batch_size", "max_rows"):
+    for name in ("gradient_steps", "batch_size", "max_rows", "horizon"):
         value = settings[name]
         if not (isinstance(value, (int, np.integer)) and not isinstance(value, bool) and value >= 1):
             raise ValueError(f"error_model_kwargs[{name!r}] must be an int >= 1, got {value!r}")
@@ -83,10 +92,11 @@ class ErrorModel(nn.Module):
     :param action_dim: size of the (flat) action
     :param hidden_sizes: widths of the MLP's hidden layers
     :param pooled_size: images are average-pooled to ``pooled_size x pooled_size`` per channel
+    :param horizon: outputs, the log error of open-loop steps 1..horizon (module docstring)
     """
 
     def __init__(self, observation_space: spaces.Space, action_dim: int, hidden_sizes: tuple[int, ...] = (64, 64),
-                 pooled_size: int = 16) -> None:
+                 pooled_size: int = 16, horizon: int = 1) -> None:
         super().__init__()
         parts = dict(observation_space.spaces) if isinstance(observation_space, spaces.Dict) else {None: observation_space}
         if not all(isinstance(space, spaces.Box) for space in parts.values()):
@@ -95,6 +105,9 @@ class ErrorModel(nn.Module):
             raise ValueError(f"pooled_size must be an int >= 1, got {pooled_size!r}")
         if not (len(hidden_sizes) >= 1 and all(isinstance(h, int) and h >= 1 for h in hidden_sizes)):
             raise ValueError(f"hidden_sizes must be ints >= 1, got {hidden_sizes!r}")
+        if not (isinstance(horizon, int) and horizon >= 1):
+            raise ValueError(f"horizon must be an int >= 1, got {horizon!r}")
+        self.horizon = horizon
         self.keys = list(parts)
         self.pooled_size = pooled_size
         self.image_keys = {key for key, space in parts.items() if _is_image(space)}
@@ -109,7 +122,7 @@ class ErrorModel(nn.Module):
         layers: list[nn.Module] = []
         for width_in, width_out in zip([feature_dim, *hidden_sizes], hidden_sizes):
             layers += [nn.Linear(width_in, width_out), nn.SiLU()]
-        self.network = nn.Sequential(*layers, nn.Linear(hidden_sizes[-1], 1))
+        self.network = nn.Sequential(*layers, nn.Linear(hidden_sizes[-1], horizon))
 
     def features(self, observations: Any, actions: th.Tensor, disagreement: th.Tensor) -> th.Tensor:
         """``(B, feature_dim)``: pooled images, flattened vectors, the action and log σ² (eq. 16)."""
@@ -125,26 +138,35 @@ class ErrorModel(nn.Module):
         return th.cat(columns, dim=-1)
 
     def forward(self, features: th.Tensor) -> th.Tensor:
-        """Predicted log squared error ``(B,)`` from :meth:`features`, softly bounded to [-20, 4] (σ² up to
-        e⁴ ≈ 55 data variances: far past eq. (18)'s k* = 0, and ``exp`` cannot overflow)."""
-        return bounded_log_variance(self.network(self.normalizer.normalize(features)).squeeze(-1))
+        """Predicted log squared error ``(B, horizon)`` (steps 1..horizon) from :meth:`features`, softly bounded
+        to [-20, 4] (σ² up to e⁴ ≈ 55 data variances: far past eq. (18)'s k* = 0, and ``exp`` cannot overflow)."""
+        return bounded_log_variance(self.network(self.normalizer.normalize(features)))
 
     def sigma2(self, observations: Any, actions: th.Tensor, disagreement: th.Tensor) -> th.Tensor:
-        """The predicted squared error ``(B,)`` (uncalibrated)."""
+        """The predicted one-step squared error ``(B,)`` (uncalibrated)."""
+        return self.step_sigma2(observations, actions, disagreement)[:, 0]
+
+    def step_sigma2(self, observations: Any, actions: th.Tensor, disagreement: th.Tensor) -> th.Tensor:
+        """The predicted squared error of open-loop steps 1..horizon ``(B, horizon)`` (uncalibrated)."""
         return self(self.features(observations, actions, disagreement)).exp()
 
     def fit(self, optimizer: th.optim.Optimizer, features: th.Tensor, log_errors: th.Tensor, gradient_steps: int,
             batch_size: int, rng: np.random.Generator) -> float:
         """Refit the normaliser on ``features`` and take ``gradient_steps`` Adam steps of MSE on ``log_errors``
-        (warm-started: the network keeps what earlier refits learned).
+        (``(B,)`` or ``(B, horizon)``; a NaN is a step without a target and is left out), warm-started: the
+        network keeps what earlier refits learned.
 
         :return: the mean training loss of the last 10% of the steps
         """
         self.normalizer.fit(features)
+        log_errors = log_errors.reshape(len(log_errors), -1)
+        known = th.isfinite(log_errors)
+        log_errors = th.where(known, log_errors, 0.0)
         losses = []
         for _ in range(gradient_steps):
             rows = th.as_tensor(rng.integers(0, len(features), size=min(batch_size, len(features))), device=features.device)
-            loss = F.mse_loss(self(features[rows]), log_errors[rows])
+            squared = (self(features[rows]) - log_errors[rows]) ** 2
+            loss = squared[known[rows]].mean()
             optimizer.zero_grad()
             loss.backward()
             optimizer.step()
@@ -179,3 +201,4 @@ def out_of_bag_targets(ensemble, error_model: ErrorModel, data: TransitionData, 
     if not features:
         return data.rewards.new_zeros((0, error_model.normalizer.mean.shape[0])), data.rewards.new_zeros(0)
     return th.cat(features), th.cat(targets)
+

@@ -104,5 +104,9 @@ def calibrate(ensemble, data: TransitionData, member_variance: float, chunk_size
         return Calibration(MAX_FACTOR, float("nan"), float("nan"))
     n = int(finite.sum())
     error, disagreement = float(errors[finite].sum()) / max(n, 1), float(sigma2[finite].sum()) / max(n, 1)
-    factor = min(error / disagreement, MAX_FACTOR) if disagreement > 0 else (MAX_FACTOR if error > 0 else 1.0)
-    return Calibration(factor, error, disagreement)
+    return Calibration(calibration_factor(error, disagreement), error, disagreement)
+
+
+def calibration_factor(error: float, sigma2: float) -> float:
+    """Mean error / mean σ², at most :data:`MAX_FACTOR` (σ² = 0: the largest factor if there is an error)."""
+    return min(error / sigma2, MAX_FACTOR) if sigma2 > 0 else (MAX_FACTOR if error > 0 else 1.0)

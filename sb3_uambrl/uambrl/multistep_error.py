@@ -19,6 +19,8 @@ import torch as th
 from stable_baselines3.common.buffers import ReplayBuffer
 
 from sb3_uambrl.models.ensemble_training import select_rows
+from sb3_uambrl.models.error_model import LOG_FLOOR, ErrorModel
+from sb3_uambrl.uambrl.calibration import MAX_FACTOR, calibration_factor
 from sb3_uambrl.uambrl.rollouts import Truncation, clip_observations
 
 
@@ -30,17 +32,32 @@ class MultistepError(NamedTuple):
     kept: list[float]
 
 
+def run_rows(buffer: ReplayBuffer, starts: np.ndarray, envs: np.ndarray, length: int) -> tuple[np.ndarray, np.ndarray]:
+    """The buffer rows ``(m, length)`` of the runs that start at rows ``starts`` of env columns ``envs``,
+    and which of their steps are real continuations ``(m, length)``: step j is valid while no episode
+    ended in steps 0..j-1 and the run has not reached the write position (newest -> oldest)."""
+    rows = (np.asarray(starts)[:, None] + np.arange(length)) % buffer.buffer_size
+    if buffer.full:
+        age = (rows - buffer.pos) % buffer.buffer_size
+        valid = age >= age[:, :1]
+    else:
+        valid = np.asarray(starts)[:, None] + np.arange(length) < buffer.pos
+    ended = buffer.dones[rows, np.asarray(envs)[:, None]] > 0
+    valid[:, 1:] &= ~np.cumsum(ended[:, :-1], axis=1, dtype=bool)  # nothing after an episode end
+    valid &= np.cumprod(valid, axis=1, dtype=bool)
+    return rows, valid
+
+
 def sample_subtrajectories(buffer: ReplayBuffer, length: int, n: int, rng: np.random.Generator,
                            start_slots: np.ndarray | None = None, tries: int = 8) -> tuple[np.ndarray, np.ndarray] | None:
     """Rows ``(m, length)`` and env columns ``(m,)``, m <= n, of runs of ``length`` consecutive
     transitions of one episode in ``buffer`` (no episode end before the last row, no wrap past the
-    write position); ``start_slots`` (flat ``row * n_envs + env``) restricts the first transitions.
+    write position: :func:`run_rows`); ``start_slots`` (flat ``row * n_envs + env``) restricts the first transitions.
     Candidates are drawn at random (``tries`` rounds of ``4 n``), so the cost does not grow with the
     buffer. ``None`` if none was found."""
     n_rows = buffer.buffer_size if buffer.full else buffer.pos
     if n_rows < length:
         return None
-    offsets = np.arange(length)
     if start_slots is not None:
         start_slots = start_slots[start_slots < n_rows * buffer.n_envs]  # slots already written
         if len(start_slots) == 0:
@@ -52,13 +69,8 @@ def sample_subtrajectories(buffer: ReplayBuffer, length: int, n: int, rng: np.ra
             starts, envs = slots // buffer.n_envs, slots % buffer.n_envs
         else:
             starts, envs = rng.integers(n_rows, size=4 * n), rng.integers(buffer.n_envs, size=4 * n)
-        rows = (starts[:, None] + offsets) % buffer.buffer_size
-        if buffer.full:  # a run must not cross the write position (newest -> oldest)
-            age = (rows - buffer.pos) % buffer.buffer_size
-            ok = age[:, -1] >= age[:, 0]
-        else:
-            ok = starts + length <= n_rows
-        ok &= ~(buffer.dones[rows[:, :-1], envs[:, None]] > 0).any(axis=1)  # no episode end inside
+        rows, valid = run_rows(buffer, starts, envs, length)
+        ok = valid[:, -1]
         found_rows.append(rows[ok])
         found_envs.append(envs[ok])
         if sum(len(r) for r in found_rows) >= n:
@@ -69,10 +81,76 @@ def sample_subtrajectories(buffer: ReplayBuffer, length: int, n: int, rng: np.ra
     return rows[:n], envs[:n]
 
 
-def _gather(array, rows: np.ndarray, envs: np.ndarray, device) -> th.Tensor | dict[str, th.Tensor]:
+def gather(array, rows: np.ndarray, envs: np.ndarray, device) -> th.Tensor | dict[str, th.Tensor]:
+    """``array[rows, envs]`` of a buffer field (a dict of them for Dict observations) as tensors."""
     if isinstance(array, dict):
-        return {key: _gather(value, rows, envs, device) for key, value in array.items()}
+        return {key: gather(value, rows, envs, device) for key, value in array.items()}
     return th.as_tensor(array[rows, envs], device=device)
+
+
+def weighted_prediction(prediction, weights: th.Tensor):
+    """The prediction of the ``weights``-weighted mean member as a one-member prediction: ``weights``
+    ``(B, N)`` >= 0 with a positive sum per row; a zero-weight member's value (even a non-finite one)
+    does not enter."""
+    w = weights.T.float()
+    w = w / w.sum(dim=0, keepdim=True)
+
+    def mean(value: th.Tensor) -> th.Tensor:
+        shaped = w.reshape(*w.shape, *([1] * (value.dim() - 2)))
+        return th.where(shaped > 0, shaped * value, 0.0).sum(dim=0, keepdim=True)
+
+    return prediction._replace(**{name: mean(value) for name, value in prediction._asdict().items()
+                                  if isinstance(value, th.Tensor) and value.shape[:2] == w.shape})
+
+
+class RealRuns(NamedTuple):
+    """Runs of real transitions of D_E, ``m`` starts of up to ``K`` steps (:func:`real_runs`)."""
+
+    observations: th.Tensor | dict[str, th.Tensor]  # first states (m, ...)
+    actions: th.Tensor  # (m, K, action_dim)
+    next_observations: th.Tensor | dict[str, th.Tensor]  # (m, K, ...)
+    rewards: th.Tensor  # (m, K)
+    terminals: th.Tensor  # (m, K), time-limit ends excluded
+    valid: th.Tensor  # (m, K) bool: step k is a real continuation of the start
+
+
+def real_runs(buffer: ReplayBuffer, slots: np.ndarray, length: int, device: th.device | str = "cpu",
+              rewards: np.ndarray | None = None) -> RealRuns:
+    """The runs of ``length`` steps that start at the flat ``slots`` (``row * n_envs + env``) of ``buffer``
+    (:func:`run_rows`); ``rewards`` as in :func:`multistep_error`."""
+    starts, envs = np.asarray(slots) // buffer.n_envs, np.asarray(slots) % buffer.n_envs
+    rows, valid = run_rows(buffer, starts, envs, length)
+    columns = np.broadcast_to(envs[:, None], rows.shape)
+    terminals = buffer.dones[rows, columns] * (1.0 - buffer.timeouts[rows, columns])
+    return RealRuns(gather(buffer.observations, starts, envs, device), gather(buffer.actions, rows, columns, device).float(),
+                    gather(buffer.next_observations, rows, columns, device),
+                    gather(buffer.rewards if rewards is None else rewards, rows, columns, device).float(),
+                    th.as_tensor(terminals, device=device).float(), th.as_tensor(valid, device=device))
+
+
+@th.no_grad()
+def open_loop_errors(model, runs: RealRuns, weights: th.Tensor | None = None, observation_bounds=None) -> th.Tensor:
+    """The squared error ``(m, K)`` at each step of an open-loop rollout along each run's recorded actions
+    (in the units of sigma^2, :meth:`prediction_error`); NaN at steps that are not valid.
+
+    :param model: an ensemble model
+    :param runs: :func:`real_runs`
+    :param weights: ``(m, N)`` which members' mean the rollout follows per run (e.g. the members whose
+        bootstrap left the start out); default all, eq. (15)'s mean
+    :param observation_bounds: ``(low, high)`` that predicted states are clipped to, as in the rollouts
+    """
+    observations = runs.observations
+    errors = []
+    for step in range(runs.actions.shape[1]):
+        prediction = model(observations, runs.actions[:, step])
+        if weights is not None:
+            prediction = weighted_prediction(prediction, weights)
+        error = model.prediction_error(prediction, observations, select_rows(runs.next_observations, (slice(None), step)),
+                                       runs.rewards[:, step], terminals=runs.terminals[:, step])
+        errors.append(th.where(runs.valid[:, step], error, th.nan))
+        observations, _ = model.decode(observations, prediction.normalized.mean(dim=0))
+        observations = clip_observations(observations, observation_bounds)
+    return th.stack(errors, dim=1)
 
 
 @th.no_grad()
@@ -100,25 +178,76 @@ def multistep_error(model, buffer: ReplayBuffer, truncation: Truncation, noise_s
     if sample is None:
         return None
     rows, envs = sample
-    columns = np.broadcast_to(envs[:, None], rows.shape)
-    observations = _gather(buffer.observations, rows[:, 0], envs, device)
-    actions = _gather(buffer.actions, rows, columns, device).float()
-    next_observations = _gather(buffer.next_observations, rows, columns, device)
-    rewards = _gather(buffer.rewards if rewards is None else rewards, rows, columns, device).float()
-    terminals = th.as_tensor(buffer.dones[rows, columns] * (1.0 - buffer.timeouts[rows, columns]), device=device)
+    runs = real_runs(buffer, rows[:, 0] * buffer.n_envs + envs, length, device, rewards)
+    observations = runs.observations
     alive = th.ones(len(envs), dtype=th.bool, device=device)
     errors, kept = [], []
     for step in range(length):
-        prediction = model(observations, actions[:, step])
-        sigma2 = truncation.sigma2(model, prediction, noise_std, observations, actions[:, step])
+        prediction = model(observations, runs.actions[:, step])
+        sigma2 = truncation.sigma2(model, prediction, noise_std, observations, runs.actions[:, step])
         if step == 0:
-            horizons = th.as_tensor(truncation.start_horizons(sigma2), device=device)
+            horizons = th.as_tensor(truncation.horizons_at(model, prediction, noise_std, observations, runs.actions[:, step], sigma2),
+                                    device=device)
         alive &= (step < horizons) & (sigma2 <= truncation.threshold) & th.isfinite(sigma2)
-        error = model.prediction_error(prediction, observations, select_rows(next_observations, (slice(None), step)), rewards[:, step],
-                                       terminals=terminals[:, step])
+        error = model.prediction_error(prediction, observations, select_rows(runs.next_observations, (slice(None), step)),
+                                       runs.rewards[:, step], terminals=runs.terminals[:, step])
         alive &= th.isfinite(error)  # a non-finite prediction is dropped, as in the rollouts
         kept.append(float(alive.float().mean()))
         errors.append(float(error[alive].mean()) if bool(alive.any()) else float("nan"))
         observations, _ = model.decode(observations, prediction.normalized.mean(dim=0))  # eq. (15): the mean
         observations = clip_observations(observations, observation_bounds)
     return MultistepError(errors, kept)
+
+
+@th.no_grad()
+def out_of_bag_run_targets(ensemble, error_model: ErrorModel, buffer: ReplayBuffer, slots: np.ndarray, counts: np.ndarray, member_variance: float,
+                           rewards: np.ndarray | None = None, observation_bounds=None, chunk_size: int = 256) -> tuple[th.Tensor, th.Tensor]:
+    """Features and log targets ``(m, horizon)`` of the error model's k-step outputs
+    (:mod:`sb3_uambrl.models.error_model`) on the runs of D_E that start at ``slots``:
+    the error of each open-loop step of the mean of the members that left the start out; NaN where the
+    episode ended before the step.
+
+    :param buffer: D_E (an SB3 replay buffer)
+    :param slots: flat slots (``row * n_envs + env``) of continuing training rows
+    :param counts: ``(len(slots), N)`` their bootstrap counts
+    :param member_variance: the members' fixed variance of eq. (16) (the disagreement feature)
+    :param rewards: the model's reward targets shaped like ``buffer.rewards`` (default ``buffer.rewards``)
+    :param observation_bounds: ``(low, high)`` predicted states are clipped to, as in the rollouts
+    :return: ``(features, log errors)``, one row per start with a count-0 member and a finite first step
+    """
+    left_out = np.flatnonzero((counts == 0).any(axis=1))
+    device = error_model.normalizer.mean.device
+    features, targets = [], []
+    for start in range(0, len(left_out), chunk_size):
+        chosen = left_out[start : start + chunk_size]
+        runs = real_runs(buffer, slots[chosen], error_model.horizon, device, rewards)
+        weights = th.as_tensor(counts[chosen] == 0, device=device).float()
+        errors = open_loop_errors(ensemble, runs, weights, observation_bounds)
+        prediction = ensemble(runs.observations, runs.actions[:, 0])
+        row_features = error_model.features(runs.observations, runs.actions[:, 0], ensemble.uncertainty(prediction, member_variance))
+        finite = th.isfinite(errors[:, 0]) & th.isfinite(row_features).all(dim=1)
+        features.append(row_features[finite])
+        targets.append(th.where(th.isfinite(errors[finite]), th.log(errors[finite].clamp_min(LOG_FLOOR)), th.nan))
+    if not features:
+        return th.zeros((0, error_model.normalizer.mean.shape[0]), device=device), th.zeros((0, error_model.horizon), device=device)
+    return th.cat(features), th.cat(targets)
+
+
+@th.no_grad()
+def step_calibration(ensemble, error_model: ErrorModel, runs: RealRuns, member_variance: float,
+                     observation_bounds=None) -> list[float]:
+    """The calibration factor of each of the k-step error model's outputs: over the ``runs`` (held-out
+    starts of D_E) that reach step k with finite values, the mean error of eq. (15)'s mean rolled
+    open-loop along the real actions / the mean predicted error of step k at the start
+    (:func:`~sb3_uambrl.uambrl.calibration.calibrate`, per step); no such run: the largest factor."""
+    errors = open_loop_errors(ensemble, runs, None, observation_bounds)
+    prediction = ensemble(runs.observations, runs.actions[:, 0])
+    predicted = error_model.step_sigma2(runs.observations, runs.actions[:, 0], ensemble.uncertainty(prediction, member_variance))
+    factors = []
+    for step in range(error_model.horizon):
+        finite = th.isfinite(errors[:, step]) & th.isfinite(predicted[:, step])
+        if not bool(finite.any()):
+            factors.append(MAX_FACTOR)
+            continue
+        factors.append(calibration_factor(float(errors[finite, step].mean()), float(predicted[finite, step].mean())))
+    return factors

@@ -20,7 +20,7 @@ import torch as th
 
 from sb3_uambrl.models.ensemble_training import select_rows
 from sb3_uambrl.uambrl.calibration import uncalibrated_sigma2
-from sb3_uambrl.uambrl.truncation import adaptive_horizon
+from sb3_uambrl.uambrl.truncation import adaptive_horizon, step_error_horizon
 
 if TYPE_CHECKING:
     from sb3_uambrl.models.error_model import ErrorModel
@@ -43,6 +43,10 @@ class Truncation:
         threshold (1: the paper's raw disagreement; see :mod:`sb3_uambrl.uambrl.calibration`)
     :param error_model: an :class:`~sb3_uambrl.models.error_model.ErrorModel` whose predicted error
         replaces eq. (16)'s disagreement (``uncertainty="error_model"``), or ``None``
+    :param step_scales: with an error model of ``horizon`` K > 1, the calibration factor of each of its
+        K open-loop steps; the adaptive horizon is then the number of leading steps whose calibrated
+        predicted error stays within ``threshold``, at most min(K, ``k_max``, round(``k_base``)), in place
+        of eq. (18)'s linear rule (ours; :func:`~sb3_uambrl.uambrl.truncation.step_error_horizon`)
     """
 
     horizon: str | int
@@ -52,6 +56,7 @@ class Truncation:
     threshold: float
     scale: float = 1.0
     error_model: ErrorModel | None = None
+    step_scales: tuple[float, ...] | None = None
 
     def sigma2(self, model, prediction, noise_std: float, observations: Any, actions: th.Tensor) -> th.Tensor:
         """The sigma^2 the rule acts on: eq. (16) with the members' fixed variance (their learned ones
@@ -62,10 +67,31 @@ class Truncation:
     def max_steps(self) -> int:
         return self.k_max if self.horizon == "adaptive" else int(self.horizon)
 
-    def start_horizons(self, sigma2: th.Tensor) -> np.ndarray:
+    @property
+    def reads_step_errors(self) -> bool:
+        """Whether the adaptive horizon comes from a k-step error model's predictions (``step_scales``)."""
+        return self.horizon == "adaptive" and self.error_model is not None and self.error_model.horizon > 1
+
+    def step_sigma2(self, model, prediction, noise_std: float, observations: Any, actions: th.Tensor) -> th.Tensor:
+        """``(B, K)``: the k-step error model's predicted error of open-loop steps 1..K, each times its factor."""
+        disagreement = model.uncertainty(prediction, noise_std**2)
+        scales = self.step_scales or (self.scale,) * self.error_model.horizon
+        return th.as_tensor(scales, device=actions.device) * self.error_model.step_sigma2(observations, actions, disagreement)
+
+    def start_horizons(self, sigma2: th.Tensor, step_sigma2: th.Tensor | None = None) -> np.ndarray:
+        """k* per start state: eq. (18) from ``sigma2``, from ``step_sigma2`` where the rule reads step
+        errors (:attr:`reads_step_errors`), or the fixed horizon."""
         if self.horizon == "adaptive":
+            if step_sigma2 is not None:
+                k_cap = min(step_sigma2.shape[1], self.k_max, int(np.floor(self.k_base + 0.5)))
+                return step_error_horizon(step_sigma2, self.threshold, k_cap)
             return adaptive_horizon(sigma2, self.k_base, self.omega, self.k_max)
         return np.full(len(sigma2), int(self.horizon), dtype=np.int64)
+
+    def horizons_at(self, model, prediction, noise_std: float, observations: Any, actions: th.Tensor, sigma2: th.Tensor) -> np.ndarray:
+        """k* at start states from their prediction and their ``sigma2`` (:meth:`sigma2`)."""
+        steps = self.step_sigma2(model, prediction, noise_std, observations, actions) if self.reads_step_errors else None
+        return self.start_horizons(sigma2, steps)
 
 
 class Rollouts(NamedTuple):
@@ -201,7 +227,7 @@ def generate_rollouts(
         sigma2 = truncation.sigma2(model, prediction, noise_std, observations, actions)  # eq. (16) or the error model, calibrated
         if step == 0:
             start_sigma2 = sigma2.cpu().numpy()
-            start_horizons = truncation.start_horizons(sigma2)  # eq. (18)
+            start_horizons = truncation.horizons_at(model, prediction, noise_std, observations, actions, sigma2)  # eq. (18)
             horizons = th.as_tensor(start_horizons, device=device)
         # a non-finite sigma^2 (eq. 18 then gives k* = 0) is dropped below and counted as non-finite
         alive = (step < horizons) | ~th.isfinite(sigma2)

@@ -32,7 +32,7 @@ from sb3_uambrl.models.image_ensemble import ImageEnsembleModel
 from sb3_uambrl.models.vector_ensemble import VectorEnsembleModel
 from sb3_uambrl.uambrl.calibration import Calibration, calibrate
 from sb3_uambrl.uambrl.mixed_sampler import MIXING_RULES, MixedSampler
-from sb3_uambrl.uambrl.multistep_error import MultistepError, multistep_error
+from sb3_uambrl.uambrl.multistep_error import MultistepError, multistep_error, out_of_bag_run_targets, real_runs, step_calibration
 from sb3_uambrl.uambrl.model_buffer import DictModelReplayBuffer, ModelReplayBuffer, to_numpy
 from sb3_uambrl.uambrl.policies import PaperCnnPolicy
 from sb3_uambrl.uambrl.rollouts import TerminationFn, Truncation, finite_rows, generate_rollouts
@@ -268,8 +268,11 @@ class UAMBRLSAC(SAC):
         (:mod:`sb3_uambrl.models.error_model`)
     :param error_model_kwargs: with ``uncertainty="error_model"``: ``hidden_sizes``, ``pooled_size`` (images
         are average-pooled to it), and per refit ``gradient_steps``, ``batch_size``, ``learning_rate`` and
-        ``max_rows`` (training rows of D_E whose out-of-bag errors it fits); defaults in
-        :data:`~sb3_uambrl.models.error_model.ERROR_MODEL_DEFAULTS`
+        ``max_rows`` (training rows of D_E whose out-of-bag errors it fits); ``horizon`` K > 1 (ours) predicts
+        the error of each of K open-loop steps and sets k* to the number of leading steps whose calibrated
+        predicted error stays within the per-step threshold, at most min(K, ``k_max``, round(``k_base``)), in
+        place of eq. (18)'s linear rule (each step calibrated on D_E's held-out runs; README "A k-step error
+        model"); defaults in :data:`~sb3_uambrl.models.error_model.ERROR_MODEL_DEFAULTS`
     :param n_rollouts: rollouts M started per injection, from states sampled from D_E (Table I line 7)
     :param rollout_freq: inject M rollouts every this many env steps (after the first model fit)
     :param real_ratio: fraction of each SAC mini-batch drawn from D_E; the rest comes from D_M (line 13).
@@ -367,6 +370,9 @@ class UAMBRLSAC(SAC):
         error_model_settings(error_model_kwargs)
         if error_model_kwargs and uncertainty != "error_model":
             raise ValueError(f"error_model_kwargs apply only with uncertainty='error_model', got uncertainty={uncertainty!r}")
+        if error_model_settings(error_model_kwargs)["horizon"] > 1 and rollout_horizon != "adaptive":
+            raise ValueError("error_model_kwargs['horizon'] > 1 sets the adaptive horizon from k-step errors; it needs "
+                             f"rollout_horizon='adaptive', got {rollout_horizon!r}")
         if mixing not in MIXING_RULES:
             raise ValueError(f"mixing must be one of {MIXING_RULES} (how batches split between D_E and D_M), got {mixing!r}")
         if optimize_memory_usage:
@@ -431,6 +437,8 @@ class UAMBRLSAC(SAC):
         self.error_model_kwargs = error_model_kwargs or {}
         #: factor applied to sigma^2 (holdout error / holdout disagreement at the last refit; 1 for "disagreement")
         self.uncertainty_calibration = 1.0
+        #: with a k-step error model (error_model_kwargs horizon K > 1): the factor of each of its K steps
+        self.step_uncertainty_calibration: list[float] | None = None
         self.n_rollouts = n_rollouts
         self.rollout_freq = rollout_freq
         self.real_ratio = real_ratio
@@ -503,7 +511,8 @@ class UAMBRLSAC(SAC):
             adaptive = self.rollout_horizon == "adaptive" and self.omega > 0
             threshold = max(self.k_base - 0.5, 0.0) / self.omega if adaptive else math.inf
         self._truncation = Truncation(
-            self.rollout_horizon, self.k_base, self.omega, self.k_max, threshold, self.uncertainty_calibration, self.error_model
+            self.rollout_horizon, self.k_base, self.omega, self.k_max, threshold, self.uncertainty_calibration, self.error_model,
+            None if self.step_uncertainty_calibration is None else tuple(self.step_uncertainty_calibration),
         )
         self._observation_bounds = self._bounds(self.observation_space)
         self._mixing_rng = np.random.default_rng(self._model_seed + 1)  # binomial splits of "proportional" mixing
@@ -529,7 +538,7 @@ class UAMBRLSAC(SAC):
         with th.random.fork_rng(devices=[]):
             th.manual_seed(self._model_seed + 2)
             self.error_model = ErrorModel(self.observation_space, get_action_dim(self.action_space), settings["hidden_sizes"],
-                                          settings["pooled_size"]).to(self.device)
+                                          settings["pooled_size"], settings["horizon"]).to(self.device)
         self.error_model.eval()
         self.error_model_optimizer = th.optim.Adam(self.error_model.parameters(), lr=settings["learning_rate"])
 
@@ -704,8 +713,13 @@ class UAMBRLSAC(SAC):
         if len(rows) == 0:  # no continuing training row yet: every training row (or every row, as the fit does)
             rows = np.flatnonzero(training) if training.any() else np.arange(len(slots))
         rows = rng.permutation(rows)[: settings["max_rows"]]
-        features, log_errors = out_of_bag_targets(self.ensemble, self.error_model, data.select(th.as_tensor(rows, device=self.device)),
-                                                  self._bootstrap_counts[slots][rows], self.model_noise_std**2)
+        if self.error_model.horizon > 1:  # k-step targets along the runs of D_E that start at these rows
+            features, log_errors = out_of_bag_run_targets(self.ensemble, self.error_model, self.replay_buffer, slots[rows],
+                                                          self._bootstrap_counts[slots][rows], self.model_noise_std**2,
+                                                          self.model_rewards(), self._observation_bounds)
+        else:
+            features, log_errors = out_of_bag_targets(self.ensemble, self.error_model, data.select(th.as_tensor(rows, device=self.device)),
+                                                      self._bootstrap_counts[slots][rows], self.model_noise_std**2)
         self.logger.record("model/error_model_rows", len(log_errors))
         if len(log_errors) == 0:  # no member left any of these rows out (tiny D_E): the model stays as it is
             return
@@ -728,6 +742,15 @@ class UAMBRLSAC(SAC):
         if self.uncertainty != "disagreement":
             self.uncertainty_calibration = calibration.factor
             self._truncation = dataclasses.replace(self._truncation, scale=calibration.factor)
+        if self.error_model is not None and self.error_model.horizon > 1:  # a factor per open-loop step
+            continuing = rows[data.terminals.cpu().numpy().reshape(-1)[rows] < 0.5]
+            runs = real_runs(self.replay_buffer, slots[continuing if len(continuing) else rows], self.error_model.horizon,
+                             self.device, self.model_rewards())
+            self.step_uncertainty_calibration = step_calibration(self.ensemble, self.error_model, runs, self.model_noise_std**2,
+                                                                 self._observation_bounds)
+            self._truncation = dataclasses.replace(self._truncation, step_scales=tuple(self.step_uncertainty_calibration))
+            for k, factor in enumerate(self.step_uncertainty_calibration, start=1):
+                self.logger.record(f"model/step_calibration_factor_{k}", factor)
         return calibration
 
     def model_gradient_step_cap(self) -> int | None:
