@@ -188,9 +188,12 @@ class CalibrationProbe(BaseCallback):
                                           terminals=data.terminals).numpy()
         policy_actions = model._rollout_action(data.observations)
         raw_policy = self.sigma2(ensemble(data.observations, policy_actions), data.observations, policy_actions).numpy()
-        k_raw, k_accumulated, k_error = self.kstep_errors(data, episodes, raw)
-        return {"raw": raw, "error": error, "raw_policy": raw_policy, "factor": np.full(len(raw), factor),
-                "k_raw": k_raw, "k_accumulated": k_accumulated, "k_error": k_error, "terminal": data.terminals.numpy().astype(bool),
+        k_agent = model._truncation.horizons_at(ensemble, ensemble(data.observations, policy_actions), model.model_noise_std,
+                                                data.observations, policy_actions, th.as_tensor(factor * raw_policy))
+        k_raw, k_accumulated, k_head, k_error = self.kstep_errors(data, episodes, raw)
+        return {"raw": raw, "error": error, "raw_policy": raw_policy, "factor": np.full(len(raw), factor), "k_agent": k_agent,
+                "k_raw": k_raw, "k_accumulated": k_accumulated, "k_head": k_head, "k_error": k_error,
+                "terminal": data.terminals.numpy().astype(bool),
                 **self.group_errors(prediction, data), **self.member_errors(prediction, data)}
 
     def sigma2(self, prediction, observations, actions: th.Tensor) -> th.Tensor:
@@ -247,7 +250,10 @@ class CalibrationProbe(BaseCallback):
             "ratio_calibrated": float(calibrated.mean() / c["error"].mean()),
             "spearman_1step": spearman(c["raw"], c["error"]), "spearman_kstep": spearman(c["k_raw"], c["k_error"]),
             "spearman_kstep_accumulated": spearman(c["k_accumulated"], c["k_error"]),
+            # a k-step error model's own prediction of the k-step error at the start (error_model_kwargs horizon >= k)
+            "spearman_kstep_head": spearman(c["k_head"], c["k_error"]) if np.isfinite(c["k_head"]).all() else float("nan"),
             "k_star_raw": k(c["raw_policy"]), "k_star_calibrated": k(c["factor"] * c["raw_policy"]),
+            "k_star_agent": float(c["k_agent"].mean()),  # the agent's own rule (eq. 18, or the k-step error model's)
             # terminal transitions (crashes) carry the reward's heavy tail: the error split by them
             "n_terminal": int(c["terminal"].sum()),
             "error_terminal": float(c["error"][c["terminal"]].mean()) if c["terminal"].any() else float("nan"),
@@ -276,11 +282,13 @@ class CalibrationProbe(BaseCallback):
         return row
 
     @th.no_grad()
-    def kstep_errors(self, data: TransitionData, episodes: np.ndarray, raw: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def kstep_errors(self, data: TransitionData, episodes: np.ndarray,
+                     raw: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """σ² at each start, σ² summed over the k open-loop steps of the ensemble mean along the real
-        actions (at the predicted states: what the per-step cut sees), and the error after those k steps,
-        in units of the states' std (vector states; empty for images)."""
-        empty = (np.zeros(0), np.zeros(0), np.zeros(0))
+        actions (at the predicted states: what the per-step cut sees), a k-step error model's predicted
+        error of step k at the start (NaN without one), and the error after those k steps, in units of the
+        states' std (vector states; empty for images)."""
+        empty = (np.zeros(0), np.zeros(0), np.zeros(0), np.zeros(0))
         ensemble = self.model.ensemble
         if isinstance(data.observations, dict) or len(episodes) <= self.k:
             return empty
@@ -288,6 +296,12 @@ class CalibrationProbe(BaseCallback):
         if len(starts) == 0:
             return empty
         obs = data.observations[starts]
+        head = np.full(len(starts), np.nan)
+        error_model = self.model.error_model
+        if error_model is not None and error_model.horizon >= self.k:
+            prediction = ensemble(obs, data.actions[starts])
+            disagreement = ensemble.uncertainty(prediction, self.model.model_noise_std**2)
+            head = error_model.step_sigma2(obs, data.actions[starts], disagreement)[:, self.k - 1].numpy()
         accumulated = th.zeros(len(starts))
         for step in range(self.k):
             actions = data.actions[starts + step]
@@ -296,7 +310,7 @@ class CalibrationProbe(BaseCallback):
             obs, _ = ensemble.decode(obs, prediction.normalized.mean(dim=0))
         std = data.observations.float().std(dim=0).clamp_min(1e-6)
         error = (((obs - data.next_observations[starts + self.k - 1].float()) / std) ** 2).mean(dim=-1).numpy()
-        return raw[starts], accumulated.numpy(), error
+        return raw[starts], accumulated.numpy(), head, error
 
 
 def _first(batched: Any) -> Any:
@@ -335,13 +349,13 @@ def main() -> None:
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({"task": args.task, "steps": args.steps, "seed": args.seed, "params": args.params,
                                "rows": probe.rows}, indent=1))
-    print(f"\n| {args.task} | step | fits | error | raw σ² | factor | σ²/error raw | σ²/error calibrated | Spearman 1-step | Spearman {args.k}-step | Spearman {args.k}-step, summed σ² | k* raw | k* calibrated "
+    print(f"\n| {args.task} | step | fits | error | raw σ² | factor | σ²/error raw | σ²/error calibrated | Spearman 1-step | Spearman {args.k}-step | Spearman {args.k}-step, summed σ² | Spearman {args.k}-step, k-step head | k* raw | k* calibrated | k* agent "
           "| D_E holdout: error | σ²/error calibrated | Spearman 1-step | per member: Spearman σ² | shared error (holdout) |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in probe.rows:
         print(f"| {r['label']} | {r['step']} | {r['fits']} | {r['error']:.3f} | {r['raw_sigma2']:.4f} | {r['factor']:.1f} "
               f"| {r['ratio_raw']:.3f} | {r['ratio_calibrated']:.2f} | {r['spearman_1step']:.2f} | {r['spearman_kstep']:.2f} | {r['spearman_kstep_accumulated']:.2f} "
-              f"| {r['k_star_raw']:.2f} | {r['k_star_calibrated']:.2f} | {r.get('holdout_error', float('nan')):.3f} "
+              f"| {r.get('spearman_kstep_head', float('nan')):.2f} | {r['k_star_raw']:.2f} | {r['k_star_calibrated']:.2f} | {r.get('k_star_agent', float('nan')):.2f} | {r.get('holdout_error', float('nan')):.3f} "
               f"| {r.get('ratio_calibrated_holdout', float('nan')):.2f} | {r.get('spearman_1step_holdout', float('nan')):.2f} "
               f"| {r['spearman_member_sigma2']:.2f} | {r['spearman_member_shared']:.2f} "
               f"({r.get('spearman_member_shared_holdout', float('nan')):.2f}) |")
