@@ -57,7 +57,8 @@ def test_smoke_jobs_write_complete_result_files(smoke_results):
         assert result["cpu_s"]["train_total"] > result["cpu_s"]["sac_updates"] > 0
         assert result["hyperparams"]["gamma"] == 0.97  # the shipped YAML entry
     model = json.loads(paths["uambrl_sac"].read_text())["model"]
-    assert model["refits"] and {"holdout_image_mse", "holdout_state_mse", "holdout_reward_mse", "sigma2"} <= set(model["refits"][0])
+    assert model["refits"] and {"holdout_image_mse", "holdout_image_mse_no_change", "holdout_state_mse", "holdout_reward_mse",
+                                "sigma2"} <= set(model["refits"][0])
     assert model["injections"] and sum(model["injections"][0]["k_star_counts"]) == 8
     assert json.loads(paths["sac"].read_text())["model"]["refits"] == []
 

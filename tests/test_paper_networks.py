@@ -268,6 +268,15 @@ def test_residual_image_starts_from_the_current_frame(urban):
     assert errors[True] < 0.25 * errors[False]
 
 
+def test_the_no_change_baseline_is_the_pixel_mse_of_the_current_frame(urban):
+    model = ImageEnsembleModel(urban.observation_space, urban.action_space, ensemble_size=2)
+    data = moving_block_data(n=8)
+    expected = ((data.observations["image"].float() - data.next_observations["image"].float()) / 255.0).pow(2).flatten(1).mean(dim=1)
+    assert float(expected.min()) > 0  # the block moves
+    assert th.allclose(model.no_change_image_mse(data.observations, data.next_observations), expected)
+    assert float(model.no_change_image_mse(data.observations, data.observations).abs().max()) == 0.0
+
+
 def test_predicting_the_mean_image_scores_one_in_the_image_group(urban):
     """The image group's unit: the data's mean frame has a squared error of 1, as the mean does for
     the physical and reward groups (so calibrated sigma^2 = 1 means "no better than the mean")."""

@@ -286,7 +286,8 @@ class PartTimer:
 
 
 def holdout_diagnostics(model: UAMBRLSAC, max_rows: int = 256) -> dict[str, float]:
-    """Holdout MSE per output (eq. (4) parts) and σ² (eq. 16) on held-out real transitions (Fig. 4); with
+    """Holdout MSE per output (eq. (4) parts), for images beside that of predicting no change, and σ² (eq. 16)
+    on held-out real transitions (Fig. 4); with
     ``uncertainty="error_model"`` also the error model's mean prediction there (``predicted_error``)."""
     data, slots = model.real_transitions()
     rows = np.flatnonzero(model._holdout_slots[slots])[:max_rows]
@@ -297,6 +298,9 @@ def holdout_diagnostics(model: UAMBRLSAC, max_rows: int = 256) -> dict[str, floa
         _, parts = model.ensemble.loss(*data.select(index.unsqueeze(0).expand(model.ensemble_size, -1)))
     calibration = calibrate(model.ensemble, data.select(index), model.model_noise_std**2)
     out = {f"holdout_{name}": float(value.mean()) for name, value in parts.items()}
+    if hasattr(model.ensemble, "no_change_image_mse"):  # the image MSE of a model that predicts no change
+        held_out = data.select(index)
+        out["holdout_image_mse_no_change"] = float(model.ensemble.no_change_image_mse(held_out.observations, held_out.next_observations).mean())
     out.update(sigma2=calibration.disagreement, error=calibration.error, calibration_factor=model.uncertainty_calibration)
     if model.error_model is not None:  # uncertainty="error_model": the uncalibrated σ² the rollouts read
         out["predicted_error"] = calibrate(model.ensemble, data.select(index), model.model_noise_std**2, error_model=model.error_model).disagreement

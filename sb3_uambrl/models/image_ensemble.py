@@ -429,6 +429,12 @@ class ImageEnsembleModel(nn.Module):
         images, _ = self._split_obs(next_obs)
         return th.cat([self._newest_frames(image, index).float().flatten(-3) / 255.0 for index, image in enumerate(images)], dim=-1)
 
+    def no_change_image_mse(self, obs, next_obs) -> th.Tensor:
+        """Per row ``(B,)``, the pixel MSE (in [0, 1]) of predicting that the newest frame does not change:
+        the baseline of ``image_mse`` (on a 64×64 semantic view most of a step's change is sub-pixel
+        edge snapping, ``benchmarks/frame_change.py``)."""
+        return ((self._target_pixels(obs) - self._target_pixels(next_obs)) ** 2).mean(dim=-1)
+
     # ------------------------------------------------------------------ the ensemble-model interface
     @th.no_grad()
     def fit_normalizers(self, obs, actions: th.Tensor, next_obs, rewards: th.Tensor, terminals: th.Tensor | None = None) -> None:
