@@ -44,6 +44,7 @@ from sb3_uambrl.experiments.driving_jobs import algorithm_kwargs, make_training_
 from sb3_uambrl.models.ensemble_training import TransitionData
 from sb3_uambrl.models.error_model import member_errors, members_prediction
 from sb3_uambrl.uambrl.calibration import calibrate, sigma2_and_error, uncalibrated_sigma2
+from sb3_uambrl.uambrl.multistep_error import RealRuns, open_loop_errors
 from sb3_uambrl.uambrl.truncation import adaptive_horizon
 from sb3_uambrl.uambrl.virtual_novelty import NOVELTY_INFO_KEY
 
@@ -193,6 +194,7 @@ class CalibrationProbe(BaseCallback):
         k_raw, k_accumulated, k_head, k_error = self.kstep_errors(data, episodes, raw)
         return {"raw": raw, "error": error, "raw_policy": raw_policy, "factor": np.full(len(raw), factor), "k_agent": k_agent,
                 "k_raw": k_raw, "k_accumulated": k_accumulated, "k_head": k_head, "k_error": k_error,
+                "k_error_model_units": self.kstep_model_errors(data, episodes),
                 "terminal": data.terminals.numpy().astype(bool),
                 **self.group_errors(prediction, data), **self.member_errors(prediction, data)}
 
@@ -252,6 +254,12 @@ class CalibrationProbe(BaseCallback):
             "spearman_kstep_accumulated": spearman(c["k_accumulated"], c["k_error"]),
             # a k-step error model's own prediction of the k-step error at the start (error_model_kwargs horizon >= k)
             "spearman_kstep_head": spearman(c["k_head"], c["k_error"]) if np.isfinite(c["k_head"]).all() else float("nan"),
+            # the same three rankings against the k-step error in the units of σ² (what the head learns)
+            "spearman_kstep_sigma_units": spearman(c["k_raw"], c["k_error_model_units"]),
+            "spearman_kstep_accumulated_sigma_units": spearman(c["k_accumulated"], c["k_error_model_units"]),
+            "spearman_kstep_head_sigma_units": (spearman(c["k_head"], c["k_error_model_units"]) if np.isfinite(c["k_head"]).all()
+                                                else float("nan")),
+            "kstep_error_sigma_units": float(c["k_error_model_units"].mean()) if len(c["k_error_model_units"]) else float("nan"),
             "k_star_raw": k(c["raw_policy"]), "k_star_calibrated": k(c["factor"] * c["raw_policy"]),
             "k_star_agent": float(c["k_agent"].mean()),  # the agent's own rule (eq. 18, or the k-step error model's)
             # terminal transitions (crashes) carry the reward's heavy tail: the error split by them
@@ -312,6 +320,21 @@ class CalibrationProbe(BaseCallback):
         error = (((obs - data.next_observations[starts + self.k - 1].float()) / std) ** 2).mean(dim=-1).numpy()
         return raw[starts], accumulated.numpy(), head, error
 
+    @th.no_grad()
+    def kstep_model_errors(self, data: TransitionData, episodes: np.ndarray) -> np.ndarray:
+        """The error at step k of the same open-loop rollouts in the units of σ² (the model's
+        ``prediction_error``: state change and reward, each in its std), which eq. (18) and a k-step error
+        model read (vector states; empty for images)."""
+        if isinstance(data.observations, dict) or len(episodes) <= self.k:
+            return np.zeros(0)
+        starts = np.array([t for t in range(len(episodes) - self.k) if episodes[t + self.k - 1] == episodes[t]])
+        if len(starts) == 0:
+            return np.zeros(0)
+        steps = starts[:, None] + np.arange(self.k)
+        runs = RealRuns(data.observations[starts], data.actions[steps], data.next_observations[steps], data.rewards[steps],
+                        data.terminals[steps], th.ones(steps.shape, dtype=th.bool))
+        return open_loop_errors(self.model.ensemble, runs)[:, -1].numpy()
+
 
 def _first(batched: Any) -> Any:
     if isinstance(batched, dict):
@@ -359,6 +382,12 @@ def main() -> None:
               f"| {r.get('ratio_calibrated_holdout', float('nan')):.2f} | {r.get('spearman_1step_holdout', float('nan')):.2f} "
               f"| {r['spearman_member_sigma2']:.2f} | {r['spearman_member_shared']:.2f} "
               f"({r.get('spearman_member_shared_holdout', float('nan')):.2f}) |")
+    print(f"\n| {args.task}: {args.k}-step error in the units of σ² | step | mean error | Spearman, σ² at the start | summed σ² | k-step head |")
+    print("|---|---|---|---|---|---|")
+    for r in probe.rows:
+        print(f"| {r['label']} | {r['step']} | {r.get('kstep_error_sigma_units', float('nan')):.4f} "
+              f"| {r.get('spearman_kstep_sigma_units', float('nan')):.2f} | {r.get('spearman_kstep_accumulated_sigma_units', float('nan')):.2f} "
+              f"| {r.get('spearman_kstep_head_sigma_units', float('nan')):.2f} |")
     print(f"wrote {out}")
 
 
