@@ -189,8 +189,10 @@ class CalibrationProbe(BaseCallback):
                                           terminals=data.terminals).numpy()
         policy_actions = model._rollout_action(data.observations)
         raw_policy = self.sigma2(ensemble(data.observations, policy_actions), data.observations, policy_actions).numpy()
-        k_agent = model._truncation.horizons_at(ensemble, ensemble(data.observations, policy_actions), model.model_noise_std,
-                                                data.observations, policy_actions, th.as_tensor(factor * raw_policy))
+        truncation = model._truncation
+        step_sigma2 = (truncation.step_sigma2(ensemble, ensemble(data.observations, policy_actions), model.model_noise_std,
+                                              data.observations, policy_actions) if truncation.reads_step_errors else None)
+        k_agent = truncation.start_horizons(th.as_tensor(factor * raw_policy), step_sigma2)
         k_raw, k_accumulated, k_head, k_error = self.kstep_errors(data, episodes, raw)
         return {"raw": raw, "error": error, "raw_policy": raw_policy, "factor": np.full(len(raw), factor), "k_agent": k_agent,
                 "k_raw": k_raw, "k_accumulated": k_accumulated, "k_head": k_head, "k_error": k_error,

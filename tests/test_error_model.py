@@ -308,7 +308,8 @@ def test_a_k_step_error_model_sets_the_horizon_and_round_trips(tmp_path):
         step_sigma2 = agent._truncation.step_sigma2(agent.ensemble, prediction, agent.model_noise_std, obs, actions)
         expected = th.as_tensor(factors) * agent.error_model.step_sigma2(obs, actions, agent.ensemble.uncertainty(prediction, 1e-4))
         assert th.allclose(step_sigma2, expected)
-        horizons = agent._truncation.horizons_at(agent.ensemble, prediction, agent.model_noise_std, obs, actions, th.zeros(64))
+        sigma2, horizons = agent._truncation.at_start(agent.ensemble, prediction, agent.model_noise_std, obs, actions)
+        assert th.equal(sigma2, agent._truncation.sigma2(agent.ensemble, prediction, agent.model_noise_std, obs, actions))
     threshold = agent._truncation.threshold
     within = (step_sigma2 <= threshold).numpy()
     assert horizons.max() <= 3 and (horizons == np.cumprod(within, axis=1).sum(axis=1)).all()  # at most K = 3 < k_base

@@ -222,8 +222,8 @@ class JobRecorder(BaseCallback):
             action = model._rollout_action(tensor)
             prediction = model.ensemble(tensor, action)
             raw = model.ensemble.uncertainty(prediction, model.model_noise_std**2)  # eq. (16)
-            sigma2 = model._truncation.sigma2(model.ensemble, prediction, model.model_noise_std, tensor, action)  # what the rollouts use
-        k = int(model._truncation.horizons_at(model.ensemble, prediction, model.model_noise_std, tensor, action, sigma2)[0])
+            sigma2, k_star = model._truncation.at_start(model.ensemble, prediction, model.model_noise_std, tensor, action)  # as the rollouts
+        k = int(k_star[0])
         self.spawn.append({"step": self.num_timesteps, "episode": len(self.episodes), "k_star": k,
                            "sigma2": float(sigma2[0]), "raw_sigma2": float(raw[0])})
 
@@ -296,14 +296,14 @@ def holdout_diagnostics(model: UAMBRLSAC, max_rows: int = 256) -> dict[str, floa
     index = th.as_tensor(rows, device=model.device)
     with th.no_grad():
         _, parts = model.ensemble.loss(*data.select(index.unsqueeze(0).expand(model.ensemble_size, -1)))
-    calibration = calibrate(model.ensemble, data.select(index), model.model_noise_std**2)
+    held_out = data.select(index)
+    calibration = calibrate(model.ensemble, held_out, model.model_noise_std**2)
     out = {f"holdout_{name}": float(value.mean()) for name, value in parts.items()}
     if hasattr(model.ensemble, "no_change_image_mse"):  # the image MSE of a model that predicts no change
-        held_out = data.select(index)
         out["holdout_image_mse_no_change"] = float(model.ensemble.no_change_image_mse(held_out.observations, held_out.next_observations).mean())
     out.update(sigma2=calibration.disagreement, error=calibration.error, calibration_factor=model.uncertainty_calibration)
     if model.error_model is not None:  # uncertainty="error_model": the uncalibrated σ² the rollouts read
-        out["predicted_error"] = calibrate(model.ensemble, data.select(index), model.model_noise_std**2, error_model=model.error_model).disagreement
+        out["predicted_error"] = calibrate(model.ensemble, held_out, model.model_noise_std**2, error_model=model.error_model).disagreement
     if model.last_multistep is not None:  # k-step error and kept fraction of rollouts, k = 1..K
         out.update(k_step_error=model.last_multistep.error, k_step_kept=model.last_multistep.kept)
     return out

@@ -129,9 +129,10 @@ def real_runs(buffer: ReplayBuffer, slots: np.ndarray, length: int, device: th.d
 
 
 @th.no_grad()
-def open_loop_errors(model, runs: RealRuns, weights: th.Tensor | None = None, observation_bounds=None) -> th.Tensor:
-    """The squared error ``(m, K)`` at each step of an open-loop rollout along each run's recorded actions
-    (in the units of sigma^2, :meth:`prediction_error`); NaN at steps that are not valid.
+def open_loop(model, runs: RealRuns, weights: th.Tensor | None = None, observation_bounds=None):
+    """Step an open-loop rollout along each run's recorded actions; yields, per step, the states it is at,
+    the members' prediction there and the squared error of the followed mean (in the units of sigma^2,
+    :meth:`prediction_error`; NaN at steps that are not valid).
 
     :param model: an ensemble model
     :param runs: :func:`real_runs`
@@ -140,17 +141,19 @@ def open_loop_errors(model, runs: RealRuns, weights: th.Tensor | None = None, ob
     :param observation_bounds: ``(low, high)`` that predicted states are clipped to, as in the rollouts
     """
     observations = runs.observations
-    errors = []
     for step in range(runs.actions.shape[1]):
         prediction = model(observations, runs.actions[:, step])
-        if weights is not None:
-            prediction = weighted_prediction(prediction, weights)
-        error = model.prediction_error(prediction, observations, select_rows(runs.next_observations, (slice(None), step)),
+        followed = prediction if weights is None else weighted_prediction(prediction, weights)
+        error = model.prediction_error(followed, observations, select_rows(runs.next_observations, (slice(None), step)),
                                        runs.rewards[:, step], terminals=runs.terminals[:, step])
-        errors.append(th.where(runs.valid[:, step], error, th.nan))
-        observations, _ = model.decode(observations, prediction.normalized.mean(dim=0))
+        yield observations, prediction, th.where(runs.valid[:, step], error, th.nan)
+        observations, _ = model.decode(observations, followed.normalized.mean(dim=0))
         observations = clip_observations(observations, observation_bounds)
-    return th.stack(errors, dim=1)
+
+
+def open_loop_errors(model, runs: RealRuns, weights: th.Tensor | None = None, observation_bounds=None) -> th.Tensor:
+    """The squared error ``(m, K)`` at each step of :func:`open_loop`."""
+    return th.stack([error for _, _, error in open_loop(model, runs, weights, observation_bounds)], dim=1)
 
 
 @th.no_grad()
@@ -179,23 +182,19 @@ def multistep_error(model, buffer: ReplayBuffer, truncation: Truncation, noise_s
         return None
     rows, envs = sample
     runs = real_runs(buffer, rows[:, 0] * buffer.n_envs + envs, length, device, rewards)
-    observations = runs.observations
     alive = th.ones(len(envs), dtype=th.bool, device=device)
     errors, kept = [], []
-    for step in range(length):
-        prediction = model(observations, runs.actions[:, step])
-        sigma2 = truncation.sigma2(model, prediction, noise_std, observations, runs.actions[:, step])
+    for step, (observations, prediction, error) in enumerate(open_loop(model, runs, observation_bounds=observation_bounds)):
+        actions = runs.actions[:, step]
         if step == 0:
-            horizons = th.as_tensor(truncation.horizons_at(model, prediction, noise_std, observations, runs.actions[:, step], sigma2),
-                                    device=device)
+            sigma2, start_horizons = truncation.at_start(model, prediction, noise_std, observations, actions)
+            horizons = th.as_tensor(start_horizons, device=device)
+        else:
+            sigma2 = truncation.sigma2(model, prediction, noise_std, observations, actions)
         alive &= (step < horizons) & (sigma2 <= truncation.threshold) & th.isfinite(sigma2)
-        error = model.prediction_error(prediction, observations, select_rows(runs.next_observations, (slice(None), step)),
-                                       runs.rewards[:, step], terminals=runs.terminals[:, step])
         alive &= th.isfinite(error)  # a non-finite prediction is dropped, as in the rollouts
         kept.append(float(alive.float().mean()))
         errors.append(float(error[alive].mean()) if bool(alive.any()) else float("nan"))
-        observations, _ = model.decode(observations, prediction.normalized.mean(dim=0))  # eq. (15): the mean
-        observations = clip_observations(observations, observation_bounds)
     return MultistepError(errors, kept)
 
 
@@ -222,9 +221,13 @@ def out_of_bag_run_targets(ensemble, error_model: ErrorModel, buffer: ReplayBuff
         chosen = left_out[start : start + chunk_size]
         runs = real_runs(buffer, slots[chosen], error_model.horizon, device, rewards)
         weights = th.as_tensor(counts[chosen] == 0, device=device).float()
-        errors = open_loop_errors(ensemble, runs, weights, observation_bounds)
-        prediction = ensemble(runs.observations, runs.actions[:, 0])
-        row_features = error_model.features(runs.observations, runs.actions[:, 0], ensemble.uncertainty(prediction, member_variance))
+        steps = []
+        for step, (_, prediction, error) in enumerate(open_loop(ensemble, runs, weights, observation_bounds)):
+            if step == 0:  # eq. (16) at the start: the disagreement feature
+                disagreement = ensemble.uncertainty(prediction, member_variance)
+            steps.append(error)
+        errors = th.stack(steps, dim=1)
+        row_features = error_model.features(runs.observations, runs.actions[:, 0], disagreement)
         finite = th.isfinite(errors[:, 0]) & th.isfinite(row_features).all(dim=1)
         features.append(row_features[finite])
         targets.append(th.where(th.isfinite(errors[finite]), th.log(errors[finite].clamp_min(LOG_FLOOR)), th.nan))
@@ -240,9 +243,12 @@ def step_calibration(ensemble, error_model: ErrorModel, runs: RealRuns, member_v
     starts of D_E) that reach step k with finite values, the mean error of eq. (15)'s mean rolled
     open-loop along the real actions / the mean predicted error of step k at the start
     (:func:`~sb3_uambrl.uambrl.calibration.calibrate`, per step); no such run: the largest factor."""
-    errors = open_loop_errors(ensemble, runs, None, observation_bounds)
-    prediction = ensemble(runs.observations, runs.actions[:, 0])
-    predicted = error_model.step_sigma2(runs.observations, runs.actions[:, 0], ensemble.uncertainty(prediction, member_variance))
+    steps = []
+    for step, (_, prediction, error) in enumerate(open_loop(ensemble, runs, observation_bounds=observation_bounds)):
+        if step == 0:
+            predicted = error_model.step_sigma2(runs.observations, runs.actions[:, 0], ensemble.uncertainty(prediction, member_variance))
+        steps.append(error)
+    errors = th.stack(steps, dim=1)
     factors = []
     for step in range(error_model.horizon):
         finite = th.isfinite(errors[:, step]) & th.isfinite(predicted[:, step])

@@ -72,11 +72,14 @@ class Truncation:
         """Whether the adaptive horizon comes from a k-step error model's predictions (``step_scales``)."""
         return self.horizon == "adaptive" and self.error_model is not None and self.error_model.horizon > 1
 
+    def _calibrated_steps(self, step_sigma2: th.Tensor) -> th.Tensor:
+        scales = self.step_scales or (self.scale,) * self.error_model.horizon
+        return th.as_tensor(scales, device=step_sigma2.device) * step_sigma2
+
     def step_sigma2(self, model, prediction, noise_std: float, observations: Any, actions: th.Tensor) -> th.Tensor:
         """``(B, K)``: the k-step error model's predicted error of open-loop steps 1..K, each times its factor."""
         disagreement = model.uncertainty(prediction, noise_std**2)
-        scales = self.step_scales or (self.scale,) * self.error_model.horizon
-        return th.as_tensor(scales, device=actions.device) * self.error_model.step_sigma2(observations, actions, disagreement)
+        return self._calibrated_steps(self.error_model.step_sigma2(observations, actions, disagreement))
 
     def start_horizons(self, sigma2: th.Tensor, step_sigma2: th.Tensor | None = None) -> np.ndarray:
         """k* per start state: eq. (18) from ``sigma2``, from ``step_sigma2`` where the rule reads step
@@ -88,11 +91,14 @@ class Truncation:
             return adaptive_horizon(sigma2, self.k_base, self.omega, self.k_max)
         return np.full(len(sigma2), int(self.horizon), dtype=np.int64)
 
-    def horizons_at(self, model, prediction, noise_std: float, observations: Any, actions: th.Tensor, sigma2: th.Tensor) -> np.ndarray:
-        """k* at start states from their prediction and their ``sigma2`` (:meth:`sigma2`)."""
-        steps = self.step_sigma2(model, prediction, noise_std, observations, actions) if self.reads_step_errors else None
-        return self.start_horizons(sigma2, steps)
-
+    def at_start(self, model, prediction, noise_std: float, observations: Any, actions: th.Tensor) -> tuple[th.Tensor, np.ndarray]:
+        """sigma^2 (:meth:`sigma2`) and k* at start states, the error model evaluated once."""
+        if not self.reads_step_errors:
+            sigma2 = self.sigma2(model, prediction, noise_std, observations, actions)
+            return sigma2, self.start_horizons(sigma2)
+        steps = self.error_model.step_sigma2(observations, actions, model.uncertainty(prediction, noise_std**2))
+        sigma2 = self.scale * steps[:, 0]  # what sigma2() gives: the first output
+        return sigma2, self.start_horizons(sigma2, self._calibrated_steps(steps))
 
 class Rollouts(NamedTuple):
     """Virtual transitions (rows of all rollouts, all steps) and what truncated them."""
@@ -224,11 +230,12 @@ def generate_rollouts(
             break
         actions = act(observations)
         prediction = model(observations, actions)
-        sigma2 = truncation.sigma2(model, prediction, noise_std, observations, actions)  # eq. (16) or the error model, calibrated
-        if step == 0:
+        if step == 0:  # eq. (16) or the error model, calibrated; k* by eq. (18)
+            sigma2, start_horizons = truncation.at_start(model, prediction, noise_std, observations, actions)
             start_sigma2 = sigma2.cpu().numpy()
-            start_horizons = truncation.horizons_at(model, prediction, noise_std, observations, actions, sigma2)  # eq. (18)
             horizons = th.as_tensor(start_horizons, device=device)
+        else:
+            sigma2 = truncation.sigma2(model, prediction, noise_std, observations, actions)
         # a non-finite sigma^2 (eq. 18 then gives k* = 0) is dropped below and counted as non-finite
         alive = (step < horizons) | ~th.isfinite(sigma2)
         certain = sigma2 <= truncation.threshold  # per-step cut (conclusion)

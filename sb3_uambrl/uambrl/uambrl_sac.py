@@ -367,10 +367,10 @@ class UAMBRLSAC(SAC):
             model_patience, model_max_gradient_steps, model_noise_std, rollout_freq, n_rollouts, model_buffer_size,
         )  # fmt: skip
         _check_novelty_reward(novelty_reward)
-        error_model_settings(error_model_kwargs)
+        error_settings = error_model_settings(error_model_kwargs)
         if error_model_kwargs and uncertainty != "error_model":
             raise ValueError(f"error_model_kwargs apply only with uncertainty='error_model', got uncertainty={uncertainty!r}")
-        if error_model_settings(error_model_kwargs)["horizon"] > 1 and rollout_horizon != "adaptive":
+        if error_settings["horizon"] > 1 and rollout_horizon != "adaptive":
             raise ValueError("error_model_kwargs['horizon'] > 1 sets the adaptive horizon from k-step errors; it needs "
                              f"rollout_horizon='adaptive', got {rollout_horizon!r}")
         if mixing not in MIXING_RULES:
