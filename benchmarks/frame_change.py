@@ -10,7 +10,9 @@ plus Gaussian steering noise): per-pixel MSE (pixels in [0, 1]) of
   eq. (28)'s view: the static scene moves rigidly by the ego's displacement and heading change),
   bilinear, the ego's own pixels kept where they are; what a model that knew the ego's motion
   exactly and drew nothing else could reach;
-* the same two on frames average-pooled by 2, 4 and 8 (coarser structure, less edge snapping).
+* the same two on frames average-pooled by 2, 4 and 8 (coarser structure, less edge snapping);
+* the no-change error in the image group's units of σ² (pixel MSE / the frames' mean per-pixel
+  variance, as :class:`~sb3_uambrl.models.ImageEnsembleModel` scales it: the mean frame scores 1).
 
     python benchmarks/frame_change.py --env uambrl/Urban-v0 --steps 1500
 """
@@ -61,11 +63,13 @@ def measure(env_id: str, steps: int, noise: float, seed: int) -> dict:
     driver.reset()
     camera = scene._camera(size, scale)
     sums = {f"{name}_pool{k}": 0.0 for name in ("no_change", "warp") for k in POOLS}
+    frames = []
     n = 0
     for _ in range(steps):
         action = np.clip(np.asarray(driver(scene), dtype=np.float64).reshape(1) + rng.normal(0.0, noise, 1), -1, 1)
         next_obs, _, terminated, truncated, _ = env.step(action.astype(np.float32))
         next_camera = scene._camera(size, scale)
+        frames.append(next_obs["image"][0].astype(np.float32).ravel() / 255)
         if not terminated:
             current, target = obs["image"][0].astype(np.float32) / 255, next_obs["image"][0].astype(np.float32) / 255
             warped = cv2.remap(current, *warp_maps(camera, next_camera), cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
@@ -80,7 +84,10 @@ def measure(env_id: str, steps: int, noise: float, seed: int) -> dict:
             obs, _ = env.reset()
             driver.reset()
             camera = scene._camera(size, scale)
-    return {"env": env_id, "steps": steps, "noise": noise, "seed": seed, "transitions": n, **{k: v / n for k, v in sums.items()}}
+    result = {"env": env_id, "steps": steps, "noise": noise, "seed": seed, "transitions": n, **{k: v / n for k, v in sums.items()}}
+    result["frame_variance"] = float(np.stack(frames).var(axis=0).mean())
+    result["no_change_image_group_units"] = result["no_change_pool1"] / result["frame_variance"]
+    return result
 
 
 def main() -> None:
@@ -97,6 +104,7 @@ def main() -> None:
     for name in ("no_change", "warp"):
         print(f"| {name} | " + " | ".join(f"{result[f'{name}_pool{k}']:.5f}" for k in POOLS) + " |")
     print("| warp / no change | " + " | ".join(f"{result[f'warp_pool{k}'] / result[f'no_change_pool{k}']:.2f}" for k in POOLS) + " |")
+    print(f"no change in the image group's units of σ² (the mean frame: 1): {result['no_change_image_group_units']:.2f}")
     out = Path(args.out or f"benchmarks/results/frame_change_{args.env.split('/')[-1]}_s{args.seed}.json")
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=1))
