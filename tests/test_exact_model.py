@@ -9,9 +9,11 @@ import json
 import gymnasium as gym
 import numpy as np
 import pytest
+import torch as th
 
 from sb3_uambrl.experiments.driving_jobs import job_name, run_job
 from sb3_uambrl.experiments.exact_model import ExactModelUAMBRLSAC, SimulatorSnapshots, _below_novelty
+from sb3_uambrl.uambrl.rollouts import SampledStep
 from sb3_uambrl.wrappers import make_shaped_env
 
 TINY = {"learning_starts": 20, "buffer_size": 200, "batch_size": 8, "ensemble_size": 2, "n_rollouts": 4,
@@ -73,6 +75,87 @@ def test_frozen_image_keeps_the_start_frame_and_the_exact_physical_state(trained
     assert not np.array_equal(exact["next_obs"]["image"][last], start["image"])  # the real frame moves
 
 
+@pytest.fixture(scope="module")
+def part_swap():
+    env = make_shaped_env(gym.make("uambrl/Urban-v0"), gamma=0.97)
+    params = {**TINY, "model_train_freq": 30, "model_max_gradient_steps": 2, "k_base": 4}
+    model = ExactModelUAMBRLSAC("CnnPolicy", env, seed=0, learned_parts=("reward", "crash"), **params)
+    model.learn(60)
+    return model
+
+
+def _spy_on_learned_steps(model, monkeypatch, break_first_row: bool = False) -> list[SampledStep]:
+    """Record every learned step ``simulate`` takes (optionally making the first row non-finite)."""
+    steps: list[SampledStep] = []
+    learned_step = model._learned_step
+
+    def spy(observations, actions):
+        step = learned_step(observations, actions)
+        if break_first_row and not steps:
+            step = step._replace(finite=step.finite.clone().index_fill_(0, th.tensor([0]), False))
+        steps.append(step)
+        return step
+
+    monkeypatch.setattr(model, "_learned_step", spy)
+    return steps
+
+
+@pytest.mark.parametrize("parts", [("reward", "crash"), ("image", "physical")])
+def test_part_swap_takes_each_learned_part_from_the_model_and_the_rest_from_the_simulator(part_swap, monkeypatch, parts):
+    model = part_swap
+    assert model._model_fitted and model.model_fits >= 1  # the ensemble is fitted, unlike the ceiling's
+    monkeypatch.setattr(model, "learned_parts", parts)
+    below, novelty = _below_novelty(model._live_env())
+    novelty.training = False
+    start = {key: value[0] for key, value in model._last_obs.items()}
+    steps = _spy_on_learned_steps(model, monkeypatch)
+    virtual = model.simulate([copy.deepcopy((below, start))], np.array([4]))
+    n = int(virtual["lengths"][0])
+    assert n >= 1 and len(steps) == n
+    env = copy.deepcopy(below)  # the simulator's state depends on the actions alone
+    observation = start
+    for t, learned in enumerate(steps):
+        for key in start:
+            np.testing.assert_array_equal(virtual["obs"][key][t], observation[key])  # the chain is the stored one
+        exact_obs, exact_reward, terminated, _, _ = env.step(model.policy.unscale_action(virtual["actions"][t]))
+        for key in ("image", "physical"):
+            expected = learned.next_observations[key][0].numpy() if key in parts else exact_obs[key]
+            np.testing.assert_array_equal(virtual["next_obs"][key][t], expected.astype(exact_obs[key].dtype))
+        done = bool(learned.dones[0]) if "crash" in parts else terminated
+        assert virtual["dones"][t] == float(done)
+        novelty_term = novelty.weight * novelty.bonus(novelty.novelty({k: v[t] for k, v in virtual["next_obs"].items()}))
+        if "reward" in parts:
+            expected_reward = float((learned.terminal_rewards if done else learned.rewards)[0])
+        else:
+            expected_reward = float(exact_reward)
+        assert virtual["rewards"][t] - novelty_term == pytest.approx(expected_reward, abs=1e-4)
+        observation = {k: v[t] for k, v in virtual["next_obs"].items()}
+        if t < n - 1:
+            assert not (done or terminated)
+
+
+def test_part_swap_drops_a_non_finite_prediction(part_swap, monkeypatch):
+    model = part_swap
+    below, _ = _below_novelty(model._live_env())
+    start = {key: value[0] for key, value in model._last_obs.items()}
+    _spy_on_learned_steps(model, monkeypatch, break_first_row=True)
+    dropped = model.counts["nonfinite_dropped"]
+    virtual = model.simulate([copy.deepcopy((below, start)), copy.deepcopy((below, start))], np.array([3, 1]))
+    assert virtual["lengths"][0] == 0 and virtual["lengths"][1] == 1
+    assert model.counts["nonfinite_dropped"] == dropped + 1 and np.isfinite(virtual["rewards"]).all()
+
+
+def test_learned_parts_are_checked():
+    with pytest.raises(ValueError, match="learned_parts must be distinct names"):
+        ExactModelUAMBRLSAC("MlpPolicy", "Pendulum-v1", learned_parts=("wheels",), **TINY)
+    with pytest.raises(ValueError, match="learned_parts must be distinct names"):
+        ExactModelUAMBRLSAC("MlpPolicy", "Pendulum-v1", learned_parts=("reward", "reward"), **TINY)
+    with pytest.raises(ValueError, match="choose one"):
+        ExactModelUAMBRLSAC("MlpPolicy", "Pendulum-v1", learned_parts=("image",), frozen_image=True, **TINY)
+    with pytest.raises(ValueError, match=r"learned_parts \['physical'\] need a Dict observation"):
+        ExactModelUAMBRLSAC("MlpPolicy", "Pendulum-v1", learned_parts=("physical",), **TINY)
+
+
 def test_frozen_image_needs_an_image_key():
     with pytest.raises(ValueError, match="frozen_image needs a Dict observation"):
         ExactModelUAMBRLSAC("MlpPolicy", "Pendulum-v1", frozen_image=True, **TINY)
@@ -117,6 +200,16 @@ def test_runner_runs_the_exact_model_ceiling(tmp_path):
     assert injections and all(sum(i["k_star_counts"]) == 4 and i["k_star_counts"][5] == 4 for i in injections)
     assert result["model"]["refits"] == [] and result["model"]["spawn"] == []
     assert result["cpu_s"]["rollouts"] > 0 and result["cpu_s"]["snapshots"] > 0
+
+
+def test_runner_records_the_refits_of_a_part_swap(tmp_path):
+    params = {"learning_starts": 40, "buffer_size": 300, "batch_size": 8, "ensemble_size": 2, "n_rollouts": 4,
+              "rollout_freq": 20, "model_buffer_size": 100, "snapshot_capacity": 20, "model_train_freq": 50,
+              "model_max_gradient_steps": 1, "learned_parts": ["crash"]}
+    path = run_job("uambrl_sac_exact", "uambrl/Urban-v0", 0, 100, tmp_path, overrides=params, tag="swap",
+                   eval_freq=0, eval_episodes=1, final_episodes=1)
+    refits = json.loads(path.read_text())["model"]["refits"]
+    assert len(refits) >= 1 and all(np.isfinite(r["holdout_image_mse"]) for r in refits)
 
 
 def test_saved_exact_model_loads_with_and_without_an_env(trained, tmp_path):

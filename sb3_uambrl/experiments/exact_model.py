@@ -25,6 +25,23 @@ stay the simulator's (the image model's held-out pixel error is about that of pr
 README "UA-MBRL vs SAC on scenario (a)"). The policy acts on, and D_M stores, the frozen frames, and the
 novelty term reads them, as it reads the learned model's predicted frames.
 
+``learned_parts`` is the part-swap ablation that names which part of the learned model costs what: the
+agent fits its ensemble as :class:`~sb3_uambrl.UAMBRLSAC` does, and each named part of a virtual step
+comes from the ensemble's one-step prediction (:func:`~sb3_uambrl.uambrl.rollouts.sample_step`, from
+the stored observation and the same action) instead of the simulator:
+
+- ``"image"`` / ``"physical"``: that key of the next observation;
+- ``"crash"``: whether the step ends (the ``termination_fn`` on the predicted frame, as the driving
+  YAML sets it, else the learned head). Where the simulator's copy ends and the learned rule does not,
+  the rollout stops there anyway (a crashed copy cannot go on), stored with the learned flag;
+- ``"reward"``: the step's reward, the model's terminal reward where the step ends, else its continuing one
+  (both below the novelty term, which is added from the live wrapper as above).
+
+The rest stays exact, the horizon is k_base (sigma^2 = 0), and a non-finite learned prediction ends its
+rollout unstored. All four parts learned is the learned model at a fixed horizon, except that its
+physical state and reward are one-step predictions from the (learned) stored observation, as in
+:class:`~sb3_uambrl.UAMBRLSAC`'s own rollouts.
+
 This is a benchmark instrument (the ceiling of what virtual data can add at the same number of SAC
 updates, as ``benchmarks/pendulum_oracle.py`` is for Pendulum), not an algorithm: it needs the
 simulator, which a real car does not have.
@@ -34,6 +51,7 @@ from __future__ import annotations
 
 import copy
 import time
+from collections.abc import Sequence
 from typing import Any
 
 import gymnasium as gym
@@ -45,14 +63,31 @@ from stable_baselines3.common.vec_env import VecEnvWrapper, VecMonitor, VecNorma
 from sb3_uambrl.uambrl import UAMBRLSAC
 from sb3_uambrl.models.ensemble_training import select_rows
 from sb3_uambrl.uambrl.model_buffer import stack_observations
+from sb3_uambrl.uambrl.rollouts import SampledStep, sample_step
 from sb3_uambrl.uambrl.virtual_novelty import find_novelty_wrapper
 from sb3_uambrl.wrappers import NGUReward
+
+
+#: the parts of a virtual step that ``learned_parts`` can take from the learned model
+LEARNED_PARTS = ("image", "physical", "crash", "reward")
 
 
 def _below_novelty(env: gym.Env) -> tuple[gym.Env, NGUReward | None]:
     """The part of a wrapper chain that is copied, and the NGU wrapper above it (if any)."""
     novelty = find_novelty_wrapper(env)
     return (env, None) if novelty is None else (novelty.env, novelty)
+
+
+def _check_learned_parts(parts: Sequence[str], frozen_image: bool) -> tuple[str, ...]:
+    if isinstance(parts, str):
+        parts = (parts,)
+    parts = tuple(parts)
+    unknown = [part for part in parts if part not in LEARNED_PARTS]
+    if unknown or len(set(parts)) != len(parts):
+        raise ValueError(f"learned_parts must be distinct names among {LEARNED_PARTS}, got {parts!r}")
+    if frozen_image and "image" in parts:
+        raise ValueError("frozen_image and a learned 'image' part both set the virtual frame: choose one")
+    return parts
 
 
 class SimulatorSnapshots:
@@ -102,9 +137,11 @@ class ExactModelUAMBRLSAC(UAMBRLSAC):
         frames predict no change
     """
 
-    def __init__(self, *args: Any, snapshot_capacity: int = 2000, frozen_image: bool = False, **kwargs: Any) -> None:
+    def __init__(self, *args: Any, snapshot_capacity: int = 2000, frozen_image: bool = False,
+                 learned_parts: Sequence[str] = (), **kwargs: Any) -> None:
         self.snapshot_capacity = snapshot_capacity
         self.frozen_image = bool(frozen_image)
+        self.learned_parts = _check_learned_parts(learned_parts, self.frozen_image)
         super().__init__(*args, **kwargs)
         if self.env is not None:
             if self.n_envs != 1:
@@ -117,6 +154,10 @@ class ExactModelUAMBRLSAC(UAMBRLSAC):
                 wrapper = wrapper.venv
         if self.frozen_image and not (isinstance(self.observation_space, gym.spaces.Dict) and "image" in self.observation_space.spaces):
             raise ValueError("frozen_image needs a Dict observation with an 'image' key (the driving envs'), "
+                             f"got {self.observation_space}")
+        keys = [part for part in self.learned_parts if part in ("image", "physical")]
+        if keys and not (isinstance(self.observation_space, gym.spaces.Dict) and set(keys) <= set(self.observation_space.spaces)):
+            raise ValueError(f"learned_parts {keys} need a Dict observation with those keys (the driving envs'), "
                              f"got {self.observation_space}")
 
     def _setup_model(self) -> None:
@@ -141,8 +182,28 @@ class ExactModelUAMBRLSAC(UAMBRLSAC):
         super()._on_step()
 
     def fit_model(self) -> None:
-        """Nothing to fit: the simulator is exact."""
-        self._model_fitted, self._steps_since_model_fit = True, 0
+        """Nothing to fit, the simulator being exact, unless parts are taken from the learned model."""
+        if self.learned_parts:
+            super().fit_model()
+        else:
+            self._model_fitted, self._steps_since_model_fit = True, 0
+
+    def _learned_step(self, observations: Any, actions: th.Tensor) -> SampledStep:
+        """The fitted ensemble's one-step prediction of every row (Table I line 11's member draw)."""
+        prediction = self.ensemble(observations, actions)
+        return sample_step(self.ensemble, prediction, observations, actions, self.model_noise_std,
+                           self._observation_bounds, self.termination_fn)
+
+    def _swap_parts(self, next_obs: dict, reward: float, terminated: bool, learned: SampledStep, row: int) -> tuple[dict, float, bool]:
+        """The exact step with ``learned_parts`` replaced by ``learned``'s ``row``."""
+        for key in ("image", "physical"):
+            if key in self.learned_parts:
+                next_obs = {**next_obs, key: learned.next_observations[key][row].cpu().numpy().astype(next_obs[key].dtype)}
+        done = bool(learned.dones[row]) if "crash" in self.learned_parts else bool(terminated)
+        if "reward" in self.learned_parts:
+            ends_learned = done and learned.terminal_rewards is not None
+            reward = float((learned.terminal_rewards if ends_learned else learned.rewards)[row])
+        return next_obs, reward, done
 
     def simulate(self, starts: list[tuple[gym.Env, Any]], horizons: np.ndarray) -> dict[str, Any]:
         """Step each (env copy, its observation) in ``starts`` for up to its horizon with the stochastic policy.
@@ -162,22 +223,30 @@ class ExactModelUAMBRLSAC(UAMBRLSAC):
             obs_batch = stack_observations([observations[i] for i in active])
             with th.no_grad():
                 tensor, _ = self.policy.obs_to_tensor(obs_batch)
-                actions = self._rollout_action(tensor).cpu().numpy()  # [-1, 1], as D_E stores them
+                action_tensor = self._rollout_action(tensor)
+                learned = self._learned_step(tensor, action_tensor) if self.learned_parts else None
+            actions = action_tensor.cpu().numpy()  # [-1, 1], as D_E stores them
             still: list[int] = []
-            for i, action in zip(active, actions):
+            for row, (i, action) in enumerate(zip(active, actions)):
                 next_obs, reward, terminated, truncated, _ = envs[i].step(self.policy.unscale_action(action))
+                ends = terminated
                 if self.frozen_image:  # the frame predicts no change; the rest stays exact
                     next_obs = {**next_obs, "image": observations[i]["image"]}
+                if learned is not None:
+                    if not bool(learned.finite[row]):  # a non-finite prediction never enters D_M
+                        self.counts["nonfinite_dropped"] += 1
+                        continue
+                    next_obs, reward, ends = self._swap_parts(next_obs, float(reward), terminated, learned, row)
                 if novelty is not None:  # eq. (26) from the live wrapper, no update
                     reward = float(reward) + novelty.weight * novelty.bonus(novelty.novelty(next_obs))
                 rows["obs"].append(observations[i])
                 rows["actions"].append(action)
                 rows["next_obs"].append(next_obs)
                 rows["rewards"].append(float(reward))
-                rows["dones"].append(float(terminated))
+                rows["dones"].append(float(ends))
                 lengths[i] += 1
                 observations[i] = next_obs
-                if not (terminated or truncated):
+                if not (ends or terminated or truncated):
                     still.append(i)
             active = still
         return {

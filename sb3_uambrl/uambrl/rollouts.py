@@ -145,8 +145,18 @@ def _concatenate(parts: list[Observation]) -> Observation:
     return th.cat(parts)
 
 
+class SampledStep(NamedTuple):
+    """One virtual step of every row, its parts kept apart (:func:`sample_step`)."""
+
+    next_observations: Observation  # clipped to the observation bounds
+    rewards: th.Tensor  # the reward of a continuing step
+    terminal_rewards: th.Tensor | None  # the reward of a terminal step, where the model predicts one
+    dones: th.Tensor  # terminal flags
+    finite: th.Tensor  # rows whose next observation, reward and action are finite
+
+
 @th.no_grad()
-def sample_transition(
+def sample_step(
     model,
     prediction,
     observations: Observation,
@@ -154,19 +164,15 @@ def sample_transition(
     noise_std: float,
     observation_bounds: tuple[Observation, Observation] | None = None,
     termination_fn: TerminationFn | None = None,
-    reward_term: RewardTermFn | None = None,
-) -> tuple[Observation, th.Tensor, th.Tensor, th.Tensor]:
+) -> SampledStep:
     """One virtual step from the members' ``prediction``: each row from one uniformly drawn member
     (Table I line 11), sampled around its mean with the fixed std of eqs. (2-3). A learned termination
     is sampled too, with the chosen member's probability: a cut at 0.5 never ended a virtual crash
     while the head was unsure (Urban-v0 after 1-2 refits: 0 of 18 real crashes have p > 0.5, so
     rollouts drove through obstacles; ``benchmarks/uncertainty_calibration.py``).
 
-    :param reward_term: ``next_observations -> (B,)`` reward added to the model's (e.g. the current NGU
-        novelty of eq. (26), which the model does not predict)
-    :return: next observations (clipped to the bounds), rewards (the chosen member's terminal reward
-        where the step ends, if the model predicts one, plus ``reward_term``), terminal flags (``termination_fn``, else the
-        chosen member's learned head, else none) and which rows are finite
+    :return: next observations, the chosen member's continuing and terminal rewards, terminal flags
+        (``termination_fn``, else the chosen member's learned head, else none) and which rows are finite
     """
     n_rows = len(actions)
     batch = th.arange(n_rows, device=actions.device)
@@ -182,12 +188,36 @@ def sample_transition(
         dones = th.rand(n_rows, device=actions.device) < th.sigmoid(prediction.terminal_logits[member, batch])
     else:
         dones = th.zeros(n_rows, dtype=th.bool, device=actions.device)
-    if prediction.terminal_rewards is not None:  # a virtual crash costs what the model learned crashes cost
-        rewards = th.where(dones, prediction.terminal_rewards[member, batch], rewards)
-        finite &= th.isfinite(rewards)
+    terminal_rewards = None if prediction.terminal_rewards is None else prediction.terminal_rewards[member, batch]
+    return SampledStep(next_observations, rewards, terminal_rewards, dones, finite)
+
+
+@th.no_grad()
+def sample_transition(
+    model,
+    prediction,
+    observations: Observation,
+    actions: th.Tensor,
+    noise_std: float,
+    observation_bounds: tuple[Observation, Observation] | None = None,
+    termination_fn: TerminationFn | None = None,
+    reward_term: RewardTermFn | None = None,
+) -> tuple[Observation, th.Tensor, th.Tensor, th.Tensor]:
+    """One virtual transition (:func:`sample_step`), its reward the chosen member's terminal reward where
+    the step ends (if the model predicts one) plus ``reward_term``.
+
+    :param reward_term: ``next_observations -> (B,)`` reward added to the model's (e.g. the current NGU
+        novelty of eq. (26), which the model does not predict)
+    :return: next observations (clipped to the bounds), rewards, terminal flags and which rows are finite
+    """
+    step = sample_step(model, prediction, observations, actions, noise_std, observation_bounds, termination_fn)
+    rewards, finite = step.rewards, step.finite
+    if step.terminal_rewards is not None:  # a virtual crash costs what the model learned crashes cost
+        rewards = th.where(step.dones, step.terminal_rewards, rewards)
+        finite = finite & th.isfinite(rewards)
     if reward_term is not None:  # eq. (27): the novelty of the virtual next state, as the real env would add it
-        rewards = rewards + reward_term(next_observations).to(rewards)
-    return next_observations, rewards, dones, finite
+        rewards = rewards + reward_term(step.next_observations).to(rewards)
+    return step.next_observations, rewards, step.dones, finite
 
 
 @th.no_grad()
