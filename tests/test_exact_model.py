@@ -85,13 +85,13 @@ def part_swap():
 
 
 def _spy_on_learned_steps(model, monkeypatch, break_first_row: bool = False) -> list[SampledStep]:
-    """Record every learned step ``simulate`` takes (optionally making the first row non-finite)."""
+    """Record every learned step ``simulate`` takes (optionally making each step's first row non-finite)."""
     steps: list[SampledStep] = []
     learned_step = model._learned_step
 
     def spy(observations, actions):
         step = learned_step(observations, actions)
-        if break_first_row and not steps:
+        if break_first_row:
             step = step._replace(finite=step.finite.clone().index_fill_(0, th.tensor([0]), False))
         steps.append(step)
         return step
@@ -143,6 +143,8 @@ def test_part_swap_drops_a_non_finite_prediction(part_swap, monkeypatch):
     virtual = model.simulate([copy.deepcopy((below, start)), copy.deepcopy((below, start))], np.array([3, 1]))
     assert virtual["lengths"][0] == 0 and virtual["lengths"][1] == 1
     assert model.counts["nonfinite_dropped"] == dropped + 1 and np.isfinite(virtual["rewards"]).all()
+    nothing = model.simulate([copy.deepcopy((below, start))], np.array([2]))  # the only row non-finite
+    assert nothing["lengths"][0] == 0 and len(nothing["rewards"]) == 0 and nothing["actions"].shape == (0, 1)
 
 
 def test_learned_parts_are_checked():

@@ -249,6 +249,9 @@ class ExactModelUAMBRLSAC(UAMBRLSAC):
                 if not (ends or terminated or truncated):
                     still.append(i)
             active = still
+        if not rows["rewards"]:  # every prediction was non-finite
+            return {"obs": None, "actions": np.zeros((0, *self.action_space.shape), dtype=np.float32), "next_obs": None,
+                    "rewards": np.zeros(0, dtype=np.float32), "dones": np.zeros(0, dtype=np.float32), "lengths": lengths}
         return {
             "obs": stack_observations(rows["obs"]), "actions": np.stack(rows["actions"]), "next_obs": stack_observations(rows["next_obs"]),
             "rewards": np.asarray(rows["rewards"], dtype=np.float32), "dones": np.asarray(rows["dones"], dtype=np.float32),
@@ -262,7 +265,8 @@ class ExactModelUAMBRLSAC(UAMBRLSAC):
         self.policy.set_training_mode(False)
         horizons = self._truncation.start_horizons(th.zeros(self.n_rollouts))
         virtual = self.simulate(self.snapshots.sample(self.n_rollouts), horizons)
-        self.model_buffer.extend(virtual["obs"], virtual["next_obs"], virtual["actions"], virtual["rewards"], virtual["dones"])
+        if len(virtual["rewards"]):
+            self.model_buffer.extend(virtual["obs"], virtual["next_obs"], virtual["actions"], virtual["rewards"], virtual["dones"])
         self.counts["virtual_transitions"] += len(virtual["rewards"])
         self.counts["rollouts"] += self.n_rollouts
         self.counts["terminal"] += int(virtual["dones"].sum())
