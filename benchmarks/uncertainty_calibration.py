@@ -10,10 +10,10 @@ D_E's holdout slots):
 * calibration (magnitude): mean σ² / mean squared error of the ensemble mean, in the same units
   (data-std units; target [0.5, 2]);
 * discrimination (ranking): Spearman correlation between σ² and the per-transition one-step error
-  (the same for raw and calibrated: a global factor does not change a ranking), and for vector tasks
-  between σ² at the start and the error after ``--k`` open-loop steps along the real actions
-  (target ≥ 0.5), and between σ² summed over those steps (at the predicted states, as the per-step
-  cut sees them) and that error;
+  (the same for raw and calibrated: a global factor does not change a ranking), and between σ² at the
+  start and the error after ``--k`` open-loop steps along the real actions (target ≥ 0.5), and between
+  σ² summed over those steps (at the predicted states, as the per-step cut sees them) and that error;
+  the k-step error in σ²'s units on every task, in the states' std on vector tasks only;
 * the same magnitude and ranking where rollouts start: on D_E's continuing held-out rows, the factor
   fitted on one half of them (as a refit does on all) and measured on the other half;
 * k* (eq. 18) at those states with the policy's action, raw and calibrated (Fig. 9's shape:
@@ -41,7 +41,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 import sb3_uambrl  # noqa: F401  (registers the driving ids)
 from sb3_uambrl import UAMBRLSAC
 from sb3_uambrl.experiments.driving_jobs import algorithm_kwargs, make_training_env
-from sb3_uambrl.models.ensemble_training import TransitionData
+from sb3_uambrl.models.ensemble_training import TransitionData, select_rows
 from sb3_uambrl.models.error_model import member_errors, members_prediction
 from sb3_uambrl.uambrl.calibration import calibrate, sigma2_and_error, uncalibrated_sigma2
 from sb3_uambrl.uambrl.multistep_error import RealRuns, open_loop_errors
@@ -50,8 +50,9 @@ from sb3_uambrl.uambrl.virtual_novelty import NOVELTY_INFO_KEY
 
 
 def spearman(a: np.ndarray, b: np.ndarray) -> float:
-    """Spearman rank correlation (ties broken by order; enough for continuous values)."""
-    if len(a) < 3:
+    """Spearman rank correlation (ties broken by order; enough for continuous values); NaN where either
+    side has a non-finite value."""
+    if len(a) < 3 or not (np.isfinite(a).all() and np.isfinite(b).all()):
         return float("nan")
     ra, rb = np.argsort(np.argsort(a)), np.argsort(np.argsort(b))
     return float(np.corrcoef(ra, rb)[0, 1])
@@ -291,21 +292,22 @@ class CalibrationProbe(BaseCallback):
         print(" | ".join(f"{k}={v:.3g}" if isinstance(v, float) else f"{k}={v}" for k, v in row.items()), flush=True)
         return row
 
+    def kstep_starts(self, episodes: np.ndarray) -> np.ndarray:
+        """Rows whose next ``k`` transitions lie in one episode (the starts of the k-step pairs)."""
+        return np.array([t for t in range(len(episodes) - self.k) if episodes[t + self.k - 1] == episodes[t]], dtype=np.int64)
+
     @th.no_grad()
     def kstep_errors(self, data: TransitionData, episodes: np.ndarray,
                      raw: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """σ² at each start, σ² summed over the k open-loop steps of the ensemble mean along the real
         actions (at the predicted states: what the per-step cut sees), a k-step error model's predicted
-        error of step k at the start (NaN without one), and the error after those k steps, in units of the
-        states' std (vector states; empty for images)."""
-        empty = (np.zeros(0), np.zeros(0), np.zeros(0), np.zeros(0))
+        error of step k at the start (NaN without one), and the error after those k steps in units of the
+        states' std (vector states; NaN for Dict observations, whose images have no such unit)."""
         ensemble = self.model.ensemble
-        if isinstance(data.observations, dict) or len(episodes) <= self.k:
-            return empty
-        starts = np.array([t for t in range(len(episodes) - self.k) if episodes[t + self.k - 1] == episodes[t]])
+        starts = self.kstep_starts(episodes)
         if len(starts) == 0:
-            return empty
-        obs = data.observations[starts]
+            return (np.zeros(0),) * 4
+        obs = select_rows(data.observations, starts)
         head = np.full(len(starts), np.nan)
         error_model = self.model.error_model
         if error_model is not None and error_model.horizon >= self.k:
@@ -318,23 +320,24 @@ class CalibrationProbe(BaseCallback):
             prediction = ensemble(obs, actions)
             accumulated += self.sigma2(prediction, obs, actions).cpu()
             obs, _ = ensemble.decode(obs, prediction.normalized.mean(dim=0))
-        std = data.observations.float().std(dim=0).clamp_min(1e-6)
-        error = (((obs - data.next_observations[starts + self.k - 1].float()) / std) ** 2).mean(dim=-1).numpy()
+        if isinstance(obs, dict):
+            error = np.full(len(starts), np.nan)
+        else:
+            std = data.observations.float().std(dim=0).clamp_min(1e-6)
+            error = (((obs - data.next_observations[starts + self.k - 1].float()) / std) ** 2).mean(dim=-1).numpy()
         return raw[starts], accumulated.numpy(), head, error
 
     @th.no_grad()
     def kstep_model_errors(self, data: TransitionData, episodes: np.ndarray) -> np.ndarray:
         """The error at step k of the same open-loop rollouts in the units of σ² (the model's
-        ``prediction_error``: state change and reward, each in its std), which eq. (18) and a k-step error
-        model read (vector states; empty for images)."""
-        if isinstance(data.observations, dict) or len(episodes) <= self.k:
-            return np.zeros(0)
-        starts = np.array([t for t in range(len(episodes) - self.k) if episodes[t + self.k - 1] == episodes[t]])
+        ``prediction_error``: each group of the target, image included, in its std), which eq. (18) and a
+        k-step error model read."""
+        starts = self.kstep_starts(episodes)
         if len(starts) == 0:
             return np.zeros(0)
         steps = starts[:, None] + np.arange(self.k)
-        runs = RealRuns(data.observations[starts], data.actions[steps], data.next_observations[steps], data.rewards[steps],
-                        data.terminals[steps], th.ones(steps.shape, dtype=th.bool))
+        runs = RealRuns(select_rows(data.observations, starts), data.actions[steps], select_rows(data.next_observations, steps),
+                        data.rewards[steps], data.terminals[steps], th.ones(steps.shape, dtype=th.bool))
         return open_loop_errors(self.model.ensemble, runs)[:, -1].numpy()
 
 
