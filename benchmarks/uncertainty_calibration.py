@@ -194,9 +194,9 @@ class CalibrationProbe(BaseCallback):
         step_sigma2 = (truncation.step_sigma2(ensemble, ensemble(data.observations, policy_actions), model.model_noise_std,
                                               data.observations, policy_actions) if truncation.reads_step_errors else None)
         k_agent = truncation.start_horizons(th.as_tensor(factor * raw_policy), step_sigma2)
-        k_raw, k_accumulated, k_head, k_error = self.kstep_errors(data, episodes, raw)
+        k_raw, k_accumulated, k_head, k_disagreement, k_error = self.kstep_errors(data, episodes, raw)
         return {"raw": raw, "error": error, "raw_policy": raw_policy, "factor": np.full(len(raw), factor), "k_agent": k_agent,
-                "k_raw": k_raw, "k_accumulated": k_accumulated, "k_head": k_head, "k_error": k_error,
+                "k_raw": k_raw, "k_accumulated": k_accumulated, "k_head": k_head, "k_disagreement": k_disagreement, "k_error": k_error,
                 "k_error_model_units": self.kstep_model_errors(data, episodes),
                 "terminal": data.terminals.numpy().astype(bool),
                 **self.group_errors(prediction, data), **self.member_errors(prediction, data)}
@@ -256,12 +256,12 @@ class CalibrationProbe(BaseCallback):
             "spearman_1step": spearman(c["raw"], c["error"]), "spearman_kstep": spearman(c["k_raw"], c["k_error"]),
             "spearman_kstep_accumulated": spearman(c["k_accumulated"], c["k_error"]),
             # a k-step error model's own prediction of the k-step error at the start (error_model_kwargs horizon >= k)
-            "spearman_kstep_head": spearman(c["k_head"], c["k_error"]) if np.isfinite(c["k_head"]).all() else float("nan"),
+            "spearman_kstep_head": spearman(c["k_head"], c["k_error"]),
             # the same three rankings against the k-step error in the units of σ² (what the head learns)
             "spearman_kstep_sigma_units": spearman(c["k_raw"], c["k_error_model_units"]),
             "spearman_kstep_accumulated_sigma_units": spearman(c["k_accumulated"], c["k_error_model_units"]),
-            "spearman_kstep_head_sigma_units": (spearman(c["k_head"], c["k_error_model_units"]) if np.isfinite(c["k_head"]).all()
-                                                else float("nan")),
+            "spearman_kstep_head_sigma_units": spearman(c["k_head"], c["k_error_model_units"]),
+            "spearman_kstep_disagreement_sigma_units": spearman(c["k_disagreement"], c["k_error_model_units"]),
             "kstep_error_sigma_units": float(c["k_error_model_units"].mean()) if len(c["k_error_model_units"]) else float("nan"),
             "k_star_raw": k(c["raw_policy"]), "k_star_calibrated": k(c["factor"] * c["raw_policy"]),
             "k_star_agent": float(c["k_agent"].mean()),  # the agent's own rule (eq. 18, or the k-step error model's)
@@ -298,21 +298,21 @@ class CalibrationProbe(BaseCallback):
 
     @th.no_grad()
     def kstep_errors(self, data: TransitionData, episodes: np.ndarray,
-                     raw: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+                     raw: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """σ² at each start, σ² summed over the k open-loop steps of the ensemble mean along the real
         actions (at the predicted states: what the per-step cut sees), a k-step error model's predicted
-        error of step k at the start (NaN without one), and the error after those k steps in units of the
+        error of step k at the start (NaN without one), eq. (16)'s disagreement at the start (the
+        default's signal, whatever the agent's σ²), and the error after those k steps in units of the
         states' std (vector states; NaN for Dict observations, whose images have no such unit)."""
         ensemble = self.model.ensemble
         starts = self.kstep_starts(episodes)
         if len(starts) == 0:
-            return (np.zeros(0),) * 4
+            return (np.zeros(0),) * 5
         obs = select_rows(data.observations, starts)
         head = np.full(len(starts), np.nan)
+        disagreement = ensemble.uncertainty(ensemble(obs, data.actions[starts]), self.model.model_noise_std**2)  # eq. (16)
         error_model = self.model.error_model
         if error_model is not None and error_model.horizon >= self.k:
-            prediction = ensemble(obs, data.actions[starts])
-            disagreement = ensemble.uncertainty(prediction, self.model.model_noise_std**2)
             head = error_model.step_sigma2(obs, data.actions[starts], disagreement)[:, self.k - 1].numpy()
         accumulated = th.zeros(len(starts))
         for step in range(self.k):
@@ -325,7 +325,7 @@ class CalibrationProbe(BaseCallback):
         else:
             std = data.observations.float().std(dim=0).clamp_min(1e-6)
             error = (((obs - data.next_observations[starts + self.k - 1].float()) / std) ** 2).mean(dim=-1).numpy()
-        return raw[starts], accumulated.numpy(), head, error
+        return raw[starts], accumulated.numpy(), head, disagreement.cpu().numpy(), error
 
     @th.no_grad()
     def kstep_model_errors(self, data: TransitionData, episodes: np.ndarray) -> np.ndarray:
@@ -387,12 +387,14 @@ def main() -> None:
               f"| {r.get('ratio_calibrated_holdout', float('nan')):.2f} | {r.get('spearman_1step_holdout', float('nan')):.2f} "
               f"| {r['spearman_member_sigma2']:.2f} | {r['spearman_member_shared']:.2f} "
               f"({r.get('spearman_member_shared_holdout', float('nan')):.2f}) |")
-    print(f"\n| {args.task}: {args.k}-step error in the units of σ² | step | mean error | Spearman, σ² at the start | summed σ² | k-step head |")
-    print("|---|---|---|---|---|---|")
+    print(f"\n| {args.task}: {args.k}-step error in the units of σ² | step | mean error | Spearman, σ² at the start | summed σ² | k-step head "
+          "| eq. (16) disagreement at the start |")
+    print("|---|---|---|---|---|---|---|")
     for r in probe.rows:
         print(f"| {r['label']} | {r['step']} | {r.get('kstep_error_sigma_units', float('nan')):.4f} "
               f"| {r.get('spearman_kstep_sigma_units', float('nan')):.2f} | {r.get('spearman_kstep_accumulated_sigma_units', float('nan')):.2f} "
-              f"| {r.get('spearman_kstep_head_sigma_units', float('nan')):.2f} |")
+              f"| {r.get('spearman_kstep_head_sigma_units', float('nan')):.2f} "
+              f"| {r.get('spearman_kstep_disagreement_sigma_units', float('nan')):.2f} |")
     print(f"wrote {out}")
 
 
