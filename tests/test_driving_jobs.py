@@ -60,6 +60,7 @@ def test_smoke_jobs_write_complete_result_files(smoke_results):
     assert model["refits"] and {"holdout_image_mse", "holdout_image_mse_no_change", "holdout_state_mse", "holdout_reward_mse",
                                 "sigma2"} <= set(model["refits"][0])
     assert model["injections"] and sum(model["injections"][0]["k_star_counts"]) == 8
+    assert all(0 <= i["terminal"] <= i["stored"] == round(8 * i["mean_length"]) for i in model["injections"])
     assert json.loads(paths["sac"].read_text())["model"]["refits"] == []
 
 

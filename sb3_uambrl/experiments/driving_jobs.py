@@ -413,6 +413,8 @@ def run_job(
                 "k_star_counts": np.bincount(last["k_star"], minlength=model.k_max + 1).tolist(),
                 "mean_length": float(np.mean(last["lengths"])),
                 "cut_by_uncertainty": int(last["cut_by_uncertainty"]),
+                # stored virtual steps that end an episode (a crash, for the driving termination rule)
+                "terminal": int(last.get("terminal", 0)), "stored": int(np.sum(last["lengths"])),
                 "sigma2": float(np.nanmean(last["start_sigma2"])),
                 **{key: last[key] for key in ("novelty_term_mean", "real_novelty_term_mean") if key in last},
             })

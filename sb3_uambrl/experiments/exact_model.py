@@ -272,7 +272,7 @@ class ExactModelUAMBRLSAC(UAMBRLSAC):
         self.counts["terminal"] += int(virtual["dones"].sum())
         self.time_spent["rollouts"] += time.perf_counter() - started
         self.last_rollouts = {"k_star": horizons, "start_sigma2": np.zeros(self.n_rollouts),
-                              "lengths": virtual["lengths"], "cut_by_uncertainty": 0}
+                              "lengths": virtual["lengths"], "cut_by_uncertainty": 0, "terminal": int(virtual["dones"].sum())}
         self.logger.record("uambrl/rollout_length_mean", float(virtual["lengths"].mean()))
         for name, value in self.counts.items():
             self.logger.record(f"uambrl/{name}", value)

@@ -806,7 +806,7 @@ class UAMBRLSAC(SAC):
         self._warn_if_no_virtual_data(len(rollouts.rewards), rollouts.start_sigma2)
         self.last_rollouts = {
             "k_star": rollouts.start_horizons, "start_sigma2": rollouts.start_sigma2,
-            "lengths": rollouts.lengths, "cut_by_uncertainty": rollouts.n_uncertain,
+            "lengths": rollouts.lengths, "cut_by_uncertainty": rollouts.n_uncertain, "terminal": rollouts.n_terminal,
         }
         record = self.logger.record
         record("uambrl/k_star_mean", float(rollouts.start_horizons.mean()))
