@@ -8,7 +8,7 @@ import json
 import pytest
 
 from sb3_uambrl.experiments import driving_jobs
-from sb3_uambrl.experiments.driving_jobs import bootstrap_ratio_interval, job_name, run_job, summarize
+from sb3_uambrl.experiments.driving_jobs import bootstrap_ratio_interval, job_name, learning_by_step, run_job, summarize
 
 SMOKE = {"learning_starts": 60, "buffer_size": 400, "batch_size": 16}
 UAMBRL_SMOKE = {**SMOKE, "model_train_freq": 60, "model_max_gradient_steps": 2, "model_batch_size": 16,
@@ -120,6 +120,20 @@ def test_summarize_compares_only_at_matched_updates():
     assert "uambrl_sac-lonely: no sac at 4000 env steps, train_freq 1 step, gradient_steps 3" in table
     # the untagged comparison comes last: the table still ends with its headline
     assert table.strip().endswith(f"median episodes ratio SAC/uambrl_sac: {31 / 6:.2f}")
+
+
+def test_curves_count_episodes_by_step_and_virtual_endings_per_bin():
+    sac = fixture_result("sac", 1, [0.1] * 30 + [0.5] * 10)  # one episode per 100 steps, 4000 steps
+    ua = fixture_result("uambrl_sac", 2, [0.2] * 40)
+    ua["model"] = {"injections": [{"step": 500, "stored": 100, "terminal": 5, "mean_length": 1.0},
+                                  {"step": 1500, "stored": 300, "terminal": 3, "mean_length": 3.0}]}
+    old = fixture_result("uambrl_sac", 3, [0.2] * 40)
+    old["model"] = {"injections": [{"step": 500, "mean_length": 1.0}]}  # a file from before the record
+    table = learning_by_step([ua, sac, old], [1000, 2000], window=5)
+    rows = {line.split(" | ")[0]: line for line in table.splitlines() if line.startswith("| ")}
+    assert rows["| sac s1"] == "| sac s1 | 10 / 0.10 | 20 / 0.10 | – | – |"
+    assert rows["| uambrl_sac s2"] == "| uambrl_sac s2 | 10 / 0.20 | 20 / 0.20 | 100 / 0.050 | 300 / 0.010 |"
+    assert rows["| uambrl_sac s3"] == "| uambrl_sac s3 | 10 / 0.20 | 20 / 0.20 | – / – | – |"
 
 
 def test_bootstrap_interval_of_the_episodes_ratio():

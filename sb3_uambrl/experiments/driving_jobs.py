@@ -52,6 +52,7 @@ import platform
 import re
 import time
 from pathlib import Path
+from collections.abc import Sequence
 from typing import Any, Callable
 
 import gymnasium as gym
@@ -643,6 +644,38 @@ def summarize_setting(results: list[dict], baseline: str, window: int, env_id: s
     return "\n".join(lines)
 
 
+def learning_by_step(results: list[dict], at_steps: Sequence[int], window: int = 10, env_id: str = "uambrl/Urban-v0") -> str:
+    """Per job: the training episodes used by each env step of ``at_steps`` and the trailing
+    ``window``-episode progress there, and per bin between them the virtual transitions stored and
+    the share of them that end an episode (a virtual crash; files from before that record show "–").
+    Fewer episodes by a step means fewer crashes so far, which is where the episodes ratio is won."""
+    bounds = [0, *at_steps]
+    header = " | ".join(f"by {s:,}: episodes / progress" for s in at_steps)
+    bins = " | ".join(f"{a:,}-{b:,}: virtual / ending" for a, b in zip(bounds, bounds[1:]))
+    lines = [f"# {env_id}: episodes used and trailing {window}-episode progress by env step; virtual transitions per bin",
+             "", f"| job | {header} | {bins} |", "|---|" + "---|" * (2 * len(at_steps))]
+    for r in sorted((r for r in results if r["job"]["env_id"] == env_id), key=lambda r: (side_name(r), r["job"]["seed"])):
+        cells = []
+        for step in at_steps:
+            used = [e for e in r["episodes"] if e["step"] <= step]
+            recent = [e["progress"] for e in used[-window:]]
+            cells.append(f"{len(used)} / {np.mean(recent):.2f}" if recent else "0 / –")
+        injections = r.get("model", {}).get("injections", [])
+        for low, high in zip(bounds, bounds[1:]):
+            inside = [i for i in injections if low < i["step"] <= high]
+            if not inside:
+                cells.append("–")
+                continue
+            if "stored" in inside[0]:
+                stored = sum(i["stored"] for i in inside)
+                share = sum(i["terminal"] for i in inside) / stored if stored else math.nan
+                cells.append(f"{stored:,} / {share:.3f}")
+            else:
+                cells.append("– / –")
+        lines.append(f"| {side_name(r)} s{r['job']['seed']} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 # ---------------------------------------------------------------------------------- command line
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="python -m sb3_uambrl.experiments.driving_jobs", description=__doc__.splitlines()[0])
@@ -666,7 +699,15 @@ def main(argv: list[str] | None = None) -> None:
     summary.add_argument("--env", default="uambrl/Urban-v0")
     summary.add_argument("--baseline", default="sac")
     summary.add_argument("--window", type=int, default=10)
+    curves = sub.add_parser("curves", help="episodes used and progress by env step, virtual crashes per bin, per job")
+    curves.add_argument("folder", nargs="?", default=str(RESULTS_DIR))
+    curves.add_argument("--env", default="uambrl/Urban-v0")
+    curves.add_argument("--at-steps", type=int, nargs="+", default=[4000, 8000, 12000, 16000, 20000])
+    curves.add_argument("--window", type=int, default=10)
     args = parser.parse_args(argv)
+    if args.command == "curves":
+        print(learning_by_step(load_results(args.folder), args.at_steps, args.window, args.env))
+        return
     if args.command == "summarize":
         print(summarize(load_results(args.folder), args.baseline, args.window, args.env))
         return
