@@ -184,6 +184,29 @@ def test_refits_respect_the_gradient_step_cap():
     assert model.logger.name_to_value["model/gradient_steps"] > 0
 
 
+def test_the_first_refit_takes_the_warmup_cap(monkeypatch):
+    import sb3_uambrl.uambrl.uambrl_sac as module
+
+    caps, fit = [], module.fit_ensemble
+
+    def recording_fit(*args, **kwargs):
+        caps.append(kwargs["max_gradient_steps"])
+        return fit(*args, **kwargs)
+
+    monkeypatch.setattr(module, "fit_ensemble", recording_fit)
+    model = UAMBRLSAC("MlpPolicy", "Pendulum-v1", learning_starts=200, model_train_freq=20, model_epochs=50, model_patience=50,
+                      model_batch_size=16, n_rollouts=4, batch_size=32, model_max_gradient_steps=3,
+                      model_warmup_gradient_steps=30, seed=0)
+    assert model.model_gradient_step_cap(first_refit=True) == 30 and model.model_gradient_step_cap() == 3
+    model.learn(241)  # refits at 200, 220 and 240
+    assert caps == [30, 3, 3]
+    assert model.logger.name_to_value["model/gradient_steps"] == 3
+    assert UAMBRLSAC("MlpPolicy", "Pendulum-v1", model_max_gradient_steps=7).model_gradient_step_cap(first_refit=True) == 7
+    for bad in (0, 2.5, "many"):
+        with pytest.raises(ValueError, match="model_warmup_gradient_steps must be None or an int >= 1"):
+            UAMBRLSAC("MlpPolicy", "Pendulum-v1", model_warmup_gradient_steps=bad)
+
+
 @pytest.mark.parametrize(
     "kwargs",
     [

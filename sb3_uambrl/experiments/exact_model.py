@@ -38,9 +38,10 @@ the stored observation and the same action) instead of the simulator:
   (both below the novelty term, which is added from the live wrapper as above).
 
 The rest stays exact, the horizon is k_base (sigma^2 = 0), and a non-finite learned prediction ends its
-rollout unstored. All four parts learned is the learned model at a fixed horizon, except that its
-physical state and reward are one-step predictions from the (learned) stored observation, as in
-:class:`~sb3_uambrl.UAMBRLSAC`'s own rollouts.
+rollout unstored. Each learned part is predicted from the stored observation, which holds the learned
+parts of the step before, as in :class:`~sb3_uambrl.UAMBRLSAC`'s own rollouts: all four learned is the
+learned model's rollouts at the fixed horizon k_base (no uncertainty cut), except that a rollout also
+stops where the simulator's copy ends.
 
 This is a benchmark instrument (the ceiling of what virtual data can add at the same number of SAC
 updates, as ``benchmarks/pendulum_oracle.py`` is for Pendulum), not an algorithm: it needs the

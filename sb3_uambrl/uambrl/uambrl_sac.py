@@ -246,6 +246,10 @@ class UAMBRLSAC(SAC):
         updates between two refits (``model_train_freq`` x SAC updates per real transition, from
         ``gradient_steps`` and ``train_freq``), so the model's share of the cost stays below SAC's own
         at any update ratio (README); an int fixes the cap, None removes it
+    :param model_warmup_gradient_steps: the cap of the first refit only (ours; None: the same as the
+        others). A model refitted once on the random-action steps with a small cap starts almost no
+        rollout (Urban-v0 after 50 steps: calibrated sigma^2 0.45-2.26, k* ~ 0.05); 400 steps there give
+        k* ~ 1.4 at the first policy's states (README "Where the episodes are lost")
     :param model_noise_std: fixed std of the members' Gaussian outputs (eqs. 2-3), in units of the real
         data's std; virtual transitions are sampled with it and it is the aleatoric term of eq. (16)
     :param termination_fn: ``(obs, action, next_obs) -> bool tensor`` marking terminal virtual states, or its
@@ -345,6 +349,7 @@ class UAMBRLSAC(SAC):
         model_holdout_ratio: float = 0.1,
         model_patience: int = 5,
         model_max_gradient_steps: int | str | None = "auto",
+        model_warmup_gradient_steps: int | None = None,
         model_noise_std: float = 0.01,
         termination_fn: TerminationFn | str | None = None,
         rollout_horizon: str | int = "adaptive",
@@ -367,6 +372,8 @@ class UAMBRLSAC(SAC):
             model_patience, model_max_gradient_steps, model_noise_std, rollout_freq, n_rollouts, model_buffer_size,
         )  # fmt: skip
         _check_novelty_reward(novelty_reward)
+        _require(model_warmup_gradient_steps is None or (_is_int(model_warmup_gradient_steps) and model_warmup_gradient_steps >= 1),
+                 f"model_warmup_gradient_steps must be None or an int >= 1, got {model_warmup_gradient_steps!r}")
         error_settings = error_model_settings(error_model_kwargs)
         if error_model_kwargs and uncertainty != "error_model":
             raise ValueError(f"error_model_kwargs apply only with uncertainty='error_model', got uncertainty={uncertainty!r}")
@@ -426,6 +433,7 @@ class UAMBRLSAC(SAC):
         self.model_holdout_ratio = model_holdout_ratio
         self.model_patience = model_patience
         self.model_max_gradient_steps = model_max_gradient_steps
+        self.model_warmup_gradient_steps = model_warmup_gradient_steps
         self.model_noise_std = model_noise_std
         self.termination_fn = resolve_termination_fn(termination_fn)
         self.rollout_horizon = rollout_horizon
@@ -666,7 +674,7 @@ class UAMBRLSAC(SAC):
             batch_size=self.model_batch_size,
             epochs=self.model_epochs,
             patience=self.model_patience,
-            max_gradient_steps=self.model_gradient_step_cap(),
+            max_gradient_steps=self.model_gradient_step_cap(first_refit=self.model_fits == 0),
             out_of_bag_rng=np.random.default_rng([self._model_seed, self.model_fits]),
         )
         self.ensemble.eval()
@@ -753,8 +761,11 @@ class UAMBRLSAC(SAC):
                 self.logger.record(f"model/step_calibration_factor_{k}", factor)
         return calibration
 
-    def model_gradient_step_cap(self) -> int | None:
-        """The gradient-step cap of one refit (``model_max_gradient_steps``, with "auto" resolved)."""
+    def model_gradient_step_cap(self, first_refit: bool = False) -> int | None:
+        """The gradient-step cap of one refit (``model_max_gradient_steps``, with "auto" resolved;
+        ``model_warmup_gradient_steps`` for the ``first_refit`` where it is set)."""
+        if first_refit and self.model_warmup_gradient_steps is not None:
+            return self.model_warmup_gradient_steps
         if self.model_max_gradient_steps != "auto":
             return self.model_max_gradient_steps
         if self.gradient_steps < 0 or self.train_freq.unit != TrainFrequencyUnit.STEP:
