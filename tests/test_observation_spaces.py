@@ -193,3 +193,59 @@ def test_cnn_policy_on_float_images_with_normalize_images_false():
     n = model.model_buffer.size()
     virtual = model.model_buffer.next_observations[:n]
     assert n > 0 and virtual.dtype == np.float32 and virtual.min() >= 0.0 and virtual.max() <= 1.0
+
+
+def test_held_frames_keep_the_start_frame_and_predict_the_vectors(tmp_path):
+    env = DotEnv({"img": (1, 40, 40)}, {"vec": 2})
+    model = UAMBRLSAC("MultiInputPolicy", env, virtual_image="held", **TINY)
+    model.learn(60)
+    check_virtual_data(model)
+    n = model.model_buffer.size()
+    obs, next_obs = model.model_buffer.observations, model.model_buffer.next_observations
+    np.testing.assert_array_equal(next_obs["img"][:n], obs["img"][:n])
+    assert not np.array_equal(next_obs["vec"][:n], obs["vec"][:n])  # the vector keys are the model's
+    round_trip(model, env, tmp_path)
+    assert UAMBRLSAC.load(tmp_path / "model").virtual_image == "held"
+
+
+def test_held_frames_shift_a_stack_and_repeat_its_newest_frame():
+    env = VecFrameStack(make_vec_env(lambda: DotEnv({"img": (1, 40, 40)}, {"vec": 1}), n_envs=1, seed=0), n_stack=2)
+    model = UAMBRLSAC("MultiInputPolicy", env, virtual_image="held", **TINY)
+    model.learn(60)
+    n = model.model_buffer.size()
+    obs, next_obs = model.model_buffer.observations["img"][:n, 0], model.model_buffer.next_observations["img"][:n, 0]
+    np.testing.assert_array_equal(next_obs[:, 0], obs[:, 1])
+    np.testing.assert_array_equal(next_obs[:, 1], obs[:, 1])
+
+
+def test_held_frames_end_a_step_where_the_predicted_frame_says_so():
+    from sb3_uambrl.uambrl.rollouts import sample_transition
+
+    env = DotEnv({"img": (1, 40, 40)}, {"vec": 2})
+    model = UAMBRLSAC("MultiInputPolicy", env, virtual_image="held", **TINY)
+    space = model.observation_space
+    obs = {key: th.as_tensor(np.stack([space[key].sample() for _ in range(6)])).float() for key in space.spaces}
+    actions = th.zeros(6, 1)
+    seen = {}
+
+    def termination(o, a, next_o):
+        seen["frame"] = next_o["img"].clone()
+        return next_o["img"].float().mean(dim=(1, 2, 3)) >= 0  # every row ends
+
+    with th.no_grad():
+        prediction = model.ensemble(obs, actions)
+        next_obs, _, dones, _ = sample_transition(model.ensemble, prediction, obs, actions, 0.0, termination_fn=termination, hold_frames=True)
+    assert dones.all()
+    th.testing.assert_close(next_obs["img"], obs["img"])  # stored: the held frame
+    assert not th.equal(seen["frame"], obs["img"])  # read by the rule: the decoder's frame
+
+
+@pytest.mark.parametrize("env, policy", [(DotEnv({None: (1, 40, 40)}), "CnnPolicy"), (DotEnv({"img": (1, 40, 40)}), "MultiInputPolicy")])
+def test_held_frames_need_a_vector_key(env, policy):
+    with pytest.raises(ValueError, match="virtual_image='held' needs a Dict"):
+        UAMBRLSAC(policy, env, virtual_image="held", **TINY)
+
+
+def test_an_unknown_virtual_image_is_refused():
+    with pytest.raises(ValueError, match="virtual_image must be one of"):
+        UAMBRLSAC("MultiInputPolicy", DotEnv({"img": (1, 40, 40)}, {"vec": 2}), virtual_image="decoded", **TINY)

@@ -82,7 +82,7 @@ class _ValueExpansionSampler:
             prediction = agent.ensemble(state, action)
             next_state, reward, done, finite = sample_transition(
                 agent.ensemble, prediction, state, action, agent.model_noise_std, agent._observation_bounds, agent.termination_fn,
-                reward_term=novelty,
+                reward_term=novelty, hold_frames=agent.hold_frames,
             )
             step_alive = alive & finite
             states.append(state)

@@ -135,13 +135,13 @@ class ExactModelUAMBRLSAC(UAMBRLSAC):
         states; 2000 copies take ~50 MB on the driving scenarios)
     :param frozen_image: keep every virtual observation's ``"image"`` at the rollout's start frame
         (the physical state, reward and termination stay exact): what virtual data is worth when the
-        frames predict no change
+        frames predict no change (``virtual_image="held"``, UA-MBRL's own option, sets it too)
     """
 
     def __init__(self, *args: Any, snapshot_capacity: int = 2000, frozen_image: bool = False,
                  learned_parts: Sequence[str] = (), **kwargs: Any) -> None:
         self.snapshot_capacity = snapshot_capacity
-        self.frozen_image = bool(frozen_image)
+        self.frozen_image = bool(frozen_image) or kwargs.get("virtual_image") == "held"  # the same idea, the simulator's way
         self.learned_parts = _check_learned_parts(learned_parts, self.frozen_image)
         super().__init__(*args, **kwargs)
         if self.env is not None:

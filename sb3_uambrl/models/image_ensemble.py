@@ -565,6 +565,19 @@ class ImageEnsembleModel(nn.Module):
                 next_obs[key] = values.reshape(len(normalized), *shape)
         return {key: next_obs[key] for key in obs}, reward
 
+    def hold_frames(self, obs: dict[str, th.Tensor], next_obs: dict[str, th.Tensor]) -> dict[str, th.Tensor]:
+        """``next_obs`` with every image key's newest frame held at ``obs``'s (a stack still shifts by one
+        frame, its newest repeated): the virtual frame of ``virtual_image="held"`` rollouts (ours), whose
+        vector keys and reward stay predicted."""
+        if not (self.is_dict and self.vector_keys):
+            raise ValueError("held frames need a Dict observation with a vector key: without one the held state never changes")
+        held = dict(next_obs)
+        for index, key in enumerate(self.image_keys):
+            newest = self._newest_frames(obs[key], index)
+            kept = obs[key][:, newest.shape[1] :]  # a stack drops its oldest frame
+            held[key] = th.cat([kept, newest], dim=1).to(next_obs[key].dtype)
+        return held
+
     def loss(self, obs, actions: th.Tensor, next_obs, rewards: th.Tensor, terminals: th.Tensor) -> tuple[th.Tensor, dict[str, th.Tensor]]:
         """Eq. (4) per member on ``(N, B, ...)`` batches: image, physical and reward MSE (+ BCE); with the
         termination head the reward MSE covers the continuing rows and ``terminal_reward_mse`` the terminal ones.

@@ -129,7 +129,7 @@ def real_runs(buffer: ReplayBuffer, slots: np.ndarray, length: int, device: th.d
 
 
 @th.no_grad()
-def open_loop(model, runs: RealRuns, weights: th.Tensor | None = None, observation_bounds=None):
+def open_loop(model, runs: RealRuns, weights: th.Tensor | None = None, observation_bounds=None, hold_frames: bool = False):
     """Step an open-loop rollout along each run's recorded actions; yields, per step, the states it is at,
     the members' prediction there and the squared error of the followed mean (in the units of sigma^2,
     :meth:`prediction_error`; NaN at steps that are not valid).
@@ -139,6 +139,7 @@ def open_loop(model, runs: RealRuns, weights: th.Tensor | None = None, observati
     :param weights: ``(m, N)`` which members' mean the rollout follows per run (e.g. the members whose
         bootstrap left the start out); default all, eq. (15)'s mean
     :param observation_bounds: ``(low, high)`` that predicted states are clipped to, as in the rollouts
+    :param hold_frames: the rollout's states keep the start frames, as ``virtual_image="held"`` rollouts do
     """
     observations = runs.observations
     for step in range(runs.actions.shape[1]):
@@ -147,8 +148,10 @@ def open_loop(model, runs: RealRuns, weights: th.Tensor | None = None, observati
         error = model.prediction_error(followed, observations, select_rows(runs.next_observations, (slice(None), step)),
                                        runs.rewards[:, step], terminals=runs.terminals[:, step])
         yield observations, prediction, th.where(runs.valid[:, step], error, th.nan)
-        observations, _ = model.decode(observations, followed.normalized.mean(dim=0))
-        observations = clip_observations(observations, observation_bounds)
+        decoded, _ = model.decode(observations, followed.normalized.mean(dim=0))
+        if hold_frames:
+            decoded = model.hold_frames(observations, decoded)
+        observations = clip_observations(decoded, observation_bounds)
 
 
 def open_loop_errors(model, runs: RealRuns, weights: th.Tensor | None = None, observation_bounds=None) -> th.Tensor:
@@ -160,7 +163,7 @@ def open_loop_errors(model, runs: RealRuns, weights: th.Tensor | None = None, ob
 def multistep_error(model, buffer: ReplayBuffer, truncation: Truncation, noise_std: float, n: int = 64,
                     max_steps: int = 10, rng: np.random.Generator | None = None,
                     start_slots: np.ndarray | None = None, device: th.device | str = "cpu",
-                    observation_bounds=None, rewards: np.ndarray | None = None) -> MultistepError | None:
+                    observation_bounds=None, rewards: np.ndarray | None = None, hold_frames: bool = False) -> MultistepError | None:
     """The k-step error of kept rollouts (module docstring) on ``n`` real sub-trajectories of ``buffer``.
 
     :param model: an ensemble model
@@ -175,6 +178,7 @@ def multistep_error(model, buffer: ReplayBuffer, truncation: Truncation, noise_s
     :param observation_bounds: ``(low, high)`` that predicted states are clipped to, as in the rollouts
     :param rewards: the reward targets the model is fitted on, shaped like ``buffer.rewards`` (default:
         ``buffer.rewards``; UAMBRLSAC's model leaves out the novelty term, see ``UAMBRLSAC.model_rewards``)
+    :param hold_frames: roll out with held frames (:func:`open_loop`), as the agent's rollouts do
     """
     length = max(1, min(max_steps, truncation.max_steps))
     sample = sample_subtrajectories(buffer, length, n, rng or np.random.default_rng(), start_slots)
@@ -184,7 +188,7 @@ def multistep_error(model, buffer: ReplayBuffer, truncation: Truncation, noise_s
     runs = real_runs(buffer, rows[:, 0] * buffer.n_envs + envs, length, device, rewards)
     alive = th.ones(len(envs), dtype=th.bool, device=device)
     errors, kept = [], []
-    for step, (observations, prediction, error) in enumerate(open_loop(model, runs, observation_bounds=observation_bounds)):
+    for step, (observations, prediction, error) in enumerate(open_loop(model, runs, observation_bounds=observation_bounds, hold_frames=hold_frames)):
         actions = runs.actions[:, step]
         if step == 0:
             sigma2, start_horizons = truncation.at_start(model, prediction, noise_std, observations, actions)

@@ -202,22 +202,26 @@ def sample_transition(
     observation_bounds: tuple[Observation, Observation] | None = None,
     termination_fn: TerminationFn | None = None,
     reward_term: RewardTermFn | None = None,
+    hold_frames: bool = False,
 ) -> tuple[Observation, th.Tensor, th.Tensor, th.Tensor]:
     """One virtual transition (:func:`sample_step`), its reward the chosen member's terminal reward where
     the step ends (if the model predicts one) plus ``reward_term``.
 
     :param reward_term: ``next_observations -> (B,)`` reward added to the model's (e.g. the current NGU
         novelty of eq. (26), which the model does not predict)
+    :param hold_frames: the next observation keeps the current frames (``model.hold_frames``), its vector
+        keys predicted; the termination still reads the predicted frame (ours, ``virtual_image="held"``)
     :return: next observations (clipped to the bounds), rewards, terminal flags and which rows are finite
     """
     step = sample_step(model, prediction, observations, actions, noise_std, observation_bounds, termination_fn)
     rewards, finite = step.rewards, step.finite
+    next_observations = model.hold_frames(observations, step.next_observations) if hold_frames else step.next_observations
     if step.terminal_rewards is not None:  # a virtual crash costs what the model learned crashes cost
         rewards = th.where(step.dones, step.terminal_rewards, rewards)
         finite = finite & th.isfinite(rewards)
     if reward_term is not None:  # eq. (27): the novelty of the virtual next state, as the real env would add it
-        rewards = rewards + reward_term(step.next_observations).to(rewards)
-    return step.next_observations, rewards, step.dones, finite
+        rewards = rewards + reward_term(next_observations).to(rewards)
+    return next_observations, rewards, step.dones, finite
 
 
 @th.no_grad()
@@ -230,6 +234,7 @@ def generate_rollouts(
     observation_bounds: tuple[Observation, Observation] | None = None,
     termination_fn: TerminationFn | None = None,
     reward_term: RewardTermFn | None = None,
+    hold_frames: bool = False,
 ) -> Rollouts:
     """Roll the policy ``act`` out in the ensemble ``model`` from ``start_observations``.
 
@@ -242,6 +247,7 @@ def generate_rollouts(
     :param observation_bounds: ``(low, high)``: predicted states are clipped to the observation space
     :param termination_fn: ``(obs, action, next_obs) -> bool (B,)``; overrides the learned head
     :param reward_term: ``next_obs -> (B,)`` added to the model's reward (:func:`sample_transition`)
+    :param hold_frames: virtual observations keep the start state's frames (:func:`sample_transition`)
     """
     first = next(iter(start_observations.values())) if isinstance(start_observations, dict) else start_observations
     n_rollouts, device = len(first), first.device
@@ -271,7 +277,7 @@ def generate_rollouts(
         certain = sigma2 <= truncation.threshold  # per-step cut (conclusion)
 
         next_observations, rewards, dones, finite = sample_transition(
-            model, prediction, observations, actions, noise_std, observation_bounds, termination_fn, reward_term
+            model, prediction, observations, actions, noise_std, observation_bounds, termination_fn, reward_term, hold_frames
         )
         finite &= th.isfinite(sigma2)
         n_nonfinite += int((alive & ~finite).sum())

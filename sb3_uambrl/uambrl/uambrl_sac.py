@@ -42,6 +42,8 @@ SelfUAMBRLSAC = TypeVar("SelfUAMBRLSAC", bound="UAMBRLSAC")
 #: sigma^2 of eqs. (17-18): calibrated to the holdout error (default), the paper's raw disagreement, or
 #: an explicit error model's prediction, calibrated the same way (sb3_uambrl/models/error_model.py)
 UNCERTAINTY_MODES = ("calibrated", "disagreement", "error_model")
+#: what a virtual observation's image keys hold: the decoder's frame (Table I) or the start frame (ours)
+VIRTUAL_IMAGES = ("predicted", "held")
 
 
 def _require(condition: bool, message: str) -> None:
@@ -139,6 +141,11 @@ def _require_ensemble_in_zip(path: str | pathlib.Path | io.BufferedIOBase) -> No
             "model = UAMBRLSAC(type(sac.policy), env, policy_kwargs=sac.policy_kwargs); "
             "model.policy.load_state_dict(sac.policy.state_dict())"
         )
+
+
+def virtual_image_fits(virtual_image: str, ensemble: th.nn.Module) -> bool:
+    """``"held"`` frames need an image model over a Dict with vector keys, which change while the frames stay."""
+    return virtual_image == "predicted" or bool(getattr(ensemble, "is_dict", False) and getattr(ensemble, "vector_keys", None))
 
 
 def _check_novelty_reward(novelty_reward: str) -> None:
@@ -295,6 +302,12 @@ class UAMBRLSAC(SAC):
         the visit, which NGU's learning makes stale (:mod:`sb3_uambrl.uambrl.virtual_novelty`).
         ``"model"``: the model predicts the stored total reward (Table I as printed). No effect without an
         NGU wrapper; with several envs in a ``DummyVecEnv`` (each its own NGU) the first env's wrapper scores them
+    :param virtual_image: what the image keys of a virtual observation hold (Dict observations): ``"predicted"``
+        (default), the decoder's frame (Fig. 2, Table I line 11); ``"held"`` (ours), the rollout's start frame,
+        with the vector keys, reward and termination still predicted (the termination rule still reads the
+        predicted frame). On Urban-v0 the simulator's own rollouts with held frames were nearly as useful as
+        exact ones, while learned frames and states together never reached SAC's level (README "Where the
+        learned model loses"). Needs a Dict observation with image and vector keys
     """
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {
@@ -365,6 +378,7 @@ class UAMBRLSAC(SAC):
         model_buffer_size: int = 10_000,
         mixing: str = "proportional",
         novelty_reward: str = "recompute",
+        virtual_image: str = "predicted",
     ):
         validate_uambrl_arguments(
             ensemble_size, real_ratio, k_base, omega, k_max, rollout_horizon, uncertainty_threshold, uncertainty,
@@ -372,6 +386,7 @@ class UAMBRLSAC(SAC):
             model_patience, model_max_gradient_steps, model_noise_std, rollout_freq, n_rollouts, model_buffer_size,
         )  # fmt: skip
         _check_novelty_reward(novelty_reward)
+        _require(virtual_image in VIRTUAL_IMAGES, f"virtual_image must be one of {VIRTUAL_IMAGES}, got {virtual_image!r}")
         _require(model_warmup_gradient_steps is None or (_is_int(model_warmup_gradient_steps) and model_warmup_gradient_steps >= 1),
                  f"model_warmup_gradient_steps must be None or an int >= 1, got {model_warmup_gradient_steps!r}")
         error_settings = error_model_settings(error_model_kwargs)
@@ -453,6 +468,7 @@ class UAMBRLSAC(SAC):
         self.mixing = mixing
         self.model_buffer_size = model_buffer_size
         self.novelty_reward = novelty_reward
+        self.virtual_image = virtual_image
         self._novelty_source: tuple[Any, VirtualNovelty | None] | None = None  # (env, its novelty), see virtual_novelty()
         # the ensemble's seed is drawn once and saved, so bootstraps and members are rebuilt identically on load
         self._model_seed = int(seed) if seed is not None else int(np.random.randint(0, 2**31 - 1))
@@ -502,6 +518,9 @@ class UAMBRLSAC(SAC):
         self.virtual_novelty()  # a SubprocVecEnv with an NGU wrapper is refused here
         super()._setup_model()
         self.ensemble = self._make_ensemble()
+        _require(virtual_image_fits(self.virtual_image, self.ensemble),
+                 "virtual_image='held' needs a Dict observation with image and vector keys (the driving envs'): the "
+                 f"held frames stay fixed, so only the vector keys can change; got {self.observation_space}")
         self.model_optimizer = th.optim.Adam(self.ensemble.parameters(), lr=self.model_learning_rate)
         self._make_error_model()
         buffer_class = DictModelReplayBuffer if isinstance(self.observation_space, spaces.Dict) else ModelReplayBuffer
@@ -524,6 +543,11 @@ class UAMBRLSAC(SAC):
         )
         self._observation_bounds = self._bounds(self.observation_space)
         self._mixing_rng = np.random.default_rng(self._model_seed + 1)  # binomial splits of "proportional" mixing
+
+    @property
+    def hold_frames(self) -> bool:
+        """Whether rollouts keep the start frames (``virtual_image="held"``)."""
+        return self.virtual_image == "held"
 
     def _bounds(self, space: spaces.Space) -> tuple[Any, Any] | None:
         """(low, high) tensors that virtual states are clipped to; images are kept in range by the model."""
@@ -687,6 +711,7 @@ class UAMBRLSAC(SAC):
                 self.ensemble, self.replay_buffer, self._truncation, self.model_noise_std, max_steps=self._truncation.max_steps,
                 rng=np.random.default_rng(self._model_seed + self.model_fits), start_slots=holdout if len(holdout) else None,
                 device=self.device, observation_bounds=self._observation_bounds, rewards=self.model_rewards(),
+                hold_frames=self.hold_frames,
             )
         self._model_fitted = True
         self._steps_since_model_fit = 0
@@ -801,7 +826,7 @@ class UAMBRLSAC(SAC):
         novelty = self.virtual_novelty()
         rollouts = generate_rollouts(
             self.ensemble, self.rollout_start_states(), self._rollout_action, self._truncation, self.model_noise_std,
-            self._observation_bounds, self.termination_fn, reward_term=novelty,
+            self._observation_bounds, self.termination_fn, reward_term=novelty, hold_frames=self.hold_frames,
         )
         self.model_buffer.extend(
             rollouts.observations, rollouts.next_observations, rollouts.actions, rollouts.rewards, rollouts.dones
