@@ -163,6 +163,11 @@ def test_frozen_image_needs_an_image_key():
         ExactModelUAMBRLSAC("MlpPolicy", "Pendulum-v1", frozen_image=True, **TINY)
 
 
+def test_held_virtual_images_are_the_simulators_frozen_frames():
+    with pytest.raises(ValueError, match="choose one"):  # virtual_image="held" sets frozen_image
+        ExactModelUAMBRLSAC("MlpPolicy", "Pendulum-v1", learned_parts=("image",), virtual_image="held", **TINY)
+
+
 def test_rollouts_fill_the_model_buffer_at_k_base(trained):
     model = trained
     assert model.snapshots.seen == model.num_timesteps and len(model.snapshots.snapshots) == 30

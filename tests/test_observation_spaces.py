@@ -249,3 +249,18 @@ def test_held_frames_need_a_vector_key(env, policy):
 def test_an_unknown_virtual_image_is_refused():
     with pytest.raises(ValueError, match="virtual_image must be one of"):
         UAMBRLSAC("MultiInputPolicy", DotEnv({"img": (1, 40, 40)}, {"vec": 2}), virtual_image="decoded", **TINY)
+
+
+def test_the_k_step_measurements_roll_out_with_held_frames_too():
+    from sb3_uambrl.uambrl.multistep_error import open_loop, real_runs
+
+    env = DotEnv({"img": (1, 40, 40)}, {"vec": 2})
+    model = UAMBRLSAC("MultiInputPolicy", env, virtual_image="held", uncertainty="error_model",
+                      error_model_kwargs={"horizon": 2, "gradient_steps": 2}, **{**TINY, "rollout_horizon": "adaptive"})
+    model.learn(60)  # the k-step error model's targets and factors come from held-frame open loops
+    assert model.step_uncertainty_calibration is not None and len(model.step_uncertainty_calibration) == 2
+    runs = real_runs(model.replay_buffer, np.arange(4), 3, model.device)
+    states = [obs for obs, _, _ in open_loop(model.ensemble, runs, hold_frames=True)]
+    for obs in states[1:]:
+        th.testing.assert_close(obs["img"], runs.observations["img"].float())
+        assert not th.equal(obs["vec"], runs.observations["vec"])

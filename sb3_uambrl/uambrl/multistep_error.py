@@ -154,9 +154,10 @@ def open_loop(model, runs: RealRuns, weights: th.Tensor | None = None, observati
         observations = clip_observations(decoded, observation_bounds)
 
 
-def open_loop_errors(model, runs: RealRuns, weights: th.Tensor | None = None, observation_bounds=None) -> th.Tensor:
+def open_loop_errors(model, runs: RealRuns, weights: th.Tensor | None = None, observation_bounds=None,
+                     hold_frames: bool = False) -> th.Tensor:
     """The squared error ``(m, K)`` at each step of :func:`open_loop`."""
-    return th.stack([error for _, _, error in open_loop(model, runs, weights, observation_bounds)], dim=1)
+    return th.stack([error for _, _, error in open_loop(model, runs, weights, observation_bounds, hold_frames)], dim=1)
 
 
 @th.no_grad()
@@ -204,7 +205,8 @@ def multistep_error(model, buffer: ReplayBuffer, truncation: Truncation, noise_s
 
 @th.no_grad()
 def out_of_bag_run_targets(ensemble, error_model: ErrorModel, buffer: ReplayBuffer, slots: np.ndarray, counts: np.ndarray, member_variance: float,
-                           rewards: np.ndarray | None = None, observation_bounds=None, chunk_size: int = 256) -> tuple[th.Tensor, th.Tensor]:
+                           rewards: np.ndarray | None = None, observation_bounds=None, chunk_size: int = 256,
+                           hold_frames: bool = False) -> tuple[th.Tensor, th.Tensor]:
     """Features and log targets ``(m, horizon)`` of the error model's k-step outputs
     (:mod:`sb3_uambrl.models.error_model`) on the runs of D_E that start at ``slots``:
     the error of each open-loop step of the mean of the members that left the start out; NaN where the
@@ -216,6 +218,7 @@ def out_of_bag_run_targets(ensemble, error_model: ErrorModel, buffer: ReplayBuff
     :param member_variance: the members' fixed variance of eq. (16) (the disagreement feature)
     :param rewards: the model's reward targets shaped like ``buffer.rewards`` (default ``buffer.rewards``)
     :param observation_bounds: ``(low, high)`` predicted states are clipped to, as in the rollouts
+    :param hold_frames: roll out with held frames (:func:`open_loop`), as the agent's rollouts do
     :return: ``(features, log errors)``, one row per start with a count-0 member and a finite first step
     """
     left_out = np.flatnonzero((counts == 0).any(axis=1))
@@ -226,7 +229,7 @@ def out_of_bag_run_targets(ensemble, error_model: ErrorModel, buffer: ReplayBuff
         runs = real_runs(buffer, slots[chosen], error_model.horizon, device, rewards)
         weights = th.as_tensor(counts[chosen] == 0, device=device).float()
         steps = []
-        for step, (_, prediction, error) in enumerate(open_loop(ensemble, runs, weights, observation_bounds)):
+        for step, (_, prediction, error) in enumerate(open_loop(ensemble, runs, weights, observation_bounds, hold_frames)):
             if step == 0:  # eq. (16) at the start: the disagreement feature
                 disagreement = ensemble.uncertainty(prediction, member_variance)
             steps.append(error)
@@ -242,13 +245,14 @@ def out_of_bag_run_targets(ensemble, error_model: ErrorModel, buffer: ReplayBuff
 
 @th.no_grad()
 def step_calibration(ensemble, error_model: ErrorModel, runs: RealRuns, member_variance: float,
-                     observation_bounds=None) -> list[float]:
+                     observation_bounds=None, hold_frames: bool = False) -> list[float]:
     """The calibration factor of each of the k-step error model's outputs: over the ``runs`` (held-out
     starts of D_E) that reach step k with finite values, the mean error of eq. (15)'s mean rolled
     open-loop along the real actions / the mean predicted error of step k at the start
-    (:func:`~sb3_uambrl.uambrl.calibration.calibrate`, per step); no such run: the largest factor."""
+    (:func:`~sb3_uambrl.uambrl.calibration.calibrate`, per step); no such run: the largest factor. ``hold_frames``:
+    roll out with held frames (:func:`open_loop`)."""
     steps = []
-    for step, (_, prediction, error) in enumerate(open_loop(ensemble, runs, observation_bounds=observation_bounds)):
+    for step, (_, prediction, error) in enumerate(open_loop(ensemble, runs, observation_bounds=observation_bounds, hold_frames=hold_frames)):
         if step == 0:
             predicted = error_model.step_sigma2(runs.observations, runs.actions[:, 0], ensemble.uncertainty(prediction, member_variance))
         steps.append(error)

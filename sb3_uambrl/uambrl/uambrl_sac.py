@@ -749,7 +749,7 @@ class UAMBRLSAC(SAC):
         if self.error_model.horizon > 1:  # k-step targets along the runs of D_E that start at these rows
             features, log_errors = out_of_bag_run_targets(self.ensemble, self.error_model, self.replay_buffer, slots[rows],
                                                           self._bootstrap_counts[slots][rows], self.model_noise_std**2,
-                                                          self.model_rewards(), self._observation_bounds)
+                                                          self.model_rewards(), self._observation_bounds, hold_frames=self.hold_frames)
         else:
             features, log_errors = out_of_bag_targets(self.ensemble, self.error_model, data.select(th.as_tensor(rows, device=self.device)),
                                                       self._bootstrap_counts[slots][rows], self.model_noise_std**2)
@@ -780,7 +780,7 @@ class UAMBRLSAC(SAC):
             runs = real_runs(self.replay_buffer, slots[continuing if len(continuing) else rows], self.error_model.horizon,
                              self.device, self.model_rewards())
             self.step_uncertainty_calibration = step_calibration(self.ensemble, self.error_model, runs, self.model_noise_std**2,
-                                                                 self._observation_bounds)
+                                                                 self._observation_bounds, self.hold_frames)
             self._truncation = dataclasses.replace(self._truncation, step_scales=tuple(self.step_uncertainty_calibration))
             for k, factor in enumerate(self.step_uncertainty_calibration, start=1):
                 self.logger.record(f"model/step_calibration_factor_{k}", factor)
