@@ -305,9 +305,10 @@ class UAMBRLSAC(SAC):
     :param virtual_image: what the image keys of a virtual observation hold (Dict observations): ``"predicted"``
         (default), the decoder's frame (Fig. 2, Table I line 11); ``"held"`` (ours), the rollout's start frame,
         with the vector keys, reward and termination still predicted (the termination rule still reads the
-        predicted frame). On Urban-v0 the simulator's own rollouts with held frames were nearly as useful as
-        exact ones, while learned frames and states together never reached SAC's level (README "Where the
-        learned model loses"). Needs a Dict observation with image and vector keys
+        predicted frame). On Urban-v0 the simulator's rollouts with held frames were nearly as useful as exact
+        ones, but with the learned state, reward and crash rule held frames did not get ahead of SAC on
+        seeds 3 and 4 (README "Which learned part loses the episodes"). Needs a Dict observation with image
+        and vector keys
     """
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {
