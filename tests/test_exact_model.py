@@ -168,6 +168,16 @@ def test_held_virtual_images_are_the_simulators_frozen_frames():
         ExactModelUAMBRLSAC("MlpPolicy", "Pendulum-v1", learned_parts=("image",), virtual_image="held", **TINY)
 
 
+def test_frozen_frames_are_measured_as_held_frames(part_swap):
+    model = part_swap
+    assert not model.hold_frames
+    model.frozen_image = True  # the learned parts' k-step measurements then hold frames too
+    try:
+        assert model.hold_frames
+    finally:
+        model.frozen_image = False
+
+
 def test_rollouts_fill_the_model_buffer_at_k_base(trained):
     model = trained
     assert model.snapshots.seen == model.num_timesteps and len(model.snapshots.snapshots) == 30

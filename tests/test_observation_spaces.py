@@ -230,7 +230,7 @@ def test_held_frames_end_a_step_where_the_predicted_frame_says_so():
 
     def termination(o, a, next_o):
         seen["frame"] = next_o["img"].clone()
-        return next_o["img"].float().mean(dim=(1, 2, 3)) >= 0  # every row ends
+        return (next_o["img"] != o["img"]).flatten(1).any(dim=1)  # ends where the frame it reads changed
 
     with th.no_grad():
         prediction = model.ensemble(obs, actions)
@@ -251,14 +251,26 @@ def test_an_unknown_virtual_image_is_refused():
         UAMBRLSAC("MultiInputPolicy", DotEnv({"img": (1, 40, 40)}, {"vec": 2}), virtual_image="decoded", **TINY)
 
 
-def test_the_k_step_measurements_roll_out_with_held_frames_too():
+def test_the_k_step_measurements_roll_out_with_held_frames_too(monkeypatch):
+    import sys
+
+    from sb3_uambrl.uambrl import multistep_error
     from sb3_uambrl.uambrl.multistep_error import open_loop, real_runs
 
+    calls = []
+
+    def recording_open_loop(model, runs, weights=None, observation_bounds=None, hold_frames=False):
+        calls.append((sys._getframe(1).f_code.co_name, hold_frames))
+        return open_loop(model, runs, weights, observation_bounds, hold_frames)
+
+    monkeypatch.setattr(multistep_error, "open_loop", recording_open_loop)
     env = DotEnv({"img": (1, 40, 40)}, {"vec": 2})
     model = UAMBRLSAC("MultiInputPolicy", env, virtual_image="held", uncertainty="error_model",
                       error_model_kwargs={"horizon": 2, "gradient_steps": 2}, **{**TINY, "rollout_horizon": "adaptive"})
     model.learn(60)  # the k-step error model's targets and factors come from held-frame open loops
     assert model.step_uncertainty_calibration is not None and len(model.step_uncertainty_calibration) == 2
+    assert {"multistep_error", "out_of_bag_run_targets", "step_calibration"} <= {caller for caller, _ in calls}
+    assert all(held for _, held in calls)
     runs = real_runs(model.replay_buffer, np.arange(4), 3, model.device)
     states = [obs for obs, _, _ in open_loop(model.ensemble, runs, hold_frames=True)]
     for obs in states[1:]:

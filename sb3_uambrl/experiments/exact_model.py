@@ -161,6 +161,11 @@ class ExactModelUAMBRLSAC(UAMBRLSAC):
             raise ValueError(f"learned_parts {keys} need a Dict observation with those keys (the driving envs'), "
                              f"got {self.observation_space}")
 
+    @property
+    def hold_frames(self) -> bool:
+        """Frozen frames are held frames: the learned parts' k-step measurements roll out as the rollouts store."""
+        return self.frozen_image
+
     def _setup_model(self) -> None:
         super()._setup_model()
         self.snapshots = SimulatorSnapshots(self.snapshot_capacity, seed=self.seed)  # rebuilt empty on load

@@ -565,11 +565,16 @@ class ImageEnsembleModel(nn.Module):
                 next_obs[key] = values.reshape(len(normalized), *shape)
         return {key: next_obs[key] for key in obs}, reward
 
+    @property
+    def can_hold_frames(self) -> bool:
+        """Whether :meth:`hold_frames` applies: a Dict with vector keys, which change while the frames stay."""
+        return self.is_dict and bool(self.vector_keys)
+
     def hold_frames(self, obs: dict[str, th.Tensor], next_obs: dict[str, th.Tensor]) -> dict[str, th.Tensor]:
         """``next_obs`` with every image key's newest frame held at ``obs``'s (a stack still shifts by one
         frame, its newest repeated): the virtual frame of ``virtual_image="held"`` rollouts (ours), whose
         vector keys and reward stay predicted."""
-        if not (self.is_dict and self.vector_keys):
+        if not self.can_hold_frames:
             raise ValueError("held frames need a Dict observation with a vector key: without one the held state never changes")
         held = dict(next_obs)
         for index, key in enumerate(self.image_keys):

@@ -143,11 +143,6 @@ def _require_ensemble_in_zip(path: str | pathlib.Path | io.BufferedIOBase) -> No
         )
 
 
-def virtual_image_fits(virtual_image: str, ensemble: th.nn.Module) -> bool:
-    """``"held"`` frames need an image model over a Dict with vector keys, which change while the frames stay."""
-    return virtual_image == "predicted" or bool(getattr(ensemble, "is_dict", False) and getattr(ensemble, "vector_keys", None))
-
-
 def _check_novelty_reward(novelty_reward: str) -> None:
     _require(
         novelty_reward in NOVELTY_REWARD_MODES,
@@ -519,7 +514,7 @@ class UAMBRLSAC(SAC):
         self.virtual_novelty()  # a SubprocVecEnv with an NGU wrapper is refused here
         super()._setup_model()
         self.ensemble = self._make_ensemble()
-        _require(virtual_image_fits(self.virtual_image, self.ensemble),
+        _require(self.virtual_image == "predicted" or getattr(self.ensemble, "can_hold_frames", False),
                  "virtual_image='held' needs a Dict observation with image and vector keys (the driving envs'): the "
                  f"held frames stay fixed, so only the vector keys can change; got {self.observation_space}")
         self.model_optimizer = th.optim.Adam(self.ensemble.parameters(), lr=self.model_learning_rate)
