@@ -13,7 +13,7 @@ import torch as th
 
 from sb3_uambrl.experiments.driving_jobs import job_name, run_job
 from sb3_uambrl.experiments.exact_model import ExactModelUAMBRLSAC, SimulatorSnapshots, _below_novelty
-from sb3_uambrl.uambrl.rollouts import SampledStep
+from sb3_uambrl.uambrl.rollouts import HeldFrames, SampledStep
 from sb3_uambrl.wrappers import make_shaped_env
 
 TINY = {"learning_starts": 20, "buffer_size": 200, "batch_size": 8, "ensemble_size": 2, "n_rollouts": 4,
@@ -170,10 +170,10 @@ def test_held_virtual_images_are_the_simulators_frozen_frames():
 
 def test_frozen_frames_are_measured_as_held_frames(part_swap):
     model = part_swap
-    assert not model.hold_frames
+    assert model.virtual_frames is None
     model.frozen_image = True  # the learned parts' k-step measurements then hold frames too
     try:
-        assert model.hold_frames
+        assert isinstance(model.virtual_frames, HeldFrames)
     finally:
         model.frozen_image = False
 

@@ -219,7 +219,7 @@ def test_held_frames_shift_a_stack_and_repeat_its_newest_frame():
 
 
 def test_held_frames_end_a_step_where_the_predicted_frame_says_so():
-    from sb3_uambrl.uambrl.rollouts import sample_transition
+    from sb3_uambrl.uambrl.rollouts import HeldFrames, sample_transition
 
     env = DotEnv({"img": (1, 40, 40)}, {"vec": 2})
     model = UAMBRLSAC("MultiInputPolicy", env, virtual_image="held", **TINY)
@@ -234,7 +234,7 @@ def test_held_frames_end_a_step_where_the_predicted_frame_says_so():
 
     with th.no_grad():
         prediction = model.ensemble(obs, actions)
-        next_obs, _, dones, _ = sample_transition(model.ensemble, prediction, obs, actions, 0.0, termination_fn=termination, hold_frames=True)
+        next_obs, _, dones, _ = sample_transition(model.ensemble, prediction, obs, actions, 0.0, termination_fn=termination, frames=HeldFrames())
     assert dones.all()
     th.testing.assert_close(next_obs["img"], obs["img"])  # stored: the held frame
     assert not th.equal(seen["frame"], obs["img"])  # read by the rule: the decoder's frame
@@ -256,12 +256,13 @@ def test_the_k_step_measurements_roll_out_with_held_frames_too(monkeypatch):
 
     from sb3_uambrl.uambrl import multistep_error
     from sb3_uambrl.uambrl.multistep_error import open_loop, real_runs
+    from sb3_uambrl.uambrl.rollouts import HeldFrames
 
     calls = []
 
-    def recording_open_loop(model, runs, weights=None, observation_bounds=None, hold_frames=False):
-        calls.append((sys._getframe(1).f_code.co_name, hold_frames))
-        return open_loop(model, runs, weights, observation_bounds, hold_frames)
+    def recording_open_loop(model, runs, weights=None, observation_bounds=None, frames=None):
+        calls.append((sys._getframe(1).f_code.co_name, frames))
+        return open_loop(model, runs, weights, observation_bounds, frames)
 
     monkeypatch.setattr(multistep_error, "open_loop", recording_open_loop)
     env = DotEnv({"img": (1, 40, 40)}, {"vec": 2})
@@ -270,9 +271,9 @@ def test_the_k_step_measurements_roll_out_with_held_frames_too(monkeypatch):
     model.learn(60)  # the k-step error model's targets and factors come from held-frame open loops
     assert model.step_uncertainty_calibration is not None and len(model.step_uncertainty_calibration) == 2
     assert {"multistep_error", "out_of_bag_run_targets", "step_calibration"} <= {caller for caller, _ in calls}
-    assert all(held for _, held in calls)
+    assert all(isinstance(frames, HeldFrames) for _, frames in calls)
     runs = real_runs(model.replay_buffer, np.arange(4), 3, model.device)
-    states = [obs for obs, _, _ in open_loop(model.ensemble, runs, hold_frames=True)]
+    states = [obs for obs, _, _ in open_loop(model.ensemble, runs, frames=HeldFrames())]
     for obs in states[1:]:
         th.testing.assert_close(obs["img"], runs.observations["img"].float())
         assert not th.equal(obs["vec"], runs.observations["vec"])

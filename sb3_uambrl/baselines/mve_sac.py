@@ -76,13 +76,13 @@ class _ValueExpansionSampler:
         live_steps = [th.ones_like(alive)]  # row t exists for this sample
         ended = real.dones.flatten().bool()  # the expansion reached a terminal state
         state = real.next_observations
-        for _ in range(horizon):
+        for expansion_step in range(horizon):
             action, log_prob = agent.actor.action_log_prob(agent.policy_observation(state))
             log_probs.append(log_prob.flatten())
             prediction = agent.ensemble(state, action)
             next_state, reward, done, finite = sample_transition(
                 agent.ensemble, prediction, state, action, agent.model_noise_std, agent._observation_bounds, agent.termination_fn,
-                reward_term=novelty, hold_frames=agent.hold_frames,
+                reward_term=novelty, frames=agent.virtual_frames, start=real.next_observations, steps=expansion_step + 1,
             )
             step_alive = alive & finite
             states.append(state)

@@ -34,6 +34,7 @@ from highway_env.envs.common.abstract import AbstractEnv
 
 from sb3_uambrl.envs.config_checks import validate_config
 from sb3_uambrl.envs.ego import EgoVehicle
+from sb3_uambrl.envs.ego_motion_frames import EgoMotionFrames
 from sb3_uambrl.envs.objective import (
     ObjectiveTerms,
     ObjectiveWeights,
@@ -334,11 +335,20 @@ class UrbanDrivingEnv(AbstractEnv):
         objs.append(SceneObject("ego", ego.position, ego.heading, ego.LENGTH, ego.WIDTH))
         return objs
 
-    def _camera(self, size: int, scale: float) -> Camera:
+    def _anchor(self, size: int, scale: float) -> tuple[float, float]:
         # ego centre on the middle column, `view_behind` metres above the bottom row
-        behind = float(self.config["view_behind"]) * scale
-        return Camera(self.vehicle.position.copy(), float(self.vehicle.heading), scale,
-                      (size, size), ((size - 1) / 2.0, size - 0.5 - behind))
+        return (size - 1) / 2.0, size - 0.5 - float(self.config["view_behind"]) * scale
+
+    def _camera(self, size: int, scale: float) -> Camera:
+        return Camera(self.vehicle.position.copy(), float(self.vehicle.heading), scale, (size, size), self._anchor(size, scale))
+
+    def ego_motion_frames(self) -> EgoMotionFrames:
+        """The rule that draws a virtual next frame from a start frame and a predicted ego pose
+        (``UAMBRLSAC(virtual_image="ego_motion")``): this view's geometry, and the distance the PI
+        controller's target speed covers in one env step."""
+        n, scale = int(self.config["image_size"]), float(self.config["view_scale"])
+        return EgoMotionFrames(scale, self._anchor(n, scale),
+                               float(self.config["target_speed"]) / float(self.config["policy_frequency"]))
 
     def semantic_image(self) -> np.ndarray:
         """The (1, N, N) uint8 semantic view of eq. (28)."""

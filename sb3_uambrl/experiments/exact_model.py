@@ -64,7 +64,7 @@ from stable_baselines3.common.vec_env import VecEnvWrapper, VecMonitor, VecNorma
 from sb3_uambrl.uambrl import UAMBRLSAC
 from sb3_uambrl.models.ensemble_training import select_rows
 from sb3_uambrl.uambrl.model_buffer import stack_observations
-from sb3_uambrl.uambrl.rollouts import SampledStep, sample_step
+from sb3_uambrl.uambrl.rollouts import HeldFrames, SampledStep, sample_step
 from sb3_uambrl.uambrl.virtual_novelty import find_novelty_wrapper
 from sb3_uambrl.wrappers import NGUReward
 
@@ -140,6 +140,9 @@ class ExactModelUAMBRLSAC(UAMBRLSAC):
 
     def __init__(self, *args: Any, snapshot_capacity: int = 2000, frozen_image: bool = False,
                  learned_parts: Sequence[str] = (), **kwargs: Any) -> None:
+        if kwargs.get("virtual_image") == "ego_motion":
+            raise ValueError("ExactModelUAMBRLSAC steps the simulator, whose frames are exact: virtual_image='ego_motion' "
+                             "does not apply (use frozen_image or learned_parts)")
         self.snapshot_capacity = snapshot_capacity
         self.frozen_image = bool(frozen_image) or kwargs.get("virtual_image") == "held"  # the same idea, the simulator's way
         self.learned_parts = _check_learned_parts(learned_parts, self.frozen_image)
@@ -162,9 +165,9 @@ class ExactModelUAMBRLSAC(UAMBRLSAC):
                              f"got {self.observation_space}")
 
     @property
-    def hold_frames(self) -> bool:
+    def virtual_frames(self) -> HeldFrames | None:
         """Frozen frames are held frames: the learned parts' k-step measurements roll out as the rollouts store."""
-        return self.frozen_image
+        return HeldFrames() if self.frozen_image else None
 
     def _setup_model(self) -> None:
         super()._setup_model()

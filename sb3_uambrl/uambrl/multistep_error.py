@@ -21,7 +21,7 @@ from stable_baselines3.common.buffers import ReplayBuffer
 from sb3_uambrl.models.ensemble_training import select_rows
 from sb3_uambrl.models.error_model import LOG_FLOOR, ErrorModel
 from sb3_uambrl.uambrl.calibration import MAX_FACTOR, calibration_factor
-from sb3_uambrl.uambrl.rollouts import Truncation, clip_observations
+from sb3_uambrl.uambrl.rollouts import FrameRule, Truncation, clip_observations
 
 
 class MultistepError(NamedTuple):
@@ -129,7 +129,7 @@ def real_runs(buffer: ReplayBuffer, slots: np.ndarray, length: int, device: th.d
 
 
 @th.no_grad()
-def open_loop(model, runs: RealRuns, weights: th.Tensor | None = None, observation_bounds=None, hold_frames: bool = False):
+def open_loop(model, runs: RealRuns, weights: th.Tensor | None = None, observation_bounds=None, frames: FrameRule | None = None):
     """Step an open-loop rollout along each run's recorded actions; yields, per step, the states it is at,
     the members' prediction there and the squared error of the followed mean (in the units of sigma^2,
     :meth:`prediction_error`; NaN at steps that are not valid).
@@ -139,7 +139,7 @@ def open_loop(model, runs: RealRuns, weights: th.Tensor | None = None, observati
     :param weights: ``(m, N)`` which members' mean the rollout follows per run (e.g. the members whose
         bootstrap left the start out); default all, eq. (15)'s mean
     :param observation_bounds: ``(low, high)`` that predicted states are clipped to, as in the rollouts
-    :param hold_frames: the rollout's states keep the start frames, as ``virtual_image="held"`` rollouts do
+    :param frames: the virtual frame rule of the agent's rollouts (``virtual_image``); default the decoder's frames
     """
     observations = runs.observations
     for step in range(runs.actions.shape[1]):
@@ -149,22 +149,21 @@ def open_loop(model, runs: RealRuns, weights: th.Tensor | None = None, observati
                                        runs.rewards[:, step], terminals=runs.terminals[:, step])
         yield observations, prediction, th.where(runs.valid[:, step], error, th.nan)
         decoded, _ = model.decode(observations, followed.normalized.mean(dim=0))
-        if hold_frames:
-            decoded = model.hold_frames(observations, decoded)
-        observations = clip_observations(decoded, observation_bounds)
+        decoded = clip_observations(decoded, observation_bounds)
+        observations = decoded if frames is None else frames(model, runs.observations, observations, decoded, step + 1)
 
 
 def open_loop_errors(model, runs: RealRuns, weights: th.Tensor | None = None, observation_bounds=None,
-                     hold_frames: bool = False) -> th.Tensor:
+                     frames: FrameRule | None = None) -> th.Tensor:
     """The squared error ``(m, K)`` at each step of :func:`open_loop`."""
-    return th.stack([error for _, _, error in open_loop(model, runs, weights, observation_bounds, hold_frames)], dim=1)
+    return th.stack([error for _, _, error in open_loop(model, runs, weights, observation_bounds, frames)], dim=1)
 
 
 @th.no_grad()
 def multistep_error(model, buffer: ReplayBuffer, truncation: Truncation, noise_std: float, n: int = 64,
                     max_steps: int = 10, rng: np.random.Generator | None = None,
                     start_slots: np.ndarray | None = None, device: th.device | str = "cpu",
-                    observation_bounds=None, rewards: np.ndarray | None = None, hold_frames: bool = False) -> MultistepError | None:
+                    observation_bounds=None, rewards: np.ndarray | None = None, frames: FrameRule | None = None) -> MultistepError | None:
     """The k-step error of kept rollouts (module docstring) on ``n`` real sub-trajectories of ``buffer``.
 
     :param model: an ensemble model
@@ -179,7 +178,7 @@ def multistep_error(model, buffer: ReplayBuffer, truncation: Truncation, noise_s
     :param observation_bounds: ``(low, high)`` that predicted states are clipped to, as in the rollouts
     :param rewards: the reward targets the model is fitted on, shaped like ``buffer.rewards`` (default:
         ``buffer.rewards``; UAMBRLSAC's model leaves out the novelty term, see ``UAMBRLSAC.model_rewards``)
-    :param hold_frames: roll out with held frames (:func:`open_loop`), as the agent's rollouts do
+    :param frames: the agent's virtual frame rule (:func:`open_loop`), as its rollouts store them
     """
     length = max(1, min(max_steps, truncation.max_steps))
     sample = sample_subtrajectories(buffer, length, n, rng or np.random.default_rng(), start_slots)
@@ -189,7 +188,7 @@ def multistep_error(model, buffer: ReplayBuffer, truncation: Truncation, noise_s
     runs = real_runs(buffer, rows[:, 0] * buffer.n_envs + envs, length, device, rewards)
     alive = th.ones(len(envs), dtype=th.bool, device=device)
     errors, kept = [], []
-    for step, (observations, prediction, error) in enumerate(open_loop(model, runs, observation_bounds=observation_bounds, hold_frames=hold_frames)):
+    for step, (observations, prediction, error) in enumerate(open_loop(model, runs, observation_bounds=observation_bounds, frames=frames)):
         actions = runs.actions[:, step]
         if step == 0:
             sigma2, start_horizons = truncation.at_start(model, prediction, noise_std, observations, actions)
@@ -206,7 +205,7 @@ def multistep_error(model, buffer: ReplayBuffer, truncation: Truncation, noise_s
 @th.no_grad()
 def out_of_bag_run_targets(ensemble, error_model: ErrorModel, buffer: ReplayBuffer, slots: np.ndarray, counts: np.ndarray, member_variance: float,
                            rewards: np.ndarray | None = None, observation_bounds=None, chunk_size: int = 256,
-                           hold_frames: bool = False) -> tuple[th.Tensor, th.Tensor]:
+                           frames: FrameRule | None = None) -> tuple[th.Tensor, th.Tensor]:
     """Features and log targets ``(m, horizon)`` of the error model's k-step outputs
     (:mod:`sb3_uambrl.models.error_model`) on the runs of D_E that start at ``slots``:
     the error of each open-loop step of the mean of the members that left the start out; NaN where the
@@ -218,7 +217,7 @@ def out_of_bag_run_targets(ensemble, error_model: ErrorModel, buffer: ReplayBuff
     :param member_variance: the members' fixed variance of eq. (16) (the disagreement feature)
     :param rewards: the model's reward targets shaped like ``buffer.rewards`` (default ``buffer.rewards``)
     :param observation_bounds: ``(low, high)`` predicted states are clipped to, as in the rollouts
-    :param hold_frames: roll out with held frames (:func:`open_loop`), as the agent's rollouts do
+    :param frames: the agent's virtual frame rule (:func:`open_loop`), as its rollouts store them
     :return: ``(features, log errors)``, one row per start with a count-0 member and a finite first step
     """
     left_out = np.flatnonzero((counts == 0).any(axis=1))
@@ -229,7 +228,7 @@ def out_of_bag_run_targets(ensemble, error_model: ErrorModel, buffer: ReplayBuff
         runs = real_runs(buffer, slots[chosen], error_model.horizon, device, rewards)
         weights = th.as_tensor(counts[chosen] == 0, device=device).float()
         steps = []
-        for step, (_, prediction, error) in enumerate(open_loop(ensemble, runs, weights, observation_bounds, hold_frames)):
+        for step, (_, prediction, error) in enumerate(open_loop(ensemble, runs, weights, observation_bounds, frames)):
             if step == 0:  # eq. (16) at the start: the disagreement feature
                 disagreement = ensemble.uncertainty(prediction, member_variance)
             steps.append(error)
@@ -245,14 +244,14 @@ def out_of_bag_run_targets(ensemble, error_model: ErrorModel, buffer: ReplayBuff
 
 @th.no_grad()
 def step_calibration(ensemble, error_model: ErrorModel, runs: RealRuns, member_variance: float,
-                     observation_bounds=None, hold_frames: bool = False) -> list[float]:
+                     observation_bounds=None, frames: FrameRule | None = None) -> list[float]:
     """The calibration factor of each of the k-step error model's outputs: over the ``runs`` (held-out
     starts of D_E) that reach step k with finite values, the mean error of eq. (15)'s mean rolled
     open-loop along the real actions / the mean predicted error of step k at the start
-    (:func:`~sb3_uambrl.uambrl.calibration.calibrate`, per step); no such run: the largest factor. ``hold_frames``:
-    roll out with held frames (:func:`open_loop`)."""
+    (:func:`~sb3_uambrl.uambrl.calibration.calibrate`, per step); no such run: the largest factor. ``frames``:
+    the agent's virtual frame rule (:func:`open_loop`)."""
     steps = []
-    for step, (_, prediction, error) in enumerate(open_loop(ensemble, runs, observation_bounds=observation_bounds, hold_frames=hold_frames)):
+    for step, (_, prediction, error) in enumerate(open_loop(ensemble, runs, observation_bounds=observation_bounds, frames=frames)):
         if step == 0:
             predicted = error_model.step_sigma2(runs.observations, runs.actions[:, 0], ensemble.uncertainty(prediction, member_variance))
         steps.append(error)

@@ -117,6 +117,20 @@ class Rollouts(NamedTuple):
 
 
 Observation = th.Tensor | dict[str, th.Tensor]
+#: ``(model, start, observations, next_observations, steps) -> next_observations``: a virtual frame rule
+#: (``virtual_image``); ``start`` is the rollout's real start, ``steps`` steps before ``next_observations``.
+#: Its ``termination_reads_them`` says whether ``termination_fn`` reads its frames or the decoder's.
+FrameRule = Callable[[Any, Observation, Observation, Observation, int], Observation]
+
+
+class HeldFrames:
+    """``virtual_image="held"`` (ours): the next frames are the current ones (:meth:`hold_frames` of the
+    image ensemble), the vector keys predicted; the termination rule reads the decoder's frame."""
+
+    termination_reads_them = False
+
+    def __call__(self, model, start: Observation, observations: Observation, next_observations: Observation, steps: int) -> Observation:
+        return model.hold_frames(observations, next_observations)
 
 
 def finite_rows(*fields: Observation) -> th.Tensor:
@@ -164,6 +178,7 @@ def sample_step(
     noise_std: float,
     observation_bounds: tuple[Observation, Observation] | None = None,
     termination_fn: TerminationFn | None = None,
+    frames: Callable[[Observation], Observation] | None = None,
 ) -> SampledStep:
     """One virtual step from the members' ``prediction``: each row from one uniformly drawn member
     (Table I line 11), sampled around its mean with the fixed std of eqs. (2-3). A learned termination
@@ -171,6 +186,7 @@ def sample_step(
     while the head was unsure (Urban-v0 after 1-2 refits: 0 of 18 real crashes have p > 0.5, so
     rollouts drove through obstacles; ``benchmarks/uncertainty_calibration.py``).
 
+    :param frames: decoded next states -> the stored ones, applied before ``termination_fn`` reads them
     :return: next observations, the chosen member's continuing and terminal rewards, terminal flags
         (``termination_fn``, else the chosen member's learned head, else none) and which rows are finite
     """
@@ -181,6 +197,8 @@ def sample_step(
     chosen = chosen + noise_std * th.randn_like(chosen)  # eqs. (2-3): fixed-variance sample
     next_observations, rewards = model.decode(observations, chosen)
     next_observations = clip_observations(next_observations, observation_bounds)
+    if frames is not None:
+        next_observations = frames(next_observations)
     finite = finite_rows(next_observations, rewards, actions)
     if termination_fn is not None:
         dones = th.as_tensor(termination_fn(observations, actions, next_observations), device=actions.device).bool()
@@ -202,20 +220,24 @@ def sample_transition(
     observation_bounds: tuple[Observation, Observation] | None = None,
     termination_fn: TerminationFn | None = None,
     reward_term: RewardTermFn | None = None,
-    hold_frames: bool = False,
+    frames: FrameRule | None = None,
+    start: Observation | None = None,
+    steps: int = 1,
 ) -> tuple[Observation, th.Tensor, th.Tensor, th.Tensor]:
     """One virtual transition (:func:`sample_step`), its reward the chosen member's terminal reward where
     the step ends (if the model predicts one) plus ``reward_term``.
 
     :param reward_term: ``next_observations -> (B,)`` reward added to the model's (e.g. the current NGU
         novelty of eq. (26), which the model does not predict)
-    :param hold_frames: the next observation keeps the current frames (``model.hold_frames``), its vector
-        keys predicted; the termination still reads the predicted frame (ours, ``virtual_image="held"``)
+    :param frames: the virtual frame rule (:data:`FrameRule`, ``virtual_image``); default the decoder's frames
+    :param start: the rollout's real start states, ``steps`` steps before the next ones (default ``observations``)
     :return: next observations (clipped to the bounds), rewards, terminal flags and which rows are finite
     """
-    step = sample_step(model, prediction, observations, actions, noise_std, observation_bounds, termination_fn)
+    rule = None if frames is None else (lambda decoded: frames(model, observations if start is None else start, observations, decoded, steps))
+    before_termination = rule if rule is not None and frames.termination_reads_them else None
+    step = sample_step(model, prediction, observations, actions, noise_std, observation_bounds, termination_fn, before_termination)
     rewards, finite = step.rewards, step.finite
-    next_observations = model.hold_frames(observations, step.next_observations) if hold_frames else step.next_observations
+    next_observations = step.next_observations if rule is None or before_termination is not None else rule(step.next_observations)
     if step.terminal_rewards is not None:  # a virtual crash costs what the model learned crashes cost
         rewards = th.where(step.dones, step.terminal_rewards, rewards)
         finite = finite & th.isfinite(rewards)
@@ -234,7 +256,7 @@ def generate_rollouts(
     observation_bounds: tuple[Observation, Observation] | None = None,
     termination_fn: TerminationFn | None = None,
     reward_term: RewardTermFn | None = None,
-    hold_frames: bool = False,
+    frames: FrameRule | None = None,
 ) -> Rollouts:
     """Roll the policy ``act`` out in the ensemble ``model`` from ``start_observations``.
 
@@ -247,7 +269,7 @@ def generate_rollouts(
     :param observation_bounds: ``(low, high)``: predicted states are clipped to the observation space
     :param termination_fn: ``(obs, action, next_obs) -> bool (B,)``; overrides the learned head
     :param reward_term: ``next_obs -> (B,)`` added to the model's reward (:func:`sample_transition`)
-    :param hold_frames: virtual observations keep the start state's frames (:func:`sample_transition`)
+    :param frames: the virtual frame rule (:func:`sample_transition`); default the decoder's frames
     """
     first = next(iter(start_observations.values())) if isinstance(start_observations, dict) else start_observations
     n_rollouts, device = len(first), first.device
@@ -277,7 +299,8 @@ def generate_rollouts(
         certain = sigma2 <= truncation.threshold  # per-step cut (conclusion)
 
         next_observations, rewards, dones, finite = sample_transition(
-            model, prediction, observations, actions, noise_std, observation_bounds, termination_fn, reward_term, hold_frames
+            model, prediction, observations, actions, noise_std, observation_bounds, termination_fn, reward_term,
+            frames, select_rows(start_observations, rows) if frames is not None else None, step + 1,
         )
         finite &= th.isfinite(sigma2)
         n_nonfinite += int((alive & ~finite).sum())

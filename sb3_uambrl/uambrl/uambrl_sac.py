@@ -35,7 +35,7 @@ from sb3_uambrl.uambrl.mixed_sampler import MIXING_RULES, MixedSampler
 from sb3_uambrl.uambrl.multistep_error import MultistepError, multistep_error, out_of_bag_run_targets, real_runs, step_calibration
 from sb3_uambrl.uambrl.model_buffer import DictModelReplayBuffer, ModelReplayBuffer, to_numpy
 from sb3_uambrl.uambrl.policies import PaperCnnPolicy
-from sb3_uambrl.uambrl.rollouts import TerminationFn, Truncation, finite_rows, generate_rollouts
+from sb3_uambrl.uambrl.rollouts import FrameRule, HeldFrames, TerminationFn, Truncation, finite_rows, generate_rollouts
 from sb3_uambrl.uambrl.virtual_novelty import NOVELTY_REWARD_MODES, VirtualNovelty, record_novelty, rewards_without_novelty
 
 SelfUAMBRLSAC = TypeVar("SelfUAMBRLSAC", bound="UAMBRLSAC")
@@ -43,7 +43,7 @@ SelfUAMBRLSAC = TypeVar("SelfUAMBRLSAC", bound="UAMBRLSAC")
 #: an explicit error model's prediction, calibrated the same way (sb3_uambrl/models/error_model.py)
 UNCERTAINTY_MODES = ("calibrated", "disagreement", "error_model")
 #: what a virtual observation's image keys hold: the decoder's frame (Table I) or the start frame (ours)
-VIRTUAL_IMAGES = ("predicted", "held")
+VIRTUAL_IMAGES = ("predicted", "held", "ego_motion")
 
 
 def _require(condition: bool, message: str) -> None:
@@ -303,7 +303,11 @@ class UAMBRLSAC(SAC):
         predicted frame). On Urban-v0 the simulator's rollouts with held frames were nearly as useful as exact
         ones, but with the learned state, reward and crash rule held frames did not get ahead of SAC on
         seeds 3 and 4 (README "Which learned part loses the episodes"). Needs a Dict observation with image
-        and vector keys
+        and vector keys. ``"ego_motion"`` (ours): the rollout's start frame seen from the predicted ego pose
+        (the env's ``ego_motion_frames()`` rule, :mod:`sb3_uambrl.envs.ego_motion_frames`: the static world
+        shifted by the distance driven, turned by the predicted yaw, moved by the predicted lateral position);
+        the termination rule reads these frames, so a virtual step into a parked car shows the contact. Needs
+        an env with that method (the driving envs')
     """
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {
@@ -465,6 +469,7 @@ class UAMBRLSAC(SAC):
         self.model_buffer_size = model_buffer_size
         self.novelty_reward = novelty_reward
         self.virtual_image = virtual_image
+        self.ego_motion_frames = None  # the env's rule, read in _setup_model (virtual_image="ego_motion")
         self._novelty_source: tuple[Any, VirtualNovelty | None] | None = None  # (env, its novelty), see virtual_novelty()
         # the ensemble's seed is drawn once and saved, so bootstraps and members are rebuilt identically on load
         self._model_seed = int(seed) if seed is not None else int(np.random.randint(0, 2**31 - 1))
@@ -514,9 +519,11 @@ class UAMBRLSAC(SAC):
         self.virtual_novelty()  # a SubprocVecEnv with an NGU wrapper is refused here
         super()._setup_model()
         self.ensemble = self._make_ensemble()
-        _require(self.virtual_image == "predicted" or getattr(self.ensemble, "can_hold_frames", False),
+        _require(self.virtual_image != "held" or getattr(self.ensemble, "can_hold_frames", False),
                  "virtual_image='held' needs a Dict observation with image and vector keys (the driving envs'): the "
                  f"held frames stay fixed, so only the vector keys can change; got {self.observation_space}")
+        if self.virtual_image == "ego_motion":
+            self._read_ego_motion_frames()
         self.model_optimizer = th.optim.Adam(self.ensemble.parameters(), lr=self.model_learning_rate)
         self._make_error_model()
         buffer_class = DictModelReplayBuffer if isinstance(self.observation_space, spaces.Dict) else ModelReplayBuffer
@@ -540,10 +547,23 @@ class UAMBRLSAC(SAC):
         self._observation_bounds = self._bounds(self.observation_space)
         self._mixing_rng = np.random.default_rng(self._model_seed + 1)  # binomial splits of "proportional" mixing
 
+    def _read_ego_motion_frames(self) -> None:
+        """The env's ego-motion frame rule (a loaded agent without an env keeps its saved one)."""
+        if self.env is not None:
+            try:
+                self.ego_motion_frames = self.env.env_method("ego_motion_frames", indices=0)[0]
+            except AttributeError as error:
+                raise ValueError("virtual_image='ego_motion' needs an env with an ego_motion_frames() method "
+                                 f"(the driving envs' UrbanDrivingEnv): {error}") from error
+        _require(self.ego_motion_frames is not None, "virtual_image='ego_motion' needs an env to read the ego-motion frame rule from")
+        self.ego_motion_frames.check_space(self.observation_space)
+
     @property
-    def hold_frames(self) -> bool:
-        """Whether rollouts keep the start frames (``virtual_image="held"``)."""
-        return self.virtual_image == "held"
+    def virtual_frames(self) -> FrameRule | None:
+        """The virtual frame rule of rollouts and k-step measurements (``virtual_image``); None: the decoder's."""
+        if self.virtual_image == "held":
+            return HeldFrames()
+        return self.ego_motion_frames if self.virtual_image == "ego_motion" else None
 
     def _bounds(self, space: spaces.Space) -> tuple[Any, Any] | None:
         """(low, high) tensors that virtual states are clipped to; images are kept in range by the model."""
@@ -707,7 +727,7 @@ class UAMBRLSAC(SAC):
                 self.ensemble, self.replay_buffer, self._truncation, self.model_noise_std, max_steps=self._truncation.max_steps,
                 rng=np.random.default_rng(self._model_seed + self.model_fits), start_slots=holdout if len(holdout) else None,
                 device=self.device, observation_bounds=self._observation_bounds, rewards=self.model_rewards(),
-                hold_frames=self.hold_frames,
+                frames=self.virtual_frames,
             )
         self._model_fitted = True
         self._steps_since_model_fit = 0
@@ -745,7 +765,7 @@ class UAMBRLSAC(SAC):
         if self.error_model.horizon > 1:  # k-step targets along the runs of D_E that start at these rows
             features, log_errors = out_of_bag_run_targets(self.ensemble, self.error_model, self.replay_buffer, slots[rows],
                                                           self._bootstrap_counts[slots][rows], self.model_noise_std**2,
-                                                          self.model_rewards(), self._observation_bounds, hold_frames=self.hold_frames)
+                                                          self.model_rewards(), self._observation_bounds, frames=self.virtual_frames)
         else:
             features, log_errors = out_of_bag_targets(self.ensemble, self.error_model, data.select(th.as_tensor(rows, device=self.device)),
                                                       self._bootstrap_counts[slots][rows], self.model_noise_std**2)
@@ -776,7 +796,7 @@ class UAMBRLSAC(SAC):
             runs = real_runs(self.replay_buffer, slots[continuing if len(continuing) else rows], self.error_model.horizon,
                              self.device, self.model_rewards())
             self.step_uncertainty_calibration = step_calibration(self.ensemble, self.error_model, runs, self.model_noise_std**2,
-                                                                 self._observation_bounds, self.hold_frames)
+                                                                 self._observation_bounds, self.virtual_frames)
             self._truncation = dataclasses.replace(self._truncation, step_scales=tuple(self.step_uncertainty_calibration))
             for k, factor in enumerate(self.step_uncertainty_calibration, start=1):
                 self.logger.record(f"model/step_calibration_factor_{k}", factor)
@@ -822,7 +842,7 @@ class UAMBRLSAC(SAC):
         novelty = self.virtual_novelty()
         rollouts = generate_rollouts(
             self.ensemble, self.rollout_start_states(), self._rollout_action, self._truncation, self.model_noise_std,
-            self._observation_bounds, self.termination_fn, reward_term=novelty, hold_frames=self.hold_frames,
+            self._observation_bounds, self.termination_fn, reward_term=novelty, frames=self.virtual_frames,
         )
         self.model_buffer.extend(
             rollouts.observations, rollouts.next_observations, rollouts.actions, rollouts.rewards, rollouts.dones
