@@ -1,4 +1,5 @@
-"""Which rule ends virtual crashes? The learned termination head vs ``semantic_crash`` on predicted frames.
+"""Which rule ends virtual crashes? The learned termination head vs ``semantic_crash`` on predicted,
+held and ego-motion frames.
 
 Trains UAMBRLSAC on ``uambrl/Urban-v0`` with the shipped YAML (``--params`` overrides it) and, after
 every refit, takes D_E's held-out transitions (never trained on): all terminal ones and up to
@@ -7,11 +8,15 @@ every refit, takes D_E's held-out transitions (never trained on): all terminal o
 * the rule on the *real* next frame (the ceiling of a frame-based rule),
 * the rule on the ensemble-mean predicted frame and on a frame sampled as rollouts sample it
   (one member, fixed noise), as true/false positive rates against D_E's terminal flags,
+* the rule on the start frame moved by the predicted pose (``virtual_image="ego_motion"``,
+  :mod:`sb3_uambrl.envs.ego_motion_frames`): from the ensemble-mean physical state and as rollouts sample it,
 * the learned head's mean probability on terminal and on other transitions (what rollouts drew
   termination from before ``termination_fn`` was set).
 
 It also runs ``--random-steps`` of a noisy random steering driver on the real env and scores the rule
-on its frames (crashes from ``info["crashed"]``).
+on its frames (crashes from ``info["crashed"]``): on the real next frame, on the held start frame
+(``virtual_image="held"``) and on the start frame moved by the real next pose, one and two steps
+before the scored step. ``--steps 0`` runs the random driver only.
 
     python benchmarks/termination_detection.py --steps 5100 --seed 1
 """
@@ -30,7 +35,7 @@ import sb3_uambrl  # noqa: F401  (registers the driving ids)
 from sb3_uambrl import UAMBRLSAC
 from sb3_uambrl.envs.semantic_crash import semantic_crash
 from sb3_uambrl.experiments.driving_jobs import algorithm_kwargs, make_training_env
-from sb3_uambrl.uambrl.rollouts import sample_transition
+from sb3_uambrl.uambrl.rollouts import HeldFrames, sample_transition
 
 
 def rates(flags: np.ndarray, terminal: np.ndarray) -> dict[str, float]:
@@ -38,23 +43,40 @@ def rates(flags: np.ndarray, terminal: np.ndarray) -> dict[str, float]:
             "fpr": float(flags[~terminal].mean()) if (~terminal).any() else float("nan")}
 
 
+def stacked(observations: list[dict]) -> dict[str, th.Tensor]:
+    return {key: th.as_tensor(np.stack([obs[key] for obs in observations])).float() for key in ("image", "physical")}
+
+
 def random_driver(steps: int, seed: int) -> dict[str, float]:
-    """The rule on real frames of a random steering driver (AR(1) steering, resets at episode ends)."""
+    """The rule on frames of a random steering driver (AR(1) steering, resets at episode ends): the real
+    next frame (``tpr``/``fpr``), the held start frame and the start frame moved by the real next pose,
+    the start one (``held_1``, ``ego_motion_1``) or two (``*_2``, within the episode) steps before."""
     env = gym.make("uambrl/Urban-v0")
+    rule = env.unwrapped.ego_motion_frames()
     rng = np.random.default_rng(seed)
-    env.reset(seed=seed)
-    frames, crashed, steering = [], [], 0.0
+    obs, _ = env.reset(seed=seed)
+    before, after, crashed, episode_steps, steering = [], [], [], [], 0.0
+    t = 0
     for _ in range(steps):
         steering = float(np.clip(0.8 * steering + 0.5 * rng.normal(), -1.0, 1.0))
-        obs, _, terminated, truncated, info = env.step(np.array([steering], dtype=np.float32))
-        frames.append(obs["image"])
+        next_obs, _, terminated, truncated, info = env.step(np.array([steering], dtype=np.float32))
+        before.append(obs)
+        after.append(next_obs)
         crashed.append(bool(info["crashed"]))
+        episode_steps.append(t)
+        obs, t = next_obs, t + 1
         if terminated or truncated:
-            env.reset()
-            steering = 0.0
-    flags = semantic_crash(None, None, {"image": th.as_tensor(np.stack(frames)).float()}).numpy()
-    crashed_array = np.asarray(crashed)
-    return {"steps": steps, "crashes": int(crashed_array.sum()), **rates(flags, crashed_array)}
+            obs, _ = env.reset()
+            steering, t = 0.0, 0
+    crashed_array, nexts = np.asarray(crashed), stacked(after)
+    out = {"steps": steps, "crashes": int(crashed_array.sum()), **rates(semantic_crash(None, None, nexts).numpy(), crashed_array)}
+    for k in (1, 2):
+        scored = np.flatnonzero(np.asarray(episode_steps) >= k - 1)  # a start k steps before, same episode
+        start = stacked([before[i - (k - 1)] for i in scored])
+        moved = rule(None, start, start, {"image": start["image"], "physical": nexts["physical"][scored]}, k)
+        out.update({f"held_{k}_{key}": value for key, value in rates(semantic_crash(None, None, start).numpy(), crashed_array[scored]).items()})
+        out.update({f"ego_motion_{k}_{key}": value for key, value in rates(semantic_crash(None, None, moved).numpy(), crashed_array[scored]).items()})
+    return out
 
 
 @th.no_grad()
@@ -69,8 +91,14 @@ def measure(model: UAMBRLSAC, negatives: int, rng: np.random.Generator) -> dict[
     prediction = model.ensemble(batch.observations, batch.actions)
     mean_frame, _ = model.ensemble.decode(batch.observations, prediction.normalized.mean(dim=0))
     sampled_frame, _, _, _ = sample_transition(model.ensemble, prediction, batch.observations, batch.actions, model.model_noise_std)
+    rule = model.env.env_method("ego_motion_frames", indices=0)[0]
+    start = batch.observations
+    moved_mean = rule(None, start, start, mean_frame, 1)
+    moved_sampled, _, _, _ = sample_transition(model.ensemble, prediction, start, batch.actions, model.model_noise_std, frames=rule)
+    held = HeldFrames()(model.ensemble, start, start, mean_frame, 1)
     out = {"step": model.num_timesteps, "terminal": int(is_terminal.sum()), "other": int((~is_terminal).sum())}
-    for name, frames in (("real", batch.next_observations), ("mean", mean_frame), ("sampled", sampled_frame)):
+    for name, frames in (("real", batch.next_observations), ("mean", mean_frame), ("sampled", sampled_frame), ("held", held),
+                         ("ego_motion_mean", moved_mean), ("ego_motion_sampled", moved_sampled)):
         out.update({f"{name}_{key}": value for key, value in rates(semantic_crash(None, None, frames).cpu().numpy(), is_terminal).items()})
     if prediction.terminal_logits is not None:
         probability = th.sigmoid(prediction.terminal_logits).mean(dim=0).cpu().numpy()
@@ -92,7 +120,15 @@ def main() -> None:
     th.set_num_threads(1)
 
     result = {"random_driver": random_driver(args.random_steps, args.seed)}
-    print("real frames of a random driver:", result["random_driver"], flush=True)
+    driver = result["random_driver"]
+    print(f"\nrandom driver, {driver['steps']} steps, {driver['crashes']} crashes: the rule on\n"
+          "| frame | TPR | FPR |\n|---|---|---|", flush=True)
+    for label, key in (("real next frame", ""), ("held, 1 step", "held_1_"), ("ego motion, 1 step", "ego_motion_1_"),
+                       ("held, 2 steps", "held_2_"), ("ego motion, 2 steps", "ego_motion_2_")):
+        print(f"| {label} | {driver[key + 'tpr']:.3f} | {driver[key + 'fpr']:.3f} |")
+    if args.steps == 0:
+        write(result, args)
+        return
     kwargs, wrappers = algorithm_kwargs("uambrl_sac", "uambrl/Urban-v0", args.seed, args.params)
     env = make_training_env("uambrl/Urban-v0", wrappers, None, None)
     env.reset(seed=args.seed)
@@ -109,12 +145,17 @@ def main() -> None:
     model.fit_model = fit_and_measure  # type: ignore[method-assign]
     model.learn(args.steps)
     result.update(points=points, steps=args.steps, seed=args.seed, params=args.params)
-    print("\n| after refit (env step) | terminal / other rows | rule on real frame: TPR / FPR | mean predicted frame | "
-          "sampled frame | learned head p: terminal / other |\n|---|---|---|---|---|---|")
+    columns = ("real", "mean", "sampled", "held", "ego_motion_mean", "ego_motion_sampled")
+    print("\nTPR / FPR of the rule per frame, then the learned head's p (terminal / other)\n"
+          f"| after refit (env step) | terminal / other rows | {' | '.join(columns)} | head p |\n|{'---|' * (len(columns) + 3)}")
     for p in points:
-        print(f"| {p['step']} | {p['terminal']} / {p['other']} | {p['real_tpr']:.2f} / {p['real_fpr']:.3f} | "
-              f"{p['mean_tpr']:.2f} / {p['mean_fpr']:.3f} | {p['sampled_tpr']:.2f} / {p['sampled_fpr']:.3f} | "
+        rates_text = " | ".join(f"{p[c + '_tpr']:.2f} / {p[c + '_fpr']:.3f}" for c in columns)
+        print(f"| {p['step']} | {p['terminal']} / {p['other']} | {rates_text} | "
               f"{p.get('head_p_terminal', float('nan')):.3f} / {p.get('head_p_other', float('nan')):.3f} |")
+    write(result, args)
+
+
+def write(result: dict, args: argparse.Namespace) -> None:
     name = f"termination_detection_urban{'-' + args.tag if args.tag else ''}_s{args.seed}.json"
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / name).write_text(json.dumps(result, indent=1))

@@ -137,3 +137,42 @@ def test_the_exact_model_refuses_ego_motion():
 
     with pytest.raises(ValueError, match="does not apply"):
         ExactModelUAMBRLSAC("MultiInputPolicy", "uambrl/Urban-v0", virtual_image="ego_motion")
+
+
+def test_later_rollout_steps_move_the_start_frame_not_the_previous_virtual_one(ego_motion_agent):
+    from sb3_uambrl.uambrl.rollouts import Truncation, generate_rollouts
+
+    model = ego_motion_agent
+    starts = model.rollout_start_states()
+    calls = []
+
+    def recording_rule(ensemble, start, observations, next_observations, steps):
+        calls.append((start, observations, steps))
+        return model.ego_motion_frames(ensemble, start, observations, next_observations, steps)
+
+    recording_rule.termination_reads_them = True
+    never = lambda o, a, next_o: th.zeros(len(a), dtype=th.bool)  # noqa: E731  (every rollout runs 2 steps)
+    rollouts = generate_rollouts(model.ensemble, starts, model._rollout_action, Truncation(2, 2.0, 1.0, 2, float("inf")),
+                                 model.model_noise_std, model._observation_bounds, never, frames=recording_rule)
+    assert (rollouts.lengths == 2).all() and [steps for _, _, steps in calls] == [1, 2]
+    for start, observations, steps in calls:  # sub-pixel motion adds up from the real start frame
+        assert th.equal(start["image"], starts["image"])
+    assert not th.equal(calls[1][1]["physical"], starts["physical"])  # the second step starts from a virtual state
+
+
+def test_the_k_step_open_loop_moves_the_start_frame_too(ego_motion_agent):
+    from sb3_uambrl.uambrl.multistep_error import open_loop, real_runs
+
+    model = ego_motion_agent
+    runs = real_runs(model.replay_buffer, np.arange(4), 3, model.device)
+    calls = []
+
+    def recording_rule(ensemble, start, observations, next_observations, steps):
+        calls.append((start, steps))
+        return model.ego_motion_frames(ensemble, start, observations, next_observations, steps)
+
+    states = [obs for obs, _, _ in open_loop(model.ensemble, runs, frames=recording_rule)]
+    assert [steps for _, steps in calls] == [1, 2, 3] and all(start is runs.observations for start, _ in calls)
+    ego = runs.observations["image"] == GRAY["ego"]
+    for obs in states[1:]:
+        assert th.equal(obs["image"][ego].float(), runs.observations["image"][ego].float())  # the ego stays put
