@@ -70,7 +70,7 @@ def test_real_next_frames_are_matched_better_than_by_holding_the_start_frame():
     moved = rule(None, start, start, {"image": start["image"].clone(), "physical": real["physical"]}, 1)
     mismatch_moved = (moved["image"] != real["image"]).float().mean(dim=(1, 2, 3))
     mismatch_held = (start["image"] != real["image"]).float().mean(dim=(1, 2, 3))
-    assert mismatch_moved.mean() < 0.8 * mismatch_held.mean()  # measured: 2.9% against 3.6%, see the README
+    assert mismatch_moved.mean() < 0.8 * mismatch_held.mean()  # measured: 2.7% against 3.9% (docs/scenarios.md)
     assert (mismatch_moved <= mismatch_held + 0.01).float().mean() > 0.9
 
 
