@@ -35,7 +35,7 @@ import sb3_uambrl  # noqa: F401  (registers the driving ids)
 from sb3_uambrl import UAMBRLSAC
 from sb3_uambrl.envs.semantic_crash import semantic_crash
 from sb3_uambrl.experiments.driving_jobs import algorithm_kwargs, make_training_env
-from sb3_uambrl.uambrl.rollouts import HeldFrames, sample_transition
+from sb3_uambrl.uambrl.rollouts import sample_transition
 
 
 def rates(flags: np.ndarray, terminal: np.ndarray) -> dict[str, float]:
@@ -95,7 +95,7 @@ def measure(model: UAMBRLSAC, negatives: int, rng: np.random.Generator) -> dict[
     start = batch.observations
     moved_mean = rule(None, start, start, mean_frame, 1)
     moved_sampled, _, _, _ = sample_transition(model.ensemble, prediction, start, batch.actions, model.model_noise_std, frames=rule)
-    held = HeldFrames()(model.ensemble, start, start, mean_frame, 1)
+    held = model.ensemble.hold_frames(start, mean_frame)
     out = {"step": model.num_timesteps, "terminal": int(is_terminal.sum()), "other": int((~is_terminal).sum())}
     for name, frames in (("real", batch.next_observations), ("mean", mean_frame), ("sampled", sampled_frame), ("held", held),
                          ("ego_motion_mean", moved_mean), ("ego_motion_sampled", moved_sampled)):

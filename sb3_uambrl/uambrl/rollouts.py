@@ -233,11 +233,12 @@ def sample_transition(
     :param start: the rollout's real start states, ``steps`` steps before the next ones (default ``observations``)
     :return: next observations (clipped to the bounds), rewards, terminal flags and which rows are finite
     """
-    rule = None if frames is None else (lambda decoded: frames(model, observations if start is None else start, observations, decoded, steps))
-    before_termination = rule if rule is not None and frames.termination_reads_them else None
-    step = sample_step(model, prediction, observations, actions, noise_std, observation_bounds, termination_fn, before_termination)
+    start = observations if start is None else start
+    rule = None if frames is None else (lambda decoded: frames(model, start, observations, decoded, steps))
+    rule_first = rule is not None and frames.termination_reads_them  # else the termination reads the decoder's frame
+    step = sample_step(model, prediction, observations, actions, noise_std, observation_bounds, termination_fn, rule if rule_first else None)
     rewards, finite = step.rewards, step.finite
-    next_observations = step.next_observations if rule is None or before_termination is not None else rule(step.next_observations)
+    next_observations = rule(step.next_observations) if rule is not None and not rule_first else step.next_observations
     if step.terminal_rewards is not None:  # a virtual crash costs what the model learned crashes cost
         rewards = th.where(step.dones, step.terminal_rewards, rewards)
         finite = finite & th.isfinite(rewards)
