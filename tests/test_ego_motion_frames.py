@@ -125,6 +125,16 @@ def test_ego_motion_round_trips_without_an_env(ego_motion_agent, tmp_path):
     ego_motion_agent.save(tmp_path / "model")
     loaded = UAMBRLSAC.load(tmp_path / "model")
     assert loaded.virtual_image == "ego_motion" and loaded.ego_motion_frames == RULE
+    assert loaded.ensemble.uncertainty_groups == ("physical", "reward")
+
+
+def test_sigma2_leaves_out_the_decoded_frame_that_ego_motion_discards(ego_motion_agent):
+    assert ego_motion_agent.ensemble.uncertainty_groups == ("physical", "reward")
+    all_groups = UAMBRLSAC("MultiInputPolicy", gym.make("uambrl/Urban-v0"), virtual_image="ego_motion",
+                           model_kwargs={"uncertainty_groups": ["image", "physical", "reward"]}, **TINY_URBAN)
+    assert all_groups.ensemble.uncertainty_groups == ("image", "physical", "reward")  # model_kwargs win
+    predicted = UAMBRLSAC("MultiInputPolicy", gym.make("uambrl/Urban-v0"), **TINY_URBAN)
+    assert predicted.ensemble.uncertainty_groups == ("image", "physical", "reward")
 
 
 def test_ego_motion_needs_an_env_that_draws_them():

@@ -198,6 +198,7 @@ def test_cnn_policy_on_float_images_with_normalize_images_false():
 def test_held_frames_keep_the_start_frame_and_predict_the_vectors(tmp_path):
     env = DotEnv({"img": (1, 40, 40)}, {"vec": 2})
     model = UAMBRLSAC("MultiInputPolicy", env, virtual_image="held", **TINY)
+    assert model.ensemble.uncertainty_groups == ("image", "physical", "reward")  # the crash rule reads the decoded frame
     model.learn(60)
     check_virtual_data(model)
     n = model.model_buffer.size()

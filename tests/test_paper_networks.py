@@ -293,6 +293,30 @@ def test_predicting_the_mean_image_scores_one_in_the_image_group(urban):
     assert float(reward.mean()) == pytest.approx(1.0, rel=1e-4)
 
 
+def test_uncertainty_groups_leave_the_image_out_of_sigma2_and_the_error(urban):
+    """``uncertainty_groups``: sigma^2 and the prediction error average over the named groups only."""
+    data = moving_block_data(n=16)
+    full = ImageEnsembleModel(urban.observation_space, urban.action_space, ensemble_size=3)
+    vectors = ImageEnsembleModel(urban.observation_space, urban.action_space, ensemble_size=3,
+                                 uncertainty_groups=["reward", "physical"])
+    assert full.uncertainty_groups == ("image", "physical", "reward") and vectors.uncertainty_groups == ("physical", "reward")
+    for model in (full, vectors):
+        model.fit_normalizers(*data)
+    normalized = th.zeros(3, len(data), full.n_pixels + 4)
+    normalized[:, :, : full.n_pixels] = th.arange(3.0).view(3, 1, 1)  # the members disagree on the image only
+    prediction = EnsemblePrediction(normalized, None)
+    assert float(full.uncertainty(prediction).min()) > 0.2
+    assert float(vectors.uncertainty(prediction).abs().max()) == 0.0
+    th.testing.assert_close(vectors.uncertainty(prediction, member_variance=0.3), th.full((len(data),), 0.3))
+    args = (prediction, data.observations, data.next_observations, data.rewards)
+    by_group = full.prediction_error(*args, by_group=True)
+    th.testing.assert_close(full.prediction_error(*args), by_group.mean(dim=0))
+    th.testing.assert_close(vectors.prediction_error(*args), by_group[1:].mean(dim=0))
+    for bad in (["image", "speed"], [], "physical"):
+        with pytest.raises(ValueError, match="uncertainty_groups"):
+            ImageEnsembleModel(urban.observation_space, urban.action_space, ensemble_size=2, uncertainty_groups=bad)
+
+
 def test_training_loss_weighs_pixels_by_their_mean_std(urban):
     """Eq. (4) keeps the pixel MSE in units of the mean per-pixel std (the decoder learned half as much
     in the variance unit of sigma^2); the two scales differ on sparse frames."""

@@ -246,6 +246,11 @@ class ImageEnsembleModel(nn.Module):
         those of its own training batches; ``"out_of_bag"``, those of rows its bootstrap left out, which
         its mean never trained on, drawn by :func:`~sb3_uambrl.models.fit_ensemble` (a training loop of
         your own must call :meth:`variance_loss` on them; see :class:`~sb3_uambrl.models.VectorEnsembleModel`)
+    :param uncertainty_groups: the output groups (of :meth:`group_names`) that sigma^2 of eq. (16) and the
+        prediction error average over; ``None`` (default): all of them. ``("physical", "reward")`` (ours)
+        leaves the image out, for rollouts in which nothing reads the decoder's frame (UAMBRLSAC's
+        ``virtual_image="ego_motion"`` sets it): its disagreement then measures nothing a virtual
+        transition holds
     :param member_kwargs: further :class:`ImageMember` arguments (layer sizes)
     """
 
@@ -260,6 +265,7 @@ class ImageEnsembleModel(nn.Module):
         frame_stack: int = 1,
         learn_variance: bool = False,
         variance_rows: str = "in_bag",
+        uncertainty_groups: Sequence[str] | None = None,
         **member_kwargs,
     ) -> None:
         super().__init__()
@@ -292,6 +298,7 @@ class ImageEnsembleModel(nn.Module):
         self.vector_shapes = [tuple(subspaces[key].shape) for key in self.vector_keys]
         self.vector_dims = [int(np.prod(shape)) for shape in self.vector_shapes]
         self.physical_dim = sum(self.vector_dims)
+        self.uncertainty_groups = self._checked_groups(uncertainty_groups)
         self.ensemble_size = ensemble_size
         self.learn_termination = learn_termination
         action_dim = int(np.prod(action_space.shape))
@@ -492,6 +499,18 @@ class ImageEnsembleModel(nn.Module):
         """Names of the output groups sigma^2 and the error average over (physical only with vector keys)."""
         return ["image", "physical", "reward"] if self.physical_dim else ["image", "reward"]
 
+    def _checked_groups(self, groups: Sequence[str] | None) -> tuple[str, ...]:
+        """``groups`` as a tuple in :meth:`group_names` order (``None``: all), else a ``ValueError``."""
+        names = self.group_names()
+        if groups is None:
+            return tuple(names)
+        if isinstance(groups, str) or not all(isinstance(group, str) for group in groups):
+            raise ValueError(f"uncertainty_groups must be a list of group names from {names}, got {groups!r}")
+        unknown = sorted(set(groups) - set(names))
+        if unknown or not groups:
+            raise ValueError(f"uncertainty_groups must be a non-empty subset of {names}, got {list(groups)!r}")
+        return tuple(name for name in names if name in groups)
+
     def _group_means(self, per_output: th.Tensor) -> th.Tensor:
         """Each group's mean, stacked (``(..., D) -> (G, ...)``, groups as :meth:`group_names`)."""
         groups = [per_output[..., : self.n_pixels], per_output[..., self.n_pixels : -1], per_output[..., -1:]]
@@ -499,18 +518,23 @@ class ImageEnsembleModel(nn.Module):
             groups.pop(1)
         return th.stack([group.mean(dim=-1) for group in groups])
 
+    def _uncertainty_mean(self, group_means: th.Tensor) -> th.Tensor:
+        """Mean over the :attr:`uncertainty_groups` of ``(G, ...)`` group means."""
+        rows = [index for index, name in enumerate(self.group_names()) if name in self.uncertainty_groups]
+        return group_means[rows].mean(dim=0)
+
     def _group_mean(self, per_output: th.Tensor) -> th.Tensor:
-        """Mean over the image, physical and reward groups of each group's mean (``(..., D) -> (...)``)."""
-        return self._group_means(per_output).mean(dim=0)
+        """Mean over the :attr:`uncertainty_groups` of each group's mean (``(..., D) -> (...)``)."""
+        return self._uncertainty_mean(self._group_means(per_output))
 
     def uncertainty(self, prediction: EnsemblePrediction, member_variance: float = 0.0) -> th.Tensor:
-        """sigma^2 of eq. (16) per row: mean over the image, physical and reward groups of each
-        group's mean standardised variance (see the module docstring); learned variances
-        (``learn_variance``) replace the fixed ``member_variance``."""
+        """sigma^2 of eq. (16) per row: mean over the :attr:`uncertainty_groups` (default: image, physical
+        and reward) of each group's mean standardised variance (see the module docstring); learned
+        variances (``learn_variance``) replace the fixed ``member_variance``."""
         if prediction.log_variances is None:
             return self._group_mean(ensemble_mean_variance(prediction.normalized, member_variance)[1])
         disagreement = self._group_means(ensemble_mean_variance(prediction.normalized)[1])  # (G, B)
-        return (disagreement + prediction.log_variances.exp().mean(dim=0).T).mean(dim=0)
+        return self._uncertainty_mean(disagreement + prediction.log_variances.exp().mean(dim=0).T)
 
     def _change_target(self, obs, next_obs, rewards: th.Tensor) -> th.Tensor:
         _, physical = self._split_obs(obs)

@@ -307,7 +307,11 @@ class UAMBRLSAC(SAC):
         (the env's ``ego_motion_frames()`` rule, :mod:`sb3_uambrl.envs.ego_motion_frames`: the static world
         shifted by the distance driven, turned by the predicted yaw, moved by the predicted lateral position);
         the termination rule reads these frames, so a virtual step into a parked car shows the contact. Needs
-        an env with that method (the driving envs')
+        an env with that method (the driving envs'). With ``"ego_motion"`` and the image model, sigma^2 of
+        eqs. (16-18) and its calibration cover the physical and reward groups only
+        (``ImageEnsembleModel(uncertainty_groups=...)``; ``model_kwargs`` can set it): neither the stored
+        frame nor the termination rule reads the decoder's frame, so its disagreement would cut rollouts
+        for an error they do not hold (with ``"held"`` the termination rule reads it, so it stays in)
     """
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {
@@ -507,6 +511,8 @@ class UAMBRLSAC(SAC):
                 stack = unwrap_vec_wrapper(self.env, VecFrameStack) if self.env is not None else None
                 self.frame_stack = stack.stacked_obs.n_stack if stack is not None else 1
             kwargs["frame_stack"] = self.frame_stack  # predict the newest frame only
+            if self.virtual_image == "ego_motion":  # nothing reads the decoder's frame: sigma^2 leaves it out
+                kwargs["uncertainty_groups"] = ("physical", "reward")
         kwargs.update(self.model_kwargs)
         model = model_class(self.observation_space, self.action_space, ensemble_size=self.ensemble_size, seed=self._model_seed, **kwargs)
         return model.to(self.device)
