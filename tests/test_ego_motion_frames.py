@@ -142,11 +142,6 @@ def test_ego_motion_needs_an_env_that_draws_them():
         UAMBRLSAC("MlpPolicy", "Pendulum-v1", virtual_image="ego_motion", learning_starts=10)
 
 
-def test_the_exact_model_refuses_ego_motion():
-    from sb3_uambrl.experiments.exact_model import ExactModelUAMBRLSAC
-
-    with pytest.raises(ValueError, match="does not apply"):
-        ExactModelUAMBRLSAC("MultiInputPolicy", "uambrl/Urban-v0", virtual_image="ego_motion")
 
 
 def test_later_rollout_steps_move_the_start_frame_not_the_previous_virtual_one(ego_motion_agent):

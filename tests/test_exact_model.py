@@ -168,6 +168,38 @@ def test_held_virtual_images_are_the_simulators_frozen_frames():
         ExactModelUAMBRLSAC("MlpPolicy", "Pendulum-v1", learned_parts=("image",), virtual_image="held", **TINY)
 
 
+def test_ego_motion_frames_move_the_start_frame_by_the_simulators_pose():
+    """virtual_image="ego_motion": each virtual frame is the start frame seen from the simulator's next pose."""
+    env = make_shaped_env(gym.make("uambrl/Urban-v0"), gamma=0.97)
+    model = ExactModelUAMBRLSAC("CnnPolicy", env, seed=0, virtual_image="ego_motion", **TINY)
+    model.learn(30)
+    assert model.model_buffer.size() > 0 and model.virtual_frames is model.ego_motion_frames
+    below, novelty = _below_novelty(model._live_env())
+    novelty.training = False
+    start = {key: value[0] for key, value in model._last_obs.items()}
+    moved = model.simulate([copy.deepcopy((below, start))], np.array([4]))
+    n = int(moved["lengths"][0])
+    assert n >= 2
+    batch = lambda obs: {key: th.as_tensor(value)[None] for key, value in obs.items()}  # noqa: E731
+    for t in range(n):
+        current = start if t == 0 else {key: moved["next_obs"][key][t - 1] for key in start}
+        np.testing.assert_array_equal(moved["obs"]["image"][t], current["image"])  # the policy acted on the moved frame
+        next_obs = {key: moved["next_obs"][key][t] for key in start}
+        expected = model.ego_motion_frames(None, batch(start), batch(current), batch(next_obs), t + 1)["image"][0].numpy()
+        np.testing.assert_array_equal(next_obs["image"], expected)
+    assert not np.array_equal(moved["next_obs"]["image"][n - 1], start["image"])  # the frame moves
+    copy_env = copy.deepcopy(below)  # the pose and the end are the simulator's
+    next_obs, _, terminated, _, _ = copy_env.step(model.policy.unscale_action(moved["actions"][0]))
+    np.testing.assert_array_equal(moved["next_obs"]["physical"][0], next_obs["physical"])
+    assert moved["dones"][0] == float(terminated)
+
+
+@pytest.mark.parametrize("extra", [{"frozen_image": True}, {"learned_parts": ("image",)}, {"learned_parts": ("crash",)}])
+def test_ego_motion_frames_exclude_other_frame_sources(extra):
+    with pytest.raises(ValueError, match="sets the virtual frame from the step's pose"):
+        ExactModelUAMBRLSAC("CnnPolicy", "uambrl/Urban-v0", virtual_image="ego_motion", **extra, **TINY)
+
+
 def test_frozen_frames_are_measured_as_held_frames(part_swap):
     model = part_swap
     assert model.virtual_frames is None

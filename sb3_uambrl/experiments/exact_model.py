@@ -25,6 +25,12 @@ stay the simulator's (the image model's held-out pixel error is about that of pr
 README "UA-MBRL vs SAC on scenario (a)"). The policy acts on, and D_M stores, the frozen frames, and the
 novelty term reads them, as it reads the learned model's predicted frames.
 
+``virtual_image="ego_motion"`` asks the same of UA-MBRL's ego-motion frames
+(:mod:`sb3_uambrl.envs.ego_motion_frames`): every virtual frame is the rollout's start frame seen from
+the step's next pose (the simulator's, or the learned one with ``learned_parts=("physical",)``), a
+static world at the target speed; termination and reward stay the simulator's unless learned. So it
+measures what the static-world frames cost, apart from the learned pose, reward and crash rule.
+
 ``learned_parts`` is the part-swap ablation that names which part of the learned model costs what: the
 agent fits its ensemble as :class:`~sb3_uambrl.UAMBRLSAC` does, and each named part of a virtual step
 comes from the ensemble's one-step prediction (:func:`~sb3_uambrl.uambrl.rollouts.sample_step`, from
@@ -64,7 +70,7 @@ from stable_baselines3.common.vec_env import VecEnvWrapper, VecMonitor, VecNorma
 from sb3_uambrl.uambrl import UAMBRLSAC
 from sb3_uambrl.models.ensemble_training import select_rows
 from sb3_uambrl.uambrl.model_buffer import stack_observations
-from sb3_uambrl.uambrl.rollouts import HeldFrames, SampledStep, sample_step
+from sb3_uambrl.uambrl.rollouts import FrameRule, HeldFrames, SampledStep, sample_step
 from sb3_uambrl.uambrl.virtual_novelty import find_novelty_wrapper
 from sb3_uambrl.wrappers import NGUReward
 
@@ -79,7 +85,7 @@ def _below_novelty(env: gym.Env) -> tuple[gym.Env, NGUReward | None]:
     return (env, None) if novelty is None else (novelty.env, novelty)
 
 
-def _check_learned_parts(parts: Sequence[str], frozen_image: bool) -> tuple[str, ...]:
+def _check_learned_parts(parts: Sequence[str], frozen_image: bool, moved_image: bool) -> tuple[str, ...]:
     if isinstance(parts, str):
         parts = (parts,)
     parts = tuple(parts)
@@ -88,6 +94,10 @@ def _check_learned_parts(parts: Sequence[str], frozen_image: bool) -> tuple[str,
         raise ValueError(f"learned_parts must be distinct names among {LEARNED_PARTS}, got {parts!r}")
     if frozen_image and "image" in parts:
         raise ValueError("frozen_image and a learned 'image' part both set the virtual frame: choose one")
+    if moved_image and (frozen_image or {"image", "crash"} & set(parts)):
+        raise ValueError("virtual_image='ego_motion' sets the virtual frame from the step's pose: frozen_image and a learned "
+                         "'image' would set it too, and a learned 'crash' would read the decoder's frame; got "
+                         f"frozen_image={frozen_image}, learned_parts={parts!r}")
     return parts
 
 
@@ -136,16 +146,18 @@ class ExactModelUAMBRLSAC(UAMBRLSAC):
     :param frozen_image: keep every virtual observation's ``"image"`` at the rollout's start frame
         (the physical state, reward and termination stay exact): what virtual data is worth when the
         frames predict no change (``virtual_image="held"``, UA-MBRL's own option, sets it too)
+    :param learned_parts: the parts of a virtual step taken from the fitted ensemble (module docstring):
+        any of ``"image"``, ``"physical"``, ``"crash"``, ``"reward"``
+
+    ``virtual_image="ego_motion"`` moves the start frame by each step's pose (module docstring); it
+    excludes ``frozen_image`` and a learned ``"image"`` or ``"crash"``.
     """
 
     def __init__(self, *args: Any, snapshot_capacity: int = 2000, frozen_image: bool = False,
                  learned_parts: Sequence[str] = (), **kwargs: Any) -> None:
-        if kwargs.get("virtual_image") == "ego_motion":
-            raise ValueError("ExactModelUAMBRLSAC steps the simulator, whose frames are exact: virtual_image='ego_motion' "
-                             "does not apply (use frozen_image or learned_parts)")
         self.snapshot_capacity = snapshot_capacity
         self.frozen_image = bool(frozen_image) or kwargs.get("virtual_image") == "held"  # the same idea, the simulator's way
-        self.learned_parts = _check_learned_parts(learned_parts, self.frozen_image)
+        self.learned_parts = _check_learned_parts(learned_parts, self.frozen_image, kwargs.get("virtual_image") == "ego_motion")
         super().__init__(*args, **kwargs)
         if self.env is not None:
             if self.n_envs != 1:
@@ -165,9 +177,9 @@ class ExactModelUAMBRLSAC(UAMBRLSAC):
                              f"got {self.observation_space}")
 
     @property
-    def virtual_frames(self) -> HeldFrames | None:
+    def virtual_frames(self) -> FrameRule | None:
         """Frozen frames are held frames: the learned parts' k-step measurements roll out as the rollouts store."""
-        return HeldFrames() if self.frozen_image else None
+        return HeldFrames() if self.frozen_image else super().virtual_frames
 
     def _setup_model(self) -> None:
         super()._setup_model()
@@ -214,6 +226,13 @@ class ExactModelUAMBRLSAC(UAMBRLSAC):
             reward = float((learned.terminal_rewards if ends_learned else learned.rewards)[row])
         return next_obs, reward, done
 
+    def _moved_frame(self, start: dict, current: dict, next_obs: dict, steps: int) -> dict:
+        """``next_obs`` with its image the start frame seen from its pose (the env's ego-motion rule)."""
+        rule = self.ego_motion_frames
+        batch = lambda obs: {key: th.as_tensor(value)[None] for key, value in obs.items()}  # noqa: E731
+        moved = rule(None, batch(start), batch(current), batch(next_obs), steps)[rule.image_key][0]
+        return {**next_obs, rule.image_key: moved.numpy().astype(next_obs[rule.image_key].dtype)}
+
     def simulate(self, starts: list[tuple[gym.Env, Any]], horizons: np.ndarray) -> dict[str, Any]:
         """Step each (env copy, its observation) in ``starts`` for up to its horizon with the stochastic policy.
 
@@ -222,6 +241,7 @@ class ExactModelUAMBRLSAC(UAMBRLSAC):
         """
         novelty = _below_novelty(self._live_env())[1]
         envs, observations = [env for env, _ in starts], [obs for _, obs in starts]
+        start_observations = list(observations)
         active = list(range(len(starts)))
         lengths = np.zeros(len(starts), dtype=np.int64)
         rows: dict[str, list] = {"obs": [], "actions": [], "next_obs": [], "rewards": [], "dones": []}
@@ -246,6 +266,8 @@ class ExactModelUAMBRLSAC(UAMBRLSAC):
                         self.counts["nonfinite_dropped"] += 1
                         continue
                     next_obs, reward, ends = self._swap_parts(next_obs, float(reward), terminated, learned, row)
+                if self.virtual_image == "ego_motion":  # the start frame seen from this step's pose
+                    next_obs = self._moved_frame(start_observations[i], observations[i], next_obs, step + 1)
                 if novelty is not None:  # eq. (26) from the live wrapper, no update
                     reward = float(reward) + novelty.weight * novelty.bonus(novelty.novelty(next_obs))
                 rows["obs"].append(observations[i])
