@@ -130,7 +130,7 @@ def main() -> None:
         write(result, args)
         return
     kwargs, wrappers = algorithm_kwargs("uambrl_sac", "uambrl/Urban-v0", args.seed, args.params)
-    env = make_training_env("uambrl/Urban-v0", wrappers, None, None)
+    env = make_training_env("uambrl/Urban-v0", wrappers, None, None, args.seed)
     env.reset(seed=args.seed)
     model = UAMBRLSAC(env=env, verbose=0, **kwargs)
     rng = np.random.default_rng(args.seed)

@@ -367,7 +367,7 @@ def main() -> None:
         starts = args.starts or [150, 300, 600, 1200, 2400]
     else:
         kwargs, wrappers = algorithm_kwargs("uambrl_sac", "uambrl/Urban-v0", args.seed, args.params)
-        model = UAMBRLSAC(env=make_training_env("uambrl/Urban-v0", wrappers, None, None), **kwargs)
+        model = UAMBRLSAC(env=make_training_env("uambrl/Urban-v0", wrappers, None, None, args.seed), **kwargs)
         starts = args.starts or [1000, 2000, 3000, 4000, 5000]
     if args.snapshots is not None:
         args.snapshots.mkdir(parents=True, exist_ok=True)

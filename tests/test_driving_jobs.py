@@ -96,6 +96,24 @@ def fixture_result(algo: str, seed: int, progress: list[float], tag: str = "", g
             "cpu_s": {"train_total": 10.0 if algo == "sac" else 15.0, "sac_updates": 8.0}}
 
 
+def test_the_training_env_follows_the_jobs_seed_not_the_process():
+    """torch's generator starts from a random seed in every process; the job's seed must set the NGU networks."""
+    import torch as th
+
+    from sb3_uambrl.uambrl.virtual_novelty import find_novelty_wrapper
+
+    wrappers = driving_jobs.algorithm_kwargs("uambrl_sac", "uambrl/Urban-v0", 0, None)[1]
+
+    def novelty_networks(seed, process_seed):
+        th.manual_seed(process_seed)  # stands for a fresh process
+        novelty = find_novelty_wrapper(driving_jobs.make_training_env("uambrl/Urban-v0", wrappers, None, None, seed))
+        return novelty.seed, th.cat([p.flatten() for p in novelty.target_net.parameters()])
+
+    (seed_a, weights_a), (seed_b, weights_b) = novelty_networks(3, 11), novelty_networks(3, 12)
+    assert seed_a == seed_b and th.equal(weights_a, weights_b)
+    assert novelty_networks(4, 11)[0] != seed_a
+
+
 def test_summarize_prints_the_ratio_table_from_files():
     slow = [0.1] * 30 + [0.5] * 10  # SAC: its last 10% of episodes (4) at 0.5
     fast = [0.1] * 5 + [0.5] * 35

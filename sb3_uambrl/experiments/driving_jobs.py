@@ -62,6 +62,7 @@ import yaml
 from stable_baselines3 import SAC
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.utils import set_random_seed
 
 import sb3_uambrl  # noqa: F401  (registers the driving ids)
 from sb3_uambrl.baselines import MABSAC, MVESAC
@@ -110,8 +111,17 @@ def _resolve(dotted: str) -> Any:
     return getattr(importlib.import_module(module), name)
 
 
-def make_training_env(env_id: str, wrappers: list, env_config: dict | None, shaping: dict | None) -> gym.Env:
-    """The scenario with the YAML's reward wrappers (eq. (27)); ``shaping`` overrides their arguments."""
+def make_training_env(env_id: str, wrappers: list, env_config: dict | None, shaping: dict | None,
+                      seed: int | None = None) -> gym.Env:
+    """The scenario with the YAML's reward wrappers (eq. (27)); ``shaping`` overrides their arguments.
+
+    :param seed: seed Python's, NumPy's and torch's generators first (SB3's ``set_random_seed``, as rl-zoo3
+        does before it builds its envs): a wrapper that draws its own seed from them (NGU's networks,
+        when its ``seed`` is unset) then follows the job's seed. Without it, torch's generator starts
+        from a random seed in every process, so reruns of a job differed.
+    """
+    if seed is not None:
+        set_random_seed(seed)
     env = gym.make(env_id, config=env_config or {})
     for entry in wrappers or []:
         name, kwargs = next(iter(entry.items())) if isinstance(entry, dict) else (entry, {})
@@ -391,7 +401,7 @@ def run_job(
     th.set_num_threads(1)
     started_wall, started_cpu = time.perf_counter(), time.process_time()
     kwargs, wrappers = algorithm_kwargs(algo, env_id, seed, overrides)
-    env = make_training_env(env_id, wrappers, env_config, shaping)
+    env = make_training_env(env_id, wrappers, env_config, shaping, seed)
     env.reset(seed=seed)
     model = ALGORITHMS[algo](env=env, device=device, verbose=0, **kwargs)
     refits: list[dict] = []
