@@ -229,9 +229,9 @@ class ExactModelUAMBRLSAC(UAMBRLSAC):
     def _moved_frame(self, start: dict, current: dict, next_obs: dict, steps: int) -> dict:
         """``next_obs`` with its image the start frame seen from its pose (the env's ego-motion rule)."""
         rule = self.ego_motion_frames
-        batch = lambda obs: {key: th.as_tensor(value)[None] for key, value in obs.items()}  # noqa: E731
-        moved = rule(None, batch(start), batch(current), batch(next_obs), steps)[rule.image_key][0]
-        return {**next_obs, rule.image_key: moved.numpy().astype(next_obs[rule.image_key].dtype)}
+        start, current, following = (self.policy.obs_to_tensor(obs)[0] for obs in (start, current, next_obs))
+        moved = rule(None, start, current, following, steps)[rule.image_key][0]
+        return {**next_obs, rule.image_key: moved.cpu().numpy().astype(next_obs[rule.image_key].dtype)}
 
     def simulate(self, starts: list[tuple[gym.Env, Any]], horizons: np.ndarray) -> dict[str, Any]:
         """Step each (env copy, its observation) in ``starts`` for up to its horizon with the stochastic policy.
