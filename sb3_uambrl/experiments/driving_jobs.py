@@ -338,19 +338,22 @@ def _newest_frame(obs: Any) -> np.ndarray:
 @th.no_grad()
 def rollout_strips(model: UAMBRLSAC, env_id: str = "uambrl/Urban-v0", steps: int = 5, seed: int = 0) -> dict[str, Any]:
     """Fig. 4: from the spawn state, the real frames and the ensemble-mean predicted frames of ``steps``
-    steps under constant full left (-1) and full right (+1) steering (the newest frame of the image)."""
+    steps under constant full left (-1) and full right (+1) steering (the newest frame of the image); the
+    predicted frames are those rollouts store (the agent's ``virtual_image`` rule, else the decoder's)."""
     strips: dict[str, Any] = {}
+    frames = model.virtual_frames
     for label, steering in (("left", -1.0), ("right", 1.0)):
         env = gym.make(env_id)
         obs, _ = env.reset(seed=seed)
         real, predicted = [_newest_frame(obs)], [_newest_frame(obs)]
-        state = model.policy.obs_to_tensor(obs)[0]
+        state = start = model.policy.obs_to_tensor(obs)[0]
         action = th.full((1, *model.action_space.shape), steering, device=model.device)
-        for _ in range(steps):
+        for step in range(1, steps + 1):
             obs, *_ = env.step(np.full(model.action_space.shape, steering, dtype=np.float32))
             real.append(_newest_frame(obs))
             prediction = model.ensemble(state, action)
-            state, _ = model.ensemble.decode(state, prediction.normalized.mean(dim=0))
+            decoded, _ = model.ensemble.decode(state, prediction.normalized.mean(dim=0))
+            state = decoded if frames is None else frames(model.ensemble, start, state, decoded, step)
             predicted.append(_newest_frame(select_rows(state, 0)))
         env.close()
         strips[label] = {"real": encode_frames(real), "predicted": encode_frames(predicted)}

@@ -61,6 +61,13 @@ Other observation spaces (ours; the paper has only its 64x64 view and 3 physical
   latents are concatenated into the posterior), all other Box keys are flattened into one physical
   vector for the physical branch and split back per key; the paper's ``{image, physical}`` is the
   special case. A Box image alone gives the physical branch a constant zero input.
+
+No decoder (``image_head=False``, ours): members keep the encoders, the physical branch and the heads
+of Table I but no deconvolutions, so they predict the physical state and the reward only; the image
+still feeds the reward and termination heads through the posterior. It is for rollouts whose virtual
+frames do not come from the decoder (UAMBRLSAC's ``virtual_image="ego_motion"``): there the decoder
+costs about 80% of a refit's time (profiled: the transposed convolutions and their backward pass)
+and nothing reads its frame. :meth:`ImageEnsembleModel.decode` then holds the frames.
 """
 
 from __future__ import annotations
@@ -132,6 +139,8 @@ class ImageMember(nn.Module):
     :param learn_variance: add a variance head (ours): the raw log-variance of the image, physical and
         reward groups, read from the *detached* posterior (see :class:`ImageEnsembleModel`)
     :param variance_hidden: hidden width of the variance head
+    :param decode_images: build the decoders (Table I); ``False`` (ours): no deconvolutions, the member
+        predicts the physical state and the reward only
     """
 
     def __init__(
@@ -151,6 +160,7 @@ class ImageMember(nn.Module):
         learn_termination: bool = True,
         learn_variance: bool = False,
         variance_hidden: int = 128,
+        decode_images: bool = True,
     ) -> None:
         super().__init__()
         self.image_shapes = [tuple(int(d) for d in shape) for shape in image_shapes]
@@ -171,6 +181,8 @@ class ImageMember(nn.Module):
             with th.no_grad():
                 latent_dims.append(encoder(th.zeros(1, channels_in, height, width)).shape[1])
             self.encoders.append(encoder)
+            if not decode_images:
+                continue
             (seed_h, out_h), (seed_w, out_w) = (_decoder_seed(size, decoder_kernels, decoder_strides) for size in (height, width))
             self.seed_shapes.append((seed_h, seed_w))  # Table I at 64x64: a 2x2 map grows to exactly 64
             self.crops.append(((out_h - height) // 2, (out_w - width) // 2))
@@ -251,6 +263,10 @@ class ImageEnsembleModel(nn.Module):
         leaves the image out, for rollouts in which nothing reads the decoder's frame (UAMBRLSAC's
         ``virtual_image="ego_motion"`` sets it): its disagreement then measures nothing a virtual
         transition holds
+    :param image_head: decode the next frame (Table I's decoder, default); ``False`` (ours): members
+        without a decoder predict the physical state and the reward only (groups ``physical`` and
+        ``reward``) and :meth:`decode` holds the frames, for rollouts whose frames come from elsewhere
+        (``virtual_image="ego_motion"``); it needs vector keys and refuses ``residual_image``
     :param member_kwargs: further :class:`ImageMember` arguments (layer sizes)
     """
 
@@ -266,11 +282,16 @@ class ImageEnsembleModel(nn.Module):
         learn_variance: bool = False,
         variance_rows: str = "in_bag",
         uncertainty_groups: Sequence[str] | None = None,
+        image_head: bool = True,
         **member_kwargs,
     ) -> None:
         super().__init__()
-        if not isinstance(learn_variance, bool):
-            raise ValueError(f"learn_variance must be True or False, got {learn_variance!r}")
+        for name, flag in (("learn_variance", learn_variance), ("image_head", image_head)):
+            if not isinstance(flag, bool):
+                raise ValueError(f"{name} must be True or False, got {flag!r}")
+        if residual_image and not image_head:
+            raise ValueError("residual_image shapes the decoder's output: with image_head=False there is no decoder")
+        self.image_head = image_head
         variance_rows = checked_variance_rows(variance_rows)  # checked even where no variance is learned
         self.variance_rows = variance_rows if learn_variance else None
         self.residual_image = bool(residual_image)
@@ -298,6 +319,8 @@ class ImageEnsembleModel(nn.Module):
         self.vector_shapes = [tuple(subspaces[key].shape) for key in self.vector_keys]
         self.vector_dims = [int(np.prod(shape)) for shape in self.vector_shapes]
         self.physical_dim = sum(self.vector_dims)
+        if not (image_head or self.physical_dim):
+            raise ValueError(f"image_head=False needs vector keys (a physical state) to predict, got {observation_space}")
         self.uncertainty_groups = self._checked_groups(uncertainty_groups)
         self.ensemble_size = ensemble_size
         self.learn_termination = learn_termination
@@ -307,7 +330,7 @@ class ImageEnsembleModel(nn.Module):
             th.manual_seed(seed + member)  # Sec. III-B: each member from its own random seed
             members.append(ImageMember(
                 self.image_shapes, [shape[0] for shape in self.predicted_shapes], max(self.physical_dim, 1), action_dim,
-                learn_termination=learn_termination, learn_variance=learn_variance, **member_kwargs,
+                learn_termination=learn_termination, learn_variance=learn_variance, decode_images=image_head, **member_kwargs,
             ))
         self._template = [copy.deepcopy(members[0]).to("meta")]  # stateless skeleton, kept out of state_dict
         stacked, _ = stack_module_state(members)
@@ -319,7 +342,7 @@ class ImageEnsembleModel(nn.Module):
         self.register_buffer("image_scale", th.ones(()))  # root mean per-pixel variance of real images, in [0, 1] units
         self.register_buffer("image_loss_scale", th.ones(()))  # mean per-pixel std: the pixel MSE's unit in eq. (4)
         self.pixel_counts = [int(np.prod(shape)) for shape in self.predicted_shapes]
-        self.n_pixels = sum(self.pixel_counts)
+        self.n_pixels = sum(self.pixel_counts) if image_head else 0  # predicted pixels
 
     # ------------------------------------------------------------------ plumbing
     def _parameters_by_name(self) -> dict[str, th.Tensor]:
@@ -428,8 +451,8 @@ class ImageEnsembleModel(nn.Module):
 
     def _normalized(self, image_logits: list[th.Tensor], physical: th.Tensor, reward: th.Tensor) -> th.Tensor:
         """Concatenate [images / image_scale, physical, reward] into the (..., D) standardised vector."""
-        images = [th.sigmoid(logits).flatten(-3) for logits in image_logits]
-        return th.cat([th.cat(images, dim=-1) / self.image_scale, physical, reward.unsqueeze(-1)], dim=-1)
+        images = [th.sigmoid(logits).flatten(-3) / self.image_scale for logits in image_logits]  # none without the head
+        return th.cat([*images, physical, reward.unsqueeze(-1)], dim=-1)
 
     def _target_pixels(self, next_obs) -> th.Tensor:
         """The real next frames the members predict, in [0, 1], flattened and concatenated ``(..., n_pixels)``."""
@@ -482,8 +505,9 @@ class ImageEnsembleModel(nn.Module):
         """The variance head's ``(..., 3)`` output bounded, one column per group of :meth:`group_names`."""
         if raw is None:
             return None
-        bounded = bounded_log_variance(raw)
-        return bounded if self.physical_dim else bounded[..., [0, 2]]
+        bounded = bounded_log_variance(raw)  # columns: image, physical, reward
+        columns = [column for column, present in enumerate((self.image_head, self.physical_dim, True)) if present]
+        return bounded[..., columns]
 
     def forward(self, obs, actions: th.Tensor) -> EnsemblePrediction:
         """All members' predictions; ``log_variances`` (``learn_variance``) are per output group ``(N, B, G)``."""
@@ -497,7 +521,7 @@ class ImageEnsembleModel(nn.Module):
 
     def group_names(self) -> list[str]:
         """Names of the output groups sigma^2 and the error average over (physical only with vector keys)."""
-        return ["image", "physical", "reward"] if self.physical_dim else ["image", "reward"]
+        return [name for name, present in zip(("image", "physical", "reward"), (self.image_head, self.physical_dim, True)) if present]
 
     def _checked_groups(self, groups: Sequence[str] | None) -> tuple[str, ...]:
         """``groups`` as a tuple in :meth:`group_names` order (``None``: all), else a ``ValueError``."""
@@ -513,10 +537,8 @@ class ImageEnsembleModel(nn.Module):
 
     def _group_means(self, per_output: th.Tensor) -> th.Tensor:
         """Each group's mean, stacked (``(..., D) -> (G, ...)``, groups as :meth:`group_names`)."""
-        groups = [per_output[..., : self.n_pixels], per_output[..., self.n_pixels : -1], per_output[..., -1:]]
-        if self.physical_dim == 0:
-            groups.pop(1)
-        return th.stack([group.mean(dim=-1) for group in groups])
+        groups = {"image": per_output[..., : self.n_pixels], "physical": per_output[..., self.n_pixels : -1], "reward": per_output[..., -1:]}
+        return th.stack([groups[name].mean(dim=-1) for name in self.group_names()])
 
     def _uncertainty_mean(self, group_means: th.Tensor) -> th.Tensor:
         """Mean over the :attr:`uncertainty_groups` of ``(G, ...)`` group means."""
@@ -556,7 +578,8 @@ class ImageEnsembleModel(nn.Module):
         each member's on its own rows), a terminal row's reward against ``terminal_rewards`` in its units."""
         change = self._change_target(obs, next_obs, rewards)
         n_change = normalized.shape[-1] - self.n_pixels  # no vector keys: the reward alone
-        target = th.cat([self._target_pixels(next_obs) / self.image_scale, change[..., change.shape[-1] - n_change :]], dim=-1)
+        pixels = [self._target_pixels(next_obs) / self.image_scale] if self.image_head else []
+        target = th.cat([*pixels, change[..., change.shape[-1] - n_change :]], dim=-1)
         squared = (normalized - target) ** 2
         terminal = self._terminal_rows(terminals, rewards.float())
         if terminal.any() and terminal_rewards is not None:  # none before D_E held a terminal
@@ -569,10 +592,13 @@ class ImageEnsembleModel(nn.Module):
         """One standardised prediction per row -> next observation (uint8-valued images, stacks shifted
         by one frame) and reward."""
         images, physical = self._split_obs(obs)
-        pixels = th.round((normalized[:, : self.n_pixels] * self.image_scale).clamp(0.0, 1.0) * 255.0)
+        if self.image_head:
+            pixels = th.round((normalized[:, : self.n_pixels] * self.image_scale).clamp(0.0, 1.0) * 255.0)
+            newest = [frames.reshape(len(normalized), *shape) for frames, shape in zip(pixels.split(self.pixel_counts, dim=1), self.predicted_shapes)]
+        else:  # no decoder: the newest frames are held
+            newest = [self._newest_frames(image, index).float() for index, image in enumerate(images)]
         next_images = []
-        for index, frames in enumerate(pixels.split(self.pixel_counts, dim=1)):
-            frames = frames.reshape(len(normalized), *self.predicted_shapes[index])
+        for index, frames in enumerate(newest):
             kept = images[index][:, frames.shape[1] :].to(frames.dtype)  # a stack drops its oldest frame
             next_images.append(th.cat([kept, frames], dim=1))
         change = self.target_normalizer.denormalize(normalized[:, self.n_pixels :])
@@ -615,15 +641,15 @@ class ImageEnsembleModel(nn.Module):
         image_logits, physical_change, reward, terminal_logits, terminal_reward, posterior = self._raw_outputs(obs, actions)
         log_variance = self._variance_head(posterior)
         target = self._change_target(obs, next_obs, rewards)
-        predicted = th.cat([th.sigmoid(logits).flatten(-3) for logits in image_logits], dim=-1)
         terminal = self._terminal_rows(terminals, rewards.float()).float()
         continuing = 1.0 - terminal
         masked_mean = lambda values, mask: (values * mask).sum(dim=1) / mask.sum(dim=1).clamp_min(1.0)  # noqa: E731
-        parts = {
-            "image_mse": ((predicted - self._target_pixels(next_obs)) ** 2).mean(dim=(1, 2)),
-            "reward_mse": masked_mean((reward - target[..., -1]) ** 2, continuing),
-        }
-        total = parts["image_mse"] / self.image_loss_scale**2 + parts["reward_mse"]
+        parts = {"reward_mse": masked_mean((reward - target[..., -1]) ** 2, continuing)}
+        total = parts["reward_mse"]
+        if self.image_head:
+            predicted = th.cat([th.sigmoid(logits).flatten(-3) for logits in image_logits], dim=-1)
+            parts["image_mse"] = ((predicted - self._target_pixels(next_obs)) ** 2).mean(dim=(1, 2))
+            total = total + parts["image_mse"] / self.image_loss_scale**2
         if self.physical_dim:
             parts["state_mse"] = ((physical_change - target[..., :-1]) ** 2).mean(dim=(1, 2))
             total = total + parts["state_mse"]

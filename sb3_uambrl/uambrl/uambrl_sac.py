@@ -528,6 +528,9 @@ class UAMBRLSAC(SAC):
         _require(self.virtual_image != "held" or getattr(self.ensemble, "can_hold_frames", False),
                  "virtual_image='held' needs a Dict observation with image and vector keys (the driving envs'): the "
                  f"held frames stay fixed, so only the vector keys can change; got {self.observation_space}")
+        _require(getattr(self.ensemble, "image_head", True) or self.virtual_image == "ego_motion",
+                 f"an image model without a decoder (image_head=False) needs virtual_image='ego_motion', which draws the "
+                 f"virtual frames itself; virtual_image={self.virtual_image!r} stores or reads the decoder's frame")
         if self.virtual_image == "ego_motion":
             self._read_ego_motion_frames()
         self.model_optimizer = th.optim.Adam(self.ensemble.parameters(), lr=self.model_learning_rate)
