@@ -93,7 +93,8 @@ def fixture_result(algo: str, seed: int, progress: list[float], tag: str = "", g
     return {"job": {"algo": algo, "env_id": "uambrl/Urban-v0", "seed": seed, "steps": 100 * len(progress), "tag": tag},
             "train_freq": "TrainFreq(frequency=1, unit=<TrainFrequencyUnit.STEP: 'step'>)", "gradient_steps": gradient_steps,
             "episodes": episodes, "final": {"uambrl/Urban-v0|clean": [{"success": True}]},
-            "cpu_s": {"train_total": 10.0 if algo == "sac" else 15.0, "sac_updates": 8.0}}
+            "cpu_s": {"train_total": 10.0, "sac_updates": 8.0} if algo == "sac" else
+            {"train_total": 15.0, "sac_updates": 8.0, "model_fits": 4.0, "rollouts": 2.0}}
 
 
 def test_the_training_env_follows_the_jobs_seed_not_the_process():
@@ -123,7 +124,7 @@ def test_summarize_prints_the_ratio_table_from_files():
     assert "| sac | 1 | 4000 | 40 | 31 (3100)" in table and "| uambrl_sac | 1 | 4000 | 40 | 6 (600)" in table
     assert table.strip().endswith(f"median episodes ratio SAC/uambrl_sac: {31 / 6:.2f}")
     # one seed a side: the interval is the point; 1.05 x the level (0.525) is never reached
-    assert "| uambrl_sac | 1 | 5.17 | 5.17-5.17 | 5.17 / nan |" in table and "| 1.50 |" in table  # CPU per step vs SAC
+    assert "| uambrl_sac | 1 | 5.17 | 5.17-5.17 | 5.17 / nan |" in table and "| 1.50 | 1.67 |" in table  # CPU per step vs SAC; 15 / (15 - 4 - 2)
 
 
 def test_summarize_compares_only_at_matched_updates():

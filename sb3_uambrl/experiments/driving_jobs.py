@@ -587,6 +587,14 @@ def summarize(results: list[dict], baseline: str = "sac", window: int = 10, env_
     return "\n\n".join([*(["\n".join(notes)] if notes else []), *(text for _, text in blocks)])
 
 
+def own_cpu_ratio(cpu_s: dict[str, float]) -> float:
+    """A job's CPU over the same job less its model fits and rollouts (SAC updates, env and NGU stay):
+    its cost against a model-free run under the same load, which another job's figures on shared cores
+    are not (SAC's updates read 55-130 ms per step depending on what ran beside them)."""
+    model = cpu_s.get("model_fits", 0.0) + cpu_s.get("rollouts", 0.0)
+    return cpu_s["train_total"] / (cpu_s["train_total"] - model)
+
+
 def summarize_setting(results: list[dict], baseline: str, window: int, env_id: str, setting: str, label: str,
                       headline: str) -> str:
     """The table of one update setting: every side against the ``baseline`` side (see :func:`summarize`).
@@ -594,7 +602,8 @@ def summarize_setting(results: list[dict], baseline: str, window: int, env_id: s
     Level = the baseline's final level: the mean over its last 10% of training episodes (averaged
     over its seeds) of progress, training return (eq. 27) and success. Per seed: the episode (and
     env step) at which the trailing ``window``-episode mean first reaches it. Ratio = median
-    baseline episodes / median episodes of the side (> 1: the side is faster). The ``headline``
+    baseline episodes / median episodes of the side (> 1: the side is faster). CPU is compared twice: per
+    step against the baseline's runs, and against the run itself without its model (:func:`own_cpu_ratio`). The ``headline``
     side's ratio line (``median episodes ratio {label}/{headline}``) comes last.
     """
     sides: dict[str, list[dict]] = {}
@@ -636,10 +645,11 @@ def summarize_setting(results: list[dict], baseline: str, window: int, env_id: s
         episodes_per_seed[side] = per_metric["progress"]
         medians[side] = {name: float(np.median(v)) for name, v in per_metric.items()}
         medians[side]["cpu"] = float(np.median([r["cpu_s"]["train_total"] / r["job"]["steps"] for r in runs]))
+        medians[side]["cpu_own"] = float(np.median([own_cpu_ratio(r["cpu_s"]) for r in runs]))
     lines.append("")
     lines.append("| side | seeds | ratio progress | 95% interval (seed bootstrap) | at 0.95 / 1.05 × the level | ratio return "
-                 "| ratio success | CPU per step vs " + baseline + " |")
-    lines.append("|---|---|---|---|---|---|---|---|")
+                 "| ratio success | CPU per step vs " + baseline + " | CPU vs its own run without the model |")
+    lines.append("|---|---|---|---|---|---|---|---|---|")
     base = medians[baseline]
     ratio = lambda a, b: (a / b) if math.isfinite(a) and math.isfinite(b) and b > 0 else math.nan  # noqa: E731
     # the ratio with the level scaled: how much the first-reach metric hangs on the exact level
@@ -649,7 +659,7 @@ def summarize_setting(results: list[dict], baseline: str, window: int, env_id: s
         lines.append(f"| {side} | {len(sides[side])} | {ratio(base['progress'], m['progress']):.2f} | {low:.2f}-{high:.2f} "
                      f"| {progress_ratio_at(side, 0.95):.2f} / {progress_ratio_at(side, 1.05):.2f} "
                      f"| {ratio(base['return'], m['return']):.2f} | {ratio(base['success'], m['success']):.2f} "
-                     f"| {m['cpu'] / base['cpu']:.2f} |")
+                     f"| {m['cpu'] / base['cpu']:.2f} | {m['cpu_own']:.2f} |")
     lines.append("")
     for side, m in sorted(medians.items(), key=lambda item: (item[0] == headline, item[0])):  # the headline last
         if side != baseline:

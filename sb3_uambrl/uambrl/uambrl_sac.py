@@ -311,7 +311,9 @@ class UAMBRLSAC(SAC):
         eqs. (16-18) and its calibration cover the physical and reward groups only
         (``ImageEnsembleModel(uncertainty_groups=...)``; ``model_kwargs`` can set it): neither the stored
         frame nor the termination rule reads the decoder's frame, so its disagreement would cut rollouts
-        for an error they do not hold (with ``"held"`` the termination rule reads it, so it stays in)
+        for an error they do not hold (with ``"held"`` the termination rule reads it, so it stays in). Only
+        ``"ego_motion"`` runs an image model without a decoder (``model_kwargs={"image_head": False}``, ours:
+        refit steps about 7x and rollout steps about 9x cheaper, ``benchmarks/decoder_cost.py``)
     """
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {
