@@ -87,8 +87,8 @@ def ego_motion_agent():
     return model
 
 
-def test_stored_virtual_frames_are_the_start_frame_moved_by_the_predicted_pose(ego_motion_agent):
-    model = ego_motion_agent
+def assert_stored_frames_are_moved_start_frames(model) -> None:
+    """Every frame in D_M is its row's start frame moved by the stored (predicted) pose."""
     n = model.model_buffer.size()
     assert n > 0
     obs, next_obs = model.model_buffer.observations, model.model_buffer.next_observations
@@ -97,6 +97,10 @@ def test_stored_virtual_frames_are_the_start_frame_moved_by_the_predicted_pose(e
     expected = model.ego_motion_frames(None, start, start, predicted, 1)["image"]  # horizon 1: one step from a real start
     th.testing.assert_close(predicted["image"], expected)
     assert not th.equal(predicted["physical"], start["physical"])  # the pose is the model's
+
+
+def test_stored_virtual_frames_are_the_start_frame_moved_by_the_predicted_pose(ego_motion_agent):
+    assert_stored_frames_are_moved_start_frames(ego_motion_agent)
 
 
 def test_the_termination_rule_reads_the_moved_frame(ego_motion_agent):

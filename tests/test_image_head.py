@@ -10,7 +10,7 @@ from sb3_uambrl import UAMBRLSAC
 from sb3_uambrl.models.image_ensemble import ImageEnsembleModel
 
 from image_data import moving_block_data
-from test_ego_motion_frames import TINY_URBAN
+from test_ego_motion_frames import TINY_URBAN, assert_stored_frames_are_moved_start_frames
 
 
 @pytest.fixture(scope="module")
@@ -104,12 +104,7 @@ def lean_agent():
 
 def test_a_decoder_free_agent_fills_d_m_with_moved_frames_and_round_trips(lean_agent, tmp_path):
     model = lean_agent
-    n = model.model_buffer.size()
-    assert n > 0
-    obs, next_obs = model.model_buffer.observations, model.model_buffer.next_observations
-    start = {key: th.as_tensor(obs[key][:n, 0]).float() for key in ("image", "physical")}
-    stored = {"image": th.as_tensor(next_obs["image"][:n, 0]).float(), "physical": th.as_tensor(next_obs["physical"][:n, 0])}
-    th.testing.assert_close(stored["image"], model.ego_motion_frames(None, start, start, stored, 1)["image"])
+    assert_stored_frames_are_moved_start_frames(model)
     model.save(tmp_path / "model")
     loaded = UAMBRLSAC.load(tmp_path / "model")
     assert not loaded.ensemble.image_head
