@@ -63,6 +63,26 @@ def test_learn_adds_virtual_transitions(trained):
     assert logged["train/real_fraction"] == pytest.approx(0.5, abs=0.1)
 
 
+@pytest.mark.parametrize("env_id, policy, model", [
+    ("Pendulum-v1", "MlpPolicy", {"model_kwargs": {"hidden_sizes": [16]}}),
+    ("uambrl/Urban-v0", "MultiInputPolicy", {"model_batch_size": 8, "model_max_gradient_steps": 2}),  # the image model
+])
+def test_without_virtual_data_in_its_batches_the_agent_is_sac_draw_for_draw(env_id, policy, model):
+    """Refits and rollouts draw from the model's own streams: with ``real_ratio=1`` (D_M filled, never
+    sampled) the actor and critics end as SAC's on the same seed, so the two sides of a comparison differ
+    only in what virtual data does."""
+    import sb3_uambrl.envs  # noqa: F401  (registers the driving ids)
+
+    sac_kwargs = {"learning_starts": 40, "batch_size": 8, "buffer_size": 300, "seed": 3, "train_freq": 1, "gradient_steps": 1,
+                  "policy_kwargs": {"net_arch": [32, 32]}}
+    sac = SAC(policy, env_id, **sac_kwargs).learn(100)
+    agent = UAMBRLSAC(policy, env_id, real_ratio=1.0, ensemble_size=2, model_train_freq=40, rollout_freq=10, n_rollouts=8, rollout_horizon=2,
+                      model_buffer_size=200, **model, **sac_kwargs).learn(100)
+    assert agent.model_fits >= 2 and agent.model_buffer.size() > 0  # the model fitted and rolled out
+    for mine, theirs in zip(agent.policy.state_dict().values(), sac.policy.state_dict().values()):
+        assert th.equal(mine, theirs)
+
+
 def test_mixing_honours_real_ratio():
     space = gym.spaces.Box(-1, 1, (1,))
     real, virtual = ReplayBuffer(100, space, space), ReplayBuffer(100, space, space)

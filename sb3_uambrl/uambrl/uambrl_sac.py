@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import importlib
 import io
@@ -10,6 +11,7 @@ import pathlib
 import time
 import warnings
 import zipfile
+from collections.abc import Iterator
 from typing import Any, ClassVar, TypeVar
 
 import numpy as np
@@ -220,7 +222,9 @@ class UAMBRLSAC(SAC):
     :param tensorboard_log: the log location for tensorboard (if None, no logging)
     :param policy_kwargs: additional arguments to be passed to the policy on creation
     :param verbose: verbosity level: 0 none, 1 info, 2 debug
-    :param seed: seed of the pseudo random generators (and of the ensemble members and bootstraps)
+    :param seed: seed of the pseudo random generators (and of the ensemble members and bootstraps). Refits
+        and rollouts draw from streams of their own derived from it, so SAC's draws (exploration noise,
+        batches) are those of ``SAC`` with the same seed until virtual data enters a batch (ours)
     :param device: device (cpu, cuda, ...) for the SAC networks and the ensemble
     :param _init_setup_model: whether or not to build the networks at the creation of the instance
     :param ensemble_size: number N of ensemble members (eq. 5; the paper uses 5); at least 2
@@ -526,7 +530,8 @@ class UAMBRLSAC(SAC):
         self._novelty_source = None
         self.virtual_novelty()  # a SubprocVecEnv with an NGU wrapper is refused here
         super()._setup_model()
-        self.ensemble = self._make_ensemble()
+        with th.random.fork_rng(devices=self._generator_devices()):  # members seed themselves; SAC's stream stays
+            self.ensemble = self._make_ensemble()
         _require(self.virtual_image != "held" or getattr(self.ensemble, "can_hold_frames", False),
                  "virtual_image='held' needs a Dict observation with image and vector keys (the driving envs'): the "
                  f"held frames stay fixed, so only the vector keys can change; got {self.observation_space}")
@@ -557,6 +562,26 @@ class UAMBRLSAC(SAC):
         )
         self._observation_bounds = self._bounds(self.observation_space)
         self._mixing_rng = np.random.default_rng(self._model_seed + 1)  # binomial splits of "proportional" mixing
+        self._model_draw_seeds = np.random.default_rng([self._model_seed, 3])  # see _model_draws
+
+    def _generator_devices(self) -> list[th.device]:
+        return [self.device] if self.device.type == "cuda" else []
+
+    @contextlib.contextmanager
+    def _model_draws(self) -> Iterator[None]:
+        """Refits and rollouts draw from streams of their own (seeded from ``_model_seed``): SAC's global
+        torch and NumPy generators are left as they were, so an agent whose virtual data never enters a
+        batch draws SAC's exploration noise and batches, draw for draw, and a comparison with SAC on the
+        same seed differs only in what the model adds (ours)."""
+        numpy_state = np.random.get_state()
+        with th.random.fork_rng(devices=self._generator_devices()):
+            seed = int(self._model_draw_seeds.integers(2**31))
+            th.manual_seed(seed)
+            np.random.seed(seed)
+            try:
+                yield
+            finally:
+                np.random.set_state(numpy_state)
 
     def _read_ego_motion_frames(self) -> None:
         """The env's ego-motion frame rule (a loaded agent without an env keeps its saved one)."""
@@ -616,6 +641,7 @@ class UAMBRLSAC(SAC):
             "last_rollouts",
             "last_multistep",
             "_mixing_rng",
+            "_model_draw_seeds",
             "_novelty_source",
         ]
 
@@ -652,10 +678,13 @@ class UAMBRLSAC(SAC):
             return
         self._steps_since_model_fit += self.n_envs
         self._steps_since_rollouts += self.n_envs
-        if not self._model_fitted or self._steps_since_model_fit >= self.model_train_freq:
-            self.fit_model()
-        if self._steps_since_rollouts >= self.rollout_freq:
-            self.inject_rollouts()
+        refit = not self._model_fitted or self._steps_since_model_fit >= self.model_train_freq
+        if refit or self._steps_since_rollouts >= self.rollout_freq:
+            with self._model_draws():
+                if refit:
+                    self.fit_model()
+                if self._steps_since_rollouts >= self.rollout_freq:
+                    self.inject_rollouts()
 
     def virtual_novelty(self) -> VirtualNovelty | None:
         """The NGU term virtual transitions get (``novelty_reward="recompute"`` and an NGU wrapper in the env), or None."""
