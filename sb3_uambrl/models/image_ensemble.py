@@ -92,6 +92,8 @@ IMAGE_SIZE = 64
 #: pixels are clamped to [eps, 1 - eps] before their logit (residual_image): 0 and 255 stay finite
 RESIDUAL_EPS = 0.005
 ImageShape = tuple[int, int, int]
+#: the output groups of sigma^2 and the error, in the order of the standardised vector
+ALL_GROUPS = ("image", "physical", "reward")
 
 
 def _encoder_padding(height: int, width: int, kernels: Sequence[int], strides: Sequence[int]) -> list[int]:
@@ -506,8 +508,7 @@ class ImageEnsembleModel(nn.Module):
         if raw is None:
             return None
         bounded = bounded_log_variance(raw)  # columns: image, physical, reward
-        columns = [column for column, present in enumerate((self.image_head, self.physical_dim, True)) if present]
-        return bounded[..., columns]
+        return bounded[..., [ALL_GROUPS.index(name) for name in self.group_names()]]
 
     def forward(self, obs, actions: th.Tensor) -> EnsemblePrediction:
         """All members' predictions; ``log_variances`` (``learn_variance``) are per output group ``(N, B, G)``."""
@@ -521,7 +522,8 @@ class ImageEnsembleModel(nn.Module):
 
     def group_names(self) -> list[str]:
         """Names of the output groups sigma^2 and the error average over (physical only with vector keys)."""
-        return [name for name, present in zip(("image", "physical", "reward"), (self.image_head, self.physical_dim, True)) if present]
+        present = {"image": self.image_head, "physical": bool(self.physical_dim), "reward": True}
+        return [name for name in ALL_GROUPS if present[name]]
 
     def _checked_groups(self, groups: Sequence[str] | None) -> tuple[str, ...]:
         """``groups`` as a tuple in :meth:`group_names` order (``None``: all), else a ``ValueError``."""
