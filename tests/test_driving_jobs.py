@@ -4,6 +4,7 @@ table is built from result files alone."""
 from __future__ import annotations
 
 import json
+import re
 
 import pytest
 
@@ -56,6 +57,8 @@ def test_smoke_jobs_write_complete_result_files(smoke_results):
         assert len(trace["yaw_rate"]) == final[driving_jobs.STRAIGHT]["steps"] == len(trace["lateral_velocity"])
         assert result["cpu_s"]["train_total"] > result["cpu_s"]["sac_updates"] > 0
         assert result["hyperparams"]["gamma"] == 0.97  # the shipped YAML entry
+        assert result["code"] == driving_jobs.code_version()  # the checkout's commit (None outside one)
+        assert result["code"]["commit"] is None or re.fullmatch("[0-9a-f]{40}", result["code"]["commit"])
     model = json.loads(paths["uambrl_sac"].read_text())["model"]
     assert model["refits"] and {"holdout_image_mse", "holdout_image_mse_no_change", "holdout_state_mse", "holdout_reward_mse",
                                 "sigma2"} <= set(model["refits"][0])

@@ -27,6 +27,7 @@ A result file holds:
   rollouts cut by uncertainty; k* and σ² at the spawn state at every episode's first step (Fig. 9);
   after training, the Fig. 4 strips: real and ensemble-mean predicted frames of 5 steps of constant
   full left and full right steering from the spawn state (base64 uint8);
+* ``code``: the commit of the git checkout the job ran from, and whether tracked files differed from it;
 * ``cpu_s``: CPU seconds of the whole job and of SAC updates, model fits and rollouts (process
   time, measured the same way on both sides).
 
@@ -50,6 +51,7 @@ import math
 import os
 import platform
 import re
+import subprocess
 import time
 from pathlib import Path
 from collections.abc import Sequence
@@ -402,6 +404,7 @@ def run_job(
     if path.exists():
         return path
     th.set_num_threads(1)
+    code = code_version()  # what runs, read before a checkout can move on under the job
     started_wall, started_cpu = time.perf_counter(), time.process_time()
     kwargs, wrappers = algorithm_kwargs(algo, env_id, seed, overrides)
     env = make_training_env(env_id, wrappers, env_config, shaping, seed)
@@ -462,8 +465,25 @@ def run_job(
         "wall_s": time.perf_counter() - started_wall,
         "machine": {"python": platform.python_version(), "torch": th.__version__, "device": str(model.device),
                     "threads": th.get_num_threads()},
+        "code": code,
     }
     return write_result_file(path, result)
+
+
+def code_version() -> dict[str, Any]:
+    """The commit of the git checkout this package runs from and whether tracked files differed from it
+    (both ``None`` outside a checkout, e.g. a wheel install): a result file says which code made it."""
+    root = Path(__file__).resolve().parents[2]
+
+    def git(*args: str) -> str:
+        return subprocess.run(["git", "-C", str(root), *args], capture_output=True, text=True, timeout=30, check=True).stdout.strip()
+
+    try:
+        if Path(git("rev-parse", "--show-toplevel")).resolve() != root:  # a repository around an installed copy
+            return {"commit": None, "modified": None}
+        return {"commit": git("rev-parse", "HEAD"), "modified": bool(git("status", "--porcelain", "--untracked-files=no"))}
+    except (OSError, subprocess.SubprocessError):
+        return {"commit": None, "modified": None}
 
 
 def write_result_file(path: Path, result: dict[str, Any]) -> Path:
