@@ -679,11 +679,12 @@ class UAMBRLSAC(SAC):
         self._steps_since_model_fit += self.n_envs
         self._steps_since_rollouts += self.n_envs
         refit = not self._model_fitted or self._steps_since_model_fit >= self.model_train_freq
-        if refit or self._steps_since_rollouts >= self.rollout_freq:
+        inject = self._steps_since_rollouts >= self.rollout_freq
+        if refit or inject:
             with self._model_draws():
                 if refit:
                     self.fit_model()
-                if self._steps_since_rollouts >= self.rollout_freq:
+                if inject:
                     self.inject_rollouts()
 
     def virtual_novelty(self) -> VirtualNovelty | None:
