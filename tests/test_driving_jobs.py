@@ -4,12 +4,14 @@ table is built from result files alone."""
 from __future__ import annotations
 
 import json
+import math
 import re
 
 import pytest
 
 from sb3_uambrl.experiments import driving_jobs
-from sb3_uambrl.experiments.driving_jobs import bootstrap_ratio_interval, job_name, learning_by_step, run_job, summarize
+from sb3_uambrl.experiments.driving_jobs import (bootstrap_ratio_interval, job_name, learning_by_step, run_job, same_seed_ratio,
+                                                 summarize)
 
 SMOKE = {"learning_starts": 60, "buffer_size": 400, "batch_size": 16}
 UAMBRL_SMOKE = {**SMOKE, "model_train_freq": 60, "model_max_gradient_steps": 2, "model_batch_size": 16,
@@ -127,7 +129,7 @@ def test_summarize_prints_the_ratio_table_from_files():
     assert "| sac | 1 | 4000 | 40 | 31 (3100)" in table and "| uambrl_sac | 1 | 4000 | 40 | 6 (600)" in table
     assert table.strip().endswith(f"median episodes ratio SAC/uambrl_sac: {31 / 6:.2f}")
     # one seed a side: the interval is the point; 1.05 x the level (0.525) is never reached
-    assert "| uambrl_sac | 1 | 5.17 | 5.17-5.17 | 5.17 / nan |" in table and "| 1.50 | 1.67 |" in table  # CPU per step vs SAC; 15 / (15 - 4 - 2)
+    assert "| uambrl_sac | 1 | 5.17 | 5.17-5.17 | 5.17 (1) | 5.17 / nan |" in table and "| 1.50 | 1.67 |" in table  # CPU per step vs SAC; 15 / (15 - 4 - 2)
 
 
 def test_summarize_compares_only_at_matched_updates():
@@ -156,6 +158,14 @@ def test_curves_count_episodes_by_step_and_virtual_endings_per_bin():
     assert rows["| sac s1"] == "| sac s1 | 10 / 0.10 | 20 / 0.10 | – | – |"
     assert rows["| uambrl_sac s2"] == "| uambrl_sac s2 | 10 / 0.20 | 20 / 0.20 | 100 / 0.050 | 300 / 0.010 |"
     assert rows["| uambrl_sac s3"] == "| uambrl_sac s3 | 10 / 0.20 | 20 / 0.20 | – / – | – |"
+
+
+def test_the_same_seed_ratio_pairs_runs_by_seed():
+    inf = float("inf")
+    # seed 1: 100 / 50; seed 2: never against 40 (inf); seed 3: 90 / never (0); seed 4: neither (left out); seed 5: SAC only
+    assert same_seed_ratio({1: 100.0, 2: inf, 3: 90.0, 4: inf, 5: 70.0}, {1: 50.0, 2: 40.0, 3: inf, 4: inf}) == (2.0, 3)
+    ratio, pairs = same_seed_ratio({1: 100.0}, {2: 50.0})  # no seed in common
+    assert math.isnan(ratio) and pairs == 0
 
 
 def test_bootstrap_interval_of_the_episodes_ratio():

@@ -579,6 +579,21 @@ def bootstrap_ratio_interval(baseline_episodes: list[float], episodes: list[floa
     return float(np.quantile(ratios, 0.025, method="nearest")), float(np.quantile(ratios, 0.975, method="nearest"))
 
 
+def same_seed_ratio(baseline_episodes: dict[int, float], episodes: dict[int, float]) -> tuple[float, int]:
+    """Median over the seeds both sides ran of baseline episodes / side episodes on the same seed, and
+    the number of those seeds. A side that never reached the level scores 0, a baseline that never did
+    against a side that did scores inf; seeds where neither did are left out. With common random numbers
+    (the model draws from its own streams) a seed's two runs share SAC's draws until virtual data first
+    changes an update, so the pairs differ by what the model did more than two unpaired seeds do."""
+    ratios = []
+    for seed in sorted(set(baseline_episodes) & set(episodes)):
+        base, side = baseline_episodes[seed], episodes[seed]
+        if math.isinf(base) and math.isinf(side):
+            continue
+        ratios.append(0.0 if math.isinf(side) else base / side)
+    return (float(np.median(ratios)) if ratios else math.nan), len(ratios)
+
+
 def summarize(results: list[dict], baseline: str = "sac", window: int = 10, env_id: str = "uambrl/Urban-v0") -> str:
     """The learning-efficiency table (Fig. 5's metric) from result files alone, one per update setting.
 
@@ -642,7 +657,7 @@ def summarize_setting(results: list[dict], baseline: str, window: int, env_id: s
              "| first success (episode) | final eval success | CPU ms/step (SAC / fit / rollouts) |",
              "|---|---|---|---|---|---|---|---|---|---|"]
     medians: dict[str, dict[str, float]] = {}
-    episodes_per_seed: dict[str, list[float]] = {}
+    episodes_per_seed: dict[str, dict[int, float]] = {}
     for side, runs in sorted(sides.items()):
         per_metric: dict[str, list[float]] = {name: [] for name in metrics}
         for r in sorted(runs, key=lambda r: r["job"]["seed"]):
@@ -662,21 +677,24 @@ def summarize_setting(results: list[dict], baseline: str, window: int, env_id: s
                 f"({fmt(reached['progress'][1])}) | {fmt(reached['return'][0])} | {fmt(reached['success'][0])} "
                 f"| {fmt(first_success)} | {final_success:.2f} | {1000 * cpu['train_total'] / steps:.1f} "
                 f"({ms('sac_updates'):.1f} / {ms('model_fits'):.1f} / {ms('rollouts'):.1f}) |")
-        episodes_per_seed[side] = per_metric["progress"]
+        episodes_per_seed[side] = {r["job"]["seed"]: k for r, k in zip(sorted(runs, key=lambda r: r["job"]["seed"]), per_metric["progress"])}
         medians[side] = {name: float(np.median(v)) for name, v in per_metric.items()}
         medians[side]["cpu"] = float(np.median([r["cpu_s"]["train_total"] / r["job"]["steps"] for r in runs]))
         medians[side]["cpu_own"] = float(np.median([own_cpu_ratio(r["cpu_s"]) for r in runs]))
     lines.append("")
-    lines.append("| side | seeds | ratio progress | 95% interval (seed bootstrap) | at 0.95 / 1.05 × the level | ratio return "
-                 "| ratio success | CPU per step vs " + baseline + " | CPU vs its own run without the model |")
-    lines.append("|---|---|---|---|---|---|---|---|---|")
+    lines.append("| side | seeds | ratio progress | 95% interval (seed bootstrap) | same-seed ratio, median (seeds) "
+                 "| at 0.95 / 1.05 × the level | ratio return | ratio success | CPU per step vs " + baseline
+                 + " | CPU vs its own run without the model |")
+    lines.append("|---|---|---|---|---|---|---|---|---|---|")
     base = medians[baseline]
     ratio = lambda a, b: (a / b) if math.isfinite(a) and math.isfinite(b) and b > 0 else math.nan  # noqa: E731
     # the ratio with the level scaled: how much the first-reach metric hangs on the exact level
     progress_ratio_at = lambda side, scale: episodes_ratio(sides[baseline], sides[side], "progress", window, scale)  # noqa: E731
     for side, m in sorted(medians.items()):
-        low, high = bootstrap_ratio_interval(episodes_per_seed[baseline], episodes_per_seed[side])
+        low, high = bootstrap_ratio_interval(list(episodes_per_seed[baseline].values()), list(episodes_per_seed[side].values()))
+        paired, pairs = same_seed_ratio(episodes_per_seed[baseline], episodes_per_seed[side])
         lines.append(f"| {side} | {len(sides[side])} | {ratio(base['progress'], m['progress']):.2f} | {low:.2f}-{high:.2f} "
+                     f"| {paired:.2f} ({pairs}) "
                      f"| {progress_ratio_at(side, 0.95):.2f} / {progress_ratio_at(side, 1.05):.2f} "
                      f"| {ratio(base['return'], m['return']):.2f} | {ratio(base['success'], m['success']):.2f} "
                      f"| {m['cpu'] / base['cpu']:.2f} | {m['cpu_own']:.2f} |")
