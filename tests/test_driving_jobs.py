@@ -168,6 +168,14 @@ def test_the_same_seed_ratio_pairs_runs_by_seed():
     assert math.isnan(ratio) and pairs == 0
 
 
+def test_summarize_pairs_the_same_seed_ratio_by_seed_not_by_position():
+    sac = [fixture_result("sac", 1, [0.1] * 30 + [0.5] * 10), fixture_result("sac", 2, [0.1] * 10 + [0.5] * 30)]
+    ua = [fixture_result("uambrl_sac", 2, [0.1] * 4 + [0.5] * 36), fixture_result("uambrl_sac", 3, [0.5] * 40)]
+    table = summarize(sac + ua, window=1)
+    # only seed 2 is shared: SAC reaches the level (0.5) at episode 11, UA-MBRL at episode 5
+    assert f"| {11 / 5:.2f} (1) |" in table
+
+
 def test_bootstrap_interval_of_the_episodes_ratio():
     assert bootstrap_ratio_interval([100.0] * 3, [50.0] * 3) == (2.0, 2.0)
     # a side whose resampled median is a seed that never got there has ratio 0

@@ -660,11 +660,13 @@ def summarize_setting(results: list[dict], baseline: str, window: int, env_id: s
     episodes_per_seed: dict[str, dict[int, float]] = {}
     for side, runs in sorted(sides.items()):
         per_metric: dict[str, list[float]] = {name: [] for name in metrics}
+        episodes_per_seed[side] = {}
         for r in sorted(runs, key=lambda r: r["job"]["seed"]):
             eps = r["episodes"]
             reached = {name: reach(r, name) for name in metrics}
             for name, (k, _) in reached.items():
                 per_metric[name].append(k if k is not None else math.inf)
+            episodes_per_seed[side][r["job"]["seed"]] = per_metric["progress"][-1]
             first_success = next((i + 1 for i, e in enumerate(eps) if e["success"]), None)
             final_clean = r["final"].get(f"{env_id}|clean", [])
             final_success = np.mean([d["success"] for d in final_clean]) if final_clean else math.nan
@@ -677,7 +679,6 @@ def summarize_setting(results: list[dict], baseline: str, window: int, env_id: s
                 f"({fmt(reached['progress'][1])}) | {fmt(reached['return'][0])} | {fmt(reached['success'][0])} "
                 f"| {fmt(first_success)} | {final_success:.2f} | {1000 * cpu['train_total'] / steps:.1f} "
                 f"({ms('sac_updates'):.1f} / {ms('model_fits'):.1f} / {ms('rollouts'):.1f}) |")
-        episodes_per_seed[side] = {r["job"]["seed"]: k for r, k in zip(sorted(runs, key=lambda r: r["job"]["seed"]), per_metric["progress"])}
         medians[side] = {name: float(np.median(v)) for name, v in per_metric.items()}
         medians[side]["cpu"] = float(np.median([r["cpu_s"]["train_total"] / r["job"]["steps"] for r in runs]))
         medians[side]["cpu_own"] = float(np.median([own_cpu_ratio(r["cpu_s"]) for r in runs]))
