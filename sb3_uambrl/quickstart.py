@@ -5,7 +5,8 @@
 
 Trains ``UAMBRLSAC("CnnPolicy", ...)`` — the paper's networks on the Dict(image, physical) observation —
 with Table III's batch size, gamma and tau, SB3's learned entropy coefficient, learning rate 3e-4
-(docs/cli.md) and an ensemble refit small enough for a CPU, shows a progress bar and
+(docs/cli.md), the driving YAML's model (physical state, reward and termination predicted; virtual
+frames drawn from the predicted ego motion) with refits small enough for a CPU, shows a progress bar and
 SB3's log table, then evaluates the deterministic policy and prints where everything went. This is a
 smoke-sized run: driving well takes ~10^5 steps (``sb3-uambrl-train --algo uambrl_sac --env uambrl/Urban-v0``).
 """
@@ -33,8 +34,12 @@ QUICK_SETTINGS = dict(
     learning_starts=500,
     model_learning_rate=5e-4,  # Table III
     model_batch_size=128,  # Table III
-    model_train_freq=500,
-    model_max_gradient_steps=20,  # the image ensemble is costly on a CPU (hyperparams/ uses 50 per 1000 steps)
+    # the driving YAML's model: no decoder, virtual frames from the predicted ego motion, refits every 250 steps
+    virtual_image="ego_motion",
+    model_kwargs=dict(image_head=False),
+    model_train_freq=250,
+    model_max_gradient_steps=20,  # the YAML's 50, smaller for a smoke run
+    termination_fn="sb3_uambrl.envs.semantic_crash.semantic_crash",  # the YAML's crash rule on the virtual frame
     n_rollouts=32,
     rollout_freq=20,
     model_buffer_size=20_000,

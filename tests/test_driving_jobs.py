@@ -61,9 +61,12 @@ def test_smoke_jobs_write_complete_result_files(smoke_results):
         assert result["hyperparams"]["gamma"] == 0.97  # the shipped YAML entry
         assert result["code"] == driving_jobs.code_version()  # the checkout's commit (None outside one)
         assert result["code"]["commit"] is None or re.fullmatch("[0-9a-f]{40}", result["code"]["commit"])
-    model = json.loads(paths["uambrl_sac"].read_text())["model"]
-    assert model["refits"] and {"holdout_image_mse", "holdout_image_mse_no_change", "holdout_state_mse", "holdout_reward_mse",
+    uambrl = json.loads(paths["uambrl_sac"].read_text())
+    model = uambrl["model"]
+    assert model["refits"] and {"holdout_image_mse_no_change", "holdout_state_mse", "holdout_reward_mse",
                                 "sigma2"} <= set(model["refits"][0])
+    # the shipped YAML's model has no decoder: its virtual frames come from the predicted ego motion
+    assert "holdout_image_mse" not in model["refits"][0] and uambrl["hyperparams"]["virtual_image"] == "ego_motion"
     assert model["injections"] and sum(model["injections"][0]["k_star_counts"]) == 8
     assert all(0 <= i["terminal"] <= i["stored"] == round(8 * i["mean_length"]) for i in model["injections"])
     assert json.loads(paths["sac"].read_text())["model"]["refits"] == []

@@ -43,10 +43,11 @@ uambrl/Urban-v0: &driving
   ensemble_size: 5
   model_learning_rate: !!float 5e-4
   model_batch_size: 128
-  model_train_freq: 1000
+  model_train_freq: 250  # as uambrl_sac.yml: no decoder, ego-motion virtual frames, refits every 250 steps
   model_max_gradient_steps: 50
+  virtual_image: ego_motion
   model_kwargs:
-    residual_image: true  # as uambrl_sac.yml: the decoder predicts the frame's change
+    image_head: false
   termination_fn: sb3_uambrl.envs.semantic_crash.semantic_crash  # as uambrl_sac.yml
   # Fig. 5: MAB-SAC (1) with 5-step rollouts (2: -params rollout_horizon:10); 4 rollouts from the
   # current state every step (~20 image-model predictions per step)

@@ -40,13 +40,14 @@ uambrl/Urban-v0: &driving
   ensemble_size: 5
   model_learning_rate: !!float 5e-4
   model_batch_size: 128
-  model_train_freq: 1000
+  model_train_freq: 250  # as uambrl_sac.yml: no decoder, ego-motion virtual frames, refits every 250 steps
   model_max_gradient_steps: 50
+  virtual_image: ego_motion
   model_kwargs:
-    residual_image: true  # as uambrl_sac.yml: the decoder predicts the frame's change
+    image_head: false
   termination_fn: sb3_uambrl.envs.semantic_crash.semantic_crash  # as uambrl_sac.yml
-  # Fig. 5: MVE-SAC with a 10-step prediction. Cost: every SAC batch of 64 is expanded by 10 image-model
-  # steps (640 predictions of all 5 members, ~1.5 s on one CPU core estimated from the README's ~450 states/s): a GPU job
+  # Fig. 5: MVE-SAC with a 10-step prediction: every SAC batch of 64 is expanded by 10 model steps
+  # (640 predictions of all 5 members, each with its ego-motion frame)
   mve_horizon: 10
 
 # Scenarios (b) and (c) are test scenarios in the paper; training on them uses the same settings.

@@ -45,20 +45,22 @@ uambrl/Urban-v0: &driving
   ensemble_size: 5
   model_learning_rate: !!float 5e-4
   model_batch_size: 128
-  # sized for the image ensemble's cost on a CPU (~0.8 s per batched refit step, README's
-  # ensemble_throughput table): a refit of at most 50 steps per 1000 env steps, 64 rollouts every
-  # 25 steps; not in the paper, and not tuned for learning
+  # The model (ours, measured in README "UA-MBRL vs SAC on scenario (a)"): the ensemble predicts the
+  # physical state, reward and termination, and a virtual frame is the rollout's start frame seen from
+  # the predicted pose (`virtual_image: ego_motion`, no decoder: `image_head: false`); refits every 250
+  # env steps (at most 50 batched gradient steps each) follow the first policy's actions out of the
+  # collapse after learning_starts. On scenario (a) this reached SAC's final progress level in 1.37x
+  # fewer episodes (median of seeds 1-3) at 1.58x SAC's CPU per step; the previous default (a decoder that
+  # predicts the frame's change, refits every 1000 steps) gave 1.00 at 1.69x (2.17x its own run, on
+  # another generation of SAC seeds). Table I's decoder: `-conf paper`.
   # sigma^2 is calibrated to the holdout error (the default `uncertainty: calibrated`;
-  # `uncertainty: disagreement` is the paper's raw eq. (16); `uncertainty: error_model` predicts the
-  # error itself and ranks held-out rows at 0.60-0.71 against 0.44-0.48, but reached SAC's level later on seeds 1-2: README). The decoder predicts the frame's change
-  # (`residual_image`, ours): Table I's decoder (`-params model_kwargs:"dict(residual_image=False)"`)
-  # keeps a squared error of 2.0-2.3 after 2-4 refits, so k* = 0 and no rollouts; the residual one's is
-  # 4-7x lower (README "Uncertainty calibration")
-  model_train_freq: 1000
+  # `uncertainty: disagreement` is the paper's raw eq. (16), README "Uncertainty calibration").
+  model_train_freq: 250
   model_max_gradient_steps: 50
+  virtual_image: ego_motion
   model_kwargs:
-    residual_image: true
-  # a virtual step ends where the predicted frame shows the ego touching a car, pedestrian or off-road
+    image_head: false
+  # a virtual step ends where the virtual frame shows the ego touching a car, pedestrian or off-road
   # pixel (the scenarios' own crash rule, read from eq. (28)'s view; ours): the learned head gave crashes
   # p = 0.07 against 0.04 elsewhere, so virtual cars drove through parked ones (README)
   termination_fn: sb3_uambrl.envs.semantic_crash.semantic_crash
