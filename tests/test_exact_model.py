@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch as th
 
-from sb3_uambrl.experiments.driving_jobs import job_name, run_job
+from sb3_uambrl.experiments.driving_jobs import algorithm_kwargs, job_name, run_job
 from sb3_uambrl.experiments.exact_model import ExactModelUAMBRLSAC, SimulatorSnapshots, _below_novelty
 from sb3_uambrl.uambrl.rollouts import HeldFrames, SampledStep
 from sb3_uambrl.wrappers import make_shaped_env
@@ -257,8 +257,22 @@ def test_runner_records_the_refits_of_a_part_swap(tmp_path):
               "model_max_gradient_steps": 1, "learned_parts": ["crash"]}
     path = run_job("uambrl_sac_exact", "uambrl/Urban-v0", 0, 100, tmp_path, overrides=params, tag="swap",
                    eval_freq=0, eval_episodes=1, final_episodes=1)
-    refits = json.loads(path.read_text())["model"]["refits"]
+    result = json.loads(path.read_text())
+    refits = result["model"]["refits"]
     assert len(refits) >= 1 and all(np.isfinite(r["holdout_image_mse"]) for r in refits)
+    # the ceiling keeps the simulator's frames and a decoder, whatever frames the driving YAML gives UA-MBRL
+    assert result["hyperparams"]["virtual_image"] == "predicted"
+
+
+def test_the_ceiling_takes_the_simulators_frames_unless_told_otherwise():
+    ceiling = algorithm_kwargs("uambrl_sac_exact", "uambrl/Urban-v0", 0, None)[0]
+    learned = algorithm_kwargs("uambrl_sac", "uambrl/Urban-v0", 0, None)[0]
+    assert learned["virtual_image"] == "ego_motion" and ceiling["virtual_image"] == "predicted"
+    assert ceiling["model_kwargs"] == {"residual_image": True}
+    assert {k: v for k, v in ceiling.items() if k not in ("virtual_image", "model_kwargs")} == \
+        {k: v for k, v in learned.items() if k not in ("virtual_image", "model_kwargs")}
+    ego = algorithm_kwargs("uambrl_sac_exact", "uambrl/Urban-v0", 0, {"virtual_image": "ego_motion"})[0]
+    assert ego["virtual_image"] == "ego_motion"
 
 
 def test_saved_exact_model_loads_with_and_without_an_env(trained, tmp_path):

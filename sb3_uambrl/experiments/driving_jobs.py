@@ -81,6 +81,10 @@ ALGORITHMS: dict[str, type[BaseAlgorithm]] = {"sac": SAC, "uambrl_sac": UAMBRLSA
                                                "mab_sac": MABSAC, "mve_sac": MVESAC}
 #: the shipped YAML each algorithm reads (the exact-model ceiling runs UA-MBRL's settings)
 YAML_OF = {"uambrl_sac_exact": "uambrl_sac"}
+#: entries over the YAML's: the exact-model ceiling's frames are the simulator's, not the YAML's ego-motion ones,
+#: and its ensemble (read only by ``learned_parts``) keeps a decoder, so every part can be swapped in; these are
+#: the settings of the ceiling's committed runs (the driving YAML before 2026-12-21). ``--params`` still overrides them.
+ALGORITHM_DEFAULTS = {"uambrl_sac_exact": {"virtual_image": "predicted", "model_kwargs": {"residual_image": True}}}
 RESULTS_DIR = Path("benchmarks/results/driving")
 URBAN_TESTS = ("uambrl/Urban-v0", "uambrl/UrbanShifted-v0", "uambrl/UrbanDense-v0")
 STRAIGHT = "uambrl/Straight-v0"
@@ -137,7 +141,7 @@ def make_training_env(env_id: str, wrappers: list, env_config: dict | None, shap
 
 def algorithm_kwargs(algo: str, env_id: str, seed: int, overrides: dict | None) -> tuple[dict, list]:
     """Constructor arguments from the YAML entry (policy resolved, no zoo-only keys) and its wrappers."""
-    params = yaml_hyperparams(algo, env_id)
+    params = {**yaml_hyperparams(algo, env_id), **ALGORITHM_DEFAULTS.get(algo, {})}
     wrappers = params.pop("env_wrapper", [])
     for key in ("n_timesteps", "normalize", "frame_stack", "callback", "env_kwargs", "vec_env_wrapper"):
         params.pop(key, None)

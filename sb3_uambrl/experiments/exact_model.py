@@ -49,6 +49,10 @@ parts of the step before, as in :class:`~sb3_uambrl.UAMBRLSAC`'s own rollouts: a
 learned model's rollouts at the fixed horizon k_base (no uncertainty cut), except that a rollout also
 stops where the simulator's copy ends.
 
+The driving job runner gives the ceiling the simulator's frames (``virtual_image="predicted"``) and an
+ensemble with a residual decoder whatever the driving YAML sets for UA-MBRL (its ego-motion frames and no
+decoder since 2026-12-21): ``driving_jobs.ALGORITHM_DEFAULTS``, the settings of the ceiling's committed runs.
+
 This is a benchmark instrument (the ceiling of what virtual data can add at the same number of SAC
 updates, as ``benchmarks/pendulum_oracle.py`` is for Pendulum), not an algorithm: it needs the
 simulator, which a real car does not have.
