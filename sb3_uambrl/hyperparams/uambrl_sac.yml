@@ -49,8 +49,8 @@ uambrl/Urban-v0: &driving
   # physical state, reward and termination, and a virtual frame is the rollout's start frame seen from
   # the predicted pose (`virtual_image: ego_motion`, no decoder: `image_head: false`); refits every 250
   # env steps (at most 50 batched gradient steps each) follow the first policy's actions out of the
-  # collapse after learning_starts. On scenario (a) this reached SAC's final progress level in 1.37x
-  # fewer episodes (median of seeds 1-3) at 1.58x SAC's CPU per step; the previous default (a decoder that
+  # collapse after learning_starts. On scenario (a) this reached SAC's final progress level in 1.22x
+  # fewer episodes (median of five seeds a side) at 1.50x SAC's CPU per step; the previous default (a decoder that
   # predicts the frame's change, refits every 1000 steps) gave 1.00 at 1.69x (2.17x its own run, on
   # another generation of SAC seeds). Table I's decoder: `-conf paper`.
   # sigma^2 is calibrated to the holdout error (the default `uncertainty: calibrated`;
