@@ -19,11 +19,13 @@ from pathlib import Path
 
 import gymnasium as gym
 import torch as th
+import yaml
 from stable_baselines3.common.logger import configure
 from stable_baselines3.common.monitor import Monitor
 
 import sb3_uambrl  # noqa: F401  (registers the driving ids)
 from sb3_uambrl import UAMBRLSAC
+from sb3_uambrl.zoo import hyperparams_file
 
 QUICK_SETTINGS = dict(
     learning_rate=3e-4,  # Table III's 1e-4 stalled in our driving runs (docs/cli.md)
@@ -34,16 +36,26 @@ QUICK_SETTINGS = dict(
     learning_starts=500,
     model_learning_rate=5e-4,  # Table III
     model_batch_size=128,  # Table III
-    # the driving YAML's model: no decoder, virtual frames from the predicted ego motion, refits every 250 steps
-    virtual_image="ego_motion",
-    model_kwargs=dict(image_head=False),
-    model_train_freq=250,
     model_max_gradient_steps=20,  # the YAML's 50, smaller for a smoke run
-    termination_fn="sb3_uambrl.envs.semantic_crash.semantic_crash",  # the YAML's crash rule on the virtual frame
     n_rollouts=32,
     rollout_freq=20,
     model_buffer_size=20_000,
 )
+#: taken from the env's entry of hyperparams/uambrl_sac.yml, so the smoke run trains the model the YAML ships
+#: (on the driving envs: no decoder, ego-motion virtual frames, refits every 250 steps, the semantic crash rule)
+YAML_MODEL_KEYS = ("virtual_image", "model_kwargs", "model_train_freq", "termination_fn")
+
+
+def yaml_model_settings(env_id: str) -> dict:
+    """The model choices of ``env_id``'s entry in the shipped ``uambrl_sac.yml`` (none for an env without one)."""
+    with open(hyperparams_file("uambrl_sac")) as f:
+        entry = yaml.safe_load(f).get(env_id, {})
+    return {key: entry[key] for key in YAML_MODEL_KEYS if key in entry}
+
+
+def build_agent(env: gym.Env, env_id: str, seed: int) -> UAMBRLSAC:
+    """The main job's agent: ``QUICK_SETTINGS`` and the YAML's model choices for ``env_id``."""
+    return UAMBRLSAC("CnnPolicy", env, seed=seed, verbose=1, **QUICK_SETTINGS, **yaml_model_settings(env_id))
 
 
 def main() -> None:
@@ -62,7 +74,7 @@ def main() -> None:
     out.mkdir(parents=True, exist_ok=True)
 
     env = Monitor(gym.make(args.env), str(out / "monitor"))
-    model = UAMBRLSAC("CnnPolicy", env, seed=args.seed, verbose=1, **QUICK_SETTINGS)
+    model = build_agent(env, args.env, args.seed)
     model.set_logger(configure(str(out), ["stdout", "csv", "tensorboard"]))
     print(f"UA-MBRL on {args.env} for {args.steps} steps; logs in {out}", flush=True)
     model.learn(args.steps, progress_bar=True, log_interval=5)

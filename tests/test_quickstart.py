@@ -1,0 +1,17 @@
+"""The README's main job trains the model the driving YAML ships."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+
+import sb3_uambrl  # noqa: F401  (registers the driving ids)
+from sb3_uambrl.quickstart import build_agent, yaml_model_settings
+
+
+def test_quickstart_builds_the_yamls_driving_model():
+    settings = yaml_model_settings("uambrl/Urban-v0")
+    assert settings["virtual_image"] == "ego_motion" and settings["model_kwargs"] == {"image_head": False}
+    assert yaml_model_settings("Pendulum-v1") == {}  # an entry without model keys adds none
+    model = build_agent(gym.make("uambrl/Urban-v0"), "uambrl/Urban-v0", seed=0)
+    assert model.virtual_image == "ego_motion" and not model.ensemble.image_head
+    assert model.model_train_freq == settings["model_train_freq"] and callable(model.termination_fn)
