@@ -54,7 +54,9 @@ uambrl/Urban-v0: &driving
   # predicts the frame's change, refits every 1000 steps) gave 1.00 at 1.69x (2.17x its own run, on
   # another generation of SAC seeds). Table I's decoder: `-conf paper`.
   # sigma^2 is calibrated to the holdout error (the default `uncertainty: calibrated`;
-  # `uncertainty: disagreement` is the paper's raw eq. (16), README "Uncertainty calibration").
+  # `uncertainty: disagreement` is the paper's raw eq. (16), README "Uncertainty calibration"). With this
+  # model the raw sigma^2 gave 1.32 over four seeds (1.86 / 1.03 / 2.39 / 0.88): far ahead on two seeds,
+  # behind the calibrated run on the other two, so the calibrated one stays.
   model_train_freq: 250
   model_max_gradient_steps: 50
   virtual_image: ego_motion
