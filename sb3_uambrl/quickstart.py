@@ -19,13 +19,12 @@ from pathlib import Path
 
 import gymnasium as gym
 import torch as th
-import yaml
 from stable_baselines3.common.logger import configure
 from stable_baselines3.common.monitor import Monitor
 
 import sb3_uambrl  # noqa: F401  (registers the driving ids)
 from sb3_uambrl import UAMBRLSAC
-from sb3_uambrl.zoo import hyperparams_file
+from sb3_uambrl.zoo import shipped_entry
 
 QUICK_SETTINGS = dict(
     learning_rate=3e-4,  # Table III's 1e-4 stalled in our driving runs (docs/cli.md)
@@ -48,8 +47,10 @@ YAML_MODEL_KEYS = ("virtual_image", "model_kwargs", "model_train_freq", "termina
 
 def yaml_model_settings(env_id: str) -> dict:
     """The model choices of ``env_id``'s entry in the shipped ``uambrl_sac.yml`` (none for an env without one)."""
-    with open(hyperparams_file("uambrl_sac")) as f:
-        entry = yaml.safe_load(f).get(env_id, {})
+    try:
+        entry = shipped_entry("uambrl_sac", env_id)
+    except ValueError:  # no entry: the library's defaults
+        entry = {}
     return {key: entry[key] for key in YAML_MODEL_KEYS if key in entry}
 
 

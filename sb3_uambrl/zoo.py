@@ -32,6 +32,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
+import yaml
 from stable_baselines3.common.base_class import BaseAlgorithm
 
 from sb3_uambrl.hyperparams_opt import convert_uambrl_sac_params, sample_uambrl_sac_params
@@ -86,6 +87,18 @@ def hyperparams_file(algo: str, conf: str | None = None) -> Path | None:
     folder = HYPERPARAMS_DIR if conf is None else HYPERPARAMS_DIR / conf
     path = folder / f"{algo}.yml"
     return path if path.is_file() else None
+
+
+def shipped_entry(algo: str, env_id: str) -> dict[str, Any]:
+    """The entry of ``env_id`` in the shipped ``hyperparams/<algo>.yml``; a ``ValueError`` if either is missing."""
+    path = hyperparams_file(algo)
+    if path is None:
+        raise ValueError(f"no shipped hyperparameter file for {algo!r}")
+    with open(path) as f:
+        entries = yaml.safe_load(f)
+    if env_id not in entries:
+        raise ValueError(f"{path} has no entry for {env_id!r}; entries: {sorted(entries)}")
+    return dict(entries[env_id])
 
 
 def _preparse(argv: Sequence[str]) -> argparse.Namespace:

@@ -60,7 +60,6 @@ from typing import Any, Callable
 import gymnasium as gym
 import numpy as np
 import torch as th
-import yaml
 from stable_baselines3 import SAC
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback
@@ -75,7 +74,7 @@ from sb3_uambrl.uambrl import UAMBRLSAC
 from sb3_uambrl.experiments.exact_model import ExactModelUAMBRLSAC
 from sb3_uambrl.uambrl.calibration import calibrate
 from sb3_uambrl.wrappers import make_shaped_env
-from sb3_uambrl.zoo import hyperparams_file
+from sb3_uambrl.zoo import shipped_entry
 
 ALGORITHMS: dict[str, type[BaseAlgorithm]] = {"sac": SAC, "uambrl_sac": UAMBRLSAC, "uambrl_sac_exact": ExactModelUAMBRLSAC,
                                                "mab_sac": MABSAC, "mve_sac": MVESAC}
@@ -101,15 +100,8 @@ def job_name(algo: str, env_id: str, seed: int, steps: int, tag: str = "") -> st
 
 
 def yaml_hyperparams(algo: str, env_id: str) -> dict[str, Any]:
-    """The shipped rl-zoo3 entry of ``env_id`` for ``algo`` (``hyperparams/<algo>.yml``)."""
-    path = hyperparams_file(YAML_OF.get(algo, algo))
-    if path is None:
-        raise ValueError(f"no shipped hyperparameter file for {algo!r}")
-    with open(path) as f:
-        entries = yaml.safe_load(f)
-    if env_id not in entries:
-        raise ValueError(f"{path} has no entry for {env_id!r}; entries: {sorted(entries)}")
-    return dict(entries[env_id])
+    """The shipped rl-zoo3 entry of ``env_id`` for ``algo`` (``hyperparams/<algo>.yml``, or the file :data:`YAML_OF` names)."""
+    return shipped_entry(YAML_OF.get(algo, algo), env_id)
 
 
 def _resolve(dotted: str) -> Any:
