@@ -57,6 +57,8 @@ uambrl/Urban-v0: &driving
   # `uncertainty: disagreement` is the paper's raw eq. (16), README "Uncertainty calibration"). With this
   # model the raw sigma^2 gave 1.32 over four seeds (1.86 / 1.03 / 2.39 / 0.88): far ahead on two seeds,
   # behind the calibrated run on the other two, so the calibrated one stays.
+  # omega: 5 (= k_base, so k* = k_base (1 - sigma^2)) gave 1.15 over four seeds, 1.02-1.32 per seed, against 1.10
+  # for the default on the same seeds: fewer losing seeds, not a higher median (README), so omega stays 20 for now.
   model_train_freq: 250
   model_max_gradient_steps: 50
   virtual_image: ego_motion
