@@ -47,10 +47,7 @@ YAML_MODEL_KEYS = ("virtual_image", "model_kwargs", "model_train_freq", "termina
 
 def yaml_model_settings(env_id: str) -> dict:
     """The model choices of ``env_id``'s entry in the shipped ``uambrl_sac.yml`` (none for an env without one)."""
-    try:
-        entry = shipped_entry("uambrl_sac", env_id)
-    except ValueError:  # no entry: the library's defaults
-        entry = {}
+    entry = shipped_entry("uambrl_sac", env_id, missing_ok=True)  # no entry: the library's defaults
     return {key: entry[key] for key in YAML_MODEL_KEYS if key in entry}
 
 

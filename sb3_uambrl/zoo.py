@@ -89,14 +89,19 @@ def hyperparams_file(algo: str, conf: str | None = None) -> Path | None:
     return path if path.is_file() else None
 
 
-def shipped_entry(algo: str, env_id: str) -> dict[str, Any]:
-    """The entry of ``env_id`` in the shipped ``hyperparams/<algo>.yml``; a ``ValueError`` if either is missing."""
+def shipped_entry(algo: str, env_id: str, missing_ok: bool = False) -> dict[str, Any]:
+    """The entry of ``env_id`` in the shipped ``hyperparams/<algo>.yml``.
+
+    A ``ValueError`` if the file is missing, or if the entry is (``missing_ok=True``: an empty dict instead).
+    """
     path = hyperparams_file(algo)
     if path is None:
         raise ValueError(f"no shipped hyperparameter file for {algo!r}")
     with open(path) as f:
         entries = yaml.safe_load(f)
     if env_id not in entries:
+        if missing_ok:
+            return {}
         raise ValueError(f"{path} has no entry for {env_id!r}; entries: {sorted(entries)}")
     return dict(entries[env_id])
 

@@ -373,3 +373,13 @@ def test_train_on_urban_writes_a_loadable_zip(algo: str, cls: type, workdir: Pat
     output = run([script("sb3-uambrl-enjoy"), "--algo", algo, "--env", "uambrl/Urban-v0", "-f", str(log),
                   "--no-render", "-n", "50", "--num-threads", "1"], workdir)  # fmt: skip
     assert "uambrl-Urban-v0.zip" in output
+
+
+def test_shipped_entry_reads_one_entry_and_names_what_is_missing():
+    entry = zoo.shipped_entry("uambrl_sac", "uambrl/Urban-v0")
+    assert entry == dict(load_yaml(zoo.hyperparams_file("uambrl_sac"))["uambrl/Urban-v0"])
+    with pytest.raises(ValueError, match=r"no entry for 'CartPole-v1'; entries: \[.*'uambrl/Urban-v0'"):
+        zoo.shipped_entry("uambrl_sac", "CartPole-v1")
+    assert zoo.shipped_entry("uambrl_sac", "CartPole-v1", missing_ok=True) == {}
+    with pytest.raises(ValueError, match="no shipped hyperparameter file for 'no_such_algo'"):
+        zoo.shipped_entry("no_such_algo", "CartPole-v1", missing_ok=True)  # a missing file is never ok

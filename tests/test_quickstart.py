@@ -12,6 +12,7 @@ def test_quickstart_builds_the_yamls_driving_model():
     settings = yaml_model_settings("uambrl/Urban-v0")
     assert settings["virtual_image"] == "ego_motion" and settings["model_kwargs"] == {"image_head": False}
     assert yaml_model_settings("Pendulum-v1") == {}  # an entry without model keys adds none
+    assert yaml_model_settings("CartPole-v1") == {}  # no entry: the library's defaults
     model = build_agent(gym.make("uambrl/Urban-v0"), "uambrl/Urban-v0", seed=0)
     assert model.virtual_image == "ego_motion" and not model.ensemble.image_head
     assert model.model_train_freq == settings["model_train_freq"] and callable(model.termination_fn)
