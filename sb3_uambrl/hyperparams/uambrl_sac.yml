@@ -53,12 +53,10 @@ uambrl/Urban-v0: &driving
   # fewer episodes (median of five seeds a side) at 1.50x SAC's CPU per step; the previous default (a decoder that
   # predicts the frame's change, refits every 1000 steps) gave 1.00 at 1.69x (2.17x its own run, on
   # another generation of SAC seeds). Table I's decoder: `-conf paper`.
-  # sigma^2 is calibrated to the holdout error (the default `uncertainty: calibrated`;
-  # `uncertainty: disagreement` is the paper's raw eq. (16), README "Uncertainty calibration"). With this
-  # model the raw sigma^2 gave 1.32 over four seeds (1.86 / 1.03 / 2.39 / 0.88): far ahead on two seeds,
-  # behind the calibrated run on the other two, so the calibrated one stays.
-  # omega: 5 (= k_base, so k* = k_base (1 - sigma^2)) gave 1.15 over four seeds, 1.02-1.32 per seed, against 1.10
-  # for the default on the same seeds: fewer losing seeds, not a higher median (README), so omega stays 20 for now.
+  # sigma^2 is the library default `uncertainty: calibrated` (eq. (16) scaled to the holdout error). Also
+  # measured with this model (README): the paper's raw eq. (16) (`uncertainty: disagreement`) 1.32 over four
+  # seeds, omega: 5 1.15 over four, `uncertainty: error_model` 1.05 over two (the default 1.10 on seeds
+  # 1-4): each gains on some seeds and loses on others, none reaches 1.43, so the default stays.
   model_train_freq: 250
   model_max_gradient_steps: 50
   virtual_image: ego_motion
