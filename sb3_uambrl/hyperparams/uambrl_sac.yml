@@ -56,7 +56,8 @@ uambrl/Urban-v0: &driving
   # sigma^2 is the library default `uncertainty: calibrated` (eq. (16) scaled to the holdout error). Also
   # measured with this model (README): the paper's raw eq. (16) (`uncertainty: disagreement`) 1.32 over four
   # seeds, omega: 5 1.15 over four, `uncertainty: error_model` 1.05 over two (the default 1.10 on seeds
-  # 1-4): each gains on some seeds and loses on others, none reaches 1.43, so the default stays.
+  # 1-4, 1.30 on seeds 1-2): each gains on some seeds and loses on others, none reaches 1.43, so the
+  # default stays.
   model_train_freq: 250
   model_max_gradient_steps: 50
   virtual_image: ego_motion
