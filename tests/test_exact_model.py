@@ -238,6 +238,18 @@ def test_snapshots_are_a_uniform_reservoir_of_independent_copies():
         SimulatorSnapshots(capacity=1).sample(1)
 
 
+def test_recent_snapshots_keep_the_newest_states_and_follow_the_rollout_start_window():
+    snapshots = SimulatorSnapshots(capacity=5, seed=0, recent=True)
+    for i in range(12):
+        snapshots.offer([i], i)
+    assert sorted(obs for _, obs in snapshots.snapshots) == [7, 8, 9, 10, 11] and snapshots.seen == 12
+    assert {obs for _, obs in snapshots.sample(50)} == {7, 8, 9, 10, 11}
+    env = make_shaped_env(gym.make("uambrl/Urban-v0"), gamma=0.97)
+    model = ExactModelUAMBRLSAC("CnnPolicy", env, seed=0, **TINY, rollout_start_window=8)
+    model.learn(30)
+    assert model.snapshots.recent and len(model.snapshots.snapshots) == 8 and model.snapshots.seen == 30
+
+
 def test_runner_runs_the_exact_model_ceiling(tmp_path):
     params = {"learning_starts": 40, "buffer_size": 300, "batch_size": 8, "ensemble_size": 2, "n_rollouts": 4,
               "rollout_freq": 20, "model_buffer_size": 100, "snapshot_capacity": 20}

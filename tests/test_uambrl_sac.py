@@ -253,11 +253,33 @@ def test_the_first_refit_takes_the_warmup_cap(monkeypatch):
         dict(model_noise_std=float("nan")),
         dict(uncertainty_threshold=-1.0),
         dict(n_steps=3),
+        dict(rollout_start_window=0),
+        dict(rollout_start_window=2.5),
+        dict(rollout_start_window=True),
     ],
 )
 def test_bad_arguments_raise_value_error(kwargs):
     with pytest.raises(ValueError):
         UAMBRLSAC("MlpPolicy", "Pendulum-v1", **kwargs)
+
+
+def test_rollout_start_window_draws_starts_from_the_newest_real_transitions():
+    """rollout_start_window=N: every start state is one of D_E's last N observations, also after the
+    buffer wraps; the default draws from all of D_E."""
+    model = UAMBRLSAC("MlpPolicy", "Pendulum-v1", **{**TINY, "buffer_size": 250}, rollout_start_window=20)
+    model.learn(300)  # 300 steps into 250 rows: the buffer has wrapped
+    buffer = model.replay_buffer
+    assert buffer.full
+    newest = buffer.observations[(buffer.pos - np.arange(1, 21)) % buffer.buffer_size, 0]
+    older = buffer.observations[(buffer.pos - np.arange(21, 251)) % buffer.buffer_size, 0]
+    np.random.seed(0)
+    starts = model.rollout_start_states().cpu().numpy()
+    assert len(starts) == TINY["n_rollouts"]
+    assert all(np.isclose(newest, start).all(axis=1).any() for start in starts)
+    model.rollout_start_window = None  # Table I line 8: uniform over D_E, so older rows appear
+    np.random.seed(0)
+    uniform = np.concatenate([model.rollout_start_states().cpu().numpy() for _ in range(10)])
+    assert any(np.isclose(older, start).all(axis=1).any() for start in uniform)
 
 
 def test_sac_checks_still_apply():

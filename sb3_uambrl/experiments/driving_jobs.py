@@ -90,6 +90,8 @@ STRAIGHT = "uambrl/Straight-v0"
 #: std of the evaluation action noise of Fig. 7: 10% of the control range [-1, 1]
 ACTION_NOISE_STD = 0.2
 FORMAT_VERSION = 1
+#: UA-MBRL library defaults a result file records as the model ran them (the YAML need not name them)
+UAMBRL_SETTINGS = ("uncertainty", "mixing", "real_ratio", "rollout_horizon", "k_base", "omega", "rollout_start_window")
 
 
 # ---------------------------------------------------------------------------------- settings
@@ -451,8 +453,7 @@ def run_job(
         "hyperparams": {k: (v if isinstance(v, (int, float, str, bool, type(None))) else repr(v)) for k, v in kwargs.items()},
         "train_freq": repr(model.train_freq), "gradient_steps": model.gradient_steps,
         # library defaults the YAML does not name, as the model ran them
-        "uambrl": ({key: getattr(model, key) for key in ("uncertainty", "mixing", "real_ratio", "rollout_horizon", "k_base", "omega")}
-                   if isinstance(model, UAMBRLSAC) else {}),
+        "uambrl": {key: getattr(model, key) for key in UAMBRL_SETTINGS} if isinstance(model, UAMBRLSAC) else {},
         "episodes": recorder.episodes,
         "evals": recorder.evals,
         "final": final,

@@ -106,26 +106,32 @@ def _check_learned_parts(parts: Sequence[str], frozen_image: bool, moved_image: 
 
 
 class SimulatorSnapshots:
-    """A reservoir sample of deep copies of an env, uniform over every state offered so far.
+    """A reservoir sample of deep copies of an env, uniform over every state offered so far, or
+    (``recent=True``) the last ``capacity`` states offered.
 
     :param capacity: number of copies kept (>= 1)
     :param seed: seed of the reservoir's and the sampler's generator
+    :param recent: keep the newest ``capacity`` states (a ring, one copy per offer) instead of a reservoir
     """
 
-    def __init__(self, capacity: int, seed: int | None = None) -> None:
+    def __init__(self, capacity: int, seed: int | None = None, recent: bool = False) -> None:
         if isinstance(capacity, bool) or not isinstance(capacity, (int, np.integer)) or capacity < 1:
             raise ValueError(f"snapshot capacity must be an integer >= 1, got {capacity!r}")
         self.capacity = int(capacity)
+        self.recent = bool(recent)
         self.snapshots: list[tuple[gym.Env, Any]] = []
         self.seen = 0
         self._rng = np.random.default_rng(seed)
 
     def offer(self, env: gym.Env, observation: Any) -> None:
-        """Keep a copy of ``env`` and its current ``observation`` with probability capacity / states
-        seen (algorithm R)."""
+        """Keep a copy of ``env`` and its current ``observation``: always, over the oldest (``recent``),
+        or with probability capacity / states seen (algorithm R)."""
         self.seen += 1
         if len(self.snapshots) < self.capacity:
             self.snapshots.append(copy.deepcopy((env, observation)))
+            return
+        if self.recent:
+            self.snapshots[(self.seen - 1) % self.capacity] = copy.deepcopy((env, observation))
             return
         slot = int(self._rng.integers(self.seen))
         if slot < self.capacity:  # copy only when kept
@@ -146,7 +152,8 @@ class ExactModelUAMBRLSAC(UAMBRLSAC):
     unused) and:
 
     :param snapshot_capacity: simulator copies kept as rollout starts (a reservoir over all real
-        states; 2000 copies take ~50 MB on the driving scenarios)
+        states; 2000 copies take ~50 MB on the driving scenarios); with ``rollout_start_window`` N the
+        snapshots are the last N real states instead
     :param frozen_image: keep every virtual observation's ``"image"`` at the rollout's start frame
         (the physical state, reward and termination stay exact): what virtual data is worth when the
         frames predict no change (``virtual_image="held"``, UA-MBRL's own option, sets it too)
@@ -187,7 +194,9 @@ class ExactModelUAMBRLSAC(UAMBRLSAC):
 
     def _setup_model(self) -> None:
         super()._setup_model()
-        self.snapshots = SimulatorSnapshots(self.snapshot_capacity, seed=self.seed)  # rebuilt empty on load
+        # rollout_start_window: the last N real states, as UAMBRLSAC draws its starts from D_E's last N rows
+        window = self.rollout_start_window
+        self.snapshots = SimulatorSnapshots(window or self.snapshot_capacity, seed=self.seed, recent=window is not None)  # rebuilt empty on load
 
     def _excluded_save_params(self) -> list[str]:
         return [*super()._excluded_save_params(), "snapshots"]

@@ -318,6 +318,9 @@ class UAMBRLSAC(SAC):
         for an error they do not hold (with ``"held"`` the termination rule reads it, so it stays in). Only
         ``"ego_motion"`` runs an image model without a decoder (``model_kwargs={"image_head": False}``, ours:
         refit steps about 7x and rollout steps about 9x cheaper, ``benchmarks/decoder_cost.py``)
+    :param rollout_start_window: where rollouts start, which Table I line 8 says only "sampled from D_E":
+        ``None`` (default) uniformly over D_E; an int N (ours) uniformly over its last N real transitions,
+        so virtual data follows the states the current policy reaches (README "Where rollouts start")
     """
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {
@@ -389,6 +392,7 @@ class UAMBRLSAC(SAC):
         mixing: str = "proportional",
         novelty_reward: str = "recompute",
         virtual_image: str = "predicted",
+        rollout_start_window: int | None = None,
     ):
         validate_uambrl_arguments(
             ensemble_size, real_ratio, k_base, omega, k_max, rollout_horizon, uncertainty_threshold, uncertainty,
@@ -397,6 +401,8 @@ class UAMBRLSAC(SAC):
         )  # fmt: skip
         _check_novelty_reward(novelty_reward)
         _require(virtual_image in VIRTUAL_IMAGES, f"virtual_image must be one of {VIRTUAL_IMAGES}, got {virtual_image!r}")
+        _require(rollout_start_window is None or (_is_int(rollout_start_window) and rollout_start_window >= 1),
+                 f"rollout_start_window must be None (uniform over D_E) or an int >= 1, got {rollout_start_window!r}")
         _require(model_warmup_gradient_steps is None or (_is_int(model_warmup_gradient_steps) and model_warmup_gradient_steps >= 1),
                  f"model_warmup_gradient_steps must be None or an int >= 1, got {model_warmup_gradient_steps!r}")
         error_settings = error_model_settings(error_model_kwargs)
@@ -479,6 +485,7 @@ class UAMBRLSAC(SAC):
         self.model_buffer_size = model_buffer_size
         self.novelty_reward = novelty_reward
         self.virtual_image = virtual_image
+        self.rollout_start_window = rollout_start_window
         self.ego_motion_frames = None  # the env's rule, read in _setup_model (virtual_image="ego_motion")
         self._novelty_source: tuple[Any, VirtualNovelty | None] | None = None  # (env, its novelty), see virtual_novelty()
         # the ensemble's seed is drawn once and saved, so bootstraps and members are rebuilt identically on load
@@ -872,8 +879,14 @@ class UAMBRLSAC(SAC):
         return self._last_original_obs if self._vec_normalize_env is not None else self._last_obs
 
     def rollout_start_states(self) -> Any:
-        """Table I line 8: ``n_rollouts`` raw (unnormalised) states sampled from D_E."""
-        return self.replay_buffer.sample(self.n_rollouts).observations
+        """Table I line 8: ``n_rollouts`` raw (unnormalised) states sampled from D_E, uniformly, or from
+        its last ``rollout_start_window`` transitions."""
+        if self.rollout_start_window is None:
+            return self.replay_buffer.sample(self.n_rollouts).observations
+        buffer = self.replay_buffer
+        window = min(self.rollout_start_window, buffer.size())
+        rows = (buffer.pos - np.random.randint(1, window + 1, size=self.n_rollouts)) % buffer.buffer_size
+        return buffer._get_samples(rows).observations  # SB3's row lookup, as sample() does it
 
     def inject_rollouts(self) -> None:
         """Table I lines 7-12: M rollouts from real states into D_M, truncated by uncertainty."""
