@@ -58,6 +58,9 @@ uambrl/Urban-v0: &driving
   # seeds, omega: 5 1.15 over four, `uncertainty: error_model` 1.05 over two (the default 1.10 on seeds
   # 1-4, 1.30 on seeds 1-2): each gains on some seeds and loses on others, none reaches 1.43, so the
   # default stays.
+  # Rollouts start uniformly over D_E (Table I line 8; `rollout_start_window` unset). With the simulator
+  # as the model, starts from the last 1000 real states (`rollout_start_window: 1000`) passed the second
+  # parked car sooner on seeds 3-4 (1.36 against 1.03 uniform); not yet measured with this model.
   model_train_freq: 250
   model_max_gradient_steps: 50
   virtual_image: ego_motion
