@@ -60,7 +60,8 @@ uambrl/Urban-v0: &driving
   # default stays.
   # Rollouts start uniformly over D_E (Table I line 8; `rollout_start_window` unset). With the simulator
   # as the model, starts from the last 1000 real states (`rollout_start_window: 1000`) passed the second
-  # parked car sooner on seeds 3-4 (1.36 against 1.03 uniform); not yet measured with this model.
+  # parked car sooner on seeds 3-4 (1.36 against 1.03 uniform); with this model it gave 0.83 on the same
+  # seeds (the default 0.90), so the default stays.
   model_train_freq: 250
   model_max_gradient_steps: 50
   virtual_image: ego_motion
