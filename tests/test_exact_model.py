@@ -12,6 +12,7 @@ import pytest
 import torch as th
 
 from sb3_uambrl.experiments.driving_jobs import algorithm_kwargs, job_name, run_job
+from sb3_uambrl.envs.semantic_crash import semantic_crash
 from sb3_uambrl.experiments.exact_model import ExactModelUAMBRLSAC, SimulatorSnapshots, _below_novelty
 from sb3_uambrl.uambrl.rollouts import HeldFrames, SampledStep
 from sb3_uambrl.wrappers import make_shaped_env
@@ -194,10 +195,36 @@ def test_ego_motion_frames_move_the_start_frame_by_the_simulators_pose():
     assert moved["dones"][0] == float(terminated)
 
 
-@pytest.mark.parametrize("extra", [{"frozen_image": True}, {"learned_parts": ("image",)}, {"learned_parts": ("crash",)}])
+@pytest.mark.parametrize("extra", [{"frozen_image": True}, {"learned_parts": ("image",)}])
 def test_ego_motion_frames_exclude_other_frame_sources(extra):
     with pytest.raises(ValueError, match="sets the virtual frame from the step's pose"):
         ExactModelUAMBRLSAC("CnnPolicy", "uambrl/Urban-v0", virtual_image="ego_motion", **extra, **TINY)
+
+
+def test_a_learned_crash_on_ego_motion_frames_is_the_termination_rule_on_the_moved_frame(monkeypatch):
+    """UA-MBRL's own rollouts end where ``termination_fn`` flags the moved frame: the part swap does the same."""
+    env = make_shaped_env(gym.make("uambrl/Urban-v0"), gamma=0.97)
+    params = {**TINY, "model_train_freq": 30, "model_max_gradient_steps": 1, "model_kwargs": {"image_head": False}}
+    model = ExactModelUAMBRLSAC("CnnPolicy", env, seed=0, virtual_image="ego_motion", learned_parts=("crash",),
+                                termination_fn=semantic_crash, **params)
+    model.learn(40)
+    seen: list[np.ndarray] = []
+
+    def ends_at_the_second_stored_frame(observations, actions, next_observations):
+        if observations is not None:  # the learned step's call on the decoder's frames: never ends
+            return th.zeros(len(actions), dtype=th.bool)
+        seen.append(next_observations["image"][0].cpu().numpy())
+        return th.tensor([len(seen) == 2])
+
+    monkeypatch.setattr(model, "termination_fn", ends_at_the_second_stored_frame)
+    below, novelty = _below_novelty(model._live_env())
+    novelty.training = False
+    start = {key: value[0] for key, value in model._last_obs.items()}
+    virtual = model.simulate([copy.deepcopy((below, start))], np.array([4]))
+    assert int(virtual["lengths"][0]) == 2 and virtual["dones"].tolist() == [0.0, 1.0]
+    for t, frame in enumerate(seen):  # the rule read the stored (moved) frames
+        np.testing.assert_array_equal(frame, virtual["next_obs"]["image"][t])
+    assert not np.array_equal(virtual["next_obs"]["image"][1], start["image"])
 
 
 def test_frozen_frames_are_measured_as_held_frames(part_swap):

@@ -28,7 +28,8 @@ novelty term reads them, as it reads the learned model's predicted frames.
 ``virtual_image="ego_motion"`` asks the same of UA-MBRL's ego-motion frames
 (:mod:`sb3_uambrl.envs.ego_motion_frames`): every virtual frame is the rollout's start frame seen from
 the step's next pose (the simulator's, or the learned one with ``learned_parts=("physical",)``), a
-static world at the target speed; termination and reward stay the simulator's unless learned. So it
+static world at the target speed; termination and reward stay the simulator's unless learned (a learned
+``"crash"`` is then the ``termination_fn`` on the moved frame, as in UA-MBRL's rollouts). So it
 measures what the static-world frames cost, apart from the learned pose, reward and crash rule.
 
 ``learned_parts`` is the part-swap ablation that names which part of the learned model costs what: the
@@ -37,8 +38,9 @@ comes from the ensemble's one-step prediction (:func:`~sb3_uambrl.uambrl.rollout
 the stored observation and the same action) instead of the simulator:
 
 - ``"image"`` / ``"physical"``: that key of the next observation;
-- ``"crash"``: whether the step ends (the ``termination_fn`` on the predicted frame, as the driving
-  YAML sets it, else the learned head). Where the simulator's copy ends and the learned rule does not,
+- ``"crash"``: whether the step ends as UA-MBRL decides it (the ``termination_fn`` on the stored virtual
+  frame, as the driving YAML sets it: the predicted frame, or with ``virtual_image="ego_motion"`` the moved
+  start frame; else the learned head). Where the simulator's copy ends and the learned rule does not,
   the rollout stops there anyway (a crashed copy cannot go on), stored with the learned flag;
 - ``"reward"``: the step's reward, the model's terminal reward where the step ends, else its continuing one
   (both below the novelty term, which is added from the live wrapper as above).
@@ -98,10 +100,9 @@ def _check_learned_parts(parts: Sequence[str], frozen_image: bool, moved_image: 
         raise ValueError(f"learned_parts must be distinct names among {LEARNED_PARTS}, got {parts!r}")
     if frozen_image and "image" in parts:
         raise ValueError("frozen_image and a learned 'image' part both set the virtual frame: choose one")
-    if moved_image and (frozen_image or {"image", "crash"} & set(parts)):
+    if moved_image and (frozen_image or "image" in parts):
         raise ValueError("virtual_image='ego_motion' sets the virtual frame from the step's pose: frozen_image and a learned "
-                         "'image' would set it too, and a learned 'crash' would read the decoder's frame; got "
-                         f"frozen_image={frozen_image}, learned_parts={parts!r}")
+                         f"'image' would set it too; got frozen_image={frozen_image}, learned_parts={parts!r}")
     return parts
 
 
@@ -161,7 +162,7 @@ class ExactModelUAMBRLSAC(UAMBRLSAC):
         any of ``"image"``, ``"physical"``, ``"crash"``, ``"reward"``
 
     ``virtual_image="ego_motion"`` moves the start frame by each step's pose (module docstring); it
-    excludes ``frozen_image`` and a learned ``"image"`` or ``"crash"``.
+    excludes ``frozen_image`` and a learned ``"image"``; a learned ``"crash"`` then reads the moved frame.
     """
 
     def __init__(self, *args: Any, snapshot_capacity: int = 2000, frozen_image: bool = False,
@@ -228,16 +229,27 @@ class ExactModelUAMBRLSAC(UAMBRLSAC):
         return sample_step(self.ensemble, prediction, observations, actions, self.model_noise_std,
                            self._observation_bounds, self.termination_fn)
 
-    def _swap_parts(self, next_obs: dict, reward: float, terminated: bool, learned: SampledStep, row: int) -> tuple[dict, float, bool]:
-        """The exact step with ``learned_parts`` replaced by ``learned``'s ``row``."""
+    def _swap_observation(self, next_obs: dict, learned: SampledStep, row: int) -> dict:
+        """The exact next observation with its learned keys replaced by ``learned``'s ``row``."""
         for key in ("image", "physical"):
             if key in self.learned_parts:
                 next_obs = {**next_obs, key: learned.next_observations[key][row].cpu().numpy().astype(next_obs[key].dtype)}
-        done = bool(learned.dones[row]) if "crash" in self.learned_parts else bool(terminated)
+        return next_obs
+
+    def _learned_end(self, next_obs: dict, learned: SampledStep, row: int) -> bool:
+        """UA-MBRL's termination of the step: the rule on the stored ego-motion frame, else ``learned``'s flag."""
+        if self.virtual_image == "ego_motion" and self.termination_fn is not None:
+            batch = self.policy.obs_to_tensor(next_obs)[0]
+            return bool(self.termination_fn(None, None, batch)[0])
+        return bool(learned.dones[row])
+
+    def _swap_outcome(self, next_obs: dict, reward: float, terminated: bool, learned: SampledStep, row: int) -> tuple[float, bool]:
+        """The exact step's reward and end with ``learned_parts`` ("crash", "reward") taken from ``learned``'s ``row``."""
+        done = self._learned_end(next_obs, learned, row) if "crash" in self.learned_parts else bool(terminated)
         if "reward" in self.learned_parts:
             ends_learned = done and learned.terminal_rewards is not None
             reward = float((learned.terminal_rewards if ends_learned else learned.rewards)[row])
-        return next_obs, reward, done
+        return reward, done
 
     def _moved_frame(self, start: dict, current: dict, next_obs: dict, steps: int) -> dict:
         """``next_obs`` with its image the start frame seen from its pose (the env's ego-motion rule)."""
@@ -278,9 +290,11 @@ class ExactModelUAMBRLSAC(UAMBRLSAC):
                     if not bool(learned.finite[row]):  # a non-finite prediction never enters D_M
                         self.counts["nonfinite_dropped"] += 1
                         continue
-                    next_obs, reward, ends = self._swap_parts(next_obs, float(reward), terminated, learned, row)
+                    next_obs = self._swap_observation(next_obs, learned, row)
                 if self.virtual_image == "ego_motion":  # the start frame seen from this step's pose
                     next_obs = self._moved_frame(start_observations[i], observations[i], next_obs, step + 1)
+                if learned is not None:
+                    reward, ends = self._swap_outcome(next_obs, float(reward), terminated, learned, row)
                 if novelty is not None:  # eq. (26) from the live wrapper, no update
                     reward = float(reward) + novelty.weight * novelty.bonus(novelty.novelty(next_obs))
                 rows["obs"].append(observations[i])
