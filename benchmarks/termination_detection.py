@@ -16,7 +16,8 @@ every refit, takes D_E's held-out transitions (never trained on): all terminal o
 It also runs ``--random-steps`` of a noisy random steering driver on the real env and scores the rule
 on its frames (crashes from ``info["crashed"]``): on the real next frame, on the held start frame
 (``virtual_image="held"``) and on the start frame moved by the real next pose, one and two steps
-before the scored step. ``--steps 0`` runs the random driver only.
+before the scored step, and, per contact class (off-road, vehicle, pedestrian), how many real next frames
+that class flags at an off-road crash, at a collision and at no crash. ``--steps 0`` runs the random driver only.
 
     python benchmarks/termination_detection.py --steps 5100 --seed 1
 """
@@ -33,7 +34,7 @@ import torch as th
 
 import sb3_uambrl  # noqa: F401  (registers the driving ids)
 from sb3_uambrl import UAMBRLSAC
-from sb3_uambrl.envs.semantic_crash import semantic_crash
+from sb3_uambrl.envs.semantic_crash import CONTACT_CLASSES, semantic_crash
 from sb3_uambrl.experiments.driving_jobs import algorithm_kwargs, make_training_env
 from sb3_uambrl.uambrl.rollouts import sample_transition
 
@@ -55,7 +56,7 @@ def random_driver(steps: int, seed: int) -> dict[str, float]:
     rule = env.unwrapped.ego_motion_frames()
     rng = np.random.default_rng(seed)
     obs, _ = env.reset(seed=seed)
-    before, after, crashed, episode_steps, steering = [], [], [], [], 0.0
+    before, after, crashed, off_road, episode_steps, steering = [], [], [], [], [], 0.0
     t = 0
     for _ in range(steps):
         steering = float(np.clip(0.8 * steering + 0.5 * rng.normal(), -1.0, 1.0))
@@ -63,13 +64,22 @@ def random_driver(steps: int, seed: int) -> dict[str, float]:
         before.append(obs)
         after.append(next_obs)
         crashed.append(bool(info["crashed"]))
+        off_road.append(bool(info["off_road"]))
         episode_steps.append(t)
         obs, t = next_obs, t + 1
         if terminated or truncated:
             obs, _ = env.reset()
             steering, t = 0.0, 0
     crashed_array, nexts = np.asarray(crashed), stacked(after)
-    out = {"steps": steps, "crashes": int(crashed_array.sum()), **rates(semantic_crash(None, None, nexts).numpy(), crashed_array)}
+    off_road_array = np.asarray(off_road)
+    out = {"steps": steps, "crashes": int(crashed_array.sum()), "off_road_crashes": int(off_road_array.sum()),
+           **rates(semantic_crash(None, None, nexts).numpy(), crashed_array)}
+    # per contact class on the real next frame: steps flagged, at an off-road crash, at a collision, at no crash
+    for name in CONTACT_CLASSES:
+        flags = semantic_crash(None, None, nexts, contact_classes=(name,)).numpy()
+        out[f"by_class_{name}"] = {"flagged": int(flags.sum()), "at_off_road": int((flags & off_road_array).sum()),
+                                   "at_collision": int((flags & crashed_array & ~off_road_array).sum()),
+                                   "at_no_crash": int((flags & ~crashed_array).sum())}
     for k in (1, 2):
         scored = np.flatnonzero(np.asarray(episode_steps) >= k - 1)  # a start k steps before, same episode
         start = stacked([before[i - (k - 1)] for i in scored])
@@ -126,6 +136,11 @@ def main() -> None:
     for label, key in (("real next frame", ""), ("held, 1 step", "held_1_"), ("ego motion, 1 step", "ego_motion_1_"),
                        ("held, 2 steps", "held_2_"), ("ego motion, 2 steps", "ego_motion_2_")):
         print(f"| {label} | {driver[key + 'tpr']:.3f} | {driver[key + 'fpr']:.3f} |")
+    print(f"\nper contact class on the real next frame ({driver['off_road_crashes']} of the crashes off-road)\n"
+          "| class | steps flagged | at an off-road crash | at a collision | at no crash |\n|---|---|---|---|---|")
+    for name in CONTACT_CLASSES:
+        c = driver[f"by_class_{name}"]
+        print(f"| {name} | {c['flagged']} | {c['at_off_road']} | {c['at_collision']} | {c['at_no_crash']} |")
     if args.steps == 0:
         write(result, args)
         return

@@ -66,6 +66,18 @@ def test_contact_needs_a_contact_class_next_to_the_ego():
     assert not semantic_crash(None, None, th.zeros(1, 1, 64, 64))[0]  # no ego pixels: no crash
 
 
+def test_contact_classes_pick_which_contact_counts():
+    frame = np.full((1, 1, 64, 64), GRAY["road"], dtype=np.float32)
+    frame[0, 0, 50:58, 30:34] = GRAY["ego"]
+    frame[0, 0, 49, 31] = GRAY["vehicle"]
+    image = th.as_tensor(frame)
+    assert semantic_crash(None, None, image, contact_classes=("vehicle",))[0]
+    assert not semantic_crash(None, None, image, contact_classes=("off_road", "pedestrian"))[0]
+    for bad in ((), ("boundary",)):
+        with pytest.raises(ValueError, match="contact_classes"):
+            semantic_crash(None, None, image, contact_classes=bad)
+
+
 def save_and_path(model: UAMBRLSAC) -> str:
     import tempfile
 

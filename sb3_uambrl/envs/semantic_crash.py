@@ -25,6 +25,7 @@ does not end there (rollouts are a few steps long; real episodes still do).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any
 
 import torch as th
@@ -36,7 +37,6 @@ from sb3_uambrl.envs.semantic_view import GRAY
 CONTACT_CLASSES = ("off_road", "vehicle", "pedestrian")
 _GRAYS = sorted(GRAY.values())  # class index = position in this list
 _EGO = _GRAYS.index(GRAY["ego"])
-_CONTACT = [_GRAYS.index(GRAY[name]) for name in CONTACT_CLASSES]
 
 
 def _nearest_class(frames: th.Tensor) -> th.Tensor:
@@ -45,7 +45,8 @@ def _nearest_class(frames: th.Tensor) -> th.Tensor:
     return (frames.float().unsqueeze(-1) - grays).abs().argmin(dim=-1)
 
 
-def semantic_crash(observations: Any, actions: th.Tensor, next_observations: Any, image_key: str = "image") -> th.Tensor:
+def semantic_crash(observations: Any, actions: th.Tensor, next_observations: Any, image_key: str = "image",
+                   contact_classes: Sequence[str] = CONTACT_CLASSES) -> th.Tensor:
     """``termination_fn`` of the driving scenarios: True where the newest frame of ``next_observations``
     shows an off-road, vehicle or pedestrian pixel in the 8-neighbourhood of the ego's pixels.
 
@@ -54,11 +55,16 @@ def semantic_crash(observations: Any, actions: th.Tensor, next_observations: Any
     :param next_observations: ``(B, C, 64, 64)`` uint8-valued semantic frames (newest last) or a Dict
         batch holding them under ``image_key``
     :param image_key: the image's key in a Dict observation
+    :param contact_classes: the classes whose contact counts (default all three; one of them scores
+        the rule per kind of crash, ``benchmarks/termination_detection.py``)
     :return: ``(B,)`` bool tensor; a frame without ego pixels is not a crash
     """
+    unknown = set(contact_classes) - set(CONTACT_CLASSES)
+    if unknown or not contact_classes:
+        raise ValueError(f"contact_classes must be a non-empty subset of {CONTACT_CLASSES}, got {contact_classes!r}")
     frames = next_observations[image_key] if isinstance(next_observations, dict) else next_observations
     classes = _nearest_class(frames[:, -1])  # (B, H, W), the newest frame
     ego = classes == _EGO
-    contact = th.isin(classes, th.tensor(_CONTACT, device=classes.device))
+    contact = th.isin(classes, th.tensor([_GRAYS.index(GRAY[name]) for name in contact_classes], device=classes.device))
     near_ego = F.max_pool2d(ego.float().unsqueeze(1), kernel_size=3, stride=1, padding=1).squeeze(1) > 0
     return (near_ego & ~ego & contact).flatten(1).any(dim=1)
