@@ -202,7 +202,7 @@ BASELINE_KEYS = {"mve_sac": {"mve_horizon": 10}, "mab_sac": {"rollout_horizon": 
 @pytest.mark.parametrize("algo", sorted(BASELINE_KEYS))
 def test_baseline_yaml_is_uambrl_sac_without_the_dyna_keys(algo: str) -> None:
     dyna = {"n_rollouts", "rollout_freq", "model_buffer_size", "real_ratio", "k_base", "omega", "k_max",
-            "rollout_horizon", "uncertainty", "uncertainty_threshold"}
+            "rollout_horizon", "rollout_start_window", "uncertainty", "uncertainty_threshold"}
     for conf in (None, "paper"):
         uambrl, baseline = (load_yaml(zoo.hyperparams_file(a, conf)) for a in ("uambrl_sac", algo))
         assert set(baseline) == set(uambrl)

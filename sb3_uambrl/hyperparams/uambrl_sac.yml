@@ -74,6 +74,8 @@ uambrl/Urban-v0: &driving
   n_rollouts: 64
   rollout_freq: 25
   model_buffer_size: 50000
+  rollout_horizon: 5
+  rollout_start_window: 1000
 
 # Scenarios (b) and (c) are test scenarios in the paper; training on them uses the same settings.
 uambrl/UrbanShifted-v0:
