@@ -41,8 +41,9 @@ QUICK_SETTINGS = dict(
     model_buffer_size=20_000,
 )
 #: taken from the env's entry of hyperparams/uambrl_sac.yml, so the smoke run trains the model the YAML ships
-#: (on the driving envs: no decoder, ego-motion virtual frames, refits every 250 steps, the semantic crash rule)
-YAML_MODEL_KEYS = ("virtual_image", "model_kwargs", "model_train_freq", "termination_fn")
+#: (on the driving envs: no decoder, ego-motion virtual frames, refits every 250 steps, the semantic crash rule,
+#: 5-step rollouts from the last 1,000 real states)
+YAML_MODEL_KEYS = ("virtual_image", "model_kwargs", "model_train_freq", "termination_fn", "rollout_horizon", "rollout_start_window")
 
 
 def yaml_model_settings(env_id: str) -> dict:

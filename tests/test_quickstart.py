@@ -16,3 +16,4 @@ def test_quickstart_builds_the_yamls_driving_model():
     model = build_agent(gym.make("uambrl/Urban-v0"), "uambrl/Urban-v0", seed=0)
     assert model.virtual_image == "ego_motion" and not model.ensemble.image_head
     assert model.model_train_freq == settings["model_train_freq"] and callable(model.termination_fn)
+    assert (model.rollout_horizon, model.rollout_start_window) == (settings["rollout_horizon"], settings["rollout_start_window"])
