@@ -49,19 +49,16 @@ uambrl/Urban-v0: &driving
   # physical state, reward and termination, and a virtual frame is the rollout's start frame seen from
   # the predicted pose (`virtual_image: ego_motion`, no decoder: `image_head: false`); refits every 250
   # env steps (at most 50 batched gradient steps each) follow the first policy's actions out of the
-  # collapse after learning_starts. On scenario (a) this reached SAC's final progress level in 1.22x
-  # fewer episodes (median of five seeds a side) at 1.50x SAC's CPU per step; the previous default (a decoder that
-  # predicts the frame's change, refits every 1000 steps) gave 1.00 at 1.69x (2.17x its own run, on
-  # another generation of SAC seeds). Table I's decoder: `-conf paper`.
-  # sigma^2 is the library default `uncertainty: calibrated` (eq. (16) scaled to the holdout error). Also
-  # measured with this model (README): the paper's raw eq. (16) (`uncertainty: disagreement`) 1.32 over four
-  # seeds, omega: 5 1.15 over four, `uncertainty: error_model` 1.05 over two (the default 1.10 on seeds
-  # 1-4, 1.30 on seeds 1-2): each gains on some seeds and loses on others, none reaches 1.43, so the
-  # default stays.
-  # Rollouts start uniformly over D_E (Table I line 8; `rollout_start_window` unset). With the simulator
-  # as the model, starts from the last 1000 real states (`rollout_start_window: 1000`) passed the second
-  # parked car sooner on seeds 3-4 (1.36 against 1.03 uniform); with this model it gave 0.83 on the same
-  # seeds (the default 0.90), so the default stays.
+  # collapse after learning_starts. Table I's decoder: `-conf paper`.
+  # Rollouts (ours, since 2026-12-22): 5 steps each (`rollout_horizon: 5`, Fig. 10's fixed-horizon
+  # ablation), started from the last 1000 real states (`rollout_start_window: 1000`; Table I line 8 draws
+  # from all of D_E). On scenario (a) this reached SAC's final progress level in 1.36x fewer episodes
+  # (median of seeds 1, 3, 4: 1.36 / 2.19 / 0.99) at 1.51x SAC's CPU per step, where eq. (18) with
+  # the calibrated sigma^2 (the library default and the previous driving default: 1.22 over five
+  # seeds, 0.99 on these three) withheld virtual data while the early model's error was large
+  # (k* 0-2 until ~750 steps after learning_starts). Also measured with eq. (18) (README): the paper's
+  # raw eq. (16) (`uncertainty: disagreement`) 1.32 over four seeds, omega: 5 1.15 over four,
+  # `uncertainty: error_model` 1.05 over two; recent starts alone 0.83 on seeds 3-4.
   model_train_freq: 250
   model_max_gradient_steps: 50
   virtual_image: ego_motion
