@@ -307,9 +307,10 @@ def test_the_ceiling_takes_the_simulators_frames_unless_told_otherwise():
     ceiling = algorithm_kwargs("uambrl_sac_exact", "uambrl/Urban-v0", 0, None)[0]
     learned = algorithm_kwargs("uambrl_sac", "uambrl/Urban-v0", 0, None)[0]
     assert learned["virtual_image"] == "ego_motion" and ceiling["virtual_image"] == "predicted"
+    assert learned["rollout_start_window"] == 1000 and ceiling["rollout_start_window"] is None  # the committed ceiling runs
     assert ceiling["model_kwargs"] == {"residual_image": True}
-    assert {k: v for k, v in ceiling.items() if k not in ("virtual_image", "model_kwargs")} == \
-        {k: v for k, v in learned.items() if k not in ("virtual_image", "model_kwargs")}
+    own = ("virtual_image", "model_kwargs", "rollout_start_window")
+    assert {k: v for k, v in ceiling.items() if k not in own} == {k: v for k, v in learned.items() if k not in own}
     ego = algorithm_kwargs("uambrl_sac_exact", "uambrl/Urban-v0", 0, {"virtual_image": "ego_motion"})[0]
     assert ego["virtual_image"] == "ego_motion"
 

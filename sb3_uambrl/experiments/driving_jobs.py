@@ -81,9 +81,11 @@ ALGORITHMS: dict[str, type[BaseAlgorithm]] = {"sac": SAC, "uambrl_sac": UAMBRLSA
 #: the shipped YAML each algorithm reads (the exact-model ceiling runs UA-MBRL's settings)
 YAML_OF = {"uambrl_sac_exact": "uambrl_sac"}
 #: entries over the YAML's: the exact-model ceiling's frames are the simulator's, not the YAML's ego-motion ones,
-#: and its ensemble (read only by ``learned_parts``) keeps a decoder, so every part can be swapped in; these are
-#: the settings of the ceiling's committed runs (the driving YAML before 2026-12-21). ``--params`` still overrides them.
-ALGORITHM_DEFAULTS = {"uambrl_sac_exact": {"virtual_image": "predicted", "model_kwargs": {"residual_image": True}}}
+#: its ensemble (read only by ``learned_parts``) keeps a decoder, so every part can be swapped in, and its rollouts
+#: start anywhere in its history (the YAML's last-1,000 window since 2026-12-22: ``--params`` sets it); these are
+#: the settings of the ceiling's committed untagged runs (the driving YAML before 2026-12-21). ``--params`` overrides them.
+ALGORITHM_DEFAULTS = {"uambrl_sac_exact": {"virtual_image": "predicted", "model_kwargs": {"residual_image": True},
+                                           "rollout_start_window": None}}
 RESULTS_DIR = Path("benchmarks/results/driving")
 URBAN_TESTS = ("uambrl/Urban-v0", "uambrl/UrbanShifted-v0", "uambrl/UrbanDense-v0")
 STRAIGHT = "uambrl/Straight-v0"
