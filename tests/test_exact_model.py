@@ -211,8 +211,6 @@ def test_a_learned_crash_on_ego_motion_frames_is_the_termination_rule_on_the_mov
     seen: list[np.ndarray] = []
 
     def ends_at_the_second_stored_frame(observations, actions, next_observations):
-        if observations is not None:  # the learned step's call on the decoder's frames: never ends
-            return th.zeros(len(actions), dtype=th.bool)
         seen.append(next_observations["image"][0].cpu().numpy())
         return th.tensor([len(seen) == 2])
 
@@ -222,6 +220,7 @@ def test_a_learned_crash_on_ego_motion_frames_is_the_termination_rule_on_the_mov
     start = {key: value[0] for key, value in model._last_obs.items()}
     virtual = model.simulate([copy.deepcopy((below, start))], np.array([4]))
     assert int(virtual["lengths"][0]) == 2 and virtual["dones"].tolist() == [0.0, 1.0]
+    assert len(seen) == 2  # one call per stored step, none on the decoder's frames
     for t, frame in enumerate(seen):  # the rule read the stored (moved) frames
         np.testing.assert_array_equal(frame, virtual["next_obs"]["image"][t])
     assert not np.array_equal(virtual["next_obs"]["image"][1], start["image"])

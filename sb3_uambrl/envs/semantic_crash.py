@@ -37,6 +37,7 @@ from sb3_uambrl.envs.semantic_view import GRAY
 CONTACT_CLASSES = ("off_road", "vehicle", "pedestrian")
 _GRAYS = sorted(GRAY.values())  # class index = position in this list
 _EGO = _GRAYS.index(GRAY["ego"])
+_CLASS_INDEX = {name: _GRAYS.index(GRAY[name]) for name in CONTACT_CLASSES}
 
 
 def _nearest_class(frames: th.Tensor) -> th.Tensor:
@@ -65,6 +66,6 @@ def semantic_crash(observations: Any, actions: th.Tensor, next_observations: Any
     frames = next_observations[image_key] if isinstance(next_observations, dict) else next_observations
     classes = _nearest_class(frames[:, -1])  # (B, H, W), the newest frame
     ego = classes == _EGO
-    contact = th.isin(classes, th.tensor([_GRAYS.index(GRAY[name]) for name in contact_classes], device=classes.device))
+    contact = th.isin(classes, th.tensor([_CLASS_INDEX[name] for name in contact_classes], device=classes.device))
     near_ego = F.max_pool2d(ego.float().unsqueeze(1), kernel_size=3, stride=1, padding=1).squeeze(1) > 0
     return (near_ego & ~ego & contact).flatten(1).any(dim=1)

@@ -224,10 +224,12 @@ class ExactModelUAMBRLSAC(UAMBRLSAC):
             self._model_fitted, self._steps_since_model_fit = True, 0
 
     def _learned_step(self, observations: Any, actions: th.Tensor) -> SampledStep:
-        """The fitted ensemble's one-step prediction of every row (Table I line 11's member draw)."""
+        """The fitted ensemble's one-step prediction of every row (Table I line 11's member draw); with ego-motion
+        frames the ``termination_fn`` reads the moved frame later (:meth:`_learned_end`), not the decoder's here."""
         prediction = self.ensemble(observations, actions)
+        on_decoded = None if self.virtual_image == "ego_motion" else self.termination_fn
         return sample_step(self.ensemble, prediction, observations, actions, self.model_noise_std,
-                           self._observation_bounds, self.termination_fn)
+                           self._observation_bounds, on_decoded)
 
     def _swap_observation(self, next_obs: dict, learned: SampledStep, row: int) -> dict:
         """The exact next observation with its learned keys replaced by ``learned``'s ``row``."""
@@ -236,16 +238,17 @@ class ExactModelUAMBRLSAC(UAMBRLSAC):
                 next_obs = {**next_obs, key: learned.next_observations[key][row].cpu().numpy().astype(next_obs[key].dtype)}
         return next_obs
 
-    def _learned_end(self, next_obs: dict, learned: SampledStep, row: int) -> bool:
+    def _learned_end(self, obs: dict, action: np.ndarray, next_obs: dict, learned: SampledStep, row: int) -> bool:
         """UA-MBRL's termination of the step: the rule on the stored ego-motion frame, else ``learned``'s flag."""
         if self.virtual_image == "ego_motion" and self.termination_fn is not None:
-            batch = self.policy.obs_to_tensor(next_obs)[0]
-            return bool(self.termination_fn(None, None, batch)[0])
+            (obs_tensor, _), (next_tensor, _) = self.policy.obs_to_tensor(obs), self.policy.obs_to_tensor(next_obs)
+            return bool(self.termination_fn(obs_tensor, th.as_tensor(action, device=self.device)[None], next_tensor)[0])
         return bool(learned.dones[row])
 
-    def _swap_outcome(self, next_obs: dict, reward: float, terminated: bool, learned: SampledStep, row: int) -> tuple[float, bool]:
+    def _swap_outcome(self, obs: dict, action: np.ndarray, next_obs: dict, reward: float, terminated: bool,
+                      learned: SampledStep, row: int) -> tuple[float, bool]:
         """The exact step's reward and end with ``learned_parts`` ("crash", "reward") taken from ``learned``'s ``row``."""
-        done = self._learned_end(next_obs, learned, row) if "crash" in self.learned_parts else bool(terminated)
+        done = self._learned_end(obs, action, next_obs, learned, row) if "crash" in self.learned_parts else bool(terminated)
         if "reward" in self.learned_parts:
             ends_learned = done and learned.terminal_rewards is not None
             reward = float((learned.terminal_rewards if ends_learned else learned.rewards)[row])
@@ -294,7 +297,7 @@ class ExactModelUAMBRLSAC(UAMBRLSAC):
                 if self.virtual_image == "ego_motion":  # the start frame seen from this step's pose
                     next_obs = self._moved_frame(start_observations[i], observations[i], next_obs, step + 1)
                 if learned is not None:
-                    reward, ends = self._swap_outcome(next_obs, float(reward), terminated, learned, row)
+                    reward, ends = self._swap_outcome(observations[i], action, next_obs, float(reward), terminated, learned, row)
                 if novelty is not None:  # eq. (26) from the live wrapper, no update
                     reward = float(reward) + novelty.weight * novelty.bonus(novelty.novelty(next_obs))
                 rows["obs"].append(observations[i])
