@@ -132,7 +132,7 @@ def test_summarize_prints_the_ratio_table_from_files():
     assert "| sac | 1 | 4000 | 40 | 31 (3100)" in table and "| uambrl_sac | 1 | 4000 | 40 | 6 (600)" in table
     assert table.strip().endswith(f"median episodes ratio SAC/uambrl_sac: {31 / 6:.2f}")
     # one seed a side: the interval is the point; 1.05 x the level (0.525) is never reached
-    assert "| uambrl_sac | 1 | 5.17 | 5.17-5.17 | 5.17 (1) | 5.17 / nan |" in table and "| 1.50 | 1.67 |" in table  # CPU per step vs SAC; 15 / (15 - 4 - 2)
+    assert "| uambrl_sac | 1 | 5.17 | 5.17-5.17 | 1: 5.17 | 5.17 (1) | 5.17 / nan |" in table and "| 1.50 | 1.67 |" in table  # CPU per step vs SAC; 15 / (15 - 4 - 2)
 
 
 def test_summarize_compares_only_at_matched_updates():
@@ -177,6 +177,10 @@ def test_summarize_pairs_the_same_seed_ratio_by_seed_not_by_position():
     table = summarize(sac + ua, window=1)
     # only seed 2 is shared: SAC reaches the level (0.5) at episode 11, UA-MBRL at episode 5
     assert f"| {11 / 5:.2f} (1) |" in table
+    # per seed against SAC's median of episodes 31 and 11 (21): 21 / 5 and 21 / 1
+    assert f"| 2: {21 / 5:.2f}, 3: {21 / 1:.2f} |" in table
+    never = summarize(sac + [fixture_result("uambrl_sac", 1, [0.1] * 40)], window=1)
+    assert "| 1: never |" in never
 
 
 def test_bootstrap_interval_of_the_episodes_ratio():

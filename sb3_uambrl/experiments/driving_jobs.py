@@ -682,10 +682,10 @@ def summarize_setting(results: list[dict], baseline: str, window: int, env_id: s
         medians[side]["cpu"] = float(np.median([r["cpu_s"]["train_total"] / r["job"]["steps"] for r in runs]))
         medians[side]["cpu_own"] = float(np.median([own_cpu_ratio(r["cpu_s"]) for r in runs]))
     lines.append("")
-    lines.append("| side | seeds | ratio progress | 95% interval (seed bootstrap) | same-seed ratio, median (seeds) "
-                 "| at 0.95 / 1.05 × the level | ratio return | ratio success | CPU per step vs " + baseline
+    lines.append("| side | seeds | ratio progress | 95% interval (seed bootstrap) | per seed (vs the median) "
+                 "| same-seed ratio, median (seeds) | at 0.95 / 1.05 × the level | ratio return | ratio success | CPU per step vs " + baseline
                  + " | CPU vs its own run without the model |")
-    lines.append("|---|---|---|---|---|---|---|---|---|---|")
+    lines.append("|---|---|---|---|---|---|---|---|---|---|---|")
     base = medians[baseline]
     ratio = lambda a, b: (a / b) if math.isfinite(a) and math.isfinite(b) and b > 0 else math.nan  # noqa: E731
     # the ratio with the level scaled: how much the first-reach metric hangs on the exact level
@@ -693,8 +693,11 @@ def summarize_setting(results: list[dict], baseline: str, window: int, env_id: s
     for side, m in sorted(medians.items()):
         low, high = bootstrap_ratio_interval(list(episodes_per_seed[baseline].values()), list(episodes_per_seed[side].values()))
         paired, pairs = same_seed_ratio(episodes_per_seed[baseline], episodes_per_seed[side])
+        # each seed against the baseline's median: the "no seed below 1.0"
+        per_seed = ", ".join(f"{seed}: " + ("never" if math.isinf(k) else f"{base['progress'] / k:.2f}")
+                             for seed, k in sorted(episodes_per_seed[side].items()))
         lines.append(f"| {side} | {len(sides[side])} | {ratio(base['progress'], m['progress']):.2f} | {low:.2f}-{high:.2f} "
-                     f"| {paired:.2f} ({pairs}) "
+                     f"| {per_seed} | {paired:.2f} ({pairs}) "
                      f"| {progress_ratio_at(side, 0.95):.2f} / {progress_ratio_at(side, 1.05):.2f} "
                      f"| {ratio(base['return'], m['return']):.2f} | {ratio(base['success'], m['success']):.2f} "
                      f"| {m['cpu'] / base['cpu']:.2f} | {m['cpu_own']:.2f} |")
