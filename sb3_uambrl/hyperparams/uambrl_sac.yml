@@ -52,11 +52,12 @@ uambrl/Urban-v0: &driving
   # collapse after learning_starts. Table I's decoder: `-conf paper`.
   # Rollouts (ours, since 2026-12-22): 5 steps each (`rollout_horizon: 5`, Fig. 10's fixed-horizon
   # ablation), started from the last 1000 real states (`rollout_start_window: 1000`; Table I line 8 draws
-  # from all of D_E). On scenario (a) this reached SAC's final progress level in 1.36x fewer episodes
-  # (median of seeds 1, 3, 4: 1.36 / 2.19 / 0.99) at 1.51x SAC's CPU per step, where eq. (18) with
-  # the calibrated sigma^2 (the library default and the previous driving default: 1.22 over five
-  # seeds, 0.99 on these three) withheld virtual data while the early model's error was large
-  # (k* 0-2 until ~750 steps after learning_starts). Also measured with eq. (18) (README): the paper's
+  # from all of D_E). On scenario (a) this reached SAC's final progress level in 1.32x fewer episodes
+  # (median of five seeds: 1.36 / 1.16 / 2.19 / 0.99 / 1.32) at 1.51x SAC's CPU per step, where eq. (18)
+  # with the calibrated sigma^2 (the library default and the previous driving default: 1.22 on the same
+  # five seeds, 1.22 / 1.39 / 0.81 / 0.99 / 1.65) withheld virtual data while the early model's error was
+  # large (k* 0-2 until ~750 steps after learning_starts). Same-seed ratios 1.11 and 1.12: the median's
+  # gain is seed 3's; neither reaches the paper's 1.43. Also measured with eq. (18) (README): the paper's
   # raw eq. (16) (`uncertainty: disagreement`) 1.32 over four seeds, omega: 5 1.15 over four,
   # `uncertainty: error_model` 1.05 over two; recent starts alone 0.83 on seeds 3-4.
   model_train_freq: 250
