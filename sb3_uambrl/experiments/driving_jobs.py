@@ -80,10 +80,9 @@ ALGORITHMS: dict[str, type[BaseAlgorithm]] = {"sac": SAC, "uambrl_sac": UAMBRLSA
                                                "mab_sac": MABSAC, "mve_sac": MVESAC}
 #: the shipped YAML each algorithm reads (the exact-model ceiling runs UA-MBRL's settings)
 YAML_OF = {"uambrl_sac_exact": "uambrl_sac"}
-#: entries over the YAML's: the exact-model ceiling's frames are the simulator's, not the YAML's ego-motion ones,
-#: its ensemble (read only by ``learned_parts``) keeps a decoder, so every part can be swapped in, and its rollouts
-#: start anywhere in its history (the YAML's last-1,000 window since 2026-12-22: ``--params`` sets it); these are
-#: the settings of the ceiling's committed untagged runs (the driving YAML before 2026-12-21). ``--params`` overrides them.
+#: entries over the YAML's, the settings of the ceiling's committed untagged runs: the simulator's frames, not the
+#: YAML's ego-motion ones; an ensemble (read only by ``learned_parts``) with a decoder, so every part can be swapped
+#: in; rollouts that start anywhere in its history, not in the YAML's last 1,000 states. ``--params`` overrides them.
 ALGORITHM_DEFAULTS = {"uambrl_sac_exact": {"virtual_image": "predicted", "model_kwargs": {"residual_image": True},
                                            "rollout_start_window": None}}
 RESULTS_DIR = Path("benchmarks/results/driving")
@@ -694,7 +693,7 @@ def summarize_setting(results: list[dict], baseline: str, window: int, env_id: s
         low, high = bootstrap_ratio_interval(list(episodes_per_seed[baseline].values()), list(episodes_per_seed[side].values()))
         paired, pairs = same_seed_ratio(episodes_per_seed[baseline], episodes_per_seed[side])
         # each seed against the baseline's median: the "no seed below 1.0"
-        per_seed = ", ".join(f"{seed}: " + ("never" if math.isinf(k) else f"{base['progress'] / k:.2f}")
+        per_seed = ", ".join(f"{seed}: " + ("never" if math.isinf(k) else f"{ratio(base['progress'], k):.2f}")
                              for seed, k in sorted(episodes_per_seed[side].items()))
         lines.append(f"| {side} | {len(sides[side])} | {ratio(base['progress'], m['progress']):.2f} | {low:.2f}-{high:.2f} "
                      f"| {per_seed} | {paired:.2f} ({pairs}) "
