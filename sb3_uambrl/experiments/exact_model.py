@@ -22,7 +22,7 @@ from that state with that action, reward included.
 ``frozen_image=True`` is the ablation that asks what the learned image model's error costs: every
 virtual observation keeps the rollout's start frame while the physical state, reward and termination
 stay the simulator's (the image model's held-out pixel error is about that of predicting no change:
-README "UA-MBRL vs SAC on scenario (a)"). The policy acts on, and D_M stores, the frozen frames, and the
+docs/driving_efficiency.md, "What the image model's frames cost"). The policy acts on, and D_M stores, the frozen frames, and the
 novelty term reads them, as it reads the learned model's predicted frames.
 
 ``virtual_image="ego_motion"`` asks the same of UA-MBRL's ego-motion frames

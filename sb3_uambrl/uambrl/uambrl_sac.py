@@ -255,7 +255,7 @@ class UAMBRLSAC(SAC):
     :param model_warmup_gradient_steps: the cap of the first refit only (ours; None: the same as the
         others). A model refitted once on the random-action steps with a small cap starts almost no
         rollout (Urban-v0 after 50 steps: calibrated sigma^2 0.45-2.26, k* ~ 0.05); 400 steps there give
-        k* ~ 1.4 at the first policy's states (README "Where the episodes are lost")
+        k* ~ 1.4 at the first policy's states (docs/driving_efficiency.md, "Where the episodes are lost")
     :param model_noise_std: fixed std of the members' Gaussian outputs (eqs. 2-3), in units of the real
         data's std; virtual transitions are sampled with it and it is the aleatoric term of eq. (16)
     :param termination_fn: ``(obs, action, next_obs) -> bool tensor`` marking terminal virtual states, or its
@@ -306,7 +306,7 @@ class UAMBRLSAC(SAC):
         with the vector keys, reward and termination still predicted (the termination rule still reads the
         predicted frame). On Urban-v0 the simulator's rollouts with held frames were nearly as useful as exact
         ones, but with the learned state, reward and crash rule held frames did not get ahead of SAC on
-        seeds 3 and 4 (README "Which learned part loses the episodes"). Needs a Dict observation with image
+        seeds 3 and 4 (docs/driving_efficiency.md, "Which learned part loses the episodes"). Needs a Dict observation with image
         and vector keys. ``"ego_motion"`` (ours): the rollout's start frame seen from the predicted ego pose
         (the env's ``ego_motion_frames()`` rule, :mod:`sb3_uambrl.envs.ego_motion_frames`: the static world
         shifted by the distance driven, turned by the predicted yaw, moved by the predicted lateral position);
