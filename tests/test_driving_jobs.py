@@ -10,8 +10,8 @@ import re
 import pytest
 
 from sb3_uambrl.experiments import driving_jobs
-from sb3_uambrl.experiments.driving_jobs import (bootstrap_ratio_interval, job_name, learning_by_step, run_job, same_seed_ratio,
-                                                 summarize)
+from sb3_uambrl.experiments.driving_jobs import (bootstrap_ratio_interval, bootstrap_target_pass, job_name, learning_by_step,
+                                                 run_job, same_seed_ratio, summarize)
 
 SMOKE = {"learning_starts": 60, "buffer_size": 400, "batch_size": 16}
 UAMBRL_SMOKE = {**SMOKE, "model_train_freq": 60, "model_max_gradient_steps": 2, "model_batch_size": 16,
@@ -132,7 +132,7 @@ def test_summarize_prints_the_ratio_table_from_files():
     assert "| sac | 1 | 4000 | 40 | 31 (3100)" in table and "| uambrl_sac | 1 | 4000 | 40 | 6 (600)" in table
     assert table.strip().endswith(f"median episodes ratio SAC/uambrl_sac: {31 / 6:.2f}")
     # one seed a side: the interval is the point; 1.05 x the level (0.525) is never reached
-    assert "| uambrl_sac | 1 | 5.17 | 5.17-5.17 | 1: 5.17 | 5.17 (1) | 5.17 / nan |" in table and "| 1.50 | 1.67 |" in table  # CPU per step vs SAC; 15 / (15 - 4 - 2)
+    assert "| uambrl_sac | 1 | 5.17 | 5.17-5.17 | 1: 5.17 | 1.00 / 1.00 / 1.00 | 5.17 (1) | 5.17 / nan |" in table and "| 1.50 | 1.67 |" in table  # CPU per step vs SAC; 15 / (15 - 4 - 2)
 
 
 def test_summarize_compares_only_at_matched_updates():
@@ -190,3 +190,15 @@ def test_bootstrap_interval_of_the_episodes_ratio():
     assert (low, high) == (0.0, 2.0)
     low, high = bootstrap_ratio_interval([90.0, 100.0, 110.0], [40.0, 50.0, 60.0])
     assert 90 / 60 <= low < 2.0 < high <= 110 / 40
+
+
+def test_how_often_resampled_seeds_meet_both_targets():
+    assert bootstrap_target_pass([10.0] * 3, [5.0] * 3) == (1.0, 1.0, 1.0)  # ratio 2 on every seed
+    assert bootstrap_target_pass([10.0] * 3, [8.0] * 3) == (0.0, 1.0, 0.0)  # every seed ahead, the median 1.25
+    # one seed of three slower than SAC: no such seed drawn in (2/3)^3 of the resamplings; the median is
+    # that seed only where two or three of the three draws are it, 7/27 of them
+    median_met, no_seed_below, both = bootstrap_target_pass([10.0] * 3, [5.0, 5.0, 20.0])
+    assert median_met == pytest.approx(1 - 7 / 27, abs=0.02) and no_seed_below == pytest.approx(8 / 27, abs=0.02)
+    assert both == no_seed_below  # with no slow seed drawn the median is 5: ratio 2
+    # a seed that never reached the level fails both wherever it is drawn
+    assert bootstrap_target_pass([10.0] * 3, [float("inf")] * 3) == (0.0, 0.0, 0.0)

@@ -91,6 +91,8 @@ STRAIGHT = "uambrl/Straight-v0"
 #: std of the evaluation action noise of Fig. 7: 10% of the control range [-1, 1]
 ACTION_NOISE_STD = 0.2
 FORMAT_VERSION = 1
+#: issue 16's target, after Sec. VI-B's "improvement of 42.8% in learning efficiency": SAC's episodes / the side's
+PAPER_EPISODES_RATIO = 1.428
 #: UA-MBRL library defaults a result file records as the model ran them (the YAML need not name them)
 UAMBRL_SETTINGS = ("uncertainty", "mixing", "real_ratio", "rollout_horizon", "k_base", "omega", "rollout_start_window")
 
@@ -563,18 +565,38 @@ def update_setting(result: dict) -> str:
     return f"{result['job']['steps']} env steps, train_freq {train_freq}, gradient_steps {result.get('gradient_steps', 1)}"
 
 
+def _resampled_seeds(baseline_episodes: list[float], episodes: list[float], draws: int,
+                     seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """``draws`` resamplings, with replacement, of each side's seeds: arrays (draws, seeds of that side)."""
+    rng = np.random.default_rng(seed)
+    base, side = np.asarray(baseline_episodes, dtype=float), np.asarray(episodes, dtype=float)
+    return rng.choice(base, (draws, len(base))), rng.choice(side, (draws, len(side)))
+
+
 def bootstrap_ratio_interval(baseline_episodes: list[float], episodes: list[float], draws: int = 10000,
                              seed: int = 0) -> tuple[float, float]:
     """95% interval of the median episodes ratio when the seeds of both sides are resampled with
     replacement (a seed that never reached the level counts as infinitely many episodes)."""
-    rng = np.random.default_rng(seed)
-    base, side = np.asarray(baseline_episodes, dtype=float), np.asarray(episodes, dtype=float)
-    base_medians = np.median(rng.choice(base, (draws, len(base))), axis=1)
-    side_medians = np.median(rng.choice(side, (draws, len(side))), axis=1)
+    base_draws, side_draws = _resampled_seeds(baseline_episodes, episodes, draws, seed)
+    base_medians, side_medians = np.median(base_draws, axis=1), np.median(side_draws, axis=1)
     with np.errstate(invalid="ignore", divide="ignore"):
         ratios = np.where(np.isinf(side_medians), 0.0, base_medians / side_medians)  # never reached: ratio 0
     ratios = np.nan_to_num(ratios, nan=0.0)
     return float(np.quantile(ratios, 0.025, method="nearest")), float(np.quantile(ratios, 0.975, method="nearest"))
+
+
+def bootstrap_target_pass(baseline_episodes: list[float], episodes: list[float], target: float = PAPER_EPISODES_RATIO,
+                          draws: int = 10000, seed: int = 0) -> tuple[float, float, float]:
+    """How often a rerun on seeds like these would meet issue 16's two targets: the fractions of
+    resamplings (both sides' seeds, with replacement, as :func:`bootstrap_ratio_interval`) whose median
+    episodes ratio is >= ``target``, in which no seed of the side needs more episodes than the resampled
+    baseline's median ("no seed below 1.0"), and in which both hold. SAC against itself shows what seed
+    noise alone allows: about half its seeds are below its own median."""
+    base_draws, side_draws = _resampled_seeds(baseline_episodes, episodes, draws, seed)
+    base_medians, side_medians = np.median(base_draws, axis=1), np.median(side_draws, axis=1)
+    median_met = np.isfinite(side_medians) & (base_medians >= target * side_medians)  # never reached: fails
+    no_seed_below = np.all(np.isfinite(side_draws) & (side_draws <= base_medians[:, None]), axis=1)
+    return float(median_met.mean()), float(no_seed_below.mean()), float((median_met & no_seed_below).mean())
 
 
 def same_seed_ratio(baseline_episodes: dict[int, float], episodes: dict[int, float]) -> tuple[float, int]:
@@ -682,9 +704,10 @@ def summarize_setting(results: list[dict], baseline: str, window: int, env_id: s
         medians[side]["cpu_own"] = float(np.median([own_cpu_ratio(r["cpu_s"]) for r in runs]))
     lines.append("")
     lines.append("| side | seeds | ratio progress | 95% interval (seed bootstrap) | per seed (vs the median) "
+                 f"| seed bootstrap: median ≥ {PAPER_EPISODES_RATIO:.2f} / no seed below 1.0 / both "
                  "| same-seed ratio, median (seeds) | at 0.95 / 1.05 × the level | ratio return | ratio success | CPU per step vs " + baseline
                  + " | CPU vs its own run without the model |")
-    lines.append("|---|---|---|---|---|---|---|---|---|---|---|")
+    lines.append("|---|---|---|---|---|---|---|---|---|---|---|---|")
     base = medians[baseline]
     ratio = lambda a, b: (a / b) if math.isfinite(a) and math.isfinite(b) and b > 0 else math.nan  # noqa: E731
     # the ratio with the level scaled: how much the first-reach metric hangs on the exact level
@@ -695,8 +718,9 @@ def summarize_setting(results: list[dict], baseline: str, window: int, env_id: s
         # each seed against the baseline's median: the issue's "no seed below 1.0"
         per_seed = ", ".join(f"{seed}: " + ("never" if math.isinf(k) else f"{ratio(base['progress'], k):.2f}")
                              for seed, k in sorted(episodes_per_seed[side].items()))
+        passes = bootstrap_target_pass(list(episodes_per_seed[baseline].values()), list(episodes_per_seed[side].values()))
         lines.append(f"| {side} | {len(sides[side])} | {ratio(base['progress'], m['progress']):.2f} | {low:.2f}-{high:.2f} "
-                     f"| {per_seed} | {paired:.2f} ({pairs}) "
+                     f"| {per_seed} | {' / '.join(f'{p:.2f}' for p in passes)} | {paired:.2f} ({pairs}) "
                      f"| {progress_ratio_at(side, 0.95):.2f} / {progress_ratio_at(side, 1.05):.2f} "
                      f"| {ratio(base['return'], m['return']):.2f} | {ratio(base['success'], m['success']):.2f} "
                      f"| {m['cpu'] / base['cpu']:.2f} | {m['cpu_own']:.2f} |")

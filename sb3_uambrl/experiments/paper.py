@@ -77,7 +77,7 @@ FIG10 = ("SAC", "UA-MBRL", "fixed k = 1", "fixed k = 2", "fixed k = 5", "fixed k
 
 #: the paper's numbers that ``results.md`` puts beside ours
 PAPER = {
-    "ratio": 1.428,  # Sec. VI-B: 42.8% better learning efficiency than SAC
+    "ratio": runner.PAPER_EPISODES_RATIO,  # Sec. VI-B: 42.8% better learning efficiency than SAC
     "lateral_velocity": {"UA-MBRL": 0.2501, "SAC": 0.2494},  # Fig. 8
     "yaw_rate": {"UA-MBRL": 0.0548, "SAC": 0.0542},
 }
