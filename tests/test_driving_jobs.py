@@ -156,11 +156,13 @@ def test_curves_count_episodes_by_step_and_virtual_endings_per_bin():
                                   {"step": 1500, "stored": 300, "terminal": 3, "mean_length": 3.0}]}
     old = fixture_result("uambrl_sac", 3, [0.2] * 40)
     old["model"] = {"injections": [{"step": 500, "mean_length": 1.0}]}  # a file from before the record
+    for episode in ua["episodes"][12:15]:  # episodes ending at steps 1,300-1,500
+        episode["cars_passed"] = 2
     table = learning_by_step([ua, sac, old], [1000, 2000], window=5)
     rows = {line.split(" | ")[0]: line for line in table.splitlines() if line.startswith("| ")}
-    assert rows["| sac s1"] == "| sac s1 | 10 / 0.10 | 20 / 0.10 | – | – |"
-    assert rows["| uambrl_sac s2"] == "| uambrl_sac s2 | 10 / 0.20 | 20 / 0.20 | 100 / 0.050 | 300 / 0.010 |"
-    assert rows["| uambrl_sac s3"] == "| uambrl_sac s3 | 10 / 0.20 | 20 / 0.20 | – / – | – |"
+    assert rows["| sac s1"] == "| sac s1 | 10 / 0.10 | 20 / 0.10 | – | – | 0 of 10 | 0 of 10 |"
+    assert rows["| uambrl_sac s2"] == "| uambrl_sac s2 | 10 / 0.20 | 20 / 0.20 | 100 / 0.050 | 300 / 0.010 | 0 of 10 | 3 of 10 |"
+    assert rows["| uambrl_sac s3"] == "| uambrl_sac s3 | 10 / 0.20 | 20 / 0.20 | – / – | – | 0 of 10 | 0 of 10 |"
 
 
 def test_the_same_seed_ratio_pairs_runs_by_seed():

@@ -731,16 +731,22 @@ def summarize_setting(results: list[dict], baseline: str, window: int, env_id: s
     return "\n".join(lines)
 
 
-def learning_by_step(results: list[dict], at_steps: Sequence[int], window: int = 10, env_id: str = "uambrl/Urban-v0") -> str:
+def learning_by_step(results: list[dict], at_steps: Sequence[int], window: int = 10, env_id: str = "uambrl/Urban-v0",
+                     cars: int = 2) -> str:
     """Per job: the training episodes used by each env step of ``at_steps`` and the trailing
     ``window``-episode progress there, and per bin between them the virtual transitions stored and
-    the share of them that end an episode (a virtual crash; files from before that record show "–").
-    Fewer episodes by a step means fewer crashes so far, which is where the episodes ratio is won."""
+    the share of them that end an episode (a virtual crash; files from before that record show "–"), and
+    how many of the bin's training episodes passed ``cars`` or more parked cars (scenario (a)'s second
+    car is where the agents stall). Fewer episodes by a step means fewer crashes so far, which is where
+    the episodes ratio is won."""
     bounds = [0, *at_steps]
     header = " | ".join(f"by {s:,}: episodes / progress" for s in at_steps)
-    bins = " | ".join(f"{a:,}-{b:,}: virtual / ending" for a, b in zip(bounds, bounds[1:]))
-    lines = [f"# {env_id}: episodes used and trailing {window}-episode progress by env step; virtual transitions per bin",
-             "", f"| job | {header} | {bins} |", "|---|" + "---|" * (2 * len(at_steps))]
+    bins = list(zip(bounds, bounds[1:]))
+    virtual = " | ".join(f"{a:,}-{b:,}: virtual / ending" for a, b in bins)
+    passed = " | ".join(f"{a:,}-{b:,}: past ≥ {cars} cars" for a, b in bins)
+    lines = [f"# {env_id}: episodes used and trailing {window}-episode progress by env step; virtual transitions "
+             f"and episodes past {cars} parked cars per bin",
+             "", f"| job | {header} | {virtual} | {passed} |", "|---|" + "---|" * (3 * len(at_steps))]
     for r in sorted((r for r in results if r["job"]["env_id"] == env_id), key=lambda r: (side_name(r), r["job"]["seed"])):
         cells = []
         for step in at_steps:
@@ -748,7 +754,7 @@ def learning_by_step(results: list[dict], at_steps: Sequence[int], window: int =
             recent = [e["progress"] for e in used[-window:]]
             cells.append(f"{len(used)} / {np.mean(recent):.2f}" if recent else "0 / –")
         injections = r.get("model", {}).get("injections", [])
-        for low, high in zip(bounds, bounds[1:]):
+        for low, high in bins:
             inside = [i for i in injections if low < i["step"] <= high]
             if not inside:
                 cells.append("–")
@@ -759,6 +765,9 @@ def learning_by_step(results: list[dict], at_steps: Sequence[int], window: int =
                 cells.append(f"{stored:,} / {share:.3f}")
             else:
                 cells.append("– / –")
+        for low, high in bins:
+            inside = [e for e in r["episodes"] if low < e["step"] <= high]
+            cells.append(f"{sum(e['cars_passed'] >= cars for e in inside)} of {len(inside)}")
         lines.append(f"| {side_name(r)} s{r['job']['seed']} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -791,9 +800,10 @@ def main(argv: list[str] | None = None) -> None:
     curves.add_argument("--env", default="uambrl/Urban-v0")
     curves.add_argument("--at-steps", type=int, nargs="+", default=[4000, 8000, 12000, 16000, 20000])
     curves.add_argument("--window", type=int, default=10)
+    curves.add_argument("--cars", type=int, default=2, help="count the episodes past this many parked cars")
     args = parser.parse_args(argv)
     if args.command == "curves":
-        print(learning_by_step(load_results(args.folder), args.at_steps, args.window, args.env))
+        print(learning_by_step(load_results(args.folder), args.at_steps, args.window, args.env, args.cars))
         return
     if args.command == "summarize":
         print(summarize(load_results(args.folder), args.baseline, args.window, args.env))
