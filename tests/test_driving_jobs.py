@@ -126,13 +126,16 @@ def test_the_training_env_follows_the_jobs_seed_not_the_process():
 def test_summarize_prints_the_ratio_table_from_files():
     slow = [0.1] * 30 + [0.5] * 10  # SAC: its last 10% of episodes (4) at 0.5
     fast = [0.1] * 5 + [0.5] * 35
-    table = summarize([fixture_result("sac", 1, slow), fixture_result("uambrl_sac", 1, fast)], window=1)
+    uambrl = fixture_result("uambrl_sac", 1, fast)
+    uambrl["evals"] = [{"step": 2000, "success_rate": 0.0}, {"step": 4000, "success_rate": 2 / 3}]
+    table = summarize([fixture_result("sac", 1, slow), uambrl], window=1)
     assert "progress 0.500" in table
     # SAC reaches 0.5 at episode 31, UA-MBRL at episode 6
     assert "| sac | 1 | 4000 | 40 | 31 (3100)" in table and "| uambrl_sac | 1 | 4000 | 40 | 6 (600)" in table
+    assert "| never | 0.00 0.67 | 1.00 |" in table and "| never | – | 1.00 |" in table  # evaluations by step (SAC has none)
     assert table.strip().endswith(f"median episodes ratio SAC/uambrl_sac: {31 / 6:.2f}")
     # one seed a side: the interval is the point; 1.05 x the level (0.525) is never reached
-    assert "| uambrl_sac | 1 | 5.17 | 5.17-5.17 | 1: 5.17 | 1.00 / 1.00 / 1.00 | 5.17 (1) | 5.17 / nan |" in table and "| 1.50 | 1.67 |" in table  # CPU per step vs SAC; 15 / (15 - 4 - 2)
+    assert "| uambrl_sac | 1 | 5.17 | 5.17-5.17 | 1: 5.17 | 1.00 / 1.00 / 1.00 | 5.17 (1) | 5.17 / nan | 5.17 |" in table and "| 1.50 | 1.67 |" in table  # CPU per step vs SAC; 15 / (15 - 4 - 2)
 
 
 def test_summarize_compares_only_at_matched_updates():

@@ -657,7 +657,8 @@ def summarize_setting(results: list[dict], baseline: str, window: int, env_id: s
     Level = the baseline's final level: the mean over its last 10% of training episodes (averaged
     over its seeds) of progress, training return (eq. 27) and success. Per seed: the episode (and
     env step) at which the trailing ``window``-episode mean first reaches it. Ratio = median
-    baseline episodes / median episodes of the side (> 1: the side is faster). CPU is compared twice: per
+    baseline episodes / median episodes of the side (> 1: the side is faster), and the same in env steps;
+    each run's deterministic evaluations (success rate, every ``eval_freq`` steps) are its row's curve. CPU is compared twice: per
     step against the baseline's runs, and against the run itself without its model (:func:`own_cpu_ratio`). The ``headline``
     side's ratio line (``median episodes ratio {label}/{headline}``) comes last.
     """
@@ -674,12 +675,13 @@ def summarize_setting(results: list[dict], baseline: str, window: int, env_id: s
              f"levels ({baseline}, mean of its last 10% of episodes over its seeds): "
              + ", ".join(f"{k} {v:.3f}" for k, v in levels.items()), "",
              "| side | seed | steps | episodes | progress: episodes (steps) | return: episodes | success: episodes "
-             "| first success (episode) | final eval success | CPU ms/step (SAC / fit / rollouts) |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             "| first success (episode) | deterministic eval success by step | final eval success | CPU ms/step (SAC / fit / rollouts) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     medians: dict[str, dict[str, float]] = {}
     episodes_per_seed: dict[str, dict[int, float]] = {}
     for side, runs in sorted(sides.items()):
         per_metric: dict[str, list[float]] = {name: [] for name in metrics}
+        steps_to_level: list[float] = []
         episodes_per_seed[side] = {}
         for r in sorted(runs, key=lambda r: r["job"]["seed"]):
             eps = r["episodes"]
@@ -687,6 +689,8 @@ def summarize_setting(results: list[dict], baseline: str, window: int, env_id: s
             for name, (k, _) in reached.items():
                 per_metric[name].append(k if k is not None else math.inf)
             episodes_per_seed[side][r["job"]["seed"]] = per_metric["progress"][-1]
+            steps_to_level.append(reached["progress"][1] or math.inf)
+            eval_curve = " ".join(f"{e['success_rate']:.2f}" for e in r.get("evals", [])) or "–"
             first_success = next((i + 1 for i, e in enumerate(eps) if e["success"]), None)
             final_clean = r["final"].get(f"{env_id}|clean", [])
             final_success = np.mean([d["success"] for d in final_clean]) if final_clean else math.nan
@@ -697,17 +701,18 @@ def summarize_setting(results: list[dict], baseline: str, window: int, env_id: s
             lines.append(
                 f"| {side} | {r['job']['seed']} | {steps} | {len(eps)} | {fmt(reached['progress'][0])} "
                 f"({fmt(reached['progress'][1])}) | {fmt(reached['return'][0])} | {fmt(reached['success'][0])} "
-                f"| {fmt(first_success)} | {final_success:.2f} | {1000 * cpu['train_total'] / steps:.1f} "
+                f"| {fmt(first_success)} | {eval_curve} | {final_success:.2f} | {1000 * cpu['train_total'] / steps:.1f} "
                 f"({ms('sac_updates'):.1f} / {ms('model_fits'):.1f} / {ms('rollouts'):.1f}) |")
         medians[side] = {name: float(np.median(v)) for name, v in per_metric.items()}
+        medians[side]["steps"] = float(np.median(steps_to_level))
         medians[side]["cpu"] = float(np.median([r["cpu_s"]["train_total"] / r["job"]["steps"] for r in runs]))
         medians[side]["cpu_own"] = float(np.median([own_cpu_ratio(r["cpu_s"]) for r in runs]))
     lines.append("")
     lines.append("| side | seeds | ratio progress | 95% interval (seed bootstrap) | per seed (vs the median) "
                  f"| seed bootstrap: median ≥ {PAPER_EPISODES_RATIO:.2f} / no seed below 1.0 / both "
-                 "| same-seed ratio, median (seeds) | at 0.95 / 1.05 × the level | ratio return | ratio success | CPU per step vs " + baseline
+                 "| same-seed ratio, median (seeds) | at 0.95 / 1.05 × the level | ratio env steps (progress) | ratio return | ratio success | CPU per step vs " + baseline
                  + " | CPU vs its own run without the model |")
-    lines.append("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    lines.append("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     base = medians[baseline]
     ratio = lambda a, b: (a / b) if math.isfinite(a) and math.isfinite(b) and b > 0 else math.nan  # noqa: E731
     # the ratio with the level scaled: how much the first-reach metric hangs on the exact level
@@ -722,7 +727,7 @@ def summarize_setting(results: list[dict], baseline: str, window: int, env_id: s
         lines.append(f"| {side} | {len(sides[side])} | {ratio(base['progress'], m['progress']):.2f} | {low:.2f}-{high:.2f} "
                      f"| {per_seed} | {' / '.join(f'{p:.2f}' for p in passes)} | {paired:.2f} ({pairs}) "
                      f"| {progress_ratio_at(side, 0.95):.2f} / {progress_ratio_at(side, 1.05):.2f} "
-                     f"| {ratio(base['return'], m['return']):.2f} | {ratio(base['success'], m['success']):.2f} "
+                     f"| {ratio(base['steps'], m['steps']):.2f} | {ratio(base['return'], m['return']):.2f} | {ratio(base['success'], m['success']):.2f} "
                      f"| {m['cpu'] / base['cpu']:.2f} | {m['cpu_own']:.2f} |")
     lines.append("")
     for side, m in sorted(medians.items(), key=lambda item: (item[0] == headline, item[0])):  # the headline last
