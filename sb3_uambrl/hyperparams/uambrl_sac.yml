@@ -57,7 +57,8 @@ uambrl/Urban-v0: &driving
   # with the calibrated sigma^2 (the library default and the previous driving default: 1.22 on the same
   # five seeds, 1.22 / 1.39 / 0.81 / 0.99 / 1.65) withheld virtual data while the early model's error was
   # large (k* 0-2 until ~750 steps after learning_starts). Same-seed ratios 1.11 and 1.12: the median's
-  # gain is seed 3's; neither reaches the paper's 1.43. Also measured with eq. (18) (README): the paper's
+  # gain is seed 3's; neither reaches the paper's 1.43. In env steps to that level the fixed horizon is
+  # level with SAC (0.99; eq. (18) 1.19): it crashes less on the way. Also measured with eq. (18) (README): the paper's
   # raw eq. (16) (`uncertainty: disagreement`) 1.32 over four seeds, omega: 5 1.15 over four,
   # `uncertainty: error_model` 1.05 over two; recent starts alone 0.83 on seeds 3-4.
   model_train_freq: 250
