@@ -83,6 +83,26 @@ def test_without_virtual_data_in_its_batches_the_agent_is_sac_draw_for_draw(env_
         assert th.equal(mine, theirs)
 
 
+def test_model_seed_redraws_the_model_and_nothing_of_sacs_own_draws():
+    """``model_seed`` seeds the model's streams apart from ``seed``: with ``real_ratio=1`` the policy stays SAC's
+    draw for draw whatever the model's seed, while the ensemble and D_M differ; by default it is ``seed``."""
+    kwargs = {"learning_starts": 40, "batch_size": 8, "buffer_size": 300, "seed": 3, "real_ratio": 1.0, "ensemble_size": 2,
+              "model_train_freq": 40, "rollout_freq": 10, "n_rollouts": 8, "rollout_horizon": 2, "model_buffer_size": 200,
+              "model_kwargs": {"hidden_sizes": [16]}, "policy_kwargs": {"net_arch": [32, 32]}}
+    default, same, other = (UAMBRLSAC("MlpPolicy", "Pendulum-v1", **kwargs, **extra).learn(100)
+                            for extra in ({}, {"model_seed": 3}, {"model_seed": 4}))
+    for agent in (same, other):
+        for mine, theirs in zip(agent.policy.state_dict().values(), default.policy.state_dict().values()):
+            assert th.equal(mine, theirs)
+    size = default.model_buffer.size()
+    assert same.model_buffer.size() == size and np.array_equal(same.model_buffer.rewards[:size], default.model_buffer.rewards[:size])
+    assert not np.array_equal(other.model_buffer.rewards[:size], default.model_buffer.rewards[:size])
+    assert not all(th.equal(a, b) for a, b in zip(other.ensemble.state_dict().values(), default.ensemble.state_dict().values()))
+    for bad in (-1, 1.5, True):
+        with pytest.raises(ValueError, match="model_seed"):
+            UAMBRLSAC("MlpPolicy", "Pendulum-v1", model_seed=bad)
+
+
 def test_mixing_honours_real_ratio():
     space = gym.spaces.Box(-1, 1, (1,))
     real, virtual = ReplayBuffer(100, space, space), ReplayBuffer(100, space, space)

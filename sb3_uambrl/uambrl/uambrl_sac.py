@@ -222,9 +222,9 @@ class UAMBRLSAC(SAC):
     :param tensorboard_log: the log location for tensorboard (if None, no logging)
     :param policy_kwargs: additional arguments to be passed to the policy on creation
     :param verbose: verbosity level: 0 none, 1 info, 2 debug
-    :param seed: seed of the pseudo random generators (and of the ensemble members and bootstraps). Refits
-        and rollouts draw from streams of their own derived from it, so SAC's draws (exploration noise,
-        batches) are those of ``SAC`` with the same seed until virtual data enters a batch (ours)
+    :param seed: seed of the pseudo random generators (and, unless ``model_seed`` is set, of the ensemble members
+        and bootstraps). Refits and rollouts draw from streams of their own derived from it, so SAC's draws
+        (exploration noise, batches) are those of ``SAC`` with the same seed until virtual data enters a batch (ours)
     :param device: device (cpu, cuda, ...) for the SAC networks and the ensemble
     :param _init_setup_model: whether or not to build the networks at the creation of the instance
     :param ensemble_size: number N of ensemble members (eq. 5; the paper uses 5); at least 2
@@ -321,6 +321,9 @@ class UAMBRLSAC(SAC):
     :param rollout_start_window: where rollouts start, which Table I line 8 says only "sampled from D_E":
         ``None`` (default) uniformly over D_E; an int N (ours) uniformly over its last N real transitions,
         so virtual data follows the states the current policy reaches (README "Where rollouts start")
+    :param model_seed: seed of the model's own streams (members, bootstraps, refit batches, rollout draws, the
+        mixing's splits); ``None`` (default): ``seed``. With ``seed`` fixed, another ``model_seed`` redraws only
+        what the model adds, SAC's first draws staying the same: the run-to-run noise of the model alone (ours)
     """
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {
@@ -393,6 +396,7 @@ class UAMBRLSAC(SAC):
         novelty_reward: str = "recompute",
         virtual_image: str = "predicted",
         rollout_start_window: int | None = None,
+        model_seed: int | None = None,
     ):
         validate_uambrl_arguments(
             ensemble_size, real_ratio, k_base, omega, k_max, rollout_horizon, uncertainty_threshold, uncertainty,
@@ -403,6 +407,8 @@ class UAMBRLSAC(SAC):
         _require(virtual_image in VIRTUAL_IMAGES, f"virtual_image must be one of {VIRTUAL_IMAGES}, got {virtual_image!r}")
         _require(rollout_start_window is None or (_is_int(rollout_start_window) and rollout_start_window >= 1),
                  f"rollout_start_window must be None (uniform over D_E) or an int >= 1, got {rollout_start_window!r}")
+        _require(model_seed is None or (_is_int(model_seed) and model_seed >= 0),
+                 f"model_seed must be None (the algorithm's seed) or an int >= 0, got {model_seed!r}")
         _require(model_warmup_gradient_steps is None or (_is_int(model_warmup_gradient_steps) and model_warmup_gradient_steps >= 1),
                  f"model_warmup_gradient_steps must be None or an int >= 1, got {model_warmup_gradient_steps!r}")
         error_settings = error_model_settings(error_model_kwargs)
@@ -489,7 +495,10 @@ class UAMBRLSAC(SAC):
         self.ego_motion_frames = None  # the env's rule, read in _setup_model (virtual_image="ego_motion")
         self._novelty_source: tuple[Any, VirtualNovelty | None] | None = None  # (env, its novelty), see virtual_novelty()
         # the ensemble's seed is drawn once and saved, so bootstraps and members are rebuilt identically on load
-        self._model_seed = int(seed) if seed is not None else int(np.random.randint(0, 2**31 - 1))
+        self.model_seed = model_seed
+        if model_seed is None:
+            model_seed = seed
+        self._model_seed = int(model_seed) if model_seed is not None else int(np.random.randint(0, 2**31 - 1))
         self._model_fitted = False
         self._steps_since_model_fit = 0
         self._steps_since_rollouts = 0
