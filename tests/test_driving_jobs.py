@@ -136,6 +136,9 @@ def test_summarize_prints_the_ratio_table_from_files():
     assert table.strip().endswith(f"median episodes ratio SAC/uambrl_sac: {31 / 6:.2f}")
     # one seed a side: the interval is the point; 1.05 x the level (0.525) is never reached
     assert "| uambrl_sac | 1 | 5.17 | 5.17-5.17 | 1: 5.17 | 1.00 / 1.00 / 1.00 | 5.17 (1) | 5.17 / nan | 5.17 |" in table and "| 1.50 | 1.67 |" in table  # CPU per step vs SAC; 15 / (15 - 4 - 2)
+    # with seed counts: one row per side and count; one observed seed a side gives the point at any n
+    counts = summarize([fixture_result("sac", 1, slow), uambrl], window=1, seed_counts=[3, 10])
+    assert "| uambrl_sac | 1 | 10 | 5.17-5.17 | 1.00 / 1.00 / 1.00 |" in counts and "| sac | 1 | 3 | 1.00-1.00 | 0.00 / 1.00 / 0.00 |" in counts
 
 
 def test_summarize_compares_only_at_matched_updates():
@@ -207,3 +210,18 @@ def test_how_often_resampled_seeds_meet_both_targets():
     assert both == no_seed_below  # with no slow seed drawn the median is 5: ratio 2
     # a seed that never reached the level fails both wherever it is drawn
     assert bootstrap_target_pass([10.0] * 3, [float("inf")] * 3) == (0.0, 0.0, 0.0)
+
+
+def test_more_seeds_make_the_per_seed_target_harder_and_the_median_surer():
+    """Drawing n seeds a side from the observed ones: "no seed below 1.0" holds with probability
+    (share of the side's seeds no slower than the baseline's median)^n, the median target grows surer."""
+    base, side = [10.0] * 3, [5.0, 5.0, 20.0]  # a third of the side's seeds slower than SAC
+    for n in (3, 6, 12):
+        median_met, no_seed_below, _ = bootstrap_target_pass(base, side, seeds=n, draws=20000)
+        assert no_seed_below == pytest.approx((2 / 3) ** n, abs=0.01)
+    assert bootstrap_target_pass(base, side, seeds=12)[0] > bootstrap_target_pass(base, side, seeds=3)[0]
+    low, high = bootstrap_ratio_interval([90.0, 100.0, 110.0], [40.0, 50.0, 60.0], seeds=30)
+    wide_low, wide_high = bootstrap_ratio_interval([90.0, 100.0, 110.0], [40.0, 50.0, 60.0])
+    assert wide_low < low < 2.0 < high < wide_high
+    with pytest.raises(ValueError, match="seeds"):
+        bootstrap_target_pass(base, side, seeds=0)

@@ -565,19 +565,23 @@ def update_setting(result: dict) -> str:
     return f"{result['job']['steps']} env steps, train_freq {train_freq}, gradient_steps {result.get('gradient_steps', 1)}"
 
 
-def _resampled_seeds(baseline_episodes: list[float], episodes: list[float], draws: int,
-                     seed: int) -> tuple[np.ndarray, np.ndarray]:
-    """``draws`` resamplings, with replacement, of each side's seeds: arrays (draws, seeds of that side)."""
+def _resampled_seeds(baseline_episodes: list[float], episodes: list[float], draws: int, seed: int,
+                     seeds: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """``draws`` resamplings, with replacement, of each side's seeds: arrays (draws, seeds of that side),
+    or (draws, ``seeds``) for both sides: a rerun with that many seeds a side drawn like the observed ones."""
+    if seeds is not None and seeds < 1:
+        raise ValueError(f"seeds must be a positive number of seeds per side, got {seeds}")
     rng = np.random.default_rng(seed)
     base, side = np.asarray(baseline_episodes, dtype=float), np.asarray(episodes, dtype=float)
-    return rng.choice(base, (draws, len(base))), rng.choice(side, (draws, len(side)))
+    return rng.choice(base, (draws, seeds or len(base))), rng.choice(side, (draws, seeds or len(side)))
 
 
 def bootstrap_ratio_interval(baseline_episodes: list[float], episodes: list[float], draws: int = 10000,
-                             seed: int = 0) -> tuple[float, float]:
+                             seed: int = 0, seeds: int | None = None) -> tuple[float, float]:
     """95% interval of the median episodes ratio when the seeds of both sides are resampled with
-    replacement (a seed that never reached the level counts as infinitely many episodes)."""
-    base_draws, side_draws = _resampled_seeds(baseline_episodes, episodes, draws, seed)
+    replacement (a seed that never reached the level counts as infinitely many episodes); ``seeds``
+    draws that many a side instead of as many as each has."""
+    base_draws, side_draws = _resampled_seeds(baseline_episodes, episodes, draws, seed, seeds)
     base_medians, side_medians = np.median(base_draws, axis=1), np.median(side_draws, axis=1)
     with np.errstate(invalid="ignore", divide="ignore"):
         ratios = np.where(np.isinf(side_medians), 0.0, base_medians / side_medians)  # never reached: ratio 0
@@ -586,13 +590,14 @@ def bootstrap_ratio_interval(baseline_episodes: list[float], episodes: list[floa
 
 
 def bootstrap_target_pass(baseline_episodes: list[float], episodes: list[float], target: float = PAPER_EPISODES_RATIO,
-                          draws: int = 10000, seed: int = 0) -> tuple[float, float, float]:
+                          draws: int = 10000, seed: int = 0, seeds: int | None = None) -> tuple[float, float, float]:
     """How often a rerun on seeds like these would meet issue 16's two targets: the fractions of
-    resamplings (both sides' seeds, with replacement, as :func:`bootstrap_ratio_interval`) whose median
-    episodes ratio is >= ``target``, in which no seed of the side needs more episodes than the resampled
-    baseline's median ("no seed below 1.0"), and in which both hold. SAC against itself shows what seed
-    noise alone allows: about half its seeds are below its own median."""
-    base_draws, side_draws = _resampled_seeds(baseline_episodes, episodes, draws, seed)
+    resamplings (both sides' seeds, with replacement, as :func:`bootstrap_ratio_interval`; ``seeds`` a
+    side if given) whose median episodes ratio is >= ``target``, in which no seed of the side needs more
+    episodes than the resampled baseline's median ("no seed below 1.0"), and in which both hold. SAC
+    against itself shows what seed noise alone allows: about half its seeds are below its own median,
+    so the second target's chance falls with every seed added."""
+    base_draws, side_draws = _resampled_seeds(baseline_episodes, episodes, draws, seed, seeds)
     base_medians, side_medians = np.median(base_draws, axis=1), np.median(side_draws, axis=1)
     median_met = np.isfinite(side_medians) & (base_medians >= target * side_medians)  # never reached: fails
     no_seed_below = np.all(np.isfinite(side_draws) & (side_draws <= base_medians[:, None]), axis=1)
@@ -614,13 +619,15 @@ def same_seed_ratio(baseline_episodes: dict[int, float], episodes: dict[int, flo
     return (float(np.median(ratios)) if ratios else math.nan), len(ratios)
 
 
-def summarize(results: list[dict], baseline: str = "sac", window: int = 10, env_id: str = "uambrl/Urban-v0") -> str:
+def summarize(results: list[dict], baseline: str = "sac", window: int = 10, env_id: str = "uambrl/Urban-v0",
+              seed_counts: Sequence[int] | None = None) -> str:
     """The learning-efficiency table (Fig. 5's metric) from result files alone, one per update setting.
 
     Sides (algorithm and tag) are compared only with the ``baseline`` algorithm's runs of the same
     budget, ``train_freq`` and ``gradient_steps`` (:func:`update_setting`; matched updates, DESIGN §5).
-    A setting with one baseline side is summarised by :func:`summarize_setting`; the setting of the
-    untagged baseline comes last, so the output ends with its ``median episodes ratio`` line.
+    A setting with one baseline side is summarised by :func:`summarize_setting` (by
+    :func:`seed_count_table` with ``seed_counts``); the setting of the untagged baseline comes last, so
+    the output ends with its ``median episodes ratio`` line.
     """
     results = [r for r in results if r["job"]["env_id"] == env_id]
     settings: dict[str, list[dict]] = {}
@@ -635,11 +642,40 @@ def summarize(results: list[dict], baseline: str = "sac", window: int = 10, env_
             notes += [f"{side}: {problem} at {setting}" for side in others]
             continue
         tag = baselines[0][len(baseline):]  # "" or "-<tag>": the UA-MBRL side of the same tag is the headline
-        blocks.append((tag == "", summarize_setting(runs, baselines[0], window, env_id, setting, baseline.upper(), "uambrl_sac" + tag)))
+        table = (seed_count_table(runs, baselines[0], window, env_id, setting, seed_counts) if seed_counts else
+                 summarize_setting(runs, baselines[0], window, env_id, setting, baseline.upper(), "uambrl_sac" + tag))
+        blocks.append((tag == "", table))
     if not blocks:
         return "\n".join(notes) if notes else f"no {baseline} results for {env_id}"
     blocks.sort(key=lambda block: block[0])  # the untagged baseline's setting last
     return "\n\n".join([*(["\n".join(notes)] if notes else []), *(text for _, text in blocks)])
+
+
+def seed_count_table(results: list[dict], baseline: str, window: int, env_id: str, setting: str,
+                     seed_counts: Sequence[int]) -> str:
+    """What a rerun with more seeds would show: per side and seed count n, drawing n seeds a side from
+    the observed ones (:func:`bootstrap_target_pass`), the 95% interval of the median episodes ratio and
+    how often it meets issue 16's targets. The interval narrows as 1/sqrt(n) while "no seed below 1.0"
+    needs every one of n draws to be no slower than SAC's median, so its chance falls with n. The draws
+    come from the observed seeds only (none slower than the slowest observed): with five seeds a side,
+    a guide to how many seeds a question needs, not a prediction."""
+    sides: dict[str, list[dict]] = {}
+    for r in results:
+        sides.setdefault(side_name(r), []).append(r)
+    level = final_level(sides[baseline], "progress")
+    episodes = {side: [episodes_to_level(r, "progress", level, window)[0] or math.inf for r in runs]
+                for side, runs in sides.items()}
+    lines = [f"# {env_id}, {setting}: median episodes ratio with n seeds a side drawn from the observed ones "
+             f"(progress level {level:.3f}, trailing {window} episodes)", "",
+             "| side | observed seeds | n | 95% interval | median ≥ "
+             f"{PAPER_EPISODES_RATIO:.2f} / no seed below 1.0 / both |", "|---|---|---|---|---|"]
+    for side in sorted(sides):
+        for n in seed_counts:
+            low, high = bootstrap_ratio_interval(episodes[baseline], episodes[side], seeds=n)
+            passes = bootstrap_target_pass(episodes[baseline], episodes[side], seeds=n)
+            lines.append(f"| {side} | {len(sides[side])} | {n} | {low:.2f}-{high:.2f} | "
+                         + " / ".join(f"{p:.2f}" for p in passes) + " |")
+    return "\n".join(lines)
 
 
 def own_cpu_ratio(cpu_s: dict[str, float]) -> float:
@@ -800,6 +836,8 @@ def main(argv: list[str] | None = None) -> None:
     summary.add_argument("--env", default="uambrl/Urban-v0")
     summary.add_argument("--baseline", default="sac")
     summary.add_argument("--window", type=int, default=10)
+    summary.add_argument("--seed-counts", type=int, nargs="+", default=None,
+                         help="instead of the table: the ratio's interval and targets met with n seeds a side")
     curves = sub.add_parser("curves", help="episodes used and progress by env step, virtual crashes per bin, per job")
     curves.add_argument("folder", nargs="?", default=str(RESULTS_DIR))
     curves.add_argument("--env", default="uambrl/Urban-v0")
@@ -811,7 +849,7 @@ def main(argv: list[str] | None = None) -> None:
         print(learning_by_step(load_results(args.folder), args.at_steps, args.window, args.env, args.cars))
         return
     if args.command == "summarize":
-        print(summarize(load_results(args.folder), args.baseline, args.window, args.env))
+        print(summarize(load_results(args.folder), args.baseline, args.window, args.env, args.seed_counts))
         return
     for seed in args.seeds:
         for algo in args.algo:
