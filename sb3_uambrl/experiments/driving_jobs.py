@@ -528,6 +528,14 @@ def side_name(result: dict) -> str:
     return job["algo"] + (f"-{job['tag']}" if job["tag"] else "")
 
 
+def runs_by_side(results: list[dict]) -> dict[str, list[dict]]:
+    """Result files grouped by :func:`side_name`, each side's runs in seed order."""
+    sides: dict[str, list[dict]] = {}
+    for r in sorted(results, key=lambda r: r["job"]["seed"]):
+        sides.setdefault(side_name(r), []).append(r)
+    return sides
+
+
 #: the efficiency metrics of the summary: name -> field of a training episode
 EFFICIENCY_METRICS = {"progress": "progress", "return": "shaped", "success": "success"}
 
@@ -659,9 +667,7 @@ def seed_count_table(results: list[dict], baseline: str, window: int, env_id: st
     needs every one of n draws to be no slower than SAC's median, so its chance falls with n. The draws
     come from the observed seeds only (none slower than the slowest observed): with five seeds a side,
     a guide to how many seeds a question needs, not a prediction."""
-    sides: dict[str, list[dict]] = {}
-    for r in results:
-        sides.setdefault(side_name(r), []).append(r)
+    sides = runs_by_side(results)
     level = final_level(sides[baseline], "progress")
     episodes = {side: [episodes_to_level(r, "progress", level, window)[0] or math.inf for r in runs]
                 for side, runs in sides.items()}
@@ -698,9 +704,7 @@ def summarize_setting(results: list[dict], baseline: str, window: int, env_id: s
     step against the baseline's runs, and against the run itself without its model (:func:`own_cpu_ratio`). The ``headline``
     side's ratio line (``median episodes ratio {label}/{headline}``) comes last.
     """
-    sides: dict[str, list[dict]] = {}
-    for r in results:
-        sides.setdefault(side_name(r), []).append(r)
+    sides = runs_by_side(results)
     metrics = EFFICIENCY_METRICS
     levels = {name: final_level(sides[baseline], key) for name, key in metrics.items()}
 
@@ -719,7 +723,7 @@ def summarize_setting(results: list[dict], baseline: str, window: int, env_id: s
         per_metric: dict[str, list[float]] = {name: [] for name in metrics}
         steps_to_level: list[float] = []
         episodes_per_seed[side] = {}
-        for r in sorted(runs, key=lambda r: r["job"]["seed"]):
+        for r in runs:
             eps = r["episodes"]
             reached = {name: reach(r, name) for name in metrics}
             for name, (k, _) in reached.items():
