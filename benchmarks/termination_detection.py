@@ -20,6 +20,20 @@ before the scored step, and, per contact class (off-road, vehicle, pedestrian), 
 that class flags at an off-road crash, at a collision and at no crash. ``--steps 0`` runs the random driver only.
 
     python benchmarks/termination_detection.py --steps 5100 --seed 1
+
+``--offline`` trains nothing: it scores the crash rules against the simulator's crash on transitions of a
+random driver and of trained agents (``--agents``: SB3 zips of ``SAC``/``UAMBRLSAC`` driving stochastically,
+as in training), per contact class (off-road, vehicle, pedestrian):
+
+* one-step transitions: ``semantic_crash`` on the real next frame and on the start frame moved by the real
+  next pose, and ``footprint_crash`` (:mod:`sb3_uambrl.envs.footprint_crash`) from the start frame and that pose;
+* open-loop rollouts of ``--horizon`` steps from the same start states with the same actions, the pose the
+  real one (frames moved by the real pose) or the learned one (``--model``: a ``UAMBRLSAC`` zip whose
+  ensemble predicts the pose, sampled as rollouts sample it): each rule's terminations, false ones included,
+  per virtual step, next to the simulator's.
+
+    python benchmarks/termination_detection.py --offline --random-steps 4000 --agent-steps 4000 \
+        --agents sac.zip uambrl_sac.zip --model uambrl_sac.zip --seed 1
 """
 
 from __future__ import annotations
@@ -27,6 +41,7 @@ from __future__ import annotations
 import argparse
 import json
 from pathlib import Path
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -34,9 +49,11 @@ import torch as th
 
 import sb3_uambrl  # noqa: F401  (registers the driving ids)
 from sb3_uambrl import UAMBRLSAC
+from sb3_uambrl.envs.footprint_crash import FootprintCrash
 from sb3_uambrl.envs.semantic_crash import CONTACT_CLASSES, semantic_crash
 from sb3_uambrl.experiments.driving_jobs import algorithm_kwargs, make_training_env
 from sb3_uambrl.uambrl.rollouts import sample_transition
+from stable_baselines3 import SAC
 
 
 def rates(flags: np.ndarray, terminal: np.ndarray) -> dict[str, float]:
@@ -89,6 +106,201 @@ def random_driver(steps: int, seed: int) -> dict[str, float]:
     return out
 
 
+# ---------------------------------------------------------------------------------- --offline
+def drive_transitions(env: gym.Env, act: Any, steps: int, seed: int) -> dict[str, Any]:
+    """``steps`` real transitions of the driver ``act(obs) -> action`` (episodes reset at their end): the
+    observations, actions, the crash and its class (``none``, ``off_road``, ``vehicle``, ``pedestrian``)
+    and where each episode starts."""
+    obs, _ = env.reset(seed=seed)
+    observations, actions, kinds, episode = [obs], [], [], []
+    index = 0
+    for _ in range(steps):
+        action = act(obs)
+        obs, _, terminated, truncated, info = env.step(action)
+        actions.append(np.asarray(action, dtype=np.float32))
+        kinds.append(crash_kind(env, info))
+        episode.append(index)
+        observations.append(obs)
+        if terminated or truncated:
+            obs, _ = env.reset()
+            observations[-1] = {"end": observations[-1], "reset": obs}  # the step's next state, then the new start
+            index += 1
+    return {"observations": observations, "actions": actions, "kinds": kinds, "episode": np.asarray(episode)}
+
+
+def crash_kind(env: gym.Env, info: dict) -> str:
+    """The simulator's crash of a step: which kind of contact ended it (``none`` if none)."""
+    if not info["crashed"]:
+        return "none"
+    if info["off_road"]:
+        return "off_road"
+    pedestrians = [v for v in env.unwrapped.road.vehicles if type(v).__name__ == "Pedestrian"]
+    return "pedestrian" if any(v.crashed for v in pedestrians) else "vehicle"
+
+
+def transition_pairs(record: dict[str, Any]) -> tuple[list[dict], list[dict]]:
+    """(state, next state) of every recorded step, across resets."""
+    observations = record["observations"]
+    before, after = [], []
+    for i in range(len(record["actions"])):
+        start, following = observations[i], observations[i + 1]
+        before.append(start["reset"] if "reset" in start else start)
+        after.append(following["end"] if "end" in following else following)
+    return before, after
+
+
+def class_rates(flags: dict[str, np.ndarray], kinds: np.ndarray) -> dict[str, dict[str, float]]:
+    """TPR, FPR (flags at steps without a crash) and precision of a rule against the simulator's crashes:
+    ``all`` for its verdict, then each kind of contact for the rule's flags of that kind."""
+    quiet = kinds == "none"
+
+    def rates(flag: np.ndarray, positive: np.ndarray) -> dict[str, float]:
+        hits = int((flag & positive).sum())
+        return {"tpr": hits / positive.sum() if positive.any() else float("nan"),
+                "fpr": float((flag & quiet).sum() / max(1, quiet.sum())),
+                "precision": hits / flag.sum() if flag.any() else float("nan"), "count": int(positive.sum())}
+
+    verdict = np.any(np.stack(list(flags.values())), axis=0)
+    return {"all": rates(verdict, ~quiet), **{kind: rates(flags[kind], kinds == kind) for kind in CONTACT_CLASSES}}
+
+
+def semantic_flags(frames: dict[str, th.Tensor]) -> dict[str, np.ndarray]:
+    return {kind: semantic_crash(None, None, frames, contact_classes=(kind,)).numpy() for kind in CONTACT_CLASSES}
+
+
+def one_step_scores(record: dict[str, Any], moved_rule: Any, footprint: FootprintCrash) -> dict[str, Any]:
+    """The rules on every recorded one-step transition."""
+    before, after = transition_pairs(record)
+    start, nexts = stacked(before), stacked(after)
+    kinds = np.asarray(record["kinds"])
+    moved = moved_rule(None, start, start, {"image": start["image"], "physical": nexts["physical"]}, 1)
+    footprint_flags = {kind: flag.numpy() for kind, flag in footprint.contacts(start, nexts, 1).items()}
+    return {"steps": len(kinds), "crashes": {kind: int((kinds == kind).sum()) for kind in CONTACT_CLASSES},
+            "semantic_crash_next_frame": class_rates(semantic_flags(nexts), kinds),
+            "semantic_crash_moved_frame": class_rates(semantic_flags(moved), kinds),
+            "footprint_crash": class_rates(footprint_flags, kinds)}
+
+
+def open_loop_starts(record: dict[str, Any], horizon: int) -> list[tuple[int, int]]:
+    """(start step, steps) of every open-loop run: up to ``horizon`` steps within one episode."""
+    episode, kinds = record["episode"], record["kinds"]
+    runs = []
+    for t in range(len(kinds)):
+        length = 0
+        while length < horizon and t + length < len(kinds) and episode[t + length] == episode[t]:
+            length += 1
+            if kinds[t + length - 1] != "none":
+                break
+        full = length == horizon or kinds[t + length - 1] != "none"
+        if full:
+            runs.append((t, length))
+    return runs
+
+
+@th.no_grad()
+def open_loop_scores(record: dict[str, Any], horizon: int, moved_rule: Any, footprint: FootprintCrash,
+                     model: UAMBRLSAC | None, max_runs: int, rng: np.random.Generator) -> dict[str, Any]:
+    """Each rule's terminations along open-loop runs from real start states with the real actions: the pose
+    the real one, or the learned one (``model``). A run ends at the rule's first flag (as a virtual rollout
+    does) or where the real run ends; a flag at a step without a simulator crash is a false termination."""
+    before, after = transition_pairs(record)
+    runs = open_loop_starts(record, horizon)
+    if len(runs) > max_runs:
+        runs = [runs[i] for i in np.sort(rng.choice(len(runs), max_runs, replace=False))]
+    kinds = np.asarray(record["kinds"])
+    starts = stacked([before[t] for t, _ in runs])
+    lengths = np.array([n for _, n in runs])
+    sim_end = np.array([kinds[t + n - 1] != "none" for t, n in runs])
+    poses = {"real": None} if model is None else {"real": None, "learned": model}
+    out: dict[str, Any] = {"runs": len(runs), "horizon": horizon, "simulator": {
+        "steps": int(lengths.sum()), "terminations": int(sim_end.sum()),
+        "rate_per_step": float(sim_end.sum() / max(1, lengths.sum()))}}
+    for pose, agent in poses.items():
+        flags = {"semantic_crash_moved_frame": np.zeros((len(runs), horizon), bool), "footprint_crash": np.zeros((len(runs), horizon), bool)}
+        current = starts
+        for j in range(1, horizon + 1):
+            active = lengths >= j
+            if agent is None:
+                nexts = stacked([after[t + j - 1] if n >= j else after[t + n - 1] for t, n in runs])
+                physical = nexts["physical"]
+            else:
+                actions = th.as_tensor(np.stack([record["actions"][t + min(j, n) - 1] for t, n in runs]))
+                prediction = agent.ensemble(current, actions)
+                predicted, _, _, _ = sample_transition(agent.ensemble, prediction, current, actions, agent.model_noise_std,
+                                                       agent._observation_bounds, frames=moved_rule, start=starts, steps=j)
+                physical = predicted["physical"].float()
+            moved = moved_rule(None, starts, current, {"image": current["image"], "physical": physical}, j)
+            flags["semantic_crash_moved_frame"][:, j - 1] = semantic_crash(None, None, moved).numpy() & active
+            flags["footprint_crash"][:, j - 1] = footprint(current, None, {"image": moved["image"], "physical": physical},
+                                                           start=starts, steps=j).numpy() & active
+            current = {"image": moved["image"], "physical": physical}
+        for rule, flag in flags.items():
+            first = np.where(flag.any(axis=1), flag.argmax(axis=1) + 1, horizon + 1)
+            ends = first <= lengths
+            steps = np.minimum(first, lengths)
+            false = ends & ~(sim_end & (first == lengths))
+            out[f"{pose}_{rule}"] = {"steps": int(steps.sum()), "terminations": int(ends.sum()),
+                                     "false_terminations": int(false.sum()),
+                                     "rate_per_step": float(ends.sum() / max(1, steps.sum())),
+                                     "false_rate_per_step": float(false.sum() / max(1, steps.sum())),
+                                     "tpr": float((ends & ~false).sum() / max(1, sim_end.sum()))}
+    return out
+
+
+def offline(args: argparse.Namespace) -> dict[str, Any]:
+    """The ``--offline`` measurement (module docstring)."""
+    env = gym.make("uambrl/Urban-v0")
+    moved_rule, footprint = env.unwrapped.ego_motion_frames(), env.unwrapped.footprint_crash()
+    model = UAMBRLSAC.load(args.model, device="cpu") if args.model else None
+    drivers: dict[str, Any] = {"random": random_steering(args.seed)}
+    for path in args.agents:
+        agent = (UAMBRLSAC if "uambrl" in Path(path).name else SAC).load(path, device="cpu")
+        drivers[Path(path).stem] = lambda obs, agent=agent: agent.predict(obs, deterministic=False)[0]
+    rng = np.random.default_rng(args.seed)
+    out: dict[str, Any] = {"seed": args.seed, "horizon": args.horizon, "model": args.model, "drivers": {}}
+    for name, act in drivers.items():
+        steps = args.random_steps if name == "random" else args.agent_steps
+        record = drive_transitions(env, act, steps, args.seed)
+        out["drivers"][name] = {"one_step": one_step_scores(record, moved_rule, footprint),
+                                "open_loop": open_loop_scores(record, args.horizon, moved_rule, footprint, model,
+                                                              args.max_runs, rng)}
+    print_offline(out)
+    return out
+
+
+def random_steering(seed: int) -> Any:
+    """A noisy random steering driver, AR(1) (the random driver of :func:`random_driver`)."""
+    rng, state = np.random.default_rng(seed), {"steering": 0.0}
+
+    def act(obs: Any) -> np.ndarray:
+        state["steering"] = float(np.clip(0.8 * state["steering"] + 0.5 * rng.normal(), -1.0, 1.0))
+        return np.array([state["steering"]], dtype=np.float32)
+
+    return act
+
+
+def print_offline(out: dict[str, Any]) -> None:
+    for name, scores in out["drivers"].items():
+        one = scores["one_step"]
+        print(f"\n{name}: {one['steps']} one-step transitions, crashes {one['crashes']}\n"
+              "| rule | TPR | FPR | precision | off-road TPR | vehicle TPR / precision | pedestrian TPR / precision |\n"
+              "|---|---|---|---|---|---|---|")
+        for rule in ("semantic_crash_next_frame", "semantic_crash_moved_frame", "footprint_crash"):
+            r = one[rule]
+            print(f"| {rule} | {r['all']['tpr']:.3f} | {r['all']['fpr']:.4f} | {r['all']['precision']:.3f} | "
+                  f"{r['off_road']['tpr']:.3f} | {r['vehicle']['tpr']:.3f} / {r['vehicle']['precision']:.3f} | "
+                  f"{r['pedestrian']['tpr']:.3f} / {r['pedestrian']['precision']:.3f} |")
+        loop = scores["open_loop"]
+        sim = loop["simulator"]
+        print(f"\n{name}: {loop['runs']} open-loop runs of up to {loop['horizon']} steps; the simulator ends "
+              f"{sim['rate_per_step']:.4f} of its steps\n| pose, rule | ends per virtual step | false ends per step | "
+              "x simulator's rate | crashes caught |\n|---|---|---|---|---|")
+        for key, r in loop.items():
+            if isinstance(r, dict) and "false_rate_per_step" in r:
+                ratio = r["rate_per_step"] / sim["rate_per_step"] if sim["rate_per_step"] else float("nan")
+                print(f"| {key} | {r['rate_per_step']:.4f} | {r['false_rate_per_step']:.4f} | {ratio:.2f} | {r['tpr']:.3f} |")
+
+
 @th.no_grad()
 def measure(model: UAMBRLSAC, negatives: int, rng: np.random.Generator) -> dict[str, float]:
     data, slots = model.real_transitions()
@@ -125,9 +337,19 @@ def main() -> None:
     parser.add_argument("--random-steps", type=int, default=4000)
     parser.add_argument("--params", type=json.loads, default={}, help="JSON overrides of the YAML entry")
     parser.add_argument("--tag", default="")
+    parser.add_argument("--offline", action="store_true", help="score the crash rules on recorded drives, no training")
+    parser.add_argument("--agents", nargs="*", default=[], help="--offline: SB3 zips of trained drivers")
+    parser.add_argument("--agent-steps", type=int, default=4000, help="--offline: steps recorded per trained driver")
+    parser.add_argument("--model", default=None, help="--offline: a UAMBRLSAC zip whose ensemble gives the learned pose")
+    parser.add_argument("--horizon", type=int, default=5, help="--offline: steps of the open-loop runs")
+    parser.add_argument("--max-runs", type=int, default=2000, help="--offline: open-loop runs scored per driver")
     parser.add_argument("--out", type=Path, default=Path("benchmarks/results"))
     args = parser.parse_args()
     th.set_num_threads(1)
+    if args.offline:
+        args.tag = args.tag or "offline"
+        write(offline(args), args)
+        return
 
     result = {"random_driver": random_driver(args.random_steps, args.seed)}
     driver = result["random_driver"]

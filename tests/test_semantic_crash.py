@@ -11,7 +11,6 @@ import torch as th
 from sb3_uambrl import UAMBRLSAC
 from sb3_uambrl.envs.semantic_crash import semantic_crash
 from sb3_uambrl.envs.semantic_view import GRAY
-from sb3_uambrl.experiments.driving_jobs import yaml_hyperparams
 
 PATH = "sb3_uambrl.envs.semantic_crash.semantic_crash"
 
@@ -95,8 +94,3 @@ def test_termination_fn_by_import_path_keeps_the_terminal_reward_head():
     assert loaded.termination_fn is semantic_crash
     with pytest.raises(ValueError, match="importable"):
         UAMBRLSAC("CnnPolicy", "uambrl/Urban-v0", termination_fn="sb3_uambrl.envs.no_such_function", ensemble_size=2)
-
-
-@pytest.mark.parametrize("algo", ["uambrl_sac", "mab_sac", "mve_sac"])
-def test_the_driving_yaml_ends_virtual_steps_at_a_semantic_crash(algo):
-    assert yaml_hyperparams(algo, "uambrl/Urban-v0")["termination_fn"] == PATH

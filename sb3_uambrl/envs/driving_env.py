@@ -35,6 +35,7 @@ from highway_env.envs.common.abstract import AbstractEnv
 from sb3_uambrl.envs.config_checks import validate_config
 from sb3_uambrl.envs.ego import EgoVehicle
 from sb3_uambrl.envs.ego_motion_frames import EgoMotionFrames
+from sb3_uambrl.envs.footprint_crash import FootprintCrash
 from sb3_uambrl.envs.objective import (
     ObjectiveTerms,
     ObjectiveWeights,
@@ -349,6 +350,15 @@ class UrbanDrivingEnv(AbstractEnv):
         n, scale = int(self.config["image_size"]), float(self.config["view_scale"])
         return EgoMotionFrames(scale, self._anchor(n, scale),
                                float(self.config["target_speed"]) / float(self.config["policy_frequency"]))
+
+    def footprint_crash(self) -> FootprintCrash:
+        """The virtual crash rule of this view and road (``UAMBRLSAC(termination_fn="footprint_crash")``):
+        the ego's box at a predicted pose against the start frame's road users and the road edges."""
+        n, scale = int(self.config["image_size"]), float(self.config["view_scale"])
+        g = self.geometry
+        return FootprintCrash(scale, self._anchor(n, scale),
+                              float(self.config["target_speed"]) / float(self.config["policy_frequency"]),
+                              EgoVehicle.LENGTH, EgoVehicle.WIDTH, g.lateral(g.y_left), g.lateral(g.y_right))
 
     def semantic_image(self) -> np.ndarray:
         """The (1, N, N) uint8 semantic view of eq. (28)."""

@@ -380,6 +380,7 @@ def run_job(
     device: str = "auto",
     progress_bar: bool = False,
     report: bool = False,
+    save_agent: str | os.PathLike | None = None,
 ) -> Path:
     """Train one job and write its result file; return the path. An existing file is kept as is.
 
@@ -398,6 +399,7 @@ def run_job(
     :param device: torch device
     :param progress_bar: show SB3's progress bar while training
     :param report: print one progress line per evaluation (the command line does)
+    :param save_agent: folder to save the trained agent in (``<job name>.zip``, SB3's ``save``), or None
     """
     if algo not in ALGORITHMS:
         raise ValueError(f"algo must be one of {sorted(ALGORITHMS)}, got {algo!r}")
@@ -444,6 +446,9 @@ def run_job(
     recorder = JobRecorder(env_id, eval_freq, eval_episodes, env_config, path.stem if report else "")
     model.learn(steps, callback=recorder, progress_bar=progress_bar)
     train_cpu = time.process_time() - started_cpu
+    if save_agent is not None:
+        Path(save_agent).mkdir(parents=True, exist_ok=True)
+        model.save(Path(save_agent) / f"{path.stem}.zip")
     final = final_evaluation(model, final_episodes)
     if isinstance(model, UAMBRLSAC) and isinstance(model.ensemble, ImageEnsembleModel):
         strips = rollout_strips(model, env_id)
@@ -835,6 +840,7 @@ def main(argv: list[str] | None = None) -> None:
     run.add_argument("--final-episodes", type=int, default=5)
     run.add_argument("--out", default=str(RESULTS_DIR))
     run.add_argument("--device", default="auto")
+    run.add_argument("--save-agent", default=None, help="folder to save each trained agent in (<job name>.zip)")
     summary = sub.add_parser("summarize", help="print the efficiency table from result files")
     summary.add_argument("folder", nargs="?", default=str(RESULTS_DIR))
     summary.add_argument("--env", default="uambrl/Urban-v0")
@@ -863,7 +869,8 @@ def main(argv: list[str] | None = None) -> None:
                 continue
             print(f"{name}: running", flush=True)
             path = run_job(algo, args.env, seed, args.steps, args.out, args.tag, args.params, args.env_config,
-                           args.shaping, args.eval_freq, args.eval_episodes, args.final_episodes, args.device, report=True)
+                           args.shaping, args.eval_freq, args.eval_episodes, args.final_episodes, args.device, report=True,
+                           save_agent=args.save_agent)
             print(f"{name}: wrote {path}", flush=True)
 
 

@@ -48,7 +48,7 @@ uambrl/Urban-v0: &driving
   virtual_image: ego_motion
   model_kwargs:
     image_head: false
-  termination_fn: sb3_uambrl.envs.semantic_crash.semantic_crash  # as uambrl_sac.yml
+  termination_fn: footprint_crash  # as uambrl_sac.yml
   # Fig. 5: MAB-SAC (1) with 5-step rollouts (2: -params rollout_horizon:10); 4 rollouts from the
   # current state every step (~20 image-model predictions per step)
   rollout_horizon: 5

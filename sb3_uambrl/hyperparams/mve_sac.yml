@@ -45,7 +45,7 @@ uambrl/Urban-v0: &driving
   virtual_image: ego_motion
   model_kwargs:
     image_head: false
-  termination_fn: sb3_uambrl.envs.semantic_crash.semantic_crash  # as uambrl_sac.yml
+  termination_fn: footprint_crash  # as uambrl_sac.yml
   # Fig. 5: MVE-SAC with a 10-step prediction: every SAC batch of 64 is expanded by 10 model steps
   # (640 predictions of all 5 members, each with its ego-motion frame)
   mve_horizon: 10

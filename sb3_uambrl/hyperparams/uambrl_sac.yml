@@ -66,10 +66,9 @@ uambrl/Urban-v0: &driving
   virtual_image: ego_motion
   model_kwargs:
     image_head: false
-  # a virtual step ends where the virtual frame shows the ego touching a car, pedestrian or off-road
-  # pixel (the scenarios' own crash rule, read from eq. (28)'s view; ours): the learned head gave crashes
-  # p = 0.07 against 0.04 elsewhere, so virtual cars drove through parked ones (README)
-  termination_fn: sb3_uambrl.envs.semantic_crash.semantic_crash
+  # a virtual step ends where the ego's box at its predicted pose touches a road user of the rollout's
+  # start frame or a road edge (the env's footprint_crash(); ours, docs/driving_efficiency.md)
+  termination_fn: footprint_crash
   n_rollouts: 64
   rollout_freq: 25
   model_buffer_size: 50000

@@ -12,6 +12,7 @@ non-finite prediction, which is dropped.
 from __future__ import annotations
 
 from collections.abc import Callable
+from functools import partial
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, NamedTuple
 
@@ -25,7 +26,9 @@ from sb3_uambrl.uambrl.truncation import adaptive_horizon, step_error_horizon
 if TYPE_CHECKING:
     from sb3_uambrl.models.error_model import ErrorModel
 
-TerminationFn = Callable[[th.Tensor, th.Tensor, th.Tensor], th.Tensor]
+#: ``(obs, action, next_obs) -> (B,) bool``; one whose ``reads_rollout_start`` is True is also given the
+#: rollout's real start states and the steps since them (``start=``, ``steps=``, :func:`sample_transition`)
+TerminationFn = Callable[..., th.Tensor]
 #: a reward term the model does not predict, computed from the virtual next state (the NGU novelty, eq. 26)
 RewardTermFn = Callable[[Any], th.Tensor]
 
@@ -234,6 +237,8 @@ def sample_transition(
     :return: next observations (clipped to the bounds), rewards, terminal flags and which rows are finite
     """
     start = observations if start is None else start
+    if getattr(termination_fn, "reads_rollout_start", False):
+        termination_fn = partial(termination_fn, start=start, steps=steps)
     rule = None if frames is None else (lambda decoded: frames(model, start, observations, decoded, steps))
     rule_first = rule is not None and frames.termination_reads_them  # else the termination reads the decoder's frame
     step = sample_step(model, prediction, observations, actions, noise_std, observation_bounds, termination_fn, rule if rule_first else None)
@@ -282,6 +287,7 @@ def generate_rollouts(
     start_horizons = np.zeros(n_rollouts, dtype=np.int64)
     start_sigma2 = np.zeros(n_rollouts)
     horizons = th.zeros(n_rollouts, dtype=th.long, device=device)
+    reads_start = getattr(termination_fn, "reads_rollout_start", False)
 
     for step in range(truncation.max_steps):
         n_active = len(rows)
@@ -301,7 +307,7 @@ def generate_rollouts(
 
         next_observations, rewards, dones, finite = sample_transition(
             model, prediction, observations, actions, noise_std, observation_bounds, termination_fn, reward_term,
-            frames, select_rows(start_observations, rows) if frames is not None else None, step + 1,
+            frames, select_rows(start_observations, rows) if frames is not None or reads_start else None, step + 1,
         )
         finite &= th.isfinite(sigma2)
         n_nonfinite += int((alive & ~finite).sum())

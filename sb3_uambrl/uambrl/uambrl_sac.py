@@ -153,13 +153,24 @@ def _check_novelty_reward(novelty_reward: str) -> None:
     )
 
 
-def resolve_termination_fn(termination_fn: TerminationFn | str | None) -> TerminationFn | None:
-    """A ``termination_fn`` given as an import path (``"package.module.function"``) -> the function."""
+def resolve_termination_fn(termination_fn: TerminationFn | str | None, env: Any = None) -> TerminationFn | None:
+    """A ``termination_fn`` given as a string -> the function: an import path (``"package.module.function"``),
+    or the name of an env method that builds the env's own rule (``"footprint_crash"``, the driving envs'),
+    read from the first env of ``env`` (a loaded agent without an env keeps its saved rule)."""
     if termination_fn is None or callable(termination_fn):
         return termination_fn
-    module_name, _, name = str(termination_fn).replace(":", ".").rpartition(".")
+    name = str(termination_fn)
+    if "." not in name and ":" not in name:
+        _require(env is not None, f"termination_fn {name!r} names an env method: it needs an env to read the rule from")
+        try:
+            function = env.env_method(name, indices=0)[0]
+        except AttributeError as error:
+            raise ValueError(f"termination_fn {name!r} is neither an import path nor a method of the env ({error})") from error
+        _require(callable(function), f"the env's {name}() returned {function!r}, not a termination function")
+        return function
+    module_name, _, attribute = name.replace(":", ".").rpartition(".")
     try:
-        function = getattr(importlib.import_module(module_name), name)
+        function = getattr(importlib.import_module(module_name), attribute)
     except (ImportError, AttributeError, ValueError) as error:
         raise ValueError(f"termination_fn {termination_fn!r} is not an importable function ({error})") from error
     _require(callable(function), f"termination_fn {termination_fn!r} is not callable")
@@ -472,7 +483,7 @@ class UAMBRLSAC(SAC):
         self.model_max_gradient_steps = model_max_gradient_steps
         self.model_warmup_gradient_steps = model_warmup_gradient_steps
         self.model_noise_std = model_noise_std
-        self.termination_fn = resolve_termination_fn(termination_fn)
+        self.termination_fn = resolve_termination_fn(termination_fn, self.env)
         self.rollout_horizon = rollout_horizon
         self.k_base = k_base
         self.omega = omega
@@ -541,7 +552,7 @@ class UAMBRLSAC(SAC):
 
     def _setup_model(self) -> None:
         # load() sets saved and keyword attributes after __init__: checked and resolved here too
-        self.termination_fn = resolve_termination_fn(self.termination_fn)
+        self.termination_fn = resolve_termination_fn(self.termination_fn, self.env)
         _check_novelty_reward(self.novelty_reward)
         self._novelty_source = None
         self.virtual_novelty()  # a SubprocVecEnv with an NGU wrapper is refused here

@@ -1,0 +1,115 @@
+"""A virtual crash from geometry: the ego's footprint at its predicted pose against the start frame (ours).
+
+The scenarios end an episode when the ego's box touches another road user or a road edge
+(:class:`~sb3_uambrl.envs.driving_env.DrivingEnv`). A virtual step knows the rollout's real start frame
+(eq. (28)'s view, where every obstacle is visible because the ego is not yet touching it) and the
+predicted ego pose ``[yaw, lateral position]`` after ``steps`` steps, at the PI controller's speed
+(eq. (30)). :class:`FootprintCrash` places the ego's rectangle at that pose in the start frame's pixel
+coordinates and tests it, exactly (separating axes), against every vehicle and pedestrian pixel taken as
+a square of the pixel's size: a pixel is painted where its centre lies inside an object, so the square
+is the object's extent to within half a pixel either way. The road edges are straight lines of the
+scenario, so leaving the road is tested on the footprint's corners in the road frame, as the env does.
+
+Reading the newest frame instead (:func:`~sb3_uambrl.envs.semantic_crash.semantic_crash`) cannot see a
+contact: the ego is painted over whatever it overlaps, so a gap under one pixel and an overlap look the
+same. Moving road users are where the start frame shows them (a few steps of a pedestrian's walk).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import torch as th
+
+from sb3_uambrl.envs.semantic_view import GRAY
+
+#: the kinds of contact that end an episode, as :meth:`FootprintCrash.contacts` names them
+CONTACT_CLASSES = ("off_road", "vehicle", "pedestrian")
+_OBSTACLE_GRAYS = {"vehicle": GRAY["vehicle"], "pedestrian": GRAY["pedestrian"]}
+
+
+@dataclass(frozen=True)
+class FootprintCrash:
+    """``termination_fn`` of the driving scenarios (``termination_fn="footprint_crash"``, the env's
+    :meth:`~sb3_uambrl.envs.driving_env.DrivingEnv.footprint_crash`).
+
+    :param scale: pixels per metre of the semantic view (``view_scale``)
+    :param anchor: ``(column, row)`` pixel of the ego's centre
+    :param forward_step: metres the ego advances along the road per env step
+    :param ego_length: the ego's length [m]
+    :param ego_width: the ego's width [m]
+    :param road_left: lateral position of the left road edge (road frame, left positive) [m]
+    :param road_right: lateral position of the right road edge [m]
+    :param image_key: the frame's key in the Dict observation
+    :param physical_key: the physical state's key; its newest ``physical_size`` entries are
+        ``[yaw, lateral position, ...]``
+    :param physical_size: entries of one physical state (a frame stack concatenates them)
+    """
+
+    scale: float
+    anchor: tuple[float, float]
+    forward_step: float
+    ego_length: float
+    ego_width: float
+    road_left: float
+    road_right: float
+    image_key: str = "image"
+    physical_key: str = "physical"
+    physical_size: int = 3
+
+    #: rollouts pass the rollout's real start states and the steps since them (``start=``, ``steps=``)
+    reads_rollout_start = True
+
+    def __call__(self, observations: Any, actions: Any, next_observations: Any, start: Any = None, steps: int = 1) -> th.Tensor:
+        """``(B,)`` bool: the ego at ``next_observations``' pose touches a road user or a road edge.
+
+        :param observations: current states; the start frame when ``start`` is None (one step)
+        :param actions: actions (unused; the ``termination_fn`` signature)
+        :param next_observations: (predicted) next states, whose physical state sets the pose
+        :param start: the rollout's real start states, ``steps`` steps before ``next_observations``
+        :param steps: env steps from ``start`` to ``next_observations``
+        """
+        contacts = self.contacts(observations if start is None else start, next_observations, steps)
+        return contacts["off_road"] | contacts["vehicle"] | contacts["pedestrian"]
+
+    def _pose(self, observations: Any, n: int) -> tuple[th.Tensor, th.Tensor]:
+        physical = observations[self.physical_key].reshape(n, -1)[:, -self.physical_size:].float()
+        return physical[:, 0], physical[:, 1]
+
+    def contacts(self, start: Any, next_observations: Any, steps: int) -> dict[str, th.Tensor]:
+        """Per kind of contact (:data:`CONTACT_CLASSES`), ``(B,)`` bool."""
+        frames = start[self.image_key][:, -1].float()  # (B, H, W), the newest start frame
+        n, height, width = frames.shape
+        yaw0, lateral0 = self._pose(start, n)
+        yaw1, lateral1 = self._pose(next_observations, n)
+        half_length, half_width = 0.5 * self.ego_length, 0.5 * self.ego_width
+        # leaving the road: the footprint's corners in the road frame, as the env tests its box
+        reach = half_length * th.sin(yaw1).abs() + half_width * th.cos(yaw1).abs()
+        off_road = (lateral1 + reach >= self.road_left) | (lateral1 - reach <= self.road_right)
+        # the ego's centre and axes at the new pose, in the start frame's pixels (column, row)
+        forward, lateral = steps * self.forward_step, lateral1 - lateral0
+        c0, s0 = th.cos(yaw0), th.sin(yaw0)
+        centre_col = self.anchor[0] + self.scale * (forward * s0 - lateral * c0)
+        centre_row = self.anchor[1] - self.scale * (forward * c0 + lateral * s0)
+        turn = yaw1 - yaw0
+        ahead = th.stack([-th.sin(turn), -th.cos(turn)], dim=-1)  # (B, 2): the ego's forward axis in pixels
+        right = th.stack([th.cos(turn), -th.sin(turn)], dim=-1)
+        a, b, h = self.scale * half_length, self.scale * half_width, 0.5  # half extents in pixels
+        cols = th.arange(width, dtype=th.float32, device=frames.device).view(1, 1, width)
+        rows = th.arange(height, dtype=th.float32, device=frames.device).view(1, height, 1)
+        d_col = cols - centre_col.view(n, 1, 1)
+        d_row = rows - centre_row.view(n, 1, 1)
+
+        def axis(vector: th.Tensor, i: int) -> th.Tensor:
+            return vector[:, i].view(n, 1, 1)
+
+        # separating axes of a rotated rectangle and an axis-aligned square: the two image axes, the ego's two
+        overlap = ((d_col.abs() <= h + a * axis(ahead, 0).abs() + b * axis(right, 0).abs())
+                   & (d_row.abs() <= h + a * axis(ahead, 1).abs() + b * axis(right, 1).abs())
+                   & ((d_col * axis(ahead, 0) + d_row * axis(ahead, 1)).abs() <= a + h * (axis(ahead, 0).abs() + axis(ahead, 1).abs()))
+                   & ((d_col * axis(right, 0) + d_row * axis(right, 1)).abs() <= b + h * (axis(right, 0).abs() + axis(right, 1).abs())))
+        out = {"off_road": off_road}
+        for name, gray in _OBSTACLE_GRAYS.items():
+            out[name] = (overlap & ((frames - gray).abs() < 16)).flatten(1).any(dim=1)
+        return out

@@ -1,0 +1,125 @@
+"""The virtual crash rule of the driving YAMLs: the ego's footprint at its predicted pose against the start
+frame (sb3_uambrl/envs/footprint_crash.py)."""
+
+import dataclasses
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch as th
+
+import sb3_uambrl  # noqa: F401
+from sb3_uambrl import UAMBRLSAC
+from sb3_uambrl.envs.footprint_crash import FootprintCrash
+from sb3_uambrl.envs.semantic_crash import semantic_crash
+from sb3_uambrl.envs.semantic_view import GRAY
+from sb3_uambrl.experiments.driving_jobs import algorithm_kwargs, make_training_env, yaml_hyperparams
+from sb3_uambrl.uambrl.rollouts import generate_rollouts
+
+# the scenarios' view: 2.5 px/m, ego centre at column 31.5, row 53.5; 1 px forward per step; 5 m x 2 m ego
+RULE = gym.make("uambrl/Urban-v0").unwrapped.footprint_crash()
+
+
+def frame_with(cars: list[tuple[slice, slice]], ego: bool = True) -> th.Tensor:
+    """A (1, 1, 64, 64) road frame with vehicle pixels at ``(rows, cols)`` blocks and the ego at its place."""
+    frame = np.full((64, 64), GRAY["road"], dtype=np.uint8)
+    for rows, cols in cars:
+        frame[rows, cols] = GRAY["vehicle"]
+    if ego:  # pixel centres inside the 12.5 x 5 px box around (31.5, 53.5)
+        frame[48:60, 29:35] = GRAY["ego"]
+    return th.as_tensor(frame)[None, None]
+
+
+def state(frame: th.Tensor, yaw: float = 0.0, lateral: float = 0.0) -> dict[str, th.Tensor]:
+    return {"image": frame, "physical": th.tensor([[yaw, lateral, 0.0]])}
+
+
+def crashes(frame: th.Tensor, yaw: float = 0.0, lateral: float = 0.0, steps: int = 1) -> bool:
+    start = state(frame)
+    return bool(RULE(start, None, state(frame, yaw, lateral), start=start, steps=steps)[0])
+
+
+def test_the_env_gives_its_geometry():
+    assert RULE == FootprintCrash(2.5, (31.5, 53.5), 0.4, 5.0, 2.0, 4.0, -4.0)
+
+
+def test_a_car_beside_the_ego_under_a_pixel_away_is_no_crash_where_pixel_adjacency_sees_one():
+    beside = frame_with([(slice(48, 60), slice(35, 38))])  # the column next to the ego's: a 0.5 px gap to its box
+    assert not crashes(beside)
+    assert semantic_crash(None, None, beside)[0]  # the frame rule reads the adjacent pixel as a contact
+
+
+def test_a_car_one_pixel_clear_ahead_is_no_crash_and_an_overlap_is():
+    # after one step the ego's front edge is at row 53.5 - 6.25 - 1 = 46.25
+    assert not crashes(frame_with([(slice(30, 45), slice(29, 35))]))  # its nearest row, 44, ends at 44.5: 1.75 px clear
+    assert crashes(frame_with([(slice(30, 47), slice(29, 35))]))  # its row 46 covers 45.5-46.5: overlap
+    assert not crashes(frame_with([(slice(30, 46), slice(29, 35))]), steps=0)  # standing still it is clear
+    assert not crashes(frame_with([(slice(30, 45), slice(29, 35))]), steps=2)  # front edge at 45.25
+    assert crashes(frame_with([(slice(30, 45), slice(29, 35))]), steps=3)  # at 44.25: on the car
+
+
+def test_a_lane_change_heading_swings_the_front_corner_into_a_car():
+    beside_front = frame_with([(slice(44, 50), slice(25, 28))])  # front-left, 1.5 px left of the straight box
+    assert not crashes(beside_front)
+    assert crashes(beside_front, yaw=0.3)  # turned 0.3 rad left: the front-left corner reaches (27.3, 47.3)
+    assert not crashes(beside_front, yaw=-0.3)  # turned right it swings away
+
+
+def test_the_road_edges_follow_the_box_corners():
+    road = frame_with([])
+    assert not crashes(road, lateral=2.9)  # left edge at 4.0 m, half width 1.0 m
+    assert crashes(road, lateral=3.1)
+    assert crashes(road, yaw=0.3, lateral=2.9)  # turned, the corners reach 1.69 m sideways
+    assert crashes(road, lateral=-3.1) and not crashes(road, lateral=-2.9)
+
+
+def test_it_agrees_with_the_simulator_on_a_random_drive():
+    env = gym.make("uambrl/Urban-v0")
+    rng = np.random.default_rng(0)
+    obs, _ = env.reset(seed=0)
+    agree = crashes_seen = 0
+    for _ in range(400):
+        next_obs, _, terminated, truncated, info = env.step(np.array([np.clip(rng.normal(), -1, 1)], np.float32))
+        start = {key: th.as_tensor(value)[None] for key, value in obs.items()}
+        following = {key: th.as_tensor(value)[None] for key, value in next_obs.items()}
+        agree += bool(RULE(start, None, following)[0]) == info["crashed"]
+        crashes_seen += info["crashed"]
+        obs = env.reset()[0] if terminated or truncated else next_obs
+    assert crashes_seen >= 3 and agree >= 398
+
+
+def test_a_termination_fn_named_by_an_env_method_is_read_from_the_env_and_saved(tmp_path):
+    model = UAMBRLSAC("CnnPolicy", "uambrl/Urban-v0", termination_fn="footprint_crash", ensemble_size=2, buffer_size=100,
+                      learning_starts=10, batch_size=8, virtual_image="ego_motion", model_kwargs={"image_head": False})
+    assert model.termination_fn == RULE
+    path = tmp_path / "agent.zip"
+    model.save(path)
+    assert UAMBRLSAC.load(path).termination_fn == RULE  # no env: the saved rule
+    assert UAMBRLSAC.load(path, env=model.env, termination_fn="footprint_crash").termination_fn == RULE  # rl-zoo3's -i
+    with pytest.raises(ValueError, match="method of the env"):
+        UAMBRLSAC("CnnPolicy", "uambrl/Urban-v0", termination_fn="no_such_rule", ensemble_size=2)
+
+
+@pytest.mark.parametrize("algo", ["uambrl_sac", "mab_sac", "mve_sac"])
+def test_the_driving_yamls_name_the_footprint_rule(algo):
+    assert yaml_hyperparams(algo, "uambrl/Urban-v0")["termination_fn"] == "footprint_crash"
+
+
+def test_virtual_rollouts_of_the_driving_yaml_stay_finite_and_end_where_the_rule_says():
+    kwargs, wrappers = algorithm_kwargs("uambrl_sac", "uambrl/Urban-v0", 0, {"learning_starts": 100, "batch_size": 16,
+                                                                             "model_max_gradient_steps": 5})
+    env = make_training_env("uambrl/Urban-v0", wrappers, None, None, 0)
+    model = UAMBRLSAC(env=env, **kwargs)
+    model.learn(150)
+    starts = model.replay_buffer.sample(64).observations
+    assert model.termination_fn == RULE and model._truncation.max_steps == 5
+    rollouts = generate_rollouts(model.ensemble, starts, model._rollout_action, model._truncation, model.model_noise_std,
+                                 model._observation_bounds, model.termination_fn, frames=model.virtual_frames)
+    assert rollouts.lengths.sum() > 64
+    assert th.isfinite(rollouts.next_observations["physical"]).all() and th.isfinite(rollouts.rewards).all()
+    # one-step rollouts start at the stored observations: their ends are the rule's verdict on each row
+    one_step = dataclasses.replace(model._truncation, horizon=1)
+    rollouts = generate_rollouts(model.ensemble, starts, model._rollout_action, one_step, model.model_noise_std,
+                                 model._observation_bounds, model.termination_fn, frames=model.virtual_frames)
+    verdict = RULE(rollouts.observations, None, rollouts.next_observations)
+    assert th.equal(rollouts.dones.bool(), verdict)
