@@ -17,26 +17,27 @@ from typing import Any
 
 import optuna
 
+from sb3_uambrl.uambrl.arguments import migrate_arguments
+
 #: rollouts started per env step (``n_rollouts / rollout_freq``; MBPO uses 400)
 ROLLOUTS_PER_STEP = [1, 4, 10, 40]
 #: env steps between rollout injections
 ROLLOUT_FREQ = [1, 10, 50]
 #: env steps between ensemble refits (Table I line 3; MBPO: 250)
 MODEL_TRAIN_FREQ = [100, 250, 500, 1000]
-#: maximum epochs over D_E per refit
-MODEL_EPOCHS = [1, 5, 20]
 
 
 def convert_uambrl_sac_params(sampled_params: dict[str, Any]) -> dict[str, Any]:
     """Turn the flat optuna parameters of :func:`sample_uambrl_sac_params` into UAMBRLSAC arguments.
 
     ``rollouts_per_step`` becomes ``n_rollouts = max(1, round(rollouts_per_step * rollout_freq))``;
-    the other parameters are constructor arguments already.
+    the other parameters are constructor arguments already (a 0.1 study's ``model_epochs`` moves into
+    ``model_fit_kwargs``, :func:`~sb3_uambrl.uambrl.arguments.migrate_arguments`).
 
     :param sampled_params: ``trial.params`` of a UA-MBRL trial
     :return: keyword arguments of :class:`~sb3_uambrl.UAMBRLSAC`
     """
-    hyperparams = dict(sampled_params)
+    hyperparams = migrate_arguments(sampled_params)
     rollouts_per_step = hyperparams.pop("rollouts_per_step", None)
     if rollouts_per_step is not None:
         hyperparams["n_rollouts"] = max(1, int(round(float(rollouts_per_step) * int(hyperparams["rollout_freq"]))))
@@ -49,9 +50,9 @@ def sample_uambrl_sac_params(
     """Sample UA-MBRL's own hyperparameters (rl-zoo3's sampler signature).
 
     Searched: ``k_base`` and ``omega`` of eq. (18), ``real_ratio`` (share of D_E in a SAC batch),
-    rollouts per env step and ``rollout_freq`` (hence ``n_rollouts``), and the model training cadence
-    (``model_train_freq``, ``model_epochs``). Everything else, the policy and its ``policy_kwargs``
-    included, comes from the YAML entry.
+    rollouts per env step and ``rollout_freq`` (hence ``n_rollouts``), and the refit cadence
+    (``model_train_freq``). Everything else, the policy, its ``policy_kwargs`` and the grouped dicts
+    (``model_fit_kwargs``, which rl-zoo3 would replace whole) included, comes from the YAML entry.
 
     :param trial: the optuna trial
     :param n_actions: action dimension (unused; part of rl-zoo3's signature)
@@ -66,7 +67,6 @@ def sample_uambrl_sac_params(
         "rollouts_per_step": trial.suggest_categorical("rollouts_per_step", ROLLOUTS_PER_STEP),
         "rollout_freq": trial.suggest_categorical("rollout_freq", ROLLOUT_FREQ),
         "model_train_freq": trial.suggest_categorical("model_train_freq", MODEL_TRAIN_FREQ),
-        "model_epochs": trial.suggest_categorical("model_epochs", MODEL_EPOCHS),
     }
     hyperparams = convert_uambrl_sac_params(params)
     trial.set_user_attr("n_rollouts", hyperparams["n_rollouts"])  # shown with the trial in optuna's tools

@@ -33,15 +33,14 @@ QUICK_SETTINGS = dict(
     tau=0.005,  # Table III
     buffer_size=50_000,
     learning_starts=500,
-    model_learning_rate=5e-4,  # Table III
-    model_batch_size=128,  # Table III
-    model_max_gradient_steps=20,  # the YAML's 50, smaller for a smoke run
+    # Table III's model learning rate and batch; 20 gradient steps per refit (the YAML's 50), for a smoke run
+    model_fit_kwargs={"learning_rate": 5e-4, "batch_size": 128, "max_gradient_steps": 20},
     n_rollouts=32,
     rollout_freq=20,
     model_buffer_size=20_000,
 )
 #: taken from the env's entry of hyperparams/uambrl_sac.yml, so the smoke run trains the model the YAML ships
-#: (on the driving envs: no decoder, ego-motion virtual frames, refits every 250 steps, the semantic crash rule,
+#: (on the driving envs: no decoder, ego-motion virtual frames, refits every 250 steps, the footprint crash rule,
 #: 5-step rollouts from the last 1,000 real states)
 YAML_MODEL_KEYS = ("virtual_image", "model_kwargs", "model_train_freq", "termination_fn", "rollout_horizon", "rollout_start_window")
 

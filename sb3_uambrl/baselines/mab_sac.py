@@ -18,7 +18,7 @@ The same on SAC, with this package's machinery (ensemble, fits, normalisers, rol
 - The imaginary buffer is D_M; rollouts are UA-MBRL's with a fixed horizon ``rollout_horizon`` = D
   (Fig. 5: 5 and 10) and no uncertainty cut; they start from the current real state (``n_rollouts``
   = B copies of it) every ``rollout_freq`` steps. Real and imagined batches are kept apart, as in
-  Algorithm 1: ``real_ratio`` and ``mixing`` are not used.
+  Algorithm 1: ``real_ratio`` and ``virtual_data_kwargs["mixing"]`` are not used.
 - The critic has ``n_heads`` = K Q-networks (SB3's ``n_critics``). Masks are drawn once per slot
   of D_E (kept across saves like the ensemble's bootstraps); imagined rows get fresh masks per batch.
 - SAC forced two choices. Its target takes the minimum over critics against overestimation; with K
@@ -43,7 +43,8 @@ import torch as th
 from stable_baselines3.common.utils import obs_as_tensor, polyak_update
 
 from sb3_uambrl.models.ensemble_training import select_rows
-from sb3_uambrl.uambrl.uambrl_sac import UAMBRLSAC, _is_finite_number, _is_int, _require
+from sb3_uambrl.uambrl.arguments import is_finite_number as _is_finite_number, is_int as _is_int
+from sb3_uambrl.uambrl.uambrl_sac import UAMBRLSAC, _require
 
 
 #: a per-episode mean head variance below this (Q units squared) is float round-off of equal heads: zero
@@ -54,7 +55,7 @@ class MABSAC(UAMBRLSAC):
     """Model-assisted bootstrapped SAC (Kalweit & Boedecker, 2017), the paper's MAB-SAC baseline (Fig. 5).
 
     Takes every argument of :class:`~sb3_uambrl.UAMBRLSAC` (ensemble, fits, D_M); the rollout horizon
-    is fixed (``rollout_horizon`` = D, Fig. 5's "(1)" is 5, "(2)" is 10), ``real_ratio``/``mixing``
+    is fixed (``rollout_horizon`` = D, Fig. 5's "(1)" is 5, "(2)" is 10), ``real_ratio``/``virtual_data_kwargs["mixing"]``
     are unused (real and imagined batches are separate), and:
 
     :param n_heads: K, the bootstrapped critic's heads (SB3's ``n_critics``; at least 2)

@@ -26,7 +26,7 @@ How it is built, and the choices SAC and this package forced:
   (later terms are zero) or at a non-finite prediction (the last finite state is the bootstrap).
 - alpha inside the reward sums is SAC's current coefficient, detached.
 - An imagined reward is the model's plus, with an NGU wrapper in the env, the wrapper's current novelty
-  of the imagined state (``novelty_reward="recompute"``, :mod:`sb3_uambrl.uambrl.virtual_novelty`).
+  of the imagined state (``virtual_data_kwargs={"novelty_reward": "recompute"}``, :mod:`sb3_uambrl.uambrl.virtual_novelty`).
 """
 
 from __future__ import annotations

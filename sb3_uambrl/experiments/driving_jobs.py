@@ -71,6 +71,7 @@ from sb3_uambrl.models.ensemble_training import select_rows
 from sb3_uambrl.models.image_ensemble import ImageEnsembleModel
 from sb3_uambrl.uambrl.model_buffer import to_numpy
 from sb3_uambrl.uambrl import UAMBRLSAC
+from sb3_uambrl.uambrl.arguments import GROUP_DEFAULTS, migrate_arguments
 from sb3_uambrl.experiments.exact_model import ExactModelUAMBRLSAC
 from sb3_uambrl.uambrl.calibration import calibrate
 from sb3_uambrl.wrappers import make_shaped_env
@@ -137,12 +138,23 @@ def make_training_env(env_id: str, wrappers: list, env_config: dict | None, shap
 
 
 def algorithm_kwargs(algo: str, env_id: str, seed: int, overrides: dict | None) -> tuple[dict, list]:
-    """Constructor arguments from the YAML entry (policy resolved, no zoo-only keys) and its wrappers."""
+    """Constructor arguments from the YAML entry (policy resolved, no zoo-only keys) and its wrappers.
+
+    ``overrides`` replace the entry's keys, except the grouped dicts (``model_fit_kwargs``, ``uncertainty_kwargs``,
+    ``virtual_data_kwargs``), whose keys replace the entry's one by one. 0.1's argument names (a result file's
+    recorded settings) are moved to their 0.2 homes (:func:`~sb3_uambrl.uambrl.arguments.migrate_arguments`), a
+    ``model_seed`` into the entry's ``model_kwargs``, so every recorded job runs again as it ran."""
     params = {**yaml_hyperparams(algo, env_id), **ALGORITHM_DEFAULTS.get(algo, {})}
     wrappers = params.pop("env_wrapper", [])
     for key in ("n_timesteps", "normalize", "frame_stack", "callback", "env_kwargs", "vec_env_wrapper"):
         params.pop(key, None)
-    params.update(overrides or {})
+    overrides = dict(overrides or {})
+    model_seed = overrides.pop("model_seed", None)
+    for key, value in migrate_arguments(overrides).items():
+        grouped = key in GROUP_DEFAULTS and isinstance(params.get(key), dict) and isinstance(value, dict)
+        params[key] = {**params[key], **value} if grouped else value
+    if model_seed is not None:
+        params["model_kwargs"] = {**(params.get("model_kwargs") or {}), "seed": model_seed}
     policy = params.pop("policy")
     if "." in policy:
         policy = _resolve(policy)

@@ -83,7 +83,7 @@ PAPER = {
 }
 
 SMOKE_SAC = {"learning_starts": 60, "buffer_size": 400, "batch_size": 16}
-SMOKE_MODEL = {**SMOKE_SAC, "model_train_freq": 60, "model_max_gradient_steps": 2, "model_batch_size": 16,
+SMOKE_MODEL = {**SMOKE_SAC, "model_train_freq": 60, "model_fit_kwargs": {"max_gradient_steps": 2, "batch_size": 16},
                "n_rollouts": 8, "rollout_freq": 20, "model_buffer_size": 200, "ensemble_size": 2}
 
 

@@ -32,7 +32,7 @@ Hopper-v5:
 uambrl/Urban-v0: &driving
   n_timesteps: !!float 2e5  # ~500 episodes (Table III: N_epoch = 500) of up to 600 steps
   policy: CnnPolicy
-  learning_rate: !!float 3e-4  # measured: Table III's 1e-4 stalled (docs/cli.md)
+  learning_rate: !!float 3e-4  # Table III's 1e-4 stalled on scenario (a) (docs/cli.md)
   ent_coef: 0.005  # Table III's fixed alpha
   batch_size: 64
   gamma: 0.97
@@ -43,31 +43,18 @@ uambrl/Urban-v0: &driving
     - sb3_uambrl.wrappers.make_shaped_env:
         gamma: 0.97
   ensemble_size: 5
-  model_learning_rate: !!float 5e-4
-  model_batch_size: 128
-  # The model (ours, measured in README "UA-MBRL vs SAC on scenario (a)"): the ensemble predicts the
-  # physical state, reward and termination, and a virtual frame is the rollout's start frame seen from
-  # the predicted pose (`virtual_image: ego_motion`, no decoder: `image_head: false`); refits every 250
-  # env steps (at most 50 batched gradient steps each) follow the first policy's actions out of the
-  # collapse after learning_starts. Table I's decoder: `-conf paper`.
-  # Rollouts (ours, since 2026-12-22): 5 steps each (`rollout_horizon: 5`, Fig. 10's fixed-horizon
-  # ablation), started from the last 1000 real states (`rollout_start_window: 1000`; Table I line 8 draws
-  # from all of D_E). On scenario (a) this reached SAC's final progress level in 1.32x fewer episodes
-  # (median of five seeds: 1.36 / 1.16 / 2.19 / 0.99 / 1.32) at 1.51x SAC's CPU per step, where eq. (18)
-  # with the calibrated sigma^2 (the library default and the previous driving default: 1.22 on the same
-  # five seeds, 1.22 / 1.39 / 0.81 / 0.99 / 1.65) withheld virtual data while the early model's error was
-  # large (k* 0-2 until ~750 steps after learning_starts). Same-seed ratios 1.11 and 1.12: the median's
-  # gain is seed 3's; neither reaches the paper's 1.43. In env steps to that level the fixed horizon is
-  # level with SAC (0.99; eq. (18) 1.19): it crashes less on the way. Also measured with eq. (18) (README): the paper's
-  # raw eq. (16) (`uncertainty: disagreement`) 1.32 over four seeds, omega: 5 1.15 over four,
-  # `uncertainty: error_model` 1.05 over two; recent starts alone 0.83 on seeds 3-4.
+  model_fit_kwargs:  # Table III: model learning rate 5e-4, batch 128; at most 50 gradient steps per refit
+    learning_rate: !!float 5e-4
+    batch_size: 128
+    max_gradient_steps: 50
+  # Ours (docs/driving_efficiency.md): the ensemble predicts the physical state, reward and termination;
+  # a virtual frame is the rollout's start frame seen from the predicted pose, so no decoder is needed;
+  # a virtual step ends where the ego's box at its predicted pose touches a road user or a road edge;
+  # rollouts run 5 steps (Fig. 10's fixed horizon) from the last 1000 real states. Table I: -conf paper.
   model_train_freq: 250
-  model_max_gradient_steps: 50
   virtual_image: ego_motion
   model_kwargs:
     image_head: false
-  # a virtual step ends where the ego's box at its predicted pose touches a road user of the rollout's
-  # start frame or a road edge (the env's footprint_crash(); ours, docs/driving_efficiency.md)
   termination_fn: footprint_crash
   n_rollouts: 64
   rollout_freq: 25

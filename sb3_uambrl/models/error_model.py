@@ -44,7 +44,7 @@ from sb3_uambrl.models.uncertainty import bounded_log_variance
 LOG_FLOOR = 1e-10
 #: floor on each feature's std (features: pixels in [0, 1], actions in [-1, 1], log σ², the vector parts)
 FEATURE_MIN_STD = 1e-2
-#: ``error_model_kwargs`` of :class:`~sb3_uambrl.UAMBRLSAC`: the network, and how each refit trains it
+#: ``uncertainty_kwargs['error_model']`` of :class:`~sb3_uambrl.UAMBRLSAC`: the network, and how each refit trains it
 ERROR_MODEL_DEFAULTS: dict[str, Any] = {"hidden_sizes": (64, 64), "pooled_size": 16, "gradient_steps": 500,
                                         "batch_size": 256, "learning_rate": 1e-3, "max_rows": 2048, "horizon": 1}
 
@@ -54,15 +54,15 @@ def error_model_settings(kwargs: dict[str, Any] | None) -> dict[str, Any]:
     kwargs = dict(kwargs or {})
     unknown = sorted(set(kwargs) - set(ERROR_MODEL_DEFAULTS))
     if unknown:
-        raise ValueError(f"unknown error_model_kwargs {unknown}; known: {sorted(ERROR_MODEL_DEFAULTS)}")
+        raise ValueError(f"unknown uncertainty_kwargs['error_model'] keys {unknown}; known: {sorted(ERROR_MODEL_DEFAULTS)}")
     settings = {**ERROR_MODEL_DEFAULTS, **kwargs}
     for name in ("gradient_steps", "batch_size", "max_rows", "horizon"):
         value = settings[name]
         if not (isinstance(value, (int, np.integer)) and not isinstance(value, bool) and value >= 1):
-            raise ValueError(f"error_model_kwargs[{name!r}] must be an int >= 1, got {value!r}")
+            raise ValueError(f"uncertainty_kwargs['error_model'][{name!r}] must be an int >= 1, got {value!r}")
     rate = settings["learning_rate"]
     if not (isinstance(rate, (int, float)) and np.isfinite(rate) and rate > 0):
-        raise ValueError(f"error_model_kwargs['learning_rate'] must be a number > 0, got {rate!r}")
+        raise ValueError(f"uncertainty_kwargs['error_model']['learning_rate'] must be a number > 0, got {rate!r}")
     settings["hidden_sizes"] = tuple(settings["hidden_sizes"])
     return settings
 

@@ -64,7 +64,7 @@ class VectorEnsembleModel(nn.Module):
         ``variance_hidden_sizes``, trained by the Gaussian negative log-likelihood of the member's
         *detached* residual. The means are then fitted by eq. (4) exactly as without it (the same
         weights, bit for bit), and :meth:`uncertainty` uses the learned variances in place of the
-        fixed one. Rollouts still sample with the fixed ``model_noise_std`` (eqs. 2-3)
+        fixed one. Rollouts still sample with the fixed ``uncertainty_kwargs["noise_std"]`` (eqs. 2-3)
     :param variance_hidden_sizes: hidden widths of the variance network (``learn_variance``)
     :param variance_rows: which residuals fit a member's variance (``learn_variance``; ours):
         ``"in_bag"``, those of its own training batches; ``"out_of_bag"``, those of rows its bootstrap

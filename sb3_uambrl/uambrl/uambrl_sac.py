@@ -30,97 +30,31 @@ from stable_baselines3.sac.policies import SACPolicy
 
 from sb3_uambrl.models.ensemble_training import TransitionData, draw_bootstrap_counts, fit_ensemble, select_rows
 from sb3_uambrl.models.error_model import ErrorModel, error_model_settings, out_of_bag_targets
+from sb3_uambrl.uambrl.arguments import (
+    RENAMED,
+    check_model_fit,
+    check_top_level,
+    check_uncertainty,
+    check_virtual_data,
+    group_settings,
+    refuse_renamed,
+)
 from sb3_uambrl.models.image_ensemble import ImageEnsembleModel
 from sb3_uambrl.models.vector_ensemble import VectorEnsembleModel
 from sb3_uambrl.uambrl.calibration import Calibration, calibrate
-from sb3_uambrl.uambrl.mixed_sampler import MIXING_RULES, MixedSampler
+from sb3_uambrl.uambrl.mixed_sampler import MixedSampler
 from sb3_uambrl.uambrl.multistep_error import MultistepError, multistep_error, out_of_bag_run_targets, real_runs, step_calibration
 from sb3_uambrl.uambrl.model_buffer import DictModelReplayBuffer, ModelReplayBuffer, to_numpy
 from sb3_uambrl.uambrl.policies import PaperCnnPolicy
 from sb3_uambrl.uambrl.rollouts import FrameRule, HeldFrames, TerminationFn, Truncation, finite_rows, generate_rollouts
-from sb3_uambrl.uambrl.virtual_novelty import NOVELTY_REWARD_MODES, VirtualNovelty, record_novelty, rewards_without_novelty
+from sb3_uambrl.uambrl.virtual_novelty import VirtualNovelty, record_novelty, rewards_without_novelty
 
 SelfUAMBRLSAC = TypeVar("SelfUAMBRLSAC", bound="UAMBRLSAC")
-#: sigma^2 of eqs. (17-18): calibrated to the holdout error (default), the paper's raw disagreement, or
-#: an explicit error model's prediction, calibrated the same way (sb3_uambrl/models/error_model.py)
-UNCERTAINTY_MODES = ("calibrated", "disagreement", "error_model")
-#: what a virtual observation's image keys hold: the decoder's frame (Table I) or the start frame (ours)
-VIRTUAL_IMAGES = ("predicted", "held", "ego_motion")
 
 
 def _require(condition: bool, message: str) -> None:
     if not condition:
         raise ValueError(message)
-
-
-def _is_int(value: Any) -> bool:
-    return isinstance(value, (int, np.integer)) and not isinstance(value, bool)
-
-
-def _is_finite_number(value: Any) -> bool:
-    return isinstance(value, (int, float, np.number)) and not isinstance(value, bool) and math.isfinite(value)
-
-
-def validate_uambrl_arguments(
-    ensemble_size: int,
-    real_ratio: float,
-    k_base: float,
-    omega: float,
-    k_max: int,
-    rollout_horizon: str | int,
-    uncertainty_threshold: float | None,
-    uncertainty: str,
-    model_learning_rate: float,
-    model_batch_size: int,
-    model_train_freq: int,
-    model_epochs: int,
-    model_holdout_ratio: float,
-    model_patience: int,
-    model_max_gradient_steps: int | str | None,
-    model_noise_std: float,
-    rollout_freq: int,
-    n_rollouts: int,
-    model_buffer_size: int,
-) -> None:
-    """Raise a ``ValueError`` naming the first unusable UA-MBRL argument."""
-    _require(_is_int(ensemble_size) and ensemble_size >= 2, f"ensemble_size must be an int >= 2 (eq. 16 needs a variance), got {ensemble_size!r}")
-    _require(_is_finite_number(real_ratio) and 0.0 <= real_ratio <= 1.0, f"real_ratio must be in [0, 1], got {real_ratio!r}")
-    for name, value in (("k_base", k_base), ("omega", omega)):
-        _require(_is_finite_number(value) and value >= 0, f"{name} must be a finite number >= 0 (eq. 18), got {value!r}")
-    _require(_is_int(k_max) and k_max >= 1, f"k_max must be an int >= 1 (eq. 18), got {k_max!r}")
-    _require(
-        rollout_horizon == "adaptive" or (_is_int(rollout_horizon) and rollout_horizon >= 1),
-        f"rollout_horizon must be 'adaptive' or an int >= 1 (use SAC for no rollouts), got {rollout_horizon!r}",
-    )
-    _require(
-        uncertainty_threshold is None or (isinstance(uncertainty_threshold, (int, float)) and uncertainty_threshold >= 0),
-        f"uncertainty_threshold must be None or a number >= 0, got {uncertainty_threshold!r}",
-    )
-    _require(
-        uncertainty in UNCERTAINTY_MODES,
-        f"uncertainty must be one of {UNCERTAINTY_MODES} ('calibrated': scaled to the holdout error; "
-        f"'disagreement': the paper's raw eq. (16); 'error_model': a learned error predictor, calibrated), got {uncertainty!r}",
-    )
-    _require(_is_finite_number(model_learning_rate) and model_learning_rate > 0, f"model_learning_rate must be > 0, got {model_learning_rate!r}")
-    for name, value in (
-        ("model_batch_size", model_batch_size),
-        ("model_train_freq", model_train_freq),
-        ("model_epochs", model_epochs),
-        ("model_patience", model_patience),
-        ("rollout_freq", rollout_freq),
-        ("n_rollouts", n_rollouts),
-        ("model_buffer_size", model_buffer_size),
-    ):
-        _require(_is_int(value) and value >= 1, f"{name} must be an int >= 1, got {value!r}")
-    _require(
-        model_max_gradient_steps in (None, "auto") or (_is_int(model_max_gradient_steps) and model_max_gradient_steps >= 1),
-        f"model_max_gradient_steps must be 'auto', None or an int >= 1, got {model_max_gradient_steps!r}",
-    )
-    _require(
-        _is_finite_number(model_holdout_ratio) and 0.0 <= model_holdout_ratio < 1.0,
-        f"model_holdout_ratio must be in [0, 1), got {model_holdout_ratio!r}",
-    )
-    _require(_is_finite_number(model_noise_std) and model_noise_std >= 0, f"model_noise_std must be a finite number >= 0, got {model_noise_std!r}")
 
 
 def _require_ensemble_in_zip(path: str | pathlib.Path | io.BufferedIOBase) -> None:
@@ -143,14 +77,6 @@ def _require_ensemble_in_zip(path: str | pathlib.Path | io.BufferedIOBase) -> No
             "model = UAMBRLSAC(type(sac.policy), env, policy_kwargs=sac.policy_kwargs); "
             "model.policy.load_state_dict(sac.policy.state_dict())"
         )
-
-
-def _check_novelty_reward(novelty_reward: str) -> None:
-    _require(
-        novelty_reward in NOVELTY_REWARD_MODES,
-        f"novelty_reward must be one of {NOVELTY_REWARD_MODES} ('recompute': the NGU term of virtual states from "
-        f"the live wrapper; 'model': predicted with the reward), got {novelty_reward!r}",
-    )
 
 
 def resolve_termination_fn(termination_fn: TerminationFn | str | None, env: Any = None) -> TerminationFn | None:
@@ -239,102 +165,73 @@ class UAMBRLSAC(SAC):
     :param device: device (cpu, cuda, ...) for the SAC networks and the ensemble
     :param _init_setup_model: whether or not to build the networks at the creation of the instance
     :param ensemble_size: number N of ensemble members (eq. 5; the paper uses 5); at least 2
-    :param model_class: ensemble model class; by default chosen from the observation space (vector
+    :param model_class: ensemble model class (Sec. III); by default chosen from the observation space (vector
         observations: :class:`~sb3_uambrl.models.VectorEnsembleModel`; images and Dicts:
         :class:`~sb3_uambrl.models.image_ensemble.ImageEnsembleModel`, Fig. 2, which also gets
         ``frame_stack`` from a ``VecFrameStack`` around the env, kept in the attribute ``frame_stack``).
         Called as ``model_class(observation_space, action_space, ensemble_size=..., seed=..., **model_kwargs)``
-    :param model_kwargs: keyword arguments of ``model_class`` (e.g. ``hidden_sizes``; ``learn_variance=True``
-        learns the members' variances sigma_n^2 of eq. (16) per input instead of fixing them, and
-        ``variance_rows="out_of_bag"`` fits them on the rows each member's bootstrap left out; README
-        "Learned member variances")
-    :param model_learning_rate: Adam learning rate of the ensemble (Table III: 5e-4)
-    :param model_batch_size: mini-batch size per member when fitting the ensemble (Table III: 128)
-    :param model_train_freq: refit the ensemble on D_E every this many env steps (Table I line 3); frequent
-        warm-started refits keep the early model, which otherwise misleads SAC, close to the data (README)
-    :param model_epochs: at most this many epochs over D_E per refit (eq. 4), within
-        ``model_max_gradient_steps``; while D_E is small a refit trains the warm-started ensemble to
-        convergence (holdout early stopping), later the step cap makes refits incremental
-    :param model_holdout_ratio: fraction of D_E (fixed slots) kept out of training to stop refits early;
-        0 disables early stopping
-    :param model_patience: stop a refit after this many epochs without holdout improvement
-    :param model_max_gradient_steps: cap on the gradient steps of one refit; with ``model_train_freq`` it
-        sets the model's update-to-data ratio. ``"auto"`` gives the ensemble as many steps as SAC makes
-        updates between two refits (``model_train_freq`` x SAC updates per real transition, from
-        ``gradient_steps`` and ``train_freq``), so the model's share of the cost stays below SAC's own
-        at any update ratio (README); an int fixes the cap, None removes it
-    :param model_warmup_gradient_steps: the cap of the first refit only (ours; None: the same as the
-        others). A model refitted once on the random-action steps with a small cap starts almost no
-        rollout (Urban-v0 after 50 steps: calibrated sigma^2 0.45-2.26, k* ~ 0.05); 400 steps there give
-        k* ~ 1.4 at the first policy's states (docs/driving_efficiency.md, "Where the episodes are lost")
-    :param model_noise_std: fixed std of the members' Gaussian outputs (eqs. 2-3), in units of the real
-        data's std; virtual transitions are sampled with it and it is the aleatoric term of eq. (16)
-    :param termination_fn: ``(obs, action, next_obs) -> bool tensor`` marking terminal virtual states, or its
-        import path (``"package.module.function"``, for YAML files; the driving entries name
-        :func:`~sb3_uambrl.envs.semantic_crash.semantic_crash`); None learns a termination head on D_E's
+    :param model_kwargs: keyword arguments of ``model_class`` (e.g. ``hidden_sizes``, ``image_head``; the
+        advanced options page lists the research ones). ``"seed"`` seeds the model's own streams (members,
+        bootstraps, refit batches, rollout draws, the mixing's splits; default ``seed``): with ``seed`` fixed,
+        another model seed redraws only what the model adds (ours)
+    :param model_train_freq: refit the ensemble on D_E every this many env steps (Table I line 3)
+    :param model_fit_kwargs: how each refit trains the ensemble (eq. 4), defaults in
+        :data:`~sb3_uambrl.uambrl.arguments.MODEL_FIT_DEFAULTS`: ``learning_rate`` (Adam; Table III: 5e-4),
+        ``batch_size`` (per member; Table III: 128), at most ``epochs`` over D_E within ``max_gradient_steps``,
+        ``holdout_ratio`` (fixed slots of D_E kept out to stop early; 0 disables it), ``patience`` (epochs
+        without holdout improvement), ``max_gradient_steps`` (the cap of one refit: ``"auto"`` gives the
+        ensemble as many steps as SAC makes updates between two refits, an int fixes it, None removes it),
+        ``warmup_gradient_steps`` (the cap of the first refit only; None: the same)
+    :param termination_fn: ``(obs, action, next_obs) -> bool tensor`` marking terminal virtual states; one whose
+        ``reads_rollout_start`` is True also gets the rollout's real start states and the steps since them. Or a
+        string: an import path (``"package.module.function"``), or the name of an env method that builds the
+        env's rule (the driving YAMLs' ``"footprint_crash"``,
+        :class:`~sb3_uambrl.envs.footprint_crash.FootprintCrash`). None learns a termination head on D_E's
         terminal flags (time-limit truncations excluded). The image model learns the head either way: its
         second output is the reward of a terminal step, used where ``termination_fn`` ends one
-    :param rollout_horizon: ``"adaptive"`` for eq. (18), or a fixed number of steps (Fig. 10's ablation,
-        no uncertainty cut unless ``uncertainty_threshold`` is given)
+    :param uncertainty: sigma^2 of eqs. (16-18): ``"calibrated"`` (default) scales eq. (16)'s disagreement by
+        holdout error / holdout disagreement at every refit (:mod:`sb3_uambrl.uambrl.calibration`);
+        ``"disagreement"`` is the paper's raw eq. (16); ``"error_model"`` (ours) predicts the ensemble's error
+        from the state, the action and eq. (16) with an MLP trained on out-of-bag errors at every refit,
+        calibrated the same way (:mod:`sb3_uambrl.models.error_model`)
+    :param uncertainty_kwargs: the rest of the horizon rule, defaults in
+        :data:`~sb3_uambrl.uambrl.arguments.UNCERTAINTY_DEFAULTS`: ``noise_std``, the members' fixed output std
+        (eqs. 2-3) in units of the data's std, with which virtual transitions are sampled and which is the
+        aleatoric term of eq. (16); ``k_max``, the clip of eq. (18)'s k* to [0, k_max]; ``threshold``, a running
+        rollout stops before the first step whose sigma^2 exceeds it (the conclusion; None: (k_base - 0.5) /
+        omega, above which eq. (18) starts no rollout); ``error_model``, the error model's settings with
+        ``uncertainty="error_model"`` (:data:`~sb3_uambrl.models.error_model.ERROR_MODEL_DEFAULTS`; its
+        ``horizon`` K > 1 sets k* from K predicted open-loop step errors instead of eq. (18)'s line)
     :param k_base: eq. (18) baseline rollout length
     :param omega: eq. (18) slope: k* = round(-omega * sigma^2 + k_base)
-    :param k_max: eq. (18) k* is clipped to [0, k_max]
-    :param uncertainty_threshold: a running rollout stops before the first step whose sigma^2 exceeds
-        this; None uses (k_base - 0.5) / omega, above which eq. (18) (rounded) starts no rollout at all
-    :param uncertainty: sigma^2 of eqs. (17-18): ``"calibrated"`` (default) scales eq. (16)'s
-        disagreement by holdout error / holdout disagreement at every refit; ``"disagreement"`` is the
-        paper's raw eq. (16); ``"error_model"`` (ours) replaces the disagreement by an MLP that predicts
-        the ensemble's error from the state, the action and eq. (16), trained at every refit on the errors
-        of the members whose bootstrap left a row out, and calibrated like ``"calibrated"``
-        (:mod:`sb3_uambrl.models.error_model`)
-    :param error_model_kwargs: with ``uncertainty="error_model"``: ``hidden_sizes``, ``pooled_size`` (images
-        are average-pooled to it), and per refit ``gradient_steps``, ``batch_size``, ``learning_rate`` and
-        ``max_rows`` (training rows of D_E whose out-of-bag errors it fits); ``horizon`` K > 1 (ours) predicts
-        the error of each of K open-loop steps and sets k* to the number of leading steps whose calibrated
-        predicted error stays within the per-step threshold, at most min(K, ``k_max``, round(``k_base``)), in
-        place of eq. (18)'s linear rule (each step calibrated on D_E's held-out runs; README "A k-step error
-        model"); defaults in :data:`~sb3_uambrl.models.error_model.ERROR_MODEL_DEFAULTS`
+    :param rollout_horizon: ``"adaptive"`` for eq. (18), or a fixed number of steps (Fig. 10's ablation, no
+        uncertainty cut unless ``uncertainty_kwargs["threshold"]`` is given)
     :param n_rollouts: rollouts M started per injection, from states sampled from D_E (Table I line 7)
     :param rollout_freq: inject M rollouts every this many env steps (after the first model fit)
-    :param real_ratio: fraction of each SAC mini-batch drawn from D_E; the rest comes from D_M (line 13).
-        With ``mixing="proportional"`` the minimum fraction (see ``mixing``)
-    :param mixing: how batches split between D_E and D_M, which Table I line 13 leaves open:
-        ``"proportional"`` (default) draws D_M's rows in proportion to its share of D_E ∪ D_M, at most
-        ``1 - real_ratio``, so a small D_M (truncation kept little) is not replayed in half of every
-        batch; ``"fixed"`` always takes ``1 - real_ratio`` of a batch from a non-empty D_M
-        (:class:`~sb3_uambrl.uambrl.mixed_sampler.MixedSampler`)
-    :param model_buffer_size: capacity of D_M (virtual transitions; the oldest are overwritten); small, so D_M
-        holds only recent rollouts of the current model and policy (at the defaults, ~25-50 env steps' worth)
-    :param novelty_reward: where the NGU novelty term of eq. (27) (an :class:`~sb3_uambrl.wrappers.NGUReward`
-        in the env) comes from in virtual transitions. ``"recompute"`` (default): the model fits the reward
-        without it (eq. 24 + 25, recorded per step from ``info["r_ngu"]``) and each virtual next state gets
-        the live wrapper's current novelty, as the real env would pay now; the stored novelty is the one at
-        the visit, which NGU's learning makes stale (:mod:`sb3_uambrl.uambrl.virtual_novelty`).
-        ``"model"``: the model predicts the stored total reward (Table I as printed). No effect without an
-        NGU wrapper; with several envs in a ``DummyVecEnv`` (each its own NGU) the first env's wrapper scores them
-    :param virtual_image: what the image keys of a virtual observation hold (Dict observations): ``"predicted"``
-        (default), the decoder's frame (Fig. 2, Table I line 11); ``"held"`` (ours), the rollout's start frame,
-        with the vector keys, reward and termination still predicted (the termination rule still reads the
-        predicted frame). On Urban-v0 the simulator's rollouts with held frames were nearly as useful as exact
-        ones, but with the learned state, reward and crash rule held frames did not get ahead of SAC on
-        seeds 3 and 4 (docs/driving_efficiency.md, "Which learned part loses the episodes"). Needs a Dict observation with image
-        and vector keys. ``"ego_motion"`` (ours): the rollout's start frame seen from the predicted ego pose
-        (the env's ``ego_motion_frames()`` rule, :mod:`sb3_uambrl.envs.ego_motion_frames`: the static world
-        shifted by the distance driven, turned by the predicted yaw, moved by the predicted lateral position);
-        the termination rule reads these frames, so a virtual step into a parked car shows the contact. Needs
-        an env with that method (the driving envs'). With ``"ego_motion"`` and the image model, sigma^2 of
-        eqs. (16-18) and its calibration cover the physical and reward groups only
-        (``ImageEnsembleModel(uncertainty_groups=...)``; ``model_kwargs`` can set it): neither the stored
-        frame nor the termination rule reads the decoder's frame, so its disagreement would cut rollouts
-        for an error they do not hold (with ``"held"`` the termination rule reads it, so it stays in). Only
-        ``"ego_motion"`` runs an image model without a decoder (``model_kwargs={"image_head": False}``, ours:
-        refit steps about 7x and rollout steps about 9x cheaper, ``benchmarks/decoder_cost.py``)
+    :param real_ratio: fraction of each SAC mini-batch drawn from D_E, the rest from D_M (Table I line 13);
+        with the default ``"proportional"`` mixing the minimum fraction (``virtual_data_kwargs``)
+    :param model_buffer_size: capacity of D_M (virtual transitions; the oldest are overwritten), small, so it
+        holds only recent rollouts of the current model and policy
+    :param virtual_image: what the image keys of a virtual observation hold (Dict observations):
+        ``"predicted"`` (default), the decoder's frame (Fig. 2, Table I line 11); ``"held"`` (ours), the
+        rollout's start frame, the vector keys, reward and termination still predicted; ``"ego_motion"``
+        (ours), the start frame seen from the predicted ego pose (the env's ``ego_motion_frames()`` rule,
+        :mod:`sb3_uambrl.envs.ego_motion_frames`), the driving YAMLs' choice. With ``"ego_motion"`` sigma^2 of
+        eqs. (16-18) covers the physical and reward outputs only (nothing reads the decoder's frame), and the
+        image model may drop its decoder (``model_kwargs={"image_head": False}``)
     :param rollout_start_window: where rollouts start, which Table I line 8 says only "sampled from D_E":
-        ``None`` (default) uniformly over D_E; an int N (ours) uniformly over its last N real transitions,
-        so virtual data follows the states the current policy reaches (README "Where rollouts start")
-    :param model_seed: seed of the model's own streams (members, bootstraps, refit batches, rollout draws, the
-        mixing's splits); ``None`` (default): ``seed``. With ``seed`` fixed, another ``model_seed`` redraws only
-        what the model adds, SAC's first draws staying the same: the run-to-run noise of the model alone (ours)
+        ``None`` (default) uniformly over D_E; an int N (ours) uniformly over its last N real transitions, so
+        virtual data follows the states the current policy reaches
+    :param virtual_data_kwargs: how virtual transitions enter SAC's batches and what reward they carry, which
+        Table I leaves open; defaults in :data:`~sb3_uambrl.uambrl.arguments.VIRTUAL_DATA_DEFAULTS`:
+        ``mixing``, ``"proportional"`` draws D_M's rows in proportion to its share of D_E and D_M, at most
+        ``1 - real_ratio``, ``"fixed"`` always ``1 - real_ratio``
+        (:class:`~sb3_uambrl.uambrl.mixed_sampler.MixedSampler`); ``novelty_reward``, where the NGU term of
+        eq. (27) of a virtual step comes from: ``"recompute"``, the live wrapper's current novelty of the
+        virtual next state (the model fits the reward without it), or ``"model"``, predicted with the reward
+        (Table I as printed; :mod:`sb3_uambrl.uambrl.virtual_novelty`)
+    :param renamed: 0.1's argument names raise a ``TypeError`` that names their new home
+        (:data:`~sb3_uambrl.uambrl.arguments.RENAMED`)
     """
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {
@@ -382,54 +279,32 @@ class UAMBRLSAC(SAC):
         ensemble_size: int = 5,
         model_class: type[th.nn.Module] | None = None,
         model_kwargs: dict[str, Any] | None = None,
-        model_learning_rate: float = 5e-4,
-        model_batch_size: int = 128,
         model_train_freq: int = 50,
-        model_epochs: int = 50,
-        model_holdout_ratio: float = 0.1,
-        model_patience: int = 5,
-        model_max_gradient_steps: int | str | None = "auto",
-        model_warmup_gradient_steps: int | None = None,
-        model_noise_std: float = 0.01,
+        model_fit_kwargs: dict[str, Any] | None = None,
         termination_fn: TerminationFn | str | None = None,
-        rollout_horizon: str | int = "adaptive",
+        uncertainty: str = "calibrated",
+        uncertainty_kwargs: dict[str, Any] | None = None,
         k_base: float = 5.0,
         omega: float = 20.0,
-        k_max: int = 10,
-        uncertainty_threshold: float | None = None,
-        uncertainty: str = "calibrated",
-        error_model_kwargs: dict[str, Any] | None = None,
+        rollout_horizon: str | int = "adaptive",
         n_rollouts: int = 400,
         rollout_freq: int = 10,
         real_ratio: float = 0.5,
         model_buffer_size: int = 10_000,
-        mixing: str = "proportional",
-        novelty_reward: str = "recompute",
         virtual_image: str = "predicted",
         rollout_start_window: int | None = None,
-        model_seed: int | None = None,
+        virtual_data_kwargs: dict[str, Any] | None = None,
+        **renamed: Any,
     ):
-        validate_uambrl_arguments(
-            ensemble_size, real_ratio, k_base, omega, k_max, rollout_horizon, uncertainty_threshold, uncertainty,
-            model_learning_rate, model_batch_size, model_train_freq, model_epochs, model_holdout_ratio,
-            model_patience, model_max_gradient_steps, model_noise_std, rollout_freq, n_rollouts, model_buffer_size,
-        )  # fmt: skip
-        _check_novelty_reward(novelty_reward)
-        _require(virtual_image in VIRTUAL_IMAGES, f"virtual_image must be one of {VIRTUAL_IMAGES}, got {virtual_image!r}")
-        _require(rollout_start_window is None or (_is_int(rollout_start_window) and rollout_start_window >= 1),
-                 f"rollout_start_window must be None (uniform over D_E) or an int >= 1, got {rollout_start_window!r}")
-        _require(model_seed is None or (_is_int(model_seed) and model_seed >= 0),
-                 f"model_seed must be None (the algorithm's seed) or an int >= 0, got {model_seed!r}")
-        _require(model_warmup_gradient_steps is None or (_is_int(model_warmup_gradient_steps) and model_warmup_gradient_steps >= 1),
-                 f"model_warmup_gradient_steps must be None or an int >= 1, got {model_warmup_gradient_steps!r}")
-        error_settings = error_model_settings(error_model_kwargs)
-        if error_model_kwargs and uncertainty != "error_model":
-            raise ValueError(f"error_model_kwargs apply only with uncertainty='error_model', got uncertainty={uncertainty!r}")
-        if error_settings["horizon"] > 1 and rollout_horizon != "adaptive":
-            raise ValueError("error_model_kwargs['horizon'] > 1 sets the adaptive horizon from k-step errors; it needs "
-                             f"rollout_horizon='adaptive', got {rollout_horizon!r}")
-        if mixing not in MIXING_RULES:
-            raise ValueError(f"mixing must be one of {MIXING_RULES} (how batches split between D_E and D_M), got {mixing!r}")
+        refuse_renamed(renamed)  # a 0.1 name gets a TypeError naming its new home
+        model_kwargs = dict(model_kwargs or {})
+        check_top_level(ensemble_size, real_ratio, k_base, omega, rollout_horizon, model_train_freq, rollout_freq, n_rollouts,
+                        model_buffer_size, virtual_image, rollout_start_window, model_kwargs.get("seed"))
+        fit = group_settings("model_fit_kwargs", model_fit_kwargs)
+        check_model_fit(fit)
+        horizon_rule = group_settings("uncertainty_kwargs", uncertainty_kwargs)
+        check_uncertainty(uncertainty, horizon_rule, rollout_horizon)
+        check_virtual_data(group_settings("virtual_data_kwargs", virtual_data_kwargs))
         if optimize_memory_usage:
             raise ValueError(
                 "UAMBRLSAC does not support optimize_memory_usage=True: SB3 then keeps each next observation in "
@@ -473,42 +348,31 @@ class UAMBRLSAC(SAC):
         )
         self.ensemble_size = ensemble_size
         self.model_class = model_class
-        self.model_kwargs = model_kwargs or {}
-        self.model_learning_rate = model_learning_rate
-        self.model_batch_size = model_batch_size
+        self.model_kwargs = model_kwargs
         self.model_train_freq = model_train_freq
-        self.model_epochs = model_epochs
-        self.model_holdout_ratio = model_holdout_ratio
-        self.model_patience = model_patience
-        self.model_max_gradient_steps = model_max_gradient_steps
-        self.model_warmup_gradient_steps = model_warmup_gradient_steps
-        self.model_noise_std = model_noise_std
+        self.model_fit_kwargs = dict(model_fit_kwargs or {})
         self.termination_fn = resolve_termination_fn(termination_fn, self.env)
-        self.rollout_horizon = rollout_horizon
+        self.uncertainty = uncertainty
+        self.uncertainty_kwargs = dict(uncertainty_kwargs or {})
         self.k_base = k_base
         self.omega = omega
-        self.k_max = k_max
-        self.uncertainty_threshold = uncertainty_threshold
-        self.uncertainty = uncertainty
-        self.error_model_kwargs = error_model_kwargs or {}
-        #: factor applied to sigma^2 (holdout error / holdout disagreement at the last refit; 1 for "disagreement")
-        self.uncertainty_calibration = 1.0
-        #: with a k-step error model (error_model_kwargs horizon K > 1): the factor of each of its K steps
-        self.step_uncertainty_calibration: list[float] | None = None
+        self.rollout_horizon = rollout_horizon
         self.n_rollouts = n_rollouts
         self.rollout_freq = rollout_freq
         self.real_ratio = real_ratio
-        self.mixing = mixing
         self.model_buffer_size = model_buffer_size
-        self.novelty_reward = novelty_reward
         self.virtual_image = virtual_image
         self.rollout_start_window = rollout_start_window
+        self.virtual_data_kwargs = dict(virtual_data_kwargs or {})
+        self._resolve_grouped_arguments()
+        #: factor applied to sigma^2 (holdout error / holdout disagreement at the last refit; 1 for "disagreement")
+        self.uncertainty_calibration = 1.0
+        #: with a k-step error model (uncertainty_kwargs error_model horizon K > 1): the factor of each of its K steps
+        self.step_uncertainty_calibration: list[float] | None = None
         self.ego_motion_frames = None  # the env's rule, read in _setup_model (virtual_image="ego_motion")
         self._novelty_source: tuple[Any, VirtualNovelty | None] | None = None  # (env, its novelty), see virtual_novelty()
-        # the ensemble's seed is drawn once and saved, so bootstraps and members are rebuilt identically on load
-        self.model_seed = model_seed
-        if model_seed is None:
-            model_seed = seed
+        # the model's seed is drawn once and saved, so bootstraps and members are rebuilt identically on load
+        model_seed = seed if model_kwargs.get("seed") is None else model_kwargs["seed"]
         self._model_seed = int(model_seed) if model_seed is not None else int(np.random.randint(0, 2**31 - 1))
         self._model_fitted = False
         self._steps_since_model_fit = 0
@@ -530,6 +394,23 @@ class UAMBRLSAC(SAC):
             self._setup_model()
 
     # ------------------------------------------------------------------ setup / save
+    def _resolve_grouped_arguments(self) -> None:
+        """The grouped dicts' entries, defaults filled in, as the attributes the loop reads (``model_epochs``,
+        ``model_noise_std``, ``k_max``, ``mixing``, ...); again in ``_setup_model``, after ``load()`` may have
+        replaced a dict."""
+        fit = group_settings("model_fit_kwargs", self.model_fit_kwargs)
+        check_model_fit(fit)
+        horizon_rule = group_settings("uncertainty_kwargs", self.uncertainty_kwargs)
+        check_uncertainty(self.uncertainty, horizon_rule, self.rollout_horizon)
+        virtual = group_settings("virtual_data_kwargs", self.virtual_data_kwargs)
+        check_virtual_data(virtual)
+        for group, values in (("model_fit_kwargs", fit), ("uncertainty_kwargs", horizon_rule), ("virtual_data_kwargs", virtual)):
+            for old, (home, key) in RENAMED.items():
+                if home == group:
+                    setattr(self, old, values[key])
+        self.error_model_kwargs = dict(self.error_model_kwargs or {})
+        self.model_seed = self.model_kwargs.get("seed")
+
     def _make_ensemble(self) -> th.nn.Module:
         model_class = self.model_class
         kwargs = {"learn_termination": self.termination_fn is None}
@@ -546,14 +427,14 @@ class UAMBRLSAC(SAC):
             kwargs["frame_stack"] = self.frame_stack  # predict the newest frame only
             if self.virtual_image == "ego_motion":  # nothing reads the decoder's frame: sigma^2 leaves it out
                 kwargs["uncertainty_groups"] = ("physical", "reward")
-        kwargs.update(self.model_kwargs)
+        kwargs.update({key: value for key, value in self.model_kwargs.items() if key != "seed"})  # seed: _model_seed
         model = model_class(self.observation_space, self.action_space, ensemble_size=self.ensemble_size, seed=self._model_seed, **kwargs)
         return model.to(self.device)
 
     def _setup_model(self) -> None:
         # load() sets saved and keyword attributes after __init__: checked and resolved here too
         self.termination_fn = resolve_termination_fn(self.termination_fn, self.env)
-        _check_novelty_reward(self.novelty_reward)
+        self._resolve_grouped_arguments()
         self._novelty_source = None
         self.virtual_novelty()  # a SubprocVecEnv with an NGU wrapper is refused here
         super()._setup_model()

@@ -8,7 +8,7 @@ holdout error grew over training, 0.49 -> 2.51 and 0.39 -> 1.57 (its own std uni
 of two 20k-step runs on ``uambrl/Urban-v0`` (worse than predicting its mean), and virtual transitions
 carried that stale novelty into SAC's batches.
 
-With ``UAMBRLSAC(novelty_reward="recompute")`` (the default) the agent records the term each real step
+With ``UAMBRLSAC(virtual_data_kwargs={"novelty_reward": "recompute"})`` (the default) the agent records the term each real step
 added (``info["r_ngu"]``, :data:`NOVELTY_INFO_KEY`) beside D_E, fits the model on the reward without it,
 and gives every virtual next state the novelty the live wrapper assigns it now, without updating the
 wrapper: the reward the real env would pay for that state at this moment, as the exact-model ceiling
@@ -31,7 +31,7 @@ from sb3_uambrl.wrappers.ngu_reward import NGUReward
 
 #: the ``info`` key under which NGUReward reports the term it added (``weight * r_NGU``)
 NOVELTY_INFO_KEY = "r_ngu"
-#: ``UAMBRLSAC(novelty_reward=...)``: recompute r_NGU for virtual states, or let the model predict it (Table I as printed)
+#: ``UAMBRLSAC(virtual_data_kwargs={"novelty_reward": ...})``: recompute r_NGU for virtual states, or let the model predict it (Table I as printed)
 NOVELTY_REWARD_MODES = ("recompute", "model")
 
 
@@ -76,7 +76,7 @@ class VirtualNovelty:
         if any(venv.env_is_wrapped(NGUReward)):
             raise ValueError(
                 f"novelty_reward='recompute' needs the NGUReward wrapper in this process, but the env is a "
-                f"{type(venv).__name__}: use a DummyVecEnv, or novelty_reward='model' to let the model predict the novelty"
+                f"{type(venv).__name__}: use a DummyVecEnv, or virtual_data_kwargs={{'novelty_reward': 'model'}} to let the model predict the novelty"
             )
         return None
 

@@ -228,7 +228,7 @@ class NGUReward(gym.Wrapper, gym.utils.RecordConstructorArgs):
     def reward_terms(self, observations: Any) -> np.ndarray:
         """The term this wrapper would add, ``weight * r_NGU(s)``, for a batch of observations, under the
         current networks and normaliser and without side effects (the virtual states of a model's
-        rollouts get it this way; see ``UAMBRLSAC(novelty_reward=...)``).
+        rollouts get it this way; see ``UAMBRLSAC(virtual_data_kwargs={"novelty_reward": ...})``).
 
         :param observations: a batch ``(B, *image_shape)`` of images (array or tensor, uint8-valued), or a
             Dict batch holding one under ``image_key``; a frame stack along the channel axis is cut to its

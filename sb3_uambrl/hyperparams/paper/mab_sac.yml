@@ -26,10 +26,11 @@ uambrl/Urban-v0: &paper
     - sb3_uambrl.wrappers.make_shaped_env:
         gamma: 0.97
   ensemble_size: 5
-  model_learning_rate: !!float 5e-4
-  model_batch_size: 128
+  model_fit_kwargs:  # Table III: model learning rate 5e-4, batch 128; at most 50 gradient steps per refit
+    learning_rate: !!float 5e-4
+    batch_size: 128
+    max_gradient_steps: 50
   model_train_freq: 1000
-  model_max_gradient_steps: 50
   rollout_horizon: 5  # Fig. 5: MAB-SAC (1) with 5-step rollouts, (2) with 10
   n_rollouts: 4
   rollout_freq: 1

@@ -23,10 +23,11 @@ uambrl/Urban-v0: &paper
     - sb3_uambrl.wrappers.make_shaped_env:
         gamma: 0.97
   ensemble_size: 5
-  model_learning_rate: !!float 5e-4
-  model_batch_size: 128
+  model_fit_kwargs:  # Table III: model learning rate 5e-4, batch 128; at most 50 gradient steps per refit
+    learning_rate: !!float 5e-4
+    batch_size: 128
+    max_gradient_steps: 50
   model_train_freq: 1000
-  model_max_gradient_steps: 50
   mve_horizon: 10  # Fig. 5: MVE-SAC with a 10-step prediction
 
 uambrl/UrbanShifted-v0:

@@ -24,13 +24,14 @@ uambrl/Urban-v0: &paper
     - sb3_uambrl.wrappers.make_shaped_env:
         gamma: 0.97
   ensemble_size: 5
-  model_learning_rate: !!float 5e-4
-  model_batch_size: 128
+  model_fit_kwargs:  # Table III: model learning rate 5e-4, batch 128; at most 50 gradient steps per refit
+    learning_rate: !!float 5e-4
+    batch_size: 128
+    max_gradient_steps: 50
   # sized for the image ensemble's cost on a CPU (~0.8 s per batched refit step, README's
   # ensemble_throughput table): a refit of at most 50 steps per 1000 env steps, 64 rollouts every
   # 25 steps; not in the paper, and not tuned for learning
   model_train_freq: 1000
-  model_max_gradient_steps: 50
   n_rollouts: 64
   rollout_freq: 25
   model_buffer_size: 50000
