@@ -29,12 +29,21 @@ A result file holds:
   full left and full right steering from the spawn state (base64 uint8);
 * ``code``: the commit of the git checkout the job ran from, and whether tracked files differed from it;
 * ``cpu_s``: CPU seconds of the whole job and of SAC updates, model fits and rollouts (process
-  time, measured the same way on both sides).
+  time, measured the same way on both sides), and of reading and writing checkpoints (not in the total);
+* ``resumes`` (only in a job that was stopped and resumed): per resume, the step of its checkpoint and
+  the code version that went on from it.
 
 Command line (also ``benchmarks/driving_efficiency.py``)::
 
     python -m sb3_uambrl.experiments.driving_jobs run --algo sac uambrl_sac --seeds 1 2 3 --steps 20000
     python -m sb3_uambrl.experiments.driving_jobs summarize benchmarks/results/driving
+
+A job stopped part-way (a session's time limit) goes on from where it was when the same command runs
+again: every ``--checkpoint-freq`` env steps (default 10,000; 0: none) it writes a checkpoint beside its
+result file, ``<job name>.checkpoint/`` (:mod:`sb3_uambrl.experiments.checkpoints`: the agent with both
+buffers, the training env, the records so far and the random states; ~1.3 GB at the driving YAML's
+buffer sizes), which the next run resumes from and deletes once the result file is written. The result
+is the one the job writes without a stop, except its timing and the ``resumes`` record (:func:`run_job`).
 
 ``summarize`` compares a side only with SAC runs of the same budget, ``train_freq`` and
 ``gradient_steps`` (one table per setting; e.g. ``--params '{"gradient_steps": 2}' --tag gs2`` on both
@@ -45,6 +54,7 @@ from __future__ import annotations
 
 import argparse
 import base64
+import copy
 import importlib
 import json
 import math
@@ -67,6 +77,7 @@ from stable_baselines3.common.utils import set_random_seed
 
 import sb3_uambrl  # noqa: F401  (registers the driving ids)
 from sb3_uambrl.baselines import MABSAC, MVESAC
+from sb3_uambrl.experiments import checkpoints
 from sb3_uambrl.models.ensemble_training import select_rows
 from sb3_uambrl.models.image_ensemble import ImageEnsembleModel
 from sb3_uambrl.uambrl.model_buffer import to_numpy
@@ -284,6 +295,7 @@ class PartTimer:
 
     def __init__(self, model: BaseAlgorithm, parts: dict[str, str], after: dict[str, Callable] | None = None) -> None:
         self.seconds = {part: 0.0 for part in parts}
+        self.methods = list(parts.values())  # the instance attributes it sets (a checkpoint leaves them out)
         for part, method in parts.items():
             setattr(model, method, self._timed(part, getattr(model, method), (after or {}).get(part)))
 
@@ -381,8 +393,28 @@ def run_job(
     progress_bar: bool = False,
     report: bool = False,
     save_agent: str | os.PathLike | None = None,
+    checkpoint_freq: int = 10_000,
 ) -> Path:
     """Train one job and write its result file; return the path. An existing file is kept as is.
+
+    A job stopped part-way goes on from its last checkpoint when it is called again: every
+    ``checkpoint_freq`` env steps it writes ``<out_dir>/<job name>.checkpoint/`` (atomically, see
+    :mod:`~sb3_uambrl.experiments.checkpoints`): the algorithm object whole (networks, optimisers,
+    ensemble, D_E, D_M, the training VecEnv with its wrappers and generators, SB3's counters and
+    ``_last_obs``), the recorder callback with its eval env, the refit and injection records, the part
+    timers and the global random states. A call that finds one continues SB3's ``learn`` from it
+    (``reset_num_timesteps=False``, so no env reset); one written with other settings raises a
+    ``ValueError`` that names them. The checkpoint is deleted once the result file is written.
+
+    A resumed job is bit-identical to the job run without a stop: its result file holds the same values
+    (tests/test_checkpoints.py, for SAC and UA-MBRL, one stop a killed process; the exact-model ceiling,
+    MAB-SAC, MVE-SAC and ``uncertainty="error_model"`` checked by hand with a stop in the process) except
+    the timing fields and one record. ``cpu_s``
+    and ``wall_s`` count the stopped process up to its last checkpoint only (the steps after it are run
+    again); ``cpu_s["checkpoints"]`` is the CPU of reading and writing checkpoints, left out of
+    ``train_total``. ``resumes`` lists each resume's step and code version (``code`` stays the job's
+    first). This holds for a resume by the same code, torch build and device; a resume after a change of
+    the code runs the new code from the checkpoint (and fails where the pickled objects no longer load).
 
     :param algo: a key of :data:`ALGORITHMS`
     :param env_id: training scenario
@@ -400,21 +432,52 @@ def run_job(
     :param progress_bar: show SB3's progress bar while training
     :param report: print one progress line per evaluation (the command line does)
     :param save_agent: folder to save the trained agent in (``<job name>.zip``, SB3's ``save``), or None
+    :param checkpoint_freq: env steps between checkpoints (0: none); not a setting of the result, so a
+        resume may use another
     """
     if algo not in ALGORITHMS:
         raise ValueError(f"algo must be one of {sorted(ALGORITHMS)}, got {algo!r}")
+    if isinstance(checkpoint_freq, bool) or not isinstance(checkpoint_freq, (int, np.integer)) or checkpoint_freq < 0:
+        raise ValueError(f"checkpoint_freq must be an int >= 0 (0: no checkpoints), got {checkpoint_freq!r}")
     path = Path(out_dir) / f"{job_name(algo, env_id, seed, steps, tag)}.json"
+    folder = checkpoints.checkpoint_folder(path)
     if path.exists():
+        checkpoints.remove_checkpoint(folder)  # left by a stop between writing the result and deleting it
         return path
     th.set_num_threads(1)
-    code = code_version()  # what runs, read before a checkout can move on under the job
     started_wall, started_cpu = time.perf_counter(), time.process_time()
-    kwargs, wrappers = algorithm_kwargs(algo, env_id, seed, overrides)
-    env = make_training_env(env_id, wrappers, env_config, shaping, seed)
-    env.reset(seed=seed)
-    model = ALGORITHMS[algo](env=env, device=device, verbose=0, **kwargs)
-    refits: list[dict] = []
-    injections: list[dict] = []
+    job = {"algo": algo, "env_id": env_id, "seed": seed, "steps": steps, "tag": tag,
+           "overrides": overrides or {}, "env_config": env_config or {}, "shaping": shaping or {}}
+    # what the result depends on: a checkpoint resumes only a call with the same
+    settings = {**job, "eval_freq": eval_freq, "eval_episodes": eval_episodes, "final_episodes": final_episodes, "device": device}
+    checkpoint = checkpoints.read_checkpoint(folder, settings)
+    if checkpoint is None:
+        code = code_version()  # what runs, read before a checkout can move on under the job
+        kwargs, wrappers = algorithm_kwargs(algo, env_id, seed, overrides)
+        hyperparams = {k: (v if isinstance(v, (int, float, str, bool, type(None))) else repr(v)) for k, v in kwargs.items()}
+        env = make_training_env(env_id, wrappers, env_config, shaping, seed)
+        env.reset(seed=seed)
+        model = ALGORITHMS[algo](env=env, device=device, verbose=0, **kwargs)
+        recorder = JobRecorder(env_id, eval_freq, eval_episodes, env_config)
+        refits: list[dict] = []
+        injections: list[dict] = []
+        resumes: list[dict] = []
+        earlier = {"cpu_s": 0.0, "checkpoint_cpu_s": 0.0, "wall_s": 0.0}  # of the processes before this one
+        resume = None
+        io_cpu = 0.0  # CPU seconds of this process reading and writing checkpoints
+    else:
+        _, state = checkpoint
+        model = checkpoints.restore_object(state["model_class"], state["model"])
+        recorder = checkpoints.restore_object(JobRecorder, state["recorder"], **checkpoints.CALLBACK_REFERENCES)
+        refits, injections, code, hyperparams = state["refits"], state["injections"], state["code"], state["hyperparams"]
+        resumes = [*state["resumes"], {"step": model.num_timesteps, "code": code_version()}]
+        earlier = {key: state[key] for key in ("cpu_s", "checkpoint_cpu_s", "wall_s")}
+        # set again once SB3's learn() has reset the action noise (checkpoints.Checkpointer)
+        resume = {"random": state["random"], "action_noise": copy.deepcopy(model.action_noise)}
+        io_cpu = time.process_time() - started_cpu
+        if report:
+            print(f"{path.stem}: resuming from its checkpoint at step {model.num_timesteps}", flush=True)
+    recorder.job = path.stem if report else ""
     parts = {"sac_updates": "train"}
     after: dict[str, Callable] = {}
     if isinstance(model, UAMBRLSAC):
@@ -443,9 +506,33 @@ def run_job(
         if isinstance(model, ExactModelUAMBRLSAC):
             parts["snapshots"] = "take_snapshot"
     timer = PartTimer(model, parts, after)
-    recorder = JobRecorder(env_id, eval_freq, eval_episodes, env_config, path.stem if report else "")
-    model.learn(steps, callback=recorder, progress_bar=progress_bar)
-    train_cpu = time.process_time() - started_cpu
+    if checkpoint is not None:
+        timer.seconds.update(state["part_seconds"])
+
+    def train_cpu() -> float:
+        """CPU seconds of the job's work so far, less checkpoint reads and writes and the stopped runs' steps
+        after their last checkpoint."""
+        return earlier["cpu_s"] + time.process_time() - started_cpu - io_cpu
+
+    def save_checkpoint() -> None:
+        nonlocal io_cpu
+        started = time.process_time()
+        job_state = {
+            # the timed wrappers are this call's closures: a resume wraps the methods again
+            "model_class": type(model), "model": checkpoints.object_state(model, ["_logger", *timer.methods]),
+            "recorder": checkpoints.object_state(recorder, checkpoints.CALLBACK_REFERENCES),
+            "refits": refits, "injections": injections, "part_seconds": timer.seconds, "code": code,
+            "hyperparams": hyperparams, "resumes": resumes, "cpu_s": train_cpu(),
+            "checkpoint_cpu_s": earlier["checkpoint_cpu_s"] + io_cpu,
+            "wall_s": earlier["wall_s"] + time.perf_counter() - started_wall, "random": checkpoints.random_states(),
+        }
+        checkpoints.write_checkpoint(folder, settings, model.num_timesteps, job_state, code)
+        io_cpu += time.process_time() - started
+
+    checkpointer = checkpoints.Checkpointer(checkpoint_freq, save_checkpoint, resume)
+    model.learn(steps - model.num_timesteps, callback=[checkpointer, recorder], progress_bar=progress_bar,
+                reset_num_timesteps=checkpoint is None)
+    train_total = train_cpu()
     if save_agent is not None:
         Path(save_agent).mkdir(parents=True, exist_ok=True)
         model.save(Path(save_agent) / f"{path.stem}.zip")
@@ -456,9 +543,8 @@ def run_job(
         strips = None
     result = {
         "format": FORMAT_VERSION,
-        "job": {"algo": algo, "env_id": env_id, "seed": seed, "steps": steps, "tag": tag,
-                "overrides": overrides or {}, "env_config": env_config or {}, "shaping": shaping or {}},
-        "hyperparams": {k: (v if isinstance(v, (int, float, str, bool, type(None))) else repr(v)) for k, v in kwargs.items()},
+        "job": job,
+        "hyperparams": hyperparams,
         "train_freq": repr(model.train_freq), "gradient_steps": model.gradient_steps,
         # library defaults the YAML does not name, as the model ran them
         "uambrl": {key: getattr(model, key) for key in UAMBRL_SETTINGS} if isinstance(model, UAMBRLSAC) else {},
@@ -466,13 +552,16 @@ def run_job(
         "evals": recorder.evals,
         "final": final,
         "model": {"refits": refits, "injections": injections, "spawn": recorder.spawn, **({"strips": strips} if strips else {})},
-        "cpu_s": {"train_total": train_cpu, **timer.seconds},
-        "wall_s": time.perf_counter() - started_wall,
+        "cpu_s": {"train_total": train_total, **timer.seconds, "checkpoints": earlier["checkpoint_cpu_s"] + io_cpu},
+        "wall_s": earlier["wall_s"] + time.perf_counter() - started_wall,
         "machine": {"python": platform.python_version(), "torch": th.__version__, "device": str(model.device),
                     "threads": th.get_num_threads()},
         "code": code,
+        **({"resumes": resumes} if resumes else {}),
     }
-    return write_result_file(path, result)
+    write_result_file(path, result)
+    checkpoints.remove_checkpoint(folder)
+    return path
 
 
 def code_version() -> dict[str, Any]:
@@ -826,7 +915,7 @@ def learning_by_step(results: list[dict], at_steps: Sequence[int], window: int =
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="python -m sb3_uambrl.experiments.driving_jobs", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
-    run = sub.add_parser("run", help="run jobs (skips those whose result file exists)")
+    run = sub.add_parser("run", help="run jobs (skips those whose result file exists, resumes those with a checkpoint)")
     run.add_argument("--algo", nargs="+", default=["sac", "uambrl_sac"], choices=sorted(ALGORITHMS))
     run.add_argument("--env", default="uambrl/Urban-v0")
     run.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3])
@@ -841,6 +930,10 @@ def main(argv: list[str] | None = None) -> None:
     run.add_argument("--out", default=str(RESULTS_DIR))
     run.add_argument("--device", default="auto")
     run.add_argument("--save-agent", default=None, help="folder to save each trained agent in (<job name>.zip)")
+    run.add_argument("--checkpoint-freq", type=int, default=10_000,
+                     help="env steps between checkpoints (<out>/<job name>.checkpoint/, 0: none): a job stopped part-way "
+                          "resumes from its last one when the same command runs again, with the same result file as "
+                          "without the stop (timing aside); deleted once the result file is written")
     summary = sub.add_parser("summarize", help="print the efficiency table from result files")
     summary.add_argument("folder", nargs="?", default=str(RESULTS_DIR))
     summary.add_argument("--env", default="uambrl/Urban-v0")
@@ -870,7 +963,7 @@ def main(argv: list[str] | None = None) -> None:
             print(f"{name}: running", flush=True)
             path = run_job(algo, args.env, seed, args.steps, args.out, args.tag, args.params, args.env_config,
                            args.shaping, args.eval_freq, args.eval_episodes, args.final_episodes, args.device, report=True,
-                           save_agent=args.save_agent)
+                           save_agent=args.save_agent, checkpoint_freq=args.checkpoint_freq)
             print(f"{name}: wrote {path}", flush=True)
 
 
