@@ -148,7 +148,8 @@ def ensemble_table(device: str, batch: int, rollout_batches: list[int]) -> None:
 
 
 DRIVING = dict(buffer_size=20_000, learning_starts=100, batch_size=64, learning_rate=3e-4, gamma=0.97, seed=0)
-UAMBRL_DRIVING = dict(model_train_freq=250, model_max_gradient_steps=10, n_rollouts=32, rollout_freq=20, model_buffer_size=20_000)
+UAMBRL_DRIVING = dict(model_train_freq=250, model_fit_kwargs={"max_gradient_steps": 10},
+                      n_rollouts=32, rollout_freq=20, model_buffer_size=20_000)
 
 
 def env_step_table(n_steps: int, device: str) -> None:

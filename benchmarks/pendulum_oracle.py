@@ -1,7 +1,7 @@
 """An exact "ensemble" for Pendulum-v1: the simulator's own equations, for benchmarks only.
 
 :class:`ExactModelAgent` mixed into UAMBRLSAC with this model (``model_class=PendulumOracleEnsemble``,
-``model_noise_std=0``) is Dyna-SAC with a perfect model: the ceiling of what virtual data can add at a given number of SAC updates. All members
+``uncertainty_kwargs={"noise_std": 0}``) is Dyna-SAC with a perfect model: the ceiling of what virtual data can add at a given number of SAC updates. All members
 agree, so sigma^2 = 0 and eq. (18) gives k* = k_base.
 """
 

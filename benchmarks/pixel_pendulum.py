@@ -70,7 +70,7 @@ def run(algo: str, size: int, seed: int, steps: int, model_steps: int, out: Path
         model = SAC(PaperCnnPolicy, env, **common)
         timer = PartTimer(model, {"sac_updates": "train"})
     else:
-        model = UAMBRLSAC(PaperCnnPolicy, env, model_train_freq=250, model_max_gradient_steps=model_steps,
+        model = UAMBRLSAC(PaperCnnPolicy, env, model_train_freq=250, model_fit_kwargs={"max_gradient_steps": model_steps},
                           n_rollouts=64, rollout_freq=25, model_buffer_size=10_000, **common)
         timer = PartTimer(model, {"sac_updates": "train", "model_fits": "fit_model", "rollouts": "inject_rollouts"})
     model.learn(steps)

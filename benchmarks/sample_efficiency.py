@@ -30,6 +30,7 @@ from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.evaluation import evaluate_policy
 
 from sb3_uambrl import MABSAC, MVESAC, UAMBRLSAC
+from sb3_uambrl.uambrl.arguments import GROUP_DEFAULTS, migrate_arguments
 
 try:
     from pendulum_oracle import ExactModelAgent, PendulumOracleEnsemble
@@ -81,7 +82,7 @@ class TimedOracleUAMBRLSAC(ExactModelAgent, TimedUAMBRLSAC):
     """UA-MBRL's loop with the exact Pendulum equations as its model: the ceiling of the virtual data."""
 
 
-ORACLE = dict(model_class=PendulumOracleEnsemble, model_noise_std=0.0)
+ORACLE = dict(model_class=PendulumOracleEnsemble, uncertainty_kwargs={"noise_std": 0.0})
 #: --algos name -> (class, constructor arguments over the library defaults); the baselines of Fig. 5
 ALGOS = {
     "sac": (TimedSAC, {}),
@@ -119,7 +120,9 @@ def run(algo: str, seed: int, gradient_steps: int, budget: int, eval_freq: int, 
     th.manual_seed(seed)
     cls, extra = ALGOS[algo]
     if algo in ("uambrl", "oracle"):
-        extra = {**(uambrl_kwargs or {}), **extra}
+        given = migrate_arguments(uambrl_kwargs or {})  # a 0.1 command line's names (error_model_kwargs, ...) still run
+        merged = {group: {**given[group], **extra[group]} for group in GROUP_DEFAULTS if group in given and group in extra}
+        extra = {**given, **extra, **merged}  # the oracle's noise_std over the given uncertainty_kwargs, key by key
     model = cls("MlpPolicy", ENV_ID, seed=seed, gradient_steps=gradient_steps, **ZOO_SAC, **extra)
     evaluator = Evaluator(eval_freq, n_episodes, seed)
     started, cpu_started = time.perf_counter(), time.process_time()

@@ -43,6 +43,7 @@ from sb3_uambrl import UAMBRLSAC
 from sb3_uambrl.experiments.driving_jobs import algorithm_kwargs, make_training_env
 from sb3_uambrl.models.ensemble_training import TransitionData, select_rows
 from sb3_uambrl.models.error_model import member_errors, members_prediction
+from sb3_uambrl.uambrl.arguments import migrate_arguments
 from sb3_uambrl.uambrl.calibration import calibrate, sigma2_and_error, uncalibrated_sigma2
 from sb3_uambrl.uambrl.multistep_error import RealRuns, open_loop_errors
 from sb3_uambrl.uambrl.truncation import adaptive_horizon
@@ -255,7 +256,7 @@ class CalibrationProbe(BaseCallback):
             "ratio_calibrated": float(calibrated.mean() / c["error"].mean()),
             "spearman_1step": spearman(c["raw"], c["error"]), "spearman_kstep": spearman(c["k_raw"], c["k_error"]),
             "spearman_kstep_accumulated": spearman(c["k_accumulated"], c["k_error"]),
-            # a k-step error model's own prediction of the k-step error at the start (error_model_kwargs horizon >= k)
+            # a k-step error model's own prediction of the k-step error at the start (uncertainty_kwargs['error_model'] horizon >= k)
             "spearman_kstep_head": spearman(c["k_head"], c["k_error"]),
             # the same three rankings against the k-step error in the units of σ² (what the head learns)
             "spearman_kstep_sigma_units": spearman(c["k_raw"], c["k_error_model_units"]),
@@ -363,7 +364,8 @@ def main() -> None:
     args = parser.parse_args()
     th.set_num_threads(1)
     if args.task == "pendulum":
-        model = UAMBRLSAC("MlpPolicy", "Pendulum-v1", learning_rate=1e-3, seed=args.seed, **(args.params or {}))
+        # a recorded 0.1 --params (error_model_kwargs, ...) runs as it ran; urban's algorithm_kwargs migrates them itself
+        model = UAMBRLSAC("MlpPolicy", "Pendulum-v1", learning_rate=1e-3, seed=args.seed, **migrate_arguments(args.params or {}))
         starts = args.starts or [150, 300, 600, 1200, 2400]
     else:
         kwargs, wrappers = algorithm_kwargs("uambrl_sac", "uambrl/Urban-v0", args.seed, args.params)

@@ -32,12 +32,20 @@ REQUIRED_IDS = [*DRIVING_IDS, "Pendulum-v1", "Hopper-v5", "default"]
 #: keys rl-zoo3 consumes itself instead of passing them to the algorithm's constructor
 ZOO_KEYS = {"n_timesteps", "policy", "env_wrapper", "vec_env_wrapper", "normalize", "n_envs", "frame_stack",
             "env_kwargs", "callback", "monitor_kwargs", "noise_type", "noise_std"}  # fmt: skip
+
+
+def named_parameters(function: Any) -> set[str]:
+    """A signature's named parameters (not ``*args`` / ``**kwargs``: UAMBRLSAC's ``**renamed`` only refuses 0.1 names)."""
+    return {name for name, p in inspect.signature(function).parameters.items()
+            if p.kind not in (inspect.Parameter.VAR_POSITIONAL, inspect.Parameter.VAR_KEYWORD)}
+
+
 #: UAMBRLSAC's own constructor arguments (those SAC does not have)
-UAMBRL_KEYS = set(inspect.signature(UAMBRLSAC.__init__).parameters) - set(inspect.signature(SAC.__init__).parameters)
+UAMBRL_KEYS = named_parameters(UAMBRLSAC.__init__) - named_parameters(SAC.__init__)
 THREADS = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 COMMON = ["--seed", "0", "--eval-freq", "-1", "--num-threads", "1"]
 PENDULUM_TINY = ["-params", "buffer_size:500", "learning_starts:50", "batch_size:32", "policy_kwargs:dict(net_arch=[16,16])"]
-UAMBRL_TINY = ["model_train_freq:100", "n_rollouts:20", "model_batch_size:32", "model_buffer_size:1000"]
+UAMBRL_TINY = ["model_train_freq:100", "n_rollouts:20", "model_fit_kwargs:dict(batch_size=32)", "model_buffer_size:1000"]
 URBAN_TINY = ["-params", "buffer_size:200", "learning_starts:40", "batch_size:16"]
 
 
@@ -160,7 +168,7 @@ def test_yaml_has_every_env_id_and_valid_constructor_keys(algo: str) -> None:
     cls = zoo.ALGORITHMS.get(algo, SAC)
     # a subclass that passes **kwargs on (MVESAC) accepts its bases' arguments too
     accepted = {name for klass in cls.__mro__ if "__init__" in vars(klass)
-                for name in inspect.signature(klass.__init__).parameters} - {"self", "policy", "env", "args", "kwargs"}
+                for name in named_parameters(klass.__init__)} - {"self", "policy", "env"}
     for path in (zoo.hyperparams_file(algo), zoo.hyperparams_file(algo, "paper")):
         assert path is not None
         config = load_yaml(path)
@@ -201,24 +209,35 @@ BASELINE_KEYS = {"mve_sac": {"mve_horizon": 10}, "mab_sac": {"rollout_horizon": 
 
 @pytest.mark.parametrize("algo", sorted(BASELINE_KEYS))
 def test_baseline_yaml_is_uambrl_sac_without_the_dyna_keys(algo: str) -> None:
-    dyna = {"n_rollouts", "rollout_freq", "model_buffer_size", "real_ratio", "k_base", "omega", "k_max",
-            "rollout_horizon", "rollout_start_window", "uncertainty", "uncertainty_threshold"}
+    dyna = {"n_rollouts", "rollout_freq", "model_buffer_size", "real_ratio", "k_base", "omega", "rollout_horizon",
+            "rollout_start_window", "uncertainty"}
+    grouped_dyna = {"uncertainty_kwargs": {"k_max", "threshold"}}  # entries of a grouped dict the baselines leave out
+
+    def without_dyna(entry: dict[str, Any]) -> dict[str, Any]:
+        kept = {k: v for k, v in entry.items() if k not in dyna}
+        for group, keys in grouped_dyna.items():
+            rest = {k: v for k, v in kept.pop(group, {}).items() if k not in keys}
+            if rest:
+                kept[group] = rest
+        return kept
+
     for conf in (None, "paper"):
         uambrl, baseline = (load_yaml(zoo.hyperparams_file(a, conf)) for a in ("uambrl_sac", algo))
         assert set(baseline) == set(uambrl)
         for env_id, entry in uambrl.items():
-            expected = {k: v for k, v in entry.items() if k not in dyna}
+            expected = without_dyna(entry)
             assert {k: v for k, v in baseline[env_id].items() if k not in BASELINE_KEYS[algo]} == expected, (conf, env_id)
             if env_id in DRIVING_IDS:
                 assert {k: baseline[env_id][k] for k in BASELINE_KEYS[algo]} == BASELINE_KEYS[algo]
 
 
 def test_paper_configuration_is_table_iii() -> None:
-    table_iii = dict(batch_size=64, learning_rate=1e-4, ent_coef=0.005, gamma=0.97, tau=0.005,
-                     model_batch_size=128, model_learning_rate=5e-4, ensemble_size=5)  # fmt: skip
+    table_iii = dict(batch_size=64, learning_rate=1e-4, ent_coef=0.005, gamma=0.97, tau=0.005, ensemble_size=5)  # fmt: skip
+    model_iii = dict(batch_size=128, learning_rate=5e-4)  # model_fit_kwargs
     config = load_yaml(zoo.hyperparams_file("uambrl_sac", "paper"))
     for env_id in DRIVING_IDS:
         assert {k: config[env_id][k] for k in table_iii} == table_iii, env_id
+        assert {k: config[env_id]["model_fit_kwargs"][k] for k in model_iii} == model_iii, env_id
 
 
 def test_driving_env_wrapper_entries_build_the_shaped_reward() -> None:
@@ -241,13 +260,15 @@ def test_driving_env_wrapper_entries_build_the_shaped_reward() -> None:
 # ----------------------------------------------------------------------------- optuna sampler
 def test_uambrl_sampler_samples_only_uambrl_knobs() -> None:
     params = dict(k_base=3.0, omega=10.0, real_ratio=0.2, rollouts_per_step=4, rollout_freq=10,
-                  model_train_freq=250, model_epochs=5)  # fmt: skip
+                  model_train_freq=250)  # fmt: skip
     sampled = sample_uambrl_sac_params(optuna.trial.FixedTrial(params), 1, 1, {})
     assert sampled["n_rollouts"] == 40 and "rollouts_per_step" not in sampled
     assert set(sampled) <= UAMBRL_KEYS  # no policy, policy_kwargs or SAC setting
     assert convert_uambrl_sac_params(params) == sampled
     model = UAMBRLSAC("MlpPolicy", "Pendulum-v1", buffer_size=100, **sampled)
     assert (model.k_base, model.n_rollouts, model.model_train_freq) == (3.0, 40, 250)
+    # a 0.1 study's recorded model_epochs still converts, into model_fit_kwargs
+    assert convert_uambrl_sac_params({**params, "model_epochs": 5}) == {**sampled, "model_fit_kwargs": {"epochs": 5}}
 
 
 # ----------------------------------------------------------------------------- subprocess runs
@@ -270,6 +291,7 @@ def test_train_uambrl_sac_pendulum_writes_a_loadable_zip(pendulum_uambrl: Path) 
     assert model.model_fits >= 1 and model.counts["virtual_transitions"] > 0
     assert model.lr_schedule(1.0) == pytest.approx(1e-3)  # from hyperparams/uambrl_sac.yml
     assert (model.buffer_size, model.n_rollouts, model.policy.net_arch) == (500, 20, [16, 16])  # from -params
+    assert model.model_fit_kwargs == {"batch_size": 32} and model.model_batch_size == 32  # -params' dict(...)
     args = load_saved(folder / "Pendulum-v1" / "args.yml")
     assert Path(args["conf_file"]) == zoo.HYPERPARAMS_DIR / "uambrl_sac.yml"
 
@@ -299,7 +321,7 @@ def test_python_m_train_sac_pendulum(workdir: Path) -> None:
 def test_train_baseline_pendulum_writes_a_loadable_zip(algo: str, workdir: Path) -> None:
     log = workdir / f"logs_{algo}"
     run([script("sb3-uambrl-train"), "--algo", algo, "--env", "Pendulum-v1", "-n", "150", "-f", str(log), *COMMON,
-         *PENDULUM_TINY, "model_train_freq:50", "model_max_gradient_steps:2", "ensemble_size:2"], workdir)  # fmt: skip
+         *PENDULUM_TINY, "model_train_freq:50", "model_fit_kwargs:dict(max_gradient_steps=2)", "ensemble_size:2"], workdir)  # fmt: skip
     folder = run_dir(log, algo, "Pendulum-v1")
     model = zoo.ALGORITHMS[algo].load(folder / "Pendulum-v1.zip")
     assert type(model) is zoo.ALGORITHMS[algo] and model.num_timesteps == 150 and model.model_fits >= 1
@@ -342,7 +364,7 @@ def test_optimize_two_workers_share_one_journal_study(workdir: Path) -> None:
     )
     complete = [t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE]
     assert len(complete) == 2
-    sampler_keys = {"k_base", "omega", "real_ratio", "rollouts_per_step", "rollout_freq", "model_train_freq", "model_epochs"}
+    sampler_keys = {"k_base", "omega", "real_ratio", "rollouts_per_step", "rollout_freq", "model_train_freq"}
     for trial in complete:
         assert set(trial.params) == sampler_keys and np.isfinite(trial.value)
     # each trial's model has the sampled UA-MBRL knobs and keeps the YAML's / -params' policy settings
@@ -359,7 +381,9 @@ def test_optimize_two_workers_share_one_journal_study(workdir: Path) -> None:
 @pytest.mark.parametrize("algo, cls", [("sac", SAC), ("uambrl_sac", UAMBRLSAC)])
 def test_train_on_urban_writes_a_loadable_zip(algo: str, cls: type, workdir: Path) -> None:
     log = workdir / f"logs_urban_{algo}"
-    extra = ["model_train_freq:50", "n_rollouts:8", "model_batch_size:16", "model_buffer_size:200"] if algo == "uambrl_sac" else []
+    # -params replaces the YAML's whole model_fit_kwargs: its other entries are repeated
+    extra = ["model_train_freq:50", "n_rollouts:8", "model_fit_kwargs:dict(learning_rate=5e-4,batch_size=16,max_gradient_steps=50)",
+             "model_buffer_size:200"] if algo == "uambrl_sac" else []
     run([script("sb3-uambrl-train"), "--algo", algo, "--env", "uambrl/Urban-v0", "-n", "120", "-f", str(log),
          *COMMON, *URBAN_TINY, *extra], workdir)  # fmt: skip
     folder = run_dir(log, algo, "uambrl/Urban-v0")
@@ -368,6 +392,8 @@ def test_train_on_urban_writes_a_loadable_zip(algo: str, cls: type, workdir: Pat
     assert isinstance(model.observation_space, gym.spaces.Dict)
     assert type(model.policy) is UAMBRLSAC.policy_aliases["CnnPolicy"]  # the paper's networks on both sides
     assert (model.gamma, model.batch_size) == (0.97, 16)
+    if algo == "uambrl_sac":
+        assert (model.model_batch_size, model.model_max_gradient_steps) == (16, 50)
     config = load_saved(folder / "uambrl-Urban-v0" / "config.yml")
     assert config["env_wrapper"] == [{"sb3_uambrl.wrappers.make_shaped_env": {"gamma": 0.97}}]
     output = run([script("sb3-uambrl-enjoy"), "--algo", algo, "--env", "uambrl/Urban-v0", "-f", str(log),

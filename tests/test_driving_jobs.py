@@ -3,18 +3,28 @@ table is built from result files alone."""
 
 from __future__ import annotations
 
+import inspect
 import json
 import math
 import re
+from pathlib import Path
 
 import pytest
+from stable_baselines3 import SAC
 
+from sb3_uambrl import UAMBRLSAC
 from sb3_uambrl.experiments import driving_jobs
 from sb3_uambrl.experiments.driving_jobs import (bootstrap_ratio_interval, bootstrap_target_pass, job_name, learning_by_step,
                                                  run_job, same_seed_ratio, summarize)
+from sb3_uambrl.uambrl.arguments import (GROUP_DEFAULTS, RENAMED, check_model_fit, check_uncertainty, check_virtual_data,
+                                         group_settings)
+
+REPO = Path(__file__).resolve().parents[1]
+#: the committed result files whose recorded settings must still run
+RESULT_FOLDERS = (REPO / "benchmarks" / "results" / "driving", REPO / "benchmarks" / "results" / "driving_crn")
 
 SMOKE = {"learning_starts": 60, "buffer_size": 400, "batch_size": 16}
-UAMBRL_SMOKE = {**SMOKE, "model_train_freq": 60, "model_max_gradient_steps": 2, "model_batch_size": 16,
+UAMBRL_SMOKE = {**SMOKE, "model_train_freq": 60, "model_fit_kwargs": {"max_gradient_steps": 2, "batch_size": 16},
                 "n_rollouts": 8, "rollout_freq": 20, "model_buffer_size": 200, "uncertainty": "disagreement"}
 
 
@@ -225,3 +235,56 @@ def test_more_seeds_make_the_per_seed_target_harder_and_the_median_surer():
     assert wide_low < low < 2.0 < high < wide_high
     with pytest.raises(ValueError, match="seeds"):
         bootstrap_target_pass(base, side, seeds=0)
+
+
+def recorded_jobs() -> dict[tuple[str, str, str], dict]:
+    """(algo, env_id, overrides as sorted JSON) -> the overrides, of every committed result file."""
+    jobs = {}
+    for folder in RESULT_FOLDERS:
+        for path in sorted(folder.rglob("*.json")):
+            result = json.loads(path.read_text())
+            if not isinstance(result, dict) or "job" not in result:
+                continue
+            job = result["job"]
+            overrides = job.get("overrides") or {}
+            jobs.setdefault((job["algo"], job["env_id"], json.dumps(overrides, sort_keys=True)), overrides)
+    return jobs
+
+
+def constructor_arguments(cls: type) -> set[str]:
+    """The named arguments of ``cls`` and its bases up to UAMBRLSAC or SAC (not ``**kwargs``, ``**renamed``)."""
+    names: set[str] = set()
+    for klass in cls.__mro__:
+        if "__init__" in vars(klass):
+            names |= {name for name, p in inspect.signature(klass.__init__).parameters.items()
+                      if p.kind not in (inspect.Parameter.VAR_POSITIONAL, inspect.Parameter.VAR_KEYWORD)}
+        if klass in (UAMBRLSAC, SAC):
+            break
+    return names - {"self"}
+
+
+def test_every_committed_results_settings_still_load():
+    """The settings a result file records (0.1 names included) give arguments its algorithm takes, so the job
+    runs again as it ran; checked on the signatures, without building the (slow) models."""
+    jobs = recorded_jobs()
+    assert len(jobs) > 10 and any(set(overrides) & set(RENAMED) for overrides in jobs.values())  # 0.1 names among them
+    for (algo, env_id, _), overrides in jobs.items():
+        kwargs, _ = driving_jobs.algorithm_kwargs(algo, env_id, 0, overrides)
+        unknown = set(kwargs) - constructor_arguments(driving_jobs.ALGORITHMS[algo])
+        assert not unknown, f"{algo} {overrides}: {sorted(unknown)} are not arguments"
+        for group in GROUP_DEFAULTS:
+            if group in kwargs:
+                group_settings(group, kwargs[group])
+        if issubclass(driving_jobs.ALGORITHMS[algo], UAMBRLSAC):
+            check_model_fit(group_settings("model_fit_kwargs", kwargs.get("model_fit_kwargs")))
+            check_uncertainty(kwargs.get("uncertainty", "calibrated"),
+                              group_settings("uncertainty_kwargs", kwargs.get("uncertainty_kwargs")), kwargs.get("rollout_horizon", "adaptive"))
+            check_virtual_data(group_settings("virtual_data_kwargs", kwargs.get("virtual_data_kwargs")))
+        for name, value in overrides.items():  # a 0.1 name's value reached its new home
+            if name in RENAMED:
+                group, key = RENAMED[name]
+                assert kwargs[group][key] == value, (algo, overrides, name)
+        # recorded fit settings merge into the YAML entry's model_fit_kwargs key by key
+        fit = {**(driving_jobs.yaml_hyperparams(algo, env_id).get("model_fit_kwargs") or {}),
+               **{RENAMED[name][1]: value for name, value in overrides.items() if RENAMED.get(name, ("",))[0] == "model_fit_kwargs"}}
+        assert kwargs.get("model_fit_kwargs", {}) == fit, (algo, overrides)

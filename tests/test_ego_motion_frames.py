@@ -74,8 +74,8 @@ def test_real_next_frames_are_matched_better_than_by_holding_the_start_frame():
     assert (mismatch_moved <= mismatch_held + 0.01).float().mean() > 0.9
 
 
-TINY_URBAN = {"seed": 0, "buffer_size": 300, "learning_starts": 40, "batch_size": 8, "model_batch_size": 8,
-              "model_train_freq": 40, "model_max_gradient_steps": 2, "n_rollouts": 8, "rollout_freq": 10,
+TINY_URBAN = {"seed": 0, "buffer_size": 300, "learning_starts": 40, "batch_size": 8,
+              "model_fit_kwargs": {"batch_size": 8, "max_gradient_steps": 2}, "model_train_freq": 40, "n_rollouts": 8, "rollout_freq": 10,
               "model_buffer_size": 200, "rollout_horizon": 1, "uncertainty": "disagreement",
               "termination_fn": "sb3_uambrl.envs.semantic_crash.semantic_crash"}
 

@@ -3,6 +3,8 @@ out-of-bag error, so that it ranks transitions by the error the members share.""
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pytest
 import torch as th
@@ -42,7 +44,7 @@ def _vector_data(n: int = 64, seed: int = 0) -> TransitionData:
 def test_settings_fill_defaults_and_refuse_unknown_or_bad_values():
     assert error_model_settings(None) == {**ERROR_MODEL_DEFAULTS, "hidden_sizes": (64, 64)}
     assert error_model_settings({"gradient_steps": 7})["gradient_steps"] == 7
-    with pytest.raises(ValueError, match="unknown error_model_kwargs"):
+    with pytest.raises(ValueError, match=re.escape("unknown uncertainty_kwargs['error_model'] keys ['steps']")):
         error_model_settings({"steps": 7})
     for key, value in (("gradient_steps", 0), ("batch_size", 2.5), ("max_rows", True), ("learning_rate", -1.0)):
         with pytest.raises(ValueError, match=key):
@@ -53,11 +55,11 @@ def test_settings_fill_defaults_and_refuse_unknown_or_bad_values():
         ErrorModel(spaces.Discrete(3), 1)
 
 
-def test_the_agent_refuses_error_model_kwargs_without_the_error_model():
+def test_the_agent_refuses_error_model_settings_without_the_error_model():
     with pytest.raises(ValueError, match="only with uncertainty='error_model'"):
-        UAMBRLSAC("MlpPolicy", "Pendulum-v1", error_model_kwargs={"gradient_steps": 10})
-    with pytest.raises(ValueError, match="unknown error_model_kwargs"):
-        UAMBRLSAC("MlpPolicy", "Pendulum-v1", uncertainty="error_model", error_model_kwargs={"width": 10})
+        UAMBRLSAC("MlpPolicy", "Pendulum-v1", uncertainty_kwargs={"error_model": {"gradient_steps": 10}})
+    with pytest.raises(ValueError, match=re.escape("unknown uncertainty_kwargs['error_model'] keys ['width']")):
+        UAMBRLSAC("MlpPolicy", "Pendulum-v1", uncertainty="error_model", uncertainty_kwargs={"error_model": {"width": 10}})
 
 
 def test_features_pool_images_flatten_vectors_and_append_action_and_log_disagreement():
@@ -141,7 +143,7 @@ def test_the_error_model_learns_to_rank_an_input_dependent_error():
 
 
 def _error_model_agent(**kwargs) -> UAMBRLSAC:
-    settings = {**SMALL, "uncertainty": "error_model", "error_model_kwargs": {"gradient_steps": 50}, **kwargs}
+    settings = {**SMALL, "uncertainty": "error_model", "uncertainty_kwargs": {"error_model": {"gradient_steps": 50}}, **kwargs}
     return UAMBRLSAC("MlpPolicy", "Pendulum-v1", **settings)
 
 
@@ -181,6 +183,7 @@ def test_a_refit_trains_the_error_model_and_calibrates_its_prediction(tmp_path):
     agent.save(tmp_path / "agent")
     loaded = UAMBRLSAC.load(tmp_path / "agent")
     assert loaded.uncertainty == "error_model" and loaded.error_model_kwargs == {"gradient_steps": 50}
+    assert loaded.uncertainty_kwargs == {"error_model": {"gradient_steps": 50}}
     for a, b in zip(agent.error_model.state_dict().values(), loaded.error_model.state_dict().values()):
         assert th.equal(a, b)
     saved_state, loaded_state = agent.error_model_optimizer.state_dict()["state"], loaded.error_model_optimizer.state_dict()["state"]
@@ -213,7 +216,7 @@ def test_out_of_bag_targets_a_fit_and_sigma2_run_with_the_image_model():
 def test_the_driving_runner_records_the_error_models_prediction_per_refit():
     from sb3_uambrl.experiments.driving_jobs import holdout_diagnostics
 
-    agent = _error_model_agent(model_holdout_ratio=0.3)
+    agent = _error_model_agent(model_fit_kwargs={"holdout_ratio": 0.3})
     agent.learn(200)
     agent.model_epochs, agent.model_max_gradient_steps = 1, None
     assert "predicted_error" not in holdout_diagnostics(UAMBRLSAC("MlpPolicy", "Pendulum-v1", **SMALL).learn(200))
@@ -271,7 +274,7 @@ def _agent_buffer(agent: UAMBRLSAC):
 def test_k_step_targets_are_the_left_out_members_open_loop_errors():
     from sb3_uambrl.uambrl.multistep_error import open_loop_errors, out_of_bag_run_targets, real_runs
 
-    agent = _error_model_agent(error_model_kwargs={"horizon": 3})
+    agent = _error_model_agent(uncertainty_kwargs={"error_model": {"horizon": 3}})
     agent.learn(400)
     slots, counts = _agent_buffer(agent)
     counts = np.ones_like(counts)
@@ -293,7 +296,7 @@ def test_k_step_targets_are_the_left_out_members_open_loop_errors():
 
 
 def test_a_k_step_error_model_sets_the_horizon_and_round_trips(tmp_path):
-    agent = _error_model_agent(error_model_kwargs={"gradient_steps": 50, "horizon": 3}, k_base=5)
+    agent = _error_model_agent(uncertainty_kwargs={"error_model": {"gradient_steps": 50, "horizon": 3}}, k_base=5)
     agent.learn(400)
     agent.model_epochs, agent.model_max_gradient_steps = 2, None
     agent.fit_model()
@@ -324,4 +327,4 @@ def test_a_k_step_error_model_sets_the_horizon_and_round_trips(tmp_path):
 
 def test_a_k_step_error_model_needs_the_adaptive_horizon():
     with pytest.raises(ValueError, match="rollout_horizon='adaptive'"):
-        _error_model_agent(error_model_kwargs={"horizon": 3}, rollout_horizon=3)
+        _error_model_agent(uncertainty_kwargs={"error_model": {"horizon": 3}}, rollout_horizon=3)

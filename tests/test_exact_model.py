@@ -79,7 +79,7 @@ def test_frozen_image_keeps_the_start_frame_and_the_exact_physical_state(trained
 @pytest.fixture(scope="module")
 def part_swap():
     env = make_shaped_env(gym.make("uambrl/Urban-v0"), gamma=0.97)
-    params = {**TINY, "model_train_freq": 30, "model_max_gradient_steps": 2, "k_base": 4}
+    params = {**TINY, "model_train_freq": 30, "model_fit_kwargs": {"max_gradient_steps": 2}, "k_base": 4}
     model = ExactModelUAMBRLSAC("CnnPolicy", env, seed=0, learned_parts=("reward", "crash"), **params)
     model.learn(60)
     return model
@@ -204,7 +204,7 @@ def test_ego_motion_frames_exclude_other_frame_sources(extra):
 def test_a_learned_crash_on_ego_motion_frames_is_the_termination_rule_on_the_moved_frame(monkeypatch):
     """UA-MBRL's own rollouts end where ``termination_fn`` flags the moved frame: the part swap does the same."""
     env = make_shaped_env(gym.make("uambrl/Urban-v0"), gamma=0.97)
-    params = {**TINY, "model_train_freq": 30, "model_max_gradient_steps": 1, "model_kwargs": {"image_head": False}}
+    params = {**TINY, "model_train_freq": 30, "model_fit_kwargs": {"max_gradient_steps": 1}, "model_kwargs": {"image_head": False}}
     model = ExactModelUAMBRLSAC("CnnPolicy", env, seed=0, virtual_image="ego_motion", learned_parts=("crash",),
                                 termination_fn=semantic_crash, **params)
     model.learn(40)
@@ -292,7 +292,7 @@ def test_runner_runs_the_exact_model_ceiling(tmp_path):
 def test_runner_records_the_refits_of_a_part_swap(tmp_path):
     params = {"learning_starts": 40, "buffer_size": 300, "batch_size": 8, "ensemble_size": 2, "n_rollouts": 4,
               "rollout_freq": 20, "model_buffer_size": 100, "snapshot_capacity": 20, "model_train_freq": 50,
-              "model_max_gradient_steps": 1, "learned_parts": ["crash"]}
+              "model_fit_kwargs": {"max_gradient_steps": 1}, "learned_parts": ["crash"]}
     path = run_job("uambrl_sac_exact", "uambrl/Urban-v0", 0, 100, tmp_path, overrides=params, tag="swap",
                    eval_freq=0, eval_episodes=1, final_episodes=1)
     result = json.loads(path.read_text())

@@ -107,7 +107,7 @@ def test_the_driving_yamls_name_the_footprint_rule(algo):
 
 def test_virtual_rollouts_of_the_driving_yaml_stay_finite_and_end_where_the_rule_says():
     kwargs, wrappers = algorithm_kwargs("uambrl_sac", "uambrl/Urban-v0", 0, {"learning_starts": 100, "batch_size": 16,
-                                                                             "model_max_gradient_steps": 5})
+                                                                             "model_fit_kwargs": {"max_gradient_steps": 5}})
     env = make_training_env("uambrl/Urban-v0", wrappers, None, None, 0)
     model = UAMBRLSAC(env=env, **kwargs)
     model.learn(150)

@@ -11,7 +11,7 @@ import torch as th
 
 from sb3_uambrl import MABSAC
 
-TINY = dict(learning_starts=64, batch_size=16, model_train_freq=64, model_max_gradient_steps=3, ensemble_size=2,
+TINY = dict(learning_starts=64, batch_size=16, model_train_freq=64, model_fit_kwargs={"max_gradient_steps": 3}, ensemble_size=2,
             model_buffer_size=500, n_heads=3, seed=0)
 
 
@@ -111,7 +111,7 @@ def test_bad_arguments_raise(bad):
 def test_mab_sac_learns_a_few_steps_on_urban():
     env = gym.make("uambrl/Urban-v0")
     agent = MABSAC("CnnPolicy", env, learning_starts=40, batch_size=8, buffer_size=200, model_train_freq=40,
-                   model_max_gradient_steps=1, model_batch_size=8, n_rollouts=2, rollout_horizon=2, rollout_freq=5,
+                   model_fit_kwargs={"max_gradient_steps": 1, "batch_size": 8}, n_rollouts=2, rollout_horizon=2, rollout_freq=5,
                    model_buffer_size=100, ensemble_size=2, n_heads=2, seed=0)
     agent.learn(60)
     assert agent.model_buffer.size() > 0

@@ -63,7 +63,7 @@ def test_an_exact_model_has_no_error_over_its_horizon():
 
 
 def test_uambrl_logs_the_k_step_error_of_kept_rollouts_per_refit():
-    model = UAMBRLSAC("MlpPolicy", "Pendulum-v1", learning_starts=200, batch_size=16, model_max_gradient_steps=5,
+    model = UAMBRLSAC("MlpPolicy", "Pendulum-v1", learning_starts=200, batch_size=16, model_fit_kwargs={"max_gradient_steps": 5},
                       uncertainty="disagreement", seed=0)
     model.learn(210)
     result = model.last_multistep

@@ -24,7 +24,7 @@ def oracle_step(model, obs: th.Tensor, action: th.Tensor) -> tuple[th.Tensor, th
 
 
 def test_expanded_batch_holds_the_td_k_targets_of_every_prefix():
-    agent = MVESAC("MlpPolicy", "Pendulum-v1", model_class=PendulumOracleEnsemble, model_noise_std=0.0, mve_horizon=H,
+    agent = MVESAC("MlpPolicy", "Pendulum-v1", model_class=PendulumOracleEnsemble, uncertainty_kwargs={"noise_std": 0.0}, mve_horizon=H,
                    gamma=GAMMA, ent_coef=0.2, learning_starts=1000, ensemble_size=2, seed=0)
     agent.learn(50)  # random actions fill D_E; nothing trains
     agent._model_fitted = True
@@ -57,7 +57,7 @@ def test_expanded_batch_holds_the_td_k_targets_of_every_prefix():
 
 
 def test_mve_sac_trains_logs_and_saves(tmp_path):
-    agent = MVESAC("MlpPolicy", "Pendulum-v1", mve_horizon=4, learning_starts=50, batch_size=16, model_max_gradient_steps=3,
+    agent = MVESAC("MlpPolicy", "Pendulum-v1", mve_horizon=4, learning_starts=50, batch_size=16, model_fit_kwargs={"max_gradient_steps": 3},
                    ensemble_size=2, seed=0)
     agent.learn(120)
     assert agent.model_buffer.size() == 0  # no Dyna data

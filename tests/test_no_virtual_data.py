@@ -16,7 +16,7 @@ from sb3_uambrl.uambrl.uambrl_sac import EMPTY_INJECTIONS_WARNING
 def test_zero_horizon_rollouts_are_counted_and_warned_about_once():
     # omega so large that any sigma^2 > 0 gives k* = 0 (eq. 18)
     model = UAMBRLSAC("MlpPolicy", "Pendulum-v1", learning_starts=20, batch_size=16, n_rollouts=4, rollout_freq=2,
-                      model_train_freq=1000, model_max_gradient_steps=2, omega=1e9, uncertainty="disagreement", seed=0)
+                      model_train_freq=1000, model_fit_kwargs={"max_gradient_steps": 2}, omega=1e9, uncertainty="disagreement", seed=0)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         model.learn(20 + 2 * (EMPTY_INJECTIONS_WARNING + 5))
@@ -29,7 +29,7 @@ def test_zero_horizon_rollouts_are_counted_and_warned_about_once():
 
 def test_a_model_that_stores_data_does_not_warn():
     model = UAMBRLSAC("MlpPolicy", "Pendulum-v1", learning_starts=20, batch_size=16, n_rollouts=4, rollout_freq=2,
-                      model_train_freq=1000, model_max_gradient_steps=2, rollout_horizon=1, seed=0)
+                      model_train_freq=1000, model_fit_kwargs={"max_gradient_steps": 2}, rollout_horizon=1, seed=0)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         model.learn(20 + 2 * (EMPTY_INJECTIONS_WARNING + 5))
@@ -40,7 +40,7 @@ def test_a_model_that_stores_data_does_not_warn():
 def test_the_readme_cnn_example_reports_that_it_stores_no_virtual_data():
     # README "Using it": the example's model and rollout settings for 260 of its 2,000 steps (one refit,
     # 12 injections), with a smaller SAC batch and an earlier start to keep the test short
-    model = UAMBRLSAC("CnnPolicy", gym.make("uambrl/Urban-v0"), model_train_freq=500, model_max_gradient_steps=20,
+    model = UAMBRLSAC("CnnPolicy", gym.make("uambrl/Urban-v0"), model_train_freq=500, model_fit_kwargs={"max_gradient_steps": 20},
                       n_rollouts=32, rollout_freq=20, buffer_size=2000, batch_size=32, learning_starts=20, seed=0)
     with pytest.warns(UserWarning, match="stored no virtual transition"):
         model.learn(20 + 20 * (EMPTY_INJECTIONS_WARNING + 2))

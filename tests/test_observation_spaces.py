@@ -16,8 +16,8 @@ from sb3_uambrl import UAMBRLSAC
 from sb3_uambrl.models import VectorEnsembleModel
 from sb3_uambrl.models.image_ensemble import ImageEnsembleModel
 
-TINY = {"buffer_size": 120, "learning_starts": 20, "batch_size": 8, "ensemble_size": 2, "model_batch_size": 8,
-        "model_train_freq": 20, "model_max_gradient_steps": 1, "n_rollouts": 4, "rollout_freq": 10,
+TINY = {"buffer_size": 120, "learning_starts": 20, "batch_size": 8, "ensemble_size": 2,
+        "model_fit_kwargs": {"batch_size": 8, "max_gradient_steps": 1}, "model_train_freq": 20, "n_rollouts": 4, "rollout_freq": 10,
         "rollout_horizon": 2, "model_buffer_size": 60, "seed": 0}
 
 
@@ -268,7 +268,7 @@ def test_the_k_step_measurements_roll_out_with_held_frames_too(monkeypatch):
     monkeypatch.setattr(multistep_error, "open_loop", recording_open_loop)
     env = DotEnv({"img": (1, 40, 40)}, {"vec": 2})
     model = UAMBRLSAC("MultiInputPolicy", env, virtual_image="held", uncertainty="error_model",
-                      error_model_kwargs={"horizon": 2, "gradient_steps": 2}, **{**TINY, "rollout_horizon": "adaptive"})
+                      uncertainty_kwargs={"error_model": {"horizon": 2, "gradient_steps": 2}}, **{**TINY, "rollout_horizon": "adaptive"})
     model.learn(60)  # the k-step error model's targets and factors come from held-frame open loops
     assert model.step_uncertainty_calibration is not None and len(model.step_uncertainty_calibration) == 2
     assert {"multistep_error", "out_of_bag_run_targets", "step_calibration"} <= {caller for caller, _ in calls}

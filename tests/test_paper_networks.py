@@ -159,9 +159,8 @@ def trained_on_urban(urban):
         buffer_size=500,
         learning_starts=60,
         batch_size=16,
-        model_batch_size=16,
+        model_fit_kwargs={"batch_size": 16, "max_gradient_steps": 4},
         model_train_freq=60,
-        model_max_gradient_steps=4,
         n_rollouts=8,
         rollout_freq=20,
         omega=2.0,  # an ensemble this young disagrees (sigma^2 ~ 0.3): keep k* > 0 for the test
@@ -221,8 +220,8 @@ def test_dict_without_image_key_is_a_clear_error():
 
 def test_cnn_policy_on_image_box():
     env = gym.make("uambrl/Urban-v0", image_only=True)
-    model = UAMBRLSAC("CnnPolicy", env, buffer_size=100, learning_starts=20, batch_size=8, model_batch_size=8,
-                      model_train_freq=20, model_max_gradient_steps=1, n_rollouts=4, rollout_freq=10, rollout_horizon=1, seed=0)
+    model = UAMBRLSAC("CnnPolicy", env, buffer_size=100, learning_starts=20, batch_size=8, model_fit_kwargs={"batch_size": 8, "max_gradient_steps": 1},
+                      model_train_freq=20, n_rollouts=4, rollout_freq=10, rollout_horizon=1, seed=0)
     model.learn(40)
     assert isinstance(model.ensemble, ImageEnsembleModel) and not model.ensemble.is_dict
     assert model.model_buffer.size() > 0 and model.model_buffer.observations.dtype == np.uint8

@@ -37,7 +37,7 @@ def test_uambrl_runs_with_the_oracle_and_stores_exact_transitions():
     class ExactModelUAMBRLSAC(ExactModelAgent, UAMBRLSAC):
         pass
 
-    model = ExactModelUAMBRLSAC("MlpPolicy", "Pendulum-v1", model_class=PendulumOracleEnsemble, model_noise_std=0.0,
+    model = ExactModelUAMBRLSAC("MlpPolicy", "Pendulum-v1", model_class=PendulumOracleEnsemble, uncertainty_kwargs={"noise_std": 0.0},
                                 learning_starts=50, n_rollouts=8, rollout_freq=5, batch_size=32, seed=0)
     model.learn(80)
     buffer = model.model_buffer

@@ -1,6 +1,7 @@
 """UAMBRLSAC end to end on Pendulum-v1: the Dyna loop, mixing, NaN safety, save/load, bad input."""
 
 import math
+import re
 
 import gymnasium as gym
 import numpy as np
@@ -13,6 +14,7 @@ from stable_baselines3.common.vec_env import VecNormalize
 from stable_baselines3.common.save_util import load_from_zip_file
 
 from sb3_uambrl import UAMBRLSAC
+from sb3_uambrl.uambrl.arguments import GROUP_DEFAULTS, RENAMED, migrate_arguments
 from sb3_uambrl.uambrl.mixed_sampler import MixedSampler
 
 TINY = dict(
@@ -22,7 +24,7 @@ TINY = dict(
     policy_kwargs=dict(net_arch=[32, 32]),
     model_kwargs=dict(hidden_sizes=(32, 32)),
     model_train_freq=100,
-    model_epochs=2,
+    model_fit_kwargs=dict(epochs=2),
     n_rollouts=16,
     rollout_freq=5,
     model_buffer_size=1_000,
@@ -65,7 +67,7 @@ def test_learn_adds_virtual_transitions(trained):
 
 @pytest.mark.parametrize("env_id, policy, model", [
     ("Pendulum-v1", "MlpPolicy", {"model_kwargs": {"hidden_sizes": [16]}}),
-    ("uambrl/Urban-v0", "MultiInputPolicy", {"model_batch_size": 8, "model_max_gradient_steps": 2}),  # the image model
+    ("uambrl/Urban-v0", "MultiInputPolicy", {"model_fit_kwargs": {"batch_size": 8, "max_gradient_steps": 2}}),  # the image model
 ])
 def test_without_virtual_data_in_its_batches_the_agent_is_sac_draw_for_draw(env_id, policy, model):
     """Refits and rollouts draw from the model's own streams: with ``real_ratio=1`` (D_M filled, never
@@ -84,13 +86,14 @@ def test_without_virtual_data_in_its_batches_the_agent_is_sac_draw_for_draw(env_
 
 
 def test_model_seed_redraws_the_model_and_nothing_of_sacs_own_draws():
-    """``model_seed`` seeds the model's streams apart from ``seed``: with ``real_ratio=1`` the policy stays SAC's
-    draw for draw whatever the model's seed, while the ensemble and D_M differ; by default it is ``seed``."""
+    """``model_kwargs["seed"]`` seeds the model's streams apart from ``seed``: with ``real_ratio=1`` the policy stays
+    SAC's draw for draw whatever the model's seed, while the ensemble and D_M differ; by default it is ``seed``."""
     kwargs = {"learning_starts": 40, "batch_size": 8, "buffer_size": 300, "seed": 3, "real_ratio": 1.0, "ensemble_size": 2,
               "model_train_freq": 40, "rollout_freq": 10, "n_rollouts": 8, "rollout_horizon": 2, "model_buffer_size": 200,
               "model_kwargs": {"hidden_sizes": [16]}, "policy_kwargs": {"net_arch": [32, 32]}}
-    default, same, other = (UAMBRLSAC("MlpPolicy", "Pendulum-v1", **kwargs, **extra).learn(100)
-                            for extra in ({}, {"model_seed": 3}, {"model_seed": 4}))
+    default, same, other = (UAMBRLSAC("MlpPolicy", "Pendulum-v1", **{**kwargs, "model_kwargs": {**kwargs["model_kwargs"], **extra}}).learn(100)
+                            for extra in ({}, {"seed": 3}, {"seed": 4}))
+    assert (default.model_seed, same.model_seed, other.model_seed) == (None, 3, 4)  # the attribute keeps 0.1's name
     for agent in (same, other):
         for mine, theirs in zip(agent.policy.state_dict().values(), default.policy.state_dict().values()):
             assert th.equal(mine, theirs)
@@ -99,8 +102,8 @@ def test_model_seed_redraws_the_model_and_nothing_of_sacs_own_draws():
     assert not np.array_equal(other.model_buffer.rewards[:size], default.model_buffer.rewards[:size])
     assert not all(th.equal(a, b) for a, b in zip(other.ensemble.state_dict().values(), default.ensemble.state_dict().values()))
     for bad in (-1, 1.5, True):
-        with pytest.raises(ValueError, match="model_seed"):
-            UAMBRLSAC("MlpPolicy", "Pendulum-v1", model_seed=bad)
+        with pytest.raises(ValueError, match=re.escape("model_kwargs['seed']")):
+            UAMBRLSAC("MlpPolicy", "Pendulum-v1", model_kwargs={"seed": bad})
 
 
 def test_mixing_honours_real_ratio():
@@ -208,16 +211,16 @@ def test_vec_env_with_several_envs_and_progress_bar():
     [(1, 1, 1, 50), (1, 1, 10, 500), (2, 1, 1, 25), (1, 4, 1, 13), (1, 1, -1, 50), (1, (1, "episode"), 5, 50)],
 )
 def test_auto_refit_cap_matches_sac_updates(n_envs, train_freq, gradient_steps, expected):
-    """model_max_gradient_steps="auto": as many model steps per refit as SAC updates between refits."""
+    """model_fit_kwargs["max_gradient_steps"]="auto": as many model steps per refit as SAC updates between refits."""
     env = make_vec_env("Pendulum-v1", n_envs=n_envs, seed=0)
     model = UAMBRLSAC("MlpPolicy", env, train_freq=train_freq, gradient_steps=gradient_steps, model_train_freq=50)
     assert model.model_gradient_step_cap() == expected
-    assert UAMBRLSAC("MlpPolicy", env, model_max_gradient_steps=7).model_gradient_step_cap() == 7
+    assert UAMBRLSAC("MlpPolicy", env, model_fit_kwargs={"max_gradient_steps": 7}).model_gradient_step_cap() == 7
 
 
 def test_refits_respect_the_gradient_step_cap():
-    model = UAMBRLSAC("MlpPolicy", "Pendulum-v1", learning_starts=200, model_train_freq=20, model_epochs=50, model_patience=50,
-                      model_batch_size=16, n_rollouts=4, batch_size=32, seed=0)
+    model = UAMBRLSAC("MlpPolicy", "Pendulum-v1", learning_starts=200, model_train_freq=20,
+                      model_fit_kwargs={"epochs": 50, "patience": 50, "batch_size": 16}, n_rollouts=4, batch_size=32, seed=0)
     model.learn(221)  # one fit at 200 steps (180 training rows: 12 steps per epoch), one at 220
     assert model.model_fits == 2
     assert model.logger.name_to_value["model/gradient_steps"] <= 20  # the auto cap: 20 SAC updates per refit
@@ -234,17 +237,17 @@ def test_the_first_refit_takes_the_warmup_cap(monkeypatch):
         return fit(*args, **kwargs)
 
     monkeypatch.setattr(module, "fit_ensemble", recording_fit)
-    model = UAMBRLSAC("MlpPolicy", "Pendulum-v1", learning_starts=200, model_train_freq=20, model_epochs=50, model_patience=50,
-                      model_batch_size=16, n_rollouts=4, batch_size=32, model_max_gradient_steps=3,
-                      model_warmup_gradient_steps=30, seed=0)
+    model = UAMBRLSAC("MlpPolicy", "Pendulum-v1", learning_starts=200, model_train_freq=20, n_rollouts=4, batch_size=32,
+                      model_fit_kwargs={"epochs": 50, "patience": 50, "batch_size": 16, "max_gradient_steps": 3,
+                                        "warmup_gradient_steps": 30}, seed=0)
     assert model.model_gradient_step_cap(first_refit=True) == 30 and model.model_gradient_step_cap() == 3
     model.learn(241)  # refits at 200, 220 and 240
     assert caps == [30, 3, 3]
     assert model.logger.name_to_value["model/gradient_steps"] == 3
-    assert UAMBRLSAC("MlpPolicy", "Pendulum-v1", model_max_gradient_steps=7).model_gradient_step_cap(first_refit=True) == 7
+    assert UAMBRLSAC("MlpPolicy", "Pendulum-v1", model_fit_kwargs={"max_gradient_steps": 7}).model_gradient_step_cap(first_refit=True) == 7
     for bad in (0, 2.5, "many"):
-        with pytest.raises(ValueError, match="model_warmup_gradient_steps must be None or an int >= 1"):
-            UAMBRLSAC("MlpPolicy", "Pendulum-v1", model_warmup_gradient_steps=bad)
+        with pytest.raises(ValueError, match=re.escape("model_fit_kwargs['warmup_gradient_steps'] must be None or an int >= 1")):
+            UAMBRLSAC("MlpPolicy", "Pendulum-v1", model_fit_kwargs={"warmup_gradient_steps": bad})
 
 
 @pytest.mark.parametrize(
@@ -258,20 +261,20 @@ def test_the_first_refit_takes_the_warmup_cap(monkeypatch):
         dict(k_base=-1.0),
         dict(omega=-0.5),
         dict(omega=float("inf")),
-        dict(k_max=-1),
-        dict(k_max=0),
+        dict(uncertainty_kwargs={"k_max": -1}),
+        dict(uncertainty_kwargs={"k_max": 0}),
         dict(rollout_horizon=0),
-        dict(model_max_gradient_steps=0),
-        dict(model_max_gradient_steps="fast"),
+        dict(model_fit_kwargs={"max_gradient_steps": 0}),
+        dict(model_fit_kwargs={"max_gradient_steps": "fast"}),
         dict(k_base=float("nan")),
         dict(rollout_horizon="long"),
         dict(rollout_horizon=-2),
-        dict(model_learning_rate=0.0),
-        dict(model_batch_size=0),
+        dict(model_fit_kwargs={"learning_rate": 0.0}),
+        dict(model_fit_kwargs={"batch_size": 0}),
         dict(n_rollouts=0),
-        dict(model_holdout_ratio=1.0),
-        dict(model_noise_std=float("nan")),
-        dict(uncertainty_threshold=-1.0),
+        dict(model_fit_kwargs={"holdout_ratio": 1.0}),
+        dict(uncertainty_kwargs={"noise_std": float("nan")}),
+        dict(uncertainty_kwargs={"threshold": -1.0}),
         dict(n_steps=3),
         dict(rollout_start_window=0),
         dict(rollout_start_window=2.5),
@@ -279,8 +282,99 @@ def test_the_first_refit_takes_the_warmup_cap(monkeypatch):
     ],
 )
 def test_bad_arguments_raise_value_error(kwargs):
-    with pytest.raises(ValueError):
+    # a bad entry of a grouped dict is named as group['key'] (not refused as an unknown key)
+    named = [f"{group}[{key!r}]" for group, entries in kwargs.items() if group in GROUP_DEFAULTS for key in entries]
+    with pytest.raises(ValueError, match=re.escape(named[0]) if named else None):
         UAMBRLSAC("MlpPolicy", "Pendulum-v1", **kwargs)
+
+
+@pytest.mark.parametrize("name", sorted(RENAMED))
+def test_a_0_1_argument_raises_a_type_error_naming_its_new_home(name):
+    group, key = RENAMED[name]
+    with pytest.raises(TypeError, match=re.escape(f"{name} -> {group}={{'{key}': ...}}")):
+        UAMBRLSAC("MlpPolicy", "Pendulum-v1", **{name: RENAMED_EXAMPLE[name]})
+
+
+def test_an_unknown_argument_is_still_a_type_error():
+    with pytest.raises(TypeError, match="unexpected keyword arguments.*model_lr"):
+        UAMBRLSAC("MlpPolicy", "Pendulum-v1", model_lr=1e-3)
+
+
+#: a usable value of each 0.1 argument (none of them the default), and where it lives in 0.2
+RENAMED_EXAMPLE = {"model_learning_rate": 1e-3, "model_batch_size": 16, "model_epochs": 3, "model_holdout_ratio": 0.2,
+                   "model_patience": 2, "model_max_gradient_steps": 4, "model_warmup_gradient_steps": 8,
+                   "model_noise_std": 0.02, "k_max": 6, "uncertainty_threshold": 0.5,
+                   "error_model_kwargs": {"gradient_steps": 5}, "mixing": "fixed", "novelty_reward": "model", "model_seed": 7}
+GROUPED_EXAMPLE = {
+    "model_fit_kwargs": {"learning_rate": 1e-3, "batch_size": 16, "epochs": 3, "holdout_ratio": 0.2, "patience": 2,
+                         "max_gradient_steps": 4, "warmup_gradient_steps": 8},
+    "uncertainty_kwargs": {"noise_std": 0.02, "k_max": 6, "threshold": 0.5, "error_model": {"gradient_steps": 5}},
+    "virtual_data_kwargs": {"mixing": "fixed", "novelty_reward": "model"},
+}
+
+
+def test_migrate_arguments_turns_a_0_1_dict_into_the_0_2_one():
+    """A 0.1 dict (a YAML entry, a result file's settings) migrated gives the model the 0.2 form gives."""
+    assert set(RENAMED_EXAMPLE) == set(RENAMED)
+    common = {"uncertainty": "error_model", "k_base": 4.0, "learning_starts": 50, "seed": 0}
+    old = {**common, **RENAMED_EXAMPLE, "model_kwargs": {"hidden_sizes": [16]}}
+    new = {**common, **GROUPED_EXAMPLE, "model_kwargs": {"hidden_sizes": [16], "seed": 7}}
+    migrated = migrate_arguments(old)
+    assert migrated == new and old["model_kwargs"] == {"hidden_sizes": [16]}  # the given dicts are left as they were
+    # an explicit 0.2 key wins over the 0.1 name
+    assert migrate_arguments({"model_batch_size": 16, "model_fit_kwargs": {"batch_size": 32}}) == {"model_fit_kwargs": {"batch_size": 32}}
+    assert migrate_arguments(new) == new  # a 0.2 dict passes unchanged
+    from_old, from_new = (UAMBRLSAC("MlpPolicy", "Pendulum-v1", **kwargs) for kwargs in (migrated, new))
+    for name in RENAMED:  # the resolved attributes keep their 0.1 names
+        assert getattr(from_old, name) == getattr(from_new, name) == RENAMED_EXAMPLE[name], name
+    for group in GROUP_DEFAULTS:
+        assert getattr(from_old, group) == getattr(from_new, group) == GROUPED_EXAMPLE[group]
+    assert from_old._model_seed == from_new._model_seed == 7 and from_old.k_base == 4.0
+    assert from_old._truncation.k_max == 6 and from_old._truncation.threshold == 0.5
+    assert from_old.model_optimizer.param_groups[0]["lr"] == 1e-3 and from_old.error_model is not None
+    assert from_old.model_gradient_step_cap(first_refit=True) == 8 and from_old.model_gradient_step_cap() == 4
+    for a, b in zip(from_old.ensemble.state_dict().values(), from_new.ensemble.state_dict().values()):
+        assert th.equal(a, b)  # the same model seed: the same members
+
+
+@pytest.mark.parametrize("group", sorted(GROUP_DEFAULTS))
+def test_an_unknown_key_in_a_group_raises_value_error_naming_the_known_keys(group):
+    with pytest.raises(ValueError, match=re.escape(group)) as raised:
+        UAMBRLSAC("MlpPolicy", "Pendulum-v1", **{group: {"lr": 1}})
+    message = str(raised.value)
+    assert "'lr'" in message and all(repr(key) in message for key in GROUP_DEFAULTS[group]), message
+
+
+def test_save_load_round_trips_the_grouped_dicts_and_load_applies_new_ones(tmp_path):
+    model = UAMBRLSAC("MlpPolicy", "Pendulum-v1", model_kwargs={"hidden_sizes": [16], "seed": 7}, learning_starts=50,
+                      uncertainty="error_model", seed=0, **GROUPED_EXAMPLE)
+    resolved = {name: getattr(model, name) for name in RENAMED}
+    model.save(tmp_path / "agent.zip")
+    loaded = UAMBRLSAC.load(tmp_path / "agent.zip")
+    for group in (*GROUP_DEFAULTS, "model_kwargs"):
+        assert getattr(loaded, group) == getattr(model, group), group
+    assert {name: getattr(loaded, name) for name in RENAMED} == resolved
+    assert loaded._model_seed == 7 and loaded._truncation.k_max == 6 and loaded._truncation.threshold == 0.5
+    assert loaded.model_gradient_step_cap(first_refit=True) == 8 and loaded.model_gradient_step_cap() == 4
+    # rl-zoo3's -i passes the YAML entry's keys to load(): a new dict replaces the saved one and is resolved
+    fit = {"batch_size": 32, "epochs": 5, "max_gradient_steps": 9}
+    reloaded = UAMBRLSAC.load(tmp_path / "agent.zip", model_fit_kwargs=fit,
+                              virtual_data_kwargs={"mixing": "proportional", "novelty_reward": "model"})
+    assert reloaded.model_fit_kwargs == fit
+    assert (reloaded.model_batch_size, reloaded.model_epochs, reloaded.model_max_gradient_steps) == (32, 5, 9)
+    assert reloaded.model_gradient_step_cap() == 9 and reloaded.mixing == "proportional"
+    assert reloaded.k_max == 6 and reloaded.error_model_kwargs == {"gradient_steps": 5}  # the groups not given stay as saved
+    with pytest.raises(ValueError, match=re.escape("model_fit_kwargs['batch_size']")):
+        UAMBRLSAC.load(tmp_path / "agent.zip", model_fit_kwargs={"batch_size": 0})
+
+
+def test_a_learning_rate_given_to_load_reaches_the_model_optimizer(tmp_path):
+    """``load(path, model_fit_kwargs={"learning_rate": ...})``: the ensemble's Adam steps at the new rate, not the saved one."""
+    model = UAMBRLSAC("MlpPolicy", "Pendulum-v1", model_kwargs={"hidden_sizes": [16]}, seed=0)
+    model.save(tmp_path / "agent.zip")
+    loaded = UAMBRLSAC.load(tmp_path / "agent.zip", model_fit_kwargs={"learning_rate": 1e-3})
+    assert loaded.model_learning_rate == 1e-3
+    assert loaded.model_optimizer.param_groups[0]["lr"] == 1e-3
 
 
 def test_rollout_start_window_draws_starts_from_the_newest_real_transitions():
@@ -339,7 +433,7 @@ def test_loading_a_plain_sac_zip_says_what_is_missing_and_the_recipe_works(tmp_p
 
 
 def test_the_policy_of_a_uambrl_zip_is_an_sb3_policy_on_its_own(tmp_path):
-    model = UAMBRLSAC("MlpPolicy", "Pendulum-v1", learning_starts=10, batch_size=8, model_max_gradient_steps=2, seed=0)
+    model = UAMBRLSAC("MlpPolicy", "Pendulum-v1", learning_starts=10, batch_size=8, model_fit_kwargs={"max_gradient_steps": 2}, seed=0)
     model.learn(20)
     model.policy.save(tmp_path / "policy.zip")
     policy = type(model.policy).load(tmp_path / "policy.zip")
@@ -360,7 +454,7 @@ class _NaNObservations(gym.ObservationWrapper):
 
 def test_non_finite_real_rows_are_kept_out_of_the_model_and_counted():
     env = _NaNObservations(gym.make("Pendulum-v1"), p=0.03, seed=0)
-    model = UAMBRLSAC("MlpPolicy", env, learning_starts=10_000, model_max_gradient_steps=5, seed=0)
+    model = UAMBRLSAC("MlpPolicy", env, learning_starts=10_000, model_fit_kwargs={"max_gradient_steps": 5}, seed=0)
     model.learn(400)  # random actions only: nothing trains before learning_starts
     data, _ = UAMBRLSAC.real_transitions(model)
     model.fit_model()

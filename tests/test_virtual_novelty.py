@@ -16,7 +16,8 @@ from sb3_uambrl.uambrl.virtual_novelty import find_novelty_wrapper
 from sb3_uambrl.wrappers import make_shaped_env
 
 TINY = {"learning_starts": 30, "buffer_size": 300, "batch_size": 8, "ensemble_size": 2, "n_rollouts": 6,
-        "rollout_freq": 10, "model_buffer_size": 200, "model_train_freq": 40, "model_max_gradient_steps": 2}
+        "rollout_freq": 10, "model_buffer_size": 200, "model_train_freq": 40,
+        "model_fit_kwargs": {"max_gradient_steps": 2}}
 NGU = {"seed": 0, "train_freq": 1, "learning_starts": 1, "batch_size": 4, "learning_rate": 1e-2}
 
 
@@ -108,7 +109,7 @@ def test_virtual_rewards_add_the_live_novelty_of_the_predicted_state(trained):
 
 
 def test_model_mode_keeps_the_stored_reward():
-    model = UAMBRLSAC("CnnPolicy", shaped_urban(), seed=0, novelty_reward="model", **TINY)
+    model = UAMBRLSAC("CnnPolicy", shaped_urban(), seed=0, virtual_data_kwargs={"novelty_reward": "model"}, **TINY)
     assert model.virtual_novelty() is None
     model.learn(40)
     assert model.model_rewards() is model.replay_buffer.rewards
@@ -118,7 +119,7 @@ def test_model_mode_keeps_the_stored_reward():
 
 def test_the_novelty_record_travels_with_the_saved_buffer(tmp_path, trained):
     with pytest.raises(ValueError, match="novelty_reward"):
-        UAMBRLSAC("CnnPolicy", shaped_urban(), novelty_reward="predict", **TINY)
+        UAMBRLSAC("CnnPolicy", shaped_urban(), virtual_data_kwargs={"novelty_reward": "predict"}, **TINY)
     model, _ = trained
     model.save(tmp_path / "agent.zip")
     model.save_replay_buffer(tmp_path / "buffer.pkl")
@@ -134,14 +135,15 @@ def test_an_ngu_wrapper_in_another_process_is_refused_unless_the_model_predicts_
     try:
         with pytest.raises(ValueError, match="DummyVecEnv"):
             UAMBRLSAC("CnnPolicy", env, **TINY)
-        model = UAMBRLSAC("CnnPolicy", env, novelty_reward="model", **TINY)  # Table I's target needs no wrapper here
+        model = UAMBRLSAC("CnnPolicy", env, virtual_data_kwargs={"novelty_reward": "model"}, **TINY)  # Table I's target needs no wrapper here
         model.save(tmp_path / "agent.zip")
         loaded = UAMBRLSAC.load(tmp_path / "agent.zip", env=env)  # the saved mode, not the default, is checked
         assert loaded.novelty_reward == "model" and loaded.virtual_novelty() is None
+        assert loaded.virtual_data_kwargs == {"novelty_reward": "model"}
         with pytest.raises(ValueError, match="DummyVecEnv"):
-            UAMBRLSAC.load(tmp_path / "agent.zip", env=env, novelty_reward="recompute")
+            UAMBRLSAC.load(tmp_path / "agent.zip", env=env, virtual_data_kwargs={"novelty_reward": "recompute"})
         with pytest.raises(ValueError, match="novelty_reward"):
-            UAMBRLSAC.load(tmp_path / "agent.zip", env=env, novelty_reward="predict")
+            UAMBRLSAC.load(tmp_path / "agent.zip", env=env, virtual_data_kwargs={"novelty_reward": "predict"})
     finally:
         env.close()
 

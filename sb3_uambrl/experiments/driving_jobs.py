@@ -496,7 +496,8 @@ def run_job(
         parts.update(model_fits="fit_model", rollouts="inject_rollouts")
 
         def after_fit() -> None:
-            if not isinstance(model, ExactModelUAMBRLSAC) or model.learned_parts:  # the simulator has no holdout error
+            exact = isinstance(model, ExactModelUAMBRLSAC) and not model.learned_parts  # the simulator has no holdout error
+            if not exact and model.last_refit_diagnosed:
                 refits.append({"step": model.num_timesteps, **holdout_diagnostics(model)})
 
         def after_rollouts() -> None:

@@ -6,8 +6,8 @@ the image latent together with that code (the posterior of Fig. 2) into the next
 (dense [512, 128, 1]) and an optional termination head read the same posterior.
 
 The N members are held as one stack of parameters (``torch.func.stack_module_state``) and evaluated
-in one pass with no Python loop over members: convolutions are grouped by member (members stacked on
-the channel axis) in channels-last memory, dense layers are batched matmuls. Channels-last is
+in one pass: dense layers are batched matmuls, convolutions run member by member (faster on CPU than
+one grouped convolution) in channels-last memory. Channels-last is
 oneDNN's fast layout on CPUs (the transposed convolutions and the 1x1 output convolution are
 1.5-10x faster in it, measured in ``benchmarks/ensemble_throughput.py``).
 
@@ -372,8 +372,8 @@ class ImageEnsembleModel(nn.Module):
         return image[..., image.shape[-3] - self.predicted_shapes[index][0] :, :, :]
 
     def _run_members(self, images: list[th.Tensor], physical: th.Tensor, actions: th.Tensor, shared: bool) -> tuple:
-        """All members' :meth:`ImageMember.forward` in one pass: convolutions grouped by member
-        (members stacked on the channel axis, channels-last memory), dense layers as ``baddbmm``."""
+        """All members' :meth:`ImageMember.forward` in one pass: convolutions member by member (members stacked
+        on the channel axis, channels-last memory), dense layers as ``baddbmm``."""
         params, size = self._parameters_by_name(), self.ensemble_size
         template = self._template[0]
         batch = images[0].shape[-4]
@@ -383,7 +383,7 @@ class ImageEnsembleModel(nn.Module):
         for index, image in enumerate(images):
             if not shared:  # (N, B, C, H, W) -> (B, N*C, H, W)
                 image = image.transpose(0, 1).flatten(1, 2)
-            maps = self._grouped(template.encoders[index], f"encoders.{index}", image.contiguous(memory_format=th.channels_last),
+            maps = self._convolve(template.encoders[index], f"encoders.{index}", image.contiguous(memory_format=th.channels_last),
                                  params, first_groups=1 if shared else size)
             latents.append(maps.reshape(batch, size, -1).transpose(0, 1))  # (N, B, latent), each member's Flatten order
         code = self._dense(template.physical_embedding, "physical_embedding", physical, params) * self._dense(
@@ -395,7 +395,7 @@ class ImageEnsembleModel(nn.Module):
             seed = self._dense(template.decoder_inputs[index], f"decoder_inputs.{index}", posterior, params)
             seed = seed.view(size, batch, template.decoder_seed_channels * seed_h * seed_w).transpose(0, 1)
             seed = seed.reshape(batch, -1, seed_h, seed_w).contiguous(memory_format=th.channels_last)
-            maps = template.crop(index, self._grouped(template.decoders[index], f"decoders.{index}", seed, params, first_groups=size))
+            maps = template.crop(index, self._convolve(template.decoders[index], f"decoders.{index}", seed, params, first_groups=size))
             image_logits.append(maps.reshape(batch, size, *self.predicted_shapes[index]).transpose(0, 1))
         reward = self._dense(template.reward_head, "reward_head", posterior, params).squeeze(-1)
         if template.termination_head is not None:
@@ -413,20 +413,27 @@ class ImageEnsembleModel(nn.Module):
         return self._dense(self._template[0].variance_head, "variance_head", posterior.detach(), self._parameters_by_name())
 
     @staticmethod
-    def _grouped(layers: nn.Sequential, prefix: str, x: th.Tensor, params: dict[str, th.Tensor], first_groups: int) -> th.Tensor:
-        """Run a member's convolution stack for all N members at once (weights ``(N, ...)``)."""
-        groups = first_groups
-        for index, layer in enumerate(layers):
-            if isinstance(layer, nn.ReLU):
-                x = F.relu(x, inplace=True)
-                continue
-            if isinstance(layer, nn.Flatten):
-                continue
-            weight, bias = params[f"{prefix}.{index}.weight"], params[f"{prefix}.{index}.bias"]
-            convolve = F.conv_transpose2d if isinstance(layer, nn.ConvTranspose2d) else F.conv2d
-            x = convolve(x, weight.flatten(0, 1), bias.flatten(), stride=layer.stride, padding=layer.padding, groups=groups)
-            groups = weight.shape[0]  # after the first layer every member reads its own channels
-        return x
+    def _convolve(layers: nn.Sequential, prefix: str, x: th.Tensor, params: dict[str, th.Tensor], first_groups: int) -> th.Tensor:
+        """Run a member's convolution stack for all N members (weights ``(N, ...)``): ``x`` holds the members'
+        inputs stacked on the channel axis, or (``first_groups=1``) one input all members read; the output stacks
+        their maps on the channel axis. One member at a time: oneDNN's grouped convolution (``groups=N``) was
+        25-30% slower on CPU in training steps and forward passes, for the same values
+        (``benchmarks/refit_cost.py``)."""
+        size = next(params[f"{prefix}.{index}.weight"].shape[0] for index, layer in enumerate(layers)
+                    if isinstance(layer, (nn.Conv2d, nn.ConvTranspose2d)))
+        inputs = x.chunk(size, dim=1) if first_groups > 1 else [x] * size
+        outputs = []
+        for member, h in enumerate(inputs):
+            h = h.contiguous(memory_format=th.channels_last)
+            for index, layer in enumerate(layers):
+                if isinstance(layer, nn.ReLU):
+                    h = F.relu(h)
+                elif not isinstance(layer, nn.Flatten):
+                    convolve = F.conv_transpose2d if isinstance(layer, nn.ConvTranspose2d) else F.conv2d
+                    h = convolve(h, params[f"{prefix}.{index}.weight"][member], params[f"{prefix}.{index}.bias"][member],
+                                 stride=layer.stride, padding=layer.padding)
+            outputs.append(h)
+        return th.cat(outputs, dim=1)
 
     @staticmethod
     def _dense(layers: nn.Module, prefix: str, x: th.Tensor, params: dict[str, th.Tensor]) -> th.Tensor:

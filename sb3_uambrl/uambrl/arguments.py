@@ -30,7 +30,8 @@ VIRTUAL_IMAGES = ("predicted", "held", "ego_motion")
 
 #: ``model_fit_kwargs``: each refit (eq. 4); Table III's model learning rate 5e-4 and batch 128
 MODEL_FIT_DEFAULTS: dict[str, Any] = {"learning_rate": 5e-4, "batch_size": 128, "epochs": 50, "holdout_ratio": 0.1,
-                                      "patience": 5, "max_gradient_steps": "auto", "warmup_gradient_steps": None}
+                                      "patience": 5, "max_gradient_steps": "auto", "warmup_gradient_steps": None,
+                                      "diagnostics_freq": 1}
 #: ``uncertainty_kwargs``: ``error_model`` holds the error model's own settings (ERROR_MODEL_DEFAULTS)
 UNCERTAINTY_DEFAULTS: dict[str, Any] = {"noise_std": 0.01, "k_max": 10, "threshold": None, "error_model": None}
 #: ``virtual_data_kwargs``
@@ -113,7 +114,7 @@ def check_model_fit(settings: dict[str, Any]) -> None:
     """Raise a ``ValueError`` naming the first unusable ``model_fit_kwargs`` entry."""
     rate = settings["learning_rate"]
     _require(is_finite_number(rate) and rate > 0, f"model_fit_kwargs['learning_rate'] must be > 0, got {rate!r}")
-    for key in ("batch_size", "epochs", "patience"):
+    for key in ("batch_size", "epochs", "patience", "diagnostics_freq"):
         _require(is_int(settings[key]) and settings[key] >= 1, f"model_fit_kwargs[{key!r}] must be an int >= 1, got {settings[key]!r}")
     ratio = settings["holdout_ratio"]
     _require(is_finite_number(ratio) and 0.0 <= ratio < 1.0, f"model_fit_kwargs['holdout_ratio'] must be in [0, 1), got {ratio!r}")

@@ -11,6 +11,7 @@ non-finite prediction, which is dropped.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from functools import partial
 from dataclasses import dataclass
@@ -65,6 +66,11 @@ class Truncation:
         """The sigma^2 the rule acts on: eq. (16) with the members' fixed variance (their learned ones
         where the model has them, ``learn_variance``), or the error model's prediction, times ``scale``."""
         return self.scale * uncalibrated_sigma2(model, prediction, observations, actions, noise_std**2, self.error_model)
+
+    @property
+    def reads_sigma2(self) -> bool:
+        """Whether rollouts' lengths depend on sigma^2 (eq. 18, or a finite per-step threshold)."""
+        return self.horizon == "adaptive" or math.isfinite(self.threshold)
 
     @property
     def max_steps(self) -> int:

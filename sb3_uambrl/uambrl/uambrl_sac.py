@@ -375,6 +375,7 @@ class UAMBRLSAC(SAC):
         model_seed = seed if model_kwargs.get("seed") is None else model_kwargs["seed"]
         self._model_seed = int(model_seed) if model_seed is not None else int(np.random.randint(0, 2**31 - 1))
         self._model_fitted = False
+        self.last_refit_diagnosed = False  # whether the last refit ran the diagnostics (model_fit_kwargs diagnostics_freq)
         self._steps_since_model_fit = 0
         self._steps_since_rollouts = 0
         self.model_fits = 0
@@ -410,6 +411,7 @@ class UAMBRLSAC(SAC):
                     setattr(self, old, values[key])
         self.error_model_kwargs = dict(self.error_model_kwargs or {})
         self.model_seed = self.model_kwargs.get("seed")
+        self.model_diagnostics_freq = fit["diagnostics_freq"]
 
     def _make_ensemble(self) -> th.nn.Module:
         model_class = self.model_class
@@ -669,8 +671,11 @@ class UAMBRLSAC(SAC):
         self.ensemble.eval()
         if self.error_model is not None:
             self.fit_error_model(data, slots)
-        calibration = self.calibrate_uncertainty(data, slots)
-        if self.measures_rollout_error:
+        # diagnostics every diagnostics_freq-th refit; the calibration at every one where the horizon rule reads sigma^2
+        self.last_refit_diagnosed = self.model_fits % self.model_diagnostics_freq == 0
+        reads_sigma2 = self._truncation.reads_sigma2 or self.error_model is not None
+        calibration = self.calibrate_uncertainty(data, slots) if self.last_refit_diagnosed or reads_sigma2 else None
+        if self.measures_rollout_error and self.last_refit_diagnosed:
             holdout = np.flatnonzero(self._holdout_slots)
             self.last_multistep = multistep_error(
                 self.ensemble, self.replay_buffer, self._truncation, self.model_noise_std, max_steps=self._truncation.max_steps,
@@ -689,11 +694,10 @@ class UAMBRLSAC(SAC):
         self.logger.record("model/epochs", report.epochs)
         self.logger.record("model/gradient_steps", report.gradient_steps)
         self.logger.record("model/fits", self.model_fits)
-        # uncalibrated sigma^2 (eq. 16's disagreement, or the error model's) next to the actual squared error,
-        # both on held-out real transitions
-        self.logger.record("model/predicted_error" if self.error_model is not None else "model/disagreement", calibration.disagreement)
-        self.logger.record("model/holdout_error", calibration.error)
-        self.logger.record("model/calibration_factor", self.uncertainty_calibration)
+        if calibration is not None:  # uncalibrated sigma^2 (eq. 16's, or the error model's) and the squared error, on holdout
+            self.logger.record("model/predicted_error" if self.error_model is not None else "model/disagreement", calibration.disagreement)
+            self.logger.record("model/holdout_error", calibration.error)
+            self.logger.record("model/calibration_factor", self.uncertainty_calibration)
         if self.last_multistep is not None:  # k-step error of the rollouts truncation would keep (real sub-trajectories)
             for k, (error, kept) in enumerate(zip(self.last_multistep.error, self.last_multistep.kept), start=1):
                 self.logger.record(f"model/k_step_error_{k}", error)

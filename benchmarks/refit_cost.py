@@ -1,0 +1,109 @@
+"""What a refit and an injection of the driving YAML cost, part by part (not a test).
+
+Builds UAMBRLSAC from the shipped ``uambrl/Urban-v0`` entry, fills D_E with ``--rows`` steps of random
+actions (``learning_starts`` above them: no SAC update, no fit), then times, in one process and
+interleaved round by round, a refit split into its parts (the batched gradient steps of eq. (4), the
+normalisers, the calibration on held-out rows, the k-step diagnostics, and the job runner's holdout
+diagnostics) and an injection (Table I lines 7-12), for two ways to run the members' convolutions:
+one grouped convolution (``groups=N``, the 0.1 implementation, kept here as the baseline) and one
+member at a time (the library's). CPU seconds of this process, the minimum over ``--rounds``.
+
+    python benchmarks/refit_cost.py --rows 15000 --rounds 3
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from collections import defaultdict
+from typing import Any, Callable
+
+import numpy as np
+import torch as th
+import torch.nn.functional as F
+from torch import nn
+
+import sb3_uambrl.uambrl.uambrl_sac as algorithm_module
+from sb3_uambrl import UAMBRLSAC
+from sb3_uambrl.experiments.driving_jobs import algorithm_kwargs, holdout_diagnostics, make_training_env
+from sb3_uambrl.models.image_ensemble import ImageEnsembleModel
+
+PER_MEMBER = ImageEnsembleModel.__dict__["_convolve"]
+
+
+def grouped_convolve(layers: nn.Sequential, prefix: str, x: th.Tensor, params: dict[str, th.Tensor], first_groups: int) -> th.Tensor:
+    """The baseline: all members in one grouped convolution per layer (members stacked on the channel axis)."""
+    groups = first_groups
+    for index, layer in enumerate(layers):
+        if isinstance(layer, nn.ReLU):
+            x = F.relu(x)
+        elif not isinstance(layer, nn.Flatten):
+            weight, bias = params[f"{prefix}.{index}.weight"], params[f"{prefix}.{index}.bias"]
+            convolve = F.conv_transpose2d if isinstance(layer, nn.ConvTranspose2d) else F.conv2d
+            x = convolve(x.contiguous(memory_format=th.channels_last), weight.flatten(0, 1), bias.flatten(),
+                         stride=layer.stride, padding=layer.padding, groups=groups)
+            groups = weight.shape[0]
+    return x
+
+
+IMPLEMENTATIONS = {"grouped (0.1)": staticmethod(grouped_convolve), "per member": PER_MEMBER}
+
+
+def timed(seconds: dict[str, float], name: str, function: Callable) -> Callable:
+    def run(*args: Any, **kwargs: Any) -> Any:
+        started = time.process_time()
+        try:
+            return function(*args, **kwargs)
+        finally:
+            seconds[name] += time.process_time() - started
+    return run
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--rows", type=int, default=15000, help="random-action steps in D_E")
+    parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--seed", type=int, default=1)
+    args = parser.parse_args()
+    th.set_num_threads(1)
+    kwargs, wrappers = algorithm_kwargs("uambrl_sac", "uambrl/Urban-v0", args.seed, {"learning_starts": args.rows + 1})
+    model = UAMBRLSAC(env=make_training_env("uambrl/Urban-v0", wrappers, None, None, args.seed), **kwargs)
+    model.learn(args.rows)
+    model.model_diagnostics_freq = 1  # every refit runs every part here
+    model.fit_model()
+    seconds: dict[str, float] = {}
+    best: dict[str, dict[str, float]] = defaultdict(lambda: defaultdict(lambda: np.inf))
+    parts = {"gradient steps (eq. 4)": (algorithm_module, "fit_ensemble"), "calibration": (model, "calibrate_uncertainty"),
+             "k-step diagnostics": (algorithm_module, "multistep_error"), "normalisers": (model.ensemble, "fit_normalizers")}
+    for owner, attribute in parts.values():
+        setattr(owner, attribute, timed(seconds, attribute, getattr(owner, attribute)))
+    for _ in range(args.rounds):
+        for name, implementation in IMPLEMENTATIONS.items():
+            ImageEnsembleModel._convolve = implementation
+            seconds.clear()
+            seconds.update({attribute: 0.0 for _, attribute in parts.values()})
+            started = time.process_time()
+            model.fit_model()
+            seconds["refit"] = time.process_time() - started
+            started = time.process_time()
+            holdout_diagnostics(model)
+            seconds["job's holdout diagnostics"] = time.process_time() - started
+            started = time.process_time()
+            model.inject_rollouts()
+            seconds["injection"] = time.process_time() - started
+            for key, value in seconds.items():
+                best[name][key] = min(best[name][key], value)
+    ImageEnsembleModel._convolve = PER_MEMBER
+    rows = ["refit", *(attribute for _, attribute in parts.values()), "job's holdout diagnostics", "injection"]
+    labels = {attribute: label for label, (_, attribute) in parts.items()}
+    names = list(IMPLEMENTATIONS)
+    print(f"\nD_E {model.replay_buffer.size()} rows, {model.model_gradient_step_cap()} gradient steps per refit, "
+          f"{model.n_rollouts} rollouts of {model._truncation.max_steps} steps per injection; CPU s, min of {args.rounds}\n"
+          f"| part | {' | '.join(names)} | ratio |\n|---|---|---|---|")
+    for row in rows:
+        a, b = best[names[0]][row], best[names[1]][row]
+        print(f"| {labels.get(row, row)} | {a:.3f} | {b:.3f} | {b / a:.2f} |")
+
+
+if __name__ == "__main__":
+    main()
