@@ -146,6 +146,27 @@ def test_cnn_policy_refuses_what_it_cannot_read():
         UAMBRLSAC("CnnPolicy", DotEnv({"img": (1, 40, 40)}, {"vec": 2}))
 
 
+@pytest.mark.parametrize("images, use", [({"img": (1, 40, 40)}, r"use \"MultiInputPolicy\""),
+                                         ({"image": (1, 40, 40)}, r"use \"MultiInputPolicy\".* or \"CnnPolicy\"")])
+def test_mlp_policy_on_a_dict_is_refused_at_construction_naming_the_policy_to_use(images, use):
+    env = DotEnv(images, {"vec": 2})  # SB3's SAC refuses it too, before learning_starts is reached
+    with pytest.raises(ValueError, match=rf"\"MlpPolicy\" cannot read a Dict observation space.*{use}"):
+        UAMBRLSAC("MlpPolicy", env, ensemble_size=2, buffer_size=10)
+    assert type(UAMBRLSAC("MultiInputPolicy", env, ensemble_size=2, buffer_size=10).policy).__name__ == "MultiInputPolicy"
+    if "image" in images:
+        assert type(UAMBRLSAC("CnnPolicy", env, ensemble_size=2, buffer_size=10).policy).__name__ == "PaperCnnPolicy"
+
+
+def test_mlp_policy_on_a_dict_of_vectors_points_to_flatten_observation():
+    with pytest.raises(ValueError, match=r"\"MlpPolicy\" cannot read a Dict.*FlattenObservation and keep \"MlpPolicy\""):
+        UAMBRLSAC("MlpPolicy", DotEnv({}, {"vec": 2, "speed": 1}), ensemble_size=2, buffer_size=10)
+
+
+def test_cnn_policy_on_the_driving_dict_still_builds():
+    model = UAMBRLSAC("CnnPolicy", gym.make("uambrl/Urban-v0"), ensemble_size=2, buffer_size=10)
+    assert type(model.policy).__name__ == "PaperCnnPolicy" and isinstance(model.observation_space, spaces.Dict)
+
+
 def test_image_model_on_a_dict_of_vectors_points_to_the_vector_model():
     space = spaces.Dict({"a": spaces.Box(-1, 1, (2,)), "b": spaces.Box(-1, 1, (3,))})
     with pytest.raises(ValueError, match="FlattenObservation"):

@@ -145,6 +145,26 @@ def _require_ensemble_in_zip(path: str | pathlib.Path | io.BufferedIOBase) -> No
         )
 
 
+def check_policy_fits_observations(policy: str | type[BasePolicy], observation_space: spaces.Space) -> None:
+    """SB3's check that ``UAMBRLSAC`` skips by resolving policy strings itself: ``"MlpPolicy"`` cannot read a
+    Dict (it would crash in the first update), so refuse it naming the policy that can.
+
+    :param policy: the ``policy`` argument as given (a class is the user's choice and is not checked)
+    :param observation_space: the env's observation space
+    """
+    if policy != "MlpPolicy" or not isinstance(observation_space, spaces.Dict):
+        return
+    refused = f'"MlpPolicy" cannot read a Dict observation space (got {observation_space}): '
+    if not any(is_image_space(space, check_channels=False) for space in observation_space.spaces.values()):
+        raise ValueError(refused + "for a Dict of vectors, wrap the env in gymnasium's FlattenObservation and keep "
+                         '"MlpPolicy", or use "MultiInputPolicy" with a model_class that reads it (the default '
+                         "model of a Dict needs an image)")
+    use = '"MultiInputPolicy" (SB3\'s CombinedExtractor)'
+    if "image" in observation_space.spaces:
+        use += ' or "CnnPolicy" (the paper\'s networks, Tables II-III, which read its "image" key)'
+    raise ValueError(refused + f"use {use}")
+
+
 def _check_novelty_reward(novelty_reward: str) -> None:
     _require(
         novelty_reward in NOVELTY_REWARD_MODES,
@@ -437,6 +457,7 @@ class UAMBRLSAC(SAC):
                 "learn 'last state -> next episode's first state' transitions (flagged terminal, time limits "
                 "included). Use optimize_memory_usage=False."
             )
+        policy_name = policy  # SB3's Dict check reads the string, resolved here before SAC sees it
         if isinstance(policy, str):  # resolve here: SB3 refuses the string "CnnPolicy" for Dict observations
             policy = self._get_policy_from_name(policy)
         if n_steps != 1:
@@ -471,6 +492,8 @@ class UAMBRLSAC(SAC):
             device=device,
             _init_setup_model=False,
         )
+        if self.env is not None:
+            check_policy_fits_observations(policy_name, self.observation_space)
         self.ensemble_size = ensemble_size
         self.model_class = model_class
         self.model_kwargs = model_kwargs or {}
