@@ -1,6 +1,8 @@
 """UAMBRLSAC end to end on Pendulum-v1: the Dyna loop, mixing, NaN safety, save/load, bad input."""
 
 import math
+import re
+import zipfile
 
 import gymnasium as gym
 import numpy as np
@@ -336,6 +338,26 @@ def test_loading_a_plain_sac_zip_says_what_is_missing_and_the_recipe_works(tmp_p
     model.policy.load_state_dict(sac.policy.state_dict())
     obs = np.zeros((1, 3), dtype=np.float32)
     np.testing.assert_array_equal(model.predict(obs, deterministic=True)[0], sac.predict(obs, deterministic=True)[0])
+
+
+@pytest.mark.parametrize("content", ["garbage", "truncated"])
+def test_loading_a_broken_zip_names_the_file(content, tmp_path):
+    path = tmp_path / "agent.zip"
+    with zipfile.ZipFile(path, "w") as archive:
+        archive.writestr("data", "{}")
+        archive.writestr("ensemble.pth", b"0" * 4000)
+    data = path.read_bytes()
+    path.write_bytes(b"not a zip at all" if content == "garbage" else data[: len(data) // 2])
+    with pytest.raises(ValueError, match=rf"{re.escape(str(path))} is not a readable zip") as caught:
+        UAMBRLSAC.load(path)
+    assert isinstance(caught.value.__cause__, zipfile.BadZipFile)
+
+
+def test_loading_a_missing_file_reports_the_path_the_user_gave(tmp_path):
+    with pytest.raises(FileNotFoundError, match=rf"no such file: {re.escape(str(tmp_path / 'nope.zip'))}$"):
+        UAMBRLSAC.load(str(tmp_path / "nope.zip"))  # not 'nope.zip.zip'
+    with pytest.raises(FileNotFoundError, match=rf"{re.escape(str(tmp_path / 'nope'))} \(nor .*nope\.zip\)"):
+        UAMBRLSAC.load(tmp_path / "nope")
 
 
 def test_the_policy_of_a_uambrl_zip_is_an_sb3_policy_on_its_own(tmp_path):

@@ -123,13 +123,27 @@ def validate_uambrl_arguments(
     _require(_is_finite_number(model_noise_std) and model_noise_std >= 0, f"model_noise_std must be a finite number >= 0, got {model_noise_std!r}")
 
 
+def _open_saved_zip(path: str | pathlib.Path | io.BufferedIOBase) -> io.BufferedIOBase:
+    """SB3's ``open_path`` (``path``, else ``path.zip``), with a missing file reported as the user wrote it
+    (SB3 names only the ``.zip`` it tried last: ``nope.zip.zip``)."""
+    try:
+        return open_path(path, "r", verbose=0, suffix="zip")
+    except FileNotFoundError as error:
+        tried = "" if str(path).endswith(".zip") else f" (nor {path}.zip)"
+        raise FileNotFoundError(f"UAMBRLSAC.load: no such file: {path}{tried}") from error
+
+
 def _require_ensemble_in_zip(path: str | pathlib.Path | io.BufferedIOBase) -> None:
-    """Refuse a zip without ``ensemble.pth`` (a plain SAC's) with a message that says how to go on."""
-    file = open_path(path, "r", verbose=0, suffix="zip")
+    """Refuse a zip without ``ensemble.pth`` (a plain SAC's) with a message that says how to go on,
+    and a missing or unreadable file with a message that names it."""
+    file = _open_saved_zip(path)
     position = file.tell() if isinstance(path, io.BufferedIOBase) else None
     try:
         with zipfile.ZipFile(file) as archive:
             names = archive.namelist()
+    except zipfile.BadZipFile as error:  # truncated (an interrupted save or copy) or not a zip at all
+        raise ValueError(f"{getattr(file, 'name', path)} is not a readable zip file ({error}): it is truncated or "
+                         "was not written by save()") from error
     finally:
         if position is None:
             file.close()
