@@ -18,6 +18,12 @@ Three defaults differ from plain rl-zoo3 (an explicit flag always wins):
 * ``enjoy`` and ``record_video`` default ``-f`` to ``logs`` (rl-zoo3: ``rl-trained-agents``,
   which downloads from the Hugging Face hub, where this project's algorithms are not).
 
+Before rl-zoo3 parses the command line, :func:`check_command_line` reports what rl-zoo3 would report
+badly, naming the option, key and value: a ``key:value`` of ``-params`` / ``--env-kwargs`` /
+``--eval-env-kwargs`` that rl-zoo3's ``eval`` would reject (``k_base:nan``: numbers must be finite; a
+string needs quotes, ``termination_fn:"'footprint_crash'"``), and an ``--env`` that no imported package
+registers (with the close matches and this package's ids).
+
 Adding a baseline is one line in :data:`ALGORITHMS` (plus one in :data:`HYPERPARAMS_SAMPLERS` and
 :data:`HYPERPARAMS_CONVERTERS` if it should be tunable with ``-optimize``), and a
 ``hyperparams/<name>.yml``.
@@ -26,6 +32,9 @@ Adding a baseline is one line in :data:`ALGORITHMS` (plus one in :data:`HYPERPAR
 from __future__ import annotations
 
 import argparse
+import ast
+import difflib
+import importlib
 import runpy
 import sys
 from collections.abc import Callable, Sequence
@@ -169,6 +178,89 @@ def prepare_argv(script: str, argv: Sequence[str]) -> list[str]:
     return argv
 
 
+#: rl-zoo3's ``key:value`` options (its ``StoreDict``, which ``eval``s each value), per script
+DICT_OPTIONS: dict[str, tuple[tuple[str, ...], ...]] = {
+    "train": (("-params", "--hyperparams"), ("--env-kwargs",), ("--eval-env-kwargs",)),
+    "enjoy": (("--env-kwargs",),),
+    "record_video": (("--env-kwargs",),),
+}
+#: what a user may write for a number rl-zoo3 cannot evaluate
+_NON_FINITE = {"nan", "+nan", "-nan", "inf", "+inf", "-inf", "infinity", "+infinity", "-infinity"}
+
+
+def _preparse_checked(script: str, argv: Sequence[str]) -> argparse.Namespace:
+    # the flags check_command_line reads, spelled as rl-zoo3 spells them
+    parser = argparse.ArgumentParser(add_help=False)
+    parser.add_argument("--env", default="CartPole-v1")  # rl-zoo3's default
+    if script != "record_video":  # rl-zoo3's record_video has no --gym-packages
+        parser.add_argument("--gym-packages", dest="gym_packages", nargs="+", default=[])
+    for names in DICT_OPTIONS[script]:
+        parser.add_argument(*names, dest=names[-1].lstrip("-").replace("-", "_"), nargs="+", default=[])
+    namespace, _unknown = parser.parse_known_args(list(argv))
+    return namespace
+
+
+def _check_dict_value(option: str, item: str) -> None:
+    """Evaluate one ``key:value`` of ``option`` as rl-zoo3's ``StoreDict`` will, and say what is wrong if it fails."""
+    key, colon, value = item.partition(":")
+    if not colon:
+        raise SystemExit(f"{option} {item}: expected key:value (e.g. {option} learning_rate:0.001)")
+    try:
+        ast.literal_eval(value)
+        return
+    except (ValueError, SyntaxError, TypeError, MemoryError, RecursionError):
+        pass
+    from rl_zoo3 import utils as zoo_utils
+
+    try:
+        eval(value, dict(vars(zoo_utils)))  # StoreDict's eval, in the namespace it runs in (nn, th, gym, ...)
+    except Exception as error:
+        if value.strip().lower() in _NON_FINITE:
+            raise SystemExit(f"{option} {item}: numbers must be finite, and {key!r} got {value!r} (rl-zoo3 evaluates "
+                             "each value as Python, which has no nan or inf)") from None
+        raise SystemExit(
+            f"{option} {item}: rl-zoo3 evaluates each value as Python and cannot evaluate {value!r} of {key!r} "
+            f"({type(error).__name__}: {error}); a string needs quotes inside the shell's: {key}:\"'{value}'\""
+        ) from None
+
+
+def _check_env_id(script: str, env_id: str, gym_packages: Sequence[str]) -> None:
+    """Refuse an env id that is not registered, listing close ones (after the imports that register ids)."""
+    import gymnasium as gym
+
+    import rl_zoo3.import_envs  # noqa: F401  (the ids rl-zoo3 registers itself)
+
+    for module in gym_packages:
+        importlib.import_module(module)
+    if env_id in gym.registry:
+        return
+    matches = difflib.get_close_matches(env_id, list(gym.registry), n=5, cutoff=0.6)
+    same_name = [name for name in gym.registry if name.rpartition("/")[2] == env_id and name not in matches]
+    matches = same_name + matches
+    from sb3_uambrl.envs import ENV_IDS
+
+    listed = f"close matches: {', '.join(map(repr, matches))}" if matches else "no close match"
+    packages = " (an env of another package: --gym-packages <module that registers it>)" if script != "record_video" else ""
+    raise SystemExit(f"--env {env_id!r} is not a registered gymnasium id; {listed}; this package's: "
+                     f"{', '.join(map(repr, ENV_IDS))}{packages}")
+
+
+def check_command_line(script: str, argv: Sequence[str]) -> None:
+    """Check what rl-zoo3 would report badly, before it parses: each ``key:value`` of its dict options
+    (:data:`DICT_OPTIONS`) evaluates, and ``--env`` is a registered id (after importing ``--gym-packages``).
+
+    :param script: ``"train"``, ``"enjoy"`` or ``"record_video"``
+    :param argv: the arguments rl-zoo3 gets (after :func:`prepare_argv`)
+    :raises SystemExit: with a message naming the option, the key and the value, or the env id
+    """
+    namespace = _preparse_checked(script, argv)
+    for names in DICT_OPTIONS[script]:
+        option = next((arg.split("=", 1)[0] for arg in argv if arg.split("=", 1)[0] in names), names[0])
+        for item in getattr(namespace, names[-1].lstrip("-").replace("-", "_")):
+            _check_dict_value(option, item)
+    _check_env_id(script, str(namespace.env), getattr(namespace, "gym_packages", []))
+
+
 def run(script: str, argv: Sequence[str] | None = None) -> None:
     """Register the algorithms, then run rl-zoo3's ``script`` on ``argv`` (default: ``sys.argv[1:]``).
 
@@ -177,6 +269,7 @@ def run(script: str, argv: Sequence[str] | None = None) -> None:
     """
     register()
     args = prepare_argv(script, sys.argv[1:] if argv is None else argv)
+    check_command_line(script, args)
     program = sys.argv[0] if sys.argv else f"sb3-uambrl-{script}"
     saved_argv = sys.argv
     sys.argv = [program, *args]

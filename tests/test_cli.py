@@ -8,6 +8,7 @@ from __future__ import annotations
 import configparser
 import inspect
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -248,6 +249,53 @@ def test_uambrl_sampler_samples_only_uambrl_knobs() -> None:
     assert convert_uambrl_sac_params(params) == sampled
     model = UAMBRLSAC("MlpPolicy", "Pendulum-v1", buffer_size=100, **sampled)
     assert (model.k_base, model.n_rollouts, model.model_train_freq) == (3.0, 40, 250)
+
+
+# ----------------------------------------------------------------------------- command-line checks
+@pytest.mark.parametrize("value", ["nan", "inf", "-inf"])
+def test_a_non_finite_number_is_named_with_its_key_before_rl_zoo3_evaluates_it(value, tmp_path, monkeypatch) -> None:
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(SystemExit, match=rf"-params k_base:{re.escape(value)}: .*numbers must be finite"):
+        zoo.run("train", ["--env", "Pendulum-v1", "-params", "buffer_size:100", f"k_base:{value}"])
+
+
+def test_a_bare_string_value_says_how_to_quote_it(tmp_path, monkeypatch) -> None:
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(SystemExit, match=r"--hyperparams termination_fn:footprint_crash: .*termination_fn:\"'footprint_crash'\""):
+        zoo.run("train", ["--env", "uambrl/Urban-v0", "--hyperparams", "termination_fn:footprint_crash"])
+    with pytest.raises(SystemExit, match=r"--env-kwargs g:ten: "):
+        zoo.run("enjoy", ["--env", "Pendulum-v1", "--env-kwargs", "g:ten", "-f", str(tmp_path)])
+    with pytest.raises(SystemExit, match=r"--env-kwargs g: .*key:value"):
+        zoo.run("record_video", ["--env", "Pendulum-v1", "--env-kwargs", "g", "-f", str(tmp_path)])
+
+
+def test_values_rl_zoo3_evaluates_pass_the_check() -> None:
+    zoo.check_command_line("train", ["--env", "Pendulum-v1", "-params", "k_base:5.0", "termination_fn:'footprint_crash'",
+                                     "policy_kwargs:dict(net_arch=[16, 16], activation_fn=nn.ReLU)", "url:'http://x'",
+                                     "--env-kwargs", "g:9.81"])  # fmt: skip
+
+
+def test_an_unknown_env_id_lists_the_close_matches(tmp_path, monkeypatch) -> None:
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(SystemExit, match=r"--env 'uambrl/Urbn-v0' is not a registered .*'uambrl/Urban-v0'"):
+        zoo.run("train", ["--env", "uambrl/Urbn-v0"])
+    with pytest.raises(SystemExit, match=r"--env 'Urban-v0' .*'uambrl/Urban-v0'"):
+        zoo.run("enjoy", ["--env", "Urban-v0", "-f", str(tmp_path)])
+    with pytest.raises(SystemExit, match=r"--env 'Qwxzy-v9' .*no close match.*'uambrl/Urban-v0'"):
+        zoo.run("record_video", ["--env=Qwxzy-v9", "-f", str(tmp_path)])
+
+
+def test_env_ids_registered_by_gym_packages_pass_the_check(tmp_path, monkeypatch) -> None:
+    (tmp_path / "my_tiny_envs.py").write_text(
+        'import gymnasium as gym\ngym.register("MyTiny/Pendulum-v0", entry_point="gymnasium.envs.classic_control:PendulumEnv")\n'
+    )
+    monkeypatch.syspath_prepend(str(tmp_path))
+    try:
+        zoo.check_command_line("train", ["--env", "MyTiny/Pendulum-v0", "--gym-packages", "my_tiny_envs"])
+    finally:
+        gym.registry.pop("MyTiny/Pendulum-v0", None)
+        sys.modules.pop("my_tiny_envs", None)
+    zoo.check_command_line("train", [])  # rl-zoo3's default env, CartPole-v1
 
 
 # ----------------------------------------------------------------------------- subprocess runs
