@@ -140,6 +140,29 @@ def test_leaving_the_road_terminates_and_sign_convention(action, side):
     assert np.sign(info["physical"][1] - (-2.0)) == side  # lateral position vs the spawn (-2 m)
 
 
+def test_actions_outside_the_box_are_clipped_and_nan_is_refused():
+    """Gymnasium lets an env clip: 5.0 acts as 1.0 and -5.0 as -1.0; a NaN steering value raises."""
+    from sb3_uambrl.envs.driving_env import UrbanDrivingEnv
+
+    def first_steps(action: float):
+        env = make("uambrl/Straight-v0")
+        env.reset(seed=0)
+        return run(env, [action], max_steps=3)
+
+    for outside, edge in ((5.0, 1.0), (-5.0, -1.0)):
+        for (obs, r, term, trunc, info), (obs_edge, r_edge, *_) in zip(first_steps(outside), first_steps(edge)):
+            np.testing.assert_array_equal(obs["physical"], obs_edge["physical"])
+            np.testing.assert_array_equal(obs["image"], obs_edge["image"])
+            assert r == r_edge
+    env = make("uambrl/Straight-v0")
+    env.reset(seed=0)
+    for bad in ([np.nan], [np.inf], [0.1, 0.2]):
+        with pytest.raises(ValueError, match="one finite steering value"):
+            env.step(np.asarray(bad, dtype=np.float32))
+    for doc in (UrbanDrivingEnv.__doc__, UrbanDrivingEnv.step.__doc__):  # the choice is documented where users look
+        assert "clipped to [-1, 1]" in doc and "ValueError" in doc
+
+
 def test_reaching_target_is_success():
     env = make("uambrl/Straight-v0", x_tar=30.0)
     env.reset(seed=0)

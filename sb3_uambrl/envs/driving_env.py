@@ -73,6 +73,11 @@ class UrbanDrivingEnv(AbstractEnv):
     """Lateral control of an ego car on a straight urban road with stationary cars, random
     pedestrians and optional moving traffic (paper Section V-A, V-B, V-D).
 
+    Actions outside the action space: gymnasium leaves the choice to the env, and this one clips. A
+    finite steering value outside ``[-1, 1]`` is clipped to [-1, 1] (5.0 acts as 1.0, -5.0 as -1.0,
+    silently, as SB3's SAC never sends one); a NaN or infinite value, or more than one value, raises
+    a ``ValueError`` in :meth:`step`.
+
     :param config: configuration overrides (see :meth:`default_config`)
     :param render_mode: ``None``, ``"rgb_array"`` (a larger colour frame, drawn with OpenCV) or
         ``"human"`` (that frame in a pygame window, shown at every step)
@@ -269,7 +274,12 @@ class UrbanDrivingEnv(AbstractEnv):
         return obs, self._info(obs)
 
     def step(self, action: np.ndarray) -> tuple[Any, float, bool, bool, dict]:
-        """Hold δ for one control period, simulate, and return ``r = b − J`` (eq. (24))."""
+        """Hold δ for one control period, simulate, and return ``r = b − J`` (eq. (24)).
+
+        :param action: one steering value; outside ``[-1, 1]`` it is clipped to [-1, 1] before eq. (29)
+        :return: observation, reward, terminated, truncated, info
+        :raises ValueError: for a NaN or infinite action, or one with more than one value
+        """
         if self.road is None:
             raise RuntimeError("call reset() before step()")
         raw = np.asarray(action, dtype=np.float64).reshape(-1)
