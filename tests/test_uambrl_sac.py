@@ -1,7 +1,9 @@
 """UAMBRLSAC end to end on Pendulum-v1: the Dyna loop, mixing, NaN safety, save/load, bad input."""
 
+import json
 import math
 import re
+import zipfile
 
 import gymnasium as gym
 import numpy as np
@@ -432,6 +434,26 @@ def test_loading_a_plain_sac_zip_says_what_is_missing_and_the_recipe_works(tmp_p
     np.testing.assert_array_equal(model.predict(obs, deterministic=True)[0], sac.predict(obs, deterministic=True)[0])
 
 
+@pytest.mark.parametrize("content", ["garbage", "truncated"])
+def test_loading_a_broken_zip_names_the_file(content, tmp_path):
+    path = tmp_path / "agent.zip"
+    with zipfile.ZipFile(path, "w") as archive:
+        archive.writestr("data", "{}")
+        archive.writestr("ensemble.pth", b"0" * 4000)
+    data = path.read_bytes()
+    path.write_bytes(b"not a zip at all" if content == "garbage" else data[: len(data) // 2])
+    with pytest.raises(ValueError, match=rf"{re.escape(str(path))} is not a readable zip") as caught:
+        UAMBRLSAC.load(path)
+    assert isinstance(caught.value.__cause__, zipfile.BadZipFile)
+
+
+def test_loading_a_missing_file_reports_the_path_the_user_gave(tmp_path):
+    with pytest.raises(FileNotFoundError, match=rf"no such file: {re.escape(str(tmp_path / 'nope.zip'))}$"):
+        UAMBRLSAC.load(str(tmp_path / "nope.zip"))  # not 'nope.zip.zip'
+    with pytest.raises(FileNotFoundError, match=rf"{re.escape(str(tmp_path / 'nope'))} \(nor .*nope\.zip\)"):
+        UAMBRLSAC.load(tmp_path / "nope")
+
+
 def test_the_policy_of_a_uambrl_zip_is_an_sb3_policy_on_its_own(tmp_path):
     model = UAMBRLSAC("MlpPolicy", "Pendulum-v1", learning_starts=10, batch_size=8, model_fit_kwargs={"max_gradient_steps": 2}, seed=0)
     model.learn(20)
@@ -465,3 +487,21 @@ def test_non_finite_real_rows_are_kept_out_of_the_model_and_counted():
     assert len(data) == 400 - expected and bool(th.isfinite(data.observations).all())
     assert all(bool(th.isfinite(p).all()) for p in model.ensemble.parameters())
     assert all(bool(th.isfinite(b).all()) for b in model.ensemble.buffers())
+
+
+def test_a_zip_saved_by_0_1_keeps_its_flat_model_settings(tmp_path):
+    """A 0.1 zip holds flat attributes (model_epochs, mixing, ...) and no grouped dicts: load() rebuilds the dicts."""
+    model = UAMBRLSAC("MlpPolicy", "Pendulum-v1", model_fit_kwargs={"epochs": 3, "batch_size": 16},
+                      virtual_data_kwargs={"mixing": "fixed"}, uncertainty_kwargs={"k_max": 4})
+    model.save(tmp_path / "new.zip")
+    with zipfile.ZipFile(tmp_path / "new.zip") as archive:
+        files = {name: archive.read(name) for name in archive.namelist()}
+    data = json.loads(files["data"])
+    for group in ("model_fit_kwargs", "uncertainty_kwargs", "virtual_data_kwargs"):
+        del data[group]
+    files["data"] = json.dumps(data).encode()
+    with zipfile.ZipFile(tmp_path / "old.zip", "w") as archive:
+        for name, content in files.items():
+            archive.writestr(name, content)
+    loaded = UAMBRLSAC.load(tmp_path / "old.zip")
+    assert (loaded.model_epochs, loaded.model_batch_size, loaded.mixing, loaded.k_max) == (3, 16, "fixed", 4)

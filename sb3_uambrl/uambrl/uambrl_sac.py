@@ -6,6 +6,7 @@ import contextlib
 import dataclasses
 import importlib
 import io
+import json
 import math
 import pathlib
 import time
@@ -57,13 +58,29 @@ def _require(condition: bool, message: str) -> None:
         raise ValueError(message)
 
 
-def _require_ensemble_in_zip(path: str | pathlib.Path | io.BufferedIOBase) -> None:
-    """Refuse a zip without ``ensemble.pth`` (a plain SAC's) with a message that says how to go on."""
-    file = open_path(path, "r", verbose=0, suffix="zip")
+def _open_saved_zip(path: str | pathlib.Path | io.BufferedIOBase) -> io.BufferedIOBase:
+    """SB3's ``open_path`` (``path``, else ``path.zip``), with a missing file reported as the user wrote it
+    (SB3 names only the ``.zip`` it tried last: ``nope.zip.zip``)."""
+    try:
+        return open_path(path, "r", verbose=0, suffix="zip")
+    except FileNotFoundError as error:
+        tried = "" if str(path).endswith(".zip") else f" (nor {path}.zip)"
+        raise FileNotFoundError(f"UAMBRLSAC.load: no such file: {path}{tried}") from error
+
+
+def _require_ensemble_in_zip(path: str | pathlib.Path | io.BufferedIOBase) -> dict[str, Any]:
+    """Refuse a zip without ``ensemble.pth`` (a plain SAC's) with a message that says how to go on,
+    and a missing or unreadable file with a message that names it; return its saved attributes' names
+    and, for the 0.1 names of :data:`~sb3_uambrl.uambrl.arguments.RENAMED`, their values."""
+    file = _open_saved_zip(path)
     position = file.tell() if isinstance(path, io.BufferedIOBase) else None
     try:
         with zipfile.ZipFile(file) as archive:
             names = archive.namelist()
+            saved = json.loads(archive.read("data")) if "data" in names else {}
+    except zipfile.BadZipFile as error:  # truncated (an interrupted save or copy) or not a zip at all
+        raise ValueError(f"{getattr(file, 'name', path)} is not a readable zip file ({error}): it is truncated or "
+                         "was not written by save()") from error
     finally:
         if position is None:
             file.close()
@@ -77,6 +94,36 @@ def _require_ensemble_in_zip(path: str | pathlib.Path | io.BufferedIOBase) -> No
             "model = UAMBRLSAC(type(sac.policy), env, policy_kwargs=sac.policy_kwargs); "
             "model.policy.load_state_dict(sac.policy.state_dict())"
         )
+    return {name: (saved[name] if name in RENAMED else None) for name in saved}
+
+
+def legacy_grouped_arguments(saved: dict[str, Any]) -> dict[str, dict[str, Any]]:
+    """The grouped dicts of a zip saved by 0.1 (flat attributes, no dicts), from its saved attribute values."""
+    groups: dict[str, dict[str, Any]] = {}
+    for name, (group, key) in RENAMED.items():
+        if group != "model_kwargs" and group not in saved and isinstance(saved.get(name), (int, float, str, type(None))):
+            groups.setdefault(group, {})[key] = saved[name]
+    return groups
+
+
+def check_policy_fits_observations(policy: str | type[BasePolicy], observation_space: spaces.Space) -> None:
+    """SB3's check that ``UAMBRLSAC`` skips by resolving policy strings itself: ``"MlpPolicy"`` cannot read a
+    Dict (it would crash in the first update), so refuse it naming the policy that can.
+
+    :param policy: the ``policy`` argument as given (a class is the user's choice and is not checked)
+    :param observation_space: the env's observation space
+    """
+    if policy != "MlpPolicy" or not isinstance(observation_space, spaces.Dict):
+        return
+    refused = f'"MlpPolicy" cannot read a Dict observation space (got {observation_space}): '
+    if not any(is_image_space(space, check_channels=False) for space in observation_space.spaces.values()):
+        raise ValueError(refused + "for a Dict of vectors, wrap the env in gymnasium's FlattenObservation and keep "
+                         '"MlpPolicy", or use "MultiInputPolicy" with a model_class that reads it (the default '
+                         "model of a Dict needs an image)")
+    use = '"MultiInputPolicy" (SB3\'s CombinedExtractor)'
+    if "image" in observation_space.spaces:
+        use += ' or "CnnPolicy" (the paper\'s networks, Tables II-III, which read its "image" key)'
+    raise ValueError(refused + f"use {use}")
 
 
 def resolve_termination_fn(termination_fn: TerminationFn | str | None, env: Any = None) -> TerminationFn | None:
@@ -312,6 +359,7 @@ class UAMBRLSAC(SAC):
                 "learn 'last state -> next episode's first state' transitions (flagged terminal, time limits "
                 "included). Use optimize_memory_usage=False."
             )
+        policy_name = policy  # SB3's Dict check reads the string, resolved here before SAC sees it
         if isinstance(policy, str):  # resolve here: SB3 refuses the string "CnnPolicy" for Dict observations
             policy = self._get_policy_from_name(policy)
         if n_steps != 1:
@@ -346,6 +394,8 @@ class UAMBRLSAC(SAC):
             device=device,
             _init_setup_model=False,
         )
+        if self.env is not None:
+            check_policy_fits_observations(policy_name, self.observation_space)
         self.ensemble_size = ensemble_size
         self.model_class = model_class
         self.model_kwargs = model_kwargs
@@ -564,8 +614,10 @@ class UAMBRLSAC(SAC):
     def load(cls, path: str | pathlib.Path | io.BufferedIOBase, env: GymEnv | None = None, device: th.device | str = "auto",
              custom_objects: dict[str, Any] | None = None, print_system_info: bool = False, force_reset: bool = True,
              **kwargs: Any) -> "UAMBRLSAC":
-        """SB3's ``load``, after checking that the zip was saved by UAMBRLSAC (it holds the ensemble)."""
-        _require_ensemble_in_zip(path)
+        """SB3's ``load``, after checking that the zip was saved by UAMBRLSAC (it holds the ensemble); a zip saved by
+        0.1 gets its flat model settings as 0.2's grouped dicts. A dict given here replaces the saved one whole."""
+        for group, values in legacy_grouped_arguments(_require_ensemble_in_zip(path)).items():
+            kwargs.setdefault(group, values)  # a 0.1 zip: its flat settings, as 0.2's dicts
         return super().load(path, env, device, custom_objects, print_system_info, force_reset, **kwargs)
 
     def save_model_buffer(self, path: str) -> None:
@@ -654,6 +706,8 @@ class UAMBRLSAC(SAC):
         """Table I line 3: train the ensemble on D_E (eq. 4), each member on its own bootstrap."""
         started = time.perf_counter()
         data, slots = self.real_transitions()
+        for group in self.model_optimizer.param_groups:  # a load() may have set another rate than the saved optimiser's
+            group["lr"] = self.model_learning_rate
         self.ensemble.train()
         self.ensemble.fit_normalizers(data.observations, data.actions, data.next_observations, data.rewards, data.terminals)
         report = fit_ensemble(
