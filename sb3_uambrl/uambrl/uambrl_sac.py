@@ -618,7 +618,10 @@ class UAMBRLSAC(SAC):
         0.1 gets its flat model settings as 0.2's grouped dicts. A dict given here replaces the saved one whole."""
         for group, values in legacy_grouped_arguments(_require_ensemble_in_zip(path)).items():
             kwargs.setdefault(group, values)  # a 0.1 zip: its flat settings, as 0.2's dicts
-        return super().load(path, env, device, custom_objects, print_system_info, force_reset, **kwargs)
+        model = super().load(path, env, device, custom_objects, print_system_info, force_reset, **kwargs)
+        for group in model.model_optimizer.param_groups:  # the saved optimiser's state holds the saved rate
+            group["lr"] = model.model_learning_rate
+        return model
 
     def save_model_buffer(self, path: str) -> None:
         """Save D_M (left out of ``save()``'s zip) to a pickle file, like ``save_replay_buffer``."""
@@ -706,8 +709,6 @@ class UAMBRLSAC(SAC):
         """Table I line 3: train the ensemble on D_E (eq. 4), each member on its own bootstrap."""
         started = time.perf_counter()
         data, slots = self.real_transitions()
-        for group in self.model_optimizer.param_groups:  # a load() may have set another rate than the saved optimiser's
-            group["lr"] = self.model_learning_rate
         self.ensemble.train()
         self.ensemble.fit_normalizers(data.observations, data.actions, data.next_observations, data.rewards, data.terminals)
         report = fit_ensemble(
