@@ -39,6 +39,7 @@ as in training), per contact class (off-road, vehicle, pedestrian):
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 from pathlib import Path
 from typing import Any
@@ -168,6 +169,10 @@ def semantic_flags(frames: dict[str, th.Tensor]) -> dict[str, np.ndarray]:
     return {kind: semantic_crash(None, None, frames, contact_classes=(kind,)).numpy() for kind in CONTACT_CLASSES}
 
 
+#: margins [m] of the footprint against road users scored beside the rule's own (0)
+MARGINS = (0.1, 0.2)
+
+
 def one_step_scores(record: dict[str, Any], moved_rule: Any, footprint: FootprintCrash) -> dict[str, Any]:
     """The rules on every recorded one-step transition."""
     before, after = transition_pairs(record)
@@ -175,10 +180,14 @@ def one_step_scores(record: dict[str, Any], moved_rule: Any, footprint: Footprin
     kinds = np.asarray(record["kinds"])
     moved = moved_rule(None, start, start, {"image": start["image"], "physical": nexts["physical"]}, 1)
     footprint_flags = {kind: flag.numpy() for kind, flag in footprint.contacts(start, nexts, 1).items()}
-    return {"steps": len(kinds), "crashes": {kind: int((kinds == kind).sum()) for kind in CONTACT_CLASSES},
-            "semantic_crash_next_frame": class_rates(semantic_flags(nexts), kinds),
-            "semantic_crash_moved_frame": class_rates(semantic_flags(moved), kinds),
-            "footprint_crash": class_rates(footprint_flags, kinds)}
+    out = {"steps": len(kinds), "crashes": {kind: int((kinds == kind).sum()) for kind in CONTACT_CLASSES},
+           "semantic_crash_next_frame": class_rates(semantic_flags(nexts), kinds),
+           "semantic_crash_moved_frame": class_rates(semantic_flags(moved), kinds),
+           "footprint_crash": class_rates(footprint_flags, kinds)}
+    for margin in MARGINS:  # the box grown against road users: contacts the simulator's impact pushed apart
+        grown = dataclasses.replace(footprint, margin=margin)
+        out[f"footprint_crash_margin_{margin}"] = class_rates({k: v.numpy() for k, v in grown.contacts(start, nexts, 1).items()}, kinds)
+    return out
 
 
 def open_loop_starts(record: dict[str, Any], horizon: int) -> list[tuple[int, int]]:
@@ -285,7 +294,8 @@ def print_offline(out: dict[str, Any]) -> None:
         print(f"\n{name}: {one['steps']} one-step transitions, crashes {one['crashes']}\n"
               "| rule | TPR | FPR | precision | off-road TPR | vehicle TPR / precision | pedestrian TPR / precision |\n"
               "|---|---|---|---|---|---|---|")
-        for rule in ("semantic_crash_next_frame", "semantic_crash_moved_frame", "footprint_crash"):
+        for rule in ("semantic_crash_next_frame", "semantic_crash_moved_frame", "footprint_crash",
+                     *(f"footprint_crash_margin_{margin}" for margin in MARGINS)):
             r = one[rule]
             print(f"| {rule} | {r['all']['tpr']:.3f} | {r['all']['fpr']:.4f} | {r['all']['precision']:.3f} | "
                   f"{r['off_road']['tpr']:.3f} | {r['vehicle']['tpr']:.3f} / {r['vehicle']['precision']:.3f} | "

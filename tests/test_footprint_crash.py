@@ -123,3 +123,30 @@ def test_virtual_rollouts_of_the_driving_yaml_stay_finite_and_end_where_the_rule
                                  model._observation_bounds, model.termination_fn, frames=model.virtual_frames)
     verdict = RULE(rollouts.observations, None, rollouts.next_observations)
     assert th.equal(rollouts.dones.bool(), verdict)
+
+
+def test_the_offline_crash_rule_benchmark_writes_its_result_file(tmp_path):
+    """``benchmarks/termination_detection.py --offline``'s smoke run: a random driver and a (tiny) trained
+    agent, whose ensemble also gives the learned pose; every rule is scored one-step and open-loop."""
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    kwargs, wrappers = algorithm_kwargs("uambrl_sac", "uambrl/Urban-v0", 0, {"learning_starts": 60, "batch_size": 8,
+                                        "model_fit_kwargs": {"max_gradient_steps": 2}, "buffer_size": 300})
+    agent = UAMBRLSAC(env=make_training_env("uambrl/Urban-v0", wrappers, None, None, 0), **kwargs)
+    agent.learn(80)
+    agent.save(tmp_path / "uambrl_agent.zip")
+    script = Path(__file__).parents[1] / "benchmarks" / "termination_detection.py"
+    subprocess.run([sys.executable, str(script), "--offline", "--random-steps", "300", "--agent-steps", "60",
+                    "--agents", str(tmp_path / "uambrl_agent.zip"), "--model", str(tmp_path / "uambrl_agent.zip"),
+                    "--max-runs", "50", "--out", str(tmp_path)], check=True, capture_output=True)
+    result = json.loads((tmp_path / "termination_detection_urban-offline_s1.json").read_text())
+    assert set(result["drivers"]) == {"random", "uambrl_agent"}
+    for scores in result["drivers"].values():
+        for rule in ("semantic_crash_next_frame", "semantic_crash_moved_frame", "footprint_crash"):
+            assert set(scores["one_step"][rule]) == {"all", "off_road", "vehicle", "pedestrian"}
+        loop = scores["open_loop"]
+        assert {"real_footprint_crash", "learned_footprint_crash", "learned_semantic_crash_moved_frame"} <= set(loop)
+        assert 0 <= loop["learned_footprint_crash"]["false_rate_per_step"] <= loop["learned_footprint_crash"]["rate_per_step"] <= 1

@@ -45,6 +45,7 @@ class FootprintCrash:
     :param physical_key: the physical state's key; its newest ``physical_size`` entries are
         ``[yaw, lateral position, ...]``
     :param physical_size: entries of one physical state (a frame stack concatenates them)
+    :param margin: metres added around the ego's box on every side against road users (not the road edges)
     """
 
     scale: float
@@ -57,6 +58,7 @@ class FootprintCrash:
     image_key: str = "image"
     physical_key: str = "physical"
     physical_size: int = 3
+    margin: float = 0.0
 
     #: rollouts pass the rollout's real start states and the steps since them (``start=``, ``steps=``)
     reads_rollout_start = True
@@ -86,6 +88,7 @@ class FootprintCrash:
         half_length, half_width = 0.5 * self.ego_length, 0.5 * self.ego_width
         # leaving the road: the footprint's corners in the road frame, as the env tests its box
         reach = half_length * th.sin(yaw1).abs() + half_width * th.cos(yaw1).abs()
+        half_length, half_width = half_length + self.margin, half_width + self.margin
         off_road = (lateral1 + reach >= self.road_left) | (lateral1 - reach <= self.road_right)
         # the ego's centre and axes at the new pose, in the start frame's pixels (column, row)
         forward, lateral = steps * self.forward_step, lateral1 - lateral0
