@@ -20,8 +20,8 @@ REPO = Path(driving_jobs.__file__).resolve().parents[2]
 SAC_JOB = {"algo": "sac", "env_id": "uambrl/Urban-v0", "seed": 0, "steps": 200, "eval_freq": 100, "eval_episodes": 1,
            "final_episodes": 1, "overrides": {"learning_starts": 100, "batch_size": 8, "buffer_size": 1000}}
 UAMBRL_JOB = {**SAC_JOB, "algo": "uambrl_sac", "steps": 300,
-              "overrides": {**SAC_JOB["overrides"], "model_max_gradient_steps": 2, "n_rollouts": 4, "rollout_freq": 25,
-                            "model_train_freq": 100, "model_buffer_size": 500}}
+              "overrides": {**SAC_JOB["overrides"], "model_fit_kwargs": {"max_gradient_steps": 2, "diagnostics_freq": 1},
+                            "n_rollouts": 4, "rollout_freq": 25, "model_train_freq": 100, "model_buffer_size": 500}}
 #: what a resumed job's result file may differ in: its timing, and the record that it was resumed
 TIMING = ("cpu_s", "wall_s", "resumes")
 #: run_job in a fresh process that dies (no unwinding, no cleanup) right after its first checkpoint is written

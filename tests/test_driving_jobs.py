@@ -143,9 +143,16 @@ def test_summarize_prints_the_ratio_table_from_files():
     # SAC reaches 0.5 at episode 31, UA-MBRL at episode 6
     assert "| sac | 1 | 4000 | 40 | 31 (3100)" in table and "| uambrl_sac | 1 | 4000 | 40 | 6 (600)" in table
     assert "| never | 0.00 0.67 | 1.00 |" in table and "| never | – | 1.00 |" in table  # evaluations by step (SAC has none)
-    assert table.strip().endswith(f"median episodes ratio SAC/uambrl_sac: {31 / 6:.2f}")
+    assert f"median episodes ratio SAC/uambrl_sac: {31 / 6:.2f}" in table
+    # the last line names the runs of the shipped YAML: none here, the fixture recorded no settings
+    assert table.strip().endswith("median episodes ratio SAC/UA-MBRL (driving YAML): no run of the shipped uambrl/Urban-v0 entry here")
+    kwargs, _ = driving_jobs.algorithm_kwargs("uambrl_sac", "uambrl/Urban-v0", 1, None)
+    shipped = {**uambrl, "hyperparams": driving_jobs.recorded_hyperparams(kwargs), "job": {**uambrl["job"], "overrides": {}}}
+    table = summarize([fixture_result("sac", 1, slow), shipped], window=1)
+    assert table.strip().endswith(f"median episodes ratio SAC/UA-MBRL (driving YAML, 1 seeds): {31 / 6:.2f} "
+                                  f"({31 / 6:.2f}-{31 / 6:.2f}); env steps {3100 / 600:.2f} ({3100 / 600:.2f}-{3100 / 600:.2f})")
     # one seed a side: the interval is the point; 1.05 x the level (0.525) is never reached
-    assert "| uambrl_sac | 1 | 5.17 | 5.17-5.17 | 1: 5.17 | 1.00 / 1.00 / 1.00 | 5.17 (1) | 5.17 / nan | 5.17 |" in table and "| 1.50 | 1.67 |" in table  # CPU per step vs SAC; 15 / (15 - 4 - 2)
+    assert "| uambrl_sac | 1 | 5.17 | 5.17-5.17 | 1: 5.17 | 1.00 / 1.00 / 1.00 | 5.17 (1) | 5.17 / nan | 5.17 | 5.17-5.17 |" in table and "| 1.50 | 1.67 |" in table  # CPU per step vs SAC; 15 / (15 - 4 - 2)
     # with seed counts: one row per side and count; one observed seed a side gives the point at any n
     counts = summarize([fixture_result("sac", 1, slow), uambrl], window=1, seed_counts=[3, 10])
     assert "| uambrl_sac | 1 | 10 | 5.17-5.17 | 1.00 / 1.00 / 1.00 |" in counts and "| sac | 1 | 3 | 1.00-1.00 | 0.00 / 1.00 / 0.00 |" in counts
@@ -161,8 +168,8 @@ def test_summarize_compares_only_at_matched_updates():
     assert "4000 env steps, train_freq 1 step, gradient_steps 2" in table and "progress 0.900" in table
     assert f"median episodes ratio SAC/uambrl_sac-gs2: {21 / 11:.2f}" in table
     assert "uambrl_sac-lonely: no sac at 4000 env steps, train_freq 1 step, gradient_steps 3" in table
-    # the untagged comparison comes last: the table still ends with its headline
-    assert table.strip().endswith(f"median episodes ratio SAC/uambrl_sac: {31 / 6:.2f}")
+    # the untagged comparison comes last: the table ends with its line for the shipped YAML
+    assert table.strip().endswith("median episodes ratio SAC/UA-MBRL (driving YAML): no run of the shipped uambrl/Urban-v0 entry here")
 
 
 def test_curves_count_episodes_by_step_and_virtual_endings_per_bin():

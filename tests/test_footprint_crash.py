@@ -150,3 +150,13 @@ def test_the_offline_crash_rule_benchmark_writes_its_result_file(tmp_path):
         loop = scores["open_loop"]
         assert {"real_footprint_crash", "learned_footprint_crash", "learned_semantic_crash_moved_frame"} <= set(loop)
         assert 0 <= loop["learned_footprint_crash"]["false_rate_per_step"] <= loop["learned_footprint_crash"]["rate_per_step"] <= 1
+
+
+def test_a_margin_grows_the_box_against_road_users_not_against_the_road_edges():
+    beside = frame_with([(slice(48, 60), slice(35, 38))])  # 0.5 px (0.2 m) right of the box
+    grown = dataclasses.replace(RULE, margin=0.25)
+    start = state(beside)
+    assert not RULE(start, None, state(beside), start=start, steps=1)[0]
+    assert grown(start, None, state(beside), start=start, steps=1)[0]
+    road = frame_with([])
+    assert not grown(state(road), None, state(road, lateral=2.9))[0]  # the edges keep the env's exact box

@@ -505,3 +505,31 @@ def test_a_zip_saved_by_0_1_keeps_its_flat_model_settings(tmp_path):
             archive.writestr(name, content)
     loaded = UAMBRLSAC.load(tmp_path / "old.zip")
     assert (loaded.model_epochs, loaded.model_batch_size, loaded.mixing, loaded.k_max) == (3, 16, "fixed", 4)
+
+
+@pytest.mark.parametrize("horizon, calibrated_every_refit", [(3, False), ("adaptive", True)])
+def test_diagnostics_run_every_nth_refit_and_the_calibration_wherever_the_horizon_reads_sigma2(horizon, calibrated_every_refit):
+    """model_fit_kwargs diagnostics_freq=2: the k-step diagnostics at refits 1, 3, ...; a fixed horizon without a
+    threshold reads no sigma^2, so its calibration runs with them, eq. (18) needs it at every refit."""
+    model = UAMBRLSAC("MlpPolicy", "Pendulum-v1", **{**TINY, "model_fit_kwargs": {**TINY["model_fit_kwargs"], "diagnostics_freq": 2},
+                                                     "rollout_horizon": horizon, "model_train_freq": 20})
+    calibrations, diagnosed, measured = [], [], []
+    calibrate = model.calibrate_uncertainty
+
+    def counted(*args, **kwargs):
+        calibrations.append(model.model_fits)
+        return calibrate(*args, **kwargs)
+
+    model.calibrate_uncertainty = counted
+    fit = model.fit_model
+
+    def fit_and_record():
+        before = model.last_multistep
+        fit()
+        diagnosed.append(model.last_refit_diagnosed)
+        measured.append(model.last_multistep is not before)
+
+    model.fit_model = fit_and_record
+    model.learn(180)  # refits at 100, 120, ..., 180
+    assert diagnosed == [True, False, True, False, True] and measured == diagnosed
+    assert calibrations == ([0, 1, 2, 3, 4] if calibrated_every_refit else [0, 2, 4])

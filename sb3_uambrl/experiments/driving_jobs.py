@@ -172,6 +172,20 @@ def algorithm_kwargs(algo: str, env_id: str, seed: int, overrides: dict | None) 
     return {"policy": policy, "seed": seed, **params}, wrappers
 
 
+def recorded_hyperparams(kwargs: dict[str, Any]) -> dict[str, Any]:
+    """Constructor arguments as a result file records them (plain values as they are, the rest as ``repr``)."""
+    return {k: (v if isinstance(v, (int, float, str, bool, type(None))) else repr(v)) for k, v in kwargs.items()}
+
+
+def runs_the_shipped_yaml(result: dict) -> bool:
+    """Whether a result file's UA-MBRL run recorded exactly the settings of the shipped YAML entry of its env."""
+    job = result["job"]
+    if job["algo"] != "uambrl_sac" or any(job.get(key) for key in ("overrides", "env_config", "shaping")):
+        return False
+    kwargs, _ = algorithm_kwargs("uambrl_sac", job["env_id"], job["seed"], None)
+    return result.get("hyperparams") == recorded_hyperparams(kwargs)
+
+
 # ---------------------------------------------------------------------------------- measurement
 def cars_passed(x_ego: float, car_xs: list[float], margin: float = 5.0) -> int:
     """Parked cars whose centre the ego's centre has passed by ``margin`` metres."""
@@ -466,7 +480,7 @@ def run_job(
     if checkpoint is None:
         code = code_version()  # what runs, read before a checkout can move on under the job
         kwargs, wrappers = algorithm_kwargs(algo, env_id, seed, overrides)
-        hyperparams = {k: (v if isinstance(v, (int, float, str, bool, type(None))) else repr(v)) for k, v in kwargs.items()}
+        hyperparams = recorded_hyperparams(kwargs)
         env = make_training_env(env_id, wrappers, env_config, shaping, seed)
         env.reset(seed=seed)
         model = ALGORITHMS[algo](env=env, device=device, verbose=0, **kwargs)
@@ -742,7 +756,7 @@ def summarize(results: list[dict], baseline: str = "sac", window: int = 10, env_
     budget, ``train_freq`` and ``gradient_steps`` (:func:`update_setting`; matched updates, DESIGN §5).
     A setting with one baseline side is summarised by :func:`summarize_setting` (by
     :func:`seed_count_table` with ``seed_counts``); the setting of the untagged baseline comes last, so
-    the output ends with its ``median episodes ratio`` line.
+    the output ends with its line for the shipped driving YAML.
     """
     results = [r for r in results if r["job"]["env_id"] == env_id]
     settings: dict[str, list[dict]] = {}
@@ -756,9 +770,9 @@ def summarize(results: list[dict], baseline: str = "sac", window: int = 10, env_
             problem = f"no {baseline}" if not baselines else f"several {baseline} sides ({', '.join(baselines)})"
             notes += [f"{side}: {problem} at {setting}" for side in others]
             continue
-        tag = baselines[0][len(baseline):]  # "" or "-<tag>": the UA-MBRL side of the same tag is the headline
+        tag = baselines[0][len(baseline):]  # "" or "-<tag>"
         table = (seed_count_table(runs, baselines[0], window, env_id, setting, seed_counts) if seed_counts else
-                 summarize_setting(runs, baselines[0], window, env_id, setting, baseline.upper(), "uambrl_sac" + tag))
+                 summarize_setting(runs, baselines[0], window, env_id, setting, baseline.upper()))
         blocks.append((tag == "", table))
     if not blocks:
         return "\n".join(notes) if notes else f"no {baseline} results for {env_id}"
@@ -799,8 +813,7 @@ def own_cpu_ratio(cpu_s: dict[str, float]) -> float:
     return cpu_s["train_total"] / (cpu_s["train_total"] - model)
 
 
-def summarize_setting(results: list[dict], baseline: str, window: int, env_id: str, setting: str, label: str,
-                      headline: str) -> str:
+def summarize_setting(results: list[dict], baseline: str, window: int, env_id: str, setting: str, label: str) -> str:
     """The table of one update setting: every side against the ``baseline`` side (see :func:`summarize`).
 
     Level = the baseline's final level: the mean over its last 10% of training episodes (averaged
@@ -808,8 +821,9 @@ def summarize_setting(results: list[dict], baseline: str, window: int, env_id: s
     env step) at which the trailing ``window``-episode mean first reaches it. Ratio = median
     baseline episodes / median episodes of the side (> 1: the side is faster), and the same in env steps;
     each run's deterministic evaluations (success rate, every ``eval_freq`` steps) are its row's curve. CPU is compared twice: per
-    step against the baseline's runs, and against the run itself without its model (:func:`own_cpu_ratio`). The ``headline``
-    side's ratio line (``median episodes ratio {label}/{headline}``) comes last.
+    step against the baseline's runs, and against the run itself without its model (:func:`own_cpu_ratio`). The last
+    line gives the side that ran the shipped YAML entry (:func:`runs_the_shipped_yaml`), in episodes and in env steps
+    with their intervals, whatever else the folder holds.
     """
     sides = runs_by_side(results)
     metrics = EFFICIENCY_METRICS
@@ -826,6 +840,7 @@ def summarize_setting(results: list[dict], baseline: str, window: int, env_id: s
              "|---|---|---|---|---|---|---|---|---|---|---|"]
     medians: dict[str, dict[str, float]] = {}
     episodes_per_seed: dict[str, dict[int, float]] = {}
+    steps_per_seed: dict[str, list[float]] = {}
     for side, runs in sorted(sides.items()):
         per_metric: dict[str, list[float]] = {name: [] for name in metrics}
         steps_to_level: list[float] = []
@@ -852,20 +867,22 @@ def summarize_setting(results: list[dict], baseline: str, window: int, env_id: s
                 f"({ms('sac_updates'):.1f} / {ms('model_fits'):.1f} / {ms('rollouts'):.1f}) |")
         medians[side] = {name: float(np.median(v)) for name, v in per_metric.items()}
         medians[side]["steps"] = float(np.median(steps_to_level))
+        steps_per_seed[side] = steps_to_level
         medians[side]["cpu"] = float(np.median([r["cpu_s"]["train_total"] / r["job"]["steps"] for r in runs]))
         medians[side]["cpu_own"] = float(np.median([own_cpu_ratio(r["cpu_s"]) for r in runs]))
     lines.append("")
     lines.append("| side | seeds | ratio progress | 95% interval (seed bootstrap) | per seed (vs the median) "
                  f"| seed bootstrap: median ≥ {PAPER_EPISODES_RATIO:.2f} / no seed below 1.0 / both "
-                 "| same-seed ratio, median (seeds) | at 0.95 / 1.05 × the level | ratio env steps (progress) | ratio return | ratio success | CPU per step vs " + baseline
-                 + " | CPU vs its own run without the model |")
-    lines.append("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+                 "| same-seed ratio, median (seeds) | at 0.95 / 1.05 × the level | ratio env steps (progress) | its 95% interval "
+                 "| ratio return | ratio success | CPU per step vs " + baseline + " | CPU vs its own run without the model |")
+    lines.append("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     base = medians[baseline]
     ratio = lambda a, b: (a / b) if math.isfinite(a) and math.isfinite(b) and b > 0 else math.nan  # noqa: E731
     # the ratio with the level scaled: how much the first-reach metric hangs on the exact level
     progress_ratio_at = lambda side, scale: episodes_ratio(sides[baseline], sides[side], "progress", window, scale)  # noqa: E731
     for side, m in sorted(medians.items()):
         low, high = bootstrap_ratio_interval(list(episodes_per_seed[baseline].values()), list(episodes_per_seed[side].values()))
+        steps_low, steps_high = bootstrap_ratio_interval(steps_per_seed[baseline], steps_per_seed[side])
         paired, pairs = same_seed_ratio(episodes_per_seed[baseline], episodes_per_seed[side])
         # each seed against the baseline's median: the issue's "no seed below 1.0"
         per_seed = ", ".join(f"{seed}: " + ("never" if math.isinf(k) else f"{ratio(base['progress'], k):.2f}")
@@ -874,12 +891,24 @@ def summarize_setting(results: list[dict], baseline: str, window: int, env_id: s
         lines.append(f"| {side} | {len(sides[side])} | {ratio(base['progress'], m['progress']):.2f} | {low:.2f}-{high:.2f} "
                      f"| {per_seed} | {' / '.join(f'{p:.2f}' for p in passes)} | {paired:.2f} ({pairs}) "
                      f"| {progress_ratio_at(side, 0.95):.2f} / {progress_ratio_at(side, 1.05):.2f} "
-                     f"| {ratio(base['steps'], m['steps']):.2f} | {ratio(base['return'], m['return']):.2f} | {ratio(base['success'], m['success']):.2f} "
+                     f"| {ratio(base['steps'], m['steps']):.2f} | {steps_low:.2f}-{steps_high:.2f} "
+                     f"| {ratio(base['return'], m['return']):.2f} | {ratio(base['success'], m['success']):.2f} "
                      f"| {m['cpu'] / base['cpu']:.2f} | {m['cpu_own']:.2f} |")
     lines.append("")
-    for side, m in sorted(medians.items(), key=lambda item: (item[0] == headline, item[0])):  # the headline last
+    for side, m in sorted(medians.items()):
         if side != baseline:
             lines.append(f"median episodes ratio {label}/{side}: {ratio(base['progress'], m['progress']):.2f}")
+    # the last line: the setting the shipped YAML runs (every run of the side recorded its entry), both ways
+    shipped = [side for side, runs in sides.items() if side != baseline and all(runs_the_shipped_yaml(r) for r in runs)]
+    if shipped:
+        m, side = medians[shipped[0]], shipped[0]
+        low, high = bootstrap_ratio_interval(list(episodes_per_seed[baseline].values()), list(episodes_per_seed[side].values()))
+        steps_low, steps_high = bootstrap_ratio_interval(steps_per_seed[baseline], steps_per_seed[side])
+        lines.append(f"median episodes ratio {label}/UA-MBRL (driving YAML, {len(sides[side])} seeds): "
+                     f"{ratio(base['progress'], m['progress']):.2f} ({low:.2f}-{high:.2f}); env steps "
+                     f"{ratio(base['steps'], m['steps']):.2f} ({steps_low:.2f}-{steps_high:.2f})")
+    else:
+        lines.append(f"median episodes ratio {label}/UA-MBRL (driving YAML): no run of the shipped {env_id} entry here")
     return "\n".join(lines)
 
 
