@@ -11,7 +11,7 @@ one grouped convolution) in channels-last memory. Channels-last is
 oneDNN's fast layout on CPUs (the transposed convolutions and the 1x1 output convolution are
 1.5-10x faster in it, measured in ``benchmarks/ensemble_throughput.py``).
 
-Choices where the paper is silent or inconsistent (also in the README):
+Choices where the paper is silent or inconsistent (also in docs/paper_choices.md):
 
 - Decoder size: Table I's deconvolutions (kernels 4, 5, 6, 6; strides 1, 2, 2, 2) turn a 1x1 map into
   56x56, not 64x64. We project the posterior to a 64-channel 2x2 map instead, which the same layers

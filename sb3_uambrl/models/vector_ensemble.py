@@ -7,7 +7,7 @@ compares across members.
 
 With ``learn_variance`` each member also has a learned variance sigma_n^2 of its outputs (the paper
 fixes it, Sec. III-B), fitted by its own network to the member's residuals. Members that share an
-error (a bias all of them make, as on Pendulum's reward: README "Learned member variances") agree
+error (a bias all of them make, as on Pendulum's reward: docs/research/uncertainty_calibration.md, "Learned member variances") agree
 with each other, so eq. (16)'s disagreement cannot see it; their residuals can.
 """
 

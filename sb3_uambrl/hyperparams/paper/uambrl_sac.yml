@@ -28,8 +28,7 @@ uambrl/Urban-v0: &paper
     learning_rate: !!float 5e-4
     batch_size: 128
     max_gradient_steps: 50
-  # sized for the image ensemble's cost on a CPU (~0.8 s per batched refit step, README's
-  # ensemble_throughput table): a refit of at most 50 steps per 1000 env steps, 64 rollouts every
+  # sized for the image ensemble's cost on a CPU (docs/research/ensemble_throughput.md): a refit of at most 50 steps per 1000 env steps, 64 rollouts every
   # 25 steps; not in the paper, and not tuned for learning
   model_train_freq: 1000
   n_rollouts: 64
