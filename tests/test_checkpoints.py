@@ -4,12 +4,14 @@ writes the result file it writes without a stop (timing aside), for SAC and UA-M
 from __future__ import annotations
 
 import json
+import zipfile
 import os
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
+from stable_baselines3 import SAC
 from stable_baselines3.common.utils import set_random_seed
 
 from sb3_uambrl.experiments import checkpoints, driving_jobs
@@ -125,7 +127,11 @@ def test_a_stopped_sac_job_resumes_when_the_command_runs_again(sac_reference, tm
     assert f"{name}: resuming from its checkpoint at step 100" in capsys.readouterr().out.splitlines()
     assert without_timing(out / sac_reference.name) == without_timing(sac_reference)
     assert [p.name for p in out.iterdir()] == [sac_reference.name]
-    assert (tmp_path / "agents" / f"{name}.zip").is_file()  # a resumed agent saves as SB3's
+    agent = tmp_path / "agents" / f"{name}.zip"
+    assert agent.is_file()  # a resumed agent saves as SB3's
+    with zipfile.ZipFile(agent) as archive:  # the part timer's wrappers (which hold the model and D_E) stay out
+        assert archive.getinfo("data").file_size < 1_000_000  # pickled, D_E alone would take megabytes
+    assert SAC.load(agent).num_timesteps == 200
 
 
 def test_checkpoints_leave_an_uninterrupted_job_as_it_was_and_a_half_written_one_is_ignored(sac_reference, tmp_path, monkeypatch):

@@ -562,7 +562,8 @@ def run_job(
     train_total = train_cpu()
     if save_agent is not None:
         Path(save_agent).mkdir(parents=True, exist_ok=True)
-        model.save(Path(save_agent) / f"{path.stem}.zip")
+        # the timer's wrappers are instance attributes that hold the model itself: saved, they pickle its buffers
+        model.save(Path(save_agent) / f"{path.stem}.zip", exclude=timer.methods)
     final = final_evaluation(model, final_episodes)
     if isinstance(model, UAMBRLSAC) and isinstance(model.ensemble, ImageEnsembleModel):
         strips = rollout_strips(model, env_id)
