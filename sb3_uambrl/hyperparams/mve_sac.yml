@@ -20,6 +20,7 @@ Hopper-v5:
   n_timesteps: !!float 3e5
   policy: MlpPolicy
   learning_starts: 5000
+  termination_fn: sb3_uambrl.envs.mujoco_termination.hopper_termination  # as uambrl_sac.yml
 
 # Scenario (a) of Fig. 3, the training scenario. Reward: eq. (27) = objective (24) + potential
 # shaping (25) + NGU novelty (26), see docs/reward_shaping.md. `-params env_wrapper:None` trains
