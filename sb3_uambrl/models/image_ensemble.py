@@ -417,8 +417,8 @@ class ImageEnsembleModel(nn.Module):
         """Run a member's convolution stack for all N members (weights ``(N, ...)``): ``x`` holds the members'
         inputs stacked on the channel axis, or (``first_groups=1``) one input all members read; the output stacks
         their maps on the channel axis. One member at a time: oneDNN's grouped convolution (``groups=N``) was
-        25-30% slower on CPU in training steps and forward passes, for the same values
-        (``benchmarks/refit_cost.py``)."""
+        about 30% slower on CPU in training steps, for the same values (``benchmarks/refit_cost.py``,
+        ``tests/test_member_convolutions.py``)."""
         size = next(params[f"{prefix}.{index}.weight"].shape[0] for index, layer in enumerate(layers)
                     if isinstance(layer, (nn.Conv2d, nn.ConvTranspose2d)))
         inputs = x.chunk(size, dim=1) if first_groups > 1 else [x] * size
