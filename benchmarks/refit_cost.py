@@ -20,33 +20,16 @@ from typing import Any, Callable
 
 import numpy as np
 import torch as th
-import torch.nn.functional as F
-from torch import nn
 
 import sb3_uambrl.uambrl.uambrl_sac as algorithm_module
 from sb3_uambrl import UAMBRLSAC
 from sb3_uambrl.experiments.driving_jobs import algorithm_kwargs, holdout_diagnostics, make_training_env
-from sb3_uambrl.models.image_ensemble import ImageEnsembleModel
+from sb3_uambrl.models.image_ensemble import ImageEnsembleModel, grouped_convolutions
 
 PER_MEMBER = ImageEnsembleModel.__dict__["_convolve"]
 
 
-def grouped_convolve(layers: nn.Sequential, prefix: str, x: th.Tensor, params: dict[str, th.Tensor], first_groups: int) -> th.Tensor:
-    """The baseline: all members in one grouped convolution per layer (members stacked on the channel axis)."""
-    groups = first_groups
-    for index, layer in enumerate(layers):
-        if isinstance(layer, nn.ReLU):
-            x = F.relu(x)
-        elif not isinstance(layer, nn.Flatten):
-            weight, bias = params[f"{prefix}.{index}.weight"], params[f"{prefix}.{index}.bias"]
-            convolve = F.conv_transpose2d if isinstance(layer, nn.ConvTranspose2d) else F.conv2d
-            x = convolve(x.contiguous(memory_format=th.channels_last), weight.flatten(0, 1), bias.flatten(),
-                         stride=layer.stride, padding=layer.padding, groups=groups)
-            groups = weight.shape[0]
-    return x
-
-
-IMPLEMENTATIONS = {"grouped (0.1)": staticmethod(grouped_convolve), "per member": PER_MEMBER}
+IMPLEMENTATIONS = {"grouped (0.1)": staticmethod(grouped_convolutions), "per member": PER_MEMBER}
 
 
 def timed(seconds: dict[str, float], name: str, function: Callable) -> Callable:

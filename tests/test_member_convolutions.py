@@ -3,25 +3,9 @@
 import gymnasium as gym
 import pytest
 import torch as th
-import torch.nn.functional as F
-from torch import nn
 
 import sb3_uambrl  # noqa: F401  (registers the driving ids)
-from sb3_uambrl.models.image_ensemble import ImageEnsembleModel
-
-
-def grouped(layers: nn.Sequential, prefix: str, x: th.Tensor, params: dict[str, th.Tensor], first_groups: int) -> th.Tensor:
-    """All members in one grouped convolution per layer (members stacked on the channel axis)."""
-    groups = first_groups
-    for index, layer in enumerate(layers):
-        if isinstance(layer, nn.ReLU):
-            x = F.relu(x)
-        elif not isinstance(layer, nn.Flatten):
-            weight, bias = params[f"{prefix}.{index}.weight"], params[f"{prefix}.{index}.bias"]
-            convolve = F.conv_transpose2d if isinstance(layer, nn.ConvTranspose2d) else F.conv2d
-            x = convolve(x, weight.flatten(0, 1), bias.flatten(), stride=layer.stride, padding=layer.padding, groups=groups)
-            groups = weight.shape[0]
-    return x
+from sb3_uambrl.models.image_ensemble import ImageEnsembleModel, grouped_convolutions
 
 
 @pytest.mark.parametrize("image_head", [True, False])
@@ -35,7 +19,7 @@ def test_member_by_member_equals_one_grouped_convolution(image_head, monkeypatch
     actions = th.rand(6, 1, generator=generator) * 2 - 1
     with th.no_grad():
         ours = [model(shared, actions).normalized, model(per_member, actions.expand(3, -1, -1)).normalized]
-        monkeypatch.setattr(ImageEnsembleModel, "_convolve", staticmethod(grouped))
+        monkeypatch.setattr(ImageEnsembleModel, "_convolve", staticmethod(grouped_convolutions))
         reference = [model(shared, actions).normalized, model(per_member, actions.expand(3, -1, -1)).normalized]
     for mine, theirs in zip(ours, reference):
         assert th.allclose(mine, theirs, atol=1e-5, rtol=1e-5)

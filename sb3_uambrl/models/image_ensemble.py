@@ -96,6 +96,24 @@ ImageShape = tuple[int, int, int]
 ALL_GROUPS = ("image", "physical", "reward")
 
 
+def grouped_convolutions(layers: nn.Sequential, prefix: str, x: th.Tensor, params: dict[str, th.Tensor],
+                         first_groups: int) -> th.Tensor:
+    """:meth:`ImageEnsembleModel._convolve` as one grouped convolution per layer (members stacked on the channel
+    axis, ``groups=N``): the 0.1 implementation, kept as the reference the member-by-member one is checked and
+    timed against (``tests/test_member_convolutions.py``, ``benchmarks/refit_cost.py``)."""
+    groups = first_groups
+    for index, layer in enumerate(layers):
+        if isinstance(layer, nn.ReLU):
+            x = F.relu(x)
+        elif not isinstance(layer, nn.Flatten):
+            weight, bias = params[f"{prefix}.{index}.weight"], params[f"{prefix}.{index}.bias"]
+            convolve = F.conv_transpose2d if isinstance(layer, nn.ConvTranspose2d) else F.conv2d
+            x = convolve(x.contiguous(memory_format=th.channels_last), weight.flatten(0, 1), bias.flatten(),
+                         stride=layer.stride, padding=layer.padding, groups=groups)
+            groups = weight.shape[0]
+    return x
+
+
 def _encoder_padding(height: int, width: int, kernels: Sequence[int], strides: Sequence[int]) -> list[int]:
     """Table I's unpadded convolutions where they leave a map of at least 1x1, else half-kernel padding."""
     for padding in ([0] * len(kernels), [k // 2 for k in kernels]):
