@@ -53,7 +53,7 @@ stops where the simulator's copy ends.
 
 The driving job runner gives the ceiling the simulator's frames (``virtual_image="predicted"``) and an
 ensemble with a residual decoder whatever the driving YAML sets for UA-MBRL (its ego-motion frames and no
-decoder since 2026-12-21): ``driving_jobs.ALGORITHM_DEFAULTS``, the settings of the ceiling's committed runs.
+decoder): ``driving_jobs.ALGORITHM_DEFAULTS``, the settings of the ceiling's committed runs.
 
 This is a benchmark instrument (the ceiling of what virtual data can add at the same number of SAC
 updates, as ``benchmarks/pendulum_oracle.py`` is for Pendulum), not an algorithm: it needs the

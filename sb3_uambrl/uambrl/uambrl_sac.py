@@ -70,8 +70,8 @@ def _open_saved_zip(path: str | pathlib.Path | io.BufferedIOBase) -> io.Buffered
 
 def _require_ensemble_in_zip(path: str | pathlib.Path | io.BufferedIOBase) -> dict[str, Any]:
     """Refuse a zip without ``ensemble.pth`` (a plain SAC's) with a message that says how to go on,
-    and a missing or unreadable file with a message that names it; return its saved attributes' names
-    and, for the 0.1 names of :data:`~sb3_uambrl.uambrl.arguments.RENAMED`, their values."""
+    and a missing or unreadable file with a message that names it; return its saved attributes (SB3's
+    ``data`` JSON, values as stored)."""
     file = _open_saved_zip(path)
     position = file.tell() if isinstance(path, io.BufferedIOBase) else None
     try:
@@ -94,7 +94,7 @@ def _require_ensemble_in_zip(path: str | pathlib.Path | io.BufferedIOBase) -> di
             "model = UAMBRLSAC(type(sac.policy), env, policy_kwargs=sac.policy_kwargs); "
             "model.policy.load_state_dict(sac.policy.state_dict())"
         )
-    return {name: (saved[name] if name in RENAMED else None) for name in saved}
+    return saved
 
 
 def legacy_grouped_arguments(saved: dict[str, Any]) -> dict[str, dict[str, Any]]:
@@ -347,11 +347,6 @@ class UAMBRLSAC(SAC):
         model_kwargs = dict(model_kwargs or {})
         check_top_level(ensemble_size, real_ratio, k_base, omega, rollout_horizon, model_train_freq, rollout_freq, n_rollouts,
                         model_buffer_size, virtual_image, rollout_start_window, model_kwargs.get("seed"))
-        fit = group_settings("model_fit_kwargs", model_fit_kwargs)
-        check_model_fit(fit)
-        horizon_rule = group_settings("uncertainty_kwargs", uncertainty_kwargs)
-        check_uncertainty(uncertainty, horizon_rule, rollout_horizon)
-        check_virtual_data(group_settings("virtual_data_kwargs", virtual_data_kwargs))
         if optimize_memory_usage:
             raise ValueError(
                 "UAMBRLSAC does not support optimize_memory_usage=True: SB3 then keeps each next observation in "
