@@ -95,8 +95,6 @@ def test_threshold_follows_eq18_rounding_and_calibration_round_trips(tmp_path):
     assert loaded.uncertainty == "calibrated"
 
 
-def test_bad_uncertainty_and_memory_optimised_buffer_are_refused():
+def test_bad_uncertainty_is_refused():
     with pytest.raises(ValueError, match="uncertainty must be one of"):
         UAMBRLSAC("MlpPolicy", "Pendulum-v1", uncertainty="raw")
-    with pytest.raises(ValueError, match="optimize_memory_usage"):
-        UAMBRLSAC("MlpPolicy", "Pendulum-v1", optimize_memory_usage=True, replay_buffer_kwargs={"handle_timeout_termination": False})

@@ -51,8 +51,10 @@ def test_settings_fill_defaults_and_refuse_unknown_or_bad_values():
             error_model_settings({key: value})
     with pytest.raises(ValueError, match="hidden_sizes"):
         ErrorModel(BOX, 1, hidden_sizes=(0,))
-    with pytest.raises(ValueError, match="Box observations"):
-        ErrorModel(spaces.Discrete(3), 1)
+    with pytest.raises(ValueError, match="must be a Box, Discrete, MultiDiscrete or MultiBinary space"):
+        ErrorModel(spaces.Text(3), 1)
+    discrete = ErrorModel(spaces.Discrete(3), 1)  # one-hot, as the ensembles read it
+    assert discrete.features(th.tensor([[2], [0]]), th.zeros(2, 1), th.ones(2)).shape == (2, 3 + 1 + 1)
 
 
 def test_the_agent_refuses_error_model_settings_without_the_error_model():

@@ -157,8 +157,8 @@ def test_mlp_policy_on_a_dict_is_refused_at_construction_naming_the_policy_to_us
         assert type(UAMBRLSAC("CnnPolicy", env, ensemble_size=2, buffer_size=10).policy).__name__ == "PaperCnnPolicy"
 
 
-def test_mlp_policy_on_a_dict_of_vectors_points_to_flatten_observation():
-    with pytest.raises(ValueError, match=r"\"MlpPolicy\" cannot read a Dict.*FlattenObservation and keep \"MlpPolicy\""):
+def test_mlp_policy_on_a_dict_of_vectors_points_to_multi_input_policy_and_flatten_observation():
+    with pytest.raises(ValueError, match=r"\"MlpPolicy\" cannot read a Dict.*use \"MultiInputPolicy\".*FlattenObservation and keep \"MlpPolicy\""):
         UAMBRLSAC("MlpPolicy", DotEnv({}, {"vec": 2, "speed": 1}), ensemble_size=2, buffer_size=10)
 
 
@@ -299,3 +299,136 @@ def test_the_k_step_measurements_roll_out_with_held_frames_too(monkeypatch):
     for obs in states[1:]:
         th.testing.assert_close(obs["img"], runs.observations["img"].float())
         assert not th.equal(obs["vec"], runs.observations["vec"])
+
+
+class CategoryDotEnv(DotEnv):
+    """:class:`DotEnv` with discrete keys read off the dot: which quarter it is in (Discrete), that and the
+    step's parity (MultiDiscrete), and three bits (MultiBinary); ``single`` makes one of them the whole space."""
+
+    SPACES = {"quarter": spaces.Discrete(4), "codes": spaces.MultiDiscrete([4, 2]), "bits": spaces.MultiBinary(3)}
+
+    def __init__(self, images: dict[str, tuple], vectors: dict[str, int] | None = None, keys=("quarter", "codes", "bits"),
+                 single: str | None = None) -> None:
+        super().__init__(images, vectors)
+        self.keys, self.single = list(keys), single
+        if single is not None:
+            self.observation_space = self.SPACES[single]
+        else:
+            self.observation_space = spaces.Dict({**self.observation_space.spaces, **{key: self.SPACES[key] for key in self.keys}})
+
+    def _categories(self) -> dict:
+        quarter = min(int(self.position * 4), 3)
+        return {"quarter": quarter, "codes": np.array([quarter, self.steps % 2], np.int64),
+                "bits": np.array([self.position > 0.5, self.steps % 2, 1], np.int8)}
+
+    def _observation(self):
+        if self.single is not None:
+            return self._categories()[self.single]
+        return {**super()._observation(), **{key: self._categories()[key] for key in self.keys}}
+
+
+def check_categories(model: UAMBRLSAC, keys) -> None:
+    """D_M's discrete values are categories of their spaces, stored in D_E's dtypes."""
+    buffer, space = model.model_buffer, model.observation_space
+    n = buffer.size()
+    assert n > 0
+    for key in keys:
+        subspace = space[key] if key is not None else space
+        for field in (buffer.observations, buffer.next_observations):
+            values = (field[key] if key is not None else field)[:n, 0]
+            real = model.replay_buffer.observations[key] if key is not None else model.replay_buffer.observations
+            assert values.dtype == real.dtype
+            for value in values:
+                assert subspace.contains(value.reshape(()) if isinstance(subspace, spaces.Discrete) else value), (key, value)
+
+
+@pytest.mark.parametrize("images, vectors", [({"img": (1, 36, 36)}, {}), ({"img": (1, 36, 36)}, {"vec": 2}), ({}, {"vec": 2})])
+def test_dicts_with_discrete_keys_learn_predict_and_round_trip(images, vectors, tmp_path):
+    env = CategoryDotEnv(images, vectors)
+    model = UAMBRLSAC("MultiInputPolicy", env, policy_kwargs=dict(features_extractor_kwargs=dict(cnn_output_dim=32)) if images else None,
+                      **TINY)
+    model.learn(60)
+    assert isinstance(model.ensemble, ImageEnsembleModel if images else VectorEnsembleModel)  # a Dict of vectors: the MLP members
+    check_virtual_data(model)
+    check_categories(model, ["quarter", "codes", "bits"])
+    round_trip(model, env, tmp_path)
+
+
+@pytest.mark.parametrize("single", ["quarter", "codes", "bits"])
+def test_discrete_observation_spaces_with_mlp_policy(single, tmp_path):
+    env = CategoryDotEnv({}, single=single)
+    model = UAMBRLSAC("MlpPolicy", env, **TINY)
+    model.learn(60)
+    assert isinstance(model.ensemble, VectorEnsembleModel)
+    check_categories(model, [None])
+    round_trip(model, env, tmp_path)
+
+
+def test_the_vector_model_predicts_a_discrete_key_as_its_best_scoring_category():
+    from sb3_uambrl.models.observation_codec import ObservationCodec
+
+    space = spaces.Dict({"quarter": spaces.Discrete(4, start=1), "codes": spaces.MultiDiscrete([3, 2]),
+                         "bits": spaces.MultiBinary(2), "speed": spaces.Box(-1, 1, (1,))})
+    codec = ObservationCodec(space)
+    obs = {"quarter": th.tensor([[2], [4]]), "codes": th.tensor([[0, 1], [2, 0]]), "bits": th.tensor([[1, 0], [0, 1]], dtype=th.int8),
+           "speed": th.tensor([[0.5], [-0.25]])}
+    flat = codec.encode(obs)
+    assert codec.keys == ["bits", "codes", "quarter", "speed"] and flat.shape == (2, 2 + 3 + 2 + 4 + 1)  # gymnasium sorts the keys
+    quarter, codes, bits = slice(7, 11), slice(2, 5), 1
+    th.testing.assert_close(flat[0, quarter], th.tensor([0.0, 1.0, 0.0, 0.0]))  # category 2 of {1, .., 4}
+    decoded = codec.decode(flat)
+    for key in obs:
+        th.testing.assert_close(decoded[key], obs[key].float())
+    scores = flat.clone()
+    scores[0, quarter] = th.tensor([0.1, 0.2, 0.3, 0.25])  # no one-hot: the best score wins, not a rounded mean
+    scores[1, codes] = th.tensor([0.6, 0.45, 0.7])
+    scores[1, bits] = 0.4
+    decoded = codec.decode(scores)
+    assert decoded["quarter"][0, 0] == 3 and decoded["codes"][1, 0] == 2 and decoded["bits"][1, 1] == 0
+    scores[0, 8] = th.nan  # a diverged score stays non-finite: the rollout drops the row
+    assert th.isnan(codec.decode(scores)["quarter"][0, 0]) and not th.isnan(codec.decode(scores)["quarter"][1, 0])
+
+
+def test_a_dict_of_vectors_with_multi_input_policy_gets_the_vector_model(tmp_path):
+    env = DotEnv({}, {"vec": 2, "speed": 1})
+    model = UAMBRLSAC("MultiInputPolicy", env, **TINY)
+    model.learn(60)
+    assert isinstance(model.ensemble, VectorEnsembleModel) and model.ensemble.codec.keys == ["speed", "vec"]
+    check_virtual_data(model)
+    round_trip(model, env, tmp_path)
+
+
+class StepEnv(gym.Env):
+    """A counter that the action nudges; episodes of 7 steps end terminated: the next state is known exactly."""
+
+    observation_space = spaces.Box(-100.0, 100.0, (1,), np.float32)
+    action_space = spaces.Box(-1.0, 1.0, (1,), np.float32)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.value, self.steps = float(self.np_random.integers(0, 5)) * 10.0, 0
+        return np.array([self.value], np.float32), {}
+
+    def step(self, action):
+        self.value += 1.0 + 0.1 * float(action[0])
+        self.steps += 1
+        return np.array([self.value], np.float32), 0.0, self.steps >= 7, False, {}
+
+
+def test_optimize_memory_usage_leaves_rows_whose_next_observation_is_gone_out_of_the_fits(tmp_path):
+    model = UAMBRLSAC("MlpPolicy", StepEnv(), optimize_memory_usage=True, replay_buffer_kwargs={"handle_timeout_termination": False},
+                      **{**TINY, "buffer_size": 50})
+    model.learn(80)  # the buffer wrapped: its oldest row is overwritten too
+    buffer = model.replay_buffer
+    assert buffer.optimize_memory_usage and buffer.full
+    data, slots = model.real_transitions()
+    observations, next_observations = data.observations.numpy()[:, 0], data.next_observations.numpy()[:, 0]
+    steps = next_observations - observations
+    assert len(slots) == 50 - int(buffer.dones.sum()) - 1  # episode ends and the row at the write position
+    assert buffer.pos not in slots and not buffer.dones[slots, 0].any()
+    np.testing.assert_allclose(steps, 1.0 + 0.1 * data.actions.numpy()[:, 0], atol=1e-5)  # every kept row: a real step
+    check_virtual_data_flat = model.model_buffer.size() > 0 and np.isfinite(model.model_buffer.next_observations[: model.model_buffer.size()]).all()
+    assert check_virtual_data_flat
+    assert model.replay_buffer.sample(4).next_observations.shape == (4, 1)  # SAC reads D_E as SB3 has it
+    model.save(tmp_path / "model")
+    UAMBRLSAC.load(tmp_path / "model", env=StepEnv()).learn(10, reset_num_timesteps=False)

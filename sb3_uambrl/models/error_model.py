@@ -38,6 +38,7 @@ from torch import nn
 
 from sb3_uambrl.models.ensemble_training import TransitionData
 from sb3_uambrl.models.normalizer import Normalizer
+from sb3_uambrl.models.observation_codec import ObservationCodec
 from sb3_uambrl.models.uncertainty import bounded_log_variance
 
 #: floor inside the logs of the targets and of the disagreement feature
@@ -88,7 +89,7 @@ class ErrorModel(nn.Module):
     """Predicts the log squared error per transition: the mean of the out-of-bag members' own errors,
     which the holdout calibration turns into the ensemble mean's error (module docstring).
 
-    :param observation_space: the env's observation space (a Box, or a Dict of Boxes; 3-d Boxes are images)
+    :param observation_space: the env's observation space (a Box, a discrete space, or a Dict of them; 3-d Boxes are images)
     :param action_dim: size of the (flat) action
     :param hidden_sizes: widths of the MLP's hidden layers
     :param pooled_size: images are average-pooled to ``pooled_size x pooled_size`` per channel
@@ -99,8 +100,9 @@ class ErrorModel(nn.Module):
                  pooled_size: int = 16, horizon: int = 1) -> None:
         super().__init__()
         parts = dict(observation_space.spaces) if isinstance(observation_space, spaces.Dict) else {None: observation_space}
-        if not all(isinstance(space, spaces.Box) for space in parts.values()):
-            raise ValueError(f"the error model reads Box observations (or a Dict of them), got {observation_space}")
+        # non-image keys as the ensembles read them (discrete ones one-hot); a key it cannot read raises there
+        self.codecs = {key: ObservationCodec(observation_space, None if key is None else [key]) for key, space in parts.items()
+                       if not _is_image(space)}
         if not (isinstance(pooled_size, int) and pooled_size >= 1):
             raise ValueError(f"pooled_size must be an int >= 1, got {pooled_size!r}")
         if not (len(hidden_sizes) >= 1 and all(isinstance(h, int) and h >= 1 for h in hidden_sizes)):
@@ -114,7 +116,7 @@ class ErrorModel(nn.Module):
         # scaled by the space, not the tensor: the image model's decode gives float frames valued 0..255
         self.uint8_keys = {key for key, space in parts.items() if space.dtype == np.uint8}
         sizes = [space.shape[0] * min(pooled_size, space.shape[1]) * min(pooled_size, space.shape[2]) if key in self.image_keys
-                 else int(np.prod(space.shape)) for key, space in parts.items()]
+                 else self.codecs[key].dim for key, space in parts.items()]
         feature_dim = sum(sizes) + action_dim + 1  # + log sigma^2 of eq. (16)
         # a column constant on the fitted rows (a static pooled patch) must not turn a rollout's
         # one-grey-level change into hundreds of stds: its std is floored at 0.01
@@ -128,12 +130,14 @@ class ErrorModel(nn.Module):
         """``(B, feature_dim)``: pooled images, flattened vectors, the action and log σ² (eq. 16)."""
         columns = []
         for key in self.keys:
+            if key not in self.image_keys:
+                value = self.codecs[key].encode(observations)
+                columns.append(value / 255.0 if key in self.uint8_keys else value)
+                continue
             value = observations if key is None else observations[key]
             value = value.float() / 255.0 if key in self.uint8_keys else value.float()
-            if key in self.image_keys:
-                size = (min(self.pooled_size, value.shape[-2]), min(self.pooled_size, value.shape[-1]))
-                value = F.adaptive_avg_pool2d(value, size)
-            columns.append(value.reshape(len(value), -1))
+            size = (min(self.pooled_size, value.shape[-2]), min(self.pooled_size, value.shape[-1]))
+            columns.append(F.adaptive_avg_pool2d(value, size).reshape(len(value), -1))
         columns += [actions.reshape(len(actions), -1).float(), th.log(disagreement.float().clamp_min(LOG_FLOOR)).unsqueeze(-1)]
         return th.cat(columns, dim=-1)
 

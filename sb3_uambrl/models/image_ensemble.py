@@ -84,6 +84,7 @@ from torch import nn
 from torch.func import stack_module_state
 
 from sb3_uambrl.models.normalizer import Normalizer
+from sb3_uambrl.models.observation_codec import ObservationCodec
 from sb3_uambrl.models.uncertainty import bounded_log_variance, checked_variance_rows, ensemble_mean_variance, variance_nll
 from sb3_uambrl.models.vector_ensemble import EnsemblePrediction
 
@@ -325,9 +326,8 @@ class ImageEnsembleModel(nn.Module):
                 f"{observation_space}; for vector observations use VectorEnsembleModel (gymnasium's FlattenObservation "
                 "turns a Dict of vectors into one)"
             )
-        for key in self.vector_keys:
-            if not isinstance(subspaces[key], spaces.Box):
-                raise ValueError(f"ImageEnsembleModel: Dict key {key!r} must be an image or a Box, got {subspaces[key]}")
+        # the other keys as one flat physical vector, discrete ones one-hot (SB3's CombinedExtractor reads them so)
+        self.codec = ObservationCodec(observation_space, self.vector_keys) if self.vector_keys else None
         self.image_shapes = [tuple(int(d) for d in subspaces[key].shape) for key in self.image_keys]
         if isinstance(frame_stack, bool) or not isinstance(frame_stack, (int, np.integer)) or frame_stack < 1:
             raise ValueError(f"frame_stack must be an integer >= 1, got {frame_stack!r}")
@@ -336,8 +336,7 @@ class ImageEnsembleModel(nn.Module):
                 raise ValueError(f"image {key!r} has {channels} channels, not a stack of {frame_stack} frames")
         self.frame_stack = int(frame_stack)
         self.predicted_shapes = [(channels // self.frame_stack, h, w) for channels, h, w in self.image_shapes]
-        self.vector_shapes = [tuple(subspaces[key].shape) for key in self.vector_keys]
-        self.vector_dims = [int(np.prod(shape)) for shape in self.vector_shapes]
+        self.vector_dims = self.codec.widths if self.codec is not None else []
         self.physical_dim = sum(self.vector_dims)
         if not (image_head or self.physical_dim):
             raise ValueError(f"image_head=False needs vector keys (a physical state) to predict, got {observation_space}")
@@ -382,8 +381,7 @@ class ImageEnsembleModel(nn.Module):
         lead = images[0].shape[: images[0].dim() - 3]
         if not self.vector_keys:
             return images, th.zeros(*lead, 1, device=images[0].device)
-        physical = th.cat([obs[key].float().reshape(*lead, -1) for key in self.vector_keys], dim=-1)
-        return images, physical
+        return images, self.codec.encode(obs)
 
     def _newest_frames(self, image: th.Tensor, index: int) -> th.Tensor:
         """The channels a member predicts: the newest frame of a stack (all channels without one)."""
@@ -634,12 +632,13 @@ class ImageEnsembleModel(nn.Module):
             return next_images[0], reward
         next_obs = dict(zip(self.image_keys, next_images))
         if self.vector_keys:
-            next_physical = (physical + change[:, :-1]).split(self.vector_dims, dim=1)
-            for key, shape, values, current in zip(self.vector_keys, self.vector_shapes, next_physical, physical.split(self.vector_dims, dim=1)):
+            blocks = []
+            for values, current in zip((physical + change[:, :-1]).split(self.vector_dims, dim=1), physical.split(self.vector_dims, dim=1)):
                 newest = values.shape[1] // self.frame_stack
-                if self.frame_stack > 1 and values.shape[1] % self.frame_stack == 0:  # VecFrameStack stacks vectors too
+                if self.frame_stack > 1 and values.shape[1] % self.frame_stack == 0:  # VecFrameStack stacks (Box) vectors too
                     values = th.cat([current[:, newest:], values[:, values.shape[1] - newest :]], dim=1)
-                next_obs[key] = values.reshape(len(normalized), *shape)
+                blocks.append(values)
+            next_obs.update(self.codec.decode(th.cat(blocks, dim=1)))  # a discrete key: its best-scoring category
         return {key: next_obs[key] for key in obs}, reward
 
     @property

@@ -24,6 +24,7 @@ from torch import nn
 
 from sb3_uambrl.models.batched_mlp import BatchedMLP
 from sb3_uambrl.models.normalizer import Normalizer
+from sb3_uambrl.models.observation_codec import ObservationCodec
 from sb3_uambrl.models.uncertainty import bounded_log_variance, checked_variance_rows, ensemble_uncertainty, variance_nll
 
 
@@ -51,7 +52,9 @@ class EnsemblePrediction(NamedTuple):
 class VectorEnsembleModel(nn.Module):
     """N MLP members evaluated as one batched module (no Python loop over members).
 
-    :param observation_space: a ``Box`` observation space (flattened if not 1-D)
+    :param observation_space: a ``Box`` (flattened if not 1-D), a ``Discrete``, ``MultiDiscrete`` or ``MultiBinary``
+        space, or a ``Dict`` of them (SB3's ``MultiInputPolicy`` on vectors): discrete values are read and
+        predicted as one-hot categories (:mod:`~sb3_uambrl.models.observation_codec`)
     :param action_space: a ``Box`` action space; actions are the policy's [-1, 1] actions
     :param ensemble_size: number of members N (eq. 5; the paper uses 5)
     :param seed: member ``n`` is initialised from its own seed derived from this one (Sec. III-B)
@@ -86,17 +89,15 @@ class VectorEnsembleModel(nn.Module):
         variance_rows: str = "in_bag",
     ) -> None:
         super().__init__()
-        if not isinstance(observation_space, spaces.Box) or not isinstance(action_space, spaces.Box):
-            raise ValueError(
-                f"VectorEnsembleModel needs Box observation and action spaces, got {observation_space} and {action_space}"
-            )
+        if not isinstance(action_space, spaces.Box):
+            raise ValueError(f"VectorEnsembleModel needs a Box action space, got {action_space}")
+        self.codec = ObservationCodec(observation_space)  # a ValueError naming any key it cannot read
         if not isinstance(learn_variance, bool):
             raise ValueError(f"learn_variance must be True or False, got {learn_variance!r}")
         variance_rows = checked_variance_rows(variance_rows)  # checked even where no variance is learned
         self.variance_rows = variance_rows if learn_variance else None
         self.ensemble_size = ensemble_size
-        self.obs_shape = observation_space.shape
-        self.obs_dim = int(np.prod(observation_space.shape))
+        self.obs_dim = self.codec.dim
         self.action_dim = int(np.prod(action_space.shape))
         self.learn_termination = learn_termination
         self.target_dim = self.obs_dim + 1  # eq. (1): next state and reward
@@ -115,22 +116,19 @@ class VectorEnsembleModel(nn.Module):
             ensemble_size, self.obs_dim + self.action_dim, self.target_dim, hidden_sizes=variance_hidden_sizes, seed=seed + 500,
         ) if learn_variance else None
 
-    def _inputs(self, obs: th.Tensor, actions: th.Tensor) -> th.Tensor:
-        flat_obs = obs.reshape(*obs.shape[: obs.dim() - len(self.obs_shape)], self.obs_dim).float()
-        return self.input_normalizer.normalize(th.cat([flat_obs, actions.float()], dim=-1))
+    def _inputs(self, obs, actions: th.Tensor) -> th.Tensor:
+        return self.input_normalizer.normalize(th.cat([self.codec.encode(obs), actions.float()], dim=-1))
 
-    def _targets(self, obs: th.Tensor, next_obs: th.Tensor, rewards: th.Tensor) -> th.Tensor:
-        lead = obs.shape[: obs.dim() - len(self.obs_shape)]
-        delta = (next_obs.float() - obs.float()).reshape(*lead, self.obs_dim)
-        return th.cat([delta, rewards.float().reshape(*lead, 1)], dim=-1)
+    def _targets(self, obs, next_obs, rewards: th.Tensor) -> th.Tensor:
+        delta = self.codec.encode(next_obs) - self.codec.encode(obs)  # a category's change: the one-hot difference
+        return th.cat([delta, rewards.float().reshape(*delta.shape[:-1], 1)], dim=-1)
 
     @th.no_grad()
     def fit_normalizers(self, obs: th.Tensor, actions: th.Tensor, next_obs: th.Tensor, rewards: th.Tensor,
                         terminals: th.Tensor | None = None) -> None:
         """Standardise inputs and targets by the statistics of the real data (batch ``(B, ...)``);
         ``terminals``: whether the termination head predicts (class docstring)."""
-        flat_obs = obs.reshape(len(obs), self.obs_dim).float()
-        self.input_normalizer.fit(th.cat([flat_obs, actions.float()], dim=-1))
+        self.input_normalizer.fit(th.cat([self.codec.encode(obs), actions.float()], dim=-1))
         self.target_normalizer.fit(self._targets(obs, next_obs, rewards))
         self.terminals_seen.fill_(terminals is not None and bool((terminals > 0.5).any()))
 
@@ -165,10 +163,11 @@ class VectorEnsembleModel(nn.Module):
         target = self.target_normalizer.normalize(self._targets(obs, next_obs, rewards))
         return ((prediction.normalized.mean(dim=0) - target) ** 2).mean(dim=-1)
 
-    def decode(self, obs: th.Tensor, normalized: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
-        """Turn one standardised prediction per row ``(B, D)`` into ``(next_obs, reward)``."""
+    def decode(self, obs, normalized: th.Tensor) -> tuple[th.Tensor | dict[str, th.Tensor], th.Tensor]:
+        """Turn one standardised prediction per row ``(B, D)`` into ``(next_obs, reward)``; a discrete key's
+        next value is its best-scoring category."""
         raw = self.target_normalizer.denormalize(normalized)
-        next_obs = obs.float() + raw[:, : self.obs_dim].reshape(len(obs), *self.obs_shape)
+        next_obs = self.codec.decode(self.codec.encode(obs) + raw[:, : self.obs_dim])
         return next_obs, raw[:, self.obs_dim]
 
     def loss(

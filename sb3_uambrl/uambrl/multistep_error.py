@@ -19,6 +19,7 @@ import torch as th
 from stable_baselines3.common.buffers import ReplayBuffer
 
 from sb3_uambrl.models.ensemble_training import select_rows
+from sb3_uambrl.uambrl import real_rows
 from sb3_uambrl.models.error_model import LOG_FLOOR, ErrorModel
 from sb3_uambrl.uambrl.calibration import MAX_FACTOR, calibration_factor
 from sb3_uambrl.uambrl.rollouts import FrameRule, Truncation, clip_observations
@@ -121,9 +122,12 @@ def real_runs(buffer: ReplayBuffer, slots: np.ndarray, length: int, device: th.d
     starts, envs = np.asarray(slots) // buffer.n_envs, np.asarray(slots) % buffer.n_envs
     rows, valid = run_rows(buffer, starts, envs, length)
     columns = np.broadcast_to(envs[:, None], rows.shape)
+    kept = real_rows.rows_with_next_observation(buffer)
+    if kept is not None:  # optimize_memory_usage: a run stops before a row that lost its next observation
+        valid &= np.cumprod(kept[rows, columns], axis=1, dtype=bool)
     terminals = buffer.dones[rows, columns] * (1.0 - buffer.timeouts[rows, columns])
     return RealRuns(gather(buffer.observations, starts, envs, device), gather(buffer.actions, rows, columns, device).float(),
-                    gather(buffer.next_observations, rows, columns, device),
+                    gather(real_rows.next_observations(buffer), rows, columns, device),
                     gather(buffer.rewards if rewards is None else rewards, rows, columns, device).float(),
                     th.as_tensor(terminals, device=device).float(), th.as_tensor(valid, device=device))
 

@@ -157,8 +157,8 @@ def clip_observations(observations: Observation, bounds: tuple[Observation, Obse
     if bounds is None:
         return observations
     low, high = bounds
-    if isinstance(observations, dict):
-        return {key: th.maximum(th.minimum(value, high[key]), low[key]) for key, value in observations.items()}
+    if isinstance(observations, dict):  # the Box keys (discrete ones have no bounds to clip to)
+        return {key: th.maximum(th.minimum(value, high[key]), low[key]) if key in low else value for key, value in observations.items()}
     return th.maximum(th.minimum(observations, high), low)
 
 

@@ -46,6 +46,7 @@ from sb3_uambrl.uambrl.calibration import Calibration, calibrate
 from sb3_uambrl.uambrl.mixed_sampler import MixedSampler
 from sb3_uambrl.uambrl.multistep_error import MultistepError, multistep_error, out_of_bag_run_targets, real_runs, step_calibration
 from sb3_uambrl.uambrl.model_buffer import DictModelReplayBuffer, ModelReplayBuffer, to_numpy
+from sb3_uambrl.uambrl import real_rows
 from sb3_uambrl.uambrl.policies import PaperCnnPolicy
 from sb3_uambrl.uambrl.rollouts import FrameRule, HeldFrames, TerminationFn, Truncation, finite_rows, generate_rollouts
 from sb3_uambrl.uambrl.virtual_novelty import VirtualNovelty, record_novelty, rewards_without_novelty
@@ -106,6 +107,12 @@ def legacy_grouped_arguments(saved: dict[str, Any]) -> dict[str, dict[str, Any]]
     return groups
 
 
+def has_image(observation_space: spaces.Space) -> bool:
+    """Whether the space is an image or a Dict holding one (:class:`ImageEnsembleModel`'s domain)."""
+    subspaces = observation_space.spaces.values() if isinstance(observation_space, spaces.Dict) else [observation_space]
+    return any(is_image_space(space, check_channels=False) for space in subspaces)
+
+
 def check_policy_fits_observations(policy: str | type[BasePolicy], observation_space: spaces.Space) -> None:
     """SB3's check that ``UAMBRLSAC`` skips by resolving policy strings itself: ``"MlpPolicy"`` cannot read a
     Dict (it would crash in the first update), so refuse it naming the policy that can.
@@ -116,10 +123,9 @@ def check_policy_fits_observations(policy: str | type[BasePolicy], observation_s
     if policy != "MlpPolicy" or not isinstance(observation_space, spaces.Dict):
         return
     refused = f'"MlpPolicy" cannot read a Dict observation space (got {observation_space}): '
-    if not any(is_image_space(space, check_channels=False) for space in observation_space.spaces.values()):
-        raise ValueError(refused + "for a Dict of vectors, wrap the env in gymnasium's FlattenObservation and keep "
-                         '"MlpPolicy", or use "MultiInputPolicy" with a model_class that reads it (the default '
-                         "model of a Dict needs an image)")
+    if not has_image(observation_space):
+        raise ValueError(refused + 'use "MultiInputPolicy" (SB3\'s CombinedExtractor), or wrap the env in gymnasium\'s '
+                         'FlattenObservation and keep "MlpPolicy"')
     use = '"MultiInputPolicy" (SB3\'s CombinedExtractor)'
     if "image" in observation_space.spaces:
         use += ' or "CnnPolicy" (the paper\'s networks, Tables II-III, which read its "image" key)'
@@ -193,8 +199,10 @@ class UAMBRLSAC(SAC):
     :param action_noise: action noise type (None by default)
     :param replay_buffer_class: class of D_E
     :param replay_buffer_kwargs: keyword arguments of D_E
-    :param optimize_memory_usage: must be False: SB3's memory-efficient D_E overwrites the next
-        observation of every episode's last transition with the next reset observation
+    :param optimize_memory_usage: SB3's memory-efficient D_E (``replay_buffer_kwargs=dict(handle_timeout_termination=False)``,
+        as SB3 requires): rows whose next observation it overwrote (an episode's last, the oldest) are left out of
+        the model's fits (:mod:`~sb3_uambrl.uambrl.real_rows`), so the learned termination head sees no terminal
+        row: give a ``termination_fn`` where episodes end by termination
     :param n_steps: must be 1 (n-step returns are not defined for virtual transitions)
     :param ent_coef: entropy coefficient alpha (Table III fixes 0.005; "auto" learns it)
     :param target_update_interval: update the target network every ``target_update_interval`` steps
@@ -347,13 +355,6 @@ class UAMBRLSAC(SAC):
         model_kwargs = dict(model_kwargs or {})
         check_top_level(ensemble_size, real_ratio, k_base, omega, rollout_horizon, model_train_freq, rollout_freq, n_rollouts,
                         model_buffer_size, virtual_image, rollout_start_window, model_kwargs.get("seed"))
-        if optimize_memory_usage:
-            raise ValueError(
-                "UAMBRLSAC does not support optimize_memory_usage=True: SB3 then keeps each next observation in "
-                "the following row, which the next episode's reset observation overwrites, so the model would "
-                "learn 'last state -> next episode's first state' transitions (flagged terminal, time limits "
-                "included). Use optimize_memory_usage=False."
-            )
         policy_name = policy  # SB3's Dict check reads the string, resolved here before SAC sees it
         if isinstance(policy, str):  # resolve here: SB3 refuses the string "CnnPolicy" for Dict observations
             policy = self._get_policy_from_name(policy)
@@ -461,9 +462,8 @@ class UAMBRLSAC(SAC):
     def _make_ensemble(self) -> th.nn.Module:
         model_class = self.model_class
         kwargs = {"learn_termination": self.termination_fn is None}
-        if model_class is None:  # vector states -> MLP members; images or Dicts -> Fig. 2 members
-            image_like = isinstance(self.observation_space, spaces.Dict) or is_image_space(self.observation_space)
-            model_class = ImageEnsembleModel if image_like else VectorEnsembleModel
+        if model_class is None:  # images or Dicts holding one -> Fig. 2 members; vectors and discrete values -> MLP members
+            model_class = ImageEnsembleModel if has_image(self.observation_space) else VectorEnsembleModel
         if isinstance(model_class, type) and issubclass(model_class, ImageEnsembleModel):
             kwargs["learn_termination"] = True  # its head also prices terminal steps, whoever decides them
             if "frame_stack" in self.model_kwargs:
@@ -557,10 +557,12 @@ class UAMBRLSAC(SAC):
         return self.ego_motion_frames if self.virtual_image == "ego_motion" else None
 
     def _bounds(self, space: spaces.Space) -> tuple[Any, Any] | None:
-        """(low, high) tensors that virtual states are clipped to; images are kept in range by the model."""
+        """(low, high) tensors that virtual states are clipped to, per Box key of a Dict; images are kept in range by
+        the model, discrete values are categories of their space by decoding (:mod:`~sb3_uambrl.models.observation_codec`)."""
         if isinstance(space, spaces.Dict):
             bounds = {key: self._bounds(subspace) for key, subspace in space.spaces.items()}
-            if any(bound is None for bound in bounds.values()):
+            bounds = {key: bound for key, bound in bounds.items() if bound is not None}
+            if not bounds:
                 return None
             return {key: bound[0] for key, bound in bounds.items()}, {key: bound[1] for key, bound in bounds.items()}
         if not isinstance(space, spaces.Box):
@@ -676,7 +678,7 @@ class UAMBRLSAC(SAC):
         n_rows = buffer.buffer_size if buffer.full else buffer.pos
         row_index = np.arange(n_rows)
         rows = slice(0, n_rows)  # a slice keeps the arrays as views
-        next_obs = select_rows(buffer.next_observations, rows)  # optimize_memory_usage is refused in __init__
+        next_obs = select_rows(real_rows.next_observations(buffer), rows)
         n_transitions = len(row_index) * self.n_envs
 
         def flat(array: Any) -> Any:
@@ -695,8 +697,9 @@ class UAMBRLSAC(SAC):
         slots = (row_index[:, None] * self.n_envs + np.arange(self.n_envs)).reshape(-1)
         finite = finite_rows(*data).cpu().numpy()
         self.nonfinite_rows = len(slots) - int(finite.sum())
-        if self.nonfinite_rows:  # kept out of fits, normalisers and calibration (a copy only then)
-            index = np.flatnonzero(finite)
+        kept = real_rows.rows_with_next_observation(buffer)  # optimize_memory_usage: rows that lost theirs are left out
+        if self.nonfinite_rows or kept is not None:  # kept out of fits, normalisers and calibration (a copy only then)
+            index = np.flatnonzero(finite & (True if kept is None else kept[rows].reshape(-1)))
             return data.select(th.as_tensor(index, device=self.device)), slots[index]
         return data, slots
 
