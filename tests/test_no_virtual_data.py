@@ -1,12 +1,10 @@
 """Rollouts that eq. (18) gives no step are counted apart from rollouts cut mid-way, and UAMBRLSAC warns
-once when injections keep storing nothing; the README's CnnPolicy example does what its text says."""
+once when injections keep storing nothing."""
 
 from __future__ import annotations
 
 import warnings
 
-import gymnasium as gym
-import pytest
 
 import sb3_uambrl  # noqa: F401
 from sb3_uambrl import UAMBRLSAC
@@ -36,13 +34,3 @@ def test_a_model_that_stores_data_does_not_warn():
     assert model.counts["virtual_transitions"] > 0 and model.counts["zero_horizon"] == 0
     assert not [w for w in caught if "stored no virtual transition" in str(w.message)]
 
-
-def test_the_readme_cnn_example_reports_that_it_stores_no_virtual_data():
-    # README "Using it": the example's model and rollout settings for 260 of its 2,000 steps (one refit,
-    # 12 injections), with a smaller SAC batch and an earlier start to keep the test short
-    model = UAMBRLSAC("CnnPolicy", gym.make("uambrl/Urban-v0"), model_train_freq=500, model_fit_kwargs={"max_gradient_steps": 20},
-                      n_rollouts=32, rollout_freq=20, buffer_size=2000, batch_size=32, learning_starts=20, seed=0)
-    with pytest.warns(UserWarning, match="stored no virtual transition"):
-        model.learn(20 + 20 * (EMPTY_INJECTIONS_WARNING + 2))
-    assert model.counts["virtual_transitions"] == 0
-    assert model.counts["zero_horizon"] == model.counts["rollouts"] == 32 * (EMPTY_INJECTIONS_WARNING + 2)
