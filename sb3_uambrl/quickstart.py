@@ -45,6 +45,16 @@ QUICK_SETTINGS = dict(
 YAML_MODEL_KEYS = ("virtual_image", "model_kwargs", "model_train_freq", "termination_fn", "rollout_horizon", "rollout_start_window")
 
 
+#: the closing lines: what a smoke-budget agent does, and the command that trains one that drives
+NEXT_STEPS = """
+What to expect: {steps} steps teach the loop, not the road. Such an agent drives into the first parked car, and
+as the parked cars stand where they stood, its evaluation episodes end in the same crash whatever the seed
+(the pedestrians differ, but it never reaches them). An agent that passes the parked cars takes some 10^4 steps
+with the YAML's settings, about an hour on one core per 20,000 steps:
+    sb3-uambrl-train --algo uambrl_sac --env {env} -n 20000 --seed 0 --num-threads 1
+"""
+
+
 def yaml_model_settings(env_id: str) -> dict:
     """The model choices of ``env_id``'s entry in the shipped ``uambrl_sac.yml`` (none for an env without one)."""
     entry = shipped_entry("uambrl_sac", env_id, missing_ok=True)  # no entry: the library's defaults
@@ -96,6 +106,7 @@ def main() -> None:
     print(f"logs:         {out} (progress.csv, TensorBoard: tensorboard --logdir {out})")
     print(f"episodes:     {out / 'monitor.monitor.csv'}")
     print("time spent:   " + ", ".join(f"{k} {v:.0f} s" for k, v in model.time_spent.items()))
+    print(NEXT_STEPS.format(env=args.env, steps=args.steps))
 
 
 if __name__ == "__main__":

@@ -194,7 +194,7 @@ def test_a_model_factory_is_still_a_model_class():
     assert isinstance(model.ensemble, ImageEnsembleModel)
 
 
-def test_cnn_policy_on_float_images_with_normalize_images_false():
+def test_cnn_policy_on_float_images_with_normalize_images_false(tmp_path):
     space = spaces.Box(0.0, 1.0, (1, 36, 36), np.float32)
 
     class FloatDots(DotEnv):
@@ -214,6 +214,7 @@ def test_cnn_policy_on_float_images_with_normalize_images_false():
     n = model.model_buffer.size()
     virtual = model.model_buffer.next_observations[:n]
     assert n > 0 and virtual.dtype == np.float32 and virtual.min() >= 0.0 and virtual.max() <= 1.0
+    round_trip(model, FloatDots(), tmp_path)
 
 
 def test_held_frames_keep_the_start_frame_and_predict_the_vectors(tmp_path):

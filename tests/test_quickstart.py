@@ -17,3 +17,16 @@ def test_quickstart_builds_the_yamls_driving_model():
     assert model.virtual_image == "ego_motion" and not model.ensemble.image_head
     assert model.model_train_freq == settings["model_train_freq"] and callable(model.termination_fn)
     assert (model.rollout_horizon, model.rollout_start_window) == (settings["rollout_horizon"], settings["rollout_start_window"])
+
+
+def test_the_closing_lines_say_what_to_expect_and_name_a_command_that_parses():
+    import shlex
+
+    from sb3_uambrl.quickstart import NEXT_STEPS
+    from sb3_uambrl.zoo import check_command_line, prepare_argv
+
+    text = NEXT_STEPS.format(env="uambrl/Urban-v0", steps=2000)
+    assert "2000 steps teach the loop" in text and "same crash" in text
+    command = shlex.split(text.strip().splitlines()[-1])
+    assert command[0] == "sb3-uambrl-train"
+    check_command_line("train", prepare_argv("train", command[1:]))  # rl-zoo3's options, a registered env id
