@@ -3,11 +3,19 @@ result files alone, and a second invocation runs nothing; the cpu profile covers
 
 from __future__ import annotations
 
-import importlib.util
+import json
 
 import pytest
 
 from sb3_uambrl.experiments import paper
+
+#: what two runs of one job may differ in: the time they took and where they ran
+TIMING = ("cpu_s", "wall_s", "machine")
+
+
+def without_timing(path) -> dict:
+    result = json.loads(path.read_text())
+    return {key: value for key, value in result.items() if key not in TIMING}
 
 
 @pytest.fixture(scope="module")
@@ -53,9 +61,15 @@ def test_cpu_profile_covers_the_headline_and_every_variant():
         paper.make_profile("huge")
 
 
-@pytest.mark.skipif(importlib.util.find_spec("ray") is None, reason="ray is not installed (pip install sb3-uambrl[ray])")
-def test_ray_launcher_runs_the_smoke_jobs(tmp_path):
+def test_ray_launcher_writes_what_the_local_launcher_wrote(smoke, tmp_path):
+    ray = pytest.importorskip("ray", reason="ray is in the [test] extra")
     profile = paper.make_profile("smoke", tmp_path)
     profile.jobs = [job for job in profile.jobs if job.variant.label in ("SAC", "UA-MBRL")]
-    written = paper.run_profile(profile, launcher="ray")
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    try:
+        written = paper.run_profile(profile, launcher="ray")
+    finally:
+        ray.shutdown()
     assert sorted(p.name for p in written) == sorted(f"{job.name}.json" for job in profile.jobs)
+    for path in written:  # the same job function: the same result, timing aside
+        assert without_timing(path) == without_timing(smoke / path.name), path.name
