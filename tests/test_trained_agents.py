@@ -1,0 +1,56 @@
+"""Trained agents in rl-zoo3's layout: the exporter writes what sb3-uambrl-enjoy and record-video load with no
+training first, and the committed agents run that way in a fresh clone."""
+
+from __future__ import annotations
+
+import zipfile
+from pathlib import Path
+
+import gymnasium as gym
+import pytest
+from stable_baselines3 import SAC
+
+import sb3_uambrl  # noqa: F401  (registers the driving ids)
+from sb3_uambrl import UAMBRLSAC, zoo
+from sb3_uambrl.experiments.trained_agents import TRAINED_AGENTS, export_agent, run_folder
+
+REPO = Path(__file__).resolve().parents[1]
+ENV_ID = "uambrl/Urban-v0"
+
+
+@pytest.mark.parametrize("algo, cls, extra", [
+    ("sac", SAC, {}),
+    ("uambrl_sac", UAMBRLSAC, {"n_rollouts": 4, "rollout_freq": 10, "model_train_freq": 20, "ensemble_size": 2,
+                               "model_fit_kwargs": {"max_gradient_steps": 1}, "model_buffer_size": 100}),
+])
+def test_an_exported_agent_loads_and_enjoy_runs_it(algo, cls, extra, tmp_path, monkeypatch, capsys):
+    agent = cls("CnnPolicy" if algo == "uambrl_sac" else "MultiInputPolicy", gym.make(ENV_ID), buffer_size=200, learning_starts=10,
+                batch_size=4, seed=0, **extra)
+    agent.learn(30)
+    agent.save(tmp_path / "agent")
+    path = export_agent(tmp_path / "agent.zip", algo, ENV_ID, tmp_path / "agents", seed=0)
+    assert path == run_folder(algo, ENV_ID, tmp_path / "agents") / "uambrl-Urban-v0.zip"
+    assert path.stat().st_size < (tmp_path / "agent.zip").stat().st_size  # no Adam moments
+    loaded = cls.load(path)
+    for (name, a), b in zip(agent.policy.state_dict().items(), loaded.policy.state_dict().values()):
+        assert (a == b).all(), name  # the weights, bit for bit
+    monkeypatch.chdir(tmp_path)
+    zoo.run("enjoy", ["--algo", algo, "--env", ENV_ID, "-f", str(tmp_path / "agents"), "--no-render", "-n", "20",
+                      "--num-threads", "1"])
+    assert f"Loading {path}" in capsys.readouterr().out
+
+
+COMMITTED = sorted((REPO / TRAINED_AGENTS).glob("*/*_1/*.zip"))
+
+
+@pytest.mark.skipif(not COMMITTED, reason="no trained agent committed")
+@pytest.mark.parametrize("path", COMMITTED, ids=lambda p: p.parts[-3])
+def test_a_committed_agent_runs_in_enjoy(path, tmp_path, monkeypatch, capsys):
+    algo = path.parts[-3]
+    with zipfile.ZipFile(path) as archive:
+        assert "policy.pth" in archive.namelist()
+    assert path.stat().st_size < 20e6  # weights only
+    monkeypatch.chdir(tmp_path)
+    zoo.run("enjoy", ["--algo", algo, "--env", ENV_ID, "-f", str(REPO / TRAINED_AGENTS), "--no-render", "-n", "50",
+                      "--num-threads", "1"])
+    assert "Loading" in capsys.readouterr().out
