@@ -84,6 +84,7 @@ from sb3_uambrl.uambrl.model_buffer import to_numpy
 from sb3_uambrl.uambrl import UAMBRLSAC
 from sb3_uambrl.uambrl.arguments import GROUP_DEFAULTS, migrate_arguments
 from sb3_uambrl.experiments.exact_model import ExactModelUAMBRLSAC
+from sb3_uambrl.experiments.vector_tasks import MUJOCO_TASKS, VectorTaskRecorder, is_driving, mujoco_sides
 from sb3_uambrl.uambrl.calibration import calibrate
 from sb3_uambrl.wrappers import make_shaped_env
 from sb3_uambrl.zoo import shipped_entry
@@ -137,7 +138,7 @@ def make_training_env(env_id: str, wrappers: list, env_config: dict | None, shap
     """
     if seed is not None:
         set_random_seed(seed)
-    env = gym.make(env_id, config=env_config or {})
+    env = gym.make(env_id, config=env_config or {}) if is_driving(env_id) else gym.make(env_id)
     for entry in wrappers or []:
         name, kwargs = next(iter(entry.items())) if isinstance(entry, dict) else (entry, {})
         kwargs = {**(kwargs or {}), **(shaping or {})}
@@ -484,7 +485,8 @@ def run_job(
         env = make_training_env(env_id, wrappers, env_config, shaping, seed)
         env.reset(seed=seed)
         model = ALGORITHMS[algo](env=env, device=device, verbose=0, **kwargs)
-        recorder = JobRecorder(env_id, eval_freq, eval_episodes, env_config)
+        recorder = (JobRecorder(env_id, eval_freq, eval_episodes, env_config) if is_driving(env_id)
+                    else VectorTaskRecorder(env_id, eval_freq, eval_episodes))
         refits: list[dict] = []
         injections: list[dict] = []
         resumes: list[dict] = []
@@ -494,7 +496,8 @@ def run_job(
     else:
         _, state = checkpoint
         model = checkpoints.restore_object(state["model_class"], state["model"])
-        recorder = checkpoints.restore_object(JobRecorder, state["recorder"], **checkpoints.CALLBACK_REFERENCES)
+        recorder = checkpoints.restore_object(state.get("recorder_class", JobRecorder), state["recorder"],
+                                              **checkpoints.CALLBACK_REFERENCES)
         refits, injections, code, hyperparams = state["refits"], state["injections"], state["code"], state["hyperparams"]
         resumes = [*state["resumes"], {"step": model.num_timesteps, "code": code_version()}]
         earlier = {key: state[key] for key in ("cpu_s", "checkpoint_cpu_s", "wall_s")}
@@ -547,7 +550,7 @@ def run_job(
         job_state = {
             # the timed wrappers are this call's closures: a resume wraps the methods again
             "model_class": type(model), "model": checkpoints.object_state(model, ["_logger", *timer.methods]),
-            "recorder": checkpoints.object_state(recorder, checkpoints.CALLBACK_REFERENCES),
+            "recorder_class": type(recorder), "recorder": checkpoints.object_state(recorder, checkpoints.CALLBACK_REFERENCES),
             "refits": refits, "injections": injections, "part_seconds": timer.seconds, "code": code,
             "hyperparams": hyperparams, "resumes": resumes, "cpu_s": train_cpu(),
             "checkpoint_cpu_s": earlier["checkpoint_cpu_s"] + io_cpu,
@@ -564,8 +567,8 @@ def run_job(
         Path(save_agent).mkdir(parents=True, exist_ok=True)
         # the timer's wrappers are instance attributes that hold the model itself: saved, they pickle its buffers
         model.save(Path(save_agent) / f"{path.stem}.zip", exclude=timer.methods)
-    final = final_evaluation(model, final_episodes)
-    if isinstance(model, UAMBRLSAC) and isinstance(model.ensemble, ImageEnsembleModel):
+    final = final_evaluation(model, final_episodes) if is_driving(env_id) else {}  # a vector task: its last evaluation
+    if is_driving(env_id) and isinstance(model, UAMBRLSAC) and isinstance(model.ensemble, ImageEnsembleModel):
         strips = rollout_strips(model, env_id)
     else:
         strips = None
@@ -977,6 +980,14 @@ def main(argv: list[str] | None = None) -> None:
                      help="env steps between checkpoints (<out>/<job name>.checkpoint/, 0: none): a job stopped part-way "
                           "resumes from its last one when the same command runs again, with the same result file as "
                           "without the stop (timing aside); deleted once the result file is written")
+    mujoco = sub.add_parser("mujoco", help="run the MuJoCo comparison's three sides (experiments/vector_tasks.py)")
+    mujoco.add_argument("--env", default="Hopper-v5", choices=MUJOCO_TASKS)
+    mujoco.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3])
+    mujoco.add_argument("--steps", type=int, default=100_000)
+    mujoco.add_argument("--eval-freq", type=int, default=5000)
+    mujoco.add_argument("--eval-episodes", type=int, default=10)
+    mujoco.add_argument("--out", default="benchmarks/results/mujoco")
+    mujoco.add_argument("--checkpoint-freq", type=int, default=10_000)
     summary = sub.add_parser("summarize", help="print the efficiency table from result files")
     summary.add_argument("folder", nargs="?", default=str(RESULTS_DIR))
     summary.add_argument("--env", default="uambrl/Urban-v0")
@@ -997,17 +1008,28 @@ def main(argv: list[str] | None = None) -> None:
     if args.command == "summarize":
         print(summarize(load_results(args.folder), args.baseline, args.window, args.env, args.seed_counts))
         return
+    if args.command == "mujoco":
+        for seed in args.seeds:
+            for algo, tag, overrides in mujoco_sides(args.env):
+                _run_reported(algo, args.env, seed, args.steps, args.out, tag, overrides, eval_freq=args.eval_freq,
+                              eval_episodes=args.eval_episodes, checkpoint_freq=args.checkpoint_freq)
+        return
     for seed in args.seeds:
         for algo in args.algo:
-            name = job_name(algo, args.env, seed, args.steps, args.tag)
-            if (Path(args.out) / f"{name}.json").exists():
-                print(f"{name}: result exists, skipped", flush=True)
-                continue
-            print(f"{name}: running", flush=True)
-            path = run_job(algo, args.env, seed, args.steps, args.out, args.tag, args.params, args.env_config,
-                           args.shaping, args.eval_freq, args.eval_episodes, args.final_episodes, args.device, report=True,
-                           save_agent=args.save_agent, checkpoint_freq=args.checkpoint_freq)
-            print(f"{name}: wrote {path}", flush=True)
+            _run_reported(algo, args.env, seed, args.steps, args.out, args.tag, args.params, args.env_config, args.shaping,
+                          args.eval_freq, args.eval_episodes, args.final_episodes, args.device, save_agent=args.save_agent,
+                          checkpoint_freq=args.checkpoint_freq)
+
+
+def _run_reported(algo: str, env_id: str, seed: int, steps: int, out: str, tag: str, *args: Any, **kwargs: Any) -> None:
+    """:func:`run_job` with a line before and after (none where the result file exists)."""
+    name = job_name(algo, env_id, seed, steps, tag)
+    if (Path(out) / f"{name}.json").exists():
+        print(f"{name}: result exists, skipped", flush=True)
+        return
+    print(f"{name}: running", flush=True)
+    path = run_job(algo, env_id, seed, steps, out, tag, *args, report=True, **kwargs)
+    print(f"{name}: wrote {path}", flush=True)
 
 
 if __name__ == "__main__":

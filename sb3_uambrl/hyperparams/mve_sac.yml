@@ -15,12 +15,21 @@ Pendulum-v1:
   policy: MlpPolicy
   learning_rate: !!float 1e-3
 
-# MuJoCo (pip install "gymnasium[mujoco]"); MBPO's budget scale, 5k random steps first
-Hopper-v5:
-  n_timesteps: !!float 3e5
+# MuJoCo (pip install "gymnasium[mujoco]"): uambrl_sac.yml's entries without the Dyna keys
+Hopper-v5: &mujoco
+  n_timesteps: !!float 1e5  # the budget of the MuJoCo comparison (MBPO's Hopper curve ends at 125k)
   policy: MlpPolicy
-  learning_starts: 5000
+  learning_starts: 5000  # MBPO's random steps before training (Janner et al. 2019, appendix C)
+  gradient_steps: 20  # MBPO's policy updates per env step on Hopper (G)
   termination_fn: sb3_uambrl.envs.mujoco_termination.hopper_termination  # as uambrl_sac.yml
+  model_kwargs:
+    hidden_sizes: [200, 200, 200, 200]  # as uambrl_sac.yml
+  model_train_freq: 250  # as uambrl_sac.yml
+
+HalfCheetah-v5:
+  <<: *mujoco
+  gradient_steps: 40  # MBPO's G on HalfCheetah
+  termination_fn: sb3_uambrl.envs.mujoco_termination.halfcheetah_termination  # as uambrl_sac.yml
 
 # Scenario (a) of Fig. 3, the training scenario. Reward: eq. (27) = objective (24) + potential
 # shaping (25) + NGU novelty (26), see docs/reward_shaping.md. `-params env_wrapper:None` trains

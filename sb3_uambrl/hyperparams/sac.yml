@@ -15,11 +15,17 @@ Pendulum-v1:
   policy: MlpPolicy
   learning_rate: !!float 1e-3
 
-# MuJoCo (pip install "gymnasium[mujoco]")
-Hopper-v5:
-  n_timesteps: !!float 3e5
+# MuJoCo (pip install "gymnasium[mujoco]"): the SAC settings of uambrl_sac.yml's entries (MBPO's), so this is
+# the control at UA-MBRL's updates per env step; `driving_jobs mujoco` also runs rl-zoo3's own SAC settings.
+Hopper-v5: &mujoco
+  n_timesteps: !!float 1e5  # the budget of the MuJoCo comparison (MBPO's Hopper curve ends at 125k)
   policy: MlpPolicy
-  learning_starts: 5000
+  learning_starts: 5000  # MBPO's random steps before training (Janner et al. 2019, appendix C)
+  gradient_steps: 20  # MBPO's policy updates per env step on Hopper (G)
+
+HalfCheetah-v5:
+  <<: *mujoco
+  gradient_steps: 40  # MBPO's G on HalfCheetah
 
 # The paper's actor/critic (Appendix Tables II-III), the class UAMBRLSAC's "CnnPolicy" names: SB3's
 # SAC refuses the string "CnnPolicy" on the Dict {image, physical} observation, not the class.

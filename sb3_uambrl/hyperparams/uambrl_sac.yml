@@ -20,12 +20,27 @@ Pendulum-v1:
   policy: MlpPolicy
   learning_rate: !!float 1e-3
 
-# MuJoCo (pip install "gymnasium[mujoco]"); MBPO's budget scale, 5k random steps first
-Hopper-v5:
-  n_timesteps: !!float 3e5
+# MuJoCo (pip install "gymnasium[mujoco]"): MBPO's settings (Janner et al. 2019, appendix C) as the start
+# (docs/mujoco.md); `driving_jobs mujoco` runs them beside SB3's SAC.
+Hopper-v5: &mujoco
+  n_timesteps: !!float 1e5  # the budget of the MuJoCo comparison (MBPO's Hopper curve ends at 125k)
   policy: MlpPolicy
-  learning_starts: 5000
+  learning_starts: 5000  # MBPO's random steps before training (Janner et al. 2019, appendix C)
+  gradient_steps: 20  # MBPO's policy updates per env step on Hopper (G)
   termination_fn: sb3_uambrl.envs.mujoco_termination.hopper_termination  # the env's healthy range (MBPO's practice)
+  model_kwargs:
+    hidden_sizes: [200, 200, 200, 200]  # MBPO's members: 4 hidden layers of 200
+  model_train_freq: 250  # MBPO's refit cadence
+  real_ratio: 0.05  # MBPO's share of real rows in a batch
+  n_rollouts: 100000  # MBPO's rollout batch, from states of D_E ...
+  rollout_freq: 250  # ... at every refit
+  model_buffer_size: 1000000  # a few injections' worth of virtual rows (MBPO keeps one epoch's)
+
+HalfCheetah-v5:
+  <<: *mujoco
+  gradient_steps: 40  # MBPO's G on HalfCheetah
+  termination_fn: sb3_uambrl.envs.mujoco_termination.halfcheetah_termination  # it never terminates
+
 
 # Scenario (a) of Fig. 3, the training scenario. Reward: eq. (27) = objective (24) + potential
 # shaping (25) + NGU novelty (26), see docs/reward_shaping.md. `-params env_wrapper:None` trains

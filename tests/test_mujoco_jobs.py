@@ -1,0 +1,55 @@
+"""The MuJoCo job specs of the one runner: three sides per task, rl-zoo3's SAC settings on the zoo side, and a smoke
+job of each side writes a complete result file (vector-task evaluations, no driving measures)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import yaml
+
+pytest.importorskip("mujoco", reason="gymnasium[mujoco] is in the [test] extra")
+
+from sb3_uambrl.experiments import driving_jobs  # noqa: E402
+from sb3_uambrl.experiments.vector_tasks import MUJOCO_TASKS, mujoco_sides  # noqa: E402
+
+#: the smoke size: a few hundred steps, tiny batches and model budgets; one-step rollouts, as eq. (18) gives a model
+#: this untrained k* = 0
+TINY = {"learning_starts": 100, "batch_size": 16, "buffer_size": 1000, "gradient_steps": 2}
+TINY_MODEL = {"n_rollouts": 50, "rollout_freq": 50, "model_train_freq": 100, "model_buffer_size": 2000, "ensemble_size": 2,
+              "model_fit_kwargs": {"max_gradient_steps": 2, "diagnostics_freq": 1}, "model_kwargs": {"hidden_sizes": [32, 32]}, "rollout_horizon": 1}
+
+
+def test_the_zoo_side_is_rl_zoo3s_own_sac_entry_and_the_control_matches_uambrl_updates():
+    import rl_zoo3
+
+    zoo_yaml = yaml.safe_load((Path(rl_zoo3.__file__).parent / "hyperparams" / "sac.yml").read_text())
+    for env_id in MUJOCO_TASKS:
+        sides = {(algo, tag): overrides for algo, tag, overrides in mujoco_sides(env_id)}
+        assert set(sides) == {("sac", "zoo"), ("sac", "matched"), ("uambrl_sac", "")}
+        zoo_kwargs, _ = driving_jobs.algorithm_kwargs("sac", env_id, 0, sides["sac", "zoo"])
+        published = zoo_yaml[env_id.replace("-v5", "-v4")]  # rl-zoo3 tunes the v4 tasks; v5 fixes bugs, same dynamics
+        assert {k: v for k, v in zoo_kwargs.items() if k not in ("seed", "gradient_steps")} == {
+            k: v for k, v in published.items() if k != "n_timesteps"}
+        assert zoo_kwargs["gradient_steps"] == 1  # SB3's default, which rl-zoo3 keeps
+        control, _ = driving_jobs.algorithm_kwargs("sac", env_id, 0, sides["sac", "matched"])
+        uambrl, _ = driving_jobs.algorithm_kwargs("uambrl_sac", env_id, 0, None)
+        assert control["gradient_steps"] == uambrl["gradient_steps"] > 1
+        assert all(control[k] == uambrl[k] for k in control if k != "policy")
+
+
+@pytest.mark.parametrize("env_id", MUJOCO_TASKS)
+def test_a_smoke_job_of_each_side_writes_a_complete_result_file(env_id, tmp_path):
+    for algo, tag, overrides in mujoco_sides(env_id):
+        tiny = {**overrides, **TINY, **(TINY_MODEL if algo == "uambrl_sac" else {})}
+        path = driving_jobs.run_job(algo, env_id, 0, 300, tmp_path, tag, tiny, eval_freq=100, eval_episodes=2, checkpoint_freq=0)
+        result = json.loads(path.read_text())
+        assert [e["step"] for e in result["evals"]] == [100, 200, 300]
+        assert all(len(e["returns"]) == 2 and e["return_mean"] == pytest.approx(sum(e["returns"]) / 2) for e in result["evals"])
+        assert all({"step", "length", "return"} <= set(e) for e in result["episodes"])
+        assert result["episodes"] or env_id == "HalfCheetah-v5"  # its episodes run 1,000 steps, past the smoke budget
+        assert result["final"] == {} and result["cpu_s"]["train_total"] > 0
+        if algo == "uambrl_sac":
+            assert result["model"]["refits"] and result["model"]["injections"]
+            assert sum(i["stored"] for i in result["model"]["injections"]) > 0
