@@ -24,3 +24,9 @@ def test_the_readme_python_example_runs_and_stores_virtual_data(tmp_path, monkey
     assert type(model).__name__ == "UAMBRLSAC" and model.num_timesteps == 500
     assert model.counts["virtual_transitions"] > 0  # the smoke budget still stores virtual data
     assert (tmp_path / "uambrl_urban.zip").exists()
+
+
+def test_ci_runs_the_readmes_test_command():
+    commands = re.findall(r"```bash\n(.*?)\n```", README.read_text(), flags=re.S)
+    test_command = next(command for command in commands if "pytest" in command)
+    assert test_command in (README.parent / ".ci" / "run").read_text()
