@@ -4,6 +4,7 @@ result files alone, and a second invocation runs nothing; the cpu profile covers
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import pytest
 
@@ -53,9 +54,10 @@ def test_cpu_profile_covers_the_headline_and_every_variant():
     seeds: dict[str, set[int]] = {}
     for job in profile.jobs:
         seeds.setdefault(job.variant.label, set()).add(job.seed)
-    assert len(seeds["SAC"]) >= 3 and len(seeds["UA-MBRL"]) >= 3
+    assert len(seeds["SAC"]) == len(seeds["UA-MBRL"]) == 5  # the driving comparison's five seeds a side
+    assert all(len(s) >= 3 for s in seeds.values())  # every variant: at least 3 seeds
     assert set(seeds) == {v.label for v in paper.VARIANTS}
-    assert paper.runner.RESULTS_DIR in profile.shared_dirs  # the driving-efficiency jobs count
+    assert paper.runner.RESULTS_DIR in profile.shared_dirs and profile.jobs_dir == paper.runner.RESULTS_DIR  # one set of jobs
     assert len({job.name for job in profile.jobs}) == len(profile.jobs)
     with pytest.raises(ValueError, match="profile"):
         paper.make_profile("huge")
@@ -73,3 +75,29 @@ def test_ray_launcher_writes_what_the_local_launcher_wrote(smoke, tmp_path):
     assert sorted(p.name for p in written) == sorted(f"{job.name}.json" for job in profile.jobs)
     for path in written:  # the same job function: the same result, timing aside
         assert without_timing(path) == without_timing(smoke / path.name), path.name
+
+
+def test_the_committed_results_page_and_readme_table_are_what_the_committed_files_give(monkeypatch):
+    # sb3-uambrl-paper --profile cpu --figures-only rebuilds both; a result file added or changed without that fails here
+    monkeypatch.chdir(Path(paper.__file__).resolve().parents[2])
+    profile = paper.make_profile("cpu")
+    results = paper.load_profile_results(profile)
+    assert paper.results_table(profile, results) == (profile.results_dir / "results.md").read_text()
+    readme = Path("README.md").read_text()
+    assert paper.with_readme_table(readme, paper.readme_table(profile, results)) == readme
+
+
+def test_a_stale_result_is_listed_and_not_drawn(smoke, tmp_path):
+    profile = paper.make_profile("smoke", smoke)
+    job = next(job for job in profile.jobs if job.variant.label == "UA-MBRL")
+    path = smoke / f"{job.name}.json"
+    original = path.read_text()
+    try:
+        result = json.loads(original)
+        result["hyperparams"]["learning_rate"] = 0.5  # as if the YAML had changed since it ran
+        path.write_text(json.dumps(result))
+        results = paper.load_profile_results(profile)
+        assert "UA-MBRL" not in results
+        assert f"stale, not drawn: {path}" in paper.results_table(profile, results)
+    finally:
+        path.write_text(original)

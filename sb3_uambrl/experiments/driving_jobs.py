@@ -98,7 +98,7 @@ YAML_OF = {"uambrl_sac_exact": "uambrl_sac"}
 #: in; rollouts that start anywhere in its history, not in the YAML's last 1,000 states. ``--params`` overrides them.
 ALGORITHM_DEFAULTS = {"uambrl_sac_exact": {"virtual_image": "predicted", "model_kwargs": {"residual_image": True},
                                            "rollout_start_window": None}}
-RESULTS_DIR = Path("benchmarks/results/driving")
+RESULTS_DIR = Path("benchmarks/results/driving_crn")  # the common-random-numbers generation (archive/: older ones)
 URBAN_TESTS = ("uambrl/Urban-v0", "uambrl/UrbanShifted-v0", "uambrl/UrbanDense-v0")
 STRAIGHT = "uambrl/Straight-v0"
 #: std of the evaluation action noise of Fig. 7: 10% of the control range [-1, 1]
@@ -178,13 +178,20 @@ def recorded_hyperparams(kwargs: dict[str, Any]) -> dict[str, Any]:
     return {k: (v if isinstance(v, (int, float, str, bool, type(None))) else repr(v)) for k, v in kwargs.items()}
 
 
+def runs_current_settings(result: dict) -> bool:
+    """Whether a result file recorded exactly the settings its job (algorithm, env, seed, overrides) runs today: a
+    file made before the shipped YAML changed is not current."""
+    job = result["job"]
+    kwargs, _ = algorithm_kwargs(job["algo"], job["env_id"], job["seed"], job.get("overrides"))
+    return result.get("hyperparams") == recorded_hyperparams(kwargs)
+
+
 def runs_the_shipped_yaml(result: dict) -> bool:
     """Whether a result file's UA-MBRL run recorded exactly the settings of the shipped YAML entry of its env."""
     job = result["job"]
     if job["algo"] != "uambrl_sac" or any(job.get(key) for key in ("overrides", "env_config", "shaping")):
         return False
-    kwargs, _ = algorithm_kwargs("uambrl_sac", job["env_id"], job["seed"], None)
-    return result.get("hyperparams") == recorded_hyperparams(kwargs)
+    return runs_current_settings(result)
 
 
 # ---------------------------------------------------------------------------------- measurement

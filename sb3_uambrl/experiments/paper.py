@@ -15,10 +15,11 @@ table are drawn from the result files alone (no model file is needed).
 Profiles:
 
 - ``smoke``: one seed of every variant, 150 env steps, tiny buffers and fits (the tests run it);
-- ``cpu``: sized for a two-core machine (each job within ~150 minutes): SAC and UA-MBRL with seeds
-  1-3 at 20k steps (shared with ``benchmarks/results/driving/``), every other variant with seed 1
-  (MVE-SAC at 5k steps: its expansion costs ~1.5 s per update on a CPU core); results in
-  ``docs/results/cpu/``;
+- ``cpu``: sized for a two-core machine (each job about an hour of one core): SAC and UA-MBRL with seeds
+  1-5 at 20k steps, every other variant with seeds 1-3 (MVE-SAC at 5k steps: its expansion costs ~1.5 s
+  per update on a CPU core); the jobs are those of the driving comparison (``benchmarks/results/driving_crn/``,
+  where new ones are written), a file that ran other settings than today's is listed and not drawn; figures
+  and ``results.md`` in ``docs/results/cpu/``;
 - ``paper``: 500 episodes (~200k steps), seeds 1-3, every variant: a GPU or a cluster.
 
 Launchers: ``local`` (a process pool of ``--workers`` processes, one torch thread each; 1: in this
@@ -29,6 +30,7 @@ result and the driver writes the file, so workers need no shared disk).
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import math
 import os
@@ -110,8 +112,9 @@ class Profile:
 
     name: str
     jobs: list[Job]
-    results_dir: Path
+    results_dir: Path  # the figures and results.md (and the job files, without jobs_dir)
     shared_dirs: tuple[Path, ...] = ()
+    jobs_dir: Path | None = None  # where new job files go (default results_dir)
     eval_freq: int = 2000
     eval_episodes: int = 3
     final_episodes: int = 5
@@ -138,14 +141,15 @@ def make_profile(name: str, results_dir: str | os.PathLike | None = None) -> Pro
         return Profile(name, jobs, Path(results_dir or "docs/results/smoke"), eval_freq=75, eval_episodes=1, final_episodes=1,
                        il={"epochs": 1, "noise_std": 0.1}, covers="every variant, one seed, 150 env steps: mechanics only")
     if name == "cpu":
-        headline = _jobs(["SAC", "UA-MBRL"], [1, 2, 3], 20000)
-        others = _jobs([label for label in everything if label not in ("SAC", "UA-MBRL")], [1],
+        headline = _jobs(["SAC", "UA-MBRL"], [1, 2, 3, 4, 5], 20000)
+        others = _jobs([label for label in everything if label not in ("SAC", "UA-MBRL")], [1, 2, 3],
                        lambda v: 40 if v.algo == "il" else (5000 if v.algo == "mve_sac" else 20000))
         return Profile(name, headline + others, Path(results_dir or "docs/results/cpu"),
-                       shared_dirs=(runner.RESULTS_DIR,),
-                       covers="SAC and UA-MBRL: seeds 1-3 at 20k env steps (~50 episodes); every other variant: seed 1 "
-                              "at 20k (MVE-SAC 5k: ~1.5 s per update on a CPU core); IL: 40 expert episodes. "
-                              "Not covered: the paper's 500 episodes, more seeds of the baselines and ablations.")
+                       shared_dirs=(runner.RESULTS_DIR,), jobs_dir=None if results_dir else runner.RESULTS_DIR,
+                       covers="SAC and UA-MBRL (the driving YAML): seeds 1-5 at 20k env steps; every other variant: seeds "
+                              "1-3 at 20k (MVE-SAC: a 5k prefix, ~1.5 s per update on a CPU core); IL: 40 expert "
+                              "episodes. The jobs share benchmarks/results/driving_crn/ with the driving comparison. "
+                              "Not covered: the paper's 500 episodes.")
     if name == "paper":
         jobs = _jobs(everything, [1, 2, 3], lambda v: 40 if v.algo == "il" else 200_000)
         return Profile(name, jobs, Path(results_dir or "docs/results/paper"), eval_freq=10000,
@@ -155,12 +159,17 @@ def make_profile(name: str, results_dir: str | os.PathLike | None = None) -> Pro
 
 # ---------------------------------------------------------------------------------- running jobs
 def find_result(profile: Profile, job: Job) -> Path | None:
-    """The job's result file in the profile's folder or a shared one (None: still to run)."""
-    for folder in (profile.results_dir, *profile.shared_dirs):
+    """The job's result file in the profile's folders (None: still to run)."""
+    for folder in (profile.results_dir, *([profile.jobs_dir] if profile.jobs_dir else []), *profile.shared_dirs):
         path = Path(folder) / f"{job.name}.json"
         if path.exists():
             return path
     return None
+
+
+def is_current(result: dict[str, Any]) -> bool:
+    """Whether a job's result ran the settings the job runs today (an IL result has no YAML to compare)."""
+    return result["job"]["algo"] == "il" or runner.runs_current_settings(result)
 
 
 def execute_job(job: Job, eval_freq: int, eval_episodes: int, final_episodes: int, il: dict[str, int],
@@ -186,7 +195,7 @@ def execute_job(job: Job, eval_freq: int, eval_episodes: int, final_episodes: in
 
 
 def write_result(profile: Profile, job: Job, result: dict[str, Any]) -> Path:
-    return runner.write_result_file(profile.results_dir / f"{job.name}.json", result)
+    return runner.write_result_file(Path(profile.jobs_dir or profile.results_dir) / f"{job.name}.json", result)
 
 
 def run_profile(profile: Profile, workers: int = 1, launcher: str = "local", only: Iterable[str] | None = None) -> list[Path]:
@@ -230,14 +239,16 @@ def run_profile(profile: Profile, workers: int = 1, launcher: str = "local", onl
 
 
 def load_profile_results(profile: Profile) -> dict[str, list[dict]]:
-    """label -> result dicts (one per seed) of the jobs of ``profile`` that have a file."""
+    """label -> result dicts (one per seed) of the jobs of ``profile`` whose file ran today's settings
+    (:func:`is_current`; a stale one is listed in ``results.md`` and not drawn)."""
     out: dict[str, list[dict]] = {}
     for job in profile.jobs:
         path = find_result(profile, job)
         if path is not None:
             result = json.loads(path.read_text())
             result["file"] = str(path)
-            out.setdefault(job.variant.label, []).append(result)
+            if is_current(result):
+                out.setdefault(job.variant.label, []).append(result)
     return out
 
 
@@ -427,6 +438,21 @@ FIGURES: dict[str, Callable[[dict, Path], None]] = {
     "fig4_model.png": figure4, "fig5_training.png": figure5, "fig6_duration.png": figure6, "fig7_noise.png": figure7,
     "fig8_straight.png": figure8, "fig9_horizon.png": figure9, "fig10_fixed_horizons.png": figure10,
 }
+#: the variants each figure draws
+FIGURE_LABELS: dict[str, tuple[str, ...]] = {
+    "fig4_model.png": ("UA-MBRL",), "fig5_training.png": FIG5, "fig6_duration.png": FIG6, "fig7_noise.png": FIG6,
+    "fig8_straight.png": FIG8, "fig9_horizon.png": ("UA-MBRL",), "fig10_fixed_horizons.png": FIG10,
+}
+
+
+def inputs_hash(results: dict[str, list[dict]], labels: Iterable[str]) -> tuple[int, str]:
+    """How many result files the ``labels`` have and a hash of their names and contents (the first 12 hex digits of
+    a SHA-256): ``results.md`` records it per figure, so a figure whose inputs changed since it was drawn shows."""
+    digest = hashlib.sha256()
+    files = sorted(result["file"] for label in labels for result in results.get(label, []))
+    for name in files:
+        digest.update(Path(name).as_posix().encode() + b"\0" + Path(name).read_bytes())
+    return len(files), digest.hexdigest()[:12]
 
 
 # ---------------------------------------------------------------------------------- results table
@@ -453,7 +479,8 @@ def iqm_table(results: dict[str, list[dict]]) -> list[str]:
                                        for s in runner.URBAN_TESTS] for r in runs])
     if not scores:
         return ["(no final evaluations yet)"]
-    point, interval = rly.get_interval_estimates(scores, lambda x: np.array([metrics.aggregate_iqm(x)]), reps=2000)
+    point, interval = rly.get_interval_estimates(scores, lambda x: np.array([metrics.aggregate_iqm(x)]), reps=2000,
+                                                 random_state=np.random.RandomState(0))  # results.md is rebuilt byte for byte
     lines = ["| policy | runs | IQM success (3 scenarios) | 95% CI |", "|---|---|---|---|"]
     for label in scores:
         lines.append(f"| {label} | {len(scores[label])} | {point[label][0]:.2f} | [{interval[label][0][0]:.2f}, {interval[label][1][0]:.2f}] |")
@@ -495,13 +522,45 @@ def results_table(profile: Profile, results: dict[str, list[dict]]) -> str:
                      f"{np.mean(spawn[:tenth]):.2f} / {np.mean(spawn[-tenth:]):.2f} | rises from ~0 to ~6 |")
     for label in FIG10[2:]:
         lines.append(f"| Fig. 10 | ratio SAC/{label} (progress) | {fmt(efficiency_ratio(results, label))} | below UA-MBRL |")
+    lines += ["", "## Figures", "", "Each drawn by the same command from these result files; the test suite fails when a",
+              "file changed and the figures were not redrawn.", "", "| figure | variants | files | inputs (SHA-256) |",
+              "|---|---|---|---|"]
+    for name, labels in FIGURE_LABELS.items():
+        count, digest = inputs_hash(results, labels)
+        lines.append(f"| [{name}]({name}) | {', '.join(labels)} | {count} | `{digest}` |")
     lines += ["", "## Aggregate (rliable)", "", *iqm_table(results), "", "## Jobs", "",
               "| job | result file |", "|---|---|"]
+    drawn = {result["file"] for runs in results.values() for result in runs}
     for job in profile.jobs:
         path = find_result(profile, job)
+        state = ("missing (run the command again)" if path is None else str(path) if str(path) in drawn
+                 else f"stale, not drawn: {path} ran other settings (move it to benchmarks/results/archive/, run again)")
         lines.append(f"| {job.variant.label}, seed {job.seed}, {job.steps} {'episodes' if job.variant.algo == 'il' else 'steps'} "
-                     f"| {path if path else 'missing (run the command again)'} |")
+                     f"| {state} |")
     return "\n".join(lines) + "\n"
+
+
+README_START, README_END = "<!-- results table: sb3-uambrl-paper --profile cpu --figures-only -->", "<!-- end of results table -->"
+
+
+def readme_table(profile: Profile, results: dict[str, list[dict]]) -> str:
+    """The README's short results table, from the same files and code as ``results.md``."""
+    seeds = {label: len(runs) for label, runs in results.items()}
+    ratio = efficiency_ratio(results, "UA-MBRL", "progress")
+    lines = ["| Sec. VI, scenario (a), 20k env steps | paper | ours |", "|---|---|---|",
+             f"| episodes to SAC's final progress, SAC / UA-MBRL (Fig. 5) | {PAPER['ratio']:.2f} | "
+             f"{'n/a' if math.isnan(ratio) else f'{ratio:.2f}'} ({seeds.get('SAC', 0)} / {seeds.get('UA-MBRL', 0)} seeds) |"]
+    for label in ("SAC", "UA-MBRL"):
+        values = durations(results, label, ENV_ID, "clean")
+        lines.append(f"| mean episode duration of {label}'s final policy [s] (Fig. 6) | high | "
+                     f"{f'{values.mean():.1f}' if len(values) else 'n/a'} ({seeds.get(label, 0)} seeds) |")
+    return "\n".join(lines)
+
+
+def with_readme_table(readme: str, table: str) -> str:
+    """``readme`` with the block between :data:`README_START` and :data:`README_END` replaced by ``table``."""
+    start, end = readme.index(README_START) + len(README_START), readme.index(README_END)
+    return readme[:start] + "\n" + table + "\n" + readme[end:]
 
 
 def draw(profile: Profile) -> list[Path]:
@@ -515,6 +574,10 @@ def draw(profile: Profile) -> list[Path]:
         written.append(folder / name)
     (folder / "results.md").write_text(results_table(profile, results))
     written.append(folder / "results.md")
+    readme = Path("README.md")
+    if profile.name == "cpu" and profile.results_dir == Path("docs/results/cpu") and readme.exists():  # the committed page
+        readme.write_text(with_readme_table(readme.read_text(), readme_table(profile, results)))
+        written.append(readme)
     return written
 
 
