@@ -262,12 +262,30 @@ def _plt():
     return plt
 
 
-def _curve_band(runs: list[dict], key: str, window: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Per episode index: mean and std over seeds of the trailing-mean ``key`` (up to the shortest run)."""
+def seed_interval(per_seed: np.ndarray, draws: int = 2000) -> tuple[np.ndarray, np.ndarray]:
+    """95% interval of the mean over seeds (rows of ``per_seed``), a percentile bootstrap over seeds with a fixed
+    generator (a figure is redrawn identically); one seed has no interval (NaN)."""
+    per_seed = np.asarray(per_seed, dtype=float)
+    if len(per_seed) < 2:
+        nan = np.full(per_seed.shape[1:], np.nan)
+        return nan, nan
+    rows = np.random.default_rng(0).integers(len(per_seed), size=(draws, len(per_seed)))
+    means = per_seed[rows].mean(axis=1)
+    return np.percentile(means, 2.5, axis=0), np.percentile(means, 97.5, axis=0)
+
+
+def _curve_band(runs: list[dict], key: str, window: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Per episode index: the mean over seeds of the trailing-mean ``key`` and its 95% interval over seeds (up to the
+    shortest run)."""
     curves = [runner.smoothed([float(e[key]) for e in r["episodes"]], window) for r in runs if r.get("episodes")]
     length = min(len(c) for c in curves)
     stacked = np.stack([c[:length] for c in curves])
-    return np.arange(1, length + 1), stacked.mean(axis=0), stacked.std(axis=0)
+    low, high = seed_interval(stacked)
+    return np.arange(1, length + 1), stacked.mean(axis=0), low, high
+
+
+def seeds_label(label: str, n: int) -> str:
+    return f"{label} ({n} seed{'s' * (n != 1)})"
 
 
 def _training_curves(ax, results: dict[str, list[dict]], labels: Iterable[str], key: str, window: int) -> None:
@@ -275,9 +293,9 @@ def _training_curves(ax, results: dict[str, list[dict]], labels: Iterable[str], 
         runs = [r for r in results.get(label, []) if r.get("episodes")]
         if not runs:
             continue
-        x, mean, std = _curve_band(runs, key, window)
-        ax.plot(x, mean, label=f"{label} ({len(runs)} seed{'s' * (len(runs) > 1)})")
-        ax.fill_between(x, mean - std, mean + std, alpha=0.2)
+        x, mean, low, high = _curve_band(runs, key, window)
+        ax.plot(x, mean, label=seeds_label(label, len(runs)))
+        ax.fill_between(x, low, high, alpha=0.2)
     ax.set_xlabel("training episode")
     ax.legend(fontsize=7)
 
@@ -295,12 +313,17 @@ def figure4(results: dict[str, list[dict]], path: Path) -> None:
         for r in runs:
             refits = r["model"]["refits"]
             ax.plot([f["step"] for f in refits], [f.get(key, math.nan) for f in refits], label=f"seed {r['job']['seed']}")
-        ax.set(title=f"holdout MSE: {title}", xlabel="env step", yscale="log")
+        ax.set(title=f"holdout MSE: {title}", xlabel="env step", ylabel="MSE [standardised units²]", yscale="log")
+        if runs:
+            ax.legend(fontsize=7)
     ax = fig.add_subplot(grid[0, 3])
     for r in runs:
         refits = r["model"]["refits"]
-        ax.plot([f["step"] for f in refits], [math.sqrt(max(f.get("sigma2", math.nan), 0.0)) for f in refits])
-    ax.set(title="ensemble std (eq. 16, raw)", xlabel="env step")
+        ax.plot([f["step"] for f in refits], [math.sqrt(max(f.get("sigma2", math.nan), 0.0)) for f in refits],
+                label=f"seed {r['job']['seed']}")
+    ax.set(title="ensemble std (eq. 16, raw)", xlabel="env step", ylabel="σ [standardised units]")
+    if runs:
+        ax.legend(fontsize=7)
     if strips:  # result files written before the runner stored them have none
         for row, side in enumerate(("left", "right")):
             real, predicted = (runner.decode_frames(strips[side][kind]) for kind in ("real", "predicted"))
@@ -318,10 +341,23 @@ def figure5(results: dict[str, list[dict]], path: Path, window: int = 10) -> Non
     plt = _plt()
     fig, axes = plt.subplots(1, 2, figsize=(12, 4))
     _training_curves(axes[0], results, FIG5, "shaped", window)
-    axes[0].set(title=f"training return (eq. 27), trailing {window}-episode mean ± 1σ over seeds", ylabel="return")
+    axes[0].set(title=f"training return (eq. 27), trailing {window}-episode mean, 95% interval over seeds",
+                ylabel="return per episode (eq. 27)")
     _training_curves(axes[1], results, FIG5, "progress", window)
     ratio = efficiency_ratio(results)
-    axes[1].set(title=f"progress x/x_tar; episodes ratio SAC/UA-MBRL {ratio:.2f} (paper {PAPER['ratio']:.2f})", ylabel="progress")
+    sac = [r for r in results.get("SAC", []) if r.get("episodes")]
+    if sac and not math.isnan(ratio):  # the paper's ratio as a reference: where UA-MBRL would reach SAC's final level
+        level = runner.final_level(sac, "progress")
+        reached = [runner.episodes_to_level(r, "progress", level, window)[0] for r in sac]
+        sac_episodes = float(np.median([e for e in reached if e is not None] or [math.nan]))
+        axes[1].axhline(level, color="grey", lw=0.8, ls=":")
+        axes[1].axvline(sac_episodes, color="C0", lw=0.8, ls="--", label="SAC reaches its final level (median)")
+        axes[1].axvline(sac_episodes / PAPER["ratio"], color="k", lw=0.8, ls="--",
+                        label=f"the same / {PAPER['ratio']:.2f}: the paper's ratio")
+        axes[1].legend(fontsize=7)
+    shown = "n/a" if math.isnan(ratio) else f"{ratio:.2f}"
+    axes[1].set(title=f"progress; episodes ratio SAC/UA-MBRL {shown} (paper {PAPER['ratio']:.2f})",
+                ylabel="progress x / x_tar [fraction of the route]")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -332,22 +368,29 @@ def durations(results: dict[str, list[dict]], label: str, scenario: str, noise: 
     return np.array([d["duration_s"] for r in results.get(label, []) for d in r.get("final", {}).get(f"{scenario}|{noise}", [])])
 
 
+def seed_durations(results: dict[str, list[dict]], label: str, scenario: str, noise: str) -> np.ndarray:
+    """Mean episode duration [s] of the final evaluation per seed."""
+    per_seed = [[d["duration_s"] for d in r.get("final", {}).get(f"{scenario}|{noise}", [])] for r in results.get(label, [])]
+    return np.array([np.mean(values) for values in per_seed if values])
+
+
 def _duration_bars(ax, results, noises: tuple[str, ...]) -> None:
     labels = [label for label in FIG6 if label in results]
     width = 0.8 / max(1, len(labels) * len(noises))
     for i, scenario in enumerate(runner.URBAN_TESTS):
         for j, label in enumerate(labels):
             for n, noise in enumerate(noises):
-                values = durations(results, label, scenario, noise)
+                values = seed_durations(results, label, scenario, noise)
                 if not len(values):
                     continue
                 x = i + (j * len(noises) + n) * width
-                se = values.std() / math.sqrt(len(values))
-                ax.bar(x, values.mean(), width, yerr=se, color=f"C{j}", hatch="//" if noise == "noise" else None,
-                       label=f"{label}{' + noise' if noise == 'noise' else ''}" if i == 0 else None)
+                low, high = seed_interval(values[:, None])
+                error = None if np.isnan(low[0]) else [[values.mean() - low[0]], [high[0] - values.mean()]]
+                ax.bar(x, values.mean(), width, yerr=error, color=f"C{j}", hatch="//" if noise == "noise" else None,
+                       label=seeds_label(f"{label}{' + noise' if noise == 'noise' else ''}", len(values)) if i == 0 else None)
     ax.set_xticks([i + 0.4 - width / 2 for i in range(len(runner.URBAN_TESTS))], [s.split("/")[1] for s in runner.URBAN_TESTS])
-    ax.set_ylabel("episode duration [s] (mean ± s.e.)")
-    ax.legend(fontsize=7)
+    ax.set_ylabel("episode duration [s] (mean over seeds, 95% interval)")
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
 
 
 def figure6(results, path: Path) -> None:
@@ -371,8 +414,14 @@ def figure7(results, path: Path) -> None:
 
 
 def straight_drive(results, label: str) -> dict | None:
+    """The first seed's drive on the straight road (its trace)."""
     runs = [r for r in results.get(label, []) if runner.STRAIGHT in r.get("final", {})]
     return runs[0]["final"][runner.STRAIGHT] if runs else None
+
+
+def straight_means(results, label: str, name: str) -> np.ndarray:
+    """Per seed: the mean absolute ``name`` (lateral velocity, yaw rate) of the drive on the straight road."""
+    return np.array([r["final"][runner.STRAIGHT]["mean_abs"][name] for r in results.get(label, []) if runner.STRAIGHT in r.get("final", {})])
 
 
 def figure8(results, path: Path) -> None:
@@ -387,11 +436,15 @@ def figure8(results, path: Path) -> None:
         axes[0].plot(t, drive["trace"]["lateral_position"], label=label)
         axes[1].plot(t, drive["trace"]["lateral_velocity"], label=f"{label}: mean |v_y| {mean_abs['lateral_velocity']:.4f}")
         axes[2].plot(t, drive["trace"]["yaw_rate"], label=f"{label}: mean |yaw rate| {mean_abs['yaw_rate']:.4f}")
+    for ax, name in zip(axes[1:], ("lateral_velocity", "yaw_rate")):  # the paper's mean |.| as a reference band
+        for j, label in enumerate(("UA-MBRL", "SAC")):
+            ax.axhline(PAPER[name][label], color=f"C{j}", lw=0.8, ls="--", label=f"paper, {label}: mean |.| {PAPER[name][label]}")
     for ax, name in zip(axes, ("lateral position [m]", "lateral velocity [m/s]", "yaw rate [rad/s]")):
         ax.set_ylabel(name)
-        ax.legend(fontsize=7)
+        ax.legend(fontsize=6, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     axes[-1].set_xlabel("time [s]")
-    axes[0].set_title("Fig. 8: smoothness on the straight road (first seed of each policy)")
+    seeds = ", ".join(f"{label} {len(straight_means(results, label, 'yaw_rate'))}" for label in FIG8)
+    axes[0].set_title(f"Fig. 8: smoothness on the straight road (traces: the first seed; seeds: {seeds})")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -405,20 +458,26 @@ def figure9(results, path: Path) -> None:
     if spawn:
         episodes, k = np.array(spawn).T
         k_max = max(int(k.max()), 1)
-        axes[0].hist2d(episodes, k, bins=[max(10, int(episodes.max()) // 10 + 1), np.arange(-0.5, k_max + 1.5)], cmap="Blues")
+        *_, image = axes[0].hist2d(episodes, k, bins=[max(10, int(episodes.max()) // 10 + 1), np.arange(-0.5, k_max + 1.5)],
+                                   cmap="Blues")
+        fig.colorbar(image, ax=axes[0], label="spawn states per bin (all seeds)")
         axes[0].scatter(episodes, k + np.random.default_rng(0).uniform(-0.15, 0.15, len(k)), s=4, c="k", alpha=0.5)
-    axes[0].set(title="Fig. 9: k* (eq. 18) at the spawn state of each episode (density and points)", xlabel="episode", ylabel="k*")
+    axes[0].set(title=f"Fig. 9: k* (eq. 18) at each episode's spawn state ({len(runs)} seeds)", xlabel="episode",
+                ylabel="k* [steps]")
+    cut_axis = axes[1].twinx()
     for r in runs:
         injections = r["model"]["injections"]
         steps = [i["step"] for i in injections]
         n = [max(1, sum(i["k_star_counts"])) for i in injections]
         mean_k = [sum(k * c for k, c in enumerate(i["k_star_counts"])) / m for i, m in zip(injections, n)]
         cut = [i["cut_by_uncertainty"] / m for i, m in zip(injections, n)]
-        axes[1].plot(steps, mean_k, label=f"seed {r['job']['seed']}: mean k* per injection")
-        axes[1].scatter([s for s, c in zip(steps, cut) if c > 0], [c * 10 for c in cut if c > 0], s=6, marker="x",
-                        label=f"seed {r['job']['seed']}: rollouts cut by uncertainty (fraction x10)")
-    axes[1].set(title="injections: k* and where rollouts were cut", xlabel="env step")
-    axes[1].legend(fontsize=7)
+        axes[1].plot(steps, mean_k, label=f"seed {r['job']['seed']}: mean k*")
+        cut_axis.scatter(steps, cut, s=6, marker="x", label=f"seed {r['job']['seed']}: cut by uncertainty")
+    axes[1].set(title="injections: mean k* (lines) and rollouts cut mid-way (crosses)", xlabel="env step",
+                ylabel="mean k* per injection [steps]")
+    cut_axis.set_ylabel("fraction of rollouts cut by the per-step threshold")
+    axes[1].legend(fontsize=7, loc="upper left")
+    cut_axis.legend(fontsize=7, loc="lower right")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -428,7 +487,8 @@ def figure10(results, path: Path, window: int = 10) -> None:
     plt = _plt()
     fig, ax = plt.subplots(figsize=(7, 4))
     _training_curves(ax, results, FIG10, "progress", window)
-    ax.set(title="Fig. 10: fixed horizons against UA-MBRL and SAC (progress, ± 1σ)", ylabel="progress x/x_tar")
+    ax.set(title="Fig. 10: fixed horizons against UA-MBRL and SAC (95% interval over seeds)",
+           ylabel="progress x / x_tar [fraction of the route]")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -512,9 +572,12 @@ def results_table(profile: Profile, results: dict[str, list[dict]]) -> str:
                      "| UA-MBRL ≈ SAC high everywhere; IL high on (a), drops on (b), (c) |")
     for name in ("lateral_velocity", "yaw_rate"):
         for label in ("UA-MBRL", "SAC"):
-            drive = straight_drive(results, label)
-            lines.append(f"| Fig. 8 | mean abs {name.replace('_', ' ')}, {label} | "
-                         f"{fmt(drive['mean_abs'][name] if drive else None)} | {PAPER[name][label]} |")
+            values = straight_means(results, label, name)
+            low, high = seed_interval(values[:, None]) if len(values) else (np.array([math.nan]), np.array([math.nan]))
+            ours = "n/a" if not len(values) else fmt(float(values.mean())) + (
+                "" if np.isnan(low[0]) else f" [{fmt(float(low[0]))}, {fmt(float(high[0]))}]")
+            lines.append(f"| Fig. 8 | mean abs {name.replace('_', ' ')}, {label} ({len(values)} seeds; 95% interval) | "
+                         f"{ours} | {PAPER[name][label]} |")
     spawn = [s["k_star"] for r in results.get("UA-MBRL", []) for s in r["model"]["spawn"]]
     if spawn:
         tenth = max(1, len(spawn) // 10)
