@@ -54,3 +54,21 @@ def test_a_committed_agent_runs_in_enjoy(path, tmp_path, monkeypatch, capsys):
     zoo.run("enjoy", ["--algo", algo, "--env", ENV_ID, "-f", str(REPO / TRAINED_AGENTS), "--no-render", "-n", "50",
                       "--num-threads", "1"])
     assert "Loading" in capsys.readouterr().out
+
+
+def test_a_record_video_clip_becomes_the_readme_gif(tmp_path):
+    import imageio.v2 as imageio
+    import numpy as np
+    from PIL import Image
+
+    from sb3_uambrl.experiments.trained_agents import video_to_gif
+
+    video = tmp_path / "clip.mp4"
+    with imageio.get_writer(video, fps=20) as writer:
+        for k in range(10):
+            frame = np.zeros((64, 96, 3), np.uint8)
+            frame[:, 8 * k : 8 * k + 8] = 255  # a bar moving right
+            writer.append_data(frame)
+    gif = video_to_gif(video, tmp_path / "clip.gif", every=2, width=48)
+    with Image.open(gif) as image:
+        assert image.n_frames == 5 and image.size == (48, 32)

@@ -3,6 +3,7 @@
     python -m sb3_uambrl.experiments.trained_agents AGENT.zip --algo uambrl_sac --env uambrl/Urban-v0
     sb3-uambrl-enjoy --algo uambrl_sac --env uambrl/Urban-v0 -f rl-trained-agents --no-render -n 600
     sb3-uambrl-record-video --algo uambrl_sac --env uambrl/Urban-v0 -f rl-trained-agents -n 600
+    python -m sb3_uambrl.experiments.trained_agents VIDEO.mp4 --gif docs/img/uambrl_urban.gif
 
 An agent goes to ``rl-trained-agents/<algo>/<env>_<id>/<env>.zip`` (``<env>`` with ``/`` as ``-``, as
 rl-zoo3 names it), beside ``<env>/config.yml`` (the shipped YAML entry it was trained with, which
@@ -60,14 +61,36 @@ def export_agent(agent_zip: str | Path, algo: str, env_id: str, root: Path = TRA
     return path
 
 
+def video_to_gif(video: str | Path, gif: str | Path, every: int = 2, width: int = 480) -> Path:
+    """A GIF of every ``every``-th frame of a ``record-video`` MP4, ``width`` pixels wide (the README's clip)."""
+    import imageio.v2 as imageio
+    from PIL import Image
+
+    with imageio.get_reader(video) as reader:  # imageio-ffmpeg, which moviepy (record-video's writer) brings
+        fps = float(reader.get_meta_data().get("fps", 20.0))
+        frames = [Image.fromarray(frame) for index, frame in enumerate(reader) if index % every == 0]
+    if not frames:
+        raise ValueError(f"{video} holds no frame")
+    height = round(frames[0].height * width / frames[0].width)
+    frames = [frame.resize((width, height)) for frame in frames]
+    frames[0].save(gif, save_all=True, append_images=frames[1:], duration=round(1000 * every / fps), loop=0, optimize=True)
+    return Path(gif)
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("agent", type=Path, help="the agent's zip")
-    parser.add_argument("--algo", required=True)
-    parser.add_argument("--env", required=True)
+    parser.add_argument("agent", type=Path, help="the agent's zip (with --gif: a record-video MP4)")
+    parser.add_argument("--algo")
+    parser.add_argument("--env")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--root", type=Path, default=TRAINED_AGENTS)
+    parser.add_argument("--gif", type=Path, default=None, help="write this GIF of the MP4 instead")
     args = parser.parse_args(argv)
+    if args.gif is not None:
+        print(video_to_gif(args.agent, args.gif))
+        return
+    if not (args.algo and args.env):
+        parser.error("--algo and --env name the agent's algorithm and env")
     path = export_agent(args.agent, args.algo, args.env, args.root, seed=args.seed)
     print(f"{path} ({path.stat().st_size / 1e6:.1f} MB)")
 
