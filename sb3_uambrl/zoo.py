@@ -98,12 +98,12 @@ def hyperparams_file(algo: str, conf: str | None = None) -> Path | None:
     return path if path.is_file() else None
 
 
-def shipped_entry(algo: str, env_id: str, missing_ok: bool = False) -> dict[str, Any]:
-    """The entry of ``env_id`` in the shipped ``hyperparams/<algo>.yml``.
+def shipped_entry(algo: str, env_id: str, missing_ok: bool = False, conf: str | None = None) -> dict[str, Any]:
+    """The entry of ``env_id`` in the shipped ``hyperparams/<algo>.yml`` (``conf``: ``hyperparams/<conf>/<algo>.yml``).
 
     A ``ValueError`` if the file is missing, or if the entry is (``missing_ok=True``: an empty dict instead).
     """
-    path = hyperparams_file(algo)
+    path = hyperparams_file(algo, conf)
     if path is None:
         raise ValueError(f"no shipped hyperparameter file for {algo!r}")
     with open(path) as f:

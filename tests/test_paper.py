@@ -34,7 +34,7 @@ def test_smoke_profile_writes_every_figure_and_the_table(smoke):
         assert (smoke / name).stat().st_size > 10_000, name  # a drawn PNG, not an empty canvas
     table = (smoke / "results.md").read_text()
     assert "| Fig. 5 | learning-efficiency ratio SAC/UA-MBRL" in table and "1.428" in table
-    assert "| Fig. 8 | mean abs lateral velocity, UA-MBRL |" in table and "0.2501" in table
+    assert "| Fig. 8 | mean abs lateral velocity, UA-MBRL (1 seed), 95% interval |" in table and "0.2501" in table
     assert "IQM success" in table  # rliable is a test dependency
     assert "missing" not in table
     result = paper.load_profile_results(profile)["UA-MBRL"][0]

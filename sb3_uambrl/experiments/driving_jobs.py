@@ -117,9 +117,10 @@ def job_name(algo: str, env_id: str, seed: int, steps: int, tag: str = "") -> st
     return f"{algo}{'-' + tag if tag else ''}_{scenario}_s{seed}_{steps}"
 
 
-def yaml_hyperparams(algo: str, env_id: str) -> dict[str, Any]:
-    """The shipped rl-zoo3 entry of ``env_id`` for ``algo`` (``hyperparams/<algo>.yml``, or the file :data:`YAML_OF` names)."""
-    return shipped_entry(YAML_OF.get(algo, algo), env_id)
+def yaml_hyperparams(algo: str, env_id: str, conf: str | None = None) -> dict[str, Any]:
+    """The shipped rl-zoo3 entry of ``env_id`` for ``algo`` (``hyperparams/<algo>.yml``, or the file :data:`YAML_OF` names;
+    ``conf``: the named configuration's, e.g. ``"paper"`` for ``hyperparams/paper/``)."""
+    return shipped_entry(YAML_OF.get(algo, algo), env_id, conf=conf)
 
 
 def _resolve(dotted: str) -> Any:
@@ -149,14 +150,14 @@ def make_training_env(env_id: str, wrappers: list, env_config: dict | None, shap
     return env
 
 
-def algorithm_kwargs(algo: str, env_id: str, seed: int, overrides: dict | None) -> tuple[dict, list]:
+def algorithm_kwargs(algo: str, env_id: str, seed: int, overrides: dict | None, conf: str | None = None) -> tuple[dict, list]:
     """Constructor arguments from the YAML entry (policy resolved, no zoo-only keys) and its wrappers.
 
     ``overrides`` replace the entry's keys, except the grouped dicts (``model_fit_kwargs``, ``uncertainty_kwargs``,
     ``virtual_data_kwargs``), whose keys replace the entry's one by one. 0.1's argument names (a result file's
     recorded settings) are moved to their 0.2 homes (:func:`~sb3_uambrl.uambrl.arguments.migrate_arguments`), a
     ``model_seed`` into the entry's ``model_kwargs``, so every recorded job runs again as it ran."""
-    params = {**yaml_hyperparams(algo, env_id), **ALGORITHM_DEFAULTS.get(algo, {})}
+    params = {**yaml_hyperparams(algo, env_id, conf), **ALGORITHM_DEFAULTS.get(algo, {})}
     wrappers = params.pop("env_wrapper", [])
     for key in ("n_timesteps", "normalize", "frame_stack", "callback", "env_kwargs", "vec_env_wrapper"):
         params.pop(key, None)
@@ -182,14 +183,14 @@ def runs_current_settings(result: dict) -> bool:
     """Whether a result file recorded exactly the settings its job (algorithm, env, seed, overrides) runs today: a
     file made before the shipped YAML changed is not current."""
     job = result["job"]
-    kwargs, _ = algorithm_kwargs(job["algo"], job["env_id"], job["seed"], job.get("overrides"))
+    kwargs, _ = algorithm_kwargs(job["algo"], job["env_id"], job["seed"], job.get("overrides"), job.get("conf"))
     return result.get("hyperparams") == recorded_hyperparams(kwargs)
 
 
 def runs_the_shipped_yaml(result: dict) -> bool:
     """Whether a result file's UA-MBRL run recorded exactly the settings of the shipped YAML entry of its env."""
     job = result["job"]
-    if job["algo"] != "uambrl_sac" or any(job.get(key) for key in ("overrides", "env_config", "shaping")):
+    if job["algo"] != "uambrl_sac" or any(job.get(key) for key in ("overrides", "env_config", "shaping", "conf")):
         return False
     return runs_current_settings(result)
 
@@ -428,6 +429,7 @@ def run_job(
     report: bool = False,
     save_agent: str | os.PathLike | None = None,
     checkpoint_freq: int = 10_000,
+    conf: str | None = None,
 ) -> Path:
     """Train one job and write its result file; return the path. An existing file is kept as is.
 
@@ -468,6 +470,8 @@ def run_job(
     :param save_agent: folder to save the trained agent in (``<job name>.zip``, SB3's ``save``), or None
     :param checkpoint_freq: env steps between checkpoints (0: none); not a setting of the result, so a
         resume may use another
+    :param conf: a shipped configuration (``"paper"``: ``hyperparams/paper/``, Table III and Table I as printed) in
+        place of the default YAML; recorded in the job (give the job a ``tag`` of its own)
     """
     if algo not in ALGORITHMS:
         raise ValueError(f"algo must be one of {sorted(ALGORITHMS)}, got {algo!r}")
@@ -481,13 +485,13 @@ def run_job(
     th.set_num_threads(1)
     started_wall, started_cpu = time.perf_counter(), time.process_time()
     job = {"algo": algo, "env_id": env_id, "seed": seed, "steps": steps, "tag": tag,
-           "overrides": overrides or {}, "env_config": env_config or {}, "shaping": shaping or {}}
+           "overrides": overrides or {}, "env_config": env_config or {}, "shaping": shaping or {}, **({"conf": conf} if conf else {})}
     # what the result depends on: a checkpoint resumes only a call with the same
     settings = {**job, "eval_freq": eval_freq, "eval_episodes": eval_episodes, "final_episodes": final_episodes, "device": device}
     checkpoint = checkpoints.read_checkpoint(folder, settings)
     if checkpoint is None:
         code = code_version()  # what runs, read before a checkout can move on under the job
-        kwargs, wrappers = algorithm_kwargs(algo, env_id, seed, overrides)
+        kwargs, wrappers = algorithm_kwargs(algo, env_id, seed, overrides, conf)
         hyperparams = recorded_hyperparams(kwargs)
         env = make_training_env(env_id, wrappers, env_config, shaping, seed)
         env.reset(seed=seed)
@@ -975,6 +979,7 @@ def main(argv: list[str] | None = None) -> None:
     run.add_argument("--steps", type=int, default=20000)
     run.add_argument("--tag", default="")
     run.add_argument("--params", type=json.loads, default=None, help="constructor overrides (JSON)")
+    run.add_argument("-conf", "--conf", default=None, help="a shipped configuration instead of the YAML (paper: hyperparams/paper/)")
     run.add_argument("--env-config", type=json.loads, default=None, help="scenario config overrides (JSON)")
     run.add_argument("--shaping", type=json.loads, default=None, help="reward-wrapper overrides (JSON)")
     run.add_argument("--eval-freq", type=int, default=2000)
@@ -1025,7 +1030,7 @@ def main(argv: list[str] | None = None) -> None:
         for algo in args.algo:
             _run_reported(algo, args.env, seed, args.steps, args.out, args.tag, args.params, args.env_config, args.shaping,
                           args.eval_freq, args.eval_episodes, args.final_episodes, args.device, save_agent=args.save_agent,
-                          checkpoint_freq=args.checkpoint_freq)
+                          checkpoint_freq=args.checkpoint_freq, conf=args.conf)
 
 
 def _run_reported(algo: str, env_id: str, seed: int, steps: int, out: str, tag: str, *args: Any, **kwargs: Any) -> None:

@@ -58,12 +58,14 @@ class Variant:
     algo: str
     tag: str = ""
     overrides: tuple[tuple[str, Any], ...] = ()
+    conf: str | None = None  # a shipped configuration in place of the YAML ("paper": hyperparams/paper/)
 
 
 #: every variant of Sec. VI, in the order of the figures' legends
 VARIANTS: tuple[Variant, ...] = (
     Variant("SAC", "sac"),
     Variant("UA-MBRL", "uambrl_sac"),
+    Variant("UA-MBRL (paper conf)", "uambrl_sac", "paper-conf", conf="paper"),  # Table I's decoder, eq. (18), Table III
     Variant("UA-MBRL (paper raw σ²)", "uambrl_sac", "raw-sigma", (("uncertainty", "disagreement"),)),
     Variant("MAB-SAC (5)", "mab_sac"),
     Variant("MAB-SAC (10)", "mab_sac", "d10", (("rollout_horizon", 10),)),
@@ -72,7 +74,9 @@ VARIANTS: tuple[Variant, ...] = (
     Variant("IL", "il"),
 )
 BY_LABEL = {v.label: v for v in VARIANTS}
-FIG5 = ("SAC", "UA-MBRL", "MAB-SAC (5)", "MAB-SAC (10)", "MVE-SAC (10)")
+FIG4 = ("UA-MBRL", "UA-MBRL (paper conf)")  # the default's state and reward error, the paper model's image error
+FIG5 = ("SAC", "UA-MBRL", "UA-MBRL (paper conf)", "MAB-SAC (5)", "MAB-SAC (10)", "MVE-SAC (10)")
+FIG9 = "UA-MBRL (paper conf)"  # where eq. (18) acts: the default's rollouts are 5 steps, whatever sigma^2
 FIG6 = ("SAC", "UA-MBRL", "MAB-SAC (5)", "MAB-SAC (10)", "MVE-SAC (10)", "IL")
 FIG8 = ("UA-MBRL", "SAC", "IL")
 FIG10 = ("SAC", "UA-MBRL", "fixed k = 1", "fixed k = 2", "fixed k = 5", "fixed k = 10")
@@ -141,12 +145,14 @@ def make_profile(name: str, results_dir: str | os.PathLike | None = None) -> Pro
         return Profile(name, jobs, Path(results_dir or "docs/results/smoke"), eval_freq=75, eval_episodes=1, final_episodes=1,
                        il={"epochs": 1, "noise_std": 0.1}, covers="every variant, one seed, 150 env steps: mechanics only")
     if name == "cpu":
-        headline = _jobs(["SAC", "UA-MBRL"], [1, 2, 3, 4, 5], 20000)
-        others = _jobs([label for label in everything if label not in ("SAC", "UA-MBRL")], [1, 2, 3],
+        five = ("SAC", "UA-MBRL", "UA-MBRL (paper conf)")
+        headline = _jobs(five, [1, 2, 3, 4, 5], 20000)
+        others = _jobs([label for label in everything if label not in five], [1, 2, 3],
                        lambda v: 40 if v.algo == "il" else (5000 if v.algo == "mve_sac" else 20000))
         return Profile(name, headline + others, Path(results_dir or "docs/results/cpu"),
                        shared_dirs=(runner.RESULTS_DIR,), jobs_dir=None if results_dir else runner.RESULTS_DIR,
-                       covers="SAC and UA-MBRL (the driving YAML): seeds 1-5 at 20k env steps; every other variant: seeds "
+                       covers="SAC, UA-MBRL (the driving YAML) and UA-MBRL with -conf paper: seeds 1-5 at 20k env steps; "
+                              "every other variant: seeds "
                               "1-3 at 20k (MVE-SAC: a 5k prefix, ~1.5 s per update on a CPU core); IL: 40 expert "
                               "episodes. The jobs share benchmarks/results/driving_crn/ with the driving comparison. "
                               "Not covered: the paper's 500 episodes.")
@@ -190,7 +196,7 @@ def execute_job(job: Job, eval_freq: int, eval_episodes: int, final_episodes: in
             return result
         path = runner.run_job(job.variant.algo, ENV_ID, job.seed, job.steps, scratch, job.variant.tag,
                               job.all_overrides() or None, eval_freq=eval_freq, eval_episodes=eval_episodes,
-                              final_episodes=final_episodes, progress_bar=progress_bar)
+                              final_episodes=final_episodes, progress_bar=progress_bar, conf=job.variant.conf)
         return json.loads(path.read_text())
 
 
@@ -303,14 +309,16 @@ def _training_curves(ax, results: dict[str, list[dict]], labels: Iterable[str], 
 def figure4(results: dict[str, list[dict]], path: Path) -> None:
     """Holdout MSE of image, physical state and reward, ensemble std over training, rollout strips."""
     plt = _plt()
-    runs = results.get("UA-MBRL", [])
-    strips = next((r["model"]["strips"] for r in runs if "strips" in r.get("model", {})), None)
+    default, decoder = (results.get(label, []) for label in FIG4)
+    runs = default
+    strips = next((r["model"]["strips"] for r in decoder + default if "strips" in r.get("model", {})), None)
     fig = plt.figure(figsize=(12, 7 if strips else 3))
     grid = fig.add_gridspec(3 if strips else 1, 4)
-    parts = (("holdout_image_mse", "image"), ("holdout_state_mse", "physical state"), ("holdout_reward_mse", "reward"))
-    for column, (key, title) in enumerate(parts):
+    parts = ((decoder, "holdout_image_mse", f"image ({FIG4[1]})"), (default, "holdout_state_mse", f"physical state ({FIG4[0]})"),
+             (default, "holdout_reward_mse", f"reward ({FIG4[0]})"))
+    for column, (part_runs, key, title) in enumerate(parts):
         ax = fig.add_subplot(grid[0, column])
-        for r in runs:
+        for r in part_runs:
             refits = r["model"]["refits"]
             ax.plot([f["step"] for f in refits], [f.get(key, math.nan) for f in refits], label=f"seed {r['job']['seed']}")
         ax.set(title=f"holdout MSE: {title}", xlabel="env step", ylabel="MSE [standardised units²]", yscale="log")
@@ -452,7 +460,7 @@ def figure8(results, path: Path) -> None:
 
 def figure9(results, path: Path) -> None:
     plt = _plt()
-    runs = results.get("UA-MBRL", [])
+    runs = results.get(FIG9, [])
     fig, axes = plt.subplots(1, 2, figsize=(12, 4))
     spawn = [(s["episode"], s["k_star"]) for r in runs for s in r["model"]["spawn"]]
     if spawn:
@@ -500,8 +508,8 @@ FIGURES: dict[str, Callable[[dict, Path], None]] = {
 }
 #: the variants each figure draws
 FIGURE_LABELS: dict[str, tuple[str, ...]] = {
-    "fig4_model.png": ("UA-MBRL",), "fig5_training.png": FIG5, "fig6_duration.png": FIG6, "fig7_noise.png": FIG6,
-    "fig8_straight.png": FIG8, "fig9_horizon.png": ("UA-MBRL",), "fig10_fixed_horizons.png": FIG10,
+    "fig4_model.png": FIG4, "fig5_training.png": FIG5, "fig6_duration.png": FIG6, "fig7_noise.png": FIG6,
+    "fig8_straight.png": FIG8, "fig9_horizon.png": (FIG9,), "fig10_fixed_horizons.png": FIG10,
 }
 
 
@@ -527,7 +535,6 @@ def iqm_table(results: dict[str, list[dict]]) -> list[str]:
     """rliable's interquartile mean with 95% stratified-bootstrap CIs of the final clean success rate
     (runs = seeds, tasks = the three urban scenarios)."""
     try:
-        from rliable import library as rly
         from rliable import metrics
     except ImportError:
         return ["(rliable is not installed: `pip install sb3-uambrl[paper]` adds the interquartile means)"]
@@ -539,12 +546,21 @@ def iqm_table(results: dict[str, list[dict]]) -> list[str]:
                                        for s in runner.URBAN_TESTS] for r in runs])
     if not scores:
         return ["(no final evaluations yet)"]
-    point, interval = rly.get_interval_estimates(scores, lambda x: np.array([metrics.aggregate_iqm(x)]), reps=2000,
-                                                 random_state=np.random.RandomState(0))  # results.md is rebuilt byte for byte
     lines = ["| policy | runs | IQM success (3 scenarios) | 95% CI |", "|---|---|---|---|"]
-    for label in scores:
-        lines.append(f"| {label} | {len(scores[label])} | {point[label][0]:.2f} | [{interval[label][0][0]:.2f}, {interval[label][1][0]:.2f}] |")
+    for label, runs_by_task in scores.items():
+        low, high = stratified_interval(runs_by_task, metrics.aggregate_iqm)
+        lines.append(f"| {label} | {len(runs_by_task)} | {metrics.aggregate_iqm(runs_by_task):.2f} | [{low:.2f}, {high:.2f}] |")
     return lines
+
+
+def stratified_interval(scores: np.ndarray, statistic: Callable[[np.ndarray], float], draws: int = 2000) -> tuple[float, float]:
+    """95% percentile interval of ``statistic`` under rliable's stratified bootstrap (runs resampled within each task,
+    the columns of ``scores``), from a fixed generator: rliable's own ``get_interval_estimates`` draws differently in
+    every process (arch ignores its deprecated ``random_state``), and ``results.md`` is rebuilt byte for byte."""
+    n_runs, n_tasks = scores.shape
+    rng = np.random.default_rng(0)
+    values = [statistic(scores[rng.integers(n_runs, size=(n_runs, n_tasks)), np.arange(n_tasks)]) for _ in range(draws)]
+    return float(np.percentile(values, 2.5)), float(np.percentile(values, 97.5))
 
 
 def results_table(profile: Profile, results: dict[str, list[dict]]) -> str:
@@ -561,8 +577,10 @@ def results_table(profile: Profile, results: dict[str, list[dict]]) -> str:
                      f"({seeds.get('SAC', 0)} / {seeds.get('UA-MBRL', 0)} seeds) | {fmt(efficiency_ratio(results, 'UA-MBRL', key))} "
                      f"| {PAPER['ratio']:.3f} (42.8% better) |")
     for label in FIG5[2:]:
-        lines.append(f"| Fig. 5 | ratio SAC/{label} (progress) | {fmt(efficiency_ratio(results, label))} "
-                     "| below SAC (MAB-SAC (5) slightly, the others never improve) |")
+        paper = (f"{PAPER['ratio']:.3f} (the paper's own configuration)" if label == "UA-MBRL (paper conf)"
+                 else "below SAC (MAB-SAC (5) slightly, the others never improve)")
+        lines.append(f"| Fig. 5 | ratio SAC/{label} (progress, {seeds.get(label, 0)} seeds) | {fmt(efficiency_ratio(results, label))} "
+                     f"| {paper} |")
     for scenario in runner.URBAN_TESTS:
         cells = []
         for label in FIG6:
@@ -576,12 +594,12 @@ def results_table(profile: Profile, results: dict[str, list[dict]]) -> str:
             low, high = seed_interval(values[:, None]) if len(values) else (np.array([math.nan]), np.array([math.nan]))
             ours = "n/a" if not len(values) else fmt(float(values.mean())) + (
                 "" if np.isnan(low[0]) else f" [{fmt(float(low[0]))}, {fmt(float(high[0]))}]")
-            lines.append(f"| Fig. 8 | mean abs {name.replace('_', ' ')}, {label} ({len(values)} seeds; 95% interval) | "
+            lines.append(f"| Fig. 8 | mean abs {name.replace('_', ' ')}, {seeds_label(label, len(values))}, 95% interval | "
                          f"{ours} | {PAPER[name][label]} |")
-    spawn = [s["k_star"] for r in results.get("UA-MBRL", []) for s in r["model"]["spawn"]]
+    spawn = [s["k_star"] for r in results.get(FIG9, []) for s in r["model"]["spawn"]]
     if spawn:
         tenth = max(1, len(spawn) // 10)
-        lines.append(f"| Fig. 9 | k* at the spawn state, first / last 10% of episodes | "
+        lines.append(f"| Fig. 9 | k* at the spawn state, {FIG9}, first / last 10% of episodes | "
                      f"{np.mean(spawn[:tenth]):.2f} / {np.mean(spawn[-tenth:]):.2f} | rises from ~0 to ~6 |")
     for label in FIG10[2:]:
         lines.append(f"| Fig. 10 | ratio SAC/{label} (progress) | {fmt(efficiency_ratio(results, label))} | below UA-MBRL |")
