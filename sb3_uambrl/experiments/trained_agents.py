@@ -61,7 +61,7 @@ def export_agent(agent_zip: str | Path, algo: str, env_id: str, root: Path = TRA
     return path
 
 
-def video_to_gif(video: str | Path, gif: str | Path, every: int = 2, width: int = 480) -> Path:
+def video_to_gif(video: str | Path, gif: str | Path, every: int = 4, width: int = 256) -> Path:
     """A GIF of every ``every``-th frame of a ``record-video`` MP4, ``width`` pixels wide (the README's clip)."""
     import imageio.v2 as imageio
     from PIL import Image
