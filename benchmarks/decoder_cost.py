@@ -15,11 +15,10 @@ import argparse
 
 import gymnasium as gym
 import torch as th
+from ensemble_throughput import ENSEMBLE_SIZE, best_seconds_per_call
 
 import sb3_uambrl  # noqa: F401  (registers the driving ids)
 from sb3_uambrl.models.image_ensemble import ImageEnsembleModel
-
-from ensemble_throughput import ENSEMBLE_SIZE, best_seconds_per_call
 
 
 def workloads(image_head: bool, batch: int, rollout_batch: int, device: str):

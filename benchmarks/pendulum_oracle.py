@@ -1,8 +1,8 @@
 """An exact "ensemble" for Pendulum-v1: the simulator's own equations, for benchmarks only.
 
 :class:`ExactModelAgent` mixed into UAMBRLSAC with this model (``model_class=PendulumOracleEnsemble``,
-``uncertainty_kwargs={"noise_std": 0}``) is Dyna-SAC with a perfect model: the ceiling of what virtual data can add at a given number of SAC updates. All members
-agree, so sigma^2 = 0 and eq. (18) gives k* = k_base.
+``uncertainty_kwargs={"noise_std": 0}``) is Dyna-SAC with a perfect model: the ceiling of what virtual data can add at a
+given number of SAC updates. All members agree, so sigma^2 = 0 and eq. (18) gives k* = k_base.
 """
 
 from __future__ import annotations

@@ -16,7 +16,8 @@ from __future__ import annotations
 import argparse
 import time
 from collections import defaultdict
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 import torch as th

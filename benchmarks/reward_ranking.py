@@ -49,7 +49,7 @@ def main() -> None:
         for e in episodes:
             groups[(e.env_id, e.policy)].append(e)
         for (env_id, policy), eps in groups.items():
-            mean = lambda key: np.mean([getattr(e, key) for e in eps])  # noqa: E731
+            mean = lambda key: np.mean([getattr(e, key) for e in eps])  # noqa: E731, B023 (used in this iteration)
             jumps = [e.crash_step_potential_gain for e in eps if e.crashed]
             print(f"| {env_id} | {policy} | {len(eps)} | {sum(e.success for e in eps)} | {sum(e.crashed for e in eps)} "
                   f"| {mean('steps'):.0f} | {mean('objective'):.2f} | {mean('objective_discounted'):.2f} "

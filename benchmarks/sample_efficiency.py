@@ -231,7 +231,7 @@ def report(results: list[dict], threshold: float, eval_freq: int, episodes: int)
             finals = " | ".join(f"{run_of[a]['curve'][-1][1]:.0f}" if a in run_of else "-" for a in algos)
             print(f"| {gradient_steps} | {seed} | {steps} | {finals} |")
         def mean_over(algo: str, values) -> float:
-            return float(np.mean([values(r) for r in group if r["algo"] == algo]))
+            return float(np.mean([values(r) for r in group if r["algo"] == algo]))  # noqa: B023 (used in this iteration)
 
         for algo in others:
             if ratios[algo]:
@@ -246,7 +246,7 @@ def report(results: list[dict], threshold: float, eval_freq: int, episodes: int)
           "| SAC updates (SAC / it) | model fit | rollouts |")
     print("|---|---|---|---|---|---|---|---|---|---|")
     for g, name, ratio, sac_area, area, sac_t, t, sac_up, up, fit, roll in summary:
-        print(f"| {g} | {name} | {ratio:.2f} | {sac_area:.0f} / {area:.0f} | {1e3 * sac_t:.2f} | {1e3 * t:.2f} | {t / sac_t:.2f} | {1e3 * sac_up:.2f} / {1e3 * up:.2f} | {1e3 * fit:.2f} | {1e3 * roll:.2f} |")
+        print(f"| {g} | {name} | {ratio:.2f} | {sac_area:.0f} / {area:.0f} | {1e3 * sac_t:.2f} | {1e3 * t:.2f} | {t / sac_t:.2f} | {1e3 * sac_up:.2f} / {1e3 * up:.2f} | {1e3 * fit:.2f} | {1e3 * roll:.2f} |")  # noqa: E501 (a table row)
 
 
 if __name__ == "__main__":

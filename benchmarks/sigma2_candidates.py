@@ -30,7 +30,7 @@ import torch as th
 from gymnasium import spaces
 
 from sb3_uambrl.models.ensemble_training import TransitionData
-from sb3_uambrl.models.error_model import ERROR_MODEL_DEFAULTS, ErrorModel, member_errors, out_of_bag_targets
+from sb3_uambrl.models.error_model import ERROR_MODEL_DEFAULTS, ErrorModel, out_of_bag_targets
 
 sys.path.insert(0, str(Path(__file__).parent))
 from uncertainty_calibration import spearman  # noqa: E402

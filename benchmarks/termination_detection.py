@@ -47,6 +47,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import torch as th
+from stable_baselines3 import SAC
 
 import sb3_uambrl  # noqa: F401  (registers the driving ids)
 from sb3_uambrl import UAMBRLSAC
@@ -54,7 +55,6 @@ from sb3_uambrl.envs.footprint_crash import FootprintCrash
 from sb3_uambrl.envs.semantic_crash import CONTACT_CLASSES, semantic_crash
 from sb3_uambrl.experiments.driving_jobs import algorithm_kwargs, make_training_env
 from sb3_uambrl.uambrl.rollouts import sample_transition
-from stable_baselines3 import SAC
 
 
 def rates(flags: np.ndarray, terminal: np.ndarray) -> dict[str, float]:

@@ -33,7 +33,6 @@ import json
 from pathlib import Path
 from typing import Any
 
-import gymnasium as gym
 import numpy as np
 import torch as th
 from stable_baselines3.common.callbacks import BaseCallback
@@ -379,13 +378,13 @@ def main() -> None:
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({"task": args.task, "steps": args.steps, "seed": args.seed, "params": args.params,
                                "rows": probe.rows}, indent=1))
-    print(f"\n| {args.task} | step | fits | error | raw σ² | factor | σ²/error raw | σ²/error calibrated | Spearman 1-step | Spearman {args.k}-step | Spearman {args.k}-step, summed σ² | Spearman {args.k}-step, k-step head | k* raw | k* calibrated | k* agent "
+    print(f"\n| {args.task} | step | fits | error | raw σ² | factor | σ²/error raw | σ²/error calibrated | Spearman 1-step | Spearman {args.k}-step | Spearman {args.k}-step, summed σ² | Spearman {args.k}-step, k-step head | k* raw | k* calibrated | k* agent "  # noqa: E501 (a table row)
           "| D_E holdout: error | σ²/error calibrated | Spearman 1-step | per member: Spearman σ² | shared error (holdout) |")
     print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in probe.rows:
         print(f"| {r['label']} | {r['step']} | {r['fits']} | {r['error']:.3f} | {r['raw_sigma2']:.4f} | {r['factor']:.1f} "
-              f"| {r['ratio_raw']:.3f} | {r['ratio_calibrated']:.2f} | {r['spearman_1step']:.2f} | {r['spearman_kstep']:.2f} | {r['spearman_kstep_accumulated']:.2f} "
-              f"| {r.get('spearman_kstep_head', float('nan')):.2f} | {r['k_star_raw']:.2f} | {r['k_star_calibrated']:.2f} | {r.get('k_star_agent', float('nan')):.2f} | {r.get('holdout_error', float('nan')):.3f} "
+              f"| {r['ratio_raw']:.3f} | {r['ratio_calibrated']:.2f} | {r['spearman_1step']:.2f} | {r['spearman_kstep']:.2f} | {r['spearman_kstep_accumulated']:.2f} "  # noqa: E501 (a table row)
+              f"| {r.get('spearman_kstep_head', float('nan')):.2f} | {r['k_star_raw']:.2f} | {r['k_star_calibrated']:.2f} | {r.get('k_star_agent', float('nan')):.2f} | {r.get('holdout_error', float('nan')):.3f} "  # noqa: E501 (a table row)
               f"| {r.get('ratio_calibrated_holdout', float('nan')):.2f} | {r.get('spearman_1step_holdout', float('nan')):.2f} "
               f"| {r['spearman_member_sigma2']:.2f} | {r['spearman_member_shared']:.2f} "
               f"({r.get('spearman_member_shared_holdout', float('nan')):.2f}) |")

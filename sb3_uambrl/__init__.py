@@ -1,8 +1,8 @@
 """sb3-uambrl: uncertainty-aware model-based RL (Wu, Huang, Lv) for Stable-Baselines3."""
 
+from sb3_uambrl.baselines import MABSAC, MVESAC
 from sb3_uambrl.envs import register_envs
 from sb3_uambrl.uambrl import UAMBRLSAC
-from sb3_uambrl.baselines import MABSAC, MVESAC
 
 register_envs()  # the paper's driving scenarios as gymnasium ids (idempotent)
 

@@ -44,8 +44,8 @@ from typing import Any
 import yaml
 from stable_baselines3.common.base_class import BaseAlgorithm
 
-from sb3_uambrl.hyperparams_opt import convert_uambrl_sac_params, sample_uambrl_sac_params
 from sb3_uambrl.baselines import MABSAC, MVESAC
+from sb3_uambrl.hyperparams_opt import convert_uambrl_sac_params, sample_uambrl_sac_params
 from sb3_uambrl.uambrl import UAMBRLSAC
 
 #: rl-zoo3 ``--algo`` name -> algorithm class (baselines of Sec. VI go here, one line each)
@@ -227,7 +227,6 @@ def _check_dict_value(option: str, item: str) -> None:
 def _check_env_id(script: str, env_id: str, gym_packages: Sequence[str]) -> None:
     """Refuse an env id that is not registered, listing close ones (after the imports that register ids)."""
     import gymnasium as gym
-
     import rl_zoo3.import_envs  # noqa: F401  (the ids rl-zoo3 registers itself)
 
     for module in gym_packages:

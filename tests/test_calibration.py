@@ -7,13 +7,13 @@ import numpy as np
 import pytest
 import torch as th
 from gymnasium import spaces
+from test_ensemble import _synthetic_data
 
 from sb3_uambrl import UAMBRLSAC
 from sb3_uambrl.models import TransitionData, VectorEnsembleModel
 from sb3_uambrl.uambrl import calibration
 from sb3_uambrl.uambrl.calibration import calibrate
 from sb3_uambrl.uambrl.truncation import adaptive_horizon
-from test_ensemble import _synthetic_data
 
 SMALL = dict(
     learning_starts=10**9,  # learn() only collects D_E; the test calls fit_model() itself

@@ -4,10 +4,10 @@ writes the result file it writes without a stop (timing aside), for SAC and UA-M
 from __future__ import annotations
 
 import json
-import zipfile
 import os
 import subprocess
 import sys
+import zipfile
 from pathlib import Path
 
 import pytest

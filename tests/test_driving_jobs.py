@@ -14,10 +14,8 @@ from stable_baselines3 import SAC
 
 from sb3_uambrl import UAMBRLSAC
 from sb3_uambrl.experiments import driving_jobs
-from sb3_uambrl.experiments.driving_jobs import (bootstrap_ratio_interval, bootstrap_target_pass, job_name, learning_by_step,
-                                                 run_job, same_seed_ratio, summarize)
-from sb3_uambrl.uambrl.arguments import (GROUP_DEFAULTS, RENAMED, check_model_fit, check_uncertainty, check_virtual_data,
-                                         group_settings)
+from sb3_uambrl.experiments.driving_jobs import bootstrap_ratio_interval, bootstrap_target_pass, job_name, learning_by_step, run_job, same_seed_ratio, summarize
+from sb3_uambrl.uambrl.arguments import GROUP_DEFAULTS, RENAMED, check_model_fit, check_uncertainty, check_virtual_data, group_settings
 
 REPO = Path(__file__).resolve().parents[1]
 #: the committed result files whose recorded settings must still run
@@ -152,7 +150,7 @@ def test_summarize_prints_the_ratio_table_from_files():
     assert table.strip().endswith(f"median episodes ratio SAC/UA-MBRL (driving YAML, 1 seeds): {31 / 6:.2f} "
                                   f"({31 / 6:.2f}-{31 / 6:.2f}); env steps {3100 / 600:.2f} ({3100 / 600:.2f}-{3100 / 600:.2f})")
     # one seed a side: the interval is the point; 1.05 x the level (0.525) is never reached
-    assert "| uambrl_sac | 1 | 5.17 | 5.17-5.17 | 1: 5.17 | 1.00 / 1.00 / 1.00 | 5.17 (1) | 5.17 / nan | 5.17 | 5.17-5.17 |" in table and "| 1.50 | 1.67 |" in table  # CPU per step vs SAC; 15 / (15 - 4 - 2)
+    assert "| uambrl_sac | 1 | 5.17 | 5.17-5.17 | 1: 5.17 | 1.00 / 1.00 / 1.00 | 5.17 (1) | 5.17 / nan | 5.17 | 5.17-5.17 |" in table and "| 1.50 | 1.67 |" in table  # CPU per step vs SAC; 15 / (15 - 4 - 2)  # noqa: E501 (a table row)
     # with seed counts: one row per side and count; one observed seed a side gives the point at any n
     counts = summarize([fixture_result("sac", 1, slow), uambrl], window=1, seed_counts=[3, 10])
     assert "| uambrl_sac | 1 | 10 | 5.17-5.17 | 1.00 / 1.00 / 1.00 |" in counts and "| sac | 1 | 3 | 1.00-1.00 | 0.00 / 1.00 / 0.00 |" in counts

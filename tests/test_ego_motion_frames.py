@@ -164,7 +164,7 @@ def test_later_rollout_steps_move_the_start_frame_not_the_previous_virtual_one(e
     rollouts = generate_rollouts(model.ensemble, starts, model._rollout_action, Truncation(2, 2.0, 1.0, 2, float("inf")),
                                  model.model_noise_std, model._observation_bounds, never, frames=recording_rule)
     assert (rollouts.lengths == 2).all() and [steps for _, _, steps in calls] == [1, 2]
-    for start, observations, steps in calls:  # sub-pixel motion adds up from the real start frame
+    for start, _, _ in calls:  # sub-pixel motion adds up from the real start frame
         assert th.equal(start["image"], starts["image"])
     assert not th.equal(calls[1][1]["physical"], starts["physical"])  # the second step starts from a virtual state
 

@@ -66,7 +66,7 @@ def test_spaces_and_info_keys():
     assert set(env.observation_space.spaces) == {"image", "physical"}
     assert env.observation_space["physical"].shape == (3,)
     obs, info = env.reset(seed=0)
-    for step in range(5):
+    for _ in range(5):
         for key, typ in INFO_KEYS.items():
             assert isinstance(info[key], typ), (key, type(info[key]))
         assert info["physical"].dtype == np.float32 and info["physical"].shape == (3,)
@@ -150,7 +150,7 @@ def test_actions_outside_the_box_are_clipped_and_nan_is_refused():
         return run(env, [action], max_steps=3)
 
     for outside, edge in ((5.0, 1.0), (-5.0, -1.0)):
-        for (obs, r, term, trunc, info), (obs_edge, r_edge, *_) in zip(first_steps(outside), first_steps(edge)):
+        for (obs, r, *_), (obs_edge, r_edge, *_) in zip(first_steps(outside), first_steps(edge)):
             np.testing.assert_array_equal(obs["physical"], obs_edge["physical"])
             np.testing.assert_array_equal(obs["image"], obs_edge["image"])
             assert r == r_edge
@@ -339,7 +339,7 @@ def test_bad_config_raises(config):
 @pytest.mark.filterwarnings("ignore:.*render_mode")
 def test_bad_render_mode_raises():
     with pytest.raises(ValueError):
-        gym.make("uambrl/Urban-v0", render_mode="bogus").unwrapped
+        _ = gym.make("uambrl/Urban-v0", render_mode="bogus").unwrapped
 
 
 def test_bad_config_on_reset_raises():

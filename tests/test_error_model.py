@@ -9,6 +9,8 @@ import numpy as np
 import pytest
 import torch as th
 from gymnasium import spaces
+from image_data import moving_block_data
+from test_calibration import SMALL
 
 from sb3_uambrl import UAMBRLSAC
 from sb3_uambrl.models import TransitionData, VectorEnsembleModel
@@ -22,9 +24,6 @@ from sb3_uambrl.models.error_model import (
 )
 from sb3_uambrl.models.image_ensemble import ImageEnsembleModel
 from sb3_uambrl.uambrl.calibration import calibrate, uncalibrated_sigma2
-
-from image_data import moving_block_data
-from test_calibration import SMALL
 
 BOX, ACTION = spaces.Box(-1, 1, (2,)), spaces.Box(-1, 1, (1,))
 

@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 import torch as th
 
-from sb3_uambrl.experiments.driving_jobs import algorithm_kwargs, job_name, run_job
 from sb3_uambrl.envs.semantic_crash import semantic_crash
+from sb3_uambrl.experiments.driving_jobs import algorithm_kwargs, job_name, run_job
 from sb3_uambrl.experiments.exact_model import ExactModelUAMBRLSAC, SimulatorSnapshots, _below_novelty
 from sb3_uambrl.uambrl.rollouts import HeldFrames, SampledStep
 from sb3_uambrl.wrappers import make_shaped_env

@@ -4,13 +4,12 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch as th
+from image_data import moving_block_data
+from test_ego_motion_frames import TINY_URBAN, assert_stored_frames_are_moved_start_frames
 
 import sb3_uambrl  # noqa: F401  (registers the driving ids)
 from sb3_uambrl import UAMBRLSAC
 from sb3_uambrl.models.image_ensemble import ImageEnsembleModel
-
-from image_data import moving_block_data
-from test_ego_motion_frames import TINY_URBAN, assert_stored_frames_are_moved_start_frames
 
 
 @pytest.fixture(scope="module")

@@ -7,14 +7,13 @@ import numpy as np
 import pytest
 import torch as th
 from gymnasium import spaces
+from image_data import moving_block_data
 
 from sb3_uambrl import UAMBRLSAC
 from sb3_uambrl.models import TransitionData, VectorEnsembleModel, fit_ensemble
+from sb3_uambrl.models.ensemble_training import draw_bootstrap_counts
 from sb3_uambrl.models.image_ensemble import ImageEnsembleModel
 from sb3_uambrl.models.uncertainty import MAX_LOG_VARIANCE, MIN_LOG_VARIANCE
-from sb3_uambrl.models.ensemble_training import draw_bootstrap_counts
-
-from image_data import moving_block_data
 
 BOX, ACTION = spaces.Box(-1, 1, (2,)), spaces.Box(-1, 1, (1,))
 

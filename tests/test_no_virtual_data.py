@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import warnings
 
-
 import sb3_uambrl  # noqa: F401
 from sb3_uambrl import UAMBRLSAC
 from sb3_uambrl.uambrl.uambrl_sac import EMPTY_INJECTIONS_WARNING

@@ -4,6 +4,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch as th
+from image_data import draw_edge, moving_block_data
 from stable_baselines3.common.logger import KVWriter, Logger
 from torch import nn
 
@@ -14,8 +15,6 @@ from sb3_uambrl.models.ensemble_training import draw_bootstrap_counts
 from sb3_uambrl.models.image_ensemble import ImageEnsembleModel
 from sb3_uambrl.uambrl.policies import PaperCnnExtractor, PaperCnnPolicy
 from sb3_uambrl.uambrl.rollouts import Truncation, generate_rollouts
-
-from image_data import draw_edge, moving_block_data
 
 
 def layers(module, kind):
@@ -38,13 +37,13 @@ def test_policy_layers_match_tables_ii_and_iii(urban):
         assert extractor.linear[0].out_features == 256
     assert model.actor.features_extractor is not model.critic.features_extractor  # separate CNNs
     # Table III: dense [256, 64, 1] -> 256 features, then 64, then the Gaussian over the 1-D action
-    assert [l.out_features for l in layers(model.actor.latent_pi, nn.Linear)] == [64]
+    assert [layer.out_features for layer in layers(model.actor.latent_pi, nn.Linear)] == [64]
     assert model.actor.mu.out_features == 1
     # Table II: 256 features ++ 64-unit action embedding -> 64 -> 64 -> 1, twin critics
     assert len(model.critic.q_networks) == 2
     for q in model.critic.q_networks:
         assert q.action_embedding[0].in_features == 1 and q.action_embedding[0].out_features == 64
-        assert [(l.in_features, l.out_features) for l in layers(q.head, nn.Linear)] == [(320, 64), (64, 64), (64, 1)]
+        assert [(layer.in_features, layer.out_features) for layer in layers(q.head, nn.Linear)] == [(320, 64), (64, 64), (64, 1)]
     assert type(model.critic_target) is type(model.critic)
 
 
@@ -59,7 +58,7 @@ def test_image_member_layers_match_table_i(urban):
     assert [d.kernel_size[0] for d in deconvs] == [4, 5, 6, 6] and [d.stride[0] for d in deconvs] == [1, 2, 2, 2]
     assert member.physical_embedding[0].out_features == 512 and member.action_embedding[0].out_features == 512
     assert member.next_physical.out_features == 3
-    assert [l.out_features for l in layers(member.reward_head, nn.Linear)] == [512, 128, 1]
+    assert [layer.out_features for layer in layers(member.reward_head, nn.Linear)] == [512, 128, 1]
     assert [c.padding for c in convs] == [(0, 0)] * 4 and member.seed_shapes == [(2, 2)] and member.crops == [(0, 0)]
     (image_logits,), physical, reward, terminal, terminal_reward, _ = member([th.zeros(2, 1, 64, 64)], th.zeros(2, 3), th.zeros(2, 1))
     assert image_logits.shape == (2, 1, 64, 64) and physical.shape == (2, 3) and reward.shape == (2,)

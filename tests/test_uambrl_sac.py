@@ -12,8 +12,8 @@ import torch as th
 from stable_baselines3 import SAC
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.env_util import make_vec_env
-from stable_baselines3.common.vec_env import VecNormalize
 from stable_baselines3.common.save_util import load_from_zip_file
+from stable_baselines3.common.vec_env import VecNormalize
 
 from sb3_uambrl import UAMBRLSAC
 from sb3_uambrl.uambrl.arguments import GROUP_DEFAULTS, RENAMED, migrate_arguments

@@ -43,9 +43,9 @@ import torch as th
 from stable_baselines3.common.utils import obs_as_tensor, polyak_update
 
 from sb3_uambrl.models.ensemble_training import select_rows
-from sb3_uambrl.uambrl.arguments import is_finite_number as _is_finite_number, is_int as _is_int
+from sb3_uambrl.uambrl.arguments import is_finite_number as _is_finite_number
+from sb3_uambrl.uambrl.arguments import is_int as _is_int
 from sb3_uambrl.uambrl.uambrl_sac import UAMBRLSAC, _require
-
 
 #: a per-episode mean head variance below this (Q units squared) is float round-off of equal heads: zero
 VARIANCE_FLOOR = 1e-8

@@ -23,8 +23,8 @@ A result file holds:
   deterministic drive on ``uambrl/Straight-v0`` with its lateral position, lateral velocity and
   yaw-rate traces and their mean absolute values (Fig. 8);
 * ``model``: for UA-MBRL (and the model-based baselines), per refit the holdout MSE of image, physical state and reward, the
-  ensemble's raw disagreement σ² (Fig. 4), the squared error of its mean and the calibration factor; per injection the k* distribution (eq. 18) and the number of
-  rollouts cut by uncertainty; k* and σ² at the spawn state at every episode's first step (Fig. 9);
+  ensemble's raw disagreement σ² (Fig. 4), the squared error of its mean and the calibration factor; per injection the k*
+  distribution (eq. 18) and the number of rollouts cut by uncertainty; k* and σ² at the spawn state at every episode's first step (Fig. 9);
   after training, the Fig. 4 strips: real and ensemble-mean predicted frames of 5 steps of constant
   full left and full right steering from the spawn state (base64 uint8);
 * ``code``: the commit of the git checkout the job ran from, and whether tracked files differed from it;
@@ -63,9 +63,9 @@ import platform
 import re
 import subprocess
 import time
+from collections.abc import Callable, Sequence
 from pathlib import Path
-from collections.abc import Sequence
-from typing import Any, Callable
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -78,14 +78,14 @@ from stable_baselines3.common.utils import set_random_seed
 import sb3_uambrl  # noqa: F401  (registers the driving ids)
 from sb3_uambrl.baselines import MABSAC, MVESAC
 from sb3_uambrl.experiments import checkpoints
-from sb3_uambrl.models.ensemble_training import select_rows
-from sb3_uambrl.models.image_ensemble import ImageEnsembleModel
-from sb3_uambrl.uambrl.model_buffer import to_numpy
-from sb3_uambrl.uambrl import UAMBRLSAC
-from sb3_uambrl.uambrl.arguments import GROUP_DEFAULTS, migrate_arguments
 from sb3_uambrl.experiments.exact_model import ExactModelUAMBRLSAC
 from sb3_uambrl.experiments.vector_tasks import MUJOCO_TASKS, VectorTaskRecorder, is_driving, mujoco_sides
+from sb3_uambrl.models.ensemble_training import select_rows
+from sb3_uambrl.models.image_ensemble import ImageEnsembleModel
+from sb3_uambrl.uambrl import UAMBRLSAC
+from sb3_uambrl.uambrl.arguments import GROUP_DEFAULTS, migrate_arguments
 from sb3_uambrl.uambrl.calibration import calibrate
+from sb3_uambrl.uambrl.model_buffer import to_numpy
 from sb3_uambrl.wrappers import make_shaped_env
 from sb3_uambrl.zoo import shipped_entry
 
@@ -873,7 +873,7 @@ def summarize_setting(results: list[dict], baseline: str, window: int, env_id: s
             final_success = np.mean([d["success"] for d in final_clean]) if final_clean else math.nan
             steps = r["job"]["steps"]
             cpu = r["cpu_s"]
-            ms = lambda part: 1000 * cpu.get(part, 0.0) / steps  # noqa: E731
+            ms = lambda part: 1000 * cpu.get(part, 0.0) / steps  # noqa: E731, B023 (used in this iteration)
             fmt = lambda k: "never" if k is None else str(k)  # noqa: E731
             lines.append(
                 f"| {side} | {r['job']['seed']} | {steps} | {len(eps)} | {fmt(reached['progress'][0])} "

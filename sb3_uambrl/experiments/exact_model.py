@@ -73,13 +73,12 @@ import torch as th
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import VecEnvWrapper, VecMonitor, VecNormalize
 
-from sb3_uambrl.uambrl import UAMBRLSAC
 from sb3_uambrl.models.ensemble_training import select_rows
+from sb3_uambrl.uambrl import UAMBRLSAC
 from sb3_uambrl.uambrl.model_buffer import stack_observations
 from sb3_uambrl.uambrl.rollouts import FrameRule, HeldFrames, SampledStep, sample_step
 from sb3_uambrl.uambrl.virtual_novelty import find_novelty_wrapper
 from sb3_uambrl.wrappers import NGUReward
-
 
 #: the parts of a virtual step that ``learned_parts`` can take from the learned model
 LEARNED_PARTS = ("image", "physical", "crash", "reward")

@@ -152,7 +152,7 @@ def fit_ensemble(
     holdout_loss = math.nan
     parts_sum: dict[str, float] = {}
     epoch = 0
-    for epoch in range(1, epochs + 1):
+    for epoch in range(1, epochs + 1):  # noqa: B007 (the count is reported after the loop)
         local = member_batch_indices(bootstrap_counts[train_rows], steps_per_epoch, batch_size)
         batches = th.as_tensor(train_rows[local], device=device)
         if out_of_bag:

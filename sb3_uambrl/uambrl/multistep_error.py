@@ -19,8 +19,8 @@ import torch as th
 from stable_baselines3.common.buffers import ReplayBuffer
 
 from sb3_uambrl.models.ensemble_training import select_rows
-from sb3_uambrl.uambrl import real_rows
 from sb3_uambrl.models.error_model import LOG_FLOOR, ErrorModel
+from sb3_uambrl.uambrl import real_rows
 from sb3_uambrl.uambrl.calibration import MAX_FACTOR, calibration_factor
 from sb3_uambrl.uambrl.rollouts import FrameRule, Truncation, clip_observations
 

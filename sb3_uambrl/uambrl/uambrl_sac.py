@@ -31,6 +31,9 @@ from stable_baselines3.sac.policies import SACPolicy
 
 from sb3_uambrl.models.ensemble_training import TransitionData, draw_bootstrap_counts, fit_ensemble, select_rows
 from sb3_uambrl.models.error_model import ErrorModel, error_model_settings, out_of_bag_targets
+from sb3_uambrl.models.image_ensemble import ImageEnsembleModel
+from sb3_uambrl.models.vector_ensemble import VectorEnsembleModel
+from sb3_uambrl.uambrl import real_rows
 from sb3_uambrl.uambrl.arguments import (
     RENAMED,
     check_model_fit,
@@ -40,13 +43,10 @@ from sb3_uambrl.uambrl.arguments import (
     group_settings,
     refuse_renamed,
 )
-from sb3_uambrl.models.image_ensemble import ImageEnsembleModel
-from sb3_uambrl.models.vector_ensemble import VectorEnsembleModel
 from sb3_uambrl.uambrl.calibration import Calibration, calibrate
 from sb3_uambrl.uambrl.mixed_sampler import MixedSampler
-from sb3_uambrl.uambrl.multistep_error import MultistepError, multistep_error, out_of_bag_run_targets, real_runs, step_calibration
 from sb3_uambrl.uambrl.model_buffer import DictModelReplayBuffer, ModelReplayBuffer, to_numpy
-from sb3_uambrl.uambrl import real_rows
+from sb3_uambrl.uambrl.multistep_error import MultistepError, multistep_error, out_of_bag_run_targets, real_runs, step_calibration
 from sb3_uambrl.uambrl.policies import PaperCnnPolicy
 from sb3_uambrl.uambrl.rollouts import FrameRule, HeldFrames, TerminationFn, Truncation, finite_rows, generate_rollouts
 from sb3_uambrl.uambrl.virtual_novelty import VirtualNovelty, record_novelty, rewards_without_novelty
@@ -610,7 +610,7 @@ class UAMBRLSAC(SAC):
     @classmethod
     def load(cls, path: str | pathlib.Path | io.BufferedIOBase, env: GymEnv | None = None, device: th.device | str = "auto",
              custom_objects: dict[str, Any] | None = None, print_system_info: bool = False, force_reset: bool = True,
-             **kwargs: Any) -> "UAMBRLSAC":
+             **kwargs: Any) -> UAMBRLSAC:
         """SB3's ``load``, after checking that the zip was saved by UAMBRLSAC (it holds the ensemble); a zip saved by
         0.1 gets its flat model settings as 0.2's grouped dicts. A dict given here replaces the saved one whole."""
         for group, values in legacy_grouped_arguments(_require_ensemble_in_zip(path)).items():
