@@ -563,6 +563,104 @@ def stratified_interval(scores: np.ndarray, statistic: Callable[[np.ndarray], fl
     return float(np.percentile(values, 2.5)), float(np.percentile(values, 97.5))
 
 
+#: fewer seeds a side than this: a claim is not measured yet
+CLAIM_SEEDS = 3
+
+
+def ratio_with_interval(results: dict[str, list[dict]], label: str, window: int = 10) -> tuple[float, float, float, int]:
+    """Median episodes ratio SAC/``label`` to SAC's final progress, its 95% seed-bootstrap interval and ``label``'s seeds."""
+    sac, runs = results.get("SAC", []), results.get(label, [])
+    if not sac or not runs:
+        return math.nan, math.nan, math.nan, len(runs)
+    level = runner.final_level(sac, "progress")
+    episodes = lambda rs: [runner.episodes_to_level(r, "progress", level, window)[0] or math.inf for r in rs]  # noqa: E731
+    low, high = runner.bootstrap_ratio_interval(episodes(sac), episodes(runs))
+    return efficiency_ratio(results, label), low, high, len(runs)
+
+
+def ratio_verdict(ratio: float, low: float, high: float, seeds: int, paper: str) -> str:
+    """Reproduced / not reproduced / not settled for a claim on the ratio SAC/label (``paper``: ``"above"`` 1.43,
+    ``"below"`` 1.0)."""
+    if seeds < CLAIM_SEEDS or math.isnan(ratio):
+        return f"not measured yet: {seeds} of {CLAIM_SEEDS} seeds"
+    if paper == "above":
+        if low >= PAPER["ratio"]:
+            return "reproduced: the interval is above the paper's 1.43"
+        if low > 1.0:
+            return "reproduced in direction: faster than SAC, interval above 1.0"
+        return "not reproduced: the interval is below 1.43" if high < PAPER["ratio"] else "not settled: the interval holds 1.0"
+    if high < 1.0:
+        return "reproduced: slower than SAC, interval below 1.0"
+    return "not reproduced: faster than SAC, interval above 1.0" if low > 1.0 else "not settled: the interval holds 1.0"
+
+
+def _fmt_interval(value: float, low: float, high: float) -> str:
+    return "n/a" if math.isnan(value) else f"{value:.2f} [{low:.2f}, {high:.2f}]"
+
+
+def claims_table(results: dict[str, list[dict]]) -> list[str]:
+    """One row per Sec. VI claim: the paper's statement and number, ours with seeds and interval, the verdict."""
+    lines = ["| claim (Sec. VI) | paper | ours (seeds; 95% seed-bootstrap interval) | verdict |", "|---|---|---|---|"]
+    ratio, low, high, n = ratio_with_interval(results, "UA-MBRL")
+    lines.append(f"| Fig. 5: UA-MBRL learns more efficiently than SAC (episodes to SAC's final progress, SAC / UA-MBRL) "
+                 f"| {PAPER['ratio']:.2f} | {_fmt_interval(ratio, low, high)} ({len(results.get('SAC', []))} / {n}) "
+                 f"| {ratio_verdict(ratio, low, high, n, 'above')} |")
+    ratio, low, high, n = ratio_with_interval(results, "UA-MBRL (paper conf)")
+    lines.append(f"| Fig. 5, the paper's configuration (`-conf paper`) | {PAPER['ratio']:.2f} | {_fmt_interval(ratio, low, high)} ({n}) "
+                 f"| {ratio_verdict(ratio, low, high, n, 'above')} |")
+    for label in ("MAB-SAC (5)", "MAB-SAC (10)", "MVE-SAC (10)"):
+        ratio, low, high, n = ratio_with_interval(results, label)
+        lines.append(f"| Fig. 5: {label} learns no faster than SAC | below 1 | {_fmt_interval(ratio, low, high)} ({n}) "
+                     f"| {ratio_verdict(ratio, low, high, n, 'below')} |")
+    for label in FIG10[2:]:
+        ratio, low, high, n = ratio_with_interval(results, label)
+        best, *_ = ratio_with_interval(results, "UA-MBRL")
+        verdict = ratio_verdict(ratio, low, high, n, "below") if n < CLAIM_SEEDS else (
+            "reproduced: below the adaptive horizon's ratio" if high < best else "not reproduced: its interval reaches the adaptive ratio")
+        lines.append(f"| Fig. 10: {label} learns slower than the adaptive horizon | below UA-MBRL | {_fmt_interval(ratio, low, high)} ({n}) "
+                     f"| {verdict} |")
+    il = [seed_durations(results, "IL", scenario, "clean") for scenario in runner.URBAN_TESTS]
+    il_n = min(len(d) for d in il)
+    il_ours = ", ".join(f"{s.split('/')[1]} {d.mean():.1f} s" if len(d) else f"{s.split('/')[1]} n/a" for s, d in zip(runner.URBAN_TESTS, il))
+    il_verdict = (f"not measured yet: {il_n} of {CLAIM_SEEDS} seeds" if il_n < CLAIM_SEEDS else
+                  "reproduced: shorter on both unseen layouts" if all(d.mean() < il[0].mean() for d in il[1:]) else
+                  "not reproduced: not shorter on every unseen layout")
+    lines.append(f"| Fig. 6: IL drives well on scenario (a) and drops on the unseen (b), (c) | high on (a), lower on (b), (c) "
+                 f"| {il_ours} ({il_n}) | {il_verdict} |")
+    clean, noisy = (seed_durations(results, "UA-MBRL", ENV_ID, noise) for noise in ("clean", "noise"))
+    if min(len(clean), len(noisy)) >= CLAIM_SEEDS:
+        change = noisy / clean - 1.0
+        change_low, change_high = seed_interval(change[:, None])
+        noise_ours = f"{change.mean():+.0%} [{change_low[0]:+.0%}, {change_high[0]:+.0%}] ({len(change)})"
+        noise_verdict = ("reproduced: the interval is within ±20% (our reading of \"small\")" if -0.2 <= change_low[0] and change_high[0] <= 0.2
+                         else "not reproduced: the interval leaves ±20% (our reading of \"small\")")
+    else:
+        noise_ours, noise_verdict = f"n/a ({min(len(clean), len(noisy))})", f"not measured yet: {min(len(clean), len(noisy))} of {CLAIM_SEEDS} seeds"
+    lines.append(f"| Fig. 7: action noise changes UA-MBRL's episode duration on (a) little | small | {noise_ours} | {noise_verdict} |")
+    for name, unit in (("lateral_velocity", "m/s"), ("yaw_rate", "rad/s")):
+        ours, sac = straight_means(results, "UA-MBRL", name), straight_means(results, "SAC", name)
+        if min(len(ours), len(sac)) >= CLAIM_SEEDS:
+            low, high = seed_interval(ours[:, None])
+            verdict = (f"consistent: the interval holds the paper's value (SAC {sac.mean():.2f})" if low[0] <= PAPER[name]["UA-MBRL"] <= high[0]
+                       else f"not reproduced: {ours.mean() / PAPER[name]['UA-MBRL']:.1f}x the paper's (SAC {sac.mean():.2f})")
+            shown = _fmt_interval(float(ours.mean()), float(low[0]), float(high[0])) + f" ({len(ours)})"
+        else:
+            shown, verdict = f"n/a ({len(ours)})", f"not measured yet: {len(ours)} of {CLAIM_SEEDS} seeds"
+        lines.append(f"| Fig. 8: UA-MBRL drives the straight road smoothly: mean abs {name.replace('_', ' ')} [{unit}] "
+                     f"| {PAPER[name]['UA-MBRL']} | {shown} | {verdict} |")
+    spawn = [[s["k_star"] for s in r["model"]["spawn"]] for r in results.get(FIG9, [])]
+    if len(spawn) >= CLAIM_SEEDS and all(spawn):
+        first = np.array([np.mean(k[: max(1, len(k) // 10)]) for k in spawn])
+        last = np.array([np.mean(k[-max(1, len(k) // 10):]) for k in spawn])
+        rise_low, rise_high = seed_interval((last - first)[:, None])
+        k_ours = f"{first.mean():.1f} to {last.mean():.1f} (rise [{rise_low[0]:.1f}, {rise_high[0]:.1f}]; {len(spawn)})"
+        k_verdict = "reproduced in direction: k* rises" if rise_low[0] > 0 else "not reproduced: no rise"
+    else:
+        k_ours, k_verdict = f"n/a ({len(spawn)})", f"not measured yet: {len(spawn)} of {CLAIM_SEEDS} seeds"
+    lines.append(f"| Fig. 9: k* at the spawn state rises as the model learns ({FIG9}) | ~0 to ~6 | {k_ours} | {k_verdict} |")
+    return lines
+
+
 def results_table(profile: Profile, results: dict[str, list[dict]]) -> str:
     """``results.md``: each metric next to the paper's value, what the profile covers, the IQM table."""
     fmt = lambda v: "n/a" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.3f}"  # noqa: E731
@@ -570,7 +668,7 @@ def results_table(profile: Profile, results: dict[str, list[dict]]) -> str:
     lines = [f"# Sec. VI reproduced: profile `{profile.name}`", "",
              f"Made by `sb3-uambrl-paper --profile {profile.name}` from the result files in `{profile.results_dir}`"
              + (f" and {', '.join(f'`{d}`' for d in profile.shared_dirs)}" if profile.shared_dirs else "") + ".",
-             f"Covers: {profile.covers}", "",
+             f"Covers: {profile.covers}", "", "## Claims", "", *claims_table(results), "", "## Metrics", "",
              "| figure | metric | ours | paper |", "|---|---|---|---|"]
     for key, name in (("progress", "progress"), ("shaped", "training return (eq. 27)")):
         lines.append(f"| Fig. 5 | learning-efficiency ratio SAC/UA-MBRL, episodes to SAC's final {name} "
