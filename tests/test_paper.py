@@ -113,8 +113,4 @@ def test_a_stale_result_is_listed_and_not_drawn(smoke, tmp_path):
     (1.4, 1.2, 1.8, 3, "below", "not reproduced"),
 ])
 def test_a_claims_verdict_follows_its_interval(ratio, low, high, seeds, paper, verdict):
-    assert paper_module_verdict(ratio, low, high, seeds, paper).startswith(verdict)
-
-
-def paper_module_verdict(*args):
-    return paper.ratio_verdict(*args)
+    assert paper.ratio_verdict(ratio, low, high, seeds, paper).startswith(verdict)
