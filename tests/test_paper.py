@@ -103,7 +103,7 @@ def test_a_stale_result_is_listed_and_not_drawn(smoke, tmp_path):
         path.write_text(original)
 
 
-@pytest.mark.parametrize("ratio, low, high, seeds, paper, verdict", [
+@pytest.mark.parametrize("ratio, low, high, seeds, claim, verdict", [
     (1.6, 1.5, 2.0, 5, "above", "reproduced: the interval is above"),
     (1.3, 1.1, 1.6, 5, "above", "reproduced in direction"),
     (1.2, 0.8, 1.3, 5, "above", "not reproduced"),
@@ -112,5 +112,5 @@ def test_a_stale_result_is_listed_and_not_drawn(smoke, tmp_path):
     (0.7, 0.5, 0.9, 3, "below", "reproduced: slower than SAC"),
     (1.4, 1.2, 1.8, 3, "below", "not reproduced"),
 ])
-def test_a_claims_verdict_follows_its_interval(ratio, low, high, seeds, paper, verdict):
-    assert paper.ratio_verdict(ratio, low, high, seeds, paper).startswith(verdict)
+def test_a_claims_verdict_follows_its_interval(ratio, low, high, seeds, claim, verdict):
+    assert paper.ratio_verdict(ratio, low, high, seeds, claim).startswith(verdict)
