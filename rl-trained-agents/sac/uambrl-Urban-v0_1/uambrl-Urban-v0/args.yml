@@ -1,0 +1,4 @@
+algo: sac
+env: uambrl/Urban-v0
+env_kwargs: null
+seed: 3
