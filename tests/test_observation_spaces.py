@@ -428,8 +428,8 @@ def test_optimize_memory_usage_leaves_rows_whose_next_observation_is_gone_out_of
     assert len(slots) == 50 - int(buffer.dones.sum()) - 1  # episode ends and the row at the write position
     assert buffer.pos not in slots and not buffer.dones[slots, 0].any()
     np.testing.assert_allclose(steps, 1.0 + 0.1 * data.actions.numpy()[:, 0], atol=1e-5)  # every kept row: a real step
-    check_virtual_data_flat = model.model_buffer.size() > 0 and np.isfinite(model.model_buffer.next_observations[: model.model_buffer.size()]).all()
-    assert check_virtual_data_flat
+    n = model.model_buffer.size()
+    assert n > 0 and np.isfinite(model.model_buffer.next_observations[:n]).all()
     assert model.replay_buffer.sample(4).next_observations.shape == (4, 1)  # SAC reads D_E as SB3 has it
     model.save(tmp_path / "model")
     UAMBRLSAC.load(tmp_path / "model", env=StepEnv()).learn(10, reset_num_timesteps=False)

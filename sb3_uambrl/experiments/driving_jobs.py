@@ -692,13 +692,17 @@ def episodes_to_level(result: dict, key: str, level: float, window: int = 10) ->
     return k, (episodes[k - 1]["step"] if k else None)
 
 
+def episodes_to_reach(runs: list[dict], key: str, level: float, window: int = 10) -> list[float]:
+    """Per run, the episodes its trailing ``window``-episode mean of ``key`` took to reach ``level`` (inf: never)."""
+    return [episodes_to_level(r, key, level, window)[0] or math.inf for r in runs]
+
+
 def episodes_ratio(baseline_runs: list[dict], runs: list[dict], key: str = "progress", window: int = 10,
                    level_scale: float = 1.0) -> float:
     """Median episodes of the baseline to its final level (times ``level_scale``) / median episodes of
     ``runs`` (> 1: faster; nan if never)."""
     level = level_scale * final_level(baseline_runs, key)
-    median = lambda rs: float(np.median([episodes_to_level(r, key, level, window)[0] or math.inf for r in rs]))  # noqa: E731
-    base, side = median(baseline_runs), median(runs)
+    base, side = (float(np.median(episodes_to_reach(rs, key, level, window))) for rs in (baseline_runs, runs))
     return base / side if math.isfinite(base) and math.isfinite(side) and side > 0 else math.nan
 
 
@@ -805,8 +809,7 @@ def seed_count_table(results: list[dict], baseline: str, window: int, env_id: st
     a guide to how many seeds a question needs, not a prediction."""
     sides = runs_by_side(results)
     level = final_level(sides[baseline], "progress")
-    episodes = {side: [episodes_to_level(r, "progress", level, window)[0] or math.inf for r in runs]
-                for side, runs in sides.items()}
+    episodes = {side: episodes_to_reach(runs, "progress", level, window) for side, runs in sides.items()}
     lines = [f"# {env_id}, {setting}: median episodes ratio with n seeds a side drawn from the observed ones "
              f"(progress level {level:.3f}, trailing {window} episodes)", "",
              "| side | observed seeds | n | 95% interval | median ≥ "

@@ -356,8 +356,8 @@ def figure5(results: dict[str, list[dict]], path: Path, window: int = 10) -> Non
     sac = [r for r in results.get("SAC", []) if r.get("episodes")]
     if sac and not math.isnan(ratio):  # the paper's ratio as a reference: where UA-MBRL would reach SAC's final level
         level = runner.final_level(sac, "progress")
-        reached = [runner.episodes_to_level(r, "progress", level, window)[0] for r in sac]
-        sac_episodes = float(np.median([e for e in reached if e is not None] or [math.nan]))
+        reached = [e for e in runner.episodes_to_reach(sac, "progress", level, window) if math.isfinite(e)]
+        sac_episodes = float(np.median(reached or [math.nan]))
         axes[1].axhline(level, color="grey", lw=0.8, ls=":")
         axes[1].axvline(sac_episodes, color="C0", lw=0.8, ls="--", label="SAC reaches its final level (median)")
         axes[1].axvline(sac_episodes / PAPER["ratio"], color="k", lw=0.8, ls="--",
@@ -573,8 +573,7 @@ def ratio_with_interval(results: dict[str, list[dict]], label: str, window: int 
     if not sac or not runs:
         return math.nan, math.nan, math.nan, len(runs)
     level = runner.final_level(sac, "progress")
-    episodes = lambda rs: [runner.episodes_to_level(r, "progress", level, window)[0] or math.inf for r in rs]  # noqa: E731
-    low, high = runner.bootstrap_ratio_interval(episodes(sac), episodes(runs))
+    low, high = runner.bootstrap_ratio_interval(*(runner.episodes_to_reach(rs, "progress", level, window) for rs in (sac, runs)))
     return efficiency_ratio(results, label), low, high, len(runs)
 
 

@@ -43,10 +43,6 @@ def encoded_width(space: spaces.Space) -> int:
     return int(np.prod(space.shape))
 
 
-def is_categorical(space: spaces.Space) -> bool:
-    return isinstance(space, (spaces.Discrete, spaces.MultiDiscrete, spaces.MultiBinary))
-
-
 class ObservationCodec:
     """Encode observations of ``space`` (or of ``keys`` of a Dict) as flat floats and decode them back.
 
@@ -70,10 +66,6 @@ class ObservationCodec:
     @property
     def keys(self) -> list[str | None]:
         return [part.key for part in self.parts]
-
-    @property
-    def has_categories(self) -> bool:
-        return any(is_categorical(part.space) for part in self.parts)
 
     def _value(self, obs: Any, key: str | None) -> th.Tensor:
         return obs if key is None else obs[key]
