@@ -1,17 +1,27 @@
-"""Sample efficiency of UA-MBRL against SAC at matched SAC updates per env step (not a test).
+"""Sample efficiency on Pendulum-v1 at matched SAC updates per env step: jobs of the one runner (not a test).
 
-Both sides use rl-zoo3's tuned SAC hyperparameters for Pendulum-v1 (learning rate 1e-3, SB3 defaults
-otherwise) and the same ``gradient_steps``; UAMBRLSAC and the Fig. 5 baselines (MABSAC with 5- and
-10-step rollouts, MVESAC with H = 10) use their library defaults (MAB-SAC adds its imagined updates,
-each taken with probability sigma_hat^2, to the ``gradient_steps`` real ones, as its Algorithm 1 does). Every ``--eval-freq``
-env steps the deterministic policy is evaluated on 10 episodes. Printed per seed: env steps until the
-mean return first reaches ``--threshold``, and the return at the budget; then the median ratio
-SAC / UA-MBRL of those step counts, the mean evaluation return over the run (paired seeds) and the wall-clock per env step split into SAC updates, model fitting
-and rollouts (evaluation excluded), in CPU time of the single-threaded process.
+Every side is a job of :func:`~sb3_uambrl.experiments.driving_jobs.run_job` on ``Pendulum-v1`` with its shipped
+YAML entry (rl-zoo3's tuned SAC learning rate 1e-3 on every side, each algorithm's library defaults otherwise)
+and the ``gradient_steps`` of the command line, in the job's tag (``gs10``, ``gs10-h5``, ...):
 
-    python benchmarks/sample_efficiency.py                     # SAC, UA-MBRL, MAB-SAC (5, 10), MVE-SAC (10): 3 seeds, gradient_steps 1 and 10
-    python benchmarks/sample_efficiency.py --seeds 0 --gradient-steps 1 --budget 3000
-    python benchmarks/sample_efficiency.py --report benchmarks/results/*.json   # merge split runs
+- ``sac``: SB3's SAC;
+- ``uambrl``: UAMBRLSAC;
+- ``exact``: UA-MBRL's loop with copies of the simulator as its model (``uambrl_sac_exact``, the same
+  mechanism as the driving ceiling): the ceiling of what virtual data adds at these updates;
+- ``mab5`` / ``mab10``: MAB-SAC with 5- and 10-step rollouts; ``mve10``: MVE-SAC with H = 10 (Fig. 5's baselines).
+
+The runner evaluates the deterministic policy every ``--eval-freq`` env steps on ``--episodes`` episodes and
+records CPU seconds per part (one torch thread). ``report`` reads the result files alone: per seed, env steps
+until the mean evaluation return first reaches ``--threshold``; per side, the median ratio SAC / side of those
+step counts over shared seeds, the mean evaluation return over the run and the CPU per env step without the
+evaluations.
+
+    python benchmarks/sample_efficiency.py run --seeds 0 1 2 --gradient-steps 1 10
+    python benchmarks/sample_efficiency.py run --sides sac uambrl --seeds 0 --gradient-steps 10 --params '{"omega": 5}' --tag omega5
+    python benchmarks/sample_efficiency.py report benchmarks/results/pendulum
+
+The files of the 0.1 script (one JSON list per process, ``se_gs*.json``) are in
+``benchmarks/results/archive/pendulum/``; docs/research/pendulum_sample_efficiency.md cites them.
 """
 
 from __future__ import annotations
@@ -19,234 +29,149 @@ from __future__ import annotations
 import argparse
 import json
 import statistics
-import time
 from pathlib import Path
 
 import numpy as np
-import torch as th
-from stable_baselines3 import SAC
-from stable_baselines3.common.callbacks import BaseCallback
-from stable_baselines3.common.env_util import make_vec_env
-from stable_baselines3.common.evaluation import evaluate_policy
 
-from sb3_uambrl import MABSAC, MVESAC, UAMBRLSAC
-from sb3_uambrl.uambrl.arguments import GROUP_DEFAULTS, migrate_arguments
-
-try:
-    from pendulum_oracle import ExactModelAgent, PendulumOracleEnsemble
-except ImportError:  # run as a module from the repository root
-    from benchmarks.pendulum_oracle import ExactModelAgent, PendulumOracleEnsemble
+from sb3_uambrl.experiments.driving_jobs import load_results, run_job
 
 ENV_ID = "Pendulum-v1"
-ZOO_SAC = dict(learning_rate=1e-3)  # rl-zoo3 hyperparams/sac.yml, Pendulum-v1
-
-
-class CpuTimed:
-    """Accumulates this process's CPU time per phase. The machines here are shared, so CPU time of a
-    single-threaded process (torch.set_num_threads(1)) is a steadier cost measure than wall-clock."""
-
-    def _timed(self, phase: str, method, *args, **kwargs):
-        self.cpu_spent = getattr(self, "cpu_spent", {})
-        started = time.process_time()
-        try:
-            return method(*args, **kwargs)
-        finally:
-            self.cpu_spent[phase] = self.cpu_spent.get(phase, 0.0) + time.process_time() - started
-
-
-class TimedSAC(CpuTimed, SAC):
-    def train(self, gradient_steps: int, batch_size: int = 64) -> None:
-        self._timed("sac_updates", super().train, gradient_steps, batch_size)
-
-
-class TimedUAMBRLSAC(CpuTimed, UAMBRLSAC):
-    def train(self, gradient_steps: int, batch_size: int = 64) -> None:
-        self._timed("sac_updates", super().train, gradient_steps, batch_size)
-
-    def fit_model(self) -> None:
-        self._timed("model_fit", super().fit_model)
-
-    def inject_rollouts(self) -> None:
-        self._timed("rollouts", super().inject_rollouts)
-
-
-class TimedMABSAC(TimedUAMBRLSAC, MABSAC):
-    """MAB-SAC (Kalweit & Boedecker) with the same timers."""
-
-
-class TimedMVESAC(TimedUAMBRLSAC, MVESAC):
-    """MVE-SAC (Feinberg et al.) with the same timers."""
-
-
-class TimedOracleUAMBRLSAC(ExactModelAgent, TimedUAMBRLSAC):
-    """UA-MBRL's loop with the exact Pendulum equations as its model: the ceiling of the virtual data."""
-
-
-ORACLE = dict(model_class=PendulumOracleEnsemble, uncertainty_kwargs={"noise_std": 0.0})
-#: --algos name -> (class, constructor arguments over the library defaults); the baselines of Fig. 5
-ALGOS = {
-    "sac": (TimedSAC, {}),
-    "uambrl": (TimedUAMBRLSAC, {}),
-    "oracle": (TimedOracleUAMBRLSAC, ORACLE),
-    "mab5": (TimedMABSAC, dict(rollout_horizon=5)),
-    "mab10": (TimedMABSAC, dict(rollout_horizon=10)),
-    "mve10": (TimedMVESAC, dict(mve_horizon=10)),
+RESULTS = Path("benchmarks/results/pendulum")
+#: side -> (runner algorithm, tag suffix, constructor arguments over the YAML entry)
+SIDES = {
+    "sac": ("sac", "", {}),
+    "uambrl": ("uambrl_sac", "", {}),
+    "exact": ("uambrl_sac_exact", "", {}),
+    "mab5": ("mab_sac", "h5", {"rollout_horizon": 5}),
+    "mab10": ("mab_sac", "h10", {"rollout_horizon": 10}),
+    "mve10": ("mve_sac", "h10", {"mve_horizon": 10}),
 }
+NAMES = {"sac": "SAC", "uambrl": "UA-MBRL", "exact": "exact-model UA-MBRL", "mab5": "MAB-SAC (5)", "mab10": "MAB-SAC (10)",
+         "mve10": "MVE-SAC (10)"}
+#: the sides that take ``--params`` (UA-MBRL's arguments)
+UAMBRL_SIDES = ("uambrl", "exact")
 
 
-class Evaluator(BaseCallback):
-    """Evaluate the deterministic policy every ``eval_freq`` env steps; time spent here is excluded."""
-
-    def __init__(self, eval_freq: int, n_episodes: int, seed: int) -> None:
-        super().__init__()
-        self.eval_freq = eval_freq
-        self.n_episodes = n_episodes
-        self.env = make_vec_env(ENV_ID, n_envs=n_episodes, seed=10_000 + seed)
-        self.curve: list[tuple[int, float]] = []
-        self.eval_seconds = 0.0
-        self.eval_cpu_seconds = 0.0
-
-    def _on_step(self) -> bool:
-        if self.num_timesteps % self.eval_freq == 0:
-            started, cpu_started = time.perf_counter(), time.process_time()
-            mean, _ = evaluate_policy(self.model, self.env, n_eval_episodes=self.n_episodes, deterministic=True)
-            self.curve.append((self.num_timesteps, float(mean)))
-            self.eval_seconds += time.perf_counter() - started
-            self.eval_cpu_seconds += time.process_time() - cpu_started
-        return True
+def side_tag(side: str, gradient_steps: int, tag: str = "") -> str:
+    """The job tag of ``side`` at ``gradient_steps``: ``gs10``, ``gs10-h5``, ``gs10-omega5`` (a ``--params`` variant)."""
+    suffix = SIDES[side][1]
+    return "-".join(part for part in (f"gs{gradient_steps}", suffix, tag if side in UAMBRL_SIDES else "") if part)
 
 
-def run(algo: str, seed: int, gradient_steps: int, budget: int, eval_freq: int, n_episodes: int, uambrl_kwargs: dict | None = None) -> dict:
-    th.manual_seed(seed)
-    cls, extra = ALGOS[algo]
-    if algo in ("uambrl", "oracle"):
-        given = migrate_arguments(uambrl_kwargs or {})  # a 0.1 command line's names (error_model_kwargs, ...) still run
-        merged = {group: {**given[group], **extra[group]} for group in GROUP_DEFAULTS if group in given and group in extra}
-        extra = {**given, **extra, **merged}  # the oracle's noise_std over the given uncertainty_kwargs, key by key
-    model = cls("MlpPolicy", ENV_ID, seed=seed, gradient_steps=gradient_steps, **ZOO_SAC, **extra)
-    evaluator = Evaluator(eval_freq, n_episodes, seed)
-    started, cpu_started = time.perf_counter(), time.process_time()
-    model.learn(budget, callback=evaluator)
-    seconds = time.perf_counter() - started - evaluator.eval_seconds
-    cpu_seconds = time.process_time() - cpu_started - evaluator.eval_cpu_seconds
-    spent = dict(model.cpu_spent)
-    result = {
-        "algo": algo,
-        "seed": seed,
-        "gradient_steps": gradient_steps,
-        "curve": evaluator.curve,
-        "wall_seconds_per_step": seconds / budget,
-        "seconds_per_step": cpu_seconds / budget,
-        "split_per_step": {name: value / budget for name, value in spent.items()},
-    }
-    if algo.startswith("mab"):
-        result["mab"] = {"updates": dict(model.updates), "imagination_probability": model.imagination_probability}
-    if algo != "sac":
-        result["counts"] = dict(model.counts)
-        result["model_fits"] = model.model_fits
-        logged = model.logger.name_to_value
-        result["last_logged"] = {k: float(v) for k, v in logged.items() if k.startswith(("uambrl/", "model/"))}
-    return result
+def run_side(side: str, seed: int, gradient_steps: int, budget: int, out: Path, eval_freq: int, episodes: int,
+             params: dict | None = None, tag: str = "") -> Path:
+    """One job of ``side`` (an existing result file is kept)."""
+    algo, _, overrides = SIDES[side]
+    overrides = {**overrides, **(params if side in UAMBRL_SIDES else {}), "gradient_steps": gradient_steps}
+    return run_job(algo, ENV_ID, seed, budget, out, side_tag(side, gradient_steps, tag), overrides,
+                   eval_freq=eval_freq, eval_episodes=episodes, checkpoint_freq=0, report=True)
+
+
+def side_of(result: dict) -> tuple[int, str, str]:
+    """(gradient_steps, side, variant tag) of a result file."""
+    job = result["job"]
+    parts = job["tag"].split("-")
+    gradient_steps = int(parts[0][2:])
+    for side, (algo, suffix, _) in SIDES.items():
+        if algo == job["algo"] and (parts[1:2] == [suffix] if suffix else True):
+            return gradient_steps, side, "-".join(parts[2 if suffix else 1:])
+    raise ValueError(f"{result.get('file')}: no side runs {job['algo']} with tag {job['tag']!r}")
+
+
+def curve(result: dict) -> list[tuple[int, float]]:
+    return [(e["step"], e["return_mean"]) for e in result["evals"]]
 
 
 def mean_return(result: dict) -> float:
-    """Mean of the evaluation curve over the run (the area under it per evaluation): all of learning
-    counts, not only the first evaluation past the threshold."""
-    return float(np.mean([value for _, value in result["curve"]]))
+    """Mean of the evaluation curve over the run: all of learning counts, not only the first evaluation past the threshold."""
+    return float(np.mean([value for _, value in curve(result)]))
 
 
-def steps_to(curve: list[tuple[int, float]], threshold: float) -> int | None:
-    return next((step for step, value in curve if value >= threshold), None)
+def steps_to(points: list[tuple[int, float]], threshold: float) -> int | None:
+    return next((step for step, value in points if value >= threshold), None)
 
 
-def main() -> None:
-    th.set_num_threads(1)
+def cpu_per_step(result: dict, part: str = "train_total") -> float:
+    """CPU seconds per env step of ``part``; the total without the evaluations."""
+    cpu = result["cpu_s"]
+    seconds = cpu["train_total"] - cpu.get("evaluation", 0.0) if part == "train_total" else cpu.get(part, 0.0)
+    return seconds / result["job"]["steps"]
+
+
+def label(name: str) -> str:
+    """A side's name in the tables: ``"uambrl (omega5)"`` -> ``"UA-MBRL (omega5)"``."""
+    side, _, variant = name.partition(" ")
+    return NAMES[side] + (f" {variant}" if variant else "")
+
+
+def report(results: list[dict], threshold: float) -> str:
+    """The tables of every side against SAC (same seed, ``gradient_steps`` and budget) in ``results``."""
+    keyed = {}
+    for result in results:
+        gradient_steps, side, variant = side_of(result)
+        keyed[(gradient_steps, result["job"]["steps"], side + (f" ({variant})" if variant else ""), result["job"]["seed"])] = result
+    lines = [f"{ENV_ID}: env steps until the mean deterministic evaluation return first reaches {threshold:g}; "
+             "'>B' = not within the budget B (counted as 2B in the ratio)", "",
+             "| gradient_steps | budget | side | seeds | steps to the threshold per seed | median steps ratio SAC/it "
+             "| mean eval return (SAC / it) | CPU ms per step (SAC / it) | ratio it/SAC | SAC updates / model fits / rollouts (it) |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for gradient_steps, budget in sorted({key[:2] for key in keyed}):
+        names = sorted({key[2] for key in keyed if key[:2] == (gradient_steps, budget)},
+                       key=lambda name: (list(SIDES).index(name.split(" ")[0]), name))
+        for name in names:
+            seeds = sorted(seed for g, b, n, seed in keyed if (g, b, n) == (gradient_steps, budget, name))
+            runs = [keyed[(gradient_steps, budget, name, seed)] for seed in seeds]
+            reached = [steps_to(curve(r), threshold) for r in runs]
+            per_seed = ", ".join(f"{seed}: {step if step else f'>{budget}'}" for seed, step in zip(seeds, reached))
+            sac = {seed: keyed.get((gradient_steps, budget, "sac", seed)) for seed in seeds}
+            paired = [(sac[seed], run, step) for seed, run, step in zip(seeds, runs, reached) if sac[seed] is not None]
+            if name == "sac" or not paired:
+                lines.append(f"| {gradient_steps} | {budget} | {label(name)} | {len(seeds)} | {per_seed} | | | | | |")
+                continue
+            ratios = [(steps_to(curve(s), threshold) or 2 * budget) / (step or 2 * budget) for s, _, step in paired]
+            sac_cpu, cpu = (float(np.mean([cpu_per_step(r[i]) for r in paired])) for i in (0, 1))
+            parts = " / ".join(f"{1e3 * float(np.mean([cpu_per_step(r[1], part) for r in paired])):.2f}"
+                               for part in ("sac_updates", "model_fits", "rollouts"))
+            lines.append(
+                f"| {gradient_steps} | {budget} | {label(name)} | {len(paired)} "
+                f"| {per_seed} | {statistics.median(ratios):.2f} "
+                f"| {np.mean([mean_return(r[0]) for r in paired]):.0f} / {np.mean([mean_return(r[1]) for r in paired]):.0f} "
+                f"| {1e3 * sac_cpu:.2f} / {1e3 * cpu:.2f} | {cpu / sac_cpu:.2f} | {parts} |")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
-    parser.add_argument("--gradient-steps", type=int, nargs="+", default=[1, 10])
-    parser.add_argument("--budget", type=int, nargs="+", default=None, help="env steps per gradient-steps value (default 6000 at 1, 2500 otherwise)")
-    parser.add_argument("--eval-freq", type=int, default=250)
-    parser.add_argument("--episodes", type=int, default=10)
-    parser.add_argument("--threshold", type=float, default=-200.0)
-    parser.add_argument("--uambrl-kwargs", type=json.loads, default={}, help='UAMBRLSAC arguments over its defaults, JSON (e.g. \'{"real_ratio": 0.2}\')')
-    parser.add_argument("--algos", nargs="+", default=["sac", "uambrl", "mab5", "mab10", "mve10"], choices=sorted(ALGOS),
-                        help="oracle: UA-MBRL with the exact Pendulum equations as its model (the ceiling of model data); "
-                             "mab5/mab10: MAB-SAC with 5/10-step rollouts; mve10: MVE-SAC with H = 10 (Fig. 5)")
-    parser.add_argument("--out", type=Path, default=Path("benchmarks/results/sample_efficiency.json"))
-    parser.add_argument("--report", type=Path, nargs="+", help="only print the tables of earlier --out files (runs split over processes)")
-    args = parser.parse_args()
-    if args.report:
-        report([r for path in args.report for r in json.loads(path.read_text())], args.threshold, args.eval_freq, args.episodes)
+    commands = parser.add_subparsers(dest="command", required=True)
+    run = commands.add_parser("run", help="run the jobs (one result file each; existing files are kept)")
+    run.add_argument("--sides", nargs="+", default=["sac", "uambrl", "mab5", "mab10", "mve10"], choices=list(SIDES))
+    run.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    run.add_argument("--gradient-steps", type=int, nargs="+", default=[1, 10])
+    run.add_argument("--budget", type=int, nargs="+", default=None, help="env steps per gradient-steps value (default 6000 at 1, 2500 otherwise)")
+    run.add_argument("--eval-freq", type=int, default=250)
+    run.add_argument("--episodes", type=int, default=10)
+    run.add_argument("--params", type=json.loads, default={}, help="UAMBRLSAC arguments over the YAML entry for the UA-MBRL sides, JSON")
+    run.add_argument("--tag", default="", help="names a --params variant (part of the UA-MBRL sides' tags)")
+    run.add_argument("--out", type=Path, default=RESULTS)
+    summary = commands.add_parser("report", help="print the tables of a folder of result files")
+    summary.add_argument("folder", type=Path, nargs="?", default=RESULTS)
+    for command in (run, summary):
+        command.add_argument("--threshold", type=float, default=-200.0)
+    args = parser.parse_args(argv)
+    if args.command == "report":
+        print(report(load_results(args.folder), args.threshold))
         return
+    if args.params and not args.tag:
+        parser.error("--params needs a --tag that names the variant")
     budgets = args.budget or [6000 if g == 1 else 2500 for g in args.gradient_steps]
     if len(budgets) == 1:
         budgets = budgets * len(args.gradient_steps)
-
-    results = []
     for gradient_steps, budget in zip(args.gradient_steps, budgets):
         for seed in args.seeds:
-            for algo in args.algos:  # side by side, same process
-                result = run(algo, seed, gradient_steps, budget, args.eval_freq, args.episodes, args.uambrl_kwargs)
-                result["budget"] = budget
-                results.append(result)
-                reached = steps_to(result["curve"], args.threshold)
-                print(f"  gs={gradient_steps} seed={seed} {algo:6s}: reaches {args.threshold:g} at {reached}, "
-                      f"final {result['curve'][-1][1]:.0f}, {1000 * result['seconds_per_step']:.1f} CPU ms/step", flush=True)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(results, indent=1))
-    if "sac" in args.algos and len(args.algos) > 1:
-        report(results, args.threshold, args.eval_freq, args.episodes)
-    print(f"\nraw results: {args.out}")
-
-
-NAMES = {"sac": "SAC", "uambrl": "UA-MBRL", "oracle": "exact-model UA-MBRL", "mab5": "MAB-SAC (5)", "mab10": "MAB-SAC (10)",
-         "mve10": "MVE-SAC (10)"}
-
-
-def report(results: list[dict], threshold: float, eval_freq: int, episodes: int) -> None:
-    """Print the tables for every algorithm against SAC (same seed and gradient_steps) in ``results``."""
-    print(f"\n{ENV_ID}: env steps until the mean deterministic return (over {episodes} episodes, "
-          f"every {eval_freq} steps) first reaches {threshold:g}; '>B' = not within the budget B (counted as 2B in the ratio)")
-    algos = [algo for algo in NAMES if any(r["algo"] == algo for r in results)]
-    others = [algo for algo in algos if algo != "sac"]
-    header = "| gradient_steps | seed | " + " | ".join(f"{NAMES[a]} steps" for a in algos) + " | " + " | ".join(f"{NAMES[a]} final" for a in algos) + " |"
-    print(header)
-    print("|" + "---|" * (header.count("|") - 1))
-    summary = []
-    for gradient_steps in sorted({r["gradient_steps"] for r in results}):
-        group = [r for r in results if r["gradient_steps"] == gradient_steps]
-        ratios: dict[str, list[float]] = {algo: [] for algo in others}
-        areas: dict[str, list[tuple[float, float]]] = {algo: [] for algo in others}  # (SAC, it) per shared seed
-        for seed in sorted({r["seed"] for r in group}):
-            run_of = {r["algo"]: r for r in group if r["seed"] == seed}
-            if "sac" not in run_of:
-                continue
-            budget = {algo: r["budget"] for algo, r in run_of.items()}
-            reached = {algo: steps_to(r["curve"], threshold) for algo, r in run_of.items()}
-            for algo in others:
-                if algo in run_of:  # not reached counts as twice the budget
-                    ratios[algo].append((reached["sac"] or 2 * budget["sac"]) / (reached[algo] or 2 * budget[algo]))
-                    areas[algo].append((mean_return(run_of["sac"]), mean_return(run_of[algo])))
-            steps = " | ".join(str(reached[a]) if reached.get(a) else (f">{budget[a]}" if a in run_of else "-") for a in algos)
-            finals = " | ".join(f"{run_of[a]['curve'][-1][1]:.0f}" if a in run_of else "-" for a in algos)
-            print(f"| {gradient_steps} | {seed} | {steps} | {finals} |")
-        def mean_over(algo: str, values) -> float:
-            return float(np.mean([values(r) for r in group if r["algo"] == algo]))  # noqa: B023 (used in this iteration)
-
-        for algo in others:
-            if ratios[algo]:
-                summary.append((
-                    gradient_steps, NAMES[algo], statistics.median(ratios[algo]), *np.mean(areas[algo], axis=0),
-                    mean_over("sac", lambda r: r["seconds_per_step"]), mean_over(algo, lambda r: r["seconds_per_step"]),
-                    *(mean_over(who, lambda r, key=key: r["split_per_step"].get(key, 0.0))
-                      for who, key in (("sac", "sac_updates"), (algo, "sac_updates"), (algo, "model_fit"), (algo, "rollouts"))),
-                ))  # fmt: skip
-    print("\nCost per env step in CPU ms (one torch thread; evaluation excluded):")
-    print("| gradient_steps | algorithm | median steps ratio SAC/it | mean eval return (SAC / it) | SAC | it | ratio it/SAC "
-          "| SAC updates (SAC / it) | model fit | rollouts |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
-    for g, name, ratio, sac_area, area, sac_t, t, sac_up, up, fit, roll in summary:
-        print(f"| {g} | {name} | {ratio:.2f} | {sac_area:.0f} / {area:.0f} | {1e3 * sac_t:.2f} | {1e3 * t:.2f} | {t / sac_t:.2f} | {1e3 * sac_up:.2f} / {1e3 * up:.2f} | {1e3 * fit:.2f} | {1e3 * roll:.2f} |")  # noqa: E501 (a table row)
+            for side in args.sides:  # side by side, one after the other in this process
+                run_side(side, seed, gradient_steps, budget, args.out, args.eval_freq, args.episodes, args.params, args.tag)
+    print(report(load_results(args.out), args.threshold))
+    print(f"\nresult files: {args.out}")
 
 
 if __name__ == "__main__":

@@ -6,9 +6,9 @@ from __future__ import annotations
 import gymnasium as gym
 import numpy as np
 import torch as th
+from pendulum_equations import PendulumOracleEnsemble
 from stable_baselines3.common.buffers import ReplayBuffer
 
-from benchmarks.pendulum_oracle import PendulumOracleEnsemble
 from sb3_uambrl import UAMBRLSAC
 from sb3_uambrl.uambrl.horizon import Truncation
 from sb3_uambrl.uambrl.multistep_error import multistep_error, sample_subtrajectories

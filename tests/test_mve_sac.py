@@ -6,8 +6,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch as th
+from pendulum_equations import PendulumOracleEnsemble
 
-from benchmarks.pendulum_oracle import PendulumOracleEnsemble
 from sb3_uambrl import MVESAC
 from sb3_uambrl.baselines.mve_sac import _ValueExpansionSampler
 

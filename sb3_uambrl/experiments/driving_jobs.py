@@ -28,8 +28,9 @@ A result file holds:
   after training, the Fig. 4 strips: real and ensemble-mean predicted frames of 5 steps of constant
   full left and full right steering from the spawn state (base64 uint8);
 * ``code``: the commit of the git checkout the job ran from, and whether tracked files differed from it;
-* ``cpu_s``: CPU seconds of the whole job and of SAC updates, model fits and rollouts (process
-  time, measured the same way on both sides), and of reading and writing checkpoints (not in the total);
+* ``cpu_s``: CPU seconds of the whole job and of SAC updates, model fits, rollouts and the periodic
+  evaluations (process time, measured the same way on both sides), and of reading and writing
+  checkpoints (not in the total);
 * ``resumes`` (only in a job that was stopped and resumed): per resume, the step of its checkpoint and
   the code version that went on from it.
 
@@ -93,9 +94,10 @@ ALGORITHMS: dict[str, type[BaseAlgorithm]] = {"sac": SAC, "uambrl_sac": UAMBRLSA
                                                "mab_sac": MABSAC, "mve_sac": MVESAC}
 #: the shipped YAML each algorithm reads (the exact-model ceiling runs UA-MBRL's settings)
 YAML_OF = {"uambrl_sac_exact": "uambrl_sac"}
-#: entries over the YAML's, the settings of the ceiling's committed untagged runs: the simulator's frames, not the
-#: YAML's ego-motion ones; an ensemble (read only by ``learned_parts``) with a decoder, so every part can be swapped
+#: entries over a driving YAML's, the settings of the ceiling's committed untagged runs: the simulator's frames, not
+#: the YAML's ego-motion ones; an ensemble (read only by ``learned_parts``) with a decoder, so every part can be swapped
 #: in; rollouts that start anywhere in its history, not in the YAML's last 1,000 states. ``--params`` overrides them.
+#: A vector task's ceiling runs its YAML entry as it is.
 ALGORITHM_DEFAULTS = {"uambrl_sac_exact": {"virtual_image": "predicted", "model_kwargs": {"residual_image": True},
                                            "rollout_start_window": None}}
 RESULTS_DIR = Path("benchmarks/results/driving_crn")  # the common-random-numbers generation (archive/: older ones)
@@ -157,7 +159,7 @@ def algorithm_kwargs(algo: str, env_id: str, seed: int, overrides: dict | None, 
     ``virtual_data_kwargs``), whose keys replace the entry's one by one. 0.1's argument names (a result file's
     recorded settings) are moved to their 0.2 homes (:func:`~sb3_uambrl.uambrl.arguments.migrate_arguments`), a
     ``model_seed`` into the entry's ``model_kwargs``, so every recorded job runs again as it ran."""
-    params = {**yaml_hyperparams(algo, env_id, conf), **ALGORITHM_DEFAULTS.get(algo, {})}
+    params = {**yaml_hyperparams(algo, env_id, conf), **(ALGORITHM_DEFAULTS.get(algo, {}) if is_driving(env_id) else {})}
     wrappers = params.pop("env_wrapper", [])
     for key in ("n_timesteps", "normalize", "frame_stack", "callback", "env_kwargs", "vec_env_wrapper"):
         params.pop(key, None)
@@ -252,6 +254,9 @@ def final_evaluation(model: BaseAlgorithm, episodes: int, env_kwargs: dict | Non
 class JobRecorder(BaseCallback):
     """Records training episodes, periodic evaluations and (UA-MBRL) model diagnostics."""
 
+    #: process CPU seconds of the evaluations (a class default: a recorder restored from an older checkpoint has none)
+    eval_cpu_s = 0.0
+
     def __init__(self, env_id: str, eval_freq: int, eval_episodes: int, env_config: dict | None, job: str = "") -> None:
         super().__init__()
         self.env_id = env_id
@@ -304,7 +309,9 @@ class JobRecorder(BaseCallback):
             self._length = 0
             self._spawn_horizon()
         if self.eval_freq and self.num_timesteps % self.eval_freq == 0:
+            started = time.process_time()
             runs = [drive(self.model, self.eval_env, 500 + k) for k in range(self.eval_episodes)]
+            self.eval_cpu_s += time.process_time() - started
             self.evals.append({
                 "step": self.num_timesteps,
                 "success_rate": float(np.mean([r["success"] for r in runs])),
@@ -594,7 +601,8 @@ def run_job(
         "evals": recorder.evals,
         "final": final,
         "model": {"refits": refits, "injections": injections, "spawn": recorder.spawn, **({"strips": strips} if strips else {})},
-        "cpu_s": {"train_total": train_total, **timer.seconds, "checkpoints": earlier["checkpoint_cpu_s"] + io_cpu},
+        "cpu_s": {"train_total": train_total, **timer.seconds, "evaluation": recorder.eval_cpu_s,
+                  "checkpoints": earlier["checkpoint_cpu_s"] + io_cpu},
         "wall_s": earlier["wall_s"] + time.perf_counter() - started_wall,
         "machine": {"python": platform.python_version(), "torch": th.__version__, "device": str(model.device),
                     "threads": th.get_num_threads()},

@@ -53,11 +53,12 @@ stops where the simulator's copy ends.
 
 The driving job runner gives the ceiling the simulator's frames (``virtual_image="predicted"``) and an
 ensemble with a residual decoder whatever the driving YAML sets for UA-MBRL (its ego-motion frames and no
-decoder): ``driving_jobs.ALGORITHM_DEFAULTS``, the settings of the ceiling's committed runs.
+decoder): ``driving_jobs.ALGORITHM_DEFAULTS``, the settings of the ceiling's committed runs. On a vector task
+(Pendulum-v1 in ``benchmarks/sample_efficiency.py``, any env that deep-copies) it runs the task's YAML entry as it is.
 
-This is a benchmark instrument (the ceiling of what virtual data can add at the same number of SAC
-updates, as ``benchmarks/pendulum_oracle.py`` is for Pendulum), not an algorithm: it needs the
-simulator, which a real car does not have.
+This is a benchmark instrument, the one exact-model mechanism of the project (the ceiling of what virtual data can
+add at the same number of SAC updates, on the driving scenarios and on vector tasks alike), not an algorithm: it
+needs the simulator, which a real car does not have.
 """
 
 from __future__ import annotations

@@ -17,6 +17,7 @@ Sides (:data:`MUJOCO_SIDES`), each ``(algo, tag, overrides)`` for ``driving_jobs
 
 from __future__ import annotations
 
+import time
 from typing import Any
 
 import gymnasium as gym
@@ -60,6 +61,9 @@ def play(model: BaseAlgorithm, env: gym.Env, seed: int) -> dict[str, Any]:
 class VectorTaskRecorder(BaseCallback):
     """Training episodes and periodic deterministic evaluations of a vector-task job (module docstring)."""
 
+    #: process CPU seconds of the evaluations (a class default: a recorder restored from an older checkpoint has none)
+    eval_cpu_s = 0.0
+
     def __init__(self, env_id: str, eval_freq: int, eval_episodes: int, job: str = "") -> None:
         super().__init__()
         self.env_id = env_id
@@ -79,7 +83,9 @@ class VectorTaskRecorder(BaseCallback):
             self.episodes.append({"step": self.num_timesteps, "length": self._length, "return": round(self._return, 4)})
             self._return, self._length = 0.0, 0
         if self.eval_freq and self.num_timesteps % self.eval_freq == 0:
+            started = time.process_time()
             runs = [play(self.model, self.eval_env, EVAL_SEED + k) for k in range(self.eval_episodes)]
+            self.eval_cpu_s += time.process_time() - started
             returns = [run["return"] for run in runs]
             self.evals.append({"step": self.num_timesteps, "return_mean": float(np.mean(returns)),
                                "return_std": float(np.std(returns)), "returns": returns,

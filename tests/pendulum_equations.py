@@ -1,8 +1,9 @@
-"""An exact "ensemble" for Pendulum-v1: the simulator's own equations, for benchmarks only.
+"""Pendulum-v1's own equations as an "ensemble" whose members all predict the exact next state: a test double.
 
-:class:`ExactModelAgent` mixed into UAMBRLSAC with this model (``model_class=PendulumOracleEnsemble``,
-``uncertainty_kwargs={"noise_std": 0}``) is Dyna-SAC with a perfect model: the ceiling of what virtual data can add at a
-given number of SAC updates. All members agree, so sigma^2 = 0 and eq. (18) gives k* = k_base.
+Tests of the machinery that reads an ensemble (MVE-SAC's value expansion, the k-step error measurement) use it
+where the answer for a perfect model is known. The measured exact-model ceiling is not this: it is
+:class:`~sb3_uambrl.experiments.exact_model.ExactModelUAMBRLSAC`, which steps copies of the simulator on any task
+(``driving_jobs run --algo uambrl_sac_exact``); ``test_pendulum_equations.py`` checks the two agree on Pendulum.
 """
 
 from __future__ import annotations
@@ -16,13 +17,6 @@ from torch import nn
 from sb3_uambrl.models.vector_ensemble import EnsemblePrediction
 
 GRAVITY, MASS, LENGTH, DT, MAX_SPEED, MAX_TORQUE = 10.0, 1.0, 1.0, 0.05, 8.0, 2.0  # gymnasium Pendulum-v1
-
-
-class ExactModelAgent:
-    """Mixin for a UAMBRLSAC subclass whose model is exact: there is nothing to fit."""
-
-    def fit_model(self) -> None:
-        self._model_fitted, self._steps_since_model_fit = True, 0
 
 
 class PendulumOracleEnsemble(nn.Module):
