@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import time
 from pathlib import Path
+from typing import Any
 
 import gymnasium as gym
 import torch as th
@@ -26,7 +27,7 @@ import sb3_uambrl  # noqa: F401  (registers the driving ids)
 from sb3_uambrl import UAMBRLSAC
 from sb3_uambrl.zoo import shipped_entry
 
-QUICK_SETTINGS = dict(
+QUICK_SETTINGS: dict[str, Any] = dict(
     learning_rate=3e-4,  # Table III's 1e-4 stalled in our driving runs (docs/cli.md)
     batch_size=64,  # Table III
     gamma=0.97,  # Table III

@@ -25,7 +25,7 @@ The experiment (collect, clone, evaluate on Figs. 6-8's scenarios, save) is
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, cast
 
 import gymnasium as gym
 import numpy as np
@@ -110,7 +110,7 @@ def behaviour_cloning(demonstrations: Demonstrations, observation_space: gym.Spa
         raise ValueError(f"epochs and batch_size must be >= 1 and learning_rate > 0, got {epochs}, {batch_size}, {learning_rate}")
     th.manual_seed(seed)
     rng = np.random.default_rng(seed)
-    policy = PaperCnnPolicy(observation_space, action_space, ConstantSchedule(learning_rate), **(policy_kwargs or {})).to(device)
+    policy = PaperCnnPolicy(observation_space, cast(gym.spaces.Box, action_space), ConstantSchedule(learning_rate), **(policy_kwargs or {})).to(device)
     optimizer = th.optim.Adam(policy.actor.parameters(), lr=learning_rate)
     targets = th.as_tensor(policy.scale_action(demonstrations.actions), device=device)  # [-1, 1]
     n = len(demonstrations)

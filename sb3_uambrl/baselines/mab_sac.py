@@ -36,7 +36,7 @@ The same on SAC, with this package's machinery (ensemble, fits, normalisers, rol
 from __future__ import annotations
 
 import time
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import torch as th
@@ -94,8 +94,9 @@ class MABSAC(UAMBRLSAC):
         self.n_heads = n_heads
         self.mask_probability = float(mask_probability)
         self.imagined_gradient_steps = imagined_gradient_steps
-        super().__init__(*args, rollout_horizon=rollout_horizon, n_rollouts=n_rollouts, rollout_freq=rollout_freq,
-                         policy_kwargs=policy_kwargs, **kwargs)
+        # one dict: mypy would let *args fill these parameters too (kwargs holds none of them)
+        super().__init__(*args, **{**kwargs, "rollout_horizon": rollout_horizon, "n_rollouts": n_rollouts, "rollout_freq": rollout_freq,
+                                   "policy_kwargs": policy_kwargs})
         #: running sums of the current episode's head variance and its steps, per env (sized at the first step)
         self.head_variance_sum = np.zeros(0)
         self.head_variance_steps = np.zeros(0, dtype=np.int64)
@@ -178,7 +179,7 @@ class MABSAC(UAMBRLSAC):
         log_prob = log_prob.reshape(-1, 1)
         if self.ent_coef_optimizer is not None and self.log_ent_coef is not None:
             ent_coef = th.exp(self.log_ent_coef.detach())
-            ent_coef_loss = -(self.log_ent_coef * (log_prob + self.target_entropy).detach()).mean()
+            ent_coef_loss = -(self.log_ent_coef * (log_prob + cast(float, self.target_entropy)).detach()).mean()  # a float after SAC's setup
             losses["ent_coef_loss"].append(ent_coef_loss.item())
             self.ent_coef_optimizer.zero_grad()
             ent_coef_loss.backward()

@@ -31,7 +31,7 @@ How it is built, and the choices SAC and this package forced:
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import torch as th
@@ -69,7 +69,7 @@ class _ValueExpansionSampler:
         agent = self.agent
         real = agent.replay_buffer_real.sample(batch_size)  # raw observations: the model's units
         gamma, horizon = agent.gamma, agent.mve_horizon
-        alpha = th.exp(agent.log_ent_coef.detach()) if agent.ent_coef_optimizer is not None else agent.ent_coef_tensor
+        alpha = th.exp(cast(th.Tensor, agent.log_ent_coef).detach()) if agent.ent_coef_optimizer is not None else agent.ent_coef_tensor
         novelty = agent.virtual_novelty()  # eq. (26) of imagined states from the live wrapper (UAMBRLSAC)
         states, actions, rewards, log_probs = [real.observations], [real.actions], [real.rewards.flatten()], []
         alive = real.dones.flatten() == 0  # a real terminal transition has nothing to expand

@@ -19,10 +19,15 @@ The longitudinal speed is the env's own PI controller (eq. 30); the expert only 
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING, cast
+
 import gymnasium as gym
 import numpy as np
 
 from sb3_uambrl.envs.pedestrian import Pedestrian
+
+if TYPE_CHECKING:
+    from sb3_uambrl.envs.driving_env import UrbanDrivingEnv
 
 
 class PIExpert:
@@ -74,14 +79,14 @@ class PIExpert:
 
     def candidates(self, env: gym.Env) -> np.ndarray:
         """Candidate lateral targets from ``edge_offset`` outside the outer lane centres inwards, lane centres included."""
-        g = env.unwrapped.geometry
+        g = cast("UrbanDrivingEnv", env.unwrapped).geometry
         low, high = g.lane_y(0) - self.edge_offset, g.lane_y(g.lanes_count - 1) + self.edge_offset
         grid = np.arange(low, high + 1e-9, self.candidate_step)
         return np.unique(np.round(np.concatenate([grid, [g.lane_y(k) for k in range(g.lanes_count)]]), 6))
 
     def free_distance(self, env: gym.Env, y: float) -> float:
         """How far ahead [m] the ego can drive at lateral position ``y`` before it would meet an object."""
-        u = env.unwrapped
+        u = cast("UrbanDrivingEnv", env.unwrapped)
         ego = u.vehicle
         speed = max(float(ego.speed), 1.0)
         nearest = np.inf
@@ -107,7 +112,7 @@ class PIExpert:
 
     def choose_target(self, env: gym.Env) -> float:
         """The lateral target (see the module docstring)."""
-        u = env.unwrapped
+        u = cast("UrbanDrivingEnv", env.unwrapped)
         g, y_ego = u.geometry, float(u.vehicle.position[1])
         candidates = self.candidates(env)
         free = np.array([min(self.free_distance(env, y), self.lookahead) for y in candidates])
@@ -122,7 +127,7 @@ class PIExpert:
 
     def __call__(self, env: gym.Env) -> np.ndarray:
         """The normalised steering action of eq. (29) for the env's current state."""
-        u = env.unwrapped
+        u = cast("UrbanDrivingEnv", env.unwrapped)
         ego, dt = u.vehicle, 1.0 / u.config["policy_frequency"]
         target = self.choose_target(env)
         if target != self.target:

@@ -24,7 +24,7 @@ from __future__ import annotations
 import copy
 import os
 import sys
-from typing import Any
+from typing import Any, cast
 
 import gymnasium as gym
 import numpy as np
@@ -178,7 +178,7 @@ class UrbanDrivingEnv(AbstractEnv):
         new = dict(self.config)
         new.update(copy.deepcopy(config))
         self._validate(new)
-        self.config = new
+        self.config: dict[str, Any] = new  # highway-env's config (untyped there)
 
     @staticmethod
     def _validate(c: dict) -> None:
@@ -196,7 +196,7 @@ class UrbanDrivingEnv(AbstractEnv):
         n = int(self.config["image_size"])
         image = spaces.Box(0, 255, (1, n, n), np.uint8)
         if self.config["image_only"]:
-            self.observation_space = image
+            self.observation_space: spaces.Space = image
         else:
             physical = spaces.Box(-np.inf, np.inf, (3,), np.float32)
             self.observation_space = spaces.Dict({"image": image, "physical": physical})
@@ -302,7 +302,7 @@ class UrbanDrivingEnv(AbstractEnv):
         truncated = self._is_truncated()
         if self.render_mode == "human":
             self.render()
-        return obs, float(self._terms.reward), terminated, truncated, self._info(obs)
+        return obs, float(cast(ObjectiveTerms, self._terms).reward), terminated, truncated, self._info(obs)  # set by _evaluate
 
     def _evaluate(self, yaw_acceleration: float) -> None:
         """Crash/off-road/success flags and the cost terms of eqs. (19)-(23)."""
@@ -383,7 +383,7 @@ class UrbanDrivingEnv(AbstractEnv):
         return {"image": image, "physical": self.physical_state()}
 
     def _info(self, obs: Any = None, action: Any = None) -> dict:
-        t = self._terms
+        t = cast(ObjectiveTerms, self._terms)  # set by _evaluate
         ego = self.vehicle
         x = float(ego.position[0])
         return {
@@ -405,7 +405,7 @@ class UrbanDrivingEnv(AbstractEnv):
         }
 
     def _reward(self, action: Any = None) -> float:
-        return float(self._terms.reward)
+        return float(cast(ObjectiveTerms, self._terms).reward)  # set by _evaluate
 
     def _is_terminated(self) -> bool:
         """Collision with a vehicle, a pedestrian or the road boundary, or reaching x_tar."""

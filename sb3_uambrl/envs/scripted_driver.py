@@ -10,10 +10,15 @@ may target positions between lane centres (it reaches the target more often on a
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING, cast
+
 import gymnasium as gym
 import numpy as np
 
 from sb3_uambrl.envs.pedestrian import Pedestrian
+
+if TYPE_CHECKING:
+    from sb3_uambrl.envs.driving_env import UrbanDrivingEnv
 
 
 class ScriptedDriver:
@@ -49,7 +54,7 @@ class ScriptedDriver:
 
     def gap(self, env: gym.Env, lane: int) -> float:
         """Distance from the ego to the nearest object ahead in ``lane`` (inf if none in range)."""
-        u = env.unwrapped
+        u = cast("UrbanDrivingEnv", env.unwrapped)
         g = u.geometry
         ego = u.vehicle
         yc = g.lane_y(lane)
@@ -65,7 +70,7 @@ class ScriptedDriver:
 
     def __call__(self, env: gym.Env) -> np.ndarray:
         """The normalised steering action of eq. (29) for the env's current state."""
-        u = env.unwrapped
+        u = cast("UrbanDrivingEnv", env.unwrapped)
         g = u.geometry
         ego = u.vehicle
         y = ego.position[1]

@@ -24,6 +24,8 @@ class TrafficCar(IDMVehicle):
     It brakes for whatever is ahead in its lane (the ego, pedestrians, stationary cars).
     """
 
+    speed: float  # highway-env's (untyped) vehicle state
+
     def __init__(self, road: Road, position, speed: float, target_speed: float) -> None:
         super().__init__(  # target lane: highway-env's default, the lane the car starts in
             road,

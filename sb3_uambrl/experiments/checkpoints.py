@@ -124,7 +124,7 @@ def object_state(obj: Any, drop: Iterable[str] = ()) -> dict[str, Any]:
     return {key: value for key, value in vars(obj).items() if key not in dropped}
 
 
-def restore_object(cls: type, state: dict[str, Any], **attributes: Any) -> Any:
+def restore_object(cls: type[object], state: dict[str, Any], **attributes: Any) -> Any:
     """An instance of ``cls`` with ``state`` (:func:`object_state`) and ``attributes`` as its ``__dict__``,
     built without calling ``__init__``."""
     obj = cls.__new__(cls)

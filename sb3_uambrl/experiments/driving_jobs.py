@@ -66,7 +66,7 @@ import subprocess
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import gymnasium as gym
 import numpy as np
@@ -141,7 +141,7 @@ def make_training_env(env_id: str, wrappers: list, env_config: dict | None, shap
     """
     if seed is not None:
         set_random_seed(seed)
-    env = gym.make(env_id, config=env_config or {}) if is_driving(env_id) else gym.make(env_id)
+    env = gym.make(env_id, config=env_config or {}) if is_driving(env_id) else gym.make(env_id, **(env_config or {}))
     for entry in wrappers or []:
         name, kwargs = next(iter(entry.items())) if isinstance(entry, dict) else (entry, {})
         kwargs = {**(kwargs or {}), **(shaping or {})}
@@ -158,12 +158,14 @@ def algorithm_kwargs(algo: str, env_id: str, seed: int, overrides: dict | None, 
     ``overrides`` replace the entry's keys, except the grouped dicts (``model_fit_kwargs``, ``uncertainty_kwargs``,
     ``virtual_data_kwargs``), whose keys replace the entry's one by one. 0.1's argument names (a result file's
     recorded settings) are moved to their 0.2 homes (:func:`~sb3_uambrl.uambrl.arguments.migrate_arguments`), a
-    ``model_seed`` into the entry's ``model_kwargs``, so every recorded job runs again as it ran."""
+    ``model_seed`` into the entry's ``model_kwargs``, so every recorded job runs again as it ran. An ``env_wrapper``
+    override replaces the entry's wrappers (rl-zoo3's key: a list of dotted names, or of ``{name: kwargs}``)."""
     params = {**yaml_hyperparams(algo, env_id, conf), **(ALGORITHM_DEFAULTS.get(algo, {}) if is_driving(env_id) else {})}
-    wrappers = params.pop("env_wrapper", [])
     for key in ("n_timesteps", "normalize", "frame_stack", "callback", "env_kwargs", "vec_env_wrapper"):
         params.pop(key, None)
     overrides = dict(overrides or {})
+    wrappers = overrides.pop("env_wrapper") if "env_wrapper" in overrides else params.pop("env_wrapper", [])
+    params.pop("env_wrapper", None)
     model_seed = overrides.pop("model_seed", None)
     for key, value in migrate_arguments(overrides).items():
         grouped = key in GROUP_DEFAULTS and isinstance(params.get(key), dict) and isinstance(value, dict)
@@ -207,11 +209,11 @@ def drive(model: BaseAlgorithm | None, env: gym.Env, seed: int, noise_std: float
           trace: bool = False, policy: Callable | None = None) -> dict[str, Any]:
     """One episode of the deterministic policy (plus Gaussian action noise) on an unshaped scenario."""
     obs, info = env.reset(seed=seed)
-    x0, x_tar = info["x_ego"], env.unwrapped.config["x_tar"]
+    x0, x_tar = info["x_ego"], cast(Any, env.unwrapped).config["x_tar"]
     rng = np.random.default_rng(seed)
     objective, steps, physical, yaw_rate = 0.0, 0, [], []
     while True:
-        action = policy(env) if policy is not None else model.predict(obs, deterministic=True)[0]
+        action = policy(env) if policy is not None else cast(BaseAlgorithm, model).predict(obs, deterministic=True)[0]  # one of them is given
         if noise_std:
             action = np.clip(action + rng.normal(0.0, noise_std, np.shape(action)), -1.0, 1.0)
         obs, reward, terminated, truncated, info = env.step(np.asarray(action, dtype=np.float32))
@@ -223,7 +225,7 @@ def drive(model: BaseAlgorithm | None, env: gym.Env, seed: int, noise_std: float
         if terminated or truncated:
             break
     out = {
-        "steps": steps, "duration_s": steps / env.unwrapped.config["policy_frequency"],
+        "steps": steps, "duration_s": steps / cast(Any, env.unwrapped).config["policy_frequency"],
         "success": bool(info["success"]), "crashed": bool(info["crashed"]),
         "progress": float((info["x_ego"] - x0) / (x_tar - x0)), "objective": objective,
     }
@@ -264,9 +266,9 @@ class JobRecorder(BaseCallback):
         self.eval_freq = eval_freq
         self.eval_episodes = eval_episodes
         self.eval_env = gym.make(env_id, config=env_config or {})
-        self.car_xs = [float(x) for x, _ in self.eval_env.unwrapped.config["stationary_cars"]]
-        self.x_tar = float(self.eval_env.unwrapped.config["x_tar"])
-        self.x0 = float(self.eval_env.unwrapped.config["ego_x"])
+        self.car_xs = [float(x) for x, _ in cast(Any, self.eval_env.unwrapped).config["stationary_cars"]]  # a driving env's config
+        self.x_tar = float(cast(Any, self.eval_env.unwrapped).config["x_tar"])
+        self.x0 = float(cast(Any, self.eval_env.unwrapped).config["ego_x"])
         self.episodes: list[dict] = []
         self.evals: list[dict] = []
         self.spawn: list[dict] = []
@@ -373,7 +375,7 @@ def holdout_diagnostics(model: UAMBRLSAC, max_rows: int = 256) -> dict[str, floa
     if model.error_model is not None:  # uncertainty="error_model": the uncalibrated σ² the rollouts read
         out["predicted_error"] = calibrate(model.ensemble, held_out, model.model_noise_std**2, error_model=model.error_model).disagreement
     if model.last_multistep is not None:  # k-step error and kept fraction of rollouts, k = 1..K
-        out.update(k_step_error=model.last_multistep.error, k_step_kept=model.last_multistep.kept)
+        cast("dict[str, Any]", out).update(k_step_error=model.last_multistep.error, k_step_kept=model.last_multistep.kept)  # lists
     return out
 
 
@@ -404,7 +406,7 @@ def rollout_strips(model: UAMBRLSAC, env_id: str = "uambrl/Urban-v0", steps: int
         obs, _ = env.reset(seed=seed)
         real, predicted = [_newest_frame(obs)], [_newest_frame(obs)]
         state = start = model.policy.obs_to_tensor(obs)[0]
-        action = th.full((1, *model.action_space.shape), steering, device=model.device)
+        action = th.full((1, *cast("tuple[int, ...]", model.action_space.shape)), steering, device=model.device)
         for step in range(1, steps + 1):
             obs, *_ = env.step(np.full(model.action_space.shape, steering, dtype=np.float32))
             real.append(_newest_frame(obs))
@@ -466,7 +468,8 @@ def run_job(
     :param out_dir: folder of the result files
     :param tag: variant name (part of the file name), e.g. ``"raw-sigma"``
     :param overrides: constructor arguments over the YAML entry (same keys as the YAML)
-    :param env_config: scenario config overrides (reward weights, ...)
+    :param env_config: scenario config overrides (reward weights, ...); on a vector task, ``gym.make``'s keyword
+        arguments (``{"render_mode": "rgb_array"}`` for a task seen through its renders)
     :param shaping: arguments of the YAML's reward wrapper over its own
     :param eval_freq: env steps between deterministic evaluations (0: none)
     :param eval_episodes: episodes per evaluation
@@ -503,8 +506,8 @@ def run_job(
         env = make_training_env(env_id, wrappers, env_config, shaping, seed)
         env.reset(seed=seed)
         model = ALGORITHMS[algo](env=env, device=device, verbose=0, **kwargs)
-        recorder = (JobRecorder(env_id, eval_freq, eval_episodes, env_config) if is_driving(env_id)
-                    else VectorTaskRecorder(env_id, eval_freq, eval_episodes))
+        recorder = (JobRecorder(env_id, eval_freq, eval_episodes, env_config) if is_driving(env_id)  # the unshaped scenario
+                    else VectorTaskRecorder(env_id, eval_freq, eval_episodes, make_training_env(env_id, wrappers, env_config, None)))
         refits: list[dict] = []
         injections: list[dict] = []
         resumes: list[dict] = []
@@ -594,7 +597,7 @@ def run_job(
         "format": FORMAT_VERSION,
         "job": job,
         "hyperparams": hyperparams,
-        "train_freq": repr(model.train_freq), "gradient_steps": model.gradient_steps,
+        "train_freq": repr(cast(SAC, model).train_freq), "gradient_steps": cast(SAC, model).gradient_steps,  # ALGORITHMS: SACs
         # library defaults the YAML does not name, as the model ran them
         "uambrl": {key: getattr(model, key) for key in UAMBRL_SETTINGS} if isinstance(model, UAMBRLSAC) else {},
         "episodes": recorder.episodes,
@@ -1056,7 +1059,7 @@ def _run_reported(algo: str, env_id: str, seed: int, steps: int, out: str, tag: 
         print(f"{name}: result exists, skipped", flush=True)
         return
     print(f"{name}: running", flush=True)
-    path = run_job(algo, env_id, seed, steps, out, tag, *args, report=True, **kwargs)
+    path = run_job(algo, env_id, seed, steps, out, tag, *args, **{**kwargs, "report": True})  # one dict: mypy lets *args fill report
     print(f"{name}: wrote {path}", flush=True)
 
 

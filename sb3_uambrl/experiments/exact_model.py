@@ -66,7 +66,7 @@ from __future__ import annotations
 import copy
 import time
 from collections.abc import Sequence
-from typing import Any
+from typing import Any, cast
 
 import gymnasium as gym
 import numpy as np
@@ -203,7 +203,7 @@ class ExactModelUAMBRLSAC(UAMBRLSAC):
         return [*super()._excluded_save_params(), "snapshots"]
 
     def _live_env(self) -> gym.Env:
-        env = self.env.envs[0]  # DummyVecEnv of one env
+        env = cast(Any, self.env).envs[0]  # DummyVecEnv of one env
         return env.env if isinstance(env, Monitor) else env
 
     def take_snapshot(self) -> None:
@@ -235,7 +235,7 @@ class ExactModelUAMBRLSAC(UAMBRLSAC):
         """The exact next observation with its learned keys replaced by ``learned``'s ``row``."""
         for key in ("image", "physical"):
             if key in self.learned_parts:
-                next_obs = {**next_obs, key: learned.next_observations[key][row].cpu().numpy().astype(next_obs[key].dtype)}
+                next_obs = {**next_obs, key: cast(dict, learned.next_observations)[key][row].cpu().numpy().astype(next_obs[key].dtype)}
         return next_obs
 
     def _learned_end(self, obs: dict, action: np.ndarray, next_obs: dict, learned: SampledStep, row: int) -> bool:
@@ -251,13 +251,13 @@ class ExactModelUAMBRLSAC(UAMBRLSAC):
         done = self._learned_end(obs, action, next_obs, learned, row) if "crash" in self.learned_parts else bool(terminated)
         if "reward" in self.learned_parts:
             ends_learned = done and learned.terminal_rewards is not None
-            reward = float((learned.terminal_rewards if ends_learned else learned.rewards)[row])
+            reward = float(cast(th.Tensor, learned.terminal_rewards if ends_learned else learned.rewards)[row])
         return reward, done
 
     def _moved_frame(self, start: dict, current: dict, next_obs: dict, steps: int) -> dict:
         """``next_obs`` with its image the start frame seen from its pose (the env's ego-motion rule)."""
         rule = self.ego_motion_frames
-        start, current, following = (self.policy.obs_to_tensor(obs)[0] for obs in (start, current, next_obs))
+        start, current, following = (cast(dict, self.policy.obs_to_tensor(obs)[0]) for obs in (start, current, next_obs))
         moved = rule(None, start, current, following, steps)[rule.image_key][0]
         return {**next_obs, rule.image_key: moved.cpu().numpy().astype(next_obs[rule.image_key].dtype)}
 
@@ -311,7 +311,7 @@ class ExactModelUAMBRLSAC(UAMBRLSAC):
                     still.append(i)
             active = still
         if not rows["rewards"]:  # every prediction was non-finite
-            return {"obs": None, "actions": np.zeros((0, *self.action_space.shape), dtype=np.float32), "next_obs": None,
+            return {"obs": None, "actions": np.zeros((0, *cast("tuple[int, ...]", self.action_space.shape)), dtype=np.float32), "next_obs": None,
                     "rewards": np.zeros(0, dtype=np.float32), "dones": np.zeros(0, dtype=np.float32), "lengths": lengths}
         return {
             "obs": stack_observations(rows["obs"]), "actions": np.stack(rows["actions"]), "next_obs": stack_observations(rows["next_obs"]),

@@ -13,7 +13,7 @@ import argparse
 import json
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import gymnasium as gym
 import numpy as np
@@ -48,11 +48,11 @@ def main(argv: list[str] | None = None) -> None:
     print(f"behaviour cloning: training MSE {losses[-1]:.5f} (first epoch {losses[0]:.5f}); action MSE on the demonstrations {error:.5f}")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    policy.save(out / "bc_policy.zip")
+    policy.save(out / "bc_policy.zip")  # type: ignore[arg-type]  # SB3 annotates str; th.save takes a Path
     result: dict[str, Any] = {"args": vars(args), "expert_success": demonstrations.successes, "lengths": demonstrations.lengths,
                               "losses": losses, "action_mse": error}
     if args.eval_episodes:
-        result["final"] = final_evaluation(policy, args.eval_episodes)
+        result["final"] = final_evaluation(cast(Any, policy), args.eval_episodes)  # annotated BaseAlgorithm; it calls predict() only
         for key, runs in result["final"].items():
             if isinstance(runs, list):
                 print(f"  {key:32s} success {np.mean([r['success'] for r in runs]):.0%}  duration {np.mean([r['duration_s'] for r in runs]):5.1f} s")

@@ -82,7 +82,7 @@ FIG8 = ("UA-MBRL", "SAC", "IL")
 FIG10 = ("SAC", "UA-MBRL", "fixed k = 1", "fixed k = 2", "fixed k = 5", "fixed k = 10")
 
 #: the paper's numbers that ``results.md`` puts beside ours
-PAPER = {
+PAPER: dict[str, Any] = {
     "ratio": runner.PAPER_EPISODES_RATIO,  # Sec. VI-B: 42.8% better learning efficiency than SAC
     "lateral_velocity": {"UA-MBRL": 0.2501, "SAC": 0.2494},  # Fig. 8
     "yaw_rate": {"UA-MBRL": 0.0548, "SAC": 0.0542},
@@ -122,7 +122,7 @@ class Profile:
     eval_freq: int = 2000
     eval_episodes: int = 3
     final_episodes: int = 5
-    il: dict[str, int] = field(default_factory=lambda: {"epochs": 30, "noise_std": 0.1})
+    il: dict[str, Any] = field(default_factory=lambda: {"epochs": 30, "noise_std": 0.1})
     covers: str = ""
 
 
@@ -573,7 +573,8 @@ def ratio_with_interval(results: dict[str, list[dict]], label: str, window: int 
     if not sac or not runs:
         return math.nan, math.nan, math.nan, len(runs)
     level = runner.final_level(sac, "progress")
-    low, high = runner.bootstrap_ratio_interval(*(runner.episodes_to_reach(rs, "progress", level, window) for rs in (sac, runs)))
+    low, high = runner.bootstrap_ratio_interval(runner.episodes_to_reach(sac, "progress", level, window),
+                                                runner.episodes_to_reach(runs, "progress", level, window))
     return efficiency_ratio(results, label), low, high, len(runs)
 
 
@@ -639,10 +640,10 @@ def claims_table(results: dict[str, list[dict]]) -> list[str]:
     for name, unit in (("lateral_velocity", "m/s"), ("yaw_rate", "rad/s")):
         ours, sac = straight_means(results, "UA-MBRL", name), straight_means(results, "SAC", name)
         if min(len(ours), len(sac)) >= CLAIM_SEEDS:
-            low, high = seed_interval(ours[:, None])
-            verdict = (f"consistent: the interval holds the paper's value (SAC {sac.mean():.2f})" if low[0] <= PAPER[name]["UA-MBRL"] <= high[0]
+            ours_low, ours_high = seed_interval(ours[:, None])
+            verdict = (f"consistent: the interval holds the paper's value (SAC {sac.mean():.2f})" if ours_low[0] <= PAPER[name]["UA-MBRL"] <= ours_high[0]
                        else f"not reproduced: {ours.mean() / PAPER[name]['UA-MBRL']:.1f}x the paper's (SAC {sac.mean():.2f})")
-            shown = _fmt_interval(float(ours.mean()), float(low[0]), float(high[0])) + f" ({len(ours)})"
+            shown = _fmt_interval(float(ours.mean()), float(ours_low[0]), float(ours_high[0])) + f" ({len(ours)})"
         else:
             shown, verdict = f"n/a ({len(ours)})", f"not measured yet: {len(ours)} of {CLAIM_SEEDS} seeds"
         lines.append(f"| Fig. 8: UA-MBRL drives the straight road smoothly: mean abs {name.replace('_', ' ')} [{unit}] "
@@ -748,8 +749,8 @@ def readme_table(profile: Profile, results: dict[str, list[dict]]) -> str:
     for label in ("SAC", "UA-MBRL"):
         values = seed_durations(results, label, ENV_ID, "clean")
         if len(values) >= 2:
-            low, high = seed_interval(values[:, None])
-            shown = _fmt_interval(float(values.mean()), float(low[0]), float(high[0]))
+            values_low, values_high = seed_interval(values[:, None])
+            shown = _fmt_interval(float(values.mean()), float(values_low[0]), float(values_high[0]))
         else:
             shown = f"{values.mean():.2f}" if len(values) else "n/a"
         lines.append(f"| mean episode duration of {label}'s final policy on (a) [s] (Fig. 6; longer: more of the road driven) "

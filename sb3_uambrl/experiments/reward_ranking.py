@@ -14,13 +14,16 @@ Policies: ``scripted`` (:class:`~sb3_uambrl.envs.scripted_driver.ScriptedDriver`
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any, cast
 
 import gymnasium as gym
 import numpy as np
 
 from sb3_uambrl.envs.scripted_driver import ScriptedDriver
 from sb3_uambrl.wrappers.shaped_reward import make_shaped_env
+
+if TYPE_CHECKING:
+    from sb3_uambrl.envs.driving_env import UrbanDrivingEnv
 
 POLICIES = ("scripted", "scripted_noise", "zero", "left", "right")
 CONSTANT_STEER = 0.2
@@ -72,10 +75,13 @@ def run_episode(
     kwargs = {"ngu_weight": 0.0, "gamma": gamma, **(shaping_kwargs or {})}
     env = make_shaped_env(gym.make(env_id, config=config or {}), **kwargs)
     _, info = env.reset(seed=seed)
-    x0 = env.unwrapped.vehicle.position[0]
-    x_tar = env.unwrapped.config["x_tar"]
+    x0 = cast("UrbanDrivingEnv", env.unwrapped).vehicle.position[0]
+    x_tar = cast("UrbanDrivingEnv", env.unwrapped).config["x_tar"]
     rng = np.random.default_rng(seed)
     driver = ScriptedDriver()
+    obj_r: Any  # lists of the steps, then arrays
+    sh_r: Any
+    pot: list[float]
     obj_r, sh_r, xs, pot = [], [], [], []
     gain = potential_gain = -np.inf
     while True:

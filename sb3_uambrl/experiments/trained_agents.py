@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
+from typing import Any, cast
 
 import torch as th
 import yaml
@@ -66,7 +67,8 @@ def video_to_gif(video: str | Path, gif: str | Path, every: int = 4, width: int 
     import imageio.v2 as imageio
     from PIL import Image
 
-    with imageio.get_reader(video) as reader:  # imageio-ffmpeg, which moviepy (record-video's writer) brings
+    # cast: imageio's stub gives the reader no get_meta_data() and no iteration
+    with cast(Any, imageio.get_reader(video)) as reader:  # imageio-ffmpeg, which moviepy (record-video's writer) brings
         fps = float(reader.get_meta_data().get("fps", 20.0))
         frames = [Image.fromarray(frame) for index, frame in enumerate(reader) if index % every == 0]
     if not frames:

@@ -64,13 +64,13 @@ class VectorTaskRecorder(BaseCallback):
     #: process CPU seconds of the evaluations (a class default: a recorder restored from an older checkpoint has none)
     eval_cpu_s = 0.0
 
-    def __init__(self, env_id: str, eval_freq: int, eval_episodes: int, job: str = "") -> None:
+    def __init__(self, env_id: str, eval_freq: int, eval_episodes: int, eval_env: gym.Env | None = None, job: str = "") -> None:
         super().__init__()
         self.env_id = env_id
         self.job = job  # a job name: print one progress line per evaluation ("": silent)
         self.eval_freq = eval_freq
         self.eval_episodes = eval_episodes
-        self.eval_env = gym.make(env_id)
+        self.eval_env = gym.make(env_id) if eval_env is None else eval_env  # the training env's observation wrappers
         self.episodes: list[dict] = []
         self.evals: list[dict] = []
         self.spawn: list[dict] = []  # k* at spawn is a driving measure (Fig. 9): none here

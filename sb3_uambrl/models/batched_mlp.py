@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from typing import cast
 
 import torch as th
 from torch import nn
@@ -90,7 +91,7 @@ class BatchedMLP(nn.Module):
     def member(self, index: int) -> nn.Sequential:
         """A standalone ``nn.Sequential`` copy of one member (for inspection and tests)."""
         modules: list[nn.Module] = []
-        for layer in self.layers:
+        for layer in cast("Sequence[BatchedLinear]", self.layers):
             linear = nn.Linear(layer.in_features, layer.out_features)
             with th.no_grad():
                 linear.weight.copy_(layer.weight[index].T)

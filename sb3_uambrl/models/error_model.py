@@ -99,7 +99,7 @@ class ErrorModel(nn.Module):
     def __init__(self, observation_space: spaces.Space, action_dim: int, hidden_sizes: tuple[int, ...] = (64, 64),
                  pooled_size: int = 16, horizon: int = 1) -> None:
         super().__init__()
-        parts = dict(observation_space.spaces) if isinstance(observation_space, spaces.Dict) else {None: observation_space}
+        parts: dict[Any, Any] = dict(observation_space.spaces) if isinstance(observation_space, spaces.Dict) else {None: observation_space}
         # non-image keys as the ensembles read them (discrete ones one-hot); a key it cannot read raises there
         self.codecs = {key: ObservationCodec(observation_space, None if key is None else [key]) for key, space in parts.items()
                        if not _is_image(space)}

@@ -71,7 +71,8 @@ is most of a refit's cost (docs/research/ensemble_throughput.md) and nothing rea
 from __future__ import annotations
 
 import copy
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from typing import Any, cast
 
 import numpy as np
 import torch as th
@@ -106,7 +107,7 @@ def grouped_convolutions(layers: nn.Sequential, prefix: str, x: th.Tensor, param
             x = F.relu(x)
         elif not isinstance(layer, nn.Flatten):
             weight, bias = params[f"{prefix}.{index}.weight"], params[f"{prefix}.{index}.bias"]
-            convolve = F.conv_transpose2d if isinstance(layer, nn.ConvTranspose2d) else F.conv2d
+            convolve: Callable[..., th.Tensor] = F.conv_transpose2d if isinstance(layer, nn.ConvTranspose2d) else F.conv2d
             x = convolve(x.contiguous(memory_format=th.channels_last), weight.flatten(0, 1), bias.flatten(),
                          stride=layer.stride, padding=layer.padding, groups=groups)
             groups = weight.shape[0]
@@ -289,6 +290,10 @@ class ImageEnsembleModel(nn.Module):
     :param member_kwargs: further :class:`ImageMember` arguments (layer sizes)
     """
 
+    terminals_seen: th.Tensor  # buffers (register_buffer)
+    image_scale: th.Tensor
+    image_loss_scale: th.Tensor
+
     def __init__(
         self,
         observation_space: spaces.Space,
@@ -315,7 +320,7 @@ class ImageEnsembleModel(nn.Module):
         self.variance_rows = variance_rows if learn_variance else None
         self.residual_image = bool(residual_image)
         self.is_dict = isinstance(observation_space, spaces.Dict)
-        subspaces = dict(observation_space.spaces) if self.is_dict else {None: observation_space}
+        subspaces: dict[Any, Any] = dict(cast(spaces.Dict, observation_space).spaces) if self.is_dict else {None: observation_space}
         self.image_keys = [key for key, space in subspaces.items() if is_image_space(space, check_channels=False)]
         self.vector_keys = [key for key in subspaces if key not in self.image_keys]
         if not self.image_keys:
@@ -326,7 +331,7 @@ class ImageEnsembleModel(nn.Module):
             )
         # the other keys as one flat physical vector, discrete ones one-hot (SB3's CombinedExtractor reads them so)
         self.codec = ObservationCodec(observation_space, self.vector_keys) if self.vector_keys else None
-        self.image_shapes = [tuple(int(d) for d in subspaces[key].shape) for key in self.image_keys]
+        self.image_shapes = [cast(ImageShape, tuple(int(d) for d in subspaces[key].shape)) for key in self.image_keys]  # (C, H, W)
         if isinstance(frame_stack, bool) or not isinstance(frame_stack, (int, np.integer)) or frame_stack < 1:
             raise ValueError(f"frame_stack must be an integer >= 1, got {frame_stack!r}")
         for key, (channels, _, _) in zip(self.image_keys, self.image_shapes):
@@ -379,6 +384,7 @@ class ImageEnsembleModel(nn.Module):
         lead = images[0].shape[: images[0].dim() - 3]
         if not self.vector_keys:
             return images, th.zeros(*lead, 1, device=images[0].device)
+        assert self.codec is not None  # set wherever there are vector keys
         return images, self.codec.encode(obs)
 
     def _newest_frames(self, image: th.Tensor, index: int) -> th.Tensor:
@@ -397,7 +403,7 @@ class ImageEnsembleModel(nn.Module):
         for index, image in enumerate(images):
             if not shared:  # (N, B, C, H, W) -> (B, N*C, H, W)
                 image = image.transpose(0, 1).flatten(1, 2)
-            maps = self._convolve(template.encoders[index], f"encoders.{index}", image.contiguous(memory_format=th.channels_last),
+            maps = self._convolve(cast(nn.Sequential, template.encoders[index]), f"encoders.{index}", image.contiguous(memory_format=th.channels_last),
                                  params, first_groups=1 if shared else size)
             latents.append(maps.reshape(batch, size, -1).transpose(0, 1))  # (N, B, latent), each member's Flatten order
         code = self._dense(template.physical_embedding, "physical_embedding", physical, params) * self._dense(
@@ -409,7 +415,7 @@ class ImageEnsembleModel(nn.Module):
             seed = self._dense(template.decoder_inputs[index], f"decoder_inputs.{index}", posterior, params)
             seed = seed.view(size, batch, template.decoder_seed_channels * seed_h * seed_w).transpose(0, 1)
             seed = seed.reshape(batch, -1, seed_h, seed_w).contiguous(memory_format=th.channels_last)
-            maps = template.crop(index, self._convolve(template.decoders[index], f"decoders.{index}", seed, params, first_groups=size))
+            maps = template.crop(index, self._convolve(cast(nn.Sequential, template.decoders[index]), f"decoders.{index}", seed, params, first_groups=size))
             image_logits.append(maps.reshape(batch, size, *self.predicted_shapes[index]).transpose(0, 1))
         reward = self._dense(template.reward_head, "reward_head", posterior, params).squeeze(-1)
         if template.termination_head is not None:
@@ -443,7 +449,7 @@ class ImageEnsembleModel(nn.Module):
                 if isinstance(layer, nn.ReLU):
                     h = F.relu(h)
                 elif not isinstance(layer, nn.Flatten):
-                    convolve = F.conv_transpose2d if isinstance(layer, nn.ConvTranspose2d) else F.conv2d
+                    convolve: Callable[..., th.Tensor] = F.conv_transpose2d if isinstance(layer, nn.ConvTranspose2d) else F.conv2d
                     h = convolve(h, params[f"{prefix}.{index}.weight"][member], params[f"{prefix}.{index}.bias"][member],
                                  stride=layer.stride, padding=layer.padding)
             outputs.append(h)
@@ -636,6 +642,7 @@ class ImageEnsembleModel(nn.Module):
                 if self.frame_stack > 1 and values.shape[1] % self.frame_stack == 0:  # VecFrameStack stacks (Box) vectors too
                     values = th.cat([current[:, newest:], values[:, values.shape[1] - newest :]], dim=1)
                 blocks.append(values)
+            assert self.codec is not None  # set wherever there are vector keys
             next_obs.update(self.codec.decode(th.cat(blocks, dim=1)))  # a discrete key: its best-scoring category
         return {key: next_obs[key] for key in obs}, reward
 
@@ -707,7 +714,7 @@ class ImageEnsembleModel(nn.Module):
             squared = self._squared_residuals(self._normalized(image_logits, physical_change, reward), None, obs, next_obs,
                                               rewards, None)
             residual = self._group_means(squared).permute(1, 2, 0)  # (N, B, G)
-        nll = variance_nll(self._group_log_variances(log_variance), residual)
+        nll = variance_nll(cast(th.Tensor, self._group_log_variances(log_variance)), residual)  # a model with the variance head
         weight = th.ones_like(nll)
         weight[..., -1] = continuing
         return (nll * weight).sum(dim=(1, 2)) / weight.sum(dim=(1, 2))

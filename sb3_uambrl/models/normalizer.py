@@ -17,6 +17,9 @@ class Normalizer(nn.Module):
     :param min_std: floor on the std, so constant features do not divide by zero
     """
 
+    mean: th.Tensor  # buffers (register_buffer)
+    std: th.Tensor
+
     def __init__(self, size: int, min_std: float = 1e-6) -> None:
         super().__init__()
         self.min_std = min_std

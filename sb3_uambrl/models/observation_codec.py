@@ -10,7 +10,7 @@ diverged prediction is dropped by the rollout like any NaN and never enters D_M 
 
 from __future__ import annotations
 
-from typing import Any, NamedTuple
+from typing import Any, NamedTuple, cast
 
 import numpy as np
 import torch as th
@@ -32,7 +32,7 @@ class Part(NamedTuple):
 
 def stored_shape(space: spaces.Space) -> tuple[int, ...]:
     """The shape SB3's buffers give a value of ``space`` (``get_obs_shape``: a Discrete is ``(1,)``)."""
-    return (1,) if isinstance(space, spaces.Discrete) else tuple(int(d) for d in space.shape)
+    return (1,) if isinstance(space, spaces.Discrete) else tuple(int(d) for d in cast("tuple[int, ...]", space.shape))
 
 
 def encoded_width(space: spaces.Space) -> int:
@@ -40,7 +40,7 @@ def encoded_width(space: spaces.Space) -> int:
         return int(space.n)
     if isinstance(space, spaces.MultiDiscrete):
         return int(np.sum(space.nvec))
-    return int(np.prod(space.shape))
+    return int(np.prod(cast("tuple[int, ...]", space.shape)))
 
 
 class ObservationCodec:
@@ -52,7 +52,8 @@ class ObservationCodec:
 
     def __init__(self, space: spaces.Space, keys: list[str] | None = None) -> None:
         self.is_dict = isinstance(space, spaces.Dict)
-        subspaces = {key: space[key] for key in (keys if keys is not None else list(space.spaces))} if self.is_dict else {None: space}
+        dict_space = cast(spaces.Dict, space)  # read only where is_dict
+        subspaces = {key: dict_space[key] for key in (keys if keys is not None else list(dict_space.spaces))} if self.is_dict else {None: space}
         for key, subspace in subspaces.items():
             if not isinstance(subspace, VECTOR_SPACES):
                 where = f"Dict key {key!r}" if key is not None else "the observation space"

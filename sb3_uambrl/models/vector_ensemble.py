@@ -14,7 +14,7 @@ with each other, so eq. (16)'s disagreement cannot see it; their residuals can.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import NamedTuple
+from typing import NamedTuple, cast
 
 import numpy as np
 import torch as th
@@ -75,6 +75,8 @@ class VectorEnsembleModel(nn.Module):
         on unseen inputs rather than the fit's in-sample error; :func:`~sb3_uambrl.models.fit_ensemble`
         draws them (a training loop of your own must call :meth:`variance_loss` on them)
     """
+
+    terminals_seen: th.Tensor  # a buffer (register_buffer)
 
     def __init__(
         self,
@@ -200,7 +202,7 @@ class VectorEnsembleModel(nn.Module):
         if self.variance_network is not None:
             parts["eq4_loss"] = total  # what early stopping reads (evaluate_loss)
             if self.variance_rows == "in_bag":
-                parts["variance_nll"] = variance_nll(self._log_variances(inputs), squared_error).mean(dim=(1, 2))
+                parts["variance_nll"] = variance_nll(cast(th.Tensor, self._log_variances(inputs)), squared_error).mean(dim=(1, 2))
                 total = total + parts["variance_nll"]
         return total, parts
 
@@ -212,4 +214,4 @@ class VectorEnsembleModel(nn.Module):
         with th.no_grad():
             outputs = self.network(inputs)[..., : self.target_dim]
         target = self.target_normalizer.normalize(self._targets(obs, next_obs, rewards))
-        return variance_nll(self._log_variances(inputs), (outputs - target) ** 2).mean(dim=(1, 2))
+        return variance_nll(cast(th.Tensor, self._log_variances(inputs)), (outputs - target) ** 2).mean(dim=(1, 2))  # a variance network

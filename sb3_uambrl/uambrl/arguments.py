@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import importlib
 import math
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 from gymnasium import spaces
@@ -164,7 +164,7 @@ def check_top_level(ensemble_size: int, real_ratio: float, k_base: float, omega:
     require(is_finite_number(real_ratio) and 0.0 <= real_ratio <= 1.0, f"real_ratio must be in [0, 1], got {real_ratio!r}")
     for name, value in (("k_base", k_base), ("omega", omega)):
         require(is_finite_number(value) and value >= 0, f"{name} must be a finite number >= 0 (eq. 18), got {value!r}")
-    require(rollout_horizon == "adaptive" or (is_int(rollout_horizon) and rollout_horizon >= 1),
+    require(rollout_horizon == "adaptive" or (is_int(rollout_horizon) and cast(int, rollout_horizon) >= 1),
             f"rollout_horizon must be 'adaptive' or an int >= 1 (use SAC for no rollouts), got {rollout_horizon!r}")
     for name, value in (("model_train_freq", model_train_freq), ("rollout_freq", rollout_freq), ("n_rollouts", n_rollouts),
                         ("model_buffer_size", model_buffer_size)):

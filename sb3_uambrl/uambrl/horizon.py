@@ -124,12 +124,14 @@ class Truncation:
         return self.horizon == "adaptive" and self.error_model is not None and self.error_model.horizon > 1
 
     def _calibrated_steps(self, step_sigma2: th.Tensor) -> th.Tensor:
+        assert self.error_model is not None  # its callers read the k-step error model's steps
         scales = self.step_scales or (self.scale,) * self.error_model.horizon
         return th.as_tensor(scales, device=step_sigma2.device) * step_sigma2
 
     def step_sigma2(self, model, prediction, noise_std: float, observations: Any, actions: th.Tensor) -> th.Tensor:
         """``(B, K)``: the k-step error model's predicted error of open-loop steps 1..K, each times its factor."""
         disagreement = model.uncertainty(prediction, noise_std**2)
+        assert self.error_model is not None  # a rule with a k-step error model (reads_step_errors)
         return self._calibrated_steps(self.error_model.step_sigma2(observations, actions, disagreement))
 
     def start_horizons(self, sigma2: th.Tensor, step_sigma2: th.Tensor | None = None) -> np.ndarray:
@@ -147,6 +149,7 @@ class Truncation:
         if not self.reads_step_errors:
             sigma2 = self.sigma2(model, prediction, noise_std, observations, actions)
             return sigma2, self.start_horizons(sigma2)
+        assert self.error_model is not None  # reads_step_errors
         steps = self.error_model.step_sigma2(observations, actions, model.uncertainty(prediction, noise_std**2))
         sigma2 = self.scale * steps[:, 0]  # what sigma2() gives: the first output
         return sigma2, self.start_horizons(sigma2, self._calibrated_steps(steps))

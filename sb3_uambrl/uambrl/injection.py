@@ -11,7 +11,7 @@ from __future__ import annotations
 import math
 import time
 import warnings
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch as th
@@ -21,12 +21,48 @@ from sb3_uambrl.uambrl.arguments import require
 from sb3_uambrl.uambrl.model_buffer import to_numpy
 from sb3_uambrl.uambrl.rollouts import FrameRule, HeldFrames, generate_rollouts
 
+if TYPE_CHECKING:
+    from stable_baselines3 import SAC
+    from stable_baselines3.common.buffers import ReplayBuffer
+
+    from sb3_uambrl.uambrl.horizon import Truncation
+    from sb3_uambrl.uambrl.model_buffer import DictModelReplayBuffer, ModelReplayBuffer
+    from sb3_uambrl.uambrl.rollouts import TerminationFn
+    from sb3_uambrl.uambrl.virtual_novelty import VirtualNovelty
+
+    _Base = SAC  # for mypy: the agent the mixin is part of
+else:
+    _Base = object  # at runtime a plain mixin
+
 #: consecutive injections without a virtual transition before UAMBRLSAC warns (once)
 EMPTY_INJECTIONS_WARNING = 10
 
 
-class RolloutInjection:
+class RolloutInjection(_Base):
     """The injections of a UAMBRLSAC agent (a mixin: the attributes it reads are UAMBRLSAC's)."""
+
+    if TYPE_CHECKING:  # UAMBRLSAC's attributes and methods that the injections read
+        replay_buffer: ReplayBuffer  # D_E, set up in _setup_model
+        model_buffer: ModelReplayBuffer | DictModelReplayBuffer
+        ensemble: Any
+        termination_fn: TerminationFn | None
+        uncertainty: str
+        virtual_image: str
+        ego_motion_frames: Any  # the env's rule (an EgoMotionFrames), or None
+        rollout_start_window: int | None
+        n_rollouts: int
+        rollout_freq: int
+        model_noise_std: float
+        counts: dict[str, int]
+        time_spent: dict[str, float]
+        last_rollouts: dict[str, Any]
+        _truncation: Truncation
+        _observation_bounds: tuple[Any, Any] | None
+        _steps_since_rollouts: int
+        _empty_injections: int
+        _warned_no_virtual_data: bool
+
+        def virtual_novelty(self) -> VirtualNovelty | None: ...
 
     def _read_ego_motion_frames(self) -> None:
         """The env's ego-motion frame rule (a loaded agent without an env keeps its saved one)."""

@@ -2,12 +2,17 @@
 
 from __future__ import annotations
 
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.buffers import DictReplayBuffer, ReplayBuffer
+
+if TYPE_CHECKING:
+    _BufferBase = ReplayBuffer  # for mypy: the SB3 buffer the mixin is part of
+else:
+    _BufferBase = object  # at runtime a plain mixin
 
 
 def to_numpy(array: Any) -> Any:
@@ -36,10 +41,14 @@ def _last_rows(array: Any, n: int) -> Any:
     return array[-n:]
 
 
-class _BatchExtend:
+class _BatchExtend(_BufferBase):
     """``extend()`` for SB3 buffers with one env column: a whole batch of rollout transitions in one
     slice write (SB3's own ``extend`` loops over ``add``), refusing non-finite data so nothing a model
     got wrong is ever sampled. Images are stored in the buffer's own dtype (uint8), like real ones."""
+
+    if TYPE_CHECKING:
+
+        def _write_observations(self, slots: np.ndarray, obs: Any, next_obs: Any) -> None: ...
 
     def extend(self, obs, next_obs, action, reward, done) -> None:
         """Append ``len(reward)`` transitions (leading batch dimension), overwriting the oldest once full.

@@ -12,13 +12,13 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
-from typing import Any
+from typing import TYPE_CHECKING, Any, Literal, cast
 
 import numpy as np
 import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.preprocessing import get_action_dim
-from stable_baselines3.common.type_aliases import TrainFrequencyUnit
+from stable_baselines3.common.type_aliases import TrainFreq, TrainFrequencyUnit
 from stable_baselines3.common.vec_env import VecFrameStack, unwrap_vec_wrapper
 
 from sb3_uambrl.models.ensemble_training import TransitionData, draw_bootstrap_counts, fit_ensemble, select_rows
@@ -32,9 +32,68 @@ from sb3_uambrl.uambrl.multistep_error import multistep_error, out_of_bag_run_ta
 from sb3_uambrl.uambrl.rollouts import finite_rows
 from sb3_uambrl.uambrl.virtual_novelty import rewards_without_novelty
 
+if TYPE_CHECKING:
+    from stable_baselines3 import SAC
+    from stable_baselines3.common.buffers import ReplayBuffer
 
-class EnsembleFitting:
+    from sb3_uambrl.uambrl.horizon import Truncation
+    from sb3_uambrl.uambrl.multistep_error import MultistepError
+    from sb3_uambrl.uambrl.rollouts import FrameRule, TerminationFn
+    from sb3_uambrl.uambrl.virtual_novelty import VirtualNovelty
+
+    _Base = SAC  # for mypy: the agent the mixin is part of
+else:
+    _Base = object  # at runtime a plain mixin
+
+
+class EnsembleFitting(_Base):
     """The refits of a UAMBRLSAC agent (a mixin: the attributes it reads are UAMBRLSAC's)."""
+
+    if TYPE_CHECKING:  # UAMBRLSAC's attributes and methods that the refits read
+        replay_buffer: ReplayBuffer  # D_E, set up in _setup_model
+        ensemble: Any
+        model_optimizer: th.optim.Optimizer
+        error_model: ErrorModel | None
+        error_model_optimizer: th.optim.Optimizer | None
+        error_model_kwargs: dict[str, Any]
+        model_class: type[th.nn.Module] | None
+        model_kwargs: dict[str, Any]
+        ensemble_size: int
+        termination_fn: TerminationFn | None
+        uncertainty: str
+        virtual_image: str
+        frame_stack: int | None
+        model_train_freq: int
+        model_learning_rate: float
+        model_batch_size: int
+        model_epochs: int
+        model_patience: int
+        model_holdout_ratio: float
+        model_max_gradient_steps: int | Literal["auto"] | None
+        model_warmup_gradient_steps: int | None
+        model_diagnostics_freq: int
+        model_noise_std: float
+        uncertainty_calibration: float
+        step_uncertainty_calibration: list[float] | None
+        last_multistep: MultistepError | None
+        last_refit_diagnosed: bool
+        nonfinite_rows: int
+        model_fits: int
+        time_spent: dict[str, float]
+        _model_seed: int
+        _model_fitted: bool
+        _steps_since_model_fit: int
+        _truncation: Truncation
+        _observation_bounds: tuple[Any, Any] | None
+
+        def virtual_novelty(self) -> VirtualNovelty | None: ...
+
+        def _generator_devices(self) -> list[th.device]: ...
+
+        @property
+        def virtual_frames(self) -> FrameRule | None: ...
+
+        def _read_ego_motion_frames(self) -> None: ...
 
     #: log the k-step error of the rollouts truncation keeps at each refit (agents without rollouts: False)
     measures_rollout_error = True
@@ -145,6 +204,7 @@ class EnsembleFitting:
         if len(rows) == 0:  # no continuing training row yet: every training row (or every row, as the fit does)
             rows = np.flatnonzero(training) if training.any() else np.arange(len(slots))
         rows = rng.permutation(rows)[: settings["max_rows"]]
+        assert self.error_model is not None and self.error_model_optimizer is not None  # fit_model calls it with one
         if self.error_model.horizon > 1:  # k-step targets along the runs of D_E that start at these rows
             features, log_errors = out_of_bag_run_targets(self.ensemble, self.error_model, self.replay_buffer, slots[rows],
                                                           self._bootstrap_counts[slots][rows], self.model_noise_std**2,
@@ -192,10 +252,11 @@ class EnsembleFitting:
             return self.model_warmup_gradient_steps
         if self.model_max_gradient_steps != "auto":
             return self.model_max_gradient_steps
-        if self.gradient_steps < 0 or self.train_freq.unit != TrainFrequencyUnit.STEP:
+        train_freq = cast(TrainFreq, self.train_freq)  # converted by SB3's _setup_model
+        if self.gradient_steps < 0 or train_freq.unit != TrainFrequencyUnit.STEP:
             updates_per_transition = 1.0  # SB3's gradient_steps=-1, or per-episode training: about one per step
         else:
-            updates_per_transition = self.gradient_steps / (self.train_freq.frequency * self.n_envs)
+            updates_per_transition = self.gradient_steps / (train_freq.frequency * self.n_envs)
         return max(1, math.ceil(self.model_train_freq * updates_per_transition))
 
     # ------------------------------------------------------------------ construction (in _setup_model)
@@ -222,7 +283,7 @@ class EnsembleFitting:
 
     def _make_ensemble(self) -> th.nn.Module:
         model_class = self.model_class
-        kwargs = {"learn_termination": self.termination_fn is None}
+        kwargs: dict[str, Any] = {"learn_termination": self.termination_fn is None}
         if model_class is None:  # images or Dicts holding one -> Fig. 2 members; vectors and discrete values -> MLP members
             model_class = ImageEnsembleModel if has_image(self.observation_space) else VectorEnsembleModel
         if isinstance(model_class, type) and issubclass(model_class, ImageEnsembleModel):
@@ -243,14 +304,14 @@ class EnsembleFitting:
         """(low, high) tensors that virtual states are clipped to, per Box key of a Dict; images are kept in range by
         the model, discrete values are categories of their space by decoding (:mod:`~sb3_uambrl.models.observation_codec`)."""
         if isinstance(space, spaces.Dict):
-            bounds = {key: self._bounds(subspace) for key, subspace in space.spaces.items()}
+            bounds: dict[str, Any] = {key: self._bounds(subspace) for key, subspace in space.spaces.items()}  # None: no Box
             bounds = {key: bound for key, bound in bounds.items() if bound is not None}
             if not bounds:
                 return None
             return {key: bound[0] for key, bound in bounds.items()}, {key: bound[1] for key, bound in bounds.items()}
         if not isinstance(space, spaces.Box):
             return None
-        return tuple(th.as_tensor(bound, dtype=th.float32, device=self.device) for bound in (space.low, space.high))
+        return cast("tuple[Any, Any]", tuple(th.as_tensor(bound, dtype=th.float32, device=self.device) for bound in (space.low, space.high)))
 
     def _make_error_model(self) -> None:
         """The error model and its optimiser with ``uncertainty="error_model"``, else ``None``; its weights

@@ -12,7 +12,7 @@ follows it.
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import NamedTuple, cast
 
 import numpy as np
 import torch as th
@@ -86,7 +86,7 @@ def sample_subtrajectories(buffer: ReplayBuffer, length: int, n: int, rng: np.ra
 def gather(array, rows: np.ndarray, envs: np.ndarray, device) -> th.Tensor | dict[str, th.Tensor]:
     """``array[rows, envs]`` of a buffer field (a dict of them for Dict observations) as tensors."""
     if isinstance(array, dict):
-        return {key: gather(value, rows, envs, device) for key, value in array.items()}
+        return {key: cast(th.Tensor, gather(value, rows, envs, device)) for key, value in array.items()}  # arrays, one level
     return th.as_tensor(array[rows, envs], device=device)
 
 
@@ -127,9 +127,9 @@ def real_runs(buffer: ReplayBuffer, slots: np.ndarray, length: int, device: th.d
     if kept is not None:  # optimize_memory_usage: a run stops before a row that lost its next observation
         valid &= np.cumprod(kept[rows, columns], axis=1, dtype=bool)
     terminals = buffer.dones[rows, columns] * (1.0 - buffer.timeouts[rows, columns])
-    return RealRuns(gather(buffer.observations, starts, envs, device), gather(buffer.actions, rows, columns, device).float(),
+    return RealRuns(gather(buffer.observations, starts, envs, device), cast(th.Tensor, gather(buffer.actions, rows, columns, device)).float(),
                     gather(real_rows.next_observations(buffer), rows, columns, device),
-                    gather(buffer.rewards if rewards is None else rewards, rows, columns, device).float(),
+                    cast(th.Tensor, gather(buffer.rewards if rewards is None else rewards, rows, columns, device)).float(),
                     th.as_tensor(terminals, device=device).float(), th.as_tensor(valid, device=device))
 
 

@@ -13,7 +13,7 @@ Other Dicts take SB3's ``"MultiInputPolicy"``.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Any
+from typing import Any, cast
 
 import torch as th
 from gymnasium import spaces
@@ -53,21 +53,23 @@ class PaperCnnExtractor(BaseFeaturesExtractor):
     ) -> None:
         super().__init__(observation_space, features_dim)
         is_dict = isinstance(observation_space, spaces.Dict)
-        if is_dict and image_key not in observation_space.spaces:
+        dict_space = cast(spaces.Dict, observation_space)  # its keys are read only where is_dict
+        if is_dict and image_key not in dict_space.spaces:
             raise ValueError(
                 f"the paper's CnnPolicy reads the {image_key!r} key of a Dict observation, and this Dict has keys "
-                f"{list(observation_space.spaces)}: use \"MultiInputPolicy\" (SB3's CombinedExtractor) for other Dicts, "
+                f"{list(dict_space.spaces)}: use \"MultiInputPolicy\" (SB3's CombinedExtractor) for other Dicts, "
                 f"or pass policy_kwargs=dict(features_extractor_kwargs=dict(image_key=...))"
             )
-        image_space = observation_space[image_key] if is_dict else observation_space
+        image_space = dict_space[image_key] if is_dict else observation_space
         if not is_image_space(image_space, check_channels=False, normalized_image=normalized_image):  # as SB3's NatureCNN
             raise ValueError(
                 f"the paper's CnnPolicy needs an image (a uint8 Box (C, H, W) in [0, 255]), got {image_space}: "
                 "use \"MlpPolicy\" for vectors and \"MultiInputPolicy\" for Dicts"
             )
         self.image_key = image_key if is_dict else None
-        self.extra_keys = [key for key in observation_space.spaces if key != image_key] if (is_dict and use_physical) else []
+        self.extra_keys = [key for key in dict_space.spaces if key != image_key] if (is_dict and use_physical) else []
         layers: list[nn.Module] = []
+        assert image_space.shape is not None  # an image Box (is_image_space)
         in_channels = image_space.shape[0]
         for out_channels in channels:
             layers += [nn.Conv2d(in_channels, out_channels, kernel_size, stride), nn.ReLU()]
@@ -75,14 +77,15 @@ class PaperCnnExtractor(BaseFeaturesExtractor):
         self.cnn = nn.Sequential(*layers, nn.Flatten())
         with th.no_grad():
             n_flat = self.cnn(th.zeros(1, *image_space.shape)).shape[1]
-        n_extra = sum(int(th.tensor(observation_space[key].shape).prod()) for key in self.extra_keys)
+        n_extra = sum(int(th.tensor(dict_space[key].shape).prod()) for key in self.extra_keys)
         self.linear = nn.Sequential(nn.Linear(n_flat + n_extra, features_dim), nn.ReLU())
 
     def forward(self, observations: PyTorchObs) -> th.Tensor:
-        image = observations[self.image_key] if self.image_key is not None else observations
+        by_key = cast("dict[str, th.Tensor]", observations)  # a Dict observation wherever image_key or extra_keys is set
+        image = by_key[self.image_key] if self.image_key is not None else observations
         features = self.cnn(image)
         if self.extra_keys:
-            features = th.cat([features, *(observations[key].flatten(1) for key in self.extra_keys)], dim=1)
+            features = th.cat([features, *(by_key[key].flatten(1) for key in self.extra_keys)], dim=1)
         return self.linear(features)
 
 
@@ -230,6 +233,8 @@ class PaperCnnPolicy(SACPolicy):
         data.update(action_embedding_dim=self.action_embedding_dim, share_features_extractor=self.share_features_extractor)
         return data
 
-    def make_critic(self, features_extractor: BaseFeaturesExtractor | None = None) -> ActionEmbeddingCritic:
+    def make_critic(  # type: ignore[override]  # SB3 annotates ContinuousCritic; ours is a drop-in, not a subclass
+        self, features_extractor: BaseFeaturesExtractor | None = None
+    ) -> ActionEmbeddingCritic:
         critic_kwargs = self._update_features_extractor(self.critic_kwargs, features_extractor)
         return ActionEmbeddingCritic(**critic_kwargs, action_embedding_dim=self.action_embedding_dim).to(self.device)

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from functools import partial
-from typing import TYPE_CHECKING, Any, NamedTuple
+from typing import TYPE_CHECKING, Any, NamedTuple, cast
 
 import numpy as np
 import torch as th
@@ -78,13 +78,13 @@ def finite_rows(*fields: Observation) -> th.Tensor:
 def clip_observations(observations: Observation, bounds: tuple[Observation, Observation] | None) -> Observation:
     if bounds is None:
         return observations
-    low, high = bounds
+    low, high = cast("tuple[Any, Any]", bounds)  # dicts of the Box keys for a Dict observation
     if isinstance(observations, dict):  # the Box keys (discrete ones have no bounds to clip to)
         return {key: th.maximum(th.minimum(value, high[key]), low[key]) if key in low else value for key, value in observations.items()}
     return th.maximum(th.minimum(observations, high), low)
 
 
-def _concatenate(parts: list[Observation]) -> Observation:
+def _concatenate(parts: list[Any]) -> Observation:  # all tensors, or all dicts of them
     if isinstance(parts[0], dict):
         return {key: th.cat([part[key] for part in parts]) for key in parts[0]}
     return th.cat(parts)
@@ -166,9 +166,10 @@ def sample_transition(
     """
     start = observations if start is None else start
     if getattr(termination_fn, "reads_rollout_start", False):
+        assert termination_fn is not None  # getattr(None, ...) gave False
         termination_fn = partial(termination_fn, start=start, steps=steps)
     rule = None if frames is None else (lambda decoded: frames(model, start, observations, decoded, steps))
-    rule_first = rule is not None and frames.termination_reads_them  # else the termination reads the decoder's frame
+    rule_first = rule is not None and cast(Any, frames).termination_reads_them  # else the termination reads the decoder's frame
     step = sample_step(model, prediction, observations, actions, noise_std, observation_bounds, termination_fn, rule if rule_first else None)
     rewards, finite = step.rewards, step.finite
     next_observations = rule(step.next_observations) if rule is not None and not rule_first else step.next_observations
@@ -250,5 +251,6 @@ def generate_rollouts(
 
     if not stored:  # no step at all (a fixed horizon of 0)
         raise ValueError("rollouts need at least one step (max_steps >= 1)")
-    columns = [_concatenate(list(column)) for column in zip(*stored)]
+    columns = cast("tuple[Observation, th.Tensor, Observation, th.Tensor, th.Tensor]",  # the five fields of each stored step
+                   tuple(_concatenate(list(column)) for column in zip(*stored)))
     return Rollouts(*columns, start_horizons, start_sigma2, lengths, n_uncertain, n_nonfinite, n_terminal)

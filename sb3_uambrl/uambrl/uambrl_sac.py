@@ -6,8 +6,8 @@ import contextlib
 import io
 import pathlib
 import time
-from collections.abc import Iterator
-from typing import Any, ClassVar, TypeVar
+from collections.abc import Callable, Iterator
+from typing import TYPE_CHECKING, Any, ClassVar, TypeVar, cast
 
 import numpy as np
 import torch as th
@@ -171,11 +171,16 @@ class UAMBRLSAC(EnsembleFitting, RolloutInjection, SAC):
         **SAC.policy_aliases,
         "CnnPolicy": PaperCnnPolicy,  # Tables II-III; takes an image Box or a Dict with an "image" key
     }  # "MlpPolicy" and "MultiInputPolicy" are SAC's (CombinedExtractor for any Dict)
-    ensemble: th.nn.Module
+    ensemble: Any  # a model_class instance: an nn.Module with the ensemble interface (sb3_uambrl.models)
     model_optimizer: th.optim.Optimizer
     error_model: ErrorModel | None  # uncertainty="error_model" only
     error_model_optimizer: th.optim.Optimizer | None
-    model_buffer: ModelReplayBuffer
+    model_buffer: ModelReplayBuffer | DictModelReplayBuffer
+    if TYPE_CHECKING:  # set from the grouped dicts by _resolve_grouped_arguments (RENAMED)
+        k_max: int
+        uncertainty_threshold: float | None
+        mixing: str
+        novelty_reward: str
 
     def __init__(
         self,
@@ -233,7 +238,7 @@ class UAMBRLSAC(EnsembleFitting, RolloutInjection, SAC):
                         model_buffer_size, virtual_image, rollout_start_window, model_kwargs.get("seed"))
         policy_name = policy  # SB3's Dict check reads the string, resolved here before SAC sees it
         if isinstance(policy, str):  # resolve here: SB3 refuses the string "CnnPolicy" for Dict observations
-            policy = self._get_policy_from_name(policy)
+            policy = cast("type[SACPolicy]", self._get_policy_from_name(policy))  # SAC's aliases and PaperCnnPolicy
         if n_steps != 1:
             raise ValueError(f"UAMBRLSAC supports n_steps=1 only (virtual transitions are one-step), got {n_steps}")
         super().__init__(
@@ -343,7 +348,8 @@ class UAMBRLSAC(EnsembleFitting, RolloutInjection, SAC):
         self.virtual_novelty()  # a SubprocVecEnv with an NGU wrapper is refused here
         super()._setup_model()
         self._setup_ensemble()  # the ensemble, its optimiser, the error model, bootstraps and holdout
-        buffer_class = DictModelReplayBuffer if isinstance(self.observation_space, spaces.Dict) else ModelReplayBuffer
+        buffer_class = cast("Callable[..., ModelReplayBuffer | DictModelReplayBuffer]",  # each gets the space it suits
+                            DictModelReplayBuffer if isinstance(self.observation_space, spaces.Dict) else ModelReplayBuffer)
         self.model_buffer = buffer_class(
             self.model_buffer_size, self.observation_space, self.action_space, device=self.device, handle_timeout_termination=False
         )
@@ -410,8 +416,8 @@ class UAMBRLSAC(EnsembleFitting, RolloutInjection, SAC):
         for group, values in legacy_grouped_arguments(require_ensemble_in_zip(path)).items():
             kwargs.setdefault(group, values)  # a 0.1 zip: its flat settings, as 0.2's dicts
         model = super().load(path, env, device, custom_objects, print_system_info, force_reset, **kwargs)
-        for group in model.model_optimizer.param_groups:  # the saved optimiser's state holds the saved rate
-            group["lr"] = model.model_learning_rate
+        for param_group in model.model_optimizer.param_groups:  # the saved optimiser's state holds the saved rate
+            param_group["lr"] = model.model_learning_rate
         return model
 
     def save_model_buffer(self, path: str) -> None:

@@ -19,7 +19,7 @@ the env nothing changes.
 from __future__ import annotations
 
 import warnings
-from typing import Any
+from typing import Any, cast
 
 import gymnasium as gym
 import numpy as np
@@ -98,7 +98,7 @@ def record_novelty(buffer: ReplayBuffer, infos: list[dict[str, Any]]) -> None:
                 f"D_E holds {buffer.size()} transitions without a record of their novelty term (a buffer saved by an "
                 "older version): the model fits their reward with the stored novelty included", stacklevel=3,
             )
-        buffer.novelty_rewards = terms = np.zeros_like(buffer.rewards)
+        cast(Any, buffer).novelty_rewards = terms = np.zeros_like(buffer.rewards)  # an attribute of our own on SB3's buffer
     terms[buffer.pos] = [float(info.get(NOVELTY_INFO_KEY, 0.0)) for info in infos]
 
 

@@ -347,8 +347,8 @@ class NGUReward(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self.predictor_net.load_state_dict(state["predictor_net"])
         self.optimizer.load_state_dict(copy.deepcopy(state["optimizer"]))  # Adam must not share tensors with `state`
         rms = state["novelty_rms"]
-        self.novelty_rms.mean = np.float64(rms["mean"])
-        self.novelty_rms.var = np.float64(rms["var"])
+        self.novelty_rms.mean = np.float64(rms["mean"])  # type: ignore[assignment]  # SB3 says ndarray; its own updates of shape () store np.float64
+        self.novelty_rms.var = np.float64(rms["var"])  # type: ignore[assignment]  # as mean
         self.novelty_rms.count = float(rms["count"])
         self._memory.zero_()
         self._memory[: memory.shape[0]] = memory
