@@ -185,6 +185,19 @@ def test_frame_stacked_dict_shifts_its_vector_keys_too():
     np.testing.assert_array_equal(buffer.next_observations["vec"][:n, 0, :4], buffer.observations["vec"][:n, 0, 2:])
 
 
+def test_a_dict_model_buffer_saves_and_loads(tmp_path):
+    env = make_vec_env(lambda: DotEnv({"img": (1, 40, 40)}, {"vec": 2}), n_envs=1, seed=0)
+    model = UAMBRLSAC("MultiInputPolicy", env, **TINY)
+    model.learn(40)
+    assert model.model_buffer.size() > 0
+    model.save_model_buffer(tmp_path / "dm.pkl")
+    fresh = UAMBRLSAC("MultiInputPolicy", env, **TINY)
+    fresh.load_model_buffer(tmp_path / "dm.pkl")
+    assert fresh.model_buffer.size() == model.model_buffer.size()
+    for key in ("img", "vec"):
+        np.testing.assert_array_equal(fresh.model_buffer.next_observations[key], model.model_buffer.next_observations[key])
+
+
 def test_a_model_factory_is_still_a_model_class():
     def factory(observation_space, action_space, **kwargs):
         return ImageEnsembleModel(observation_space, action_space, **kwargs)

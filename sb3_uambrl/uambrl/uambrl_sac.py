@@ -427,8 +427,9 @@ class UAMBRLSAC(EnsembleFitting, RolloutInjection, SAC):
     def load_model_buffer(self, path: str) -> None:
         """Load D_M saved by :meth:`save_model_buffer`."""
         buffer = load_from_pkl(path, self.verbose)
-        if not isinstance(buffer, ModelReplayBuffer):
-            raise ValueError(f"{path} does not hold a ModelReplayBuffer")
+        expected = DictModelReplayBuffer if isinstance(self.observation_space, spaces.Dict) else ModelReplayBuffer
+        if not isinstance(buffer, expected):  # a Dict observation's D_M is the Dict buffer
+            raise ValueError(f"{path} does not hold a {expected.__name__} (this agent's D_M), got {type(buffer).__name__}")
         buffer.device = self.device
         self.model_buffer = buffer
 
