@@ -19,9 +19,16 @@ D_E's holdout slots):
 * k* (eq. 18) at those states with the policy's action, raw and calibrated (Fig. 9's shape:
   ≤ 1 before the first refit, near ``k_base`` once the error is small).
 
-    python benchmarks/uncertainty_calibration.py --task pendulum --steps 3000
-    python benchmarks/uncertainty_calibration.py --task urban --steps 4400 --starts 1000 2000 3000 4000
-    python benchmarks/uncertainty_calibration.py --task urban --steps 4400 --starts 1000 2000 3000 4000 \
+A job of the one runner (:func:`~sb3_uambrl.experiments.driving_jobs.run_job`, tag ``calibration[-<tag>]``, no
+evaluations): UAMBRLSAC with the task's YAML entry and :class:`CalibrationProbe` riding along; the result file, in
+``benchmarks/results/uncertainty_calibration/``, keeps the probe's rows under ``"probe"``. Run from the repository
+root with ``-m`` (the job names its probe ``benchmarks.uncertainty_calibration.CalibrationProbe``). The 0.1 script's
+files (its own training loop, ``git show 03f518c:benchmarks/uncertainty_calibration.py``) are in
+``benchmarks/results/archive/uncertainty_calibration/``.
+
+    python -m benchmarks.uncertainty_calibration --task pendulum --steps 3000
+    python -m benchmarks.uncertainty_calibration --task urban --steps 4400 --starts 1000 2000 3000 4000
+    python -m benchmarks.uncertainty_calibration --task urban --steps 4400 --starts 1000 2000 3000 4000 \
         --params '{"model_kwargs": {"residual_image": true}}' --tag residual
 """
 
@@ -38,11 +45,9 @@ import torch as th
 from stable_baselines3.common.callbacks import BaseCallback
 
 import sb3_uambrl  # noqa: F401  (registers the driving ids)
-from sb3_uambrl import UAMBRLSAC
-from sb3_uambrl.experiments.driving_jobs import algorithm_kwargs, make_training_env
+from sb3_uambrl.experiments.driving_jobs import run_job
 from sb3_uambrl.models.ensemble_training import TransitionData, select_rows
 from sb3_uambrl.models.error_model import member_errors, members_prediction
-from sb3_uambrl.uambrl.arguments import migrate_arguments
 from sb3_uambrl.uambrl.calibration import calibrate, sigma2_and_error
 from sb3_uambrl.uambrl.horizon import adaptive_horizon, uncalibrated_sigma2
 from sb3_uambrl.uambrl.multistep_error import RealRuns, open_loop_errors
@@ -73,16 +78,22 @@ def stack(observations: list[Any]) -> Any:
 class CalibrationProbe(BaseCallback):
     """Collects the real transitions after chosen refits and measures the then-current ensemble on them."""
 
-    def __init__(self, starts: list[int], window: int, k: int, snapshots: Path | None = None) -> None:
+    def __init__(self, starts: list[int], window: int, k: int, snapshots: str | None = None) -> None:
         super().__init__()
         self.starts, self.window, self.k = sorted(starts), window, k
-        self.snapshots = snapshots
+        self.snapshots = None if snapshots is None else Path(snapshots)
+        if self.snapshots is not None:
+            self.snapshots.mkdir(parents=True, exist_ok=True)
         self._snapshot: dict | None = None
         self.rows: list[dict] = []
         self._pending: list[tuple] | None = None
         self._chunks: list[dict] = []
         self._episode = 0
         self._split: dict[str, float] = {}
+
+    def result(self) -> dict[str, Any]:
+        """What the job's result file keeps (``"probe"``): one row per measured point."""
+        return {"rows": self.rows}
 
     def _on_training_start(self) -> None:
         model = self.model
@@ -347,56 +358,62 @@ def _first(batched: Any) -> Any:
     return batched[0]
 
 
+#: --task -> (env id, default measuring points)
+TASKS = {"pendulum": ("Pendulum-v1", [150, 300, 600, 1200, 2400]), "urban": ("uambrl/Urban-v0", [1000, 2000, 3000, 4000, 5000])}
+RESULTS = Path("benchmarks/results/uncertainty_calibration")
+
+
+def run(task: str, steps: int, seed: int, starts: list[int] | None = None, window: int = 300, k: int = 5, params: dict | None = None,
+        tag: str = "", snapshots: str | None = None, out: Path = RESULTS) -> Path:
+    """One job of the runner: UAMBRLSAC with the task's YAML entry (``params`` over it), the probe riding along."""
+    env_id, default_starts = TASKS[task]
+    probe_kwargs = {"starts": list(starts or default_starts), "window": window, "k": k, "snapshots": snapshots}
+    return run_job("uambrl_sac", env_id, seed, steps, out, "-".join(["calibration", *([tag] if tag else [])]), params,
+                   eval_freq=0, final_episodes=0, checkpoint_freq=0, report=True,
+                   probe="benchmarks.uncertainty_calibration.CalibrationProbe", probe_kwargs=probe_kwargs)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--task", choices=["pendulum", "urban"], default="pendulum")
+    parser.add_argument("--task", choices=sorted(TASKS), default="pendulum")
     parser.add_argument("--steps", type=int, default=3000)
     parser.add_argument("--starts", type=int, nargs="+", default=None, help="env steps after which to measure")
     parser.add_argument("--window", type=int, default=300, help="real transitions per measurement")
     parser.add_argument("--k", type=int, default=5)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--params", type=json.loads, default=None, help="UAMBRLSAC arguments over the task's (JSON)")
-    parser.add_argument("--tag", default="", help="suffix of the result file")
-    parser.add_argument("--out", default=None)
-    parser.add_argument("--snapshots", type=Path, default=None,
+    parser.add_argument("--tag", default="", help="names a --params variant (part of the job's tag)")
+    parser.add_argument("--out", type=Path, default=RESULTS)
+    parser.add_argument("--snapshots", default=None,
                         help="a folder to save, at each point after a refit, the ensemble, D_E and the next transitions (torch.save)")
     args = parser.parse_args()
-    th.set_num_threads(1)
-    if args.task == "pendulum":
-        # a recorded 0.1 --params (error_model_kwargs, ...) runs as it ran; urban's algorithm_kwargs migrates them itself
-        model = UAMBRLSAC("MlpPolicy", "Pendulum-v1", learning_rate=1e-3, seed=args.seed, **migrate_arguments(args.params or {}))
-        starts = args.starts or [150, 300, 600, 1200, 2400]
-    else:
-        kwargs, wrappers = algorithm_kwargs("uambrl_sac", "uambrl/Urban-v0", args.seed, args.params)
-        model = UAMBRLSAC(env=make_training_env("uambrl/Urban-v0", wrappers, None, None, args.seed), **kwargs)
-        starts = args.starts or [1000, 2000, 3000, 4000, 5000]
-    if args.snapshots is not None:
-        args.snapshots.mkdir(parents=True, exist_ok=True)
-    probe = CalibrationProbe(starts, args.window, args.k, args.snapshots)
-    model.learn(args.steps, callback=probe)
-    out = Path(args.out or f"benchmarks/results/uncertainty_calibration_{args.task}{'-' + args.tag if args.tag else ''}_s{args.seed}.json")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"task": args.task, "steps": args.steps, "seed": args.seed, "params": args.params,
-                               "rows": probe.rows}, indent=1))
-    print(f"\n| {args.task} | step | fits | error | raw σ² | factor | σ²/error raw | σ²/error calibrated | Spearman 1-step | Spearman {args.k}-step | Spearman {args.k}-step, summed σ² | Spearman {args.k}-step, k-step head | k* raw | k* calibrated | k* agent "  # noqa: E501 (a table row)
+    if args.params and not args.tag:
+        parser.error("--params needs a --tag that names the variant")
+    out = run(args.task, args.steps, args.seed, args.starts, args.window, args.k, args.params, args.tag, args.snapshots, args.out)
+    print_tables(json.loads(out.read_text())["probe"]["rows"], args.task, args.k)
+    print(f"wrote {out}")
+
+
+def print_tables(rows: list[dict], task: str, k: int) -> None:
+    """The two tables of a job's probe rows."""
+    print(f"\n| {task} | step | fits | error | raw σ² | factor | σ²/error raw | σ²/error calibrated | Spearman 1-step | Spearman {k}-step | Spearman {k}-step, summed σ² | Spearman {k}-step, k-step head | k* raw | k* calibrated | k* agent "  # noqa: E501 (a table row)
           "| D_E holdout: error | σ²/error calibrated | Spearman 1-step | per member: Spearman σ² | shared error (holdout) |")
     print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
-    for r in probe.rows:
+    for r in rows:
         print(f"| {r['label']} | {r['step']} | {r['fits']} | {r['error']:.3f} | {r['raw_sigma2']:.4f} | {r['factor']:.1f} "
               f"| {r['ratio_raw']:.3f} | {r['ratio_calibrated']:.2f} | {r['spearman_1step']:.2f} | {r['spearman_kstep']:.2f} | {r['spearman_kstep_accumulated']:.2f} "  # noqa: E501 (a table row)
               f"| {r.get('spearman_kstep_head', float('nan')):.2f} | {r['k_star_raw']:.2f} | {r['k_star_calibrated']:.2f} | {r.get('k_star_agent', float('nan')):.2f} | {r.get('holdout_error', float('nan')):.3f} "  # noqa: E501 (a table row)
               f"| {r.get('ratio_calibrated_holdout', float('nan')):.2f} | {r.get('spearman_1step_holdout', float('nan')):.2f} "
               f"| {r['spearman_member_sigma2']:.2f} | {r['spearman_member_shared']:.2f} "
               f"({r.get('spearman_member_shared_holdout', float('nan')):.2f}) |")
-    print(f"\n| {args.task}: {args.k}-step error in the units of σ² | step | mean error | Spearman, σ² at the start | summed σ² | k-step head "
+    print(f"\n| {task}: {k}-step error in the units of σ² | step | mean error | Spearman, σ² at the start | summed σ² | k-step head "
           "| eq. (16) disagreement at the start |")
     print("|---|---|---|---|---|---|---|")
-    for r in probe.rows:
+    for r in rows:
         print(f"| {r['label']} | {r['step']} | {r.get('kstep_error_sigma_units', float('nan')):.4f} "
               f"| {r.get('spearman_kstep_sigma_units', float('nan')):.2f} | {r.get('spearman_kstep_accumulated_sigma_units', float('nan')):.2f} "
               f"| {r.get('spearman_kstep_head_sigma_units', float('nan')):.2f} "
               f"| {r.get('spearman_kstep_disagreement_sigma_units', float('nan')):.2f} |")
-    print(f"wrote {out}")
 
 
 if __name__ == "__main__":

@@ -439,6 +439,8 @@ def run_job(
     save_agent: str | os.PathLike | None = None,
     checkpoint_freq: int = 10_000,
     conf: str | None = None,
+    probe: str | None = None,
+    probe_kwargs: dict | None = None,
 ) -> Path:
     """Train one job and write its result file; return the path. An existing file is kept as is.
 
@@ -482,11 +484,18 @@ def run_job(
         resume may use another
     :param conf: a shipped configuration (``"paper"``: ``hyperparams/paper/``, Table III and Table I as printed) in
         place of the default YAML; recorded in the job (give the job a ``tag`` of its own)
+    :param probe: a measurement that rides along the training (a benchmark's): the dotted name of a
+        :class:`~stable_baselines3.common.callbacks.BaseCallback` class built with ``probe_kwargs`` (JSON values) and
+        run after the recorder, whose ``result()`` dict the result file keeps as ``"probe"``; recorded in the job
+        (give the job a ``tag`` of its own). A probe's job writes no checkpoints: probes may wrap the model's methods.
+    :param probe_kwargs: the probe's keyword arguments
     """
     if algo not in ALGORITHMS:
         raise ValueError(f"algo must be one of {sorted(ALGORITHMS)}, got {algo!r}")
     if isinstance(checkpoint_freq, bool) or not isinstance(checkpoint_freq, (int, np.integer)) or checkpoint_freq < 0:
         raise ValueError(f"checkpoint_freq must be an int >= 0 (0: no checkpoints), got {checkpoint_freq!r}")
+    if probe is not None and checkpoint_freq:
+        raise ValueError(f"a job with a probe ({probe}) writes no checkpoints: pass checkpoint_freq=0")
     path = Path(out_dir) / f"{job_name(algo, env_id, seed, steps, tag)}.json"
     folder = checkpoints.checkpoint_folder(path)
     if path.exists():
@@ -495,7 +504,8 @@ def run_job(
     th.set_num_threads(1)
     started_wall, started_cpu = time.perf_counter(), time.process_time()
     job = {"algo": algo, "env_id": env_id, "seed": seed, "steps": steps, "tag": tag,
-           "overrides": overrides or {}, "env_config": env_config or {}, "shaping": shaping or {}, **({"conf": conf} if conf else {})}
+           "overrides": overrides or {}, "env_config": env_config or {}, "shaping": shaping or {}, **({"conf": conf} if conf else {}),
+           **({"probe": probe, "probe_kwargs": probe_kwargs or {}} if probe else {})}
     # what the result depends on: a checkpoint resumes only a call with the same
     settings = {**job, "eval_freq": eval_freq, "eval_episodes": eval_episodes, "final_episodes": final_episodes, "device": device}
     checkpoint = checkpoints.read_checkpoint(folder, settings)
@@ -581,7 +591,8 @@ def run_job(
         io_cpu += time.process_time() - started
 
     checkpointer = checkpoints.Checkpointer(checkpoint_freq, save_checkpoint, resume)
-    model.learn(steps - model.num_timesteps, callback=[checkpointer, recorder], progress_bar=progress_bar,
+    riding = [] if probe is None else [_resolve(probe)(**(probe_kwargs or {}))]
+    model.learn(steps - model.num_timesteps, callback=[checkpointer, recorder, *riding], progress_bar=progress_bar,
                 reset_num_timesteps=checkpoint is None)
     train_total = train_cpu()
     if save_agent is not None:
@@ -607,14 +618,19 @@ def run_job(
         "cpu_s": {"train_total": train_total, **timer.seconds, "evaluation": recorder.eval_cpu_s,
                   "checkpoints": earlier["checkpoint_cpu_s"] + io_cpu},
         "wall_s": earlier["wall_s"] + time.perf_counter() - started_wall,
-        "machine": {"python": platform.python_version(), "torch": th.__version__, "device": str(model.device),
-                    "threads": th.get_num_threads()},
+        "machine": machine_record(model.device),
         "code": code,
         **({"resumes": resumes} if resumes else {}),
+        **({"probe": riding[0].result()} if riding else {}),
     }
     write_result_file(path, result)
     checkpoints.remove_checkpoint(folder)
     return path
+
+
+def machine_record(device: th.device | str) -> dict[str, Any]:
+    """What a result file says about where it ran: Python, torch, the device and torch's threads."""
+    return {"python": platform.python_version(), "torch": th.__version__, "device": str(device), "threads": th.get_num_threads()}
 
 
 def code_version() -> dict[str, Any]:
