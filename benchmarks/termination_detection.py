@@ -19,7 +19,7 @@ on its frames (crashes from ``info["crashed"]``): on the real next frame, on the
 before the scored step, and, per contact class (off-road, vehicle, pedestrian), how many real next frames
 that class flags at an off-road crash, at a collision and at no crash. ``--steps 0`` runs the random driver only.
 
-    python benchmarks/termination_detection.py --steps 5100 --seed 1
+    python -m benchmarks.termination_detection --steps 5100 --seed 1
 
 ``--offline`` trains nothing: it scores the crash rules against the simulator's crash on transitions of a
 random driver and of trained agents (``--agents``: SB3 zips of ``SAC``/``UAMBRLSAC`` driving stochastically,
@@ -32,8 +32,15 @@ as in training), per contact class (off-road, vehicle, pedestrian):
   ensemble predicts the pose, sampled as rollouts sample it): each rule's terminations, false ones included,
   per virtual step, next to the simulator's.
 
-    python benchmarks/termination_detection.py --offline --random-steps 4000 --agent-steps 4000 \
+    python -m benchmarks.termination_detection --offline --random-steps 4000 --agent-steps 4000 \
         --agents sac.zip uambrl_sac.zip --model uambrl_sac.zip --seed 1
+
+Result files, in ``benchmarks/results/termination_detection/`` (``--tag`` names a variant): the random driver and
+the offline scores are measurement jobs (:mod:`sb3_uambrl.experiments.measurement_jobs`:
+``termination_random_driver_s<seed>.json``, ``termination_offline_s<seed>.json``, under ``"measurements"``); the
+training run is a job of the one runner with :class:`RefitTerminationProbe` riding along (tag ``termination``, under
+``"probe"``; run from the repository root with ``-m``, the job names its probe by module). The 0.1 script's files
+(``git show 03f518c:benchmarks/termination_detection.py``) are in ``benchmarks/results/archive/termination_detection/``.
 """
 
 from __future__ import annotations
@@ -48,13 +55,17 @@ import gymnasium as gym
 import numpy as np
 import torch as th
 from stable_baselines3 import SAC
+from stable_baselines3.common.callbacks import BaseCallback
 
 import sb3_uambrl  # noqa: F401  (registers the driving ids)
 from sb3_uambrl import UAMBRLSAC
 from sb3_uambrl.envs.footprint_crash import FootprintCrash
 from sb3_uambrl.envs.semantic_crash import CONTACT_CLASSES, semantic_crash
-from sb3_uambrl.experiments.driving_jobs import algorithm_kwargs, make_training_env
+from sb3_uambrl.experiments.driving_jobs import run_job
+from sb3_uambrl.experiments.measurement_jobs import run_measurement
 from sb3_uambrl.uambrl.rollouts import sample_transition
+
+RESULTS = Path("benchmarks/results/termination_detection")
 
 
 def rates(flags: np.ndarray, terminal: np.ndarray) -> dict[str, float]:
@@ -256,24 +267,23 @@ def open_loop_scores(record: dict[str, Any], horizon: int, moved_rule: Any, foot
     return out
 
 
-def offline(args: argparse.Namespace) -> dict[str, Any]:
-    """The ``--offline`` measurement (module docstring)."""
+def offline(seed: int, random_steps: int, agent_steps: int, agents: list[str], model: str | None, horizon: int,
+            max_runs: int) -> dict[str, Any]:
+    """The ``--offline`` measurement (module docstring): ``agents`` and ``model`` are paths of SB3 zips."""
     env = gym.make("uambrl/Urban-v0")
     moved_rule, footprint = env.unwrapped.ego_motion_frames(), env.unwrapped.footprint_crash()
-    model = UAMBRLSAC.load(args.model, device="cpu") if args.model else None
-    drivers: dict[str, Any] = {"random": random_steering(args.seed)}
-    for path in args.agents:
+    pose_model = UAMBRLSAC.load(model, device="cpu") if model else None
+    drivers: dict[str, Any] = {"random": random_steering(seed)}
+    for path in agents:
         agent = (UAMBRLSAC if "uambrl" in Path(path).name else SAC).load(path, device="cpu")
         drivers[Path(path).stem] = lambda obs, agent=agent: agent.predict(obs, deterministic=False)[0]
-    rng = np.random.default_rng(args.seed)
-    out: dict[str, Any] = {"seed": args.seed, "horizon": args.horizon, "model": args.model, "drivers": {}}
+    rng = np.random.default_rng(seed)
+    out: dict[str, Any] = {"seed": seed, "horizon": horizon, "model": model, "drivers": {}}
     for name, act in drivers.items():
-        steps = args.random_steps if name == "random" else args.agent_steps
-        record = drive_transitions(env, act, steps, args.seed)
+        steps = random_steps if name == "random" else agent_steps
+        record = drive_transitions(env, act, steps, seed)
         out["drivers"][name] = {"one_step": one_step_scores(record, moved_rule, footprint),
-                                "open_loop": open_loop_scores(record, args.horizon, moved_rule, footprint, model,
-                                                              args.max_runs, rng)}
-    print_offline(out)
+                                "open_loop": open_loop_scores(record, horizon, moved_rule, footprint, pose_model, max_runs, rng)}
     return out
 
 
@@ -339,7 +349,60 @@ def measure(model: UAMBRLSAC, negatives: int, rng: np.random.Generator) -> dict[
     return out
 
 
-def main() -> None:
+class RefitTerminationProbe(BaseCallback):
+    """After every refit, the crash rules on D_E's held-out transitions (:func:`measure`), riding along a runner job.
+
+    :param negatives: held-out continuing transitions scored beside all the terminal ones
+    :param seed: seed of the draw of those transitions
+    """
+
+    def __init__(self, negatives: int = 600, seed: int = 0) -> None:
+        super().__init__()
+        self.negatives, self.rng = negatives, np.random.default_rng(seed)
+        self.points: list[dict] = []
+
+    def _on_training_start(self) -> None:
+        model, fit = self.model, self.model.fit_model
+
+        def fit_and_measure() -> None:
+            fit()
+            self.points.append(measure(model, self.negatives, self.rng))
+            print(self.points[-1], flush=True)
+
+        model.fit_model = fit_and_measure
+
+    def _on_step(self) -> bool:
+        return True
+
+    def result(self) -> dict[str, Any]:
+        """What the job's result file keeps (``"probe"``): one point per refit."""
+        return {"points": self.points}
+
+
+def print_random_driver(driver: dict[str, Any]) -> None:
+    print(f"\nrandom driver, {driver['steps']} steps, {driver['crashes']} crashes: the rule on\n"
+          "| frame | TPR | FPR |\n|---|---|---|", flush=True)
+    for label, key in (("real next frame", ""), ("held, 1 step", "held_1_"), ("ego motion, 1 step", "ego_motion_1_"),
+                       ("held, 2 steps", "held_2_"), ("ego motion, 2 steps", "ego_motion_2_")):
+        print(f"| {label} | {driver[key + 'tpr']:.3f} | {driver[key + 'fpr']:.3f} |")
+    print(f"\nper contact class on the real next frame ({driver['off_road_crashes']} of the crashes off-road)\n"
+          "| class | steps flagged | at an off-road crash | at a collision | at no crash |\n|---|---|---|---|---|")
+    for name in CONTACT_CLASSES:
+        c = driver[f"by_class_{name}"]
+        print(f"| {name} | {c['flagged']} | {c['at_off_road']} | {c['at_collision']} | {c['at_no_crash']} |")
+
+
+def print_points(points: list[dict]) -> None:
+    columns = ("real", "mean", "sampled", "held", "ego_motion_mean", "ego_motion_sampled")
+    print("\nTPR / FPR of the rule per frame, then the learned head's p (terminal / other)\n"
+          f"| after refit (env step) | terminal / other rows | {' | '.join(columns)} | head p |\n|{'---|' * (len(columns) + 3)}")
+    for p in points:
+        rates_text = " | ".join(f"{p[c + '_tpr']:.2f} / {p[c + '_fpr']:.3f}" for c in columns)
+        print(f"| {p['step']} | {p['terminal']} / {p['other']} | {rates_text} | "
+              f"{p.get('head_p_terminal', float('nan')):.3f} / {p.get('head_p_other', float('nan')):.3f} |")
+
+
+def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--steps", type=int, default=5100)
     parser.add_argument("--seed", type=int, default=1)
@@ -353,60 +416,28 @@ def main() -> None:
     parser.add_argument("--model", default=None, help="--offline: a UAMBRLSAC zip whose ensemble gives the learned pose")
     parser.add_argument("--horizon", type=int, default=5, help="--offline: steps of the open-loop runs")
     parser.add_argument("--max-runs", type=int, default=2000, help="--offline: open-loop runs scored per driver")
-    parser.add_argument("--out", type=Path, default=Path("benchmarks/results"))
-    args = parser.parse_args()
+    parser.add_argument("--out", type=Path, default=RESULTS)
+    args = parser.parse_args(argv)
     th.set_num_threads(1)
+    if args.params and not args.tag:
+        parser.error("--params needs a --tag that names the variant")
     if args.offline:
-        args.tag = args.tag or "offline"
-        write(offline(args), args)
+        settings = {"random_steps": args.random_steps, "agent_steps": args.agent_steps, "agents": [str(a) for a in args.agents],
+                    "model": args.model, "horizon": args.horizon, "max_runs": args.max_runs}
+        path = run_measurement("termination_offline", offline, settings, args.seed, args.out, args.tag)
+        print_offline(json.loads(path.read_text())["measurements"])
+        print(f"wrote {path}")
         return
-
-    result = {"random_driver": random_driver(args.random_steps, args.seed)}
-    driver = result["random_driver"]
-    print(f"\nrandom driver, {driver['steps']} steps, {driver['crashes']} crashes: the rule on\n"
-          "| frame | TPR | FPR |\n|---|---|---|", flush=True)
-    for label, key in (("real next frame", ""), ("held, 1 step", "held_1_"), ("ego motion, 1 step", "ego_motion_1_"),
-                       ("held, 2 steps", "held_2_"), ("ego motion, 2 steps", "ego_motion_2_")):
-        print(f"| {label} | {driver[key + 'tpr']:.3f} | {driver[key + 'fpr']:.3f} |")
-    print(f"\nper contact class on the real next frame ({driver['off_road_crashes']} of the crashes off-road)\n"
-          "| class | steps flagged | at an off-road crash | at a collision | at no crash |\n|---|---|---|---|---|")
-    for name in CONTACT_CLASSES:
-        c = driver[f"by_class_{name}"]
-        print(f"| {name} | {c['flagged']} | {c['at_off_road']} | {c['at_collision']} | {c['at_no_crash']} |")
+    path = run_measurement("termination_random_driver", random_driver, {"steps": args.random_steps}, args.seed, args.out, args.tag)
+    print_random_driver(json.loads(path.read_text())["measurements"])
+    print(f"wrote {path}")
     if args.steps == 0:
-        write(result, args)
         return
-    kwargs, wrappers = algorithm_kwargs("uambrl_sac", "uambrl/Urban-v0", args.seed, args.params)
-    env = make_training_env("uambrl/Urban-v0", wrappers, None, None, args.seed)
-    env.reset(seed=args.seed)
-    model = UAMBRLSAC(env=env, verbose=0, **kwargs)
-    rng = np.random.default_rng(args.seed)
-    points: list[dict] = []
-    fit = model.fit_model
-
-    def fit_and_measure() -> None:
-        fit()
-        points.append(measure(model, args.negatives, rng))
-        print(points[-1], flush=True)
-
-    model.fit_model = fit_and_measure  # type: ignore[method-assign]
-    model.learn(args.steps)
-    result.update(points=points, steps=args.steps, seed=args.seed, params=args.params)
-    columns = ("real", "mean", "sampled", "held", "ego_motion_mean", "ego_motion_sampled")
-    print("\nTPR / FPR of the rule per frame, then the learned head's p (terminal / other)\n"
-          f"| after refit (env step) | terminal / other rows | {' | '.join(columns)} | head p |\n|{'---|' * (len(columns) + 3)}")
-    for p in points:
-        rates_text = " | ".join(f"{p[c + '_tpr']:.2f} / {p[c + '_fpr']:.3f}" for c in columns)
-        print(f"| {p['step']} | {p['terminal']} / {p['other']} | {rates_text} | "
-              f"{p.get('head_p_terminal', float('nan')):.3f} / {p.get('head_p_other', float('nan')):.3f} |")
-    write(result, args)
-
-
-def write(result: dict, args: argparse.Namespace) -> None:
-    name = f"termination_detection_urban{'-' + args.tag if args.tag else ''}_s{args.seed}.json"
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / name).write_text(json.dumps(result, indent=1))
-    print(f"wrote {args.out / name}")
+    path = run_job("uambrl_sac", "uambrl/Urban-v0", args.seed, args.steps, args.out, "-".join(["termination", *([args.tag] if args.tag else [])]),
+                   args.params, eval_freq=0, final_episodes=0, checkpoint_freq=0, report=True,
+                   probe="benchmarks.termination_detection.RefitTerminationProbe", probe_kwargs={"negatives": args.negatives, "seed": args.seed})
+    print_points(json.loads(path.read_text())["probe"]["points"])
+    print(f"wrote {path}")
 
 
 if __name__ == "__main__":

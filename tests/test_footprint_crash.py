@@ -138,13 +138,14 @@ def test_the_offline_crash_rule_benchmark_writes_its_result_file(tmp_path):
     agent = UAMBRLSAC(env=make_training_env("uambrl/Urban-v0", wrappers, None, None, 0), **kwargs)
     agent.learn(80)
     agent.save(tmp_path / "uambrl_agent.zip")
-    script = Path(__file__).parents[1] / "benchmarks" / "termination_detection.py"
-    subprocess.run([sys.executable, str(script), "--offline", "--random-steps", "300", "--agent-steps", "60",
+    subprocess.run([sys.executable, "-m", "benchmarks.termination_detection", "--offline", "--random-steps", "300", "--agent-steps", "60",
                     "--agents", str(tmp_path / "uambrl_agent.zip"), "--model", str(tmp_path / "uambrl_agent.zip"),
-                    "--max-runs", "50", "--out", str(tmp_path)], check=True, capture_output=True)
-    result = json.loads((tmp_path / "termination_detection_urban-offline_s1.json").read_text())
-    assert set(result["drivers"]) == {"random", "uambrl_agent"}
-    for scores in result["drivers"].values():
+                    "--max-runs", "50", "--out", str(tmp_path)], check=True, capture_output=True, cwd=Path(__file__).parents[1])
+    result = json.loads((tmp_path / "termination_offline_s1.json").read_text())
+    assert result["job"]["measurement"] == "termination_offline" and result["job"]["settings"]["max_runs"] == 50
+    measured = result["measurements"]
+    assert set(measured["drivers"]) == {"random", "uambrl_agent"}
+    for scores in measured["drivers"].values():
         for rule in ("semantic_crash_next_frame", "semantic_crash_moved_frame", "footprint_crash"):
             assert set(scores["one_step"][rule]) == {"all", "off_road", "vehicle", "pedestrian"}
         loop = scores["open_loop"]
