@@ -4,7 +4,10 @@ For the vector (MLP) ensemble, the paper's image + physical ensemble (Table I) a
 an Atari-style 4-frame 84x84 stack and a 96x96 RGB image, in one process:
 training steps/s at batch 128 per member (forward + backward of all 5 members) and rollout states/s
 (one prediction step of all members for a batch of states), batched vs looped; then env steps/s of
-SAC + CnnPolicy and of UAMBRLSAC on ``uambrl/Urban-v0``, and the memory per virtual transition.
+SAC and of UAMBRLSAC on ``uambrl/Urban-v0`` per CPU second (their shipped YAML entries with a small buffer and few
+refit steps, as jobs of the one runner), and the memory per virtual transition. One measurement job
+(:mod:`sb3_uambrl.experiments.measurement_jobs`): ``benchmarks/results/ensemble_throughput/ensemble_throughput-<tag>_s0.json``
+(tag: ``threads<N>`` unless given), the env-steps jobs' own files in its ``jobs/`` folder.
 
     python benchmarks/ensemble_throughput.py                 # CPU, and CUDA where available
     python benchmarks/ensemble_throughput.py --env-steps 0   # ensembles only
@@ -13,16 +16,20 @@ SAC + CnnPolicy and of UAMBRLSAC on ``uambrl/Urban-v0``, and the memory per virt
 from __future__ import annotations
 
 import argparse
+import json
 import time
+from pathlib import Path
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
 import torch as th
 from gymnasium import spaces
-from stable_baselines3 import SAC
 
 import sb3_uambrl  # noqa: F401  (registers the driving ids)
 from sb3_uambrl import UAMBRLSAC
+from sb3_uambrl.experiments.driving_jobs import run_job
+from sb3_uambrl.experiments.measurement_jobs import run_measurement
 from sb3_uambrl.models import VectorEnsembleModel
 from sb3_uambrl.models.image_ensemble import ImageEnsembleModel
 
@@ -41,11 +48,11 @@ def seconds_per_call(function, min_seconds: float = 0.5, min_calls: int = 2) -> 
     return (time.perf_counter() - started) / calls
 
 
-def best_seconds_per_call(batched, looped, rounds: int = 3) -> tuple[float, float]:
+def best_seconds_per_call(batched, looped, rounds: int = 3, min_seconds: float = 0.5) -> tuple[float, float]:
     """Seconds per call of both, measured in alternating rounds after a warm-up of each; the best
     round of each counts (one-off costs such as first allocations and a busy neighbour fall out)."""
     batched(), looped()
-    times = [(seconds_per_call(batched), seconds_per_call(looped)) for _ in range(rounds)]
+    times = [(seconds_per_call(batched, min_seconds), seconds_per_call(looped, min_seconds)) for _ in range(rounds)]
     return min(t[0] for t in times), min(t[1] for t in times)
 
 
@@ -127,70 +134,102 @@ def image_case(device: str, batch: int, channels_last_members: bool = False, sha
     return timed_calls(model, members, inputs, loss, predict, batch, device, ensemble_predict=model._raw_outputs)
 
 
-def ensemble_table(device: str, batch: int, rollout_batches: list[int]) -> None:
-    print(f"\n### Ensembles of {ENSEMBLE_SIZE} on {device} ({th.get_num_threads()} torch threads)")
-    print("| ensemble | measure | batched | loop | batched / loop |")
-    print("|---|---|---|---|---|")
-    for name, case in (
-        ("vector MLP (17-d state)", vector_case),
-        ("image+physical (Table I)", image_case),
-        ("image+physical, loop of channels-last members", lambda device, batch: image_case(device, batch, channels_last_members=True)),
-        ("image (4, 84, 84), 4-frame stack", lambda device, batch: image_case(device, batch, shape=(4, 84, 84), frame_stack=4)),
-        ("image (3, 96, 96)", lambda device, batch: image_case(device, batch, shape=(3, 96, 96))),
-    ):
+CASES = {
+    "vector MLP (17-d state)": vector_case,
+    "image+physical (Table I)": image_case,
+    "image+physical, loop of channels-last members": lambda device, batch: image_case(device, batch, channels_last_members=True),
+    "image (4, 84, 84), 4-frame stack": lambda device, batch: image_case(device, batch, shape=(4, 84, 84), frame_stack=4),
+    "image (3, 96, 96)": lambda device, batch: image_case(device, batch, shape=(3, 96, 96)),
+}
+
+
+def ensemble_rows(device: str, batch: int, rollout_batches: list[int], rounds: int = 3, min_seconds: float = 0.5) -> list[dict[str, Any]]:
+    """Per ensemble: training steps/s and rollout states/s, batched and looped (the best of ``rounds`` rounds of at
+    least ``min_seconds`` each)."""
+    rows = []
+    for name, case in CASES.items():
         batched_train, looped_train, batched_predict, looped_predict = case(device, batch)
-        b, lo = (1 / seconds for seconds in best_seconds_per_call(batched_train, looped_train))
-        print(f"| {name} | training steps/s (batch {batch} per member) | {b:.1f} | {lo:.1f} | {b / lo:.2f} |", flush=True)
+        b, lo = (1 / seconds for seconds in best_seconds_per_call(batched_train, looped_train, rounds, min_seconds))
+        rows.append({"device": device, "ensemble": name, "measure": f"training steps/s (batch {batch} per member)", "batched": b, "loop": lo})
         with th.no_grad():
             for n in rollout_batches:
-                b, lo = (n / seconds for seconds in best_seconds_per_call(batched_predict(n), looped_predict(n)))
-                print(f"| {name} | rollout states/s (batch {n}) | {b:.0f} | {lo:.0f} | {b / lo:.2f} |", flush=True)
+                b, lo = (n / seconds for seconds in best_seconds_per_call(batched_predict(n), looped_predict(n), rounds, min_seconds))
+                rows.append({"device": device, "ensemble": name, "measure": f"rollout states/s (batch {n})", "batched": b, "loop": lo})
+    return rows
 
 
-DRIVING = dict(buffer_size=20_000, learning_starts=100, batch_size=64, learning_rate=3e-4, gamma=0.97, seed=0)
-UAMBRL_DRIVING = dict(model_train_freq=250, model_fit_kwargs={"max_gradient_steps": 10},
-                      n_rollouts=32, rollout_freq=20, model_buffer_size=20_000)
+#: the env-steps jobs' settings over the shipped YAML entries (a small buffer, few refit steps)
+DRIVING = {"buffer_size": 20_000, "learning_starts": 100}
+UAMBRL_DRIVING = {"model_train_freq": 250, "model_fit_kwargs": {"max_gradient_steps": 10}, "n_rollouts": 32, "rollout_freq": 20,
+                  "model_buffer_size": 20_000}
 
 
-def env_step_table(n_steps: int, device: str) -> None:
-    print(f"\n### Env steps/s on uambrl/Urban-v0 ({n_steps} steps after 100 warm-up steps, {device})")
-    print("| algorithm | env steps/s | ratio to SAC |")
-    print("|---|---|---|")
-    rates = {}
-    for name, build in (
-        ("SAC + CnnPolicy (SB3 NatureCNN)", lambda env: SAC("CnnPolicy", env, device=device, **DRIVING)),
-        ("UAMBRLSAC + CnnPolicy (paper nets)", lambda env: UAMBRLSAC("CnnPolicy", env, device=device, **DRIVING, **UAMBRL_DRIVING)),
-    ):
-        env = gym.make("uambrl/Urban-v0", image_only=name.startswith("SAC"))
-        model = build(env)
-        model.learn(100)
-        started = time.perf_counter()
-        model.learn(n_steps, reset_num_timesteps=False)
-        rates[name] = n_steps / (time.perf_counter() - started)
-        print(f"| {name} | {rates[name]:.1f} | {rates[name] / next(iter(rates.values())):.2f} |", flush=True)
-        if isinstance(model, UAMBRLSAC):
-            buffer = model.model_buffer
-            arrays = [*buffer.observations.values(), *buffer.next_observations.values(), buffer.actions, buffer.rewards, buffer.dones, buffer.timeouts]
-            per_transition = sum(a.nbytes for a in arrays) / buffer.buffer_size
-            print(f"\nmemory per virtual transition in D_M (uint8 images, Dict obs): {per_transition:.0f} bytes "
-                  f"({per_transition * 1e5 / 2**20:.0f} MiB per 100k transitions)")
+def env_step_rows(steps: int, device: str, out: Path) -> list[dict[str, Any]]:
+    """Env steps per CPU second of SAC and UAMBRLSAC on ``uambrl/Urban-v0``: jobs of the one runner (no evaluations)."""
+    rows = []
+    for algo, overrides in (("sac", DRIVING), ("uambrl_sac", {**DRIVING, **UAMBRL_DRIVING})):
+        path = run_job(algo, "uambrl/Urban-v0", 0, steps, out, f"throughput-{device}", overrides, eval_freq=0, final_episodes=0,
+                       device=device, checkpoint_freq=0)
+        result = json.loads(path.read_text())
+        rows.append({"device": device, "algorithm": algo, "env_steps_per_cpu_s": steps / result["cpu_s"]["train_total"],
+                     "result_file": path.name})
+    return rows
 
 
-def main() -> None:
+def virtual_transition_bytes() -> float:
+    """Memory per virtual transition in D_M on the driving envs (uint8 images, Dict observation)."""
+    model = UAMBRLSAC("CnnPolicy", gym.make("uambrl/Urban-v0"), buffer_size=10, model_buffer_size=100, device="cpu")
+    buffer = model.model_buffer
+    arrays = [*buffer.observations.values(), *buffer.next_observations.values(), buffer.actions, buffer.rewards, buffer.dones, buffer.timeouts]
+    return sum(a.nbytes for a in arrays) / buffer.buffer_size
+
+
+def throughput(seed: int, batch: int, rollout_batches: list[int], env_steps: int, devices: list[str], jobs: str, rounds: int = 3,
+               min_seconds: float = 0.5) -> dict[str, Any]:
+    """The measurement job: the ensembles on every device, then the env-steps jobs (``jobs``: their folder)."""
+    th.manual_seed(seed)
+    rows = [row for device in devices for row in ensemble_rows(device, batch, rollout_batches, rounds, min_seconds)]
+    steps = [row for device in devices for row in env_step_rows(env_steps, device, Path(jobs))] if env_steps else []
+    return {"ensembles": rows, "env_steps": steps, "virtual_transition_bytes": virtual_transition_bytes(), "threads": th.get_num_threads()}
+
+
+def print_tables(measured: dict[str, Any]) -> None:
+    print(f"\n### Ensembles of {ENSEMBLE_SIZE} ({measured['threads']} torch threads)\n| device | ensemble | measure | batched | loop | batched / loop |"
+          "\n|---|---|---|---|---|---|")
+    for r in measured["ensembles"]:
+        print(f"| {r['device']} | {r['ensemble']} | {r['measure']} | {r['batched']:.1f} | {r['loop']:.1f} | {r['batched'] / r['loop']:.2f} |")
+    if measured["env_steps"]:
+        print("\n### Env steps per CPU second on uambrl/Urban-v0\n| device | algorithm | env steps/s | ratio to SAC |\n|---|---|---|---|")
+        sac = {r["device"]: r["env_steps_per_cpu_s"] for r in measured["env_steps"] if r["algorithm"] == "sac"}
+        for r in measured["env_steps"]:
+            print(f"| {r['device']} | {r['algorithm']} | {r['env_steps_per_cpu_s']:.1f} | {r['env_steps_per_cpu_s'] / sac[r['device']]:.2f} |")
+    per_transition = measured["virtual_transition_bytes"]
+    print(f"\nmemory per virtual transition in D_M (uint8 images, Dict obs): {per_transition:.0f} bytes "
+          f"({per_transition * 1e5 / 2**20:.0f} MiB per 100k transitions)")
+
+
+RESULTS = Path("benchmarks/results/ensemble_throughput")
+
+
+def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--batch", type=int, default=128)
     parser.add_argument("--rollout-batches", type=int, nargs="+", default=[256, 1024])
     parser.add_argument("--env-steps", type=int, default=300)
     parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
-    args = parser.parse_args()
+    parser.add_argument("--rounds", type=int, default=3, help="alternating rounds per workload; the best counts")
+    parser.add_argument("--min-seconds", type=float, default=0.5, help="seconds per round at least")
+    parser.add_argument("--tag", default="", help="names this measurement (part of the file name)")
+    parser.add_argument("--out", type=Path, default=RESULTS)
+    args = parser.parse_args(argv)
     if args.threads:
         th.set_num_threads(args.threads)
-    devices = ["cpu"] + (["cuda"] if th.cuda.is_available() else [])
-    for device in devices:
-        ensemble_table(device, args.batch, args.rollout_batches)
-    if args.env_steps:
-        for device in devices:
-            env_step_table(args.env_steps, device)
+    settings = {"batch": args.batch, "rollout_batches": args.rollout_batches, "env_steps": args.env_steps,
+                "devices": ["cpu"] + (["cuda"] if th.cuda.is_available() else []), "jobs": str(args.out / "jobs"), "rounds": args.rounds,
+                "min_seconds": args.min_seconds}
+    path = run_measurement("ensemble_throughput", throughput, settings, 0, args.out, args.tag or f"threads{th.get_num_threads()}")
+    print_tables(json.loads(path.read_text())["measurements"])
+    print(f"\nwrote {path}")
 
 
 if __name__ == "__main__":
