@@ -19,11 +19,11 @@ from sb3_uambrl.experiments.checkpoints import checkpoint_folder, read_checkpoin
 from sb3_uambrl.experiments.driving_jobs import job_name, run_job
 
 REPO = Path(driving_jobs.__file__).resolve().parents[2]
-SAC_JOB = {"algo": "sac", "env_id": "uambrl/Urban-v0", "seed": 0, "steps": 200, "eval_freq": 100, "eval_episodes": 1,
-           "final_episodes": 1, "overrides": {"learning_starts": 100, "batch_size": 8, "buffer_size": 1000}}
-UAMBRL_JOB = {**SAC_JOB, "algo": "uambrl_sac", "steps": 300,
+SAC_JOB = {"algo": "sac", "env_id": "uambrl/Urban-v0", "seed": 0, "steps": 100, "eval_freq": 50, "eval_episodes": 1,
+           "final_episodes": 1, "overrides": {"learning_starts": 50, "batch_size": 8, "buffer_size": 1000}}
+UAMBRL_JOB = {**SAC_JOB, "algo": "uambrl_sac", "steps": 150,
               "overrides": {**SAC_JOB["overrides"], "model_fit_kwargs": {"max_gradient_steps": 2, "diagnostics_freq": 1},
-                            "n_rollouts": 4, "rollout_freq": 25, "model_train_freq": 100, "model_buffer_size": 500}}
+                            "n_rollouts": 4, "rollout_freq": 25, "model_train_freq": 50, "model_buffer_size": 500}}
 #: what a resumed job's result file may differ in: its timing, and the record that it was resumed
 TIMING = ("cpu_s", "wall_s", "resumes")
 #: run_job in a fresh process that dies (no unwinding, no cleanup) right after its first checkpoint is written
@@ -79,25 +79,25 @@ def test_a_checkpoint_replaces_the_last_one_whole_and_a_half_written_one_is_neve
 
 
 def test_a_killed_uambrl_job_resumes_to_the_result_file_of_an_uninterrupted_one(tmp_path):
-    """The first run dies in its own process right after the checkpoint at step 150 (of 300); this process,
+    """The first run dies in its own process right after the checkpoint at step 75 (of 150); this process,
     which has run the uninterrupted job before, resumes it: everything is restored from the checkpoint."""
     reference = run_job(**UAMBRL_JOB, out_dir=tmp_path / "whole", checkpoint_freq=0)
     out = tmp_path / "stopped"
-    job = json.dumps({**UAMBRL_JOB, "out_dir": str(out), "checkpoint_freq": 150})
+    job = json.dumps({**UAMBRL_JOB, "out_dir": str(out), "checkpoint_freq": 75})
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")]), "OMP_NUM_THREADS": "1"}
     stopped = subprocess.run([sys.executable, "-c", STOPPED_RUN, job], env=env, capture_output=True, text=True, timeout=300)
     assert stopped.returncode == 3, stopped.stdout + stopped.stderr
     folder = checkpoint_folder(out / reference.name)
-    assert json.loads((folder / "job.json").read_text())["step"] == 150 and not (out / reference.name).exists()
-    resumed = run_job(**UAMBRL_JOB, out_dir=out, checkpoint_freq=150)
+    assert json.loads((folder / "job.json").read_text())["step"] == 75 and not (out / reference.name).exists()
+    resumed = run_job(**UAMBRL_JOB, out_dir=out, checkpoint_freq=75)
     result = json.loads(resumed.read_text())
-    assert [r["step"] for r in result["resumes"]] == [150]
+    assert [r["step"] for r in result["resumes"]] == [75]
     assert without_timing(resumed) == without_timing(reference)
     assert [p.name for p in out.iterdir()] == [reference.name]  # the checkpoint is gone
     # model refits, injections and evaluations on both sides of the stop
     model = result["model"]
-    assert [r["step"] for r in model["refits"]] == [100, 200, 300] and [e["step"] for e in result["evals"]] == [100, 200, 300]
-    assert min(i["step"] for i in model["injections"]) < 150 < max(i["step"] for i in model["injections"])
+    assert [r["step"] for r in model["refits"]] == [50, 100, 150] and [e["step"] for e in result["evals"]] == [50, 100, 150]
+    assert min(i["step"] for i in model["injections"]) < 75 < max(i["step"] for i in model["injections"])
 
 
 @pytest.fixture(scope="module")
@@ -116,22 +116,22 @@ def test_a_stopped_sac_job_resumes_when_the_command_runs_again(sac_reference, tm
     with monkeypatch.context() as patch:
         patch.setattr(checkpoints, "write_checkpoint", write_then_stop)
         with pytest.raises(Stopped):
-            run_job(**SAC_JOB, out_dir=out, checkpoint_freq=100)
+            run_job(**SAC_JOB, out_dir=out, checkpoint_freq=50)
     with pytest.raises(ValueError, match="eval_episodes=1 there, 2 here"):
         run_job(**{**SAC_JOB, "eval_episodes": 2}, out_dir=out)
     set_random_seed(123)  # the global generators of another process: the checkpoint's are set again
-    driving_jobs.main(["run", "--algo", "sac", "--seeds", "0", "--steps", "200", "--params", json.dumps(SAC_JOB["overrides"]),
-                       "--eval-freq", "100", "--eval-episodes", "1", "--final-episodes", "1", "--out", str(out),
-                       "--checkpoint-freq", "100", "--save-agent", str(tmp_path / "agents")])
-    name = job_name("sac", "uambrl/Urban-v0", 0, 200)
-    assert f"{name}: resuming from its checkpoint at step 100" in capsys.readouterr().out.splitlines()
+    driving_jobs.main(["run", "--algo", "sac", "--seeds", "0", "--steps", "100", "--params", json.dumps(SAC_JOB["overrides"]),
+                       "--eval-freq", "50", "--eval-episodes", "1", "--final-episodes", "1", "--out", str(out),
+                       "--checkpoint-freq", "50", "--save-agent", str(tmp_path / "agents")])
+    name = job_name("sac", "uambrl/Urban-v0", 0, 100)
+    assert f"{name}: resuming from its checkpoint at step 50" in capsys.readouterr().out.splitlines()
     assert without_timing(out / sac_reference.name) == without_timing(sac_reference)
     assert [p.name for p in out.iterdir()] == [sac_reference.name]
     agent = tmp_path / "agents" / f"{name}.zip"
     assert agent.is_file()  # a resumed agent saves as SB3's
     with zipfile.ZipFile(agent) as archive:  # the part timer's wrappers (which hold the model and D_E) stay out
         assert archive.getinfo("data").file_size < 1_000_000  # pickled, D_E alone would take megabytes
-    assert SAC.load(agent).num_timesteps == 200
+    assert SAC.load(agent).num_timesteps == 100
 
 
 def test_checkpoints_leave_an_uninterrupted_job_as_it_was_and_a_half_written_one_is_ignored(sac_reference, tmp_path, monkeypatch):
@@ -142,8 +142,8 @@ def test_checkpoints_leave_an_uninterrupted_job_as_it_was_and_a_half_written_one
     steps = []
     write = checkpoints.write_checkpoint
     monkeypatch.setattr(checkpoints, "write_checkpoint", lambda *args, **kwargs: (steps.append(args[2]), write(*args, **kwargs)))
-    path = run_job(**SAC_JOB, out_dir=out, checkpoint_freq=60)
-    assert steps == [60, 120, 180]
+    path = run_job(**SAC_JOB, out_dir=out, checkpoint_freq=30)
+    assert steps == [30, 60, 90]
     assert json.loads(path.read_text())["cpu_s"]["checkpoints"] > 0 and "resumes" not in json.loads(path.read_text())
     assert without_timing(path) == without_timing(sac_reference)
     assert [p.name for p in out.iterdir()] == [sac_reference.name]

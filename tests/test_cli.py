@@ -1,6 +1,6 @@
 """rl-zoo3 command line (sb3_uambrl.zoo): registration, YAML files, and subprocess runs of the scripts.
 
-The subprocess runs use budgets of a few hundred env steps, tiny buffers and one torch thread.
+The subprocess runs use budgets of 60 to 150 training steps, tiny buffers and one torch thread.
 """
 
 from __future__ import annotations
@@ -327,7 +327,7 @@ def workdir(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 @pytest.fixture(scope="module")
 def pendulum_uambrl(workdir: Path) -> Path:
-    run([script("sb3-uambrl-train"), "--algo", "uambrl_sac", "--env", "Pendulum-v1", "-n", "300", *COMMON,
+    run([script("sb3-uambrl-train"), "--algo", "uambrl_sac", "--env", "Pendulum-v1", "-n", "150", *COMMON,
          *PENDULUM_TINY, *UAMBRL_TINY], workdir)  # fmt: skip
     return workdir / "logs"
 
@@ -335,7 +335,7 @@ def pendulum_uambrl(workdir: Path) -> Path:
 def test_train_uambrl_sac_pendulum_writes_a_loadable_zip(pendulum_uambrl: Path) -> None:
     folder = run_dir(pendulum_uambrl, "uambrl_sac", "Pendulum-v1")
     model = UAMBRLSAC.load(folder / "Pendulum-v1.zip")
-    assert model.num_timesteps == 300
+    assert model.num_timesteps == 150
     assert model.model_fits >= 1 and model.counts["virtual_transitions"] > 0
     assert model.lr_schedule(1.0) == pytest.approx(1e-3)  # from hyperparams/uambrl_sac.yml
     assert (model.buffer_size, model.n_rollouts, model.policy.net_arch) == (500, 20, [16, 16])  # from -params
@@ -356,11 +356,11 @@ def test_enjoy_and_record_video_on_the_trained_folder(pendulum_uambrl: Path, wor
 
 def test_python_m_train_sac_pendulum(workdir: Path) -> None:
     log = workdir / "logs_sac"
-    run([sys.executable, "-m", "sb3_uambrl.train", "--algo", "sac", "--env", "Pendulum-v1", "-n", "200",
+    run([sys.executable, "-m", "sb3_uambrl.train", "--algo", "sac", "--env", "Pendulum-v1", "-n", "100",
          "-f", str(log), *COMMON, *PENDULUM_TINY], workdir)  # fmt: skip
     folder = run_dir(log, "sac", "Pendulum-v1")
     model = SAC.load(folder / "Pendulum-v1.zip")
-    assert type(model) is SAC and model.num_timesteps == 200
+    assert type(model) is SAC and model.num_timesteps == 100
     args = load_saved(folder / "Pendulum-v1" / "args.yml")
     assert Path(args["conf_file"]) == zoo.HYPERPARAMS_DIR / "sac.yml"
 
@@ -368,11 +368,11 @@ def test_python_m_train_sac_pendulum(workdir: Path) -> None:
 @pytest.mark.parametrize("algo", sorted(BASELINE_KEYS))
 def test_train_baseline_pendulum_writes_a_loadable_zip(algo: str, workdir: Path) -> None:
     log = workdir / f"logs_{algo}"
-    run([script("sb3-uambrl-train"), "--algo", algo, "--env", "Pendulum-v1", "-n", "150", "-f", str(log), *COMMON,
+    run([script("sb3-uambrl-train"), "--algo", algo, "--env", "Pendulum-v1", "-n", "100", "-f", str(log), *COMMON,
          *PENDULUM_TINY, "model_train_freq:50", "model_fit_kwargs:dict(max_gradient_steps=2)", "ensemble_size:2"], workdir)  # fmt: skip
     folder = run_dir(log, algo, "Pendulum-v1")
     model = zoo.ALGORITHMS[algo].load(folder / "Pendulum-v1.zip")
-    assert type(model) is zoo.ALGORITHMS[algo] and model.num_timesteps == 150 and model.model_fits >= 1
+    assert type(model) is zoo.ALGORITHMS[algo] and model.num_timesteps == 100 and model.model_fits >= 1
     args = load_saved(folder / "Pendulum-v1" / "args.yml")
     assert Path(args["conf_file"]) == zoo.HYPERPARAMS_DIR / f"{algo}.yml"
 
@@ -391,7 +391,7 @@ def test_env_id_missing_from_yaml_runs_on_defaults(workdir: Path) -> None:
 
 def test_optimize_two_workers_share_one_journal_study(workdir: Path) -> None:
     storage = workdir / "optuna" / "uambrl.log"
-    command = [script("sb3-uambrl-train"), "--algo", "uambrl_sac", "--env", "Pendulum-v1", "-n", "200",
+    command = [script("sb3-uambrl-train"), "--algo", "uambrl_sac", "--env", "Pendulum-v1", "-n", "100",
                "-optimize", "--n-trials", "1", "--n-evaluations", "1", "--eval-episodes", "1",
                "--sampler", "random", "--pruner", "none", "--no-optim-plots", "--num-threads", "1",
                "--storage", str(storage), "--study-name", "pendulum", "-uuid", "-f", str(workdir / "logs_opt"),
@@ -430,18 +430,18 @@ def test_optimize_two_workers_share_one_journal_study(workdir: Path) -> None:
 def test_train_on_urban_writes_a_loadable_zip(algo: str, cls: type, workdir: Path) -> None:
     log = workdir / f"logs_urban_{algo}"
     # -params replaces the YAML's whole model_fit_kwargs: its other entries are repeated
-    extra = ["model_train_freq:50", "n_rollouts:8", "model_fit_kwargs:dict(learning_rate=5e-4,batch_size=16,max_gradient_steps=50)",
+    extra = ["model_train_freq:50", "n_rollouts:8", "model_fit_kwargs:dict(learning_rate=5e-4,batch_size=16,max_gradient_steps=5)",
              "model_buffer_size:200"] if algo == "uambrl_sac" else []
-    run([script("sb3-uambrl-train"), "--algo", algo, "--env", "uambrl/Urban-v0", "-n", "120", "-f", str(log),
+    run([script("sb3-uambrl-train"), "--algo", algo, "--env", "uambrl/Urban-v0", "-n", "60", "-f", str(log),
          *COMMON, *URBAN_TINY, *extra], workdir)  # fmt: skip
     folder = run_dir(log, algo, "uambrl/Urban-v0")
     model = cls.load(folder / "uambrl-Urban-v0.zip")
-    assert type(model) is cls and model.num_timesteps == 120
+    assert type(model) is cls and model.num_timesteps == 60
     assert isinstance(model.observation_space, gym.spaces.Dict)
     assert type(model.policy) is UAMBRLSAC.policy_aliases["CnnPolicy"]  # the paper's networks on both sides
     assert (model.gamma, model.batch_size) == (0.97, 16)
     if algo == "uambrl_sac":
-        assert (model.model_batch_size, model.model_max_gradient_steps) == (16, 50)
+        assert (model.model_batch_size, model.model_max_gradient_steps) == (16, 5)
     config = load_saved(folder / "uambrl-Urban-v0" / "config.yml")
     assert config["env_wrapper"] == [{"sb3_uambrl.wrappers.make_shaped_env": {"gamma": 0.97}}]
     output = run([script("sb3-uambrl-enjoy"), "--algo", algo, "--env", "uambrl/Urban-v0", "-f", str(log),

@@ -12,7 +12,7 @@ import torch as th
 from sb3_uambrl import MABSAC
 
 TINY = dict(learning_starts=64, batch_size=16, model_train_freq=64, model_fit_kwargs={"max_gradient_steps": 3}, ensemble_size=2,
-            model_buffer_size=500, n_heads=3, seed=0)
+            model_buffer_size=500, n_heads=3, seed=0, policy_kwargs=dict(net_arch=[32, 32]))  # small nets: the mechanics, not the fit
 
 
 def make(**kwargs) -> MABSAC:

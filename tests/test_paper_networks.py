@@ -158,7 +158,7 @@ def trained_on_urban(urban):
         seed=0,
         buffer_size=500,
         learning_starts=60,
-        batch_size=16,
+        batch_size=8,
         model_fit_kwargs={"batch_size": 16, "max_gradient_steps": 4},
         model_train_freq=60,
         n_rollouts=8,

@@ -14,7 +14,7 @@ table are drawn from the result files alone (no model file is needed).
 
 Profiles:
 
-- ``smoke``: one seed of every variant, 150 env steps, tiny buffers and fits (the tests run it);
+- ``smoke``: one seed of every variant, 100 env steps, tiny buffers, batches and fits (the tests run it);
 - ``cpu``: sized for a two-core machine (each job about an hour of one core): SAC and UA-MBRL with seeds
   1-5 at 20k steps, every other variant with seeds 1-3 (MVE-SAC at 5k steps: its expansion costs ~1.5 s
   per update on a CPU core); the jobs are those of the driving comparison (``benchmarks/results/driving_crn/``,
@@ -88,8 +88,8 @@ PAPER: dict[str, Any] = {
     "yaw_rate": {"UA-MBRL": 0.0548, "SAC": 0.0542},
 }
 
-SMOKE_SAC = {"learning_starts": 60, "buffer_size": 400, "batch_size": 16}
-SMOKE_MODEL = {**SMOKE_SAC, "model_train_freq": 60, "model_fit_kwargs": {"max_gradient_steps": 2, "batch_size": 16},
+SMOKE_SAC = {"learning_starts": 50, "buffer_size": 400, "batch_size": 8}
+SMOKE_MODEL = {**SMOKE_SAC, "model_train_freq": 50, "model_fit_kwargs": {"max_gradient_steps": 2, "batch_size": 16},
                "n_rollouts": 8, "rollout_freq": 20, "model_buffer_size": 200, "ensemble_size": 2}
 
 
@@ -140,10 +140,10 @@ def make_profile(name: str, results_dir: str | os.PathLike | None = None) -> Pro
     """The ``smoke``, ``cpu`` or ``paper`` profile (module docstring)."""
     everything = [v.label for v in VARIANTS]
     if name == "smoke":
-        jobs = _jobs(everything, [0], lambda v: 1 if v.algo == "il" else 150,
+        jobs = _jobs(everything, [0], lambda v: 1 if v.algo == "il" else 100,
                      lambda v: {} if v.algo == "il" else (SMOKE_SAC if v.algo == "sac" else SMOKE_MODEL))
-        return Profile(name, jobs, Path(results_dir or "docs/results/smoke"), eval_freq=75, eval_episodes=1, final_episodes=1,
-                       il={"epochs": 1, "noise_std": 0.1}, covers="every variant, one seed, 150 env steps: mechanics only")
+        return Profile(name, jobs, Path(results_dir or "docs/results/smoke"), eval_freq=50, eval_episodes=1, final_episodes=1,
+                       il={"epochs": 1, "noise_std": 0.1}, covers="every variant, one seed, 100 env steps: mechanics only")
     if name == "cpu":
         five = ("SAC", "UA-MBRL", "UA-MBRL (paper conf)")
         headline = _jobs(five, [1, 2, 3, 4, 5], 20000)
