@@ -164,8 +164,7 @@ def algorithm_kwargs(algo: str, env_id: str, seed: int, overrides: dict | None, 
     for key in ("n_timesteps", "normalize", "frame_stack", "callback", "env_kwargs", "vec_env_wrapper"):
         params.pop(key, None)
     overrides = dict(overrides or {})
-    wrappers = overrides.pop("env_wrapper") if "env_wrapper" in overrides else params.pop("env_wrapper", [])
-    params.pop("env_wrapper", None)
+    wrappers = overrides.pop("env_wrapper", params.pop("env_wrapper", []))
     model_seed = overrides.pop("model_seed", None)
     for key, value in migrate_arguments(overrides).items():
         grouped = key in GROUP_DEFAULTS and isinstance(params.get(key), dict) and isinstance(value, dict)
