@@ -1,6 +1,8 @@
-"""rl-zoo3 command line (sb3_uambrl.zoo): registration, YAML files, and subprocess runs of the scripts.
+"""rl-zoo3 command line (sb3_uambrl.zoo): registration, YAML files, and runs of the scripts.
 
-The subprocess runs use budgets of 60 to 150 training steps, tiny buffers and one torch thread.
+Each console script (train, enjoy, record-video, ``python -m sb3_uambrl.train``, two ``-optimize`` workers) runs once
+as a subprocess; the other runs call :func:`sb3_uambrl.zoo.run`, what the scripts call, in this process, without an
+interpreter's ~5 s start. The runs use budgets of 60 to 150 training steps, tiny buffers and one torch thread.
 """
 
 from __future__ import annotations
@@ -68,6 +70,15 @@ def run(command: list[str], cwd: Path, timeout: int = 600) -> str:
     output = result.stdout + result.stderr
     assert result.returncode == 0, f"{' '.join(command)} exited with {result.returncode}:\n{output[-6000:]}"
     return output
+
+
+def run_here(script: str, args: list[str], cwd: Path, monkeypatch: pytest.MonkeyPatch, capfd: pytest.CaptureFixture) -> str:
+    """Run ``sb3-uambrl-<script> args`` in this process from ``cwd``; return what it printed."""
+    monkeypatch.chdir(cwd)
+    capfd.readouterr()
+    zoo.run(script, args)
+    captured = capfd.readouterr()
+    return captured.out + captured.err
 
 
 def run_dir(log_folder: Path, algo: str, env_id: str, exp_id: int = 1) -> Path:
@@ -366,10 +377,11 @@ def test_python_m_train_sac_pendulum(workdir: Path) -> None:
 
 
 @pytest.mark.parametrize("algo", sorted(BASELINE_KEYS))
-def test_train_baseline_pendulum_writes_a_loadable_zip(algo: str, workdir: Path) -> None:
+def test_train_baseline_pendulum_writes_a_loadable_zip(algo: str, workdir: Path, monkeypatch, capfd) -> None:
     log = workdir / f"logs_{algo}"
-    run([script("sb3-uambrl-train"), "--algo", algo, "--env", "Pendulum-v1", "-n", "100", "-f", str(log), *COMMON,
-         *PENDULUM_TINY, "model_train_freq:50", "model_fit_kwargs:dict(max_gradient_steps=2)", "ensemble_size:2"], workdir)  # fmt: skip
+    run_here("train", ["--algo", algo, "--env", "Pendulum-v1", "-n", "100", "-f", str(log), *COMMON, *PENDULUM_TINY,
+                       "model_train_freq:50", "model_fit_kwargs:dict(max_gradient_steps=2)", "ensemble_size:2"],
+             workdir, monkeypatch, capfd)  # fmt: skip
     folder = run_dir(log, algo, "Pendulum-v1")
     model = zoo.ALGORITHMS[algo].load(folder / "Pendulum-v1.zip")
     assert type(model) is zoo.ALGORITHMS[algo] and model.num_timesteps == 100 and model.model_fits >= 1
@@ -377,11 +389,11 @@ def test_train_baseline_pendulum_writes_a_loadable_zip(algo: str, workdir: Path)
     assert Path(args["conf_file"]) == zoo.HYPERPARAMS_DIR / f"{algo}.yml"
 
 
-def test_env_id_missing_from_yaml_runs_on_defaults(workdir: Path) -> None:
+def test_env_id_missing_from_yaml_runs_on_defaults(workdir: Path, monkeypatch, capfd) -> None:
     env_id = "MountainCarContinuous-v0"
     assert env_id not in load_yaml(zoo.hyperparams_file("uambrl_sac"))
     log = workdir / "logs_default"
-    output = run([script("sb3-uambrl-train"), "--env", env_id, "-n", "100", "-f", str(log), *COMMON], workdir)
+    output = run_here("train", ["--env", env_id, "-n", "100", "-f", str(log), *COMMON], workdir, monkeypatch, capfd)
     assert "Using 'default' hyperparameters" in output
     model = UAMBRLSAC.load(run_dir(log, "uambrl_sac", env_id) / f"{env_id}.zip")
     defaults = {name: p.default for name, p in inspect.signature(UAMBRLSAC.__init__).parameters.items()}
@@ -427,13 +439,13 @@ def test_optimize_two_workers_share_one_journal_study(workdir: Path) -> None:
 
 
 @pytest.mark.parametrize("algo, cls", [("sac", SAC), ("uambrl_sac", UAMBRLSAC)])
-def test_train_on_urban_writes_a_loadable_zip(algo: str, cls: type, workdir: Path) -> None:
+def test_train_on_urban_writes_a_loadable_zip(algo: str, cls: type, workdir: Path, monkeypatch, capfd) -> None:
     log = workdir / f"logs_urban_{algo}"
     # -params replaces the YAML's whole model_fit_kwargs: its other entries are repeated
     extra = ["model_train_freq:50", "n_rollouts:8", "model_fit_kwargs:dict(learning_rate=5e-4,batch_size=16,max_gradient_steps=5)",
              "model_buffer_size:200"] if algo == "uambrl_sac" else []
-    run([script("sb3-uambrl-train"), "--algo", algo, "--env", "uambrl/Urban-v0", "-n", "60", "-f", str(log),
-         *COMMON, *URBAN_TINY, *extra], workdir)  # fmt: skip
+    run_here("train", ["--algo", algo, "--env", "uambrl/Urban-v0", "-n", "60", "-f", str(log), *COMMON, *URBAN_TINY, *extra],
+             workdir, monkeypatch, capfd)  # fmt: skip
     folder = run_dir(log, algo, "uambrl/Urban-v0")
     model = cls.load(folder / "uambrl-Urban-v0.zip")
     assert type(model) is cls and model.num_timesteps == 60
@@ -444,8 +456,8 @@ def test_train_on_urban_writes_a_loadable_zip(algo: str, cls: type, workdir: Pat
         assert (model.model_batch_size, model.model_max_gradient_steps) == (16, 5)
     config = load_saved(folder / "uambrl-Urban-v0" / "config.yml")
     assert config["env_wrapper"] == [{"sb3_uambrl.wrappers.make_shaped_env": {"gamma": 0.97}}]
-    output = run([script("sb3-uambrl-enjoy"), "--algo", algo, "--env", "uambrl/Urban-v0", "-f", str(log),
-                  "--no-render", "-n", "50", "--num-threads", "1"], workdir)  # fmt: skip
+    output = run_here("enjoy", ["--algo", algo, "--env", "uambrl/Urban-v0", "-f", str(log), "--no-render", "-n", "50",
+                                "--num-threads", "1"], workdir, monkeypatch, capfd)  # fmt: skip
     assert "uambrl-Urban-v0.zip" in output
 
 

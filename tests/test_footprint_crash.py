@@ -2,6 +2,7 @@
 frame (sb3_uambrl/envs/footprint_crash.py)."""
 
 import dataclasses
+import json
 
 import gymnasium as gym
 import numpy as np
@@ -9,6 +10,7 @@ import pytest
 import torch as th
 
 import sb3_uambrl  # noqa: F401
+from benchmarks.termination_detection import main as termination_detection_main
 from sb3_uambrl import UAMBRLSAC
 from sb3_uambrl.envs.footprint_crash import FootprintCrash
 from sb3_uambrl.envs.semantic_crash import semantic_crash
@@ -128,19 +130,13 @@ def test_virtual_rollouts_of_the_driving_yaml_stay_finite_and_end_where_the_rule
 def test_the_offline_crash_rule_benchmark_writes_its_result_file(tmp_path):
     """``benchmarks/termination_detection.py --offline``'s smoke run: a random driver and a (tiny) trained
     agent, whose ensemble also gives the learned pose; every rule is scored one-step and open-loop."""
-    import json
-    import subprocess
-    import sys
-    from pathlib import Path
-
     kwargs, wrappers = algorithm_kwargs("uambrl_sac", "uambrl/Urban-v0", 0, {"learning_starts": 60, "batch_size": 8,
                                         "model_fit_kwargs": {"max_gradient_steps": 2}, "buffer_size": 300})
     agent = UAMBRLSAC(env=make_training_env("uambrl/Urban-v0", wrappers, None, None, 0), **kwargs)
     agent.learn(80)
     agent.save(tmp_path / "uambrl_agent.zip")
-    subprocess.run([sys.executable, "-m", "benchmarks.termination_detection", "--offline", "--random-steps", "300", "--agent-steps", "60",
-                    "--agents", str(tmp_path / "uambrl_agent.zip"), "--model", str(tmp_path / "uambrl_agent.zip"),
-                    "--max-runs", "50", "--out", str(tmp_path)], check=True, capture_output=True, cwd=Path(__file__).parents[1])
+    termination_detection_main(["--offline", "--random-steps", "300", "--agent-steps", "60", "--agents", str(tmp_path / "uambrl_agent.zip"),
+          "--model", str(tmp_path / "uambrl_agent.zip"), "--max-runs", "50", "--out", str(tmp_path)])
     result = json.loads((tmp_path / "termination_offline_s1.json").read_text())
     assert result["job"]["measurement"] == "termination_offline" and result["job"]["settings"]["max_runs"] == 50
     measured = result["measurements"]

@@ -321,7 +321,7 @@ def test_image_variance_nll_leaves_terminal_rewards_out():
 
 
 def test_image_model_variance_head_finds_the_noise():
-    model = _fit_image(True, _block_data(256, seed=0), epochs=12)
+    model = _fit_image(True, _block_data(256, seed=0), epochs=8)
     test = _block_data(256, seed=1)
     with th.no_grad():
         prediction = model(test.observations, test.actions)

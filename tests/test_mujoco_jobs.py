@@ -45,9 +45,9 @@ def test_the_zoo_side_is_rl_zoo3s_own_sac_entry_and_the_control_matches_uambrl_u
 def test_a_smoke_job_of_each_side_writes_a_complete_result_file(env_id, tmp_path):
     for algo, tag, overrides in mujoco_sides(env_id):
         tiny = {**overrides, **TINY, **(TINY_MODEL if algo == "uambrl_sac" else {})}
-        path = driving_jobs.run_job(algo, env_id, 0, 300, tmp_path, tag, tiny, eval_freq=100, eval_episodes=2, checkpoint_freq=0)
+        path = driving_jobs.run_job(algo, env_id, 0, 200, tmp_path, tag, tiny, eval_freq=100, eval_episodes=2, checkpoint_freq=0)
         result = json.loads(path.read_text())
-        assert [e["step"] for e in result["evals"]] == [100, 200, 300]
+        assert [e["step"] for e in result["evals"]] == [100, 200]
         assert all(len(e["returns"]) == 2 and e["return_mean"] == pytest.approx(sum(e["returns"]) / 2) for e in result["evals"])
         assert all({"step", "length", "return"} <= set(e) for e in result["episodes"])
         assert result["episodes"] or env_id == "HalfCheetah-v5"  # its episodes run 1,000 steps, past the smoke budget

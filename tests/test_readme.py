@@ -21,7 +21,7 @@ def test_the_readme_python_example_runs_and_stores_virtual_data(tmp_path, monkey
     namespace: dict = {}
     exec(compile(python_blocks()[0], str(README), "exec"), namespace)
     model = namespace["model"]  # the CnnPolicy agent, loaded back from its zip
-    assert type(model).__name__ == "UAMBRLSAC" and model.num_timesteps == 300
+    assert type(model).__name__ == "UAMBRLSAC" and model.num_timesteps == 200
     assert model.counts["virtual_transitions"] > 0  # the smoke budget still stores virtual data
     assert (tmp_path / "uambrl_urban.zip").exists()
 

@@ -88,9 +88,10 @@ PAPER: dict[str, Any] = {
     "yaw_rate": {"UA-MBRL": 0.0548, "SAC": 0.0542},
 }
 
-SMOKE_SAC = {"learning_starts": 50, "buffer_size": 400, "batch_size": 8}
-SMOKE_MODEL = {**SMOKE_SAC, "model_train_freq": 50, "model_fit_kwargs": {"max_gradient_steps": 2, "batch_size": 16},
+SMOKE_SAC = {"learning_starts": 75, "buffer_size": 400, "batch_size": 8}
+SMOKE_MODEL = {**SMOKE_SAC, "model_train_freq": 25, "model_fit_kwargs": {"max_gradient_steps": 2, "batch_size": 16},
                "n_rollouts": 8, "rollout_freq": 20, "model_buffer_size": 200, "ensemble_size": 2}
+SMOKE_MVE = {**SMOKE_MODEL, "mve_horizon": 2}  # H = 10 costs 10 imagined CNN steps per update: the smoke checks mechanics
 
 
 @dataclass
@@ -141,7 +142,7 @@ def make_profile(name: str, results_dir: str | os.PathLike | None = None) -> Pro
     everything = [v.label for v in VARIANTS]
     if name == "smoke":
         jobs = _jobs(everything, [0], lambda v: 1 if v.algo == "il" else 100,
-                     lambda v: {} if v.algo == "il" else (SMOKE_SAC if v.algo == "sac" else SMOKE_MODEL))
+                     lambda v: {"il": {}, "sac": SMOKE_SAC, "mve_sac": SMOKE_MVE}.get(v.algo, SMOKE_MODEL))
         return Profile(name, jobs, Path(results_dir or "docs/results/smoke"), eval_freq=50, eval_episodes=1, final_episodes=1,
                        il={"epochs": 1, "noise_std": 0.1}, covers="every variant, one seed, 100 env steps: mechanics only")
     if name == "cpu":
