@@ -23,15 +23,17 @@ from sb3_uambrl.models.image_ensemble import ImageEnsembleModel
 
 def workloads(image_head: bool, batch: int, rollout_batch: int, device: str):
     env = gym.make("uambrl/Urban-v0")
-    model = ImageEnsembleModel(env.observation_space, env.action_space, ENSEMBLE_SIZE, image_head=image_head,
-                               residual_image=image_head).to(device)  # the shipped YAML's decoder is residual
+    model = ImageEnsembleModel(
+        env.observation_space, env.action_space, ENSEMBLE_SIZE, image_head=image_head, residual_image=image_head
+    ).to(device)  # the shipped YAML's decoder is residual
     optimizer = th.optim.Adam(model.parameters(), lr=5e-4)
     generator = th.Generator().manual_seed(0)
 
     def batch_of(lead):
         image = th.randint(0, 256, (*lead, 1, 64, 64), generator=generator, dtype=th.uint8).float().to(device)
-        return {"image": image, "physical": th.randn(*lead, 3, generator=generator).to(device)}, \
-            (th.rand(*lead, 1, generator=generator) * 2 - 1).to(device)
+        return {"image": image, "physical": th.randn(*lead, 3, generator=generator).to(device)}, (
+            th.rand(*lead, 1, generator=generator) * 2 - 1
+        ).to(device)
 
     obs, actions = batch_of((ENSEMBLE_SIZE, batch))
     next_obs, _ = batch_of((ENSEMBLE_SIZE, batch))
@@ -64,8 +66,10 @@ def main() -> None:
     lean_refit, lean_rollout, lean_params = workloads(False, args.batch, args.rollout_batch, args.device)
     refit = best_seconds_per_call(full_refit, lean_refit)
     rollout = best_seconds_per_call(full_rollout, lean_rollout)
-    print(f"device {args.device}, {th.get_num_threads()} threads, model batch {args.batch} x {ENSEMBLE_SIZE}, "
-          f"rollout batch {args.rollout_batch}")
+    print(
+        f"device {args.device}, {th.get_num_threads()} threads, model batch {args.batch} x {ENSEMBLE_SIZE}, "
+        f"rollout batch {args.rollout_batch}"
+    )
     print("| workload | with decoder (Table I) | image_head=False | ratio |")
     print("|---|---|---|---|")
     print(f"| refit step (ms) | {refit[0] * 1e3:.1f} | {refit[1] * 1e3:.1f} | {refit[0] / refit[1]:.2f} |")

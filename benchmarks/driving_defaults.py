@@ -38,11 +38,23 @@ CONFIGS: dict[str, dict[str, Any]] = {
 }
 
 
-def run(name: str, seed: int, steps: int, out: Path = RESULTS, eval_freq: int = 3000, eval_episodes: int = 2,
-        final_episodes: int = 5) -> Path:
+def run(
+    name: str, seed: int, steps: int, out: Path = RESULTS, eval_freq: int = 3000, eval_episodes: int = 2, final_episodes: int = 5
+) -> Path:
     """One configuration on one seed (an existing result file is kept)."""
-    return run_job("sac", ENV_ID, seed, steps, out, f"lr-{name}", CONFIGS[name], eval_freq=eval_freq,
-                   eval_episodes=eval_episodes, final_episodes=final_episodes, report=True)
+    return run_job(
+        "sac",
+        ENV_ID,
+        seed,
+        steps,
+        out,
+        f"lr-{name}",
+        CONFIGS[name],
+        eval_freq=eval_freq,
+        eval_episodes=eval_episodes,
+        final_episodes=final_episodes,
+        report=True,
+    )
 
 
 def first_step(episodes: list[dict[str, Any]], predicate: Any) -> int | None:
@@ -56,8 +68,10 @@ def row(result: dict[str, Any], window: int) -> dict[str, Any]:
     last = episodes[-window:]
     overrides = result["job"]["overrides"]
     return {
-        "config": result["job"]["tag"].removeprefix("lr-"), "seed": result["job"]["seed"],
-        "lr": overrides.get("learning_rate"), "ent_coef": overrides.get("ent_coef"),
+        "config": result["job"]["tag"].removeprefix("lr-"),
+        "seed": result["job"]["seed"],
+        "lr": overrides.get("learning_rate"),
+        "ent_coef": overrides.get("ent_coef"),
         **{f"first_car{k}": first_step(episodes, lambda e, k=k: e["cars_passed"] >= k) for k in (1, 2, 3)},
         "first_success": first_step(episodes, lambda e: e["success"]),
         "episodes": len(episodes),
@@ -96,7 +110,9 @@ def main(argv: list[str] | None = None) -> None:
     run_parser.add_argument("--steps", type=int, default=18_000)
     run_parser.add_argument("--eval-freq", type=int, default=3_000)
     run_parser.add_argument("--eval-episodes", type=int, default=2)
-    run_parser.add_argument("--final-episodes", type=int, default=5, help="episodes per scenario in the runner's final evaluation")
+    run_parser.add_argument(
+        "--final-episodes", type=int, default=5, help="episodes per scenario in the runner's final evaluation"
+    )
     run_parser.add_argument("--out", type=Path, default=RESULTS)
     summary = sub.add_parser("summarize")
     summary.add_argument("folder", type=Path, nargs="?", default=RESULTS)

@@ -107,7 +107,9 @@ def image_case(device: str, batch: int, channels_last_members: bool = False, sha
     than the paper's (1, 64, 64): an image Box alone (no physical state), ``frame_stack`` frames."""
     paper = shape == (1, 64, 64)
     image_space = spaces.Box(0, 255, shape, np.uint8)
-    space = spaces.Dict({"image": image_space, "physical": spaces.Box(-np.inf, np.inf, (3,), np.float32)}) if paper else image_space
+    space = (
+        spaces.Dict({"image": image_space, "physical": spaces.Box(-np.inf, np.inf, (3,), np.float32)}) if paper else image_space
+    )
     model = ImageEnsembleModel(space, spaces.Box(-1.0, 1.0, (1,), np.float32), ENSEMBLE_SIZE, frame_stack=frame_stack).to(device)
     layout = th.channels_last if channels_last_members else th.contiguous_format
     members = [model.member(n).to(memory_format=layout) for n in range(ENSEMBLE_SIZE)]
@@ -127,7 +129,7 @@ def image_case(device: str, batch: int, channels_last_members: bool = False, sha
     def loss(member, obs, act):
         (image_logits,), physical, reward, *_ = predict(member, obs, act)
         image = obs["image"] if paper else obs
-        target = image[..., image.shape[-3] - image_logits.shape[-3]:, :, :] / 255.0
+        target = image[..., image.shape[-3] - image_logits.shape[-3] :, :, :] / 255.0
         return ((th.sigmoid(image_logits) - target) ** 2).mean() + (physical**2).mean() + (reward**2).mean()
 
     # both sides: every member's raw outputs (the model's forward also builds eq. 16's normalised vector)
@@ -143,36 +145,72 @@ CASES = {
 }
 
 
-def ensemble_rows(device: str, batch: int, rollout_batches: list[int], rounds: int = 3, min_seconds: float = 0.5) -> list[dict[str, Any]]:
+def ensemble_rows(
+    device: str, batch: int, rollout_batches: list[int], rounds: int = 3, min_seconds: float = 0.5
+) -> list[dict[str, Any]]:
     """Per ensemble: training steps/s and rollout states/s, batched and looped (the best of ``rounds`` rounds of at
     least ``min_seconds`` each)."""
     rows = []
     for name, case in CASES.items():
         batched_train, looped_train, batched_predict, looped_predict = case(device, batch)
         b, lo = (1 / seconds for seconds in best_seconds_per_call(batched_train, looped_train, rounds, min_seconds))
-        rows.append({"device": device, "ensemble": name, "measure": f"training steps/s (batch {batch} per member)", "batched": b, "loop": lo})
+        rows.append(
+            {
+                "device": device,
+                "ensemble": name,
+                "measure": f"training steps/s (batch {batch} per member)",
+                "batched": b,
+                "loop": lo,
+            }
+        )
         with th.no_grad():
             for n in rollout_batches:
-                b, lo = (n / seconds for seconds in best_seconds_per_call(batched_predict(n), looped_predict(n), rounds, min_seconds))
-                rows.append({"device": device, "ensemble": name, "measure": f"rollout states/s (batch {n})", "batched": b, "loop": lo})
+                b, lo = (
+                    n / seconds for seconds in best_seconds_per_call(batched_predict(n), looped_predict(n), rounds, min_seconds)
+                )
+                rows.append(
+                    {"device": device, "ensemble": name, "measure": f"rollout states/s (batch {n})", "batched": b, "loop": lo}
+                )
     return rows
 
 
 #: the env-steps jobs' settings over the shipped YAML entries (a small buffer, few refit steps)
 DRIVING = {"buffer_size": 20_000, "learning_starts": 100}
-UAMBRL_DRIVING = {"model_train_freq": 250, "model_fit_kwargs": {"max_gradient_steps": 10}, "n_rollouts": 32, "rollout_freq": 20,
-                  "model_buffer_size": 20_000}
+UAMBRL_DRIVING = {
+    "model_train_freq": 250,
+    "model_fit_kwargs": {"max_gradient_steps": 10},
+    "n_rollouts": 32,
+    "rollout_freq": 20,
+    "model_buffer_size": 20_000,
+}
 
 
 def env_step_rows(steps: int, device: str, out: Path) -> list[dict[str, Any]]:
     """Env steps per CPU second of SAC and UAMBRLSAC on ``uambrl/Urban-v0``: jobs of the one runner (no evaluations)."""
     rows = []
     for algo, overrides in (("sac", DRIVING), ("uambrl_sac", {**DRIVING, **UAMBRL_DRIVING})):
-        path = run_job(algo, "uambrl/Urban-v0", 0, steps, out, f"throughput-{device}", overrides, eval_freq=0, final_episodes=0,
-                       device=device, checkpoint_freq=0)
+        path = run_job(
+            algo,
+            "uambrl/Urban-v0",
+            0,
+            steps,
+            out,
+            f"throughput-{device}",
+            overrides,
+            eval_freq=0,
+            final_episodes=0,
+            device=device,
+            checkpoint_freq=0,
+        )
         result = json.loads(path.read_text())
-        rows.append({"device": device, "algorithm": algo, "env_steps_per_cpu_s": steps / result["cpu_s"]["train_total"],
-                     "result_file": path.name})
+        rows.append(
+            {
+                "device": device,
+                "algorithm": algo,
+                "env_steps_per_cpu_s": steps / result["cpu_s"]["train_total"],
+                "result_file": path.name,
+            }
+        )
     return rows
 
 
@@ -180,32 +218,62 @@ def virtual_transition_bytes() -> float:
     """Memory per virtual transition in D_M on the driving envs (uint8 images, Dict observation)."""
     model = UAMBRLSAC("CnnPolicy", gym.make("uambrl/Urban-v0"), buffer_size=10, model_buffer_size=100, device="cpu")
     buffer = model.model_buffer
-    arrays = [*buffer.observations.values(), *buffer.next_observations.values(), buffer.actions, buffer.rewards, buffer.dones, buffer.timeouts]
+    arrays = [
+        *buffer.observations.values(),
+        *buffer.next_observations.values(),
+        buffer.actions,
+        buffer.rewards,
+        buffer.dones,
+        buffer.timeouts,
+    ]
     return sum(a.nbytes for a in arrays) / buffer.buffer_size
 
 
-def throughput(seed: int, batch: int, rollout_batches: list[int], env_steps: int, devices: list[str], jobs: str, rounds: int = 3,
-               min_seconds: float = 0.5) -> dict[str, Any]:
+def throughput(
+    seed: int,
+    batch: int,
+    rollout_batches: list[int],
+    env_steps: int,
+    devices: list[str],
+    jobs: str,
+    rounds: int = 3,
+    min_seconds: float = 0.5,
+) -> dict[str, Any]:
     """The measurement job: the ensembles on every device, then the env-steps jobs (``jobs``: their folder)."""
     th.manual_seed(seed)
     rows = [row for device in devices for row in ensemble_rows(device, batch, rollout_batches, rounds, min_seconds)]
     steps = [row for device in devices for row in env_step_rows(env_steps, device, Path(jobs))] if env_steps else []
-    return {"ensembles": rows, "env_steps": steps, "virtual_transition_bytes": virtual_transition_bytes(), "threads": th.get_num_threads()}
+    return {
+        "ensembles": rows,
+        "env_steps": steps,
+        "virtual_transition_bytes": virtual_transition_bytes(),
+        "threads": th.get_num_threads(),
+    }
 
 
 def print_tables(measured: dict[str, Any]) -> None:
-    print(f"\n### Ensembles of {ENSEMBLE_SIZE} ({measured['threads']} torch threads)\n| device | ensemble | measure | batched | loop | batched / loop |"
-          "\n|---|---|---|---|---|---|")
+    print(
+        f"\n### Ensembles of {ENSEMBLE_SIZE} ({measured['threads']} torch threads)\n| device | ensemble | measure | batched | loop | batched / loop |"
+        "\n|---|---|---|---|---|---|"
+    )
     for r in measured["ensembles"]:
-        print(f"| {r['device']} | {r['ensemble']} | {r['measure']} | {r['batched']:.1f} | {r['loop']:.1f} | {r['batched'] / r['loop']:.2f} |")
+        print(
+            f"| {r['device']} | {r['ensemble']} | {r['measure']} | {r['batched']:.1f} | {r['loop']:.1f} | {r['batched'] / r['loop']:.2f} |"
+        )
     if measured["env_steps"]:
-        print("\n### Env steps per CPU second on uambrl/Urban-v0\n| device | algorithm | env steps/s | ratio to SAC |\n|---|---|---|---|")
+        print(
+            "\n### Env steps per CPU second on uambrl/Urban-v0\n| device | algorithm | env steps/s | ratio to SAC |\n|---|---|---|---|"
+        )
         sac = {r["device"]: r["env_steps_per_cpu_s"] for r in measured["env_steps"] if r["algorithm"] == "sac"}
         for r in measured["env_steps"]:
-            print(f"| {r['device']} | {r['algorithm']} | {r['env_steps_per_cpu_s']:.1f} | {r['env_steps_per_cpu_s'] / sac[r['device']]:.2f} |")
+            print(
+                f"| {r['device']} | {r['algorithm']} | {r['env_steps_per_cpu_s']:.1f} | {r['env_steps_per_cpu_s'] / sac[r['device']]:.2f} |"
+            )
     per_transition = measured["virtual_transition_bytes"]
-    print(f"\nmemory per virtual transition in D_M (uint8 images, Dict obs): {per_transition:.0f} bytes "
-          f"({per_transition * 1e5 / 2**20:.0f} MiB per 100k transitions)")
+    print(
+        f"\nmemory per virtual transition in D_M (uint8 images, Dict obs): {per_transition:.0f} bytes "
+        f"({per_transition * 1e5 / 2**20:.0f} MiB per 100k transitions)"
+    )
 
 
 RESULTS = Path("benchmarks/results/ensemble_throughput")
@@ -224,9 +292,15 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     if args.threads:
         th.set_num_threads(args.threads)
-    settings = {"batch": args.batch, "rollout_batches": args.rollout_batches, "env_steps": args.env_steps,
-                "devices": ["cpu"] + (["cuda"] if th.cuda.is_available() else []), "jobs": str(args.out / "jobs"), "rounds": args.rounds,
-                "min_seconds": args.min_seconds}
+    settings = {
+        "batch": args.batch,
+        "rollout_batches": args.rollout_batches,
+        "env_steps": args.env_steps,
+        "devices": ["cpu"] + (["cuda"] if th.cuda.is_available() else []),
+        "jobs": str(args.out / "jobs"),
+        "rounds": args.rounds,
+        "min_seconds": args.min_seconds,
+    }
     path = run_measurement("ensemble_throughput", throughput, settings, 0, args.out, args.tag or f"threads{th.get_num_threads()}")
     print_tables(json.loads(path.read_text())["measurements"])
     print(f"\nwrote {path}")

@@ -84,7 +84,14 @@ def measure(env_id: str, steps: int, noise: float, seed: int) -> dict:
             obs, _ = env.reset()
             driver.reset()
             camera = scene._camera(size, scale)
-    result = {"env": env_id, "steps": steps, "noise": noise, "seed": seed, "transitions": n, **{k: v / n for k, v in sums.items()}}
+    result = {
+        "env": env_id,
+        "steps": steps,
+        "noise": noise,
+        "seed": seed,
+        "transitions": n,
+        **{k: v / n for k, v in sums.items()},
+    }
     result["frame_variance"] = float(np.stack(frames).var(axis=0).mean())
     result["no_change_image_group_units"] = result["no_change_pool1"] / result["frame_variance"]
     return result
@@ -103,7 +110,11 @@ def main() -> None:
     print("|---|---|---|---|---|")
     for name in ("no_change", "warp"):
         print(f"| {name} | " + " | ".join(f"{result[f'{name}_pool{k}']:.5f}" for k in POOLS) + " |")
-    print("| warp / no change | " + " | ".join(f"{result[f'warp_pool{k}'] / result[f'no_change_pool{k}']:.2f}" for k in POOLS) + " |")
+    print(
+        "| warp / no change | "
+        + " | ".join(f"{result[f'warp_pool{k}'] / result[f'no_change_pool{k}']:.2f}" for k in POOLS)
+        + " |"
+    )
     print(f"no change in the image group's units of σ² (the mean frame: 1): {result['no_change_image_group_units']:.2f}")
     out = Path(args.out or f"benchmarks/results/frame_change_{args.env.split('/')[-1]}_s{args.seed}.json")
     out.parent.mkdir(parents=True, exist_ok=True)

@@ -41,20 +41,50 @@ def pixels(env: gym.Env, size: int = 64, frames: int = FRAMES) -> gym.Env:
 
 def side_overrides(algo: str, size: int, steps: int, model_steps: int) -> dict:
     """The job's settings over the YAML entry: the pixel observation, the paper's CNNs, the benchmark's model cadence."""
-    common = {"env_wrapper": [{"benchmarks.pixel_pendulum.pixels": {"size": size}}], "policy": "sb3_uambrl.uambrl.policies.PaperCnnPolicy",
-              "batch_size": 64, "buffer_size": steps, "learning_starts": 500}
+    common = {
+        "env_wrapper": [{"benchmarks.pixel_pendulum.pixels": {"size": size}}],
+        "policy": "sb3_uambrl.uambrl.policies.PaperCnnPolicy",
+        "batch_size": 64,
+        "buffer_size": steps,
+        "learning_starts": 500,
+    }
     if algo == "sac":
         return common
-    return {**common, "model_train_freq": 250, "model_fit_kwargs": {"max_gradient_steps": model_steps}, "n_rollouts": 64,
-            "rollout_freq": 25, "model_buffer_size": 10_000}
+    return {
+        **common,
+        "model_train_freq": 250,
+        "model_fit_kwargs": {"max_gradient_steps": model_steps},
+        "n_rollouts": 64,
+        "rollout_freq": 25,
+        "model_buffer_size": 10_000,
+    }
 
 
-def run(algo: str, size: int, seed: int, steps: int, model_steps: int, out: Path = RESULTS, eval_freq: int = 1000,
-        eval_episodes: int = 5) -> Path:
+def run(
+    algo: str,
+    size: int,
+    seed: int,
+    steps: int,
+    model_steps: int,
+    out: Path = RESULTS,
+    eval_freq: int = 1000,
+    eval_episodes: int = 5,
+) -> Path:
     """One job (an existing result file is kept)."""
-    return run_job(algo, "Pendulum-v1", seed, steps, out, f"pixels{size}", side_overrides(algo, size, steps, model_steps),
-                   env_config={"render_mode": "rgb_array"}, eval_freq=eval_freq, eval_episodes=eval_episodes, checkpoint_freq=0,
-                   report=True)
+    return run_job(
+        algo,
+        "Pendulum-v1",
+        seed,
+        steps,
+        out,
+        f"pixels{size}",
+        side_overrides(algo, size, steps, model_steps),
+        env_config={"render_mode": "rgb_array"},
+        eval_freq=eval_freq,
+        eval_episodes=eval_episodes,
+        checkpoint_freq=0,
+        report=True,
+    )
 
 
 def random_return(episodes: int = 20) -> tuple[float, float]:
@@ -75,8 +105,11 @@ def summarize(folder: Path = RESULTS) -> str:
     """Per size and side: the last 5 training episodes, the last evaluation, virtual transitions and CPU per step."""
     results = load_results(folder)
     size_of = {id(r): int(r["job"]["tag"].removeprefix("pixels")) for r in results}
-    lines = ["| size | side | seeds | last 5 training episodes (mean return) | last evaluation (mean over seeds) "
-             "| virtual transitions | CPU ms per step (without evaluations) |", "|---|---|---|---|---|---|---|"]
+    lines = [
+        "| size | side | seeds | last 5 training episodes (mean return) | last evaluation (mean over seeds) "
+        "| virtual transitions | CPU ms per step (without evaluations) |",
+        "|---|---|---|---|---|---|---|",
+    ]
     finals: dict[tuple[int, str], float] = {}
     for size in sorted(set(size_of.values())):
         for algo in SIDES:
@@ -86,12 +119,16 @@ def summarize(folder: Path = RESULTS) -> str:
             last = np.mean([np.mean([e["return"] for e in r["episodes"][-5:]]) for r in rows])
             finals[size, algo] = final = float(np.mean([r["evals"][-1]["return_mean"] for r in rows]))
             virtual = " / ".join(str(sum(i["stored"] for i in r["model"]["injections"])) for r in rows) if algo != "sac" else "–"
-            cpu = np.mean([1000 * (r["cpu_s"]["train_total"] - r["cpu_s"].get("evaluation", 0.0)) / r["job"]["steps"] for r in rows])
+            cpu = np.mean(
+                [1000 * (r["cpu_s"]["train_total"] - r["cpu_s"].get("evaluation", 0.0)) / r["job"]["steps"] for r in rows]
+            )
             seeds = " ".join(str(r["job"]["seed"]) for r in rows)
             lines.append(f"| {size} | {algo} | {seeds} | {last:.0f} | {final:.0f} | {virtual} | {cpu:.0f} |")
     for size in sorted({s for s, _ in finals}):
         if (size, "sac") in finals and (size, "uambrl_sac") in finals:
-            lines.append(f"\n{size}x{size}: last evaluation UA-MBRL - SAC = {finals[size, 'uambrl_sac'] - finals[size, 'sac']:+.0f}")
+            lines.append(
+                f"\n{size}x{size}: last evaluation UA-MBRL - SAC = {finals[size, 'uambrl_sac'] - finals[size, 'sac']:+.0f}"
+            )
     mean, std = random_return()
     lines.append(f"\nrandom actions: {mean:.0f} ± {std:.0f} (20 episodes)")
     return "\n".join(lines)
@@ -115,7 +152,10 @@ def main(argv: list[str] | None = None) -> None:
         for size in args.sizes:
             for seed in args.seeds:
                 for algo in args.algo:
-                    print(run(algo, size, seed, args.steps, args.model_steps, args.out, args.eval_freq, args.eval_episodes), flush=True)
+                    print(
+                        run(algo, size, seed, args.steps, args.model_steps, args.out, args.eval_freq, args.eval_episodes),
+                        flush=True,
+                    )
     print(summarize(args.out if args.command == "run" else args.folder))
 
 

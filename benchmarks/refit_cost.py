@@ -40,6 +40,7 @@ def timed(seconds: dict[str, float], name: str, function: Callable) -> Callable:
             return function(*args, **kwargs)
         finally:
             seconds[name] += time.process_time() - started
+
     return run
 
 
@@ -57,8 +58,12 @@ def main() -> None:
     model.fit_model()
     seconds: dict[str, float] = {}
     best: dict[str, dict[str, float]] = defaultdict(lambda: defaultdict(lambda: np.inf))
-    parts = {"gradient steps (eq. 4)": (algorithm_module, "fit_ensemble"), "calibration": (model, "calibrate_uncertainty"),
-             "k-step diagnostics": (algorithm_module, "multistep_error"), "normalisers": (model.ensemble, "fit_normalizers")}
+    parts = {
+        "gradient steps (eq. 4)": (algorithm_module, "fit_ensemble"),
+        "calibration": (model, "calibrate_uncertainty"),
+        "k-step diagnostics": (algorithm_module, "multistep_error"),
+        "normalisers": (model.ensemble, "fit_normalizers"),
+    }
     for owner, attribute in parts.values():
         setattr(owner, attribute, timed(seconds, attribute, getattr(owner, attribute)))
     for _ in range(args.rounds):
@@ -81,9 +86,11 @@ def main() -> None:
     rows = ["refit", *(attribute for _, attribute in parts.values()), "job's holdout diagnostics", "injection"]
     labels = {attribute: label for label, (_, attribute) in parts.items()}
     names = list(IMPLEMENTATIONS)
-    print(f"\nD_E {model.replay_buffer.size()} rows, {model.model_gradient_step_cap()} gradient steps per refit, "
-          f"{model.n_rollouts} rollouts of {model._truncation.max_steps} steps per injection; CPU s, min of {args.rounds}\n"
-          f"| part | {' | '.join(names)} | ratio |\n|---|---|---|---|")
+    print(
+        f"\nD_E {model.replay_buffer.size()} rows, {model.model_gradient_step_cap()} gradient steps per refit, "
+        f"{model.n_rollouts} rollouts of {model._truncation.max_steps} steps per injection; CPU s, min of {args.rounds}\n"
+        f"| part | {' | '.join(names)} | ratio |\n|---|---|---|---|"
+    )
     for row in rows:
         a, b = best[names[0]][row], best[names[1]][row]
         print(f"| {labels.get(row, row)} | {a:.3f} | {b:.3f} | {b / a:.2f} |")

@@ -43,7 +43,9 @@ def main() -> None:
             for seed in (range(args.seeds) if policy.startswith("scripted") else [0])
         ]
         print(f"\n## {name}  (config {args.config or 'default'}, gamma {args.gamma})\n")
-        print("| scenario | policy | episodes | success | crash | mean length | objective | objective disc. | eq. (27) w/o NGU | disc. | r_P jump at crash |")
+        print(
+            "| scenario | policy | episodes | success | crash | mean length | objective | objective disc. | eq. (27) w/o NGU | disc. | r_P jump at crash |"
+        )
         print("|---|---|---|---|---|---|---|---|---|---|---|")
         groups = defaultdict(list)
         for e in episodes:
@@ -51,10 +53,12 @@ def main() -> None:
         for (env_id, policy), eps in groups.items():
             mean = lambda key: np.mean([getattr(e, key) for e in eps])  # noqa: E731, B023 (used in this iteration)
             jumps = [e.crash_step_potential_gain for e in eps if e.crashed]
-            print(f"| {env_id} | {policy} | {len(eps)} | {sum(e.success for e in eps)} | {sum(e.crashed for e in eps)} "
-                  f"| {mean('steps'):.0f} | {mean('objective'):.2f} | {mean('objective_discounted'):.2f} "
-                  f"| {mean('shaped'):.2f} | {mean('shaped_discounted'):.2f} "
-                  f"| {f'{np.mean(jumps):+.3f}' if jumps else '-'} |")
+            print(
+                f"| {env_id} | {policy} | {len(eps)} | {sum(e.success for e in eps)} | {sum(e.crashed for e in eps)} "
+                f"| {mean('steps'):.0f} | {mean('objective'):.2f} | {mean('objective_discounted'):.2f} "
+                f"| {mean('shaped'):.2f} | {mean('shaped_discounted'):.2f} "
+                f"| {f'{np.mean(jumps):+.3f}' if jumps else '-'} |"
+            )
         violations = ranking_violations(episodes, args.gamma)
         print(f"\nranking violations: {len(violations)}")
         for v in violations:

@@ -46,8 +46,14 @@ SIDES = {
     "mab10": ("mab_sac", "h10", {"rollout_horizon": 10}),
     "mve10": ("mve_sac", "h10", {"mve_horizon": 10}),
 }
-NAMES = {"sac": "SAC", "uambrl": "UA-MBRL", "exact": "exact-model UA-MBRL", "mab5": "MAB-SAC (5)", "mab10": "MAB-SAC (10)",
-         "mve10": "MVE-SAC (10)"}
+NAMES = {
+    "sac": "SAC",
+    "uambrl": "UA-MBRL",
+    "exact": "exact-model UA-MBRL",
+    "mab5": "MAB-SAC (5)",
+    "mab10": "MAB-SAC (10)",
+    "mve10": "MVE-SAC (10)",
+}
 #: the sides that take ``--params`` (UA-MBRL's arguments)
 UAMBRL_SIDES = ("uambrl", "exact")
 
@@ -58,13 +64,33 @@ def side_tag(side: str, gradient_steps: int, tag: str = "") -> str:
     return "-".join(part for part in (f"gs{gradient_steps}", suffix, tag if side in UAMBRL_SIDES else "") if part)
 
 
-def run_side(side: str, seed: int, gradient_steps: int, budget: int, out: Path, eval_freq: int, episodes: int,
-             params: dict | None = None, tag: str = "") -> Path:
+def run_side(
+    side: str,
+    seed: int,
+    gradient_steps: int,
+    budget: int,
+    out: Path,
+    eval_freq: int,
+    episodes: int,
+    params: dict | None = None,
+    tag: str = "",
+) -> Path:
     """One job of ``side`` (an existing result file is kept)."""
     algo, _, overrides = SIDES[side]
     overrides = {**overrides, **(params if side in UAMBRL_SIDES else {}), "gradient_steps": gradient_steps}
-    return run_job(algo, ENV_ID, seed, budget, out, side_tag(side, gradient_steps, tag), overrides,
-                   eval_freq=eval_freq, eval_episodes=episodes, checkpoint_freq=0, report=True)
+    return run_job(
+        algo,
+        ENV_ID,
+        seed,
+        budget,
+        out,
+        side_tag(side, gradient_steps, tag),
+        overrides,
+        eval_freq=eval_freq,
+        eval_episodes=episodes,
+        checkpoint_freq=0,
+        report=True,
+    )
 
 
 def side_of(result: dict) -> tuple[int, str, str]:
@@ -74,7 +100,7 @@ def side_of(result: dict) -> tuple[int, str, str]:
     gradient_steps = int(parts[0][2:])
     for side, (algo, suffix, _) in SIDES.items():
         if algo == job["algo"] and (parts[1:2] == [suffix] if suffix else True):
-            return gradient_steps, side, "-".join(parts[2 if suffix else 1:])
+            return gradient_steps, side, "-".join(parts[2 if suffix else 1 :])
     raise ValueError(f"{result.get('file')}: no side runs {job['algo']} with tag {job['tag']!r}")
 
 
@@ -109,15 +135,22 @@ def report(results: list[dict], threshold: float) -> str:
     keyed = {}
     for result in results:
         gradient_steps, side, variant = side_of(result)
-        keyed[(gradient_steps, result["job"]["steps"], side + (f" ({variant})" if variant else ""), result["job"]["seed"])] = result
-    lines = [f"{ENV_ID}: env steps until the mean deterministic evaluation return first reaches {threshold:g}; "
-             "'>B' = not within the budget B (counted as 2B in the ratio)", "",
-             "| gradient_steps | budget | side | seeds | steps to the threshold per seed | median steps ratio SAC/it "
-             "| mean eval return (SAC / it) | CPU ms per step (SAC / it) | ratio it/SAC | SAC updates / model fits / rollouts (it) |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+        keyed[(gradient_steps, result["job"]["steps"], side + (f" ({variant})" if variant else ""), result["job"]["seed"])] = (
+            result
+        )
+    lines = [
+        f"{ENV_ID}: env steps until the mean deterministic evaluation return first reaches {threshold:g}; "
+        "'>B' = not within the budget B (counted as 2B in the ratio)",
+        "",
+        "| gradient_steps | budget | side | seeds | steps to the threshold per seed | median steps ratio SAC/it "
+        "| mean eval return (SAC / it) | CPU ms per step (SAC / it) | ratio it/SAC | SAC updates / model fits / rollouts (it) |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
     for gradient_steps, budget in sorted({key[:2] for key in keyed}):
-        names = sorted({key[2] for key in keyed if key[:2] == (gradient_steps, budget)},
-                       key=lambda name: (list(SIDES).index(name.split(" ")[0]), name))
+        names = sorted(
+            {key[2] for key in keyed if key[:2] == (gradient_steps, budget)},
+            key=lambda name: (list(SIDES).index(name.split(" ")[0]), name),
+        )
         for name in names:
             seeds = sorted(seed for g, b, n, seed in keyed if (g, b, n) == (gradient_steps, budget, name))
             runs = [keyed[(gradient_steps, budget, name, seed)] for seed in seeds]
@@ -130,13 +163,16 @@ def report(results: list[dict], threshold: float) -> str:
                 continue
             ratios = [(steps_to(curve(s), threshold) or 2 * budget) / (step or 2 * budget) for s, _, step in paired]
             sac_cpu, cpu = (float(np.mean([cpu_per_step(r[i]) for r in paired])) for i in (0, 1))
-            parts = " / ".join(f"{1e3 * float(np.mean([cpu_per_step(r[1], part) for r in paired])):.2f}"
-                               for part in ("sac_updates", "model_fits", "rollouts"))
+            parts = " / ".join(
+                f"{1e3 * float(np.mean([cpu_per_step(r[1], part) for r in paired])):.2f}"
+                for part in ("sac_updates", "model_fits", "rollouts")
+            )
             lines.append(
                 f"| {gradient_steps} | {budget} | {label(name)} | {len(paired)} "
                 f"| {per_seed} | {statistics.median(ratios):.2f} "
                 f"| {np.mean([mean_return(r[0]) for r in paired]):.0f} / {np.mean([mean_return(r[1]) for r in paired]):.0f} "
-                f"| {1e3 * sac_cpu:.2f} / {1e3 * cpu:.2f} | {cpu / sac_cpu:.2f} | {parts} |")
+                f"| {1e3 * sac_cpu:.2f} / {1e3 * cpu:.2f} | {cpu / sac_cpu:.2f} | {parts} |"
+            )
     return "\n".join(lines)
 
 
@@ -147,10 +183,18 @@ def main(argv: list[str] | None = None) -> None:
     run.add_argument("--sides", nargs="+", default=["sac", "uambrl", "mab5", "mab10", "mve10"], choices=list(SIDES))
     run.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     run.add_argument("--gradient-steps", type=int, nargs="+", default=[1, 10])
-    run.add_argument("--budget", type=int, nargs="+", default=None, help="env steps per gradient-steps value (default 6000 at 1, 2500 otherwise)")
+    run.add_argument(
+        "--budget",
+        type=int,
+        nargs="+",
+        default=None,
+        help="env steps per gradient-steps value (default 6000 at 1, 2500 otherwise)",
+    )
     run.add_argument("--eval-freq", type=int, default=250)
     run.add_argument("--episodes", type=int, default=10)
-    run.add_argument("--params", type=json.loads, default={}, help="UAMBRLSAC arguments over the YAML entry for the UA-MBRL sides, JSON")
+    run.add_argument(
+        "--params", type=json.loads, default={}, help="UAMBRLSAC arguments over the YAML entry for the UA-MBRL sides, JSON"
+    )
     run.add_argument("--tag", default="", help="names a --params variant (part of the UA-MBRL sides' tags)")
     run.add_argument("--out", type=Path, default=RESULTS)
     summary = commands.add_parser("report", help="print the tables of a folder of result files")

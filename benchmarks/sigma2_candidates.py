@@ -39,7 +39,9 @@ CANDIDATES = ("disagreement", "change", "knn", "error_model")
 
 
 @th.no_grad()
-def measure(ensemble, error_model: ErrorModel, data: TransitionData, member_variance: float, chunk: int = 256) -> dict[str, th.Tensor]:
+def measure(
+    ensemble, error_model: ErrorModel, data: TransitionData, member_variance: float, chunk: int = 256
+) -> dict[str, th.Tensor]:
     """Per row: σ² (eq. 16), the ensemble mean's error, the error model's features and the predicted change."""
     keys: dict[str, list] = {"sigma2": [], "error": [], "features": [], "change": []}
     for start in range(0, len(data), chunk):
@@ -47,8 +49,11 @@ def measure(ensemble, error_model: ErrorModel, data: TransitionData, member_vari
         prediction = ensemble(batch.observations, batch.actions)
         sigma2 = ensemble.uncertainty(prediction, member_variance)
         keys["sigma2"].append(sigma2)
-        keys["error"].append(ensemble.prediction_error(prediction, batch.observations, batch.next_observations, batch.rewards,
-                                                       terminals=batch.terminals))
+        keys["error"].append(
+            ensemble.prediction_error(
+                prediction, batch.observations, batch.next_observations, batch.rewards, terminals=batch.terminals
+            )
+        )
         keys["features"].append(error_model.features(batch.observations, batch.actions, sigma2))
         keys["change"].append((prediction.normalized.mean(dim=0) ** 2).mean(dim=-1))
     return {k: th.cat(v) for k, v in keys.items()}
@@ -76,24 +81,36 @@ def study(path: str, gradient_steps: int) -> dict:
     train_rows, test_rows = np.flatnonzero(~holdout & continuing), np.flatnonzero(holdout & continuing)
     observation_space = snap.get("observation_space") or space_of(d_e.observations)
     th.manual_seed(0)
-    error_model = ErrorModel(observation_space, snap["d_e"].actions.shape[-1], ERROR_MODEL_DEFAULTS["hidden_sizes"],
-                             ERROR_MODEL_DEFAULTS["pooled_size"])
+    error_model = ErrorModel(
+        observation_space,
+        snap["d_e"].actions.shape[-1],
+        ERROR_MODEL_DEFAULTS["hidden_sizes"],
+        ERROR_MODEL_DEFAULTS["pooled_size"],
+    )
     train_data = d_e.select(th.as_tensor(train_rows))
     features, log_errors = out_of_bag_targets(ensemble, error_model, train_data, counts[train_rows], member_variance)
     optimizer = th.optim.Adam(error_model.parameters(), lr=ERROR_MODEL_DEFAULTS["learning_rate"])
     error_model.fit(optimizer, features, log_errors, gradient_steps, ERROR_MODEL_DEFAULTS["batch_size"], np.random.default_rng(0))
     train = measure(ensemble, error_model, train_data, member_variance)
     sets = {"holdout": d_e.select(th.as_tensor(test_rows)) if len(test_rows) >= 8 else None, "next": snap["next"]}
-    row: dict = {"file": Path(path).name, "step": snap["step"], "fits": snap["fits"], "train_rows": len(train_rows),
-                 "out_of_bag_rows": len(log_errors)}
+    row: dict = {
+        "file": Path(path).name,
+        "step": snap["step"],
+        "fits": snap["fits"],
+        "train_rows": len(train_rows),
+        "out_of_bag_rows": len(log_errors),
+    }
     for name, data in sets.items():
         if data is None:
             continue
         m = measure(ensemble, error_model, data, member_variance)
         with th.no_grad():
-            candidates = {"disagreement": m["sigma2"], "change": m["change"],
-                          "knn": knn_distance(train["features"][:, :-1], m["features"][:, :-1]),
-                          "error_model": error_model(m["features"])[:, 0]}
+            candidates = {
+                "disagreement": m["sigma2"],
+                "change": m["change"],
+                "knn": knn_distance(train["features"][:, :-1], m["features"][:, :-1]),
+                "error_model": error_model(m["features"])[:, 0],
+            }
         row[f"{name}_n"] = len(m["error"])
         for candidate, values in candidates.items():
             row[f"{name}_{candidate}"] = spearman(values.numpy(), m["error"].numpy())
@@ -111,7 +128,11 @@ def main() -> None:
     print("| step | fits | " + " | ".join(f"{s}: {c}" for s in ("holdout", "next") for c in CANDIDATES) + " |")
     print("|---" * (2 + 2 * len(CANDIDATES)) + "|")
     for r in rows:
-        print(f"| {r['step']} | {r['fits']} | " + " | ".join(f"{r.get(f'{s}_{c}', float('nan')):.2f}" for s in ("holdout", "next") for c in CANDIDATES) + " |")
+        print(
+            f"| {r['step']} | {r['fits']} | "
+            + " | ".join(f"{r.get(f'{s}_{c}', float('nan')):.2f}" for s in ("holdout", "next") for c in CANDIDATES)
+            + " |"
+        )
     if args.out:
         Path(args.out).write_text(json.dumps({"gradient_steps": args.gradient_steps, "rows": rows}, indent=1))
         print(f"wrote {args.out}")

@@ -69,8 +69,10 @@ RESULTS = Path("benchmarks/results/termination_detection")
 
 
 def rates(flags: np.ndarray, terminal: np.ndarray) -> dict[str, float]:
-    return {"tpr": float(flags[terminal].mean()) if terminal.any() else float("nan"),
-            "fpr": float(flags[~terminal].mean()) if (~terminal).any() else float("nan")}
+    return {
+        "tpr": float(flags[terminal].mean()) if terminal.any() else float("nan"),
+        "fpr": float(flags[~terminal].mean()) if (~terminal).any() else float("nan"),
+    }
 
 
 def stacked(observations: list[dict]) -> dict[str, th.Tensor]:
@@ -101,20 +103,37 @@ def random_driver(steps: int, seed: int) -> dict[str, float]:
             steering, t = 0.0, 0
     crashed_array, nexts = np.asarray(crashed), stacked(after)
     off_road_array = np.asarray(off_road)
-    out = {"steps": steps, "crashes": int(crashed_array.sum()), "off_road_crashes": int(off_road_array.sum()),
-           **rates(semantic_crash(None, None, nexts).numpy(), crashed_array)}
+    out = {
+        "steps": steps,
+        "crashes": int(crashed_array.sum()),
+        "off_road_crashes": int(off_road_array.sum()),
+        **rates(semantic_crash(None, None, nexts).numpy(), crashed_array),
+    }
     # per contact class on the real next frame: steps flagged, at an off-road crash, at a collision, at no crash
     for name in CONTACT_CLASSES:
         flags = semantic_crash(None, None, nexts, contact_classes=(name,)).numpy()
-        out[f"by_class_{name}"] = {"flagged": int(flags.sum()), "at_off_road": int((flags & off_road_array).sum()),
-                                   "at_collision": int((flags & crashed_array & ~off_road_array).sum()),
-                                   "at_no_crash": int((flags & ~crashed_array).sum())}
+        out[f"by_class_{name}"] = {
+            "flagged": int(flags.sum()),
+            "at_off_road": int((flags & off_road_array).sum()),
+            "at_collision": int((flags & crashed_array & ~off_road_array).sum()),
+            "at_no_crash": int((flags & ~crashed_array).sum()),
+        }
     for k in (1, 2):
         scored = np.flatnonzero(np.asarray(episode_steps) >= k - 1)  # a start k steps before, same episode
         start = stacked([before[i - (k - 1)] for i in scored])
         moved = rule(None, start, start, {"image": start["image"], "physical": nexts["physical"][scored]}, k)
-        out.update({f"held_{k}_{key}": value for key, value in rates(semantic_crash(None, None, start).numpy(), crashed_array[scored]).items()})
-        out.update({f"ego_motion_{k}_{key}": value for key, value in rates(semantic_crash(None, None, moved).numpy(), crashed_array[scored]).items()})
+        out.update(
+            {
+                f"held_{k}_{key}": value
+                for key, value in rates(semantic_crash(None, None, start).numpy(), crashed_array[scored]).items()
+            }
+        )
+        out.update(
+            {
+                f"ego_motion_{k}_{key}": value
+                for key, value in rates(semantic_crash(None, None, moved).numpy(), crashed_array[scored]).items()
+            }
+        )
     return out
 
 
@@ -168,9 +187,12 @@ def class_rates(flags: dict[str, np.ndarray], kinds: np.ndarray) -> dict[str, di
 
     def rates(flag: np.ndarray, positive: np.ndarray) -> dict[str, float]:
         hits = int((flag & positive).sum())
-        return {"tpr": hits / positive.sum() if positive.any() else float("nan"),
-                "fpr": float((flag & quiet).sum() / max(1, quiet.sum())),
-                "precision": hits / flag.sum() if flag.any() else float("nan"), "count": int(positive.sum())}
+        return {
+            "tpr": hits / positive.sum() if positive.any() else float("nan"),
+            "fpr": float((flag & quiet).sum() / max(1, quiet.sum())),
+            "precision": hits / flag.sum() if flag.any() else float("nan"),
+            "count": int(positive.sum()),
+        }
 
     verdict = np.any(np.stack(list(flags.values())), axis=0)
     return {"all": rates(verdict, ~quiet), **{kind: rates(flags[kind], kinds == kind) for kind in CONTACT_CLASSES}}
@@ -191,13 +213,18 @@ def one_step_scores(record: dict[str, Any], moved_rule: Any, footprint: Footprin
     kinds = np.asarray(record["kinds"])
     moved = moved_rule(None, start, start, {"image": start["image"], "physical": nexts["physical"]}, 1)
     footprint_flags = {kind: flag.numpy() for kind, flag in footprint.contacts(start, nexts, 1).items()}
-    out = {"steps": len(kinds), "crashes": {kind: int((kinds == kind).sum()) for kind in CONTACT_CLASSES},
-           "semantic_crash_next_frame": class_rates(semantic_flags(nexts), kinds),
-           "semantic_crash_moved_frame": class_rates(semantic_flags(moved), kinds),
-           "footprint_crash": class_rates(footprint_flags, kinds)}
+    out = {
+        "steps": len(kinds),
+        "crashes": {kind: int((kinds == kind).sum()) for kind in CONTACT_CLASSES},
+        "semantic_crash_next_frame": class_rates(semantic_flags(nexts), kinds),
+        "semantic_crash_moved_frame": class_rates(semantic_flags(moved), kinds),
+        "footprint_crash": class_rates(footprint_flags, kinds),
+    }
     for margin in MARGINS:  # the box grown against road users: contacts the simulator's impact pushed apart
         grown = dataclasses.replace(footprint, margin=margin)
-        out[f"footprint_crash_margin_{margin}"] = class_rates({k: v.numpy() for k, v in grown.contacts(start, nexts, 1).items()}, kinds)
+        out[f"footprint_crash_margin_{margin}"] = class_rates(
+            {k: v.numpy() for k, v in grown.contacts(start, nexts, 1).items()}, kinds
+        )
     return out
 
 
@@ -218,8 +245,15 @@ def open_loop_starts(record: dict[str, Any], horizon: int) -> list[tuple[int, in
 
 
 @th.no_grad()
-def open_loop_scores(record: dict[str, Any], horizon: int, moved_rule: Any, footprint: FootprintCrash,
-                     model: UAMBRLSAC | None, max_runs: int, rng: np.random.Generator) -> dict[str, Any]:
+def open_loop_scores(
+    record: dict[str, Any],
+    horizon: int,
+    moved_rule: Any,
+    footprint: FootprintCrash,
+    model: UAMBRLSAC | None,
+    max_runs: int,
+    rng: np.random.Generator,
+) -> dict[str, Any]:
     """Each rule's terminations along open-loop runs from real start states with the real actions: the pose
     the real one, or the learned one (``model``). A run ends at the rule's first flag (as a virtual rollout
     does) or where the real run ends; a flag at a step without a simulator crash is a false termination."""
@@ -232,11 +266,20 @@ def open_loop_scores(record: dict[str, Any], horizon: int, moved_rule: Any, foot
     lengths = np.array([n for _, n in runs])
     sim_end = np.array([kinds[t + n - 1] != "none" for t, n in runs])
     poses = {"real": None} if model is None else {"real": None, "learned": model}
-    out: dict[str, Any] = {"runs": len(runs), "horizon": horizon, "simulator": {
-        "steps": int(lengths.sum()), "terminations": int(sim_end.sum()),
-        "rate_per_step": float(sim_end.sum() / max(1, lengths.sum()))}}
+    out: dict[str, Any] = {
+        "runs": len(runs),
+        "horizon": horizon,
+        "simulator": {
+            "steps": int(lengths.sum()),
+            "terminations": int(sim_end.sum()),
+            "rate_per_step": float(sim_end.sum() / max(1, lengths.sum())),
+        },
+    }
     for pose, agent in poses.items():
-        flags = {"semantic_crash_moved_frame": np.zeros((len(runs), horizon), bool), "footprint_crash": np.zeros((len(runs), horizon), bool)}
+        flags = {
+            "semantic_crash_moved_frame": np.zeros((len(runs), horizon), bool),
+            "footprint_crash": np.zeros((len(runs), horizon), bool),
+        }
         current = starts
         for j in range(1, horizon + 1):
             active = lengths >= j
@@ -246,29 +289,43 @@ def open_loop_scores(record: dict[str, Any], horizon: int, moved_rule: Any, foot
             else:
                 actions = th.as_tensor(np.stack([record["actions"][t + min(j, n) - 1] for t, n in runs]))
                 prediction = agent.ensemble(current, actions)
-                predicted, _, _, _ = sample_transition(agent.ensemble, prediction, current, actions, agent.model_noise_std,
-                                                       agent._observation_bounds, frames=moved_rule, start=starts, steps=j)
+                predicted, _, _, _ = sample_transition(
+                    agent.ensemble,
+                    prediction,
+                    current,
+                    actions,
+                    agent.model_noise_std,
+                    agent._observation_bounds,
+                    frames=moved_rule,
+                    start=starts,
+                    steps=j,
+                )
                 physical = predicted["physical"].float()
             moved = moved_rule(None, starts, current, {"image": current["image"], "physical": physical}, j)
             flags["semantic_crash_moved_frame"][:, j - 1] = semantic_crash(None, None, moved).numpy() & active
-            flags["footprint_crash"][:, j - 1] = footprint(current, None, {"image": moved["image"], "physical": physical},
-                                                           start=starts, steps=j).numpy() & active
+            flags["footprint_crash"][:, j - 1] = (
+                footprint(current, None, {"image": moved["image"], "physical": physical}, start=starts, steps=j).numpy() & active
+            )
             current = {"image": moved["image"], "physical": physical}
         for rule, flag in flags.items():
             first = np.where(flag.any(axis=1), flag.argmax(axis=1) + 1, horizon + 1)
             ends = first <= lengths
             steps = np.minimum(first, lengths)
             false = ends & ~(sim_end & (first == lengths))
-            out[f"{pose}_{rule}"] = {"steps": int(steps.sum()), "terminations": int(ends.sum()),
-                                     "false_terminations": int(false.sum()),
-                                     "rate_per_step": float(ends.sum() / max(1, steps.sum())),
-                                     "false_rate_per_step": float(false.sum() / max(1, steps.sum())),
-                                     "tpr": float((ends & ~false).sum() / max(1, sim_end.sum()))}
+            out[f"{pose}_{rule}"] = {
+                "steps": int(steps.sum()),
+                "terminations": int(ends.sum()),
+                "false_terminations": int(false.sum()),
+                "rate_per_step": float(ends.sum() / max(1, steps.sum())),
+                "false_rate_per_step": float(false.sum() / max(1, steps.sum())),
+                "tpr": float((ends & ~false).sum() / max(1, sim_end.sum())),
+            }
     return out
 
 
-def offline(seed: int, random_steps: int, agent_steps: int, agents: list[str], model: str | None, horizon: int,
-            max_runs: int) -> dict[str, Any]:
+def offline(
+    seed: int, random_steps: int, agent_steps: int, agents: list[str], model: str | None, horizon: int, max_runs: int
+) -> dict[str, Any]:
     """The ``--offline`` measurement (module docstring): ``agents`` and ``model`` are paths of SB3 zips."""
     env = gym.make("uambrl/Urban-v0")
     moved_rule, footprint = env.unwrapped.ego_motion_frames(), env.unwrapped.footprint_crash()
@@ -282,8 +339,10 @@ def offline(seed: int, random_steps: int, agent_steps: int, agents: list[str], m
     for name, act in drivers.items():
         steps = random_steps if name == "random" else agent_steps
         record = drive_transitions(env, act, steps, seed)
-        out["drivers"][name] = {"one_step": one_step_scores(record, moved_rule, footprint),
-                                "open_loop": open_loop_scores(record, horizon, moved_rule, footprint, pose_model, max_runs, rng)}
+        out["drivers"][name] = {
+            "one_step": one_step_scores(record, moved_rule, footprint),
+            "open_loop": open_loop_scores(record, horizon, moved_rule, footprint, pose_model, max_runs, rng),
+        }
     return out
 
 
@@ -301,20 +360,30 @@ def random_steering(seed: int) -> Any:
 def print_offline(out: dict[str, Any]) -> None:
     for name, scores in out["drivers"].items():
         one = scores["one_step"]
-        print(f"\n{name}: {one['steps']} one-step transitions, crashes {one['crashes']}\n"
-              "| rule | TPR | FPR | precision | off-road TPR | vehicle TPR / precision | pedestrian TPR / precision |\n"
-              "|---|---|---|---|---|---|---|")
-        for rule in ("semantic_crash_next_frame", "semantic_crash_moved_frame", "footprint_crash",
-                     *(f"footprint_crash_margin_{margin}" for margin in MARGINS)):
+        print(
+            f"\n{name}: {one['steps']} one-step transitions, crashes {one['crashes']}\n"
+            "| rule | TPR | FPR | precision | off-road TPR | vehicle TPR / precision | pedestrian TPR / precision |\n"
+            "|---|---|---|---|---|---|---|"
+        )
+        for rule in (
+            "semantic_crash_next_frame",
+            "semantic_crash_moved_frame",
+            "footprint_crash",
+            *(f"footprint_crash_margin_{margin}" for margin in MARGINS),
+        ):
             r = one[rule]
-            print(f"| {rule} | {r['all']['tpr']:.3f} | {r['all']['fpr']:.4f} | {r['all']['precision']:.3f} | "
-                  f"{r['off_road']['tpr']:.3f} | {r['vehicle']['tpr']:.3f} / {r['vehicle']['precision']:.3f} | "
-                  f"{r['pedestrian']['tpr']:.3f} / {r['pedestrian']['precision']:.3f} |")
+            print(
+                f"| {rule} | {r['all']['tpr']:.3f} | {r['all']['fpr']:.4f} | {r['all']['precision']:.3f} | "
+                f"{r['off_road']['tpr']:.3f} | {r['vehicle']['tpr']:.3f} / {r['vehicle']['precision']:.3f} | "
+                f"{r['pedestrian']['tpr']:.3f} / {r['pedestrian']['precision']:.3f} |"
+            )
         loop = scores["open_loop"]
         sim = loop["simulator"]
-        print(f"\n{name}: {loop['runs']} open-loop runs of up to {loop['horizon']} steps; the simulator ends "
-              f"{sim['rate_per_step']:.4f} of its steps\n| pose, rule | ends per virtual step | false ends per step | "
-              "x simulator's rate | crashes caught |\n|---|---|---|---|---|")
+        print(
+            f"\n{name}: {loop['runs']} open-loop runs of up to {loop['horizon']} steps; the simulator ends "
+            f"{sim['rate_per_step']:.4f} of its steps\n| pose, rule | ends per virtual step | false ends per step | "
+            "x simulator's rate | crashes caught |\n|---|---|---|---|---|"
+        )
         for key, r in loop.items():
             if isinstance(r, dict) and "false_rate_per_step" in r:
                 ratio = r["rate_per_step"] / sim["rate_per_step"] if sim["rate_per_step"] else float("nan")
@@ -332,20 +401,37 @@ def measure(model: UAMBRLSAC, negatives: int, rng: np.random.Generator) -> dict[
     is_terminal = batch.terminals.flatten().cpu().numpy() > 0
     prediction = model.ensemble(batch.observations, batch.actions)
     mean_frame, _ = model.ensemble.decode(batch.observations, prediction.normalized.mean(dim=0))
-    sampled_frame, _, _, _ = sample_transition(model.ensemble, prediction, batch.observations, batch.actions, model.model_noise_std)
+    sampled_frame, _, _, _ = sample_transition(
+        model.ensemble, prediction, batch.observations, batch.actions, model.model_noise_std
+    )
     rule = model.env.env_method("ego_motion_frames", indices=0)[0]
     start = batch.observations
     moved_mean = rule(None, start, start, mean_frame, 1)
-    moved_sampled, _, _, _ = sample_transition(model.ensemble, prediction, start, batch.actions, model.model_noise_std, frames=rule)
+    moved_sampled, _, _, _ = sample_transition(
+        model.ensemble, prediction, start, batch.actions, model.model_noise_std, frames=rule
+    )
     held = model.ensemble.hold_frames(start, mean_frame)
     out = {"step": model.num_timesteps, "terminal": int(is_terminal.sum()), "other": int((~is_terminal).sum())}
-    for name, frames in (("real", batch.next_observations), ("mean", mean_frame), ("sampled", sampled_frame), ("held", held),
-                         ("ego_motion_mean", moved_mean), ("ego_motion_sampled", moved_sampled)):
-        out.update({f"{name}_{key}": value for key, value in rates(semantic_crash(None, None, frames).cpu().numpy(), is_terminal).items()})
+    for name, frames in (
+        ("real", batch.next_observations),
+        ("mean", mean_frame),
+        ("sampled", sampled_frame),
+        ("held", held),
+        ("ego_motion_mean", moved_mean),
+        ("ego_motion_sampled", moved_sampled),
+    ):
+        out.update(
+            {
+                f"{name}_{key}": value
+                for key, value in rates(semantic_crash(None, None, frames).cpu().numpy(), is_terminal).items()
+            }
+        )
     if prediction.terminal_logits is not None:
         probability = th.sigmoid(prediction.terminal_logits).mean(dim=0).cpu().numpy()
-        out.update(head_p_terminal=float(probability[is_terminal].mean()) if is_terminal.any() else float("nan"),
-                   head_p_other=float(probability[~is_terminal].mean()))
+        out.update(
+            head_p_terminal=float(probability[is_terminal].mean()) if is_terminal.any() else float("nan"),
+            head_p_other=float(probability[~is_terminal].mean()),
+        )
     return out
 
 
@@ -380,13 +466,23 @@ class RefitTerminationProbe(BaseCallback):
 
 
 def print_random_driver(driver: dict[str, Any]) -> None:
-    print(f"\nrandom driver, {driver['steps']} steps, {driver['crashes']} crashes: the rule on\n"
-          "| frame | TPR | FPR |\n|---|---|---|", flush=True)
-    for label, key in (("real next frame", ""), ("held, 1 step", "held_1_"), ("ego motion, 1 step", "ego_motion_1_"),
-                       ("held, 2 steps", "held_2_"), ("ego motion, 2 steps", "ego_motion_2_")):
+    print(
+        f"\nrandom driver, {driver['steps']} steps, {driver['crashes']} crashes: the rule on\n"
+        "| frame | TPR | FPR |\n|---|---|---|",
+        flush=True,
+    )
+    for label, key in (
+        ("real next frame", ""),
+        ("held, 1 step", "held_1_"),
+        ("ego motion, 1 step", "ego_motion_1_"),
+        ("held, 2 steps", "held_2_"),
+        ("ego motion, 2 steps", "ego_motion_2_"),
+    ):
         print(f"| {label} | {driver[key + 'tpr']:.3f} | {driver[key + 'fpr']:.3f} |")
-    print(f"\nper contact class on the real next frame ({driver['off_road_crashes']} of the crashes off-road)\n"
-          "| class | steps flagged | at an off-road crash | at a collision | at no crash |\n|---|---|---|---|---|")
+    print(
+        f"\nper contact class on the real next frame ({driver['off_road_crashes']} of the crashes off-road)\n"
+        "| class | steps flagged | at an off-road crash | at a collision | at no crash |\n|---|---|---|---|---|"
+    )
     for name in CONTACT_CLASSES:
         c = driver[f"by_class_{name}"]
         print(f"| {name} | {c['flagged']} | {c['at_off_road']} | {c['at_collision']} | {c['at_no_crash']} |")
@@ -394,12 +490,16 @@ def print_random_driver(driver: dict[str, Any]) -> None:
 
 def print_points(points: list[dict]) -> None:
     columns = ("real", "mean", "sampled", "held", "ego_motion_mean", "ego_motion_sampled")
-    print("\nTPR / FPR of the rule per frame, then the learned head's p (terminal / other)\n"
-          f"| after refit (env step) | terminal / other rows | {' | '.join(columns)} | head p |\n|{'---|' * (len(columns) + 3)}")
+    print(
+        "\nTPR / FPR of the rule per frame, then the learned head's p (terminal / other)\n"
+        f"| after refit (env step) | terminal / other rows | {' | '.join(columns)} | head p |\n|{'---|' * (len(columns) + 3)}"
+    )
     for p in points:
         rates_text = " | ".join(f"{p[c + '_tpr']:.2f} / {p[c + '_fpr']:.3f}" for c in columns)
-        print(f"| {p['step']} | {p['terminal']} / {p['other']} | {rates_text} | "
-              f"{p.get('head_p_terminal', float('nan')):.3f} / {p.get('head_p_other', float('nan')):.3f} |")
+        print(
+            f"| {p['step']} | {p['terminal']} / {p['other']} | {rates_text} | "
+            f"{p.get('head_p_terminal', float('nan')):.3f} / {p.get('head_p_other', float('nan')):.3f} |"
+        )
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -422,20 +522,40 @@ def main(argv: list[str] | None = None) -> None:
     if args.params and not args.tag:
         parser.error("--params needs a --tag that names the variant")
     if args.offline:
-        settings = {"random_steps": args.random_steps, "agent_steps": args.agent_steps, "agents": [str(a) for a in args.agents],
-                    "model": args.model, "horizon": args.horizon, "max_runs": args.max_runs}
+        settings = {
+            "random_steps": args.random_steps,
+            "agent_steps": args.agent_steps,
+            "agents": [str(a) for a in args.agents],
+            "model": args.model,
+            "horizon": args.horizon,
+            "max_runs": args.max_runs,
+        }
         path = run_measurement("termination_offline", offline, settings, args.seed, args.out, args.tag)
         print_offline(json.loads(path.read_text())["measurements"])
         print(f"wrote {path}")
         return
-    path = run_measurement("termination_random_driver", random_driver, {"steps": args.random_steps}, args.seed, args.out, args.tag)
+    path = run_measurement(
+        "termination_random_driver", random_driver, {"steps": args.random_steps}, args.seed, args.out, args.tag
+    )
     print_random_driver(json.loads(path.read_text())["measurements"])
     print(f"wrote {path}")
     if args.steps == 0:
         return
-    path = run_job("uambrl_sac", "uambrl/Urban-v0", args.seed, args.steps, args.out, "-".join(["termination", *([args.tag] if args.tag else [])]),
-                   args.params, eval_freq=0, final_episodes=0, checkpoint_freq=0, report=True,
-                   probe="benchmarks.termination_detection.RefitTerminationProbe", probe_kwargs={"negatives": args.negatives, "seed": args.seed})
+    path = run_job(
+        "uambrl_sac",
+        "uambrl/Urban-v0",
+        args.seed,
+        args.steps,
+        args.out,
+        "-".join(["termination", *([args.tag] if args.tag else [])]),
+        args.params,
+        eval_freq=0,
+        final_episodes=0,
+        checkpoint_freq=0,
+        report=True,
+        probe="benchmarks.termination_detection.RefitTerminationProbe",
+        probe_kwargs={"negatives": args.negatives, "seed": args.seed},
+    )
     print_points(json.loads(path.read_text())["probe"]["points"])
     print(f"wrote {path}")
 

@@ -111,8 +111,12 @@ class CalibrationProbe(BaseCallback):
         model = self.model
         data, slots = model.real_transitions()
         model.ensemble.fit_normalizers(*data)
-        factor = calibrate(model.ensemble, data.select(th.as_tensor(np.flatnonzero(model._holdout_slots[slots]))), model.model_noise_std**2,
-                           error_model=model.error_model).factor
+        factor = calibrate(
+            model.ensemble,
+            data.select(th.as_tensor(np.flatnonzero(model._holdout_slots[slots]))),
+            model.model_noise_std**2,
+            error_model=model.error_model,
+        ).factor
         episodes = np.cumsum(np.r_[0, model.replay_buffer.dones[: len(data) - 1, 0]]).astype(np.int64)
         self._split = self.measure_holdout_split()
         self.rows.append(self.summarize([self.measure(data, episodes, factor)], "before first refit"))
@@ -129,19 +133,29 @@ class CalibrationProbe(BaseCallback):
             return {}
         fit_half, test_half = data.select(th.as_tensor(rows[0::2])), data.select(th.as_tensor(rows[1::2]))
         factor = calibrate(model.ensemble, fit_half, model.model_noise_std**2, error_model=model.error_model).factor
-        raw, error = (values.numpy() for values in sigma2_and_error(model.ensemble, test_half, model.model_noise_std**2,
-                                                                    error_model=model.error_model))
+        raw, error = (
+            values.numpy()
+            for values in sigma2_and_error(model.ensemble, test_half, model.model_noise_std**2, error_model=model.error_model)
+        )
         members = self.member_errors(model.ensemble(test_half.observations, test_half.actions), test_half)
-        return {"holdout_n": len(error), "holdout_error": float(error.mean()),
-                "ratio_calibrated_holdout": float(factor * raw.mean() / error.mean()),
-                "spearman_1step_holdout": spearman(raw, error),
-                "spearman_member_shared_holdout": shared_error_spearman(members["others_error"], members["member_error"])}
+        return {
+            "holdout_n": len(error),
+            "holdout_error": float(error.mean()),
+            "ratio_calibrated_holdout": float(factor * raw.mean() / error.mean()),
+            "spearman_1step_holdout": spearman(raw, error),
+            "spearman_member_shared_holdout": shared_error_spearman(members["others_error"], members["member_error"]),
+        }
 
     def _on_step(self) -> bool:
         model = self.model
         # a window opens right after a refit (the model is then fixed until the next one)
-        if self._pending is None and self.starts and model.model_fits > 0 and self.num_timesteps >= self.starts[0] \
-                and model._steps_since_model_fit == 0:
+        if (
+            self._pending is None
+            and self.starts
+            and model.model_fits > 0
+            and self.num_timesteps >= self.starts[0]
+            and model._steps_since_model_fit == 0
+        ):
             self.starts.pop(0)
             self._pending, self._chunks = [], []
             self._split = self.measure_holdout_split()
@@ -155,8 +169,9 @@ class CalibrationProbe(BaseCallback):
             reward = float(self.locals["rewards"][0])
             if model.virtual_novelty() is not None:  # the model's target leaves NGU's term out (model_rewards)
                 reward -= float(info.get(NOVELTY_INFO_KEY, 0.0))
-            self._pending.append((_first(model._last_obs), self.locals["buffer_actions"][0], next_obs,
-                                  reward, float(terminal), self._episode))
+            self._pending.append(
+                (_first(model._last_obs), self.locals["buffer_actions"][0], next_obs, reward, float(terminal), self._episode)
+            )
             collected = len(self._pending) + sum(len(c["raw"]) for c in self._chunks)
             refit_now = model._steps_since_model_fit + model.n_envs >= model.model_train_freq
             if collected >= self.window or refit_now:  # measure this chunk with the model that saw none of it
@@ -170,8 +185,13 @@ class CalibrationProbe(BaseCallback):
 
     def measure_pending(self) -> None:
         obs, actions, next_obs, rewards, terminals, episodes = zip(*self._pending)
-        data = TransitionData(stack(list(obs)), th.as_tensor(np.stack(actions)), stack(list(next_obs)),
-                              th.as_tensor(rewards, dtype=th.float32), th.as_tensor(terminals))
+        data = TransitionData(
+            stack(list(obs)),
+            th.as_tensor(np.stack(actions)),
+            stack(list(next_obs)),
+            th.as_tensor(rewards, dtype=th.float32),
+            th.as_tensor(terminals),
+        )
         self._chunks.append(self.measure(data, np.array(episodes), self.model.uncertainty_calibration))
         self._pending = []
         if self._snapshot is not None:  # the first chunk: the transitions the snapshot's model never saw
@@ -185,10 +205,17 @@ class CalibrationProbe(BaseCallback):
         are added once measured (:meth:`measure_pending`)."""
         model = self.model
         data, slots = model.real_transitions()
-        self._snapshot = {"step": self.num_timesteps, "fits": model.model_fits, "ensemble": copy.deepcopy(model.ensemble),
-                          "observation_space": model.observation_space, "d_e": data, "holdout": model._holdout_slots[slots].copy(),
-                          "counts": model._bootstrap_counts[slots].copy(), "member_variance": model.model_noise_std**2,
-                          "factor": model.uncertainty_calibration}
+        self._snapshot = {
+            "step": self.num_timesteps,
+            "fits": model.model_fits,
+            "ensemble": copy.deepcopy(model.ensemble),
+            "observation_space": model.observation_space,
+            "d_e": data,
+            "holdout": model._holdout_slots[slots].copy(),
+            "counts": model._bootstrap_counts[slots].copy(),
+            "member_variance": model.model_noise_std**2,
+            "factor": model.uncertainty_calibration,
+        }
 
     @th.no_grad()
     def measure(self, data: TransitionData, episodes: np.ndarray, factor: float) -> dict:
@@ -197,20 +224,37 @@ class CalibrationProbe(BaseCallback):
         ensemble = model.ensemble
         prediction = ensemble(data.observations, data.actions)
         raw = self.sigma2(prediction, data.observations, data.actions).numpy()
-        error = ensemble.prediction_error(prediction, data.observations, data.next_observations, data.rewards,
-                                          terminals=data.terminals).numpy()
+        error = ensemble.prediction_error(
+            prediction, data.observations, data.next_observations, data.rewards, terminals=data.terminals
+        ).numpy()
         policy_actions = model._rollout_action(data.observations)
         raw_policy = self.sigma2(ensemble(data.observations, policy_actions), data.observations, policy_actions).numpy()
         truncation = model._truncation
-        step_sigma2 = (truncation.step_sigma2(ensemble, ensemble(data.observations, policy_actions), model.model_noise_std,
-                                              data.observations, policy_actions) if truncation.reads_step_errors else None)
+        step_sigma2 = (
+            truncation.step_sigma2(
+                ensemble, ensemble(data.observations, policy_actions), model.model_noise_std, data.observations, policy_actions
+            )
+            if truncation.reads_step_errors
+            else None
+        )
         k_agent = truncation.start_horizons(th.as_tensor(factor * raw_policy), step_sigma2)
         k_raw, k_accumulated, k_head, k_disagreement, k_error = self.kstep_errors(data, episodes, raw)
-        return {"raw": raw, "error": error, "raw_policy": raw_policy, "factor": np.full(len(raw), factor), "k_agent": k_agent,
-                "k_raw": k_raw, "k_accumulated": k_accumulated, "k_head": k_head, "k_disagreement": k_disagreement, "k_error": k_error,
-                "k_error_model_units": self.kstep_model_errors(data, episodes),
-                "terminal": data.terminals.numpy().astype(bool),
-                **self.group_errors(prediction, data), **self.member_errors(prediction, data)}
+        return {
+            "raw": raw,
+            "error": error,
+            "raw_policy": raw_policy,
+            "factor": np.full(len(raw), factor),
+            "k_agent": k_agent,
+            "k_raw": k_raw,
+            "k_accumulated": k_accumulated,
+            "k_head": k_head,
+            "k_disagreement": k_disagreement,
+            "k_error": k_error,
+            "k_error_model_units": self.kstep_model_errors(data, episodes),
+            "terminal": data.terminals.numpy().astype(bool),
+            **self.group_errors(prediction, data),
+            **self.member_errors(prediction, data),
+        }
 
     def sigma2(self, prediction, observations, actions: th.Tensor) -> th.Tensor:
         """The agent's uncalibrated σ²: eq. (16), or its error model's prediction (``uncertainty="error_model"``)."""
@@ -224,8 +268,13 @@ class CalibrationProbe(BaseCallback):
         ensemble, n = self.model.ensemble, prediction.normalized.shape[0]
 
         def error_of(members: list[int]) -> np.ndarray:
-            return ensemble.prediction_error(members_prediction(prediction, members), data.observations, data.next_observations,
-                                             data.rewards, terminals=data.terminals).numpy()
+            return ensemble.prediction_error(
+                members_prediction(prediction, members),
+                data.observations,
+                data.next_observations,
+                data.rewards,
+                terminals=data.terminals,
+            ).numpy()
 
         others = np.stack([error_of([o for o in range(n) if o != m]) for m in range(n)], axis=1)
         return {"member_error": member_errors(ensemble, prediction, data).numpy(), "others_error": others}
@@ -235,13 +284,18 @@ class CalibrationProbe(BaseCallback):
         model's squared error and disagreement per output (state change dimensions, then the reward)."""
         ensemble = self.model.ensemble
         if not hasattr(ensemble, "group_names"):
-            target = ensemble.target_normalizer.normalize(ensemble._targets(data.observations, data.next_observations, data.rewards))
+            target = ensemble.target_normalizer.normalize(
+                ensemble._targets(data.observations, data.next_observations, data.rewards)
+            )
             error = (prediction.normalized.mean(dim=0) - target) ** 2
             spread = prediction.normalized.var(dim=0, unbiased=False)
-            return {**{f"output_error_{i}": error[:, i].numpy() for i in range(error.shape[1])},
-                    **{f"output_disagreement_{i}": spread[:, i].numpy() for i in range(spread.shape[1])}}
-        errors = ensemble.prediction_error(prediction, data.observations, data.next_observations, data.rewards, by_group=True,
-                                           terminals=data.terminals)
+            return {
+                **{f"output_error_{i}": error[:, i].numpy() for i in range(error.shape[1])},
+                **{f"output_disagreement_{i}": spread[:, i].numpy() for i in range(spread.shape[1])},
+            }
+        errors = ensemble.prediction_error(
+            prediction, data.observations, data.next_observations, data.rewards, by_group=True, terminals=data.terminals
+        )
         _, predicted_reward = ensemble.decode(data.observations, prediction.normalized.mean(dim=0))
         ended = confident = np.zeros(len(data), dtype=np.float32)
         if prediction.terminal_logits is not None:  # the chance that a rollout's step ends (drawn member, drawn end)
@@ -250,9 +304,13 @@ class CalibrationProbe(BaseCallback):
         if prediction.terminal_rewards is not None:  # what a virtual step costs where it ends
             terminal = data.terminals.numpy() > 0.5
             predicted_reward = np.where(terminal, prediction.terminal_rewards.mean(dim=0).numpy(), predicted_reward.numpy())
-        return {**{f"error_{name}": values.numpy() for name, values in zip(ensemble.group_names(), errors)},
-                "reward_true": data.rewards.numpy(), "reward_predicted": np.asarray(predicted_reward), "predicted_end": ended,
-                "predicted_end_above_half": confident}
+        return {
+            **{f"error_{name}": values.numpy() for name, values in zip(ensemble.group_names(), errors)},
+            "reward_true": data.rewards.numpy(),
+            "reward_predicted": np.asarray(predicted_reward),
+            "predicted_end": ended,
+            "predicted_end_above_half": confident,
+        }
 
     def summarize(self, chunks: list[dict], label: str) -> dict:
         model = self.model
@@ -260,11 +318,17 @@ class CalibrationProbe(BaseCallback):
         calibrated = c["factor"] * c["raw"]
         k = lambda s2: float(adaptive_horizon(s2, model.k_base, model.omega, model.k_max).mean())  # noqa: E731
         row = {
-            "label": label, "step": self.num_timesteps, "fits": model.model_fits, "n": len(c["error"]),
-            "error": float(c["error"].mean()), "raw_sigma2": float(c["raw"].mean()), "factor": float(c["factor"].mean()),
+            "label": label,
+            "step": self.num_timesteps,
+            "fits": model.model_fits,
+            "n": len(c["error"]),
+            "error": float(c["error"].mean()),
+            "raw_sigma2": float(c["raw"].mean()),
+            "factor": float(c["factor"].mean()),
             "ratio_raw": float(c["raw"].mean() / c["error"].mean()),
             "ratio_calibrated": float(calibrated.mean() / c["error"].mean()),
-            "spearman_1step": spearman(c["raw"], c["error"]), "spearman_kstep": spearman(c["k_raw"], c["k_error"]),
+            "spearman_1step": spearman(c["raw"], c["error"]),
+            "spearman_kstep": spearman(c["k_raw"], c["k_error"]),
             "spearman_kstep_accumulated": spearman(c["k_accumulated"], c["k_error"]),
             # a k-step error model's own prediction of the k-step error at the start (uncertainty_kwargs['error_model'] horizon >= k)
             "spearman_kstep_head": spearman(c["k_head"], c["k_error"]),
@@ -274,7 +338,8 @@ class CalibrationProbe(BaseCallback):
             "spearman_kstep_head_sigma_units": spearman(c["k_head"], c["k_error_model_units"]),
             "spearman_kstep_disagreement_sigma_units": spearman(c["k_disagreement"], c["k_error_model_units"]),
             "kstep_error_sigma_units": float(c["k_error_model_units"].mean()) if len(c["k_error_model_units"]) else float("nan"),
-            "k_star_raw": k(c["raw_policy"]), "k_star_calibrated": k(c["factor"] * c["raw_policy"]),
+            "k_star_raw": k(c["raw_policy"]),
+            "k_star_calibrated": k(c["factor"] * c["raw_policy"]),
             "k_star_agent": float(c["k_agent"].mean()),  # the agent's own rule (eq. 18, or the k-step error model's)
             # terminal transitions (crashes) carry the reward's heavy tail: the error split by them
             "n_terminal": int(c["terminal"].sum()),
@@ -308,8 +373,9 @@ class CalibrationProbe(BaseCallback):
         return np.array([t for t in range(len(episodes) - self.k) if episodes[t + self.k - 1] == episodes[t]], dtype=np.int64)
 
     @th.no_grad()
-    def kstep_errors(self, data: TransitionData, episodes: np.ndarray,
-                     raw: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    def kstep_errors(
+        self, data: TransitionData, episodes: np.ndarray, raw: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """σ² at each start, σ² summed over the k open-loop steps of the ensemble mean along the real
         actions (at the predicted states: what the per-step cut sees), a k-step error model's predicted
         error of step k at the start (NaN without one), eq. (16)'s disagreement at the start (the
@@ -347,8 +413,14 @@ class CalibrationProbe(BaseCallback):
         if len(starts) == 0:
             return np.zeros(0)
         steps = starts[:, None] + np.arange(self.k)
-        runs = RealRuns(select_rows(data.observations, starts), data.actions[steps], select_rows(data.next_observations, steps),
-                        data.rewards[steps], data.terminals[steps], th.ones(steps.shape, dtype=th.bool))
+        runs = RealRuns(
+            select_rows(data.observations, starts),
+            data.actions[steps],
+            select_rows(data.next_observations, steps),
+            data.rewards[steps],
+            data.terminals[steps],
+            th.ones(steps.shape, dtype=th.bool),
+        )
         return open_loop_errors(self.model.ensemble, runs)[:, -1].numpy()
 
 
@@ -363,14 +435,36 @@ TASKS = {"pendulum": ("Pendulum-v1", [150, 300, 600, 1200, 2400]), "urban": ("ua
 RESULTS = Path("benchmarks/results/uncertainty_calibration")
 
 
-def run(task: str, steps: int, seed: int, starts: list[int] | None = None, window: int = 300, k: int = 5, params: dict | None = None,
-        tag: str = "", snapshots: str | None = None, out: Path = RESULTS) -> Path:
+def run(
+    task: str,
+    steps: int,
+    seed: int,
+    starts: list[int] | None = None,
+    window: int = 300,
+    k: int = 5,
+    params: dict | None = None,
+    tag: str = "",
+    snapshots: str | None = None,
+    out: Path = RESULTS,
+) -> Path:
     """One job of the runner: UAMBRLSAC with the task's YAML entry (``params`` over it), the probe riding along."""
     env_id, default_starts = TASKS[task]
     probe_kwargs = {"starts": list(starts or default_starts), "window": window, "k": k, "snapshots": snapshots}
-    return run_job("uambrl_sac", env_id, seed, steps, out, "-".join(["calibration", *([tag] if tag else [])]), params,
-                   eval_freq=0, final_episodes=0, checkpoint_freq=0, report=True,
-                   probe="benchmarks.uncertainty_calibration.CalibrationProbe", probe_kwargs=probe_kwargs)
+    return run_job(
+        "uambrl_sac",
+        env_id,
+        seed,
+        steps,
+        out,
+        "-".join(["calibration", *([tag] if tag else [])]),
+        params,
+        eval_freq=0,
+        final_episodes=0,
+        checkpoint_freq=0,
+        report=True,
+        probe="benchmarks.uncertainty_calibration.CalibrationProbe",
+        probe_kwargs=probe_kwargs,
+    )
 
 
 def main() -> None:
@@ -384,8 +478,11 @@ def main() -> None:
     parser.add_argument("--params", type=json.loads, default=None, help="UAMBRLSAC arguments over the task's (JSON)")
     parser.add_argument("--tag", default="", help="names a --params variant (part of the job's tag)")
     parser.add_argument("--out", type=Path, default=RESULTS)
-    parser.add_argument("--snapshots", default=None,
-                        help="a folder to save, at each point after a refit, the ensemble, D_E and the next transitions (torch.save)")
+    parser.add_argument(
+        "--snapshots",
+        default=None,
+        help="a folder to save, at each point after a refit, the ensemble, D_E and the next transitions (torch.save)",
+    )
     args = parser.parse_args()
     if args.params and not args.tag:
         parser.error("--params needs a --tag that names the variant")
@@ -396,24 +493,32 @@ def main() -> None:
 
 def print_tables(rows: list[dict], task: str, k: int) -> None:
     """The two tables of a job's probe rows."""
-    print(f"\n| {task} | step | fits | error | raw σ² | factor | σ²/error raw | σ²/error calibrated | Spearman 1-step | Spearman {k}-step | Spearman {k}-step, summed σ² | Spearman {k}-step, k-step head | k* raw | k* calibrated | k* agent "  # noqa: E501 (a table row)
-          "| D_E holdout: error | σ²/error calibrated | Spearman 1-step | per member: Spearman σ² | shared error (holdout) |")
+    print(
+        f"\n| {task} | step | fits | error | raw σ² | factor | σ²/error raw | σ²/error calibrated | Spearman 1-step | Spearman {k}-step | Spearman {k}-step, summed σ² | Spearman {k}-step, k-step head | k* raw | k* calibrated | k* agent "  # noqa: E501 (a table row)
+        "| D_E holdout: error | σ²/error calibrated | Spearman 1-step | per member: Spearman σ² | shared error (holdout) |"
+    )
     print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
-        print(f"| {r['label']} | {r['step']} | {r['fits']} | {r['error']:.3f} | {r['raw_sigma2']:.4f} | {r['factor']:.1f} "
-              f"| {r['ratio_raw']:.3f} | {r['ratio_calibrated']:.2f} | {r['spearman_1step']:.2f} | {r['spearman_kstep']:.2f} | {r['spearman_kstep_accumulated']:.2f} "  # noqa: E501 (a table row)
-              f"| {r.get('spearman_kstep_head', float('nan')):.2f} | {r['k_star_raw']:.2f} | {r['k_star_calibrated']:.2f} | {r.get('k_star_agent', float('nan')):.2f} | {r.get('holdout_error', float('nan')):.3f} "  # noqa: E501 (a table row)
-              f"| {r.get('ratio_calibrated_holdout', float('nan')):.2f} | {r.get('spearman_1step_holdout', float('nan')):.2f} "
-              f"| {r['spearman_member_sigma2']:.2f} | {r['spearman_member_shared']:.2f} "
-              f"({r.get('spearman_member_shared_holdout', float('nan')):.2f}) |")
-    print(f"\n| {task}: {k}-step error in the units of σ² | step | mean error | Spearman, σ² at the start | summed σ² | k-step head "
-          "| eq. (16) disagreement at the start |")
+        print(
+            f"| {r['label']} | {r['step']} | {r['fits']} | {r['error']:.3f} | {r['raw_sigma2']:.4f} | {r['factor']:.1f} "
+            f"| {r['ratio_raw']:.3f} | {r['ratio_calibrated']:.2f} | {r['spearman_1step']:.2f} | {r['spearman_kstep']:.2f} | {r['spearman_kstep_accumulated']:.2f} "  # noqa: E501 (a table row)
+            f"| {r.get('spearman_kstep_head', float('nan')):.2f} | {r['k_star_raw']:.2f} | {r['k_star_calibrated']:.2f} | {r.get('k_star_agent', float('nan')):.2f} | {r.get('holdout_error', float('nan')):.3f} "  # noqa: E501 (a table row)
+            f"| {r.get('ratio_calibrated_holdout', float('nan')):.2f} | {r.get('spearman_1step_holdout', float('nan')):.2f} "
+            f"| {r['spearman_member_sigma2']:.2f} | {r['spearman_member_shared']:.2f} "
+            f"({r.get('spearman_member_shared_holdout', float('nan')):.2f}) |"
+        )
+    print(
+        f"\n| {task}: {k}-step error in the units of σ² | step | mean error | Spearman, σ² at the start | summed σ² | k-step head "
+        "| eq. (16) disagreement at the start |"
+    )
     print("|---|---|---|---|---|---|---|")
     for r in rows:
-        print(f"| {r['label']} | {r['step']} | {r.get('kstep_error_sigma_units', float('nan')):.4f} "
-              f"| {r.get('spearman_kstep_sigma_units', float('nan')):.2f} | {r.get('spearman_kstep_accumulated_sigma_units', float('nan')):.2f} "
-              f"| {r.get('spearman_kstep_head_sigma_units', float('nan')):.2f} "
-              f"| {r.get('spearman_kstep_disagreement_sigma_units', float('nan')):.2f} |")
+        print(
+            f"| {r['label']} | {r['step']} | {r.get('kstep_error_sigma_units', float('nan')):.4f} "
+            f"| {r.get('spearman_kstep_sigma_units', float('nan')):.2f} | {r.get('spearman_kstep_accumulated_sigma_units', float('nan')):.2f} "
+            f"| {r.get('spearman_kstep_head_sigma_units', float('nan')):.2f} "
+            f"| {r.get('spearman_kstep_disagreement_sigma_units', float('nan')):.2f} |"
+        )
 
 
 if __name__ == "__main__":

@@ -44,9 +44,7 @@ def convert_uambrl_sac_params(sampled_params: dict[str, Any]) -> dict[str, Any]:
     return hyperparams
 
 
-def sample_uambrl_sac_params(
-    trial: optuna.Trial, n_actions: int, n_envs: int, additional_args: dict[str, Any]
-) -> dict[str, Any]:
+def sample_uambrl_sac_params(trial: optuna.Trial, n_actions: int, n_envs: int, additional_args: dict[str, Any]) -> dict[str, Any]:
     """Sample UA-MBRL's own hyperparameters (rl-zoo3's sampler signature).
 
     Searched: ``k_base`` and ``omega`` of eq. (18), ``real_ratio`` (share of D_E in a SAC batch),

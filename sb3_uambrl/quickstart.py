@@ -43,7 +43,14 @@ QUICK_SETTINGS: dict[str, Any] = dict(
 #: taken from the env's entry of hyperparams/uambrl_sac.yml, so the smoke run trains the model the YAML ships
 #: (on the driving envs: no decoder, ego-motion virtual frames, refits every 250 steps, the footprint crash rule,
 #: 5-step rollouts from the last 1,000 real states)
-YAML_MODEL_KEYS = ("virtual_image", "model_kwargs", "model_train_freq", "termination_fn", "rollout_horizon", "rollout_start_window")
+YAML_MODEL_KEYS = (
+    "virtual_image",
+    "model_kwargs",
+    "model_train_freq",
+    "termination_fn",
+    "rollout_horizon",
+    "rollout_start_window",
+)
 
 
 #: the closing lines: what a smoke-budget agent does, and the command that trains one that drives
@@ -97,12 +104,16 @@ def main() -> None:
             action, _ = model.predict(obs, deterministic=True)
             obs, reward, terminated, truncated, info = eval_env.step(action)
             total, steps, done = total + float(reward), steps + 1, terminated or truncated
-        print(f"eval episode {episode}: return {total:.2f}, {steps} steps, success={info['success']}, "
-              f"crashed={info['crashed']}, {info['distance_to_target']:.0f} m short of the target")
+        print(
+            f"eval episode {episode}: return {total:.2f}, {steps} steps, success={info['success']}, "
+            f"crashed={info['crashed']}, {info['distance_to_target']:.0f} m short of the target"
+        )
 
-    print(f"\nvirtual transitions generated: {model.counts['virtual_transitions']}, "
-          f"ensemble refits: {model.model_fits}, mean k* of the last rollouts: "
-          f"{model.logger.name_to_value.get('uambrl/k_star_mean', float('nan')):.2f}")
+    print(
+        f"\nvirtual transitions generated: {model.counts['virtual_transitions']}, "
+        f"ensemble refits: {model.model_fits}, mean k* of the last rollouts: "
+        f"{model.logger.name_to_value.get('uambrl/k_star_mean', float('nan')):.2f}"
+    )
     print(f"model:        {out / 'uambrl_sac.zip'}  (UAMBRLSAC.load)")
     print(f"logs:         {out} (progress.csv, TensorBoard: tensorboard --logdir {out})")
     print(f"episodes:     {out / 'monitor.monitor.csv'}")

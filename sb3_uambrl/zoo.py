@@ -172,7 +172,9 @@ def prepare_argv(script: str, argv: Sequence[str]) -> list[str]:
             from rl_zoo3.hyperparams_opt import HYPERPARAMS_SAMPLER
 
             if algo not in HYPERPARAMS_SAMPLER and algo not in HYPERPARAMS_SAMPLERS:  # registered or not yet
-                raise SystemExit(f"-optimize: no optuna sampler registered for {algo!r} (see sb3_uambrl.zoo.HYPERPARAMS_SAMPLERS)")
+                raise SystemExit(
+                    f"-optimize: no optuna sampler registered for {algo!r} (see sb3_uambrl.zoo.HYPERPARAMS_SAMPLERS)"
+                )
     elif namespace.folder is None:
         argv = [*argv, "-f", DEFAULT_LOG_FOLDER]
     return argv
@@ -216,8 +218,10 @@ def _check_dict_value(option: str, item: str) -> None:
         eval(value, dict(vars(zoo_utils)))  # StoreDict's eval, in the namespace it runs in (nn, th, gym, ...)
     except Exception as error:
         if value.strip().lower() in _NON_FINITE:
-            raise SystemExit(f"{option} {item}: numbers must be finite, and {key!r} got {value!r} (rl-zoo3 evaluates "
-                             "each value as Python, which has no nan or inf)") from None
+            raise SystemExit(
+                f"{option} {item}: numbers must be finite, and {key!r} got {value!r} (rl-zoo3 evaluates "
+                "each value as Python, which has no nan or inf)"
+            ) from None
         raise SystemExit(
             f"{option} {item}: rl-zoo3 evaluates each value as Python and cannot evaluate {value!r} of {key!r} "
             f"({type(error).__name__}: {error}); a string needs quotes inside the shell's: {key}:\"'{value}'\""
@@ -240,8 +244,9 @@ def _check_env_id(script: str, env_id: str, gym_packages: Sequence[str]) -> None
 
     listed = f"close matches: {', '.join(map(repr, matches))}" if matches else "no close match"
     packages = " (an env of another package: --gym-packages <module that registers it>)" if script != "record_video" else ""
-    raise SystemExit(f"--env {env_id!r} is not a registered gymnasium id; {listed}; this package's: "
-                     f"{', '.join(map(repr, ENV_IDS))}{packages}")
+    raise SystemExit(
+        f"--env {env_id!r} is not a registered gymnasium id; {listed}; this package's: {', '.join(map(repr, ENV_IDS))}{packages}"
+    )
 
 
 def check_command_line(script: str, argv: Sequence[str]) -> None:

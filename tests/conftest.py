@@ -6,10 +6,26 @@ torch.set_num_threads(1)
 #: the files that take longest (CPU seconds on one core, about 15 to 120 each), longest first. ``--dist loadfile``
 #: hands a worker whole files, and xdist's default order (the files with the most tests first) leaves these few-test,
 #: long files for the end, where one of them decides the wall time; run first, the short files fill in behind them.
-LONG_FILES = ("test_cli.py", "test_paper.py", "test_observation_spaces.py", "test_readme.py", "test_mujoco_jobs.py",
-              "test_docs.py", "test_uambrl_sac.py", "test_learned_variance.py", "test_checkpoints.py", "test_driving_jobs.py",
-              "test_exact_model.py", "test_paper_networks.py", "test_imitation.py", "test_footprint_crash.py", "test_wrappers.py",
-              "test_mab_sac.py", "test_paper_ray.py", "test_wheel.py")
+LONG_FILES = (
+    "test_cli.py",
+    "test_paper.py",
+    "test_observation_spaces.py",
+    "test_readme.py",
+    "test_mujoco_jobs.py",
+    "test_docs.py",
+    "test_uambrl_sac.py",
+    "test_learned_variance.py",
+    "test_checkpoints.py",
+    "test_driving_jobs.py",
+    "test_exact_model.py",
+    "test_paper_networks.py",
+    "test_imitation.py",
+    "test_footprint_crash.py",
+    "test_wrappers.py",
+    "test_mab_sac.py",
+    "test_paper_ray.py",
+    "test_wheel.py",
+)
 
 
 def pytest_configure(config):

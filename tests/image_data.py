@@ -22,8 +22,13 @@ def moving_block_data(n=64, seed=0):
     next_position = np.clip(position + np.round(6 * action[:, 0]).astype(int), 4, 60)
     draw = draw_edge
 
-    obs = {"image": th.as_tensor(draw(position)), "physical": th.as_tensor(np.stack([position, position, 0 * position], 1), dtype=th.float32)}
-    next_obs = {"image": th.as_tensor(draw(next_position)),
-                "physical": th.as_tensor(np.stack([next_position, next_position, 0 * position], 1), dtype=th.float32)}
+    obs = {
+        "image": th.as_tensor(draw(position)),
+        "physical": th.as_tensor(np.stack([position, position, 0 * position], 1), dtype=th.float32),
+    }
+    next_obs = {
+        "image": th.as_tensor(draw(next_position)),
+        "physical": th.as_tensor(np.stack([next_position, next_position, 0 * position], 1), dtype=th.float32),
+    }
     reward = th.as_tensor(-np.abs(next_position - 32) / 32.0, dtype=th.float32)
     return TransitionData(obs, th.as_tensor(action), next_obs, reward, th.zeros(n))

@@ -22,7 +22,9 @@ GRAVITY, MASS, LENGTH, DT, MAX_SPEED, MAX_TORQUE = 10.0, 1.0, 1.0, 0.05, 8.0, 2.
 class PendulumOracleEnsemble(nn.Module):
     """Same interface as :class:`~sb3_uambrl.models.VectorEnsembleModel`; predictions are exact."""
 
-    def __init__(self, observation_space: spaces.Box, action_space: spaces.Box, ensemble_size: int = 5, seed: int = 0, **_: object) -> None:
+    def __init__(
+        self, observation_space: spaces.Box, action_space: spaces.Box, ensemble_size: int = 5, seed: int = 0, **_: object
+    ) -> None:
         super().__init__()
         self.ensemble_size = ensemble_size
         self.unused = nn.Parameter(th.zeros(1))  # the agent builds an optimizer over the parameters
@@ -33,7 +35,9 @@ class PendulumOracleEnsemble(nn.Module):
         torque = MAX_TORQUE * actions[:, 0].clamp(-1, 1)  # policy actions are in [-1, 1]
         normalized_angle = (angle + math.pi) % (2 * math.pi) - math.pi
         reward = -(normalized_angle**2 + 0.1 * speed**2 + 0.001 * torque**2)
-        new_speed = (speed + (3 * GRAVITY / (2 * LENGTH) * sin + 3.0 / (MASS * LENGTH**2) * torque) * DT).clamp(-MAX_SPEED, MAX_SPEED)
+        new_speed = (speed + (3 * GRAVITY / (2 * LENGTH) * sin + 3.0 / (MASS * LENGTH**2) * torque) * DT).clamp(
+            -MAX_SPEED, MAX_SPEED
+        )
         new_angle = angle + new_speed * DT
         next_obs = th.stack([th.cos(new_angle), th.sin(new_angle), new_speed], dim=-1)
         target = th.cat([next_obs - obs, reward[:, None]], dim=-1)
@@ -42,8 +46,14 @@ class PendulumOracleEnsemble(nn.Module):
     def uncertainty(self, prediction: EnsemblePrediction, member_variance: float = 0.0) -> th.Tensor:
         return th.zeros(prediction.normalized.shape[1], device=prediction.normalized.device)
 
-    def prediction_error(self, prediction: EnsemblePrediction, obs: th.Tensor, next_obs: th.Tensor, rewards: th.Tensor,
-                         terminals: th.Tensor | None = None) -> th.Tensor:
+    def prediction_error(
+        self,
+        prediction: EnsemblePrediction,
+        obs: th.Tensor,
+        next_obs: th.Tensor,
+        rewards: th.Tensor,
+        terminals: th.Tensor | None = None,
+    ) -> th.Tensor:
         return th.zeros(len(obs), device=obs.device)  # exact
 
     def decode(self, obs: th.Tensor, normalized: th.Tensor) -> tuple[th.Tensor, th.Tensor]:

@@ -19,11 +19,29 @@ from sb3_uambrl.experiments.checkpoints import checkpoint_folder, read_checkpoin
 from sb3_uambrl.experiments.driving_jobs import job_name, run_job
 
 REPO = Path(driving_jobs.__file__).resolve().parents[2]
-SAC_JOB = {"algo": "sac", "env_id": "uambrl/Urban-v0", "seed": 0, "steps": 100, "eval_freq": 50, "eval_episodes": 1,
-           "final_episodes": 1, "overrides": {"learning_starts": 50, "batch_size": 8, "buffer_size": 1000}}
-UAMBRL_JOB = {**SAC_JOB, "algo": "uambrl_sac", "steps": 150,
-              "overrides": {**SAC_JOB["overrides"], "model_fit_kwargs": {"max_gradient_steps": 2, "diagnostics_freq": 1},
-                            "n_rollouts": 4, "rollout_freq": 25, "model_train_freq": 50, "model_buffer_size": 500}}
+SAC_JOB = {
+    "algo": "sac",
+    "env_id": "uambrl/Urban-v0",
+    "seed": 0,
+    "steps": 100,
+    "eval_freq": 50,
+    "eval_episodes": 1,
+    "final_episodes": 1,
+    "overrides": {"learning_starts": 50, "batch_size": 8, "buffer_size": 1000},
+}
+UAMBRL_JOB = {
+    **SAC_JOB,
+    "algo": "uambrl_sac",
+    "steps": 150,
+    "overrides": {
+        **SAC_JOB["overrides"],
+        "model_fit_kwargs": {"max_gradient_steps": 2, "diagnostics_freq": 1},
+        "n_rollouts": 4,
+        "rollout_freq": 25,
+        "model_train_freq": 50,
+        "model_buffer_size": 500,
+    },
+}
 #: what a resumed job's result file may differ in: its timing, and the record that it was resumed
 TIMING = ("cpu_s", "wall_s", "resumes")
 #: run_job in a fresh process that dies (no unwinding, no cleanup) right after its first checkpoint is written
@@ -120,9 +138,31 @@ def test_a_stopped_sac_job_resumes_when_the_command_runs_again(sac_reference, tm
     with pytest.raises(ValueError, match="eval_episodes=1 there, 2 here"):
         run_job(**{**SAC_JOB, "eval_episodes": 2}, out_dir=out)
     set_random_seed(123)  # the global generators of another process: the checkpoint's are set again
-    driving_jobs.main(["run", "--algo", "sac", "--seeds", "0", "--steps", "100", "--params", json.dumps(SAC_JOB["overrides"]),
-                       "--eval-freq", "50", "--eval-episodes", "1", "--final-episodes", "1", "--out", str(out),
-                       "--checkpoint-freq", "50", "--save-agent", str(tmp_path / "agents")])
+    driving_jobs.main(
+        [
+            "run",
+            "--algo",
+            "sac",
+            "--seeds",
+            "0",
+            "--steps",
+            "100",
+            "--params",
+            json.dumps(SAC_JOB["overrides"]),
+            "--eval-freq",
+            "50",
+            "--eval-episodes",
+            "1",
+            "--final-episodes",
+            "1",
+            "--out",
+            str(out),
+            "--checkpoint-freq",
+            "50",
+            "--save-agent",
+            str(tmp_path / "agents"),
+        ]
+    )
     name = job_name("sac", "uambrl/Urban-v0", 0, 100)
     assert f"{name}: resuming from its checkpoint at step 50" in capsys.readouterr().out.splitlines()
     assert without_timing(out / sac_reference.name) == without_timing(sac_reference)

@@ -39,8 +39,11 @@ ZOO_KEYS = {"n_timesteps", "policy", "env_wrapper", "vec_env_wrapper", "normaliz
 
 def named_parameters(function: Any) -> set[str]:
     """A signature's named parameters (not ``*args`` / ``**kwargs``: UAMBRLSAC's ``**renamed`` only refuses 0.1 names)."""
-    return {name for name, p in inspect.signature(function).parameters.items()
-            if p.kind not in (inspect.Parameter.VAR_POSITIONAL, inspect.Parameter.VAR_KEYWORD)}
+    return {
+        name
+        for name, p in inspect.signature(function).parameters.items()
+        if p.kind not in (inspect.Parameter.VAR_POSITIONAL, inspect.Parameter.VAR_KEYWORD)
+    }
 
 
 #: UAMBRLSAC's own constructor arguments (those SAC does not have)
@@ -64,9 +67,7 @@ def script(name: str) -> str:
 
 def run(command: list[str], cwd: Path, timeout: int = 600) -> str:
     """Run a command, fail the test with its output if it fails, return stdout + stderr."""
-    result = subprocess.run(
-        command, cwd=cwd, env={**os.environ, **THREADS}, capture_output=True, text=True, timeout=timeout
-    )
+    result = subprocess.run(command, cwd=cwd, env={**os.environ, **THREADS}, capture_output=True, text=True, timeout=timeout)
     output = result.stdout + result.stderr
     assert result.returncode == 0, f"{' '.join(command)} exited with {result.returncode}:\n{output[-6000:]}"
     return output
@@ -179,8 +180,11 @@ def test_yaml_files_are_package_data_and_the_root_folder_links_to_them() -> None
 def test_yaml_has_every_env_id_and_valid_constructor_keys(algo: str) -> None:
     cls = zoo.ALGORITHMS.get(algo, SAC)
     # a subclass that passes **kwargs on (MVESAC) accepts its bases' arguments too
-    accepted = {name for klass in cls.__mro__ if "__init__" in vars(klass)
-                for name in named_parameters(klass.__init__)} - {"self", "policy", "env"}
+    accepted = {name for klass in cls.__mro__ if "__init__" in vars(klass) for name in named_parameters(klass.__init__)} - {
+        "self",
+        "policy",
+        "env",
+    }
     for path in (zoo.hyperparams_file(algo), zoo.hyperparams_file(algo, "paper")):
         assert path is not None
         config = load_yaml(path)
@@ -215,14 +219,25 @@ def test_sac_yaml_has_the_same_sac_settings_as_uambrl_sac() -> None:
 
 
 #: keys of each baseline's YAML that uambrl_sac.yml does not have, and their Fig. 5 values on driving
-BASELINE_KEYS = {"mve_sac": {"mve_horizon": 10}, "mab_sac": {"rollout_horizon": 5, "n_rollouts": 4, "rollout_freq": 1,
-                                                              "model_buffer_size": 50000}}
+BASELINE_KEYS = {
+    "mve_sac": {"mve_horizon": 10},
+    "mab_sac": {"rollout_horizon": 5, "n_rollouts": 4, "rollout_freq": 1, "model_buffer_size": 50000},
+}
 
 
 @pytest.mark.parametrize("algo", sorted(BASELINE_KEYS))
 def test_baseline_yaml_is_uambrl_sac_without_the_dyna_keys(algo: str) -> None:
-    dyna = {"n_rollouts", "rollout_freq", "model_buffer_size", "real_ratio", "k_base", "omega", "rollout_horizon",
-            "rollout_start_window", "uncertainty"}
+    dyna = {
+        "n_rollouts",
+        "rollout_freq",
+        "model_buffer_size",
+        "real_ratio",
+        "k_base",
+        "omega",
+        "rollout_horizon",
+        "rollout_start_window",
+        "uncertainty",
+    }
     grouped_dyna = {"uncertainty_kwargs": {"k_max", "threshold"}}  # entries of a grouped dict the baselines leave out
 
     def without_dyna(entry: dict[str, Any]) -> dict[str, Any]:
@@ -442,8 +457,16 @@ def test_optimize_two_workers_share_one_journal_study(workdir: Path) -> None:
 def test_train_on_urban_writes_a_loadable_zip(algo: str, cls: type, workdir: Path, monkeypatch, capfd) -> None:
     log = workdir / f"logs_urban_{algo}"
     # -params replaces the YAML's whole model_fit_kwargs: its other entries are repeated
-    extra = ["model_train_freq:50", "n_rollouts:8", "model_fit_kwargs:dict(learning_rate=5e-4,batch_size=16,max_gradient_steps=5)",
-             "model_buffer_size:200"] if algo == "uambrl_sac" else []
+    extra = (
+        [
+            "model_train_freq:50",
+            "n_rollouts:8",
+            "model_fit_kwargs:dict(learning_rate=5e-4,batch_size=16,max_gradient_steps=5)",
+            "model_buffer_size:200",
+        ]
+        if algo == "uambrl_sac"
+        else []
+    )
     run_here("train", ["--algo", algo, "--env", "uambrl/Urban-v0", "-n", "60", "-f", str(log), *COMMON, *URBAN_TINY, *extra],
              workdir, monkeypatch, capfd)  # fmt: skip
     folder = run_dir(log, algo, "uambrl/Urban-v0")

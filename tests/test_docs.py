@@ -21,29 +21,50 @@ DOCS = ROOT / "docs"
 
 def package_modules() -> list[str]:
     """Every module of sb3_uambrl but ``__main__`` ones (they run a command)."""
-    return sorted(info.name for info in pkgutil.walk_packages(sb3_uambrl.__path__, "sb3_uambrl.") if not info.name.endswith("__main__"))
+    return sorted(
+        info.name for info in pkgutil.walk_packages(sb3_uambrl.__path__, "sb3_uambrl.") if not info.name.endswith("__main__")
+    )
 
 
 def public_names(module_name: str) -> list[str]:
     """The public classes and functions a module defines (not the ones it imports)."""
     module = importlib.import_module(module_name)
-    return sorted(name for name, value in vars(module).items()
-                  if not name.startswith("_") and (inspect.isclass(value) or inspect.isfunction(value))
-                  and value.__module__ == module_name)
+    return sorted(
+        name
+        for name, value in vars(module).items()
+        if not name.startswith("_") and (inspect.isclass(value) or inspect.isfunction(value)) and value.__module__ == module_name
+    )
 
 
 @pytest.fixture(scope="module")
 def built_site(tmp_path_factory: pytest.TempPathFactory) -> pathlib.Path:
     out = tmp_path_factory.mktemp("html")
-    result = subprocess.run([sys.executable, "-m", "sphinx", "-W", "--keep-going", "-E", "-q", "-b", "html", str(DOCS), str(out)],
-                            capture_output=True, text=True, cwd=ROOT)
+    result = subprocess.run(
+        [sys.executable, "-m", "sphinx", "-W", "--keep-going", "-E", "-q", "-b", "html", str(DOCS), str(out)],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+    )
     assert result.returncode == 0, f"sphinx-build -W failed:\n{result.stderr[-5000:]}"
     return out
 
 
 def test_the_site_builds_with_warnings_as_errors(built_site: pathlib.Path) -> None:
-    for page in ("index", "getting_started", "user_guide", "scenarios", "reward_shaping", "baselines", "cli",
-                 "paper_experiments", "results/cpu/results", "paper_choices", "benchmarks", "research/index", "api"):
+    for page in (
+        "index",
+        "getting_started",
+        "user_guide",
+        "scenarios",
+        "reward_shaping",
+        "baselines",
+        "cli",
+        "paper_experiments",
+        "results/cpu/results",
+        "paper_choices",
+        "benchmarks",
+        "research/index",
+        "api",
+    ):
         assert (built_site / f"{page}.html").is_file(), page
 
 
@@ -56,25 +77,41 @@ def test_the_api_reference_lists_every_module() -> None:
 def test_every_public_class_and_function_is_in_the_api_reference(built_site: pathlib.Path) -> None:
     html = (built_site / "api.html").read_text()
     documented = set(re.findall(r'<dt class="sig sig-object py" id="([^"]+)"', html))
-    missing = [f"{module}.{name}" for module in package_modules() for name in public_names(module)
-               if f"{module}.{name}" not in documented]
+    missing = [
+        f"{module}.{name}"
+        for module in package_modules()
+        for name in public_names(module)
+        if f"{module}.{name}" not in documented
+    ]
     assert not missing, f"not in the API reference: {missing}"
-    for package in ("sb3_uambrl", "sb3_uambrl.models", "sb3_uambrl.uambrl", "sb3_uambrl.baselines", "sb3_uambrl.envs",
-                    "sb3_uambrl.wrappers"):
+    for package in (
+        "sb3_uambrl",
+        "sb3_uambrl.models",
+        "sb3_uambrl.uambrl",
+        "sb3_uambrl.baselines",
+        "sb3_uambrl.envs",
+        "sb3_uambrl.wrappers",
+    ):
         module = importlib.import_module(package)
         for name in module.__all__:  # each exported name under the module that defines it
             value = getattr(module, name)
-            where = f"{value.__module__}.{value.__qualname__}" if inspect.isclass(value) or inspect.isfunction(value) else f"{package}.{name}"
+            where = (
+                f"{value.__module__}.{value.__qualname__}"
+                if inspect.isclass(value) or inspect.isfunction(value)
+                else f"{package}.{name}"
+            )
             assert where in documented, f"{package}.{name}"  # data: documented (a #: comment) where it is defined
 
 
 def test_the_user_guides_own_env_example_runs(capsys) -> None:
     text = (DOCS / "user_guide.md").read_text()
-    section = text[text.index("## Your own env and model"):]
-    block = section[section.index("```python") + len("```python"):section.index("```", section.index("```python") + 9)]
+    section = text[text.index("## Your own env and model") :]
+    block = section[section.index("```python") + len("```python") : section.index("```", section.index("```python") + 9)]
     namespace: dict = {}
     exec(compile(block, "docs/user_guide.md", "exec"), namespace)
     model = namespace["model"]
     assert model.num_timesteps == 400 and model.model_fits >= 3
-    assert model.counts["virtual_transitions"] > 0 and model.model_buffer.size() == min(model.counts["virtual_transitions"], model.model_buffer_size)
+    assert model.counts["virtual_transitions"] > 0 and model.model_buffer.size() == min(
+        model.counts["virtual_transitions"], model.model_buffer_size
+    )
     assert "virtual transitions made so far" in capsys.readouterr().out

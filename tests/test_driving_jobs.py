@@ -14,16 +14,38 @@ from stable_baselines3 import SAC
 
 from sb3_uambrl import UAMBRLSAC
 from sb3_uambrl.experiments import driving_jobs
-from sb3_uambrl.experiments.driving_jobs import bootstrap_ratio_interval, bootstrap_target_pass, job_name, learning_by_step, run_job, same_seed_ratio, summarize
-from sb3_uambrl.uambrl.arguments import GROUP_DEFAULTS, RENAMED, check_model_fit, check_uncertainty, check_virtual_data, group_settings
+from sb3_uambrl.experiments.driving_jobs import (
+    bootstrap_ratio_interval,
+    bootstrap_target_pass,
+    job_name,
+    learning_by_step,
+    run_job,
+    same_seed_ratio,
+    summarize,
+)
+from sb3_uambrl.uambrl.arguments import (
+    GROUP_DEFAULTS,
+    RENAMED,
+    check_model_fit,
+    check_uncertainty,
+    check_virtual_data,
+    group_settings,
+)
 
 REPO = Path(__file__).resolve().parents[1]
 #: the committed result files whose recorded settings must still run
 RESULT_FOLDERS = (REPO / "benchmarks" / "results" / "driving", REPO / "benchmarks" / "results" / "driving_crn")
 
 SMOKE = {"learning_starts": 60, "buffer_size": 400, "batch_size": 16}
-UAMBRL_SMOKE = {**SMOKE, "model_train_freq": 60, "model_fit_kwargs": {"max_gradient_steps": 2, "batch_size": 16},
-                "n_rollouts": 8, "rollout_freq": 20, "model_buffer_size": 200, "uncertainty": "disagreement"}
+UAMBRL_SMOKE = {
+    **SMOKE,
+    "model_train_freq": 60,
+    "model_fit_kwargs": {"max_gradient_steps": 2, "batch_size": 16},
+    "n_rollouts": 8,
+    "rollout_freq": 20,
+    "model_buffer_size": 200,
+    "uncertainty": "disagreement",
+}
 
 
 @pytest.fixture(scope="module")
@@ -31,19 +53,22 @@ def smoke_results(tmp_path_factory):
     out = tmp_path_factory.mktemp("driving")
     paths = {}
     for algo, params in (("sac", SMOKE), ("uambrl_sac", UAMBRL_SMOKE)):
-        paths[algo] = run_job(algo, "uambrl/Urban-v0", 0, 150, out, overrides=params,
-                              eval_freq=75, eval_episodes=1, final_episodes=1)
+        paths[algo] = run_job(
+            algo, "uambrl/Urban-v0", 0, 150, out, overrides=params, eval_freq=75, eval_episodes=1, final_episodes=1
+        )
     return out, paths
 
 
-@pytest.mark.parametrize("algo, params", [("mab_sac", {"n_rollouts": 2, "rollout_horizon": 2, "n_heads": 2}),
-                                           ("mve_sac", {"mve_horizon": 2})])
+@pytest.mark.parametrize(
+    "algo, params", [("mab_sac", {"n_rollouts": 2, "rollout_horizon": 2, "n_heads": 2}), ("mve_sac", {"mve_horizon": 2})]
+)
 def test_baseline_smoke_jobs_write_result_files(algo, params, tmp_path):
     smoke = {key: value for key, value in UAMBRL_SMOKE.items() if key not in ("n_rollouts", "rollout_freq", "uncertainty")}
     if algo == "mve_sac":
         smoke.pop("model_buffer_size")
-    path = run_job(algo, "uambrl/Urban-v0", 0, 100, tmp_path, overrides={**smoke, **params}, eval_freq=0,
-                   eval_episodes=1, final_episodes=1)
+    path = run_job(
+        algo, "uambrl/Urban-v0", 0, 100, tmp_path, overrides={**smoke, **params}, eval_freq=0, eval_episodes=1, final_episodes=1
+    )
     result = json.loads(path.read_text())
     assert result["job"]["algo"] == algo and result["model"]["refits"]
     assert result["cpu_s"]["model_fits"] > 0 and result["cpu_s"]["sac_updates"] > 0
@@ -57,7 +82,9 @@ def test_smoke_jobs_write_complete_result_files(smoke_results):
         result = json.loads(path.read_text())
         assert result["job"]["algo"] == algo and result["job"]["steps"] == 150
         episodes = result["episodes"]
-        assert episodes and all(set(e) >= {"step", "length", "objective", "shaped", "success", "progress", "cars_passed"} for e in episodes)
+        assert episodes and all(
+            set(e) >= {"step", "length", "objective", "shaped", "success", "progress", "cars_passed"} for e in episodes
+        )
         assert sum(e["length"] for e in episodes) <= 150 and episodes[-1]["step"] <= 150
         assert [e["step"] for e in result["evals"]] == [75, 150]
         final = result["final"]
@@ -71,8 +98,9 @@ def test_smoke_jobs_write_complete_result_files(smoke_results):
         assert result["code"]["commit"] is None or re.fullmatch("[0-9a-f]{40}", result["code"]["commit"])
     uambrl = json.loads(paths["uambrl_sac"].read_text())
     model = uambrl["model"]
-    assert model["refits"] and {"holdout_image_mse_no_change", "holdout_state_mse", "holdout_reward_mse",
-                                "sigma2"} <= set(model["refits"][0])
+    assert model["refits"] and {"holdout_image_mse_no_change", "holdout_state_mse", "holdout_reward_mse", "sigma2"} <= set(
+        model["refits"][0]
+    )
     # the shipped YAML's model has no decoder: its virtual frames come from the predicted ego motion
     assert "holdout_image_mse" not in model["refits"][0] and uambrl["hyperparams"]["virtual_image"] == "ego_motion"
     assert model["injections"] and sum(model["injections"][0]["k_star_counts"]) == 8
@@ -93,8 +121,27 @@ def test_a_finished_job_is_not_run_again(smoke_results, monkeypatch):
 
 
 def test_the_command_line_prints_one_progress_line_per_evaluation(tmp_path, capsys):
-    driving_jobs.main(["run", "--algo", "sac", "--seeds", "0", "--steps", "100", "--params", json.dumps(SMOKE), "--eval-freq", "50",
-                       "--eval-episodes", "1", "--final-episodes", "1", "--out", str(tmp_path)])
+    driving_jobs.main(
+        [
+            "run",
+            "--algo",
+            "sac",
+            "--seeds",
+            "0",
+            "--steps",
+            "100",
+            "--params",
+            json.dumps(SMOKE),
+            "--eval-freq",
+            "50",
+            "--eval-episodes",
+            "1",
+            "--final-episodes",
+            "1",
+            "--out",
+            str(tmp_path),
+        ]
+    )
     name = job_name("sac", "uambrl/Urban-v0", 0, 100)
     lines = capsys.readouterr().out.splitlines()
     progress = [line for line in lines if line.startswith(f"{name}: step")]
@@ -104,13 +151,29 @@ def test_the_command_line_prints_one_progress_line_per_evaluation(tmp_path, caps
 
 
 def fixture_result(algo: str, seed: int, progress: list[float], tag: str = "", gradient_steps: int = 1) -> dict:
-    episodes = [{"step": 100 * (i + 1), "length": 100, "objective": p, "shaped": 10 * p, "success": p >= 1.0,
-                 "crashed": p < 1.0, "progress": p, "cars_passed": 0} for i, p in enumerate(progress)]
-    return {"job": {"algo": algo, "env_id": "uambrl/Urban-v0", "seed": seed, "steps": 100 * len(progress), "tag": tag},
-            "train_freq": "TrainFreq(frequency=1, unit=<TrainFrequencyUnit.STEP: 'step'>)", "gradient_steps": gradient_steps,
-            "episodes": episodes, "final": {"uambrl/Urban-v0|clean": [{"success": True}]},
-            "cpu_s": {"train_total": 10.0, "sac_updates": 8.0} if algo == "sac" else
-            {"train_total": 15.0, "sac_updates": 8.0, "model_fits": 4.0, "rollouts": 2.0}}
+    episodes = [
+        {
+            "step": 100 * (i + 1),
+            "length": 100,
+            "objective": p,
+            "shaped": 10 * p,
+            "success": p >= 1.0,
+            "crashed": p < 1.0,
+            "progress": p,
+            "cars_passed": 0,
+        }
+        for i, p in enumerate(progress)
+    ]
+    return {
+        "job": {"algo": algo, "env_id": "uambrl/Urban-v0", "seed": seed, "steps": 100 * len(progress), "tag": tag},
+        "train_freq": "TrainFreq(frequency=1, unit=<TrainFrequencyUnit.STEP: 'step'>)",
+        "gradient_steps": gradient_steps,
+        "episodes": episodes,
+        "final": {"uambrl/Urban-v0|clean": [{"success": True}]},
+        "cpu_s": {"train_total": 10.0, "sac_updates": 8.0}
+        if algo == "sac"
+        else {"train_total": 15.0, "sac_updates": 8.0, "model_fits": 4.0, "rollouts": 2.0},
+    }
 
 
 def test_the_training_env_follows_the_jobs_seed_not_the_process():
@@ -143,38 +206,61 @@ def test_summarize_prints_the_ratio_table_from_files():
     assert "| never | 0.00 0.67 | 1.00 |" in table and "| never | – | 1.00 |" in table  # evaluations by step (SAC has none)
     assert f"median episodes ratio SAC/uambrl_sac: {31 / 6:.2f}" in table
     # the last line names the runs of the shipped YAML: none here, the fixture recorded no settings
-    assert table.strip().endswith("median episodes ratio SAC/UA-MBRL (driving YAML): no run of the shipped uambrl/Urban-v0 entry here")
+    assert table.strip().endswith(
+        "median episodes ratio SAC/UA-MBRL (driving YAML): no run of the shipped uambrl/Urban-v0 entry here"
+    )
     kwargs, _ = driving_jobs.algorithm_kwargs("uambrl_sac", "uambrl/Urban-v0", 1, None)
     shipped = {**uambrl, "hyperparams": driving_jobs.recorded_hyperparams(kwargs), "job": {**uambrl["job"], "overrides": {}}}
     table = summarize([fixture_result("sac", 1, slow), shipped], window=1)
-    assert table.strip().endswith(f"median episodes ratio SAC/UA-MBRL (driving YAML, 1 seeds): {31 / 6:.2f} "
-                                  f"({31 / 6:.2f}-{31 / 6:.2f}); env steps {3100 / 600:.2f} ({3100 / 600:.2f}-{3100 / 600:.2f})")
+    assert table.strip().endswith(
+        f"median episodes ratio SAC/UA-MBRL (driving YAML, 1 seeds): {31 / 6:.2f} "
+        f"({31 / 6:.2f}-{31 / 6:.2f}); env steps {3100 / 600:.2f} ({3100 / 600:.2f}-{3100 / 600:.2f})"
+    )
     # one seed a side: the interval is the point; 1.05 x the level (0.525) is never reached
-    assert "| uambrl_sac | 1 | 5.17 | 5.17-5.17 | 1: 5.17 | 1.00 / 1.00 / 1.00 | 5.17 (1) | 5.17 / nan | 5.17 | 5.17-5.17 |" in table and "| 1.50 | 1.67 |" in table  # CPU per step vs SAC; 15 / (15 - 4 - 2)  # noqa: E501 (a table row)
+    assert (
+        "| uambrl_sac | 1 | 5.17 | 5.17-5.17 | 1: 5.17 | 1.00 / 1.00 / 1.00 | 5.17 (1) | 5.17 / nan | 5.17 | 5.17-5.17 |" in table
+        and "| 1.50 | 1.67 |" in table
+    )  # CPU per step vs SAC; 15 / (15 - 4 - 2)  # noqa: E501 (a table row)
     # with seed counts: one row per side and count; one observed seed a side gives the point at any n
     counts = summarize([fixture_result("sac", 1, slow), uambrl], window=1, seed_counts=[3, 10])
-    assert "| uambrl_sac | 1 | 10 | 5.17-5.17 | 1.00 / 1.00 / 1.00 |" in counts and "| sac | 1 | 3 | 1.00-1.00 | 0.00 / 1.00 / 0.00 |" in counts
+    assert (
+        "| uambrl_sac | 1 | 10 | 5.17-5.17 | 1.00 / 1.00 / 1.00 |" in counts
+        and "| sac | 1 | 3 | 1.00-1.00 | 0.00 / 1.00 / 0.00 |" in counts
+    )
 
 
 def test_summarize_compares_only_at_matched_updates():
     """A side is measured against the baseline with the same budget, train_freq and gradient_steps."""
     sac, ua = [0.1] * 30 + [0.5] * 10, [0.1] * 5 + [0.5] * 35
     sac_gs2, ua_gs2 = [0.1] * 20 + [0.9] * 20, [0.1] * 10 + [0.9] * 30  # level 0.9 (up to round-off): episodes 21 and 11
-    table = summarize([fixture_result("sac", 1, sac), fixture_result("uambrl_sac", 1, ua),
-                       fixture_result("sac", 1, sac_gs2, "gs2", 2), fixture_result("uambrl_sac", 1, ua_gs2, "gs2", 2),
-                       fixture_result("uambrl_sac", 1, ua, "lonely", 3)], window=1)
+    table = summarize(
+        [
+            fixture_result("sac", 1, sac),
+            fixture_result("uambrl_sac", 1, ua),
+            fixture_result("sac", 1, sac_gs2, "gs2", 2),
+            fixture_result("uambrl_sac", 1, ua_gs2, "gs2", 2),
+            fixture_result("uambrl_sac", 1, ua, "lonely", 3),
+        ],
+        window=1,
+    )
     assert "4000 env steps, train_freq 1 step, gradient_steps 2" in table and "progress 0.900" in table
     assert f"median episodes ratio SAC/uambrl_sac-gs2: {21 / 11:.2f}" in table
     assert "uambrl_sac-lonely: no sac at 4000 env steps, train_freq 1 step, gradient_steps 3" in table
     # the untagged comparison comes last: the table ends with its line for the shipped YAML
-    assert table.strip().endswith("median episodes ratio SAC/UA-MBRL (driving YAML): no run of the shipped uambrl/Urban-v0 entry here")
+    assert table.strip().endswith(
+        "median episodes ratio SAC/UA-MBRL (driving YAML): no run of the shipped uambrl/Urban-v0 entry here"
+    )
 
 
 def test_curves_count_episodes_by_step_and_virtual_endings_per_bin():
     sac = fixture_result("sac", 1, [0.1] * 30 + [0.5] * 10)  # one episode per 100 steps, 4000 steps
     ua = fixture_result("uambrl_sac", 2, [0.2] * 40)
-    ua["model"] = {"injections": [{"step": 500, "stored": 100, "terminal": 5, "mean_length": 1.0},
-                                  {"step": 1500, "stored": 300, "terminal": 3, "mean_length": 3.0}]}
+    ua["model"] = {
+        "injections": [
+            {"step": 500, "stored": 100, "terminal": 5, "mean_length": 1.0},
+            {"step": 1500, "stored": 300, "terminal": 3, "mean_length": 3.0},
+        ]
+    }
     old = fixture_result("uambrl_sac", 3, [0.2] * 40)
     old["model"] = {"injections": [{"step": 500, "mean_length": 1.0}]}  # a file from before the record
     for episode in ua["episodes"][12:15]:  # episodes ending at steps 1,300-1,500
@@ -263,8 +349,11 @@ def constructor_arguments(cls: type) -> set[str]:
     names: set[str] = set()
     for klass in cls.__mro__:
         if "__init__" in vars(klass):
-            names |= {name for name, p in inspect.signature(klass.__init__).parameters.items()
-                      if p.kind not in (inspect.Parameter.VAR_POSITIONAL, inspect.Parameter.VAR_KEYWORD)}
+            names |= {
+                name
+                for name, p in inspect.signature(klass.__init__).parameters.items()
+                if p.kind not in (inspect.Parameter.VAR_POSITIONAL, inspect.Parameter.VAR_KEYWORD)
+            }
         if klass in (UAMBRLSAC, SAC):
             break
     return names - {"self"}
@@ -284,14 +373,19 @@ def test_every_committed_results_settings_still_load():
                 group_settings(group, kwargs[group])
         if issubclass(driving_jobs.ALGORITHMS[algo], UAMBRLSAC):
             check_model_fit(group_settings("model_fit_kwargs", kwargs.get("model_fit_kwargs")))
-            check_uncertainty(kwargs.get("uncertainty", "calibrated"),
-                              group_settings("uncertainty_kwargs", kwargs.get("uncertainty_kwargs")), kwargs.get("rollout_horizon", "adaptive"))
+            check_uncertainty(
+                kwargs.get("uncertainty", "calibrated"),
+                group_settings("uncertainty_kwargs", kwargs.get("uncertainty_kwargs")),
+                kwargs.get("rollout_horizon", "adaptive"),
+            )
             check_virtual_data(group_settings("virtual_data_kwargs", kwargs.get("virtual_data_kwargs")))
         for name, value in overrides.items():  # a 0.1 name's value reached its new home
             if name in RENAMED:
                 group, key = RENAMED[name]
                 assert kwargs[group][key] == value, (algo, overrides, name)
         # recorded fit settings merge into the YAML entry's model_fit_kwargs key by key
-        fit = {**(driving_jobs.yaml_hyperparams(algo, env_id).get("model_fit_kwargs") or {}),
-               **{RENAMED[name][1]: value for name, value in overrides.items() if RENAMED.get(name, ("",))[0] == "model_fit_kwargs"}}
+        fit = {
+            **(driving_jobs.yaml_hyperparams(algo, env_id).get("model_fit_kwargs") or {}),
+            **{RENAMED[name][1]: value for name, value in overrides.items() if RENAMED.get(name, ("",))[0] == "model_fit_kwargs"},
+        }
         assert kwargs.get("model_fit_kwargs", {}) == fit, (algo, overrides)

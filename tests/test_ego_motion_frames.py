@@ -74,10 +74,20 @@ def test_real_next_frames_are_matched_better_than_by_holding_the_start_frame():
     assert (mismatch_moved <= mismatch_held + 0.01).float().mean() > 0.9
 
 
-TINY_URBAN = {"seed": 0, "buffer_size": 300, "learning_starts": 40, "batch_size": 8,
-              "model_fit_kwargs": {"batch_size": 8, "max_gradient_steps": 2}, "model_train_freq": 40, "n_rollouts": 8, "rollout_freq": 10,
-              "model_buffer_size": 200, "rollout_horizon": 1, "uncertainty": "disagreement",
-              "termination_fn": "sb3_uambrl.envs.semantic_crash.semantic_crash"}
+TINY_URBAN = {
+    "seed": 0,
+    "buffer_size": 300,
+    "learning_starts": 40,
+    "batch_size": 8,
+    "model_fit_kwargs": {"batch_size": 8, "max_gradient_steps": 2},
+    "model_train_freq": 40,
+    "n_rollouts": 8,
+    "rollout_freq": 10,
+    "model_buffer_size": 200,
+    "rollout_horizon": 1,
+    "uncertainty": "disagreement",
+    "termination_fn": "sb3_uambrl.envs.semantic_crash.semantic_crash",
+}
 
 
 @pytest.fixture(scope="module")
@@ -117,8 +127,9 @@ def test_the_termination_rule_reads_the_moved_frame(ego_motion_agent):
     with th.no_grad():
         actions = th.zeros(4, 1)
         prediction = model.ensemble(start, actions)
-        next_obs, _, dones, _ = sample_transition(model.ensemble, prediction, start, actions, 0.0, termination_fn=termination,
-                                                  frames=model.virtual_frames)
+        next_obs, _, dones, _ = sample_transition(
+            model.ensemble, prediction, start, actions, 0.0, termination_fn=termination, frames=model.virtual_frames
+        )
     th.testing.assert_close(seen["frame"], next_obs["image"])  # the rule saw what is stored
     moved = RULE(None, start, start, next_obs, 1)["image"]
     th.testing.assert_close(next_obs["image"], moved)
@@ -134,8 +145,13 @@ def test_ego_motion_round_trips_without_an_env(ego_motion_agent, tmp_path):
 
 def test_sigma2_leaves_out_the_decoded_frame_that_ego_motion_discards(ego_motion_agent):
     assert ego_motion_agent.ensemble.uncertainty_groups == ("physical", "reward")
-    all_groups = UAMBRLSAC("MultiInputPolicy", gym.make("uambrl/Urban-v0"), virtual_image="ego_motion",
-                           model_kwargs={"uncertainty_groups": ["image", "physical", "reward"]}, **TINY_URBAN)
+    all_groups = UAMBRLSAC(
+        "MultiInputPolicy",
+        gym.make("uambrl/Urban-v0"),
+        virtual_image="ego_motion",
+        model_kwargs={"uncertainty_groups": ["image", "physical", "reward"]},
+        **TINY_URBAN,
+    )
     assert all_groups.ensemble.uncertainty_groups == ("image", "physical", "reward")  # model_kwargs win
     predicted = UAMBRLSAC("MultiInputPolicy", gym.make("uambrl/Urban-v0"), **TINY_URBAN)
     assert predicted.ensemble.uncertainty_groups == ("image", "physical", "reward")
@@ -144,8 +160,6 @@ def test_sigma2_leaves_out_the_decoded_frame_that_ego_motion_discards(ego_motion
 def test_ego_motion_needs_an_env_that_draws_them():
     with pytest.raises(ValueError, match="ego_motion_frames"):
         UAMBRLSAC("MlpPolicy", "Pendulum-v1", virtual_image="ego_motion", learning_starts=10)
-
-
 
 
 def test_later_rollout_steps_move_the_start_frame_not_the_previous_virtual_one(ego_motion_agent):
@@ -162,8 +176,16 @@ def test_later_rollout_steps_move_the_start_frame_not_the_previous_virtual_one(e
 
     recording_rule.termination_reads_them = True
     never = lambda o, a, next_o: th.zeros(len(a), dtype=th.bool)  # noqa: E731  (every rollout runs 2 steps)
-    rollouts = generate_rollouts(model.ensemble, starts, model._rollout_action, Truncation(2, 2.0, 1.0, 2, float("inf")),
-                                 model.model_noise_std, model._observation_bounds, never, frames=recording_rule)
+    rollouts = generate_rollouts(
+        model.ensemble,
+        starts,
+        model._rollout_action,
+        Truncation(2, 2.0, 1.0, 2, float("inf")),
+        model.model_noise_std,
+        model._observation_bounds,
+        never,
+        frames=recording_rule,
+    )
     assert (rollouts.lengths == 2).all() and [steps for _, _, steps in calls] == [1, 2]
     for start, _, _ in calls:  # sub-pixel motion adds up from the real start frame
         assert th.equal(start["image"], starts["image"])

@@ -16,14 +16,40 @@ from sb3_uambrl.envs.driving_env import UrbanDrivingEnv
 DEFAULTS = UrbanDrivingEnv.default_config()
 #: a value outside each key's range (None: the key has no range beyond its type)
 OUT_OF_RANGE = {
-    "simulation_frequency": 30, "policy_frequency": -20, "duration": 0.0, "lanes_count": 0, "lane_width": -4.0,
-    "road_length": 100.0, "x_tar": 300.0, "ego_x": 170.0, "ego_lane": 2, "initial_speed": -1.0,
-    "steering_max": 2.0, "target_speed": 0.0, "kp": -1.0, "ki": -0.5, "max_acceleration": 0.0,
-    "stationary_cars": [[45.0, 3]], "pedestrians": [{"x": 65.0, "max_speed": -1.0}], "pedestrian_sidewalk": -1.0,
-    "moving_cars": [{"x": 30.0, "lane": 0, "speed": -2.0}], "w_colli": -0.1, "w_jerk": -1.0, "w_lane": -1.0,
-    "reward_bias": None, "front_risk_scale": 0.0, "side_risk_scale": -1.0, "crash_cost": -1.0,
-    "success_reward": -5.0, "target_lane": 7, "image_size": 7, "view_scale": 0.0, "view_behind": -1.0,
-    "image_only": None, "render_size": 4, "render_scale": -8.0,
+    "simulation_frequency": 30,
+    "policy_frequency": -20,
+    "duration": 0.0,
+    "lanes_count": 0,
+    "lane_width": -4.0,
+    "road_length": 100.0,
+    "x_tar": 300.0,
+    "ego_x": 170.0,
+    "ego_lane": 2,
+    "initial_speed": -1.0,
+    "steering_max": 2.0,
+    "target_speed": 0.0,
+    "kp": -1.0,
+    "ki": -0.5,
+    "max_acceleration": 0.0,
+    "stationary_cars": [[45.0, 3]],
+    "pedestrians": [{"x": 65.0, "max_speed": -1.0}],
+    "pedestrian_sidewalk": -1.0,
+    "moving_cars": [{"x": 30.0, "lane": 0, "speed": -2.0}],
+    "w_colli": -0.1,
+    "w_jerk": -1.0,
+    "w_lane": -1.0,
+    "reward_bias": None,
+    "front_risk_scale": 0.0,
+    "side_risk_scale": -1.0,
+    "crash_cost": -1.0,
+    "success_reward": -5.0,
+    "target_lane": 7,
+    "image_size": 7,
+    "view_scale": 0.0,
+    "view_behind": -1.0,
+    "image_only": None,
+    "render_size": 4,
+    "render_scale": -8.0,
 }
 
 
@@ -43,13 +69,23 @@ def test_bad_values_raise_a_value_error_naming_the_key(key, kind):
         gym.make("uambrl/Urban-v0", config={key: value})
 
 
-@pytest.mark.parametrize("bad", [
-    {"stationary_cars": [[45.0]]}, {"stationary_cars": [[float("nan"), 0]]}, {"stationary_cars": 45.0},
-    {"pedestrians": [{"half_length": 3.0}]}, {"pedestrians": [{"x": 60.0, "speed": 1.0}]},
-    {"pedestrians": [{"x": 60.0, "half_length": float("inf")}]}, {"moving_cars": [{"x": 30.0, "lane": 0}]},
-    {"moving_cars": [{"x": 30.0, "lane": 0.5, "speed": 3.0}]}, {"lanes_count": 2.5}, {"image_only": "no"},
-    {"image_size": True}, {"initial_speed": None},
-])
+@pytest.mark.parametrize(
+    "bad",
+    [
+        {"stationary_cars": [[45.0]]},
+        {"stationary_cars": [[float("nan"), 0]]},
+        {"stationary_cars": 45.0},
+        {"pedestrians": [{"half_length": 3.0}]},
+        {"pedestrians": [{"x": 60.0, "speed": 1.0}]},
+        {"pedestrians": [{"x": 60.0, "half_length": float("inf")}]},
+        {"moving_cars": [{"x": 30.0, "lane": 0}]},
+        {"moving_cars": [{"x": 30.0, "lane": 0.5, "speed": 3.0}]},
+        {"lanes_count": 2.5},
+        {"image_only": "no"},
+        {"image_size": True},
+        {"initial_speed": None},
+    ],
+)
 def test_malformed_scene_entries_are_refused(bad):
     key = next(iter(bad))
     with pytest.raises(ValueError, match=re.escape(key)):

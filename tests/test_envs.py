@@ -15,9 +15,16 @@ from sb3_uambrl.envs.semantic_view import GRAY
 from sb3_uambrl.envs.traffic import TrafficCar
 
 INFO_KEYS = {
-    "crashed": bool, "success": bool, "physical": np.ndarray, "x_ego": float,
-    "distance_to_target": float, "cost_colli": float, "cost_jerk": float, "cost_lane": float,
-    "objective": float, "speed": float,
+    "crashed": bool,
+    "success": bool,
+    "physical": np.ndarray,
+    "x_ego": float,
+    "distance_to_target": float,
+    "cost_colli": float,
+    "cost_jerk": float,
+    "cost_lane": float,
+    "objective": float,
+    "speed": float,
 }
 ZERO = np.zeros(1, dtype=np.float32)
 
@@ -202,7 +209,7 @@ def test_pi_controller_holds_target_speed():
     env.reset(seed=0)
     speeds = [s[4]["speed"] for s in run(env, ZERO)]
     assert speeds[0] < 5.0
-    settled = np.array(speeds[int(8.0 * 20):])  # after 8 s
+    settled = np.array(speeds[int(8.0 * 20) :])  # after 8 s
     assert len(settled) > 100
     assert np.all(np.abs(settled - 10.0) <= 0.05 * 10.0)
 

@@ -178,9 +178,13 @@ def test_a_refit_trains_the_error_model_and_calibrates_its_prediction(tmp_path):
     obs, actions = holdout.observations[:8], holdout.actions[:8]
     with th.no_grad():
         prediction = agent.ensemble(obs, actions)
-        expected = agent.uncertainty_calibration * agent.error_model.sigma2(obs, actions, agent.ensemble.uncertainty(prediction, 1e-4))
+        expected = agent.uncertainty_calibration * agent.error_model.sigma2(
+            obs, actions, agent.ensemble.uncertainty(prediction, 1e-4)
+        )
         assert th.allclose(agent._truncation.sigma2(agent.ensemble, prediction, agent.model_noise_std, obs, actions), expected)
-        assert th.allclose(uncalibrated_sigma2(agent.ensemble, prediction, obs, actions, 1e-4), agent.ensemble.uncertainty(prediction, 1e-4))
+        assert th.allclose(
+            uncalibrated_sigma2(agent.ensemble, prediction, obs, actions, 1e-4), agent.ensemble.uncertainty(prediction, 1e-4)
+        )
     # save/load round-trips the error model, its optimiser and the factor exactly
     agent.save(tmp_path / "agent")
     loaded = UAMBRLSAC.load(tmp_path / "agent")
@@ -188,14 +192,19 @@ def test_a_refit_trains_the_error_model_and_calibrates_its_prediction(tmp_path):
     assert loaded.uncertainty_kwargs == {"error_model": {"gradient_steps": 50}}
     for a, b in zip(agent.error_model.state_dict().values(), loaded.error_model.state_dict().values()):
         assert th.equal(a, b)
-    saved_state, loaded_state = agent.error_model_optimizer.state_dict()["state"], loaded.error_model_optimizer.state_dict()["state"]
+    saved_state, loaded_state = (
+        agent.error_model_optimizer.state_dict()["state"],
+        loaded.error_model_optimizer.state_dict()["state"],
+    )
     assert saved_state.keys() == loaded_state.keys() and len(saved_state) > 0
     for index, moments in saved_state.items():
         assert all(th.equal(moments[name], loaded_state[index][name]) for name in ("exp_avg", "exp_avg_sq"))
     assert loaded._truncation.error_model is loaded.error_model and loaded._truncation.scale == agent.uncertainty_calibration
     with th.no_grad():
-        assert th.equal(loaded._truncation.sigma2(loaded.ensemble, loaded.ensemble(obs, actions), loaded.model_noise_std, obs, actions),
-                        agent._truncation.sigma2(agent.ensemble, prediction, agent.model_noise_std, obs, actions))
+        assert th.equal(
+            loaded._truncation.sigma2(loaded.ensemble, loaded.ensemble(obs, actions), loaded.model_noise_std, obs, actions),
+            agent._truncation.sigma2(agent.ensemble, prediction, agent.model_noise_std, obs, actions),
+        )
 
 
 def test_out_of_bag_targets_a_fit_and_sigma2_run_with_the_image_model():
@@ -211,7 +220,9 @@ def test_out_of_bag_targets_a_fit_and_sigma2_run_with_the_image_model():
     optimizer = th.optim.Adam(error_model.parameters(), lr=1e-3)
     error_model.fit(optimizer, features, log_errors, 20, 32, np.random.default_rng(0))
     with th.no_grad():
-        sigma2 = uncalibrated_sigma2(model, model(data.observations, data.actions), data.observations, data.actions, 1e-4, error_model)
+        sigma2 = uncalibrated_sigma2(
+            model, model(data.observations, data.actions), data.observations, data.actions, 1e-4, error_model
+        )
     assert sigma2.shape == (96,) and bool((sigma2 > 0).all())
 
 
@@ -225,7 +236,9 @@ def test_the_driving_runner_records_the_error_models_prediction_per_refit():
     agent.fit_model()
     record = holdout_diagnostics(agent)
     assert record["predicted_error"] > 0 and record["calibration_factor"] == agent.uncertainty_calibration
-    assert record["predicted_error"] * agent.uncertainty_calibration == pytest.approx(record["error"], rel=1e-4)  # the same holdout rows
+    assert record["predicted_error"] * agent.uncertainty_calibration == pytest.approx(
+        record["error"], rel=1e-4
+    )  # the same holdout rows
 
 
 def test_a_non_finite_member_error_never_becomes_a_target_and_sigma2_stays_finite():
@@ -282,8 +295,9 @@ def test_k_step_targets_are_the_left_out_members_open_loop_errors():
     counts = np.ones_like(counts)
     counts[:, 1] = 0  # member 1 alone left every row out
     counts[:5] = 1  # and no member the first five
-    features, log_errors = out_of_bag_run_targets(agent.ensemble, agent.error_model, agent.replay_buffer, slots, counts,
-                                                  agent.model_noise_std**2, agent.model_rewards())
+    features, log_errors = out_of_bag_run_targets(
+        agent.ensemble, agent.error_model, agent.replay_buffer, slots, counts, agent.model_noise_std**2, agent.model_rewards()
+    )
     assert log_errors.shape == (len(slots) - 5, 3) and features.shape[0] == len(slots) - 5
     runs = real_runs(agent.replay_buffer, slots[5:], 3, rewards=agent.model_rewards())
     member_1 = th.zeros(len(slots) - 5, agent.ensemble_size)
@@ -291,7 +305,9 @@ def test_k_step_targets_are_the_left_out_members_open_loop_errors():
     expected = open_loop_errors(agent.ensemble, runs, member_1)
     assert th.allclose(log_errors, th.log(expected), equal_nan=True)
     # step 1 of member 1's rollout is member 1's own one-step error
-    data = TransitionData(runs.observations, runs.actions[:, 0], runs.next_observations[:, 0], runs.rewards[:, 0], runs.terminals[:, 0])
+    data = TransitionData(
+        runs.observations, runs.actions[:, 0], runs.next_observations[:, 0], runs.rewards[:, 0], runs.terminals[:, 0]
+    )
     with th.no_grad():
         own = member_errors(agent.ensemble, agent.ensemble(data.observations, data.actions), data)[:, 1]
     assert th.allclose(log_errors[:, 0], th.log(own))
@@ -311,7 +327,9 @@ def test_a_k_step_error_model_sets_the_horizon_and_round_trips(tmp_path):
     with th.no_grad():
         prediction = agent.ensemble(obs, actions)
         step_sigma2 = agent._truncation.step_sigma2(agent.ensemble, prediction, agent.model_noise_std, obs, actions)
-        expected = th.as_tensor(factors) * agent.error_model.step_sigma2(obs, actions, agent.ensemble.uncertainty(prediction, 1e-4))
+        expected = th.as_tensor(factors) * agent.error_model.step_sigma2(
+            obs, actions, agent.ensemble.uncertainty(prediction, 1e-4)
+        )
         assert th.allclose(step_sigma2, expected)
         sigma2, horizons = agent._truncation.at_start(agent.ensemble, prediction, agent.model_noise_std, obs, actions)
         assert th.equal(sigma2, agent._truncation.sigma2(agent.ensemble, prediction, agent.model_noise_std, obs, actions))
@@ -324,7 +342,9 @@ def test_a_k_step_error_model_sets_the_horizon_and_round_trips(tmp_path):
     loaded = UAMBRLSAC.load(tmp_path / "agent")
     assert loaded.error_model.horizon == 3 and loaded._truncation.step_scales == tuple(factors)
     with th.no_grad():
-        assert th.equal(loaded._truncation.step_sigma2(loaded.ensemble, prediction, loaded.model_noise_std, obs, actions), step_sigma2)
+        assert th.equal(
+            loaded._truncation.step_sigma2(loaded.ensemble, prediction, loaded.model_noise_std, obs, actions), step_sigma2
+        )
 
 
 def test_a_k_step_error_model_needs_the_adaptive_horizon():

@@ -17,8 +17,17 @@ from sb3_uambrl.experiments.exact_model import ExactModelUAMBRLSAC, SimulatorSna
 from sb3_uambrl.uambrl.rollouts import HeldFrames, SampledStep
 from sb3_uambrl.wrappers import make_shaped_env
 
-TINY = {"learning_starts": 20, "buffer_size": 200, "batch_size": 8, "ensemble_size": 2, "n_rollouts": 4,
-        "rollout_freq": 10, "model_buffer_size": 100, "model_train_freq": 1000, "snapshot_capacity": 30}
+TINY = {
+    "learning_starts": 20,
+    "buffer_size": 200,
+    "batch_size": 8,
+    "ensemble_size": 2,
+    "n_rollouts": 4,
+    "rollout_freq": 10,
+    "model_buffer_size": 100,
+    "model_train_freq": 1000,
+    "snapshot_capacity": 30,
+}
 
 
 @pytest.fixture(scope="module")
@@ -204,9 +213,15 @@ def test_ego_motion_frames_exclude_other_frame_sources(extra):
 def test_a_learned_crash_on_ego_motion_frames_is_the_termination_rule_on_the_moved_frame(monkeypatch):
     """UA-MBRL's own rollouts end where ``termination_fn`` flags the moved frame: the part swap does the same."""
     env = make_shaped_env(gym.make("uambrl/Urban-v0"), gamma=0.97)
-    params = {**TINY, "model_train_freq": 30, "model_fit_kwargs": {"max_gradient_steps": 1}, "model_kwargs": {"image_head": False}}
-    model = ExactModelUAMBRLSAC("CnnPolicy", env, seed=0, virtual_image="ego_motion", learned_parts=("crash",),
-                                termination_fn=semantic_crash, **params)
+    params = {
+        **TINY,
+        "model_train_freq": 30,
+        "model_fit_kwargs": {"max_gradient_steps": 1},
+        "model_kwargs": {"image_head": False},
+    }
+    model = ExactModelUAMBRLSAC(
+        "CnnPolicy", env, seed=0, virtual_image="ego_motion", learned_parts=("crash",), termination_fn=semantic_crash, **params
+    )
     model.learn(40)
     seen: list[np.ndarray] = []
 
@@ -277,10 +292,19 @@ def test_recent_snapshots_keep_the_newest_states_and_follow_the_rollout_start_wi
 
 
 def test_runner_runs_the_exact_model_ceiling(tmp_path):
-    params = {"learning_starts": 40, "buffer_size": 300, "batch_size": 8, "ensemble_size": 2, "n_rollouts": 4,
-              "rollout_freq": 20, "model_buffer_size": 100, "snapshot_capacity": 20}
-    path = run_job("uambrl_sac_exact", "uambrl/Urban-v0", 0, 100, tmp_path, overrides=params,
-                   eval_freq=0, eval_episodes=1, final_episodes=1)
+    params = {
+        "learning_starts": 40,
+        "buffer_size": 300,
+        "batch_size": 8,
+        "ensemble_size": 2,
+        "n_rollouts": 4,
+        "rollout_freq": 20,
+        "model_buffer_size": 100,
+        "snapshot_capacity": 20,
+    }
+    path = run_job(
+        "uambrl_sac_exact", "uambrl/Urban-v0", 0, 100, tmp_path, overrides=params, eval_freq=0, eval_episodes=1, final_episodes=1
+    )
     assert path.name == job_name("uambrl_sac_exact", "uambrl/Urban-v0", 0, 100) + ".json"
     result = json.loads(path.read_text())
     injections = result["model"]["injections"]
@@ -290,11 +314,31 @@ def test_runner_runs_the_exact_model_ceiling(tmp_path):
 
 
 def test_runner_records_the_refits_of_a_part_swap(tmp_path):
-    params = {"learning_starts": 40, "buffer_size": 300, "batch_size": 8, "ensemble_size": 2, "n_rollouts": 4,
-              "rollout_freq": 20, "model_buffer_size": 100, "snapshot_capacity": 20, "model_train_freq": 50,
-              "model_fit_kwargs": {"max_gradient_steps": 1}, "learned_parts": ["crash"]}
-    path = run_job("uambrl_sac_exact", "uambrl/Urban-v0", 0, 100, tmp_path, overrides=params, tag="swap",
-                   eval_freq=0, eval_episodes=1, final_episodes=1)
+    params = {
+        "learning_starts": 40,
+        "buffer_size": 300,
+        "batch_size": 8,
+        "ensemble_size": 2,
+        "n_rollouts": 4,
+        "rollout_freq": 20,
+        "model_buffer_size": 100,
+        "snapshot_capacity": 20,
+        "model_train_freq": 50,
+        "model_fit_kwargs": {"max_gradient_steps": 1},
+        "learned_parts": ["crash"],
+    }
+    path = run_job(
+        "uambrl_sac_exact",
+        "uambrl/Urban-v0",
+        0,
+        100,
+        tmp_path,
+        overrides=params,
+        tag="swap",
+        eval_freq=0,
+        eval_episodes=1,
+        final_episodes=1,
+    )
     result = json.loads(path.read_text())
     refits = result["model"]["refits"]
     assert len(refits) >= 1 and all(np.isfinite(r["holdout_image_mse"]) for r in refits)

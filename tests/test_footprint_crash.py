@@ -91,8 +91,17 @@ def test_it_agrees_with_the_simulator_on_a_random_drive():
 
 
 def test_a_termination_fn_named_by_an_env_method_is_read_from_the_env_and_saved(tmp_path):
-    model = UAMBRLSAC("CnnPolicy", "uambrl/Urban-v0", termination_fn="footprint_crash", ensemble_size=2, buffer_size=100,
-                      learning_starts=10, batch_size=8, virtual_image="ego_motion", model_kwargs={"image_head": False})
+    model = UAMBRLSAC(
+        "CnnPolicy",
+        "uambrl/Urban-v0",
+        termination_fn="footprint_crash",
+        ensemble_size=2,
+        buffer_size=100,
+        learning_starts=10,
+        batch_size=8,
+        virtual_image="ego_motion",
+        model_kwargs={"image_head": False},
+    )
     assert model.termination_fn == RULE
     path = tmp_path / "agent.zip"
     model.save(path)
@@ -108,21 +117,41 @@ def test_the_driving_yamls_name_the_footprint_rule(algo):
 
 
 def test_virtual_rollouts_of_the_driving_yaml_stay_finite_and_end_where_the_rule_says():
-    kwargs, wrappers = algorithm_kwargs("uambrl_sac", "uambrl/Urban-v0", 0, {"learning_starts": 100, "batch_size": 16,
-                                                                             "model_fit_kwargs": {"max_gradient_steps": 5}})
+    kwargs, wrappers = algorithm_kwargs(
+        "uambrl_sac",
+        "uambrl/Urban-v0",
+        0,
+        {"learning_starts": 100, "batch_size": 16, "model_fit_kwargs": {"max_gradient_steps": 5}},
+    )
     env = make_training_env("uambrl/Urban-v0", wrappers, None, None, 0)
     model = UAMBRLSAC(env=env, **kwargs)
     model.learn(150)
     starts = model.replay_buffer.sample(64).observations
     assert model.termination_fn == RULE and model._truncation.max_steps == 5
-    rollouts = generate_rollouts(model.ensemble, starts, model._rollout_action, model._truncation, model.model_noise_std,
-                                 model._observation_bounds, model.termination_fn, frames=model.virtual_frames)
+    rollouts = generate_rollouts(
+        model.ensemble,
+        starts,
+        model._rollout_action,
+        model._truncation,
+        model.model_noise_std,
+        model._observation_bounds,
+        model.termination_fn,
+        frames=model.virtual_frames,
+    )
     assert rollouts.lengths.sum() > 64
     assert th.isfinite(rollouts.next_observations["physical"]).all() and th.isfinite(rollouts.rewards).all()
     # one-step rollouts start at the stored observations: their ends are the rule's verdict on each row
     one_step = dataclasses.replace(model._truncation, horizon=1)
-    rollouts = generate_rollouts(model.ensemble, starts, model._rollout_action, one_step, model.model_noise_std,
-                                 model._observation_bounds, model.termination_fn, frames=model.virtual_frames)
+    rollouts = generate_rollouts(
+        model.ensemble,
+        starts,
+        model._rollout_action,
+        one_step,
+        model.model_noise_std,
+        model._observation_bounds,
+        model.termination_fn,
+        frames=model.virtual_frames,
+    )
     verdict = RULE(rollouts.observations, None, rollouts.next_observations)
     assert th.equal(rollouts.dones.bool(), verdict)
 
@@ -130,13 +159,32 @@ def test_virtual_rollouts_of_the_driving_yaml_stay_finite_and_end_where_the_rule
 def test_the_offline_crash_rule_benchmark_writes_its_result_file(tmp_path):
     """``benchmarks/termination_detection.py --offline``'s smoke run: a random driver and a (tiny) trained
     agent, whose ensemble also gives the learned pose; every rule is scored one-step and open-loop."""
-    kwargs, wrappers = algorithm_kwargs("uambrl_sac", "uambrl/Urban-v0", 0, {"learning_starts": 60, "batch_size": 8,
-                                        "model_fit_kwargs": {"max_gradient_steps": 2}, "buffer_size": 300})
+    kwargs, wrappers = algorithm_kwargs(
+        "uambrl_sac",
+        "uambrl/Urban-v0",
+        0,
+        {"learning_starts": 60, "batch_size": 8, "model_fit_kwargs": {"max_gradient_steps": 2}, "buffer_size": 300},
+    )
     agent = UAMBRLSAC(env=make_training_env("uambrl/Urban-v0", wrappers, None, None, 0), **kwargs)
     agent.learn(80)
     agent.save(tmp_path / "uambrl_agent.zip")
-    termination_detection_main(["--offline", "--random-steps", "300", "--agent-steps", "60", "--agents", str(tmp_path / "uambrl_agent.zip"),
-          "--model", str(tmp_path / "uambrl_agent.zip"), "--max-runs", "50", "--out", str(tmp_path)])
+    termination_detection_main(
+        [
+            "--offline",
+            "--random-steps",
+            "300",
+            "--agent-steps",
+            "60",
+            "--agents",
+            str(tmp_path / "uambrl_agent.zip"),
+            "--model",
+            str(tmp_path / "uambrl_agent.zip"),
+            "--max-runs",
+            "50",
+            "--out",
+            str(tmp_path),
+        ]
+    )
     result = json.loads((tmp_path / "termination_offline_s1.json").read_text())
     assert result["job"]["measurement"] == "termination_offline" and result["job"]["settings"]["max_runs"] == 50
     measured = result["measurements"]
@@ -146,7 +194,9 @@ def test_the_offline_crash_rule_benchmark_writes_its_result_file(tmp_path):
             assert set(scores["one_step"][rule]) == {"all", "off_road", "vehicle", "pedestrian"}
         loop = scores["open_loop"]
         assert {"real_footprint_crash", "learned_footprint_crash", "learned_semantic_crash_moved_frame"} <= set(loop)
-        assert 0 <= loop["learned_footprint_crash"]["false_rate_per_step"] <= loop["learned_footprint_crash"]["rate_per_step"] <= 1
+        assert (
+            0 <= loop["learned_footprint_crash"]["false_rate_per_step"] <= loop["learned_footprint_crash"]["rate_per_step"] <= 1
+        )
 
 
 def test_a_margin_grows_the_box_against_road_users_not_against_the_road_edges():

@@ -47,7 +47,9 @@ def test_without_the_decoder_the_other_outputs_and_losses_are_the_full_models(ur
     th.testing.assert_close(part.terminal_logits, whole.terminal_logits)
     th.testing.assert_close(part.log_variances, whole.log_variances[..., 1:])  # the image column is gone
     args = (data.observations, data.next_observations, data.rewards)
-    th.testing.assert_close(lean.prediction_error(part, *args, by_group=True), full.prediction_error(whole, *args, by_group=True)[1:])
+    th.testing.assert_close(
+        lean.prediction_error(part, *args, by_group=True), full.prediction_error(whole, *args, by_group=True)[1:]
+    )
     full.uncertainty_groups = ("physical", "reward")
     th.testing.assert_close(lean.uncertainty(part), full.uncertainty(whole))
     batch = data.select(th.arange(len(data)).expand(3, -1))
@@ -89,14 +91,24 @@ def test_bad_image_head_settings_are_refused(urban):
 def test_only_ego_motion_rollouts_run_without_a_decoder():
     for virtual_image in ("predicted", "held"):
         with pytest.raises(ValueError, match="image_head"):
-            UAMBRLSAC("MultiInputPolicy", gym.make("uambrl/Urban-v0"), virtual_image=virtual_image,
-                      model_kwargs={"image_head": False}, **TINY_URBAN)
+            UAMBRLSAC(
+                "MultiInputPolicy",
+                gym.make("uambrl/Urban-v0"),
+                virtual_image=virtual_image,
+                model_kwargs={"image_head": False},
+                **TINY_URBAN,
+            )
 
 
 @pytest.fixture(scope="module")
 def lean_agent():
-    model = UAMBRLSAC("MultiInputPolicy", gym.make("uambrl/Urban-v0"), virtual_image="ego_motion",
-                      model_kwargs={"image_head": False}, **TINY_URBAN)
+    model = UAMBRLSAC(
+        "MultiInputPolicy",
+        gym.make("uambrl/Urban-v0"),
+        virtual_image="ego_motion",
+        model_kwargs={"image_head": False},
+        **TINY_URBAN,
+    )
     model.learn(80)
     return model
 

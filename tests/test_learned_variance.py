@@ -29,11 +29,14 @@ def _noisy_half(n=3000, seed=0):
     return TransitionData(obs, actions, next_obs, rewards, th.zeros(n))
 
 
-def _fit(learn_variance: bool, data: TransitionData, epochs: int = 30, patience: int = 1000, report: list | None = None) -> VectorEnsembleModel:
+def _fit(
+    learn_variance: bool, data: TransitionData, epochs: int = 30, patience: int = 1000, report: list | None = None
+) -> VectorEnsembleModel:
     th.manual_seed(0)
     np.random.seed(0)
-    model = VectorEnsembleModel(BOX, ACTION, ensemble_size=5, seed=0, hidden_sizes=(64, 64),
-                                learn_termination=False, learn_variance=learn_variance)
+    model = VectorEnsembleModel(
+        BOX, ACTION, ensemble_size=5, seed=0, hidden_sizes=(64, 64), learn_termination=False, learn_variance=learn_variance
+    )
     model.fit_normalizers(data.observations, data.actions, data.next_observations, data.rewards)
     counts = draw_bootstrap_counts(np.random.default_rng(0), len(data), 5)
     holdout = np.zeros(len(data), dtype=bool)
@@ -66,7 +69,9 @@ def test_early_stopping_reads_eq4_not_the_variance_nll():
     without = _fit(False, data, epochs=40, patience=1, report=reports)
     assert reports[0].epochs == reports[1].epochs < 40  # it did stop early
     assert reports[0].holdout_loss == reports[1].holdout_loss
-    assert th.equal(with_variance(data.observations, data.actions).normalized, without(data.observations, data.actions).normalized)
+    assert th.equal(
+        with_variance(data.observations, data.actions).normalized, without(data.observations, data.actions).normalized
+    )
 
 
 def test_learned_variance_finds_the_noise_the_members_agree_on():
@@ -86,8 +91,9 @@ def test_learned_variance_finds_the_noise_the_members_agree_on():
 
 
 def test_uncertainty_uses_the_learned_variances_in_place_of_the_fixed_one():
-    model = VectorEnsembleModel(BOX, ACTION, ensemble_size=3, seed=0, hidden_sizes=(8,), learn_termination=False,
-                                learn_variance=True)
+    model = VectorEnsembleModel(
+        BOX, ACTION, ensemble_size=3, seed=0, hidden_sizes=(8,), learn_termination=False, learn_variance=True
+    )
     with th.no_grad():
         prediction = model(th.zeros(4, 2), th.zeros(4, 1))
         member_variance = prediction.log_variances.exp()
@@ -96,8 +102,9 @@ def test_uncertainty_uses_the_learned_variances_in_place_of_the_fixed_one():
 
 
 def test_log_variance_stays_inside_its_bounds():
-    model = VectorEnsembleModel(BOX, ACTION, ensemble_size=2, seed=0, hidden_sizes=(8,), learn_termination=False,
-                                learn_variance=True)
+    model = VectorEnsembleModel(
+        BOX, ACTION, ensemble_size=2, seed=0, hidden_sizes=(8,), learn_termination=False, learn_variance=True
+    )
     with th.no_grad():
         for layer in model.variance_network.layers:
             layer.weight.mul_(1e4)
@@ -107,10 +114,24 @@ def test_log_variance_stays_inside_its_bounds():
 
 
 def test_uambrl_sac_trains_and_round_trips_a_learned_variance_ensemble(tmp_path):
-    agent = UAMBRLSAC("MlpPolicy", "Pendulum-v1", learning_starts=50, model_train_freq=50, rollout_freq=25, n_rollouts=8,
-                      model_kwargs={"hidden_sizes": (32, 32), "learn_variance": True}, seed=0)
-    untrained = VectorEnsembleModel(agent.observation_space, agent.action_space, seed=agent._model_seed, hidden_sizes=(32, 32),
-                                    learn_variance=True, learn_termination=agent.ensemble.learn_termination)
+    agent = UAMBRLSAC(
+        "MlpPolicy",
+        "Pendulum-v1",
+        learning_starts=50,
+        model_train_freq=50,
+        rollout_freq=25,
+        n_rollouts=8,
+        model_kwargs={"hidden_sizes": (32, 32), "learn_variance": True},
+        seed=0,
+    )
+    untrained = VectorEnsembleModel(
+        agent.observation_space,
+        agent.action_space,
+        seed=agent._model_seed,
+        hidden_sizes=(32, 32),
+        learn_variance=True,
+        learn_termination=agent.ensemble.learn_termination,
+    )
     agent.learn(120)
     assert agent.model_fits >= 1
     assert not th.equal(agent.ensemble.variance_network.layers[0].weight, untrained.variance_network.layers[0].weight)
@@ -149,12 +170,21 @@ def _noisy_rewards(n: int, seed: int) -> TransitionData:
     return TransitionData(obs, actions, next_obs, obs[:, 1] + 0.5 * th.randn(n, generator=generator), th.zeros(n))
 
 
-def _fit_rows(variance_rows: str | None, data: TransitionData, epochs: int, counts: np.ndarray,
-              holdout: np.ndarray) -> VectorEnsembleModel:
+def _fit_rows(
+    variance_rows: str | None, data: TransitionData, epochs: int, counts: np.ndarray, holdout: np.ndarray
+) -> VectorEnsembleModel:
     th.manual_seed(0)
     np.random.seed(0)
-    model = VectorEnsembleModel(BOX, ACTION, ensemble_size=counts.shape[1], seed=0, hidden_sizes=(64, 64), learn_termination=False,
-                                learn_variance=variance_rows is not None, variance_rows=variance_rows or "in_bag")
+    model = VectorEnsembleModel(
+        BOX,
+        ACTION,
+        ensemble_size=counts.shape[1],
+        seed=0,
+        hidden_sizes=(64, 64),
+        learn_termination=False,
+        learn_variance=variance_rows is not None,
+        variance_rows=variance_rows or "in_bag",
+    )
     model.fit_normalizers(data.observations, data.actions, data.next_observations, data.rewards)
     optimizer = th.optim.Adam(model.parameters(), lr=3e-3)
     fit_ensemble(model, optimizer, data, counts, holdout, batch_size=32, epochs=epochs, patience=1000)
@@ -236,8 +266,9 @@ def test_a_member_with_no_out_of_bag_row_fits_no_variance():
     counts = np.ones((40, 2), dtype=np.uint8)
     counts[:10, 1] = 0  # member 0's bootstrap holds every row, member 1 left ten out
     model = _fit_rows("out_of_bag", data, 1, counts, np.zeros(40, dtype=bool))
-    untrained = VectorEnsembleModel(BOX, ACTION, ensemble_size=2, seed=0, hidden_sizes=(64, 64), learn_termination=False,
-                                    learn_variance=True)
+    untrained = VectorEnsembleModel(
+        BOX, ACTION, ensemble_size=2, seed=0, hidden_sizes=(64, 64), learn_termination=False, learn_variance=True
+    )
     trained, initial = model.variance_network.layers[0].weight, untrained.variance_network.layers[0].weight
     assert th.equal(trained[0], initial[0]) and not th.equal(trained[1], initial[1])
 
@@ -296,8 +327,11 @@ def test_image_variance_head_batched_equals_member_and_round_trips():
         batched = model._variance_head(model._raw_outputs(data.observations, data.actions)[-1])  # (N, B, 3) raw log-variances
         for n in range(2):
             member = model.member(n)
-            looped = member([data.observations["image"] / 255.0], model.physical_normalizer.normalize(data.observations["physical"]),
-                            data.actions)[-1]
+            looped = member(
+                [data.observations["image"] / 255.0],
+                model.physical_normalizer.normalize(data.observations["physical"]),
+                data.actions,
+            )[-1]
             assert th.allclose(batched[n], looped, atol=1e-5)
         copy = ImageEnsembleModel(IMAGE_SPACE, ACTION, ensemble_size=2, seed=9, learn_variance=True)
         copy.load_state_dict(model.state_dict())
@@ -310,8 +344,12 @@ def test_image_variance_nll_leaves_terminal_rewards_out():
     data = _block_data(16, seed=3)
     terminals = (th.arange(16) % 4 == 0).float()
     model.fit_normalizers(data.observations, data.actions, data.next_observations, data.rewards, terminals)
-    batch = [field.unsqueeze(0).expand(2, *field.shape) if isinstance(field, th.Tensor)
-             else {k: v.unsqueeze(0).expand(2, *v.shape) for k, v in field.items()} for field in data]
+    batch = [
+        field.unsqueeze(0).expand(2, *field.shape)
+        if isinstance(field, th.Tensor)
+        else {k: v.unsqueeze(0).expand(2, *v.shape) for k, v in field.items()}
+        for field in data
+    ]
     crash_rewards = th.where(terminals > 0.5, th.full_like(data.rewards, -20.0), data.rewards).expand(2, -1)
     with th.no_grad():
         _, parts = model.loss(batch[0], batch[1], batch[2], data.rewards.expand(2, -1), terminals.expand(2, -1))

@@ -11,8 +11,17 @@ import torch as th
 
 from sb3_uambrl import MABSAC
 
-TINY = dict(learning_starts=64, batch_size=16, model_train_freq=64, model_fit_kwargs={"max_gradient_steps": 3}, ensemble_size=2,
-            model_buffer_size=500, n_heads=3, seed=0, policy_kwargs=dict(net_arch=[32, 32]))  # small nets: the mechanics, not the fit
+TINY = dict(
+    learning_starts=64,
+    batch_size=16,
+    model_train_freq=64,
+    model_fit_kwargs={"max_gradient_steps": 3},
+    ensemble_size=2,
+    model_buffer_size=500,
+    n_heads=3,
+    seed=0,
+    policy_kwargs=dict(net_arch=[32, 32]),
+)  # small nets: the mechanics, not the fit
 
 
 def make(**kwargs) -> MABSAC:
@@ -100,9 +109,17 @@ def test_mab_sac_logs_saves_and_loads(tmp_path):
     loaded.learn(30, reset_num_timesteps=False)
 
 
-@pytest.mark.parametrize("bad", [dict(n_heads=1), dict(mask_probability=0.0), dict(mask_probability=1.5),
-                                 dict(imagined_gradient_steps=-1), dict(rollout_horizon="adaptive"),
-                                 dict(policy_kwargs=dict(n_critics=2))])
+@pytest.mark.parametrize(
+    "bad",
+    [
+        dict(n_heads=1),
+        dict(mask_probability=0.0),
+        dict(mask_probability=1.5),
+        dict(imagined_gradient_steps=-1),
+        dict(rollout_horizon="adaptive"),
+        dict(policy_kwargs=dict(n_critics=2)),
+    ],
+)
 def test_bad_arguments_raise(bad):
     with pytest.raises(ValueError):
         make(**bad)
@@ -110,9 +127,22 @@ def test_bad_arguments_raise(bad):
 
 def test_mab_sac_learns_a_few_steps_on_urban():
     env = gym.make("uambrl/Urban-v0")
-    agent = MABSAC("CnnPolicy", env, learning_starts=40, batch_size=8, buffer_size=200, model_train_freq=40,
-                   model_fit_kwargs={"max_gradient_steps": 1, "batch_size": 8}, n_rollouts=2, rollout_horizon=2, rollout_freq=5,
-                   model_buffer_size=100, ensemble_size=2, n_heads=2, seed=0)
+    agent = MABSAC(
+        "CnnPolicy",
+        env,
+        learning_starts=40,
+        batch_size=8,
+        buffer_size=200,
+        model_train_freq=40,
+        model_fit_kwargs={"max_gradient_steps": 1, "batch_size": 8},
+        n_rollouts=2,
+        rollout_horizon=2,
+        rollout_freq=5,
+        model_buffer_size=100,
+        ensemble_size=2,
+        n_heads=2,
+        seed=0,
+    )
     agent.learn(60)
     assert agent.model_buffer.size() > 0
     virtual = agent.model_buffer.sample(4)

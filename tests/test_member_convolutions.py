@@ -13,8 +13,10 @@ def test_member_by_member_equals_one_grouped_convolution(image_head, monkeypatch
     space = gym.make("uambrl/Urban-v0").observation_space
     model = ImageEnsembleModel(space, gym.spaces.Box(-1, 1, (1,)), ensemble_size=3, seed=0, image_head=image_head)
     generator = th.Generator().manual_seed(0)
-    shared = {"image": th.randint(0, 256, (6, 1, 64, 64), generator=generator, dtype=th.uint8),
-              "physical": th.randn(6, 3, generator=generator)}
+    shared = {
+        "image": th.randint(0, 256, (6, 1, 64, 64), generator=generator, dtype=th.uint8),
+        "physical": th.randn(6, 3, generator=generator),
+    }
     per_member = {key: value.expand(3, *value.shape).clone() for key, value in shared.items()}  # (N, B, ...) batches
     actions = th.rand(6, 1, generator=generator) * 2 - 1
     with th.no_grad():

@@ -19,8 +19,16 @@ from sb3_uambrl.experiments.vector_tasks import MUJOCO_TASKS, mujoco_sides  # no
 #: the smoke size: a few hundred steps, tiny batches and model budgets; one-step rollouts, as eq. (18) gives a model
 #: this untrained k* = 0
 TINY = {"learning_starts": 100, "batch_size": 16, "buffer_size": 1000, "gradient_steps": 2}
-TINY_MODEL = {"n_rollouts": 50, "rollout_freq": 50, "model_train_freq": 100, "model_buffer_size": 2000, "ensemble_size": 2,
-              "model_fit_kwargs": {"max_gradient_steps": 2, "diagnostics_freq": 1}, "model_kwargs": {"hidden_sizes": [32, 32]}, "rollout_horizon": 1}
+TINY_MODEL = {
+    "n_rollouts": 50,
+    "rollout_freq": 50,
+    "model_train_freq": 100,
+    "model_buffer_size": 2000,
+    "ensemble_size": 2,
+    "model_fit_kwargs": {"max_gradient_steps": 2, "diagnostics_freq": 1},
+    "model_kwargs": {"hidden_sizes": [32, 32]},
+    "rollout_horizon": 1,
+}
 
 
 def test_the_zoo_side_is_rl_zoo3s_own_sac_entry_and_the_control_matches_uambrl_updates():
@@ -33,7 +41,8 @@ def test_the_zoo_side_is_rl_zoo3s_own_sac_entry_and_the_control_matches_uambrl_u
         zoo_kwargs, _ = driving_jobs.algorithm_kwargs("sac", env_id, 0, sides["sac", "zoo"])
         published = zoo_yaml[env_id.replace("-v5", "-v4")]  # rl-zoo3 tunes the v4 tasks; v5 fixes bugs, same dynamics
         assert {k: v for k, v in zoo_kwargs.items() if k not in ("seed", "gradient_steps")} == {
-            k: v for k, v in published.items() if k != "n_timesteps"}
+            k: v for k, v in published.items() if k != "n_timesteps"
+        }
         assert zoo_kwargs["gradient_steps"] == 1  # SB3's default, which rl-zoo3 keeps
         control, _ = driving_jobs.algorithm_kwargs("sac", env_id, 0, sides["sac", "matched"])
         uambrl, _ = driving_jobs.algorithm_kwargs("uambrl_sac", env_id, 0, None)
@@ -90,5 +99,6 @@ def test_the_committed_mujoco_page_is_what_the_committed_files_give(tmp_path, mo
     root = Path(__file__).resolve().parents[1]
     monkeypatch.chdir(root)  # the page names the folder as given
     page = mujoco_report.write_page("benchmarks/results/mujoco", tmp_path)
-    assert page.read_text() == (root / "docs" / "results" / "mujoco" / "results.md").read_text(), \
+    assert page.read_text() == (root / "docs" / "results" / "mujoco" / "results.md").read_text(), (
         "redraw: python -m sb3_uambrl.experiments.mujoco_report"
+    )

@@ -25,8 +25,9 @@ def recorded(env_id: str, steps: int, seed: int) -> tuple[np.ndarray, np.ndarray
     return tuple(np.stack(column) for column in zip(*rows))
 
 
-@pytest.mark.parametrize("env_id, function, min_terminations", [("Hopper-v5", hopper_termination, 20),
-                                                                 ("HalfCheetah-v5", halfcheetah_termination, 0)])
+@pytest.mark.parametrize(
+    "env_id, function, min_terminations", [("Hopper-v5", hopper_termination, 20), ("HalfCheetah-v5", halfcheetah_termination, 0)]
+)
 def test_the_termination_function_agrees_with_the_env(env_id, function, min_terminations):
     obs, actions, next_obs, terminated = recorded(env_id, 1500, seed=0)
     flags = function(th.as_tensor(obs), th.as_tensor(actions), th.as_tensor(next_obs)).numpy()

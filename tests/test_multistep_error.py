@@ -19,8 +19,14 @@ def filled_buffer(size: int, n_added: int, episode_length: int) -> ReplayBuffer:
     buffer = ReplayBuffer(size, space, gym.spaces.Box(-1, 1, (1,), np.float32), n_envs=1)
     for t in range(n_added):
         done = (t + 1) % episode_length == 0
-        buffer.add(np.array([[t]], np.float32), np.array([[t + 1]], np.float32), np.zeros((1, 1), np.float32),
-                   np.zeros(1), np.array([done]), [{}])
+        buffer.add(
+            np.array([[t]], np.float32),
+            np.array([[t + 1]], np.float32),
+            np.zeros((1, 1), np.float32),
+            np.zeros(1),
+            np.array([done]),
+            [{}],
+        )
     return buffer
 
 
@@ -32,8 +38,14 @@ def _pendulum_buffer(n: int = 300):
     for _ in range(n):
         action = rng.uniform(-1, 1, 1).astype(np.float32)
         next_obs, reward, terminated, truncated, _ = env.step(2.0 * action)
-        buffer.add(obs[None], next_obs[None], action[None], np.array([reward]), np.array([terminated or truncated]),
-                   [{"TimeLimit.truncated": truncated and not terminated}])
+        buffer.add(
+            obs[None],
+            next_obs[None],
+            action[None],
+            np.array([reward]),
+            np.array([terminated or truncated]),
+            [{"TimeLimit.truncated": truncated and not terminated}],
+        )
         obs = next_obs if not (terminated or truncated) else env.reset()[0]
     return env, buffer
 
@@ -58,8 +70,15 @@ def test_an_exact_model_has_no_error_over_its_horizon():
 
 
 def test_uambrl_logs_the_k_step_error_of_kept_rollouts_per_refit():
-    model = UAMBRLSAC("MlpPolicy", "Pendulum-v1", learning_starts=200, batch_size=16, model_fit_kwargs={"max_gradient_steps": 5},
-                      uncertainty="disagreement", seed=0)
+    model = UAMBRLSAC(
+        "MlpPolicy",
+        "Pendulum-v1",
+        learning_starts=200,
+        batch_size=16,
+        model_fit_kwargs={"max_gradient_steps": 5},
+        uncertainty="disagreement",
+        seed=0,
+    )
     model.learn(210)
     result = model.last_multistep
     assert result is not None and len(result.error) == len(result.kept) == 10

@@ -19,8 +19,18 @@ def oracle_step(model, obs: th.Tensor, action: th.Tensor) -> tuple[th.Tensor, th
 
 
 def test_expanded_batch_holds_the_td_k_targets_of_every_prefix():
-    agent = MVESAC("MlpPolicy", "Pendulum-v1", model_class=PendulumOracleEnsemble, uncertainty_kwargs={"noise_std": 0.0}, mve_horizon=H,
-                   gamma=GAMMA, ent_coef=0.2, learning_starts=1000, ensemble_size=2, seed=0)
+    agent = MVESAC(
+        "MlpPolicy",
+        "Pendulum-v1",
+        model_class=PendulumOracleEnsemble,
+        uncertainty_kwargs={"noise_std": 0.0},
+        mve_horizon=H,
+        gamma=GAMMA,
+        ent_coef=0.2,
+        learning_starts=1000,
+        ensemble_size=2,
+        seed=0,
+    )
     agent.learn(50)  # random actions fill D_E; nothing trains
     agent._model_fitted = True
     zero = lambda obs: (th.zeros(len(obs), 1), th.full((len(obs),), LOG_PROB))  # noqa: E731
@@ -52,8 +62,16 @@ def test_expanded_batch_holds_the_td_k_targets_of_every_prefix():
 
 
 def test_mve_sac_trains_logs_and_saves(tmp_path):
-    agent = MVESAC("MlpPolicy", "Pendulum-v1", mve_horizon=4, learning_starts=50, batch_size=16, model_fit_kwargs={"max_gradient_steps": 3},
-                   ensemble_size=2, seed=0)
+    agent = MVESAC(
+        "MlpPolicy",
+        "Pendulum-v1",
+        mve_horizon=4,
+        learning_starts=50,
+        batch_size=16,
+        model_fit_kwargs={"max_gradient_steps": 3},
+        ensemble_size=2,
+        seed=0,
+    )
     agent.learn(120)
     assert agent.model_buffer.size() == 0  # no Dyna data
     assert agent.last_expansion_lengths is not None and float(agent.last_expansion_lengths.float().mean()) > 0

@@ -12,8 +12,19 @@ from sb3_uambrl.uambrl.injection import EMPTY_INJECTIONS_WARNING
 
 def test_zero_horizon_rollouts_are_counted_and_warned_about_once():
     # omega so large that any sigma^2 > 0 gives k* = 0 (eq. 18)
-    model = UAMBRLSAC("MlpPolicy", "Pendulum-v1", learning_starts=20, batch_size=16, n_rollouts=4, rollout_freq=2,
-                      model_train_freq=1000, model_fit_kwargs={"max_gradient_steps": 2}, omega=1e9, uncertainty="disagreement", seed=0)
+    model = UAMBRLSAC(
+        "MlpPolicy",
+        "Pendulum-v1",
+        learning_starts=20,
+        batch_size=16,
+        n_rollouts=4,
+        rollout_freq=2,
+        model_train_freq=1000,
+        model_fit_kwargs={"max_gradient_steps": 2},
+        omega=1e9,
+        uncertainty="disagreement",
+        seed=0,
+    )
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         model.learn(20 + 2 * (EMPTY_INJECTIONS_WARNING + 5))
@@ -25,11 +36,20 @@ def test_zero_horizon_rollouts_are_counted_and_warned_about_once():
 
 
 def test_a_model_that_stores_data_does_not_warn():
-    model = UAMBRLSAC("MlpPolicy", "Pendulum-v1", learning_starts=20, batch_size=16, n_rollouts=4, rollout_freq=2,
-                      model_train_freq=1000, model_fit_kwargs={"max_gradient_steps": 2}, rollout_horizon=1, seed=0)
+    model = UAMBRLSAC(
+        "MlpPolicy",
+        "Pendulum-v1",
+        learning_starts=20,
+        batch_size=16,
+        n_rollouts=4,
+        rollout_freq=2,
+        model_train_freq=1000,
+        model_fit_kwargs={"max_gradient_steps": 2},
+        rollout_horizon=1,
+        seed=0,
+    )
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         model.learn(20 + 2 * (EMPTY_INJECTIONS_WARNING + 5))
     assert model.counts["virtual_transitions"] > 0 and model.counts["zero_horizon"] == 0
     assert not [w for w in caught if "stored no virtual transition" in str(w.message)]
-

@@ -16,9 +16,19 @@ from sb3_uambrl import UAMBRLSAC
 from sb3_uambrl.models import VectorEnsembleModel
 from sb3_uambrl.models.image_ensemble import ImageEnsembleModel
 
-TINY = {"buffer_size": 120, "learning_starts": 20, "batch_size": 8, "ensemble_size": 2,
-        "model_fit_kwargs": {"batch_size": 8, "max_gradient_steps": 1}, "model_train_freq": 20, "n_rollouts": 4, "rollout_freq": 10,
-        "rollout_horizon": 2, "model_buffer_size": 60, "seed": 0}
+TINY = {
+    "buffer_size": 120,
+    "learning_starts": 20,
+    "batch_size": 8,
+    "ensemble_size": 2,
+    "model_fit_kwargs": {"batch_size": 8, "max_gradient_steps": 1},
+    "model_train_freq": 20,
+    "n_rollouts": 4,
+    "rollout_freq": 10,
+    "rollout_horizon": 2,
+    "model_buffer_size": 60,
+    "seed": 0,
+}
 
 
 class DotEnv(gym.Env):
@@ -66,7 +76,7 @@ def check_virtual_data(model: UAMBRLSAC) -> None:
     assert n > 0
     pairs = [(buffer.observations, real.observations), (buffer.next_observations, real.next_observations)]
     for virtual, actual in pairs:
-        for key in (virtual if isinstance(virtual, dict) else [None]):
+        for key in virtual if isinstance(virtual, dict) else [None]:
             v = virtual[key] if key is not None else virtual
             a = actual[key] if key is not None else actual
             assert v.dtype == a.dtype and v.shape[1:] == a.shape[1:] and np.isfinite(v[:n].astype(np.float64)).all()
@@ -113,10 +123,13 @@ def test_frame_stack_predicts_the_newest_frame_and_shifts_the_stack(tmp_path):
     assert UAMBRLSAC.load(tmp_path / "model").ensemble.frame_stack == 4  # saved with the model, no env needed
 
 
-@pytest.mark.parametrize("images, vectors", [
-    ({"img": (1, 40, 40)}, {"vec": 2}),
-    ({"front": (1, 40, 40), "rear": (3, 36, 48)}, {"speed": 1}),
-])
+@pytest.mark.parametrize(
+    "images, vectors",
+    [
+        ({"img": (1, 40, 40)}, {"vec": 2}),
+        ({"front": (1, 40, 40), "rear": (3, 36, 48)}, {"speed": 1}),
+    ],
+)
 def test_dicts_with_any_keys_and_sb3_multi_input_policy(images, vectors, tmp_path):
     env = DotEnv(images, vectors)
     model = UAMBRLSAC("MultiInputPolicy", env, policy_kwargs=dict(features_extractor_kwargs=dict(cnn_output_dim=32)), **TINY)
@@ -146,8 +159,13 @@ def test_cnn_policy_refuses_what_it_cannot_read():
         UAMBRLSAC("CnnPolicy", DotEnv({"img": (1, 40, 40)}, {"vec": 2}))
 
 
-@pytest.mark.parametrize("images, use", [({"img": (1, 40, 40)}, r"use \"MultiInputPolicy\""),
-                                         ({"image": (1, 40, 40)}, r"use \"MultiInputPolicy\".* or \"CnnPolicy\"")])
+@pytest.mark.parametrize(
+    "images, use",
+    [
+        ({"img": (1, 40, 40)}, r"use \"MultiInputPolicy\""),
+        ({"image": (1, 40, 40)}, r"use \"MultiInputPolicy\".* or \"CnnPolicy\""),
+    ],
+)
 def test_mlp_policy_on_a_dict_is_refused_at_construction_naming_the_policy_to_use(images, use):
     env = DotEnv(images, {"vec": 2})  # SB3's SAC refuses it too, before learning_starts is reached
     with pytest.raises(ValueError, match=rf"\"MlpPolicy\" cannot read a Dict observation space.*{use}"):
@@ -158,7 +176,9 @@ def test_mlp_policy_on_a_dict_is_refused_at_construction_naming_the_policy_to_us
 
 
 def test_mlp_policy_on_a_dict_of_vectors_points_to_multi_input_policy_and_flatten_observation():
-    with pytest.raises(ValueError, match=r"\"MlpPolicy\" cannot read a Dict.*use \"MultiInputPolicy\".*FlattenObservation and keep \"MlpPolicy\""):
+    with pytest.raises(
+        ValueError, match=r"\"MlpPolicy\" cannot read a Dict.*use \"MultiInputPolicy\".*FlattenObservation and keep \"MlpPolicy\""
+    ):
         UAMBRLSAC("MlpPolicy", DotEnv({}, {"vec": 2, "speed": 1}), ensemble_size=2, buffer_size=10)
 
 
@@ -218,8 +238,9 @@ def test_cnn_policy_on_float_images_with_normalize_images_false(tmp_path):
         def _observation(self):
             return super()._observation().astype(np.float32) / 255.0
 
-    model = UAMBRLSAC("CnnPolicy", FloatDots(), policy_kwargs=dict(normalize_images=False), model_class=None,
-                      **{**TINY, "rollout_horizon": 1})
+    model = UAMBRLSAC(
+        "CnnPolicy", FloatDots(), policy_kwargs=dict(normalize_images=False), model_class=None, **{**TINY, "rollout_horizon": 1}
+    )
     model.learn(30)
     assert model.policy.actor.features_extractor.cnn is not None  # the paper's CNN reads the float image
     # a float Box is not an SB3 image: the vector model predicts it, clipped to the Box like any vector
@@ -270,13 +291,17 @@ def test_held_frames_end_a_step_where_the_predicted_frame_says_so():
 
     with th.no_grad():
         prediction = model.ensemble(obs, actions)
-        next_obs, _, dones, _ = sample_transition(model.ensemble, prediction, obs, actions, 0.0, termination_fn=termination, frames=HeldFrames())
+        next_obs, _, dones, _ = sample_transition(
+            model.ensemble, prediction, obs, actions, 0.0, termination_fn=termination, frames=HeldFrames()
+        )
     assert dones.all()
     th.testing.assert_close(next_obs["img"], obs["img"])  # stored: the held frame
     assert not th.equal(seen["frame"], obs["img"])  # read by the rule: the decoder's frame
 
 
-@pytest.mark.parametrize("env, policy", [(DotEnv({None: (1, 40, 40)}), "CnnPolicy"), (DotEnv({"img": (1, 40, 40)}), "MultiInputPolicy")])
+@pytest.mark.parametrize(
+    "env, policy", [(DotEnv({None: (1, 40, 40)}), "CnnPolicy"), (DotEnv({"img": (1, 40, 40)}), "MultiInputPolicy")]
+)
 def test_held_frames_need_a_vector_key(env, policy):
     with pytest.raises(ValueError, match="virtual_image='held' needs a Dict"):
         UAMBRLSAC(policy, env, virtual_image="held", **TINY)
@@ -302,8 +327,14 @@ def test_the_k_step_measurements_roll_out_with_held_frames_too(monkeypatch):
 
     monkeypatch.setattr(multistep_error, "open_loop", recording_open_loop)
     env = DotEnv({"img": (1, 40, 40)}, {"vec": 2})
-    model = UAMBRLSAC("MultiInputPolicy", env, virtual_image="held", uncertainty="error_model",
-                      uncertainty_kwargs={"error_model": {"horizon": 2, "gradient_steps": 2}}, **{**TINY, "rollout_horizon": "adaptive"})
+    model = UAMBRLSAC(
+        "MultiInputPolicy",
+        env,
+        virtual_image="held",
+        uncertainty="error_model",
+        uncertainty_kwargs={"error_model": {"horizon": 2, "gradient_steps": 2}},
+        **{**TINY, "rollout_horizon": "adaptive"},
+    )
     model.learn(60)  # the k-step error model's targets and factors come from held-frame open loops
     assert model.step_uncertainty_calibration is not None and len(model.step_uncertainty_calibration) == 2
     assert {"multistep_error", "out_of_bag_run_targets", "step_calibration"} <= {caller for caller, _ in calls}
@@ -321,19 +352,29 @@ class CategoryDotEnv(DotEnv):
 
     SPACES = {"quarter": spaces.Discrete(4), "codes": spaces.MultiDiscrete([4, 2]), "bits": spaces.MultiBinary(3)}
 
-    def __init__(self, images: dict[str, tuple], vectors: dict[str, int] | None = None, keys=("quarter", "codes", "bits"),
-                 single: str | None = None) -> None:
+    def __init__(
+        self,
+        images: dict[str, tuple],
+        vectors: dict[str, int] | None = None,
+        keys=("quarter", "codes", "bits"),
+        single: str | None = None,
+    ) -> None:
         super().__init__(images, vectors)
         self.keys, self.single = list(keys), single
         if single is not None:
             self.observation_space = self.SPACES[single]
         else:
-            self.observation_space = spaces.Dict({**self.observation_space.spaces, **{key: self.SPACES[key] for key in self.keys}})
+            self.observation_space = spaces.Dict(
+                {**self.observation_space.spaces, **{key: self.SPACES[key] for key in self.keys}}
+            )
 
     def _categories(self) -> dict:
         quarter = min(int(self.position * 4), 3)
-        return {"quarter": quarter, "codes": np.array([quarter, self.steps % 2], np.int64),
-                "bits": np.array([self.position > 0.5, self.steps % 2, 1], np.int8)}
+        return {
+            "quarter": quarter,
+            "codes": np.array([quarter, self.steps % 2], np.int64),
+            "bits": np.array([self.position > 0.5, self.steps % 2, 1], np.int8),
+        }
 
     def _observation(self):
         if self.single is not None:
@@ -359,8 +400,9 @@ def check_categories(model: UAMBRLSAC, keys) -> None:
 @pytest.mark.parametrize("images, vectors", [({"img": (1, 36, 36)}, {}), ({"img": (1, 36, 36)}, {"vec": 2}), ({}, {"vec": 2})])
 def test_dicts_with_discrete_keys_learn_predict_and_round_trip(images, vectors, tmp_path):
     env = CategoryDotEnv(images, vectors)
-    model = UAMBRLSAC("MultiInputPolicy", env, policy_kwargs=dict(features_extractor_kwargs=dict(cnn_output_dim=32)) if images else None,
-                      **TINY)
+    model = UAMBRLSAC(
+        "MultiInputPolicy", env, policy_kwargs=dict(features_extractor_kwargs=dict(cnn_output_dim=32)) if images else None, **TINY
+    )
     model.learn(60)
     assert isinstance(model.ensemble, ImageEnsembleModel if images else VectorEnsembleModel)  # a Dict of vectors: the MLP members
     check_virtual_data(model)
@@ -381,13 +423,26 @@ def test_discrete_observation_spaces_with_mlp_policy(single, tmp_path):
 def test_the_vector_model_predicts_a_discrete_key_as_its_best_scoring_category():
     from sb3_uambrl.models.observation_codec import ObservationCodec
 
-    space = spaces.Dict({"quarter": spaces.Discrete(4, start=1), "codes": spaces.MultiDiscrete([3, 2]),
-                         "bits": spaces.MultiBinary(2), "speed": spaces.Box(-1, 1, (1,))})
+    space = spaces.Dict(
+        {
+            "quarter": spaces.Discrete(4, start=1),
+            "codes": spaces.MultiDiscrete([3, 2]),
+            "bits": spaces.MultiBinary(2),
+            "speed": spaces.Box(-1, 1, (1,)),
+        }
+    )
     codec = ObservationCodec(space)
-    obs = {"quarter": th.tensor([[2], [4]]), "codes": th.tensor([[0, 1], [2, 0]]), "bits": th.tensor([[1, 0], [0, 1]], dtype=th.int8),
-           "speed": th.tensor([[0.5], [-0.25]])}
+    obs = {
+        "quarter": th.tensor([[2], [4]]),
+        "codes": th.tensor([[0, 1], [2, 0]]),
+        "bits": th.tensor([[1, 0], [0, 1]], dtype=th.int8),
+        "speed": th.tensor([[0.5], [-0.25]]),
+    }
     flat = codec.encode(obs)
-    assert codec.keys == ["bits", "codes", "quarter", "speed"] and flat.shape == (2, 2 + 3 + 2 + 4 + 1)  # gymnasium sorts the keys
+    assert codec.keys == ["bits", "codes", "quarter", "speed"] and flat.shape == (
+        2,
+        2 + 3 + 2 + 4 + 1,
+    )  # gymnasium sorts the keys
     quarter, codes, bits = slice(7, 11), slice(2, 5), 1
     th.testing.assert_close(flat[0, quarter], th.tensor([0.0, 1.0, 0.0, 0.0]))  # category 2 of {1, .., 4}
     decoded = codec.decode(flat)
@@ -430,8 +485,13 @@ class StepEnv(gym.Env):
 
 
 def test_optimize_memory_usage_leaves_rows_whose_next_observation_is_gone_out_of_the_fits(tmp_path):
-    model = UAMBRLSAC("MlpPolicy", StepEnv(), optimize_memory_usage=True, replay_buffer_kwargs={"handle_timeout_termination": False},
-                      **{**TINY, "buffer_size": 50})
+    model = UAMBRLSAC(
+        "MlpPolicy",
+        StepEnv(),
+        optimize_memory_usage=True,
+        replay_buffer_kwargs={"handle_timeout_termination": False},
+        **{**TINY, "buffer_size": 50},
+    )
     model.learn(80)  # the buffer wrapped: its oldest row is overwritten too
     buffer = model.replay_buffer
     assert buffer.optimize_memory_usage and buffer.full

@@ -81,14 +81,17 @@ def test_a_stale_result_is_listed_and_not_drawn(smoke, tmp_path):
         path.write_text(original)
 
 
-@pytest.mark.parametrize("ratio, low, high, seeds, claim, verdict", [
-    (1.6, 1.5, 2.0, 5, "above", "reproduced: the interval is above"),
-    (1.3, 1.1, 1.6, 5, "above", "reproduced in direction"),
-    (1.2, 0.8, 1.3, 5, "above", "not reproduced"),
-    (1.5, 0.7, 2.4, 5, "above", "not settled"),
-    (1.5, 1.5, 1.5, 2, "above", "not measured yet: 2 of 3 seeds"),
-    (0.7, 0.5, 0.9, 3, "below", "reproduced: slower than SAC"),
-    (1.4, 1.2, 1.8, 3, "below", "not reproduced"),
-])
+@pytest.mark.parametrize(
+    "ratio, low, high, seeds, claim, verdict",
+    [
+        (1.6, 1.5, 2.0, 5, "above", "reproduced: the interval is above"),
+        (1.3, 1.1, 1.6, 5, "above", "reproduced in direction"),
+        (1.2, 0.8, 1.3, 5, "above", "not reproduced"),
+        (1.5, 0.7, 2.4, 5, "above", "not settled"),
+        (1.5, 1.5, 1.5, 2, "above", "not measured yet: 2 of 3 seeds"),
+        (0.7, 0.5, 0.9, 3, "below", "reproduced: slower than SAC"),
+        (1.4, 1.2, 1.8, 3, "below", "not reproduced"),
+    ],
+)
 def test_a_claims_verdict_follows_its_interval(ratio, low, high, seeds, claim, verdict):
     assert paper.ratio_verdict(ratio, low, high, seeds, claim).startswith(verdict)

@@ -61,7 +61,9 @@ def test_image_member_layers_match_table_i(urban):
     assert member.next_physical.out_features == 3
     assert [layer.out_features for layer in layers(member.reward_head, nn.Linear)] == [512, 128, 1]
     assert [c.padding for c in convs] == [(0, 0)] * 4 and member.seed_shapes == [(2, 2)] and member.crops == [(0, 0)]
-    (image_logits,), physical, reward, terminal, terminal_reward, _ = member([th.zeros(2, 1, 64, 64)], th.zeros(2, 3), th.zeros(2, 1))
+    (image_logits,), physical, reward, terminal, terminal_reward, _ = member(
+        [th.zeros(2, 1, 64, 64)], th.zeros(2, 3), th.zeros(2, 1)
+    )
     assert image_logits.shape == (2, 1, 64, 64) and physical.shape == (2, 3) and reward.shape == (2,)
     assert terminal.shape == terminal_reward.shape == (2,) and member.termination_head.out_features == 2
 
@@ -69,12 +71,17 @@ def test_image_member_layers_match_table_i(urban):
 def test_batched_image_members_equal_looped_members(urban):
     model = ImageEnsembleModel(urban.observation_space, urban.action_space, ensemble_size=3, seed=1)
     generator = th.Generator().manual_seed(0)
-    obs = {"image": th.randint(0, 256, (4, 1, 64, 64), generator=generator).float(), "physical": th.randn(4, 3, generator=generator)}
+    obs = {
+        "image": th.randint(0, 256, (4, 1, 64, 64), generator=generator).float(),
+        "physical": th.randn(4, 3, generator=generator),
+    }
     actions = th.rand(4, 1, generator=generator) * 2 - 1
     batched = model(obs, actions).normalized
     for n in range(3):
         member = model.member(n)
-        image_logits, physical, reward, *_ = member([obs["image"] / 255.0], model.physical_normalizer.normalize(obs["physical"]), actions)
+        image_logits, physical, reward, *_ = member(
+            [obs["image"] / 255.0], model.physical_normalizer.normalize(obs["physical"]), actions
+        )
         looped = model._normalized(image_logits, physical, reward)
         assert th.allclose(batched[n], looped, atol=1e-5)
     assert not th.allclose(batched[0], batched[1])  # members start from different seeds
@@ -84,7 +91,10 @@ def test_member_specific_batches_and_gradients_equal_looped_members(urban):
     """Training feeds each member its own rows ``(N, B, ...)``; outputs and gradients match a loop."""
     model = ImageEnsembleModel(urban.observation_space, urban.action_space, ensemble_size=3, seed=2)
     generator = th.Generator().manual_seed(1)
-    obs = {"image": th.randint(0, 256, (3, 2, 1, 64, 64), generator=generator).float(), "physical": th.randn(3, 2, 3, generator=generator)}
+    obs = {
+        "image": th.randint(0, 256, (3, 2, 1, 64, 64), generator=generator).float(),
+        "physical": th.randn(3, 2, 3, generator=generator),
+    }
     actions = th.rand(3, 2, 1, generator=generator) * 2 - 1
     image_logits, physical, reward, terminal, terminal_reward, _ = model._raw_outputs(obs, actions)
     batched_outputs = (image_logits[0], physical, reward, terminal, terminal_reward)
@@ -136,7 +146,9 @@ def test_fig4c_left_and_right_rollouts_differ(block_model, tmp_path):
     five_steps = Truncation(5, 0.0, 0.0, 5, float("inf"))
     sequences = {}
     for name, steer in (("left", -1.0), ("right", 1.0)):
-        rollouts = generate_rollouts(model, start, lambda obs, s=steer: th.full((len(obs["image"]), 1), s), five_steps, noise_std=0.0)
+        rollouts = generate_rollouts(
+            model, start, lambda obs, s=steer: th.full((len(obs["image"]), 1), s), five_steps, noise_std=0.0
+        )
         sequences[name] = rollouts.next_observations["image"][:, 0].numpy()
     assert sequences["left"].shape == sequences["right"].shape == (5, 64, 64)
     left, right = edge_column(sequences["left"]), edge_column(sequences["right"])
@@ -220,8 +232,19 @@ def test_dict_without_image_key_is_a_clear_error():
 
 def test_cnn_policy_on_image_box():
     env = gym.make("uambrl/Urban-v0", image_only=True)
-    model = UAMBRLSAC("CnnPolicy", env, buffer_size=100, learning_starts=20, batch_size=8, model_fit_kwargs={"batch_size": 8, "max_gradient_steps": 1},
-                      model_train_freq=20, n_rollouts=4, rollout_freq=10, rollout_horizon=1, seed=0)
+    model = UAMBRLSAC(
+        "CnnPolicy",
+        env,
+        buffer_size=100,
+        learning_starts=20,
+        batch_size=8,
+        model_fit_kwargs={"batch_size": 8, "max_gradient_steps": 1},
+        model_train_freq=20,
+        n_rollouts=4,
+        rollout_freq=10,
+        rollout_horizon=1,
+        seed=0,
+    )
     model.learn(40)
     assert isinstance(model.ensemble, ImageEnsembleModel) and not model.ensemble.is_dict
     assert model.model_buffer.size() > 0 and model.model_buffer.observations.dtype == np.uint8
@@ -253,7 +276,9 @@ def test_residual_image_starts_from_the_current_frame(urban):
         obs = next_obs
     batch = {k: th.as_tensor(np.stack([f[0][k] for f in frames])) for k in ("image", "physical")}
     next_batch = {k: th.as_tensor(np.stack([f[1][k] for f in frames])) for k in ("image", "physical")}
-    data = TransitionData(batch, th.zeros(len(frames), 1), next_batch, th.as_tensor([f[2] for f in frames], dtype=th.float32), th.zeros(len(frames)))
+    data = TransitionData(
+        batch, th.zeros(len(frames), 1), next_batch, th.as_tensor([f[2] for f in frames], dtype=th.float32), th.zeros(len(frames))
+    )
     errors = {}
     for residual in (False, True):
         model = ImageEnsembleModel(urban.observation_space, urban.action_space, ensemble_size=2, seed=0, residual_image=residual)
@@ -270,7 +295,9 @@ def test_residual_image_starts_from_the_current_frame(urban):
 def test_the_no_change_baseline_is_the_pixel_mse_of_the_current_frame(urban):
     model = ImageEnsembleModel(urban.observation_space, urban.action_space, ensemble_size=2)
     data = moving_block_data(n=8)
-    expected = ((data.observations["image"].float() - data.next_observations["image"].float()) / 255.0).pow(2).flatten(1).mean(dim=1)
+    expected = (
+        ((data.observations["image"].float() - data.next_observations["image"].float()) / 255.0).pow(2).flatten(1).mean(dim=1)
+    )
     assert float(expected.min()) > 0  # the block moves
     assert th.allclose(model.no_change_image_mse(data.observations, data.next_observations), expected)
     assert float(model.no_change_image_mse(data.observations, data.observations).abs().max()) == 0.0
@@ -286,7 +313,9 @@ def test_predicting_the_mean_image_scores_one_in_the_image_group(urban):
     n_rows = len(data)
     normalized = th.cat([(mean_frame / model.image_scale).expand(n_rows, -1), th.zeros(n_rows, 4)], dim=1)
     prediction = EnsemblePrediction(normalized.expand(2, -1, -1), None)
-    image, physical, reward = model.prediction_error(prediction, data.observations, data.next_observations, data.rewards, by_group=True)
+    image, physical, reward = model.prediction_error(
+        prediction, data.observations, data.next_observations, data.rewards, by_group=True
+    )
     assert float(image.mean()) == pytest.approx(1.0, rel=1e-4)
     assert float(physical.mean()) == pytest.approx(2 / 3, rel=1e-4)  # the third physical state is constant (std floor)
     assert float(reward.mean()) == pytest.approx(1.0, rel=1e-4)
@@ -296,8 +325,9 @@ def test_uncertainty_groups_leave_the_image_out_of_sigma2_and_the_error(urban):
     """``uncertainty_groups``: sigma^2 and the prediction error average over the named groups only."""
     data = moving_block_data(n=16)
     full = ImageEnsembleModel(urban.observation_space, urban.action_space, ensemble_size=3)
-    vectors = ImageEnsembleModel(urban.observation_space, urban.action_space, ensemble_size=3,
-                                 uncertainty_groups=["reward", "physical"])
+    vectors = ImageEnsembleModel(
+        urban.observation_space, urban.action_space, ensemble_size=3, uncertainty_groups=["reward", "physical"]
+    )
     assert full.uncertainty_groups == ("image", "physical", "reward") and vectors.uncertainty_groups == ("physical", "reward")
     for model in (full, vectors):
         model.fit_normalizers(*data)

@@ -32,6 +32,10 @@ def test_ray_launcher_writes_what_the_local_launcher_wrote(tmp_path, monkeypatch
         written = paper.run_profile(remote, launcher="ray")
     finally:
         ray.shutdown()
-    assert sorted(p.name for p in written) == sorted(p.name for p in written_locally) == sorted(f"{job.name}.json" for job in local.jobs)
+    assert (
+        sorted(p.name for p in written)
+        == sorted(p.name for p in written_locally)
+        == sorted(f"{job.name}.json" for job in local.jobs)
+    )
     for path in written:  # the same job function: the same result, timing aside
         assert without_timing(path) == without_timing(tmp_path / "local" / path.name), path.name

@@ -30,8 +30,9 @@ def test_oracle_matches_the_simulator():
 
 
 def test_the_snapshot_ceiling_on_pendulum_stores_the_equations_transitions():
-    model = ExactModelUAMBRLSAC("MlpPolicy", "Pendulum-v1", learning_starts=50, n_rollouts=8, rollout_freq=5, batch_size=32,
-                                snapshot_capacity=40, seed=0)
+    model = ExactModelUAMBRLSAC(
+        "MlpPolicy", "Pendulum-v1", learning_starts=50, n_rollouts=8, rollout_freq=5, batch_size=32, snapshot_capacity=40, seed=0
+    )
     model.learn(80)
     buffer = model.model_buffer
     n = buffer.size()
@@ -48,8 +49,17 @@ def test_the_runner_gives_the_ceiling_the_driving_settings_only_on_driving_tasks
     pendulum, _ = algorithm_kwargs("uambrl_sac_exact", "Pendulum-v1", 0, None)
     urban, _ = algorithm_kwargs("uambrl_sac_exact", "uambrl/Urban-v0", 0, None)
     assert "virtual_image" not in pendulum and urban["virtual_image"] == "predicted"
-    path = run_job("uambrl_sac_exact", "Pendulum-v1", 0, 120, tmp_path, overrides={"learning_starts": 60, "n_rollouts": 4,
-                   "rollout_freq": 20, "batch_size": 16}, eval_freq=60, eval_episodes=1, checkpoint_freq=0)
+    path = run_job(
+        "uambrl_sac_exact",
+        "Pendulum-v1",
+        0,
+        120,
+        tmp_path,
+        overrides={"learning_starts": 60, "n_rollouts": 4, "rollout_freq": 20, "batch_size": 16},
+        eval_freq=60,
+        eval_episodes=1,
+        checkpoint_freq=0,
+    )
     (result,) = load_results(tmp_path)
     assert path.name == result["file"] and [e["step"] for e in result["evals"]] == [60, 120]
     assert result["cpu_s"]["snapshots"] > 0 and result["model"]["injections"]

@@ -19,8 +19,12 @@ ZERO = np.zeros(1, np.float32)
 @pytest.mark.parametrize("env_id", list(ENV_IDS))
 def test_reference_drives_are_ranked(env_id):
     """A fixed set of seeds: the benchmark's check finds no violation, and is not vacuous."""
-    seeds = {"uambrl/Urban-v0": (0, 2), "uambrl/UrbanShifted-v0": (0,), "uambrl/UrbanDense-v0": (0, 2),
-             "uambrl/Straight-v0": (0,)}[env_id]
+    seeds = {
+        "uambrl/Urban-v0": (0, 2),
+        "uambrl/UrbanShifted-v0": (0,),
+        "uambrl/UrbanDense-v0": (0, 2),
+        "uambrl/Straight-v0": (0,),
+    }[env_id]
     episodes = [run_episode(env_id, "scripted", s) for s in seeds]
     episodes += [run_episode(env_id, "scripted_noise", s) for s in seeds]
     episodes += [run_episode(env_id, p, 0) for p in ("zero", "left", "right")]

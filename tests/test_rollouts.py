@@ -75,7 +75,9 @@ def test_nonfinite_predictions_are_dropped_and_counted():
 def test_termination_fn_ends_rollouts():
     truncation = Truncation(5, k_base=0.0, omega=0.0, k_max=0, threshold=math.inf)
     ends_above_one = lambda obs, act, next_obs: next_obs[:, 0] > 1.0  # noqa: E731
-    rollouts = generate_rollouts(SpreadModel(), th.tensor([[0.5], [-2.5]]), zero_policy, truncation, 0.0, termination_fn=ends_above_one)
+    rollouts = generate_rollouts(
+        SpreadModel(), th.tensor([[0.5], [-2.5]]), zero_policy, truncation, 0.0, termination_fn=ends_above_one
+    )
     assert rollouts.lengths.tolist() == [1, 4]
     assert rollouts.n_terminal == 2
     assert rollouts.dones.sum().item() == 2

@@ -32,11 +32,14 @@ def flags(frames: list[tuple[np.ndarray, dict]]) -> np.ndarray:
     return semantic_crash(None, None, {"image": images}).numpy()
 
 
-@pytest.mark.parametrize("env_id, steering, config", [
-    ("uambrl/Urban-v0", 0.0, {"pedestrians": []}),  # into the first parked car
-    ("uambrl/Straight-v0", -1.0, None),  # off the road to the left
-    ("uambrl/Straight-v0", 1.0, None),  # and to the right
-])
+@pytest.mark.parametrize(
+    "env_id, steering, config",
+    [
+        ("uambrl/Urban-v0", 0.0, {"pedestrians": []}),  # into the first parked car
+        ("uambrl/Straight-v0", -1.0, None),  # off the road to the left
+        ("uambrl/Straight-v0", 1.0, None),  # and to the right
+    ],
+)
 def test_the_crash_frame_is_flagged_and_the_drive_before_it_is_not(env_id, steering, config):
     frames = drive(env_id, steering, config)
     assert frames[-1][1]["crashed"]
@@ -55,7 +58,13 @@ def test_contact_needs_a_contact_class_next_to_the_ego():
     frame = np.full((1, 1, 64, 64), GRAY["road"], dtype=np.float32)
     frame[0, 0, 50:58, 30:34] = GRAY["ego"]
     assert not semantic_crash(None, None, th.as_tensor(frame))[0]  # a Box observation works too
-    for name, expected in (("lane_marking", False), ("boundary", False), ("vehicle", True), ("off_road", True), ("pedestrian", True)):
+    for name, expected in (
+        ("lane_marking", False),
+        ("boundary", False),
+        ("vehicle", True),
+        ("off_road", True),
+        ("pedestrian", True),
+    ):
         touching = frame.copy()
         touching[0, 0, 49, 31] = GRAY[name]  # the row just above the ego
         apart = frame.copy()
@@ -86,8 +95,9 @@ def save_and_path(model: UAMBRLSAC) -> str:
 
 
 def test_termination_fn_by_import_path_keeps_the_terminal_reward_head():
-    model = UAMBRLSAC("CnnPolicy", "uambrl/Urban-v0", termination_fn=PATH, ensemble_size=2, buffer_size=100,
-                      learning_starts=10, batch_size=8)
+    model = UAMBRLSAC(
+        "CnnPolicy", "uambrl/Urban-v0", termination_fn=PATH, ensemble_size=2, buffer_size=100, learning_starts=10, batch_size=8
+    )
     assert model.termination_fn is semantic_crash
     assert model.ensemble.learn_termination  # its second output prices the steps semantic_crash ends
     loaded = UAMBRLSAC.load(save_and_path(model), env=model.env, termination_fn=PATH)  # rl-zoo3's -i passes YAML keys

@@ -42,9 +42,13 @@ def crash_data(n=96, seed=0):
         return th.as_tensor(np.stack([columns, columns, 0 * columns], 1), dtype=th.float32)
 
     reward = np.where(terminal, CRASH_REWARD, 1.0 - np.abs(next_position - 32) / 64.0)
-    return TransitionData({"image": draw(position), "physical": physical(position)}, th.as_tensor(action),
-                          {"image": draw(next_position), "physical": physical(next_position)},
-                          th.as_tensor(reward, dtype=th.float32), th.as_tensor(terminal, dtype=th.float32))
+    return TransitionData(
+        {"image": draw(position), "physical": physical(position)},
+        th.as_tensor(action),
+        {"image": draw(next_position), "physical": physical(next_position)},
+        th.as_tensor(reward, dtype=th.float32),
+        th.as_tensor(terminal, dtype=th.float32),
+    )
 
 
 def test_normalizers_split_continuing_and_terminal_rewards(spaces):
@@ -160,15 +164,20 @@ def test_a_model_predicts_termination_only_once_real_data_held_a_terminal(spaces
     vector = VectorEnsembleModel(box, box, ensemble_size=2)
     obs, actions = th.zeros(8, 3), th.zeros(8, 3)
     never, once = th.zeros(8), th.tensor([0.0] * 7 + [1.0])
-    for model, data in ((vector, (obs, actions, obs, th.zeros(8))), (ImageEnsembleModel(*spaces, ensemble_size=2), tuple(crash_data()[:4]))):
+    for model, data in (
+        (vector, (obs, actions, obs, th.zeros(8))),
+        (ImageEnsembleModel(*spaces, ensemble_size=2), tuple(crash_data()[:4])),
+    ):
         n_rows = len(data[3])
         model.fit_normalizers(*data, never[:1].expand(n_rows))  # a task that never ended (Pendulum)
         prediction = model(data[0], data[1])
         assert prediction.terminal_logits is None and prediction.terminal_rewards is None
         # a first real crash after that fit is scored like any other row (one reward output so far)
         first_crash = once.repeat(n_rows // 8 + 1)[:n_rows]
-        assert th.equal(model.prediction_error(prediction, data[0], data[2], data[3], terminals=first_crash),
-                        model.prediction_error(prediction, data[0], data[2], data[3]))
+        assert th.equal(
+            model.prediction_error(prediction, data[0], data[2], data[3], terminals=first_crash),
+            model.prediction_error(prediction, data[0], data[2], data[3]),
+        )
         model.fit_normalizers(*data, once.repeat(n_rows // 8 + 1)[:n_rows])
         assert model(data[0], data[1]).terminal_logits is not None
         _, parts = model.loss(*TransitionData(*data, never[:1].expand(n_rows)).select(th.arange(n_rows).expand(2, -1)))

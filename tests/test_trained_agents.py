@@ -18,14 +18,34 @@ REPO = Path(__file__).resolve().parents[1]
 ENV_ID = "uambrl/Urban-v0"
 
 
-@pytest.mark.parametrize("algo, cls, extra", [
-    ("sac", SAC, {}),
-    ("uambrl_sac", UAMBRLSAC, {"n_rollouts": 4, "rollout_freq": 10, "model_train_freq": 20, "ensemble_size": 2,
-                               "model_fit_kwargs": {"max_gradient_steps": 1}, "model_buffer_size": 100}),
-])
+@pytest.mark.parametrize(
+    "algo, cls, extra",
+    [
+        ("sac", SAC, {}),
+        (
+            "uambrl_sac",
+            UAMBRLSAC,
+            {
+                "n_rollouts": 4,
+                "rollout_freq": 10,
+                "model_train_freq": 20,
+                "ensemble_size": 2,
+                "model_fit_kwargs": {"max_gradient_steps": 1},
+                "model_buffer_size": 100,
+            },
+        ),
+    ],
+)
 def test_an_exported_agent_loads_and_enjoy_runs_it(algo, cls, extra, tmp_path, monkeypatch, capsys):
-    agent = cls("CnnPolicy" if algo == "uambrl_sac" else "MultiInputPolicy", gym.make(ENV_ID), buffer_size=200, learning_starts=10,
-                batch_size=4, seed=0, **extra)
+    agent = cls(
+        "CnnPolicy" if algo == "uambrl_sac" else "MultiInputPolicy",
+        gym.make(ENV_ID),
+        buffer_size=200,
+        learning_starts=10,
+        batch_size=4,
+        seed=0,
+        **extra,
+    )
     agent.learn(30)
     agent.save(tmp_path / "agent")
     path = export_agent(tmp_path / "agent.zip", algo, ENV_ID, tmp_path / "agents", seed=0)
@@ -35,8 +55,10 @@ def test_an_exported_agent_loads_and_enjoy_runs_it(algo, cls, extra, tmp_path, m
     for (name, a), b in zip(agent.policy.state_dict().items(), loaded.policy.state_dict().values()):
         assert (a == b).all(), name  # the weights, bit for bit
     monkeypatch.chdir(tmp_path)
-    zoo.run("enjoy", ["--algo", algo, "--env", ENV_ID, "-f", str(tmp_path / "agents"), "--no-render", "-n", "20",
-                      "--num-threads", "1"])
+    zoo.run(
+        "enjoy",
+        ["--algo", algo, "--env", ENV_ID, "-f", str(tmp_path / "agents"), "--no-render", "-n", "20", "--num-threads", "1"],
+    )
     assert f"Loading {path}" in capsys.readouterr().out
 
 
@@ -51,8 +73,10 @@ def test_a_committed_agent_runs_in_enjoy(path, tmp_path, monkeypatch, capsys):
         assert "policy.pth" in archive.namelist()
     assert path.stat().st_size < 20e6  # weights only
     monkeypatch.chdir(tmp_path)
-    zoo.run("enjoy", ["--algo", algo, "--env", ENV_ID, "-f", str(REPO / TRAINED_AGENTS), "--no-render", "-n", "50",
-                      "--num-threads", "1"])
+    zoo.run(
+        "enjoy",
+        ["--algo", algo, "--env", ENV_ID, "-f", str(REPO / TRAINED_AGENTS), "--no-render", "-n", "50", "--num-threads", "1"],
+    )
     assert "Loading" in capsys.readouterr().out
 
 

@@ -67,21 +67,46 @@ def test_learn_adds_virtual_transitions(trained):
     assert logged["train/real_fraction"] == pytest.approx(0.5, abs=0.1)
 
 
-@pytest.mark.parametrize("env_id, policy, model", [
-    ("Pendulum-v1", "MlpPolicy", {"model_kwargs": {"hidden_sizes": [16]}}),
-    ("uambrl/Urban-v0", "MultiInputPolicy", {"model_fit_kwargs": {"batch_size": 8, "max_gradient_steps": 2}}),  # the image model
-])
+@pytest.mark.parametrize(
+    "env_id, policy, model",
+    [
+        ("Pendulum-v1", "MlpPolicy", {"model_kwargs": {"hidden_sizes": [16]}}),
+        (
+            "uambrl/Urban-v0",
+            "MultiInputPolicy",
+            {"model_fit_kwargs": {"batch_size": 8, "max_gradient_steps": 2}},
+        ),  # the image model
+    ],
+)
 def test_without_virtual_data_in_its_batches_the_agent_is_sac_draw_for_draw(env_id, policy, model):
     """Refits and rollouts draw from the model's own streams: with ``real_ratio=1`` (D_M filled, never
     sampled) the actor and critics end as SAC's on the same seed, so the two sides of a comparison differ
     only in what virtual data does."""
     import sb3_uambrl.envs  # noqa: F401  (registers the driving ids)
 
-    sac_kwargs = {"learning_starts": 40, "batch_size": 8, "buffer_size": 300, "seed": 3, "train_freq": 1, "gradient_steps": 1,
-                  "policy_kwargs": {"net_arch": [32, 32]}}
+    sac_kwargs = {
+        "learning_starts": 40,
+        "batch_size": 8,
+        "buffer_size": 300,
+        "seed": 3,
+        "train_freq": 1,
+        "gradient_steps": 1,
+        "policy_kwargs": {"net_arch": [32, 32]},
+    }
     sac = SAC(policy, env_id, **sac_kwargs).learn(100)
-    agent = UAMBRLSAC(policy, env_id, real_ratio=1.0, ensemble_size=2, model_train_freq=40, rollout_freq=10, n_rollouts=8, rollout_horizon=2,
-                      model_buffer_size=200, **model, **sac_kwargs).learn(100)
+    agent = UAMBRLSAC(
+        policy,
+        env_id,
+        real_ratio=1.0,
+        ensemble_size=2,
+        model_train_freq=40,
+        rollout_freq=10,
+        n_rollouts=8,
+        rollout_horizon=2,
+        model_buffer_size=200,
+        **model,
+        **sac_kwargs,
+    ).learn(100)
     assert agent.model_fits >= 2 and agent.model_buffer.size() > 0  # the model fitted and rolled out
     for mine, theirs in zip(agent.policy.state_dict().values(), sac.policy.state_dict().values()):
         assert th.equal(mine, theirs)
@@ -90,17 +115,33 @@ def test_without_virtual_data_in_its_batches_the_agent_is_sac_draw_for_draw(env_
 def test_model_seed_redraws_the_model_and_nothing_of_sacs_own_draws():
     """``model_kwargs["seed"]`` seeds the model's streams apart from ``seed``: with ``real_ratio=1`` the policy stays
     SAC's draw for draw whatever the model's seed, while the ensemble and D_M differ; by default it is ``seed``."""
-    kwargs = {"learning_starts": 40, "batch_size": 8, "buffer_size": 300, "seed": 3, "real_ratio": 1.0, "ensemble_size": 2,
-              "model_train_freq": 40, "rollout_freq": 10, "n_rollouts": 8, "rollout_horizon": 2, "model_buffer_size": 200,
-              "model_kwargs": {"hidden_sizes": [16]}, "policy_kwargs": {"net_arch": [32, 32]}}
-    default, same, other = (UAMBRLSAC("MlpPolicy", "Pendulum-v1", **{**kwargs, "model_kwargs": {**kwargs["model_kwargs"], **extra}}).learn(100)
-                            for extra in ({}, {"seed": 3}, {"seed": 4}))
+    kwargs = {
+        "learning_starts": 40,
+        "batch_size": 8,
+        "buffer_size": 300,
+        "seed": 3,
+        "real_ratio": 1.0,
+        "ensemble_size": 2,
+        "model_train_freq": 40,
+        "rollout_freq": 10,
+        "n_rollouts": 8,
+        "rollout_horizon": 2,
+        "model_buffer_size": 200,
+        "model_kwargs": {"hidden_sizes": [16]},
+        "policy_kwargs": {"net_arch": [32, 32]},
+    }
+    default, same, other = (
+        UAMBRLSAC("MlpPolicy", "Pendulum-v1", **{**kwargs, "model_kwargs": {**kwargs["model_kwargs"], **extra}}).learn(100)
+        for extra in ({}, {"seed": 3}, {"seed": 4})
+    )
     assert (default.model_seed, same.model_seed, other.model_seed) == (None, 3, 4)  # the attribute keeps 0.1's name
     for agent in (same, other):
         for mine, theirs in zip(agent.policy.state_dict().values(), default.policy.state_dict().values()):
             assert th.equal(mine, theirs)
     size = default.model_buffer.size()
-    assert same.model_buffer.size() == size and np.array_equal(same.model_buffer.rewards[:size], default.model_buffer.rewards[:size])
+    assert same.model_buffer.size() == size and np.array_equal(
+        same.model_buffer.rewards[:size], default.model_buffer.rewards[:size]
+    )
     assert not np.array_equal(other.model_buffer.rewards[:size], default.model_buffer.rewards[:size])
     assert not all(th.equal(a, b) for a, b in zip(other.ensemble.state_dict().values(), default.ensemble.state_dict().values()))
     for bad in (-1, 1.5, True):
@@ -135,7 +176,9 @@ def test_proportional_mixing_never_replays_a_small_model_buffer_more_than_real_d
     assert virtual_rows / (500 * 64) == pytest.approx(10 / 1010, rel=0.15)  # as one pool: ~1% virtual
     for _ in range(1990):  # a large D_M: capped at 1 - real_ratio
         virtual.add(np.zeros((1, 1)), np.zeros((1, 1)), np.zeros((1, 1)), np.array([1.0]), np.array([False]), [{}])
-    assert MixedSampler(real, virtual, 0.5).virtual_share() == 0.5 and MixedSampler(real, virtual, 0.8).virtual_share() == pytest.approx(0.2)
+    assert MixedSampler(real, virtual, 0.5).virtual_share() == 0.5 and MixedSampler(
+        real, virtual, 0.8
+    ).virtual_share() == pytest.approx(0.2)
     with pytest.raises(ValueError, match="mixing"):
         MixedSampler(real, virtual, 0.5, mixing="half")
 
@@ -221,8 +264,16 @@ def test_auto_refit_cap_matches_sac_updates(n_envs, train_freq, gradient_steps, 
 
 
 def test_refits_respect_the_gradient_step_cap():
-    model = UAMBRLSAC("MlpPolicy", "Pendulum-v1", learning_starts=200, model_train_freq=20,
-                      model_fit_kwargs={"epochs": 50, "patience": 50, "batch_size": 16}, n_rollouts=4, batch_size=32, seed=0)
+    model = UAMBRLSAC(
+        "MlpPolicy",
+        "Pendulum-v1",
+        learning_starts=200,
+        model_train_freq=20,
+        model_fit_kwargs={"epochs": 50, "patience": 50, "batch_size": 16},
+        n_rollouts=4,
+        batch_size=32,
+        seed=0,
+    )
     model.learn(221)  # one fit at 200 steps (180 training rows: 12 steps per epoch), one at 220
     assert model.model_fits == 2
     assert model.logger.name_to_value["model/gradient_steps"] <= 20  # the auto cap: 20 SAC updates per refit
@@ -239,14 +290,26 @@ def test_the_first_refit_takes_the_warmup_cap(monkeypatch):
         return fit(*args, **kwargs)
 
     monkeypatch.setattr(module, "fit_ensemble", recording_fit)
-    model = UAMBRLSAC("MlpPolicy", "Pendulum-v1", learning_starts=200, model_train_freq=20, n_rollouts=4, batch_size=32,
-                      model_fit_kwargs={"epochs": 50, "patience": 50, "batch_size": 16, "max_gradient_steps": 3,
-                                        "warmup_gradient_steps": 30}, seed=0)
+    model = UAMBRLSAC(
+        "MlpPolicy",
+        "Pendulum-v1",
+        learning_starts=200,
+        model_train_freq=20,
+        n_rollouts=4,
+        batch_size=32,
+        model_fit_kwargs={"epochs": 50, "patience": 50, "batch_size": 16, "max_gradient_steps": 3, "warmup_gradient_steps": 30},
+        seed=0,
+    )
     assert model.model_gradient_step_cap(first_refit=True) == 30 and model.model_gradient_step_cap() == 3
     model.learn(241)  # refits at 200, 220 and 240
     assert caps == [30, 3, 3]
     assert model.logger.name_to_value["model/gradient_steps"] == 3
-    assert UAMBRLSAC("MlpPolicy", "Pendulum-v1", model_fit_kwargs={"max_gradient_steps": 7}).model_gradient_step_cap(first_refit=True) == 7
+    assert (
+        UAMBRLSAC("MlpPolicy", "Pendulum-v1", model_fit_kwargs={"max_gradient_steps": 7}).model_gradient_step_cap(
+            first_refit=True
+        )
+        == 7
+    )
     for bad in (0, 2.5, "many"):
         with pytest.raises(ValueError, match=re.escape("model_fit_kwargs['warmup_gradient_steps'] must be None or an int >= 1")):
             UAMBRLSAC("MlpPolicy", "Pendulum-v1", model_fit_kwargs={"warmup_gradient_steps": bad})
@@ -303,13 +366,32 @@ def test_an_unknown_argument_is_still_a_type_error():
 
 
 #: a usable value of each 0.1 argument (none of them the default), and where it lives in 0.2
-RENAMED_EXAMPLE = {"model_learning_rate": 1e-3, "model_batch_size": 16, "model_epochs": 3, "model_holdout_ratio": 0.2,
-                   "model_patience": 2, "model_max_gradient_steps": 4, "model_warmup_gradient_steps": 8,
-                   "model_noise_std": 0.02, "k_max": 6, "uncertainty_threshold": 0.5,
-                   "error_model_kwargs": {"gradient_steps": 5}, "mixing": "fixed", "novelty_reward": "model", "model_seed": 7}
+RENAMED_EXAMPLE = {
+    "model_learning_rate": 1e-3,
+    "model_batch_size": 16,
+    "model_epochs": 3,
+    "model_holdout_ratio": 0.2,
+    "model_patience": 2,
+    "model_max_gradient_steps": 4,
+    "model_warmup_gradient_steps": 8,
+    "model_noise_std": 0.02,
+    "k_max": 6,
+    "uncertainty_threshold": 0.5,
+    "error_model_kwargs": {"gradient_steps": 5},
+    "mixing": "fixed",
+    "novelty_reward": "model",
+    "model_seed": 7,
+}
 GROUPED_EXAMPLE = {
-    "model_fit_kwargs": {"learning_rate": 1e-3, "batch_size": 16, "epochs": 3, "holdout_ratio": 0.2, "patience": 2,
-                         "max_gradient_steps": 4, "warmup_gradient_steps": 8},
+    "model_fit_kwargs": {
+        "learning_rate": 1e-3,
+        "batch_size": 16,
+        "epochs": 3,
+        "holdout_ratio": 0.2,
+        "patience": 2,
+        "max_gradient_steps": 4,
+        "warmup_gradient_steps": 8,
+    },
     "uncertainty_kwargs": {"noise_std": 0.02, "k_max": 6, "threshold": 0.5, "error_model": {"gradient_steps": 5}},
     "virtual_data_kwargs": {"mixing": "fixed", "novelty_reward": "model"},
 }
@@ -324,7 +406,9 @@ def test_migrate_arguments_turns_a_0_1_dict_into_the_0_2_one():
     migrated = migrate_arguments(old)
     assert migrated == new and old["model_kwargs"] == {"hidden_sizes": [16]}  # the given dicts are left as they were
     # an explicit 0.2 key wins over the 0.1 name
-    assert migrate_arguments({"model_batch_size": 16, "model_fit_kwargs": {"batch_size": 32}}) == {"model_fit_kwargs": {"batch_size": 32}}
+    assert migrate_arguments({"model_batch_size": 16, "model_fit_kwargs": {"batch_size": 32}}) == {
+        "model_fit_kwargs": {"batch_size": 32}
+    }
     assert migrate_arguments(new) == new  # a 0.2 dict passes unchanged
     from_old, from_new = (UAMBRLSAC("MlpPolicy", "Pendulum-v1", **kwargs) for kwargs in (migrated, new))
     for name in RENAMED:  # the resolved attributes keep their 0.1 names
@@ -348,8 +432,15 @@ def test_an_unknown_key_in_a_group_raises_value_error_naming_the_known_keys(grou
 
 
 def test_save_load_round_trips_the_grouped_dicts_and_load_applies_new_ones(tmp_path):
-    model = UAMBRLSAC("MlpPolicy", "Pendulum-v1", model_kwargs={"hidden_sizes": [16], "seed": 7}, learning_starts=50,
-                      uncertainty="error_model", seed=0, **GROUPED_EXAMPLE)
+    model = UAMBRLSAC(
+        "MlpPolicy",
+        "Pendulum-v1",
+        model_kwargs={"hidden_sizes": [16], "seed": 7},
+        learning_starts=50,
+        uncertainty="error_model",
+        seed=0,
+        **GROUPED_EXAMPLE,
+    )
     resolved = {name: getattr(model, name) for name in RENAMED}
     model.save(tmp_path / "agent.zip")
     loaded = UAMBRLSAC.load(tmp_path / "agent.zip")
@@ -360,8 +451,9 @@ def test_save_load_round_trips_the_grouped_dicts_and_load_applies_new_ones(tmp_p
     assert loaded.model_gradient_step_cap(first_refit=True) == 8 and loaded.model_gradient_step_cap() == 4
     # rl-zoo3's -i passes the YAML entry's keys to load(): a new dict replaces the saved one and is resolved
     fit = {"batch_size": 32, "epochs": 5, "max_gradient_steps": 9}
-    reloaded = UAMBRLSAC.load(tmp_path / "agent.zip", model_fit_kwargs=fit,
-                              virtual_data_kwargs={"mixing": "proportional", "novelty_reward": "model"})
+    reloaded = UAMBRLSAC.load(
+        tmp_path / "agent.zip", model_fit_kwargs=fit, virtual_data_kwargs={"mixing": "proportional", "novelty_reward": "model"}
+    )
     assert reloaded.model_fit_kwargs == fit
     assert (reloaded.model_batch_size, reloaded.model_epochs, reloaded.model_max_gradient_steps) == (32, 5, 9)
     assert reloaded.model_gradient_step_cap() == 9 and reloaded.mixing == "proportional"
@@ -455,7 +547,9 @@ def test_loading_a_missing_file_reports_the_path_the_user_gave(tmp_path):
 
 
 def test_the_policy_of_a_uambrl_zip_is_an_sb3_policy_on_its_own(tmp_path):
-    model = UAMBRLSAC("MlpPolicy", "Pendulum-v1", learning_starts=10, batch_size=8, model_fit_kwargs={"max_gradient_steps": 2}, seed=0)
+    model = UAMBRLSAC(
+        "MlpPolicy", "Pendulum-v1", learning_starts=10, batch_size=8, model_fit_kwargs={"max_gradient_steps": 2}, seed=0
+    )
     model.learn(20)
     model.policy.save(tmp_path / "policy.zip")
     policy = type(model.policy).load(tmp_path / "policy.zip")
@@ -480,8 +574,12 @@ def test_non_finite_real_rows_are_kept_out_of_the_model_and_counted():
     model.learn(400)  # random actions only: nothing trains before learning_starts
     data, _ = UAMBRLSAC.real_transitions(model)
     model.fit_model()
-    expected = int((~np.isfinite(model.replay_buffer.observations[:400]).all(axis=-1)
-                    | ~np.isfinite(model.replay_buffer.next_observations[:400]).all(axis=-1)).sum())
+    expected = int(
+        (
+            ~np.isfinite(model.replay_buffer.observations[:400]).all(axis=-1)
+            | ~np.isfinite(model.replay_buffer.next_observations[:400]).all(axis=-1)
+        ).sum()
+    )
     assert expected > 0 and model.nonfinite_rows == expected
     assert model.logger.name_to_value["model/nonfinite_rows"] == expected
     assert len(data) == 400 - expected and bool(th.isfinite(data.observations).all())
@@ -491,8 +589,13 @@ def test_non_finite_real_rows_are_kept_out_of_the_model_and_counted():
 
 def test_a_zip_saved_by_0_1_keeps_its_flat_model_settings(tmp_path):
     """A 0.1 zip holds flat attributes (model_epochs, mixing, ...) and no grouped dicts: load() rebuilds the dicts."""
-    model = UAMBRLSAC("MlpPolicy", "Pendulum-v1", model_fit_kwargs={"epochs": 3, "batch_size": 16},
-                      virtual_data_kwargs={"mixing": "fixed"}, uncertainty_kwargs={"k_max": 4})
+    model = UAMBRLSAC(
+        "MlpPolicy",
+        "Pendulum-v1",
+        model_fit_kwargs={"epochs": 3, "batch_size": 16},
+        virtual_data_kwargs={"mixing": "fixed"},
+        uncertainty_kwargs={"k_max": 4},
+    )
     model.save(tmp_path / "new.zip")
     with zipfile.ZipFile(tmp_path / "new.zip") as archive:
         files = {name: archive.read(name) for name in archive.namelist()}
@@ -511,8 +614,16 @@ def test_a_zip_saved_by_0_1_keeps_its_flat_model_settings(tmp_path):
 def test_diagnostics_run_every_nth_refit_and_the_calibration_wherever_the_horizon_reads_sigma2(horizon, calibrated_every_refit):
     """model_fit_kwargs diagnostics_freq=2: the k-step diagnostics at refits 1, 3, ...; a fixed horizon without a
     threshold reads no sigma^2, so its calibration runs with them, eq. (18) needs it at every refit."""
-    model = UAMBRLSAC("MlpPolicy", "Pendulum-v1", **{**TINY, "model_fit_kwargs": {**TINY["model_fit_kwargs"], "diagnostics_freq": 2},
-                                                     "rollout_horizon": horizon, "model_train_freq": 20})
+    model = UAMBRLSAC(
+        "MlpPolicy",
+        "Pendulum-v1",
+        **{
+            **TINY,
+            "model_fit_kwargs": {**TINY["model_fit_kwargs"], "diagnostics_freq": 2},
+            "rollout_horizon": horizon,
+            "model_train_freq": 20,
+        },
+    )
     calibrations, diagnosed, measured = [], [], []
     calibrate = model.calibrate_uncertainty
 

@@ -11,8 +11,16 @@ from sb3_uambrl.experiments.driving_jobs import run_job
 
 
 def test_a_smoke_job_keeps_the_probes_rows_before_and_after_a_refit(tmp_path):
-    path = run("pendulum", 420, 0, starts=[150], window=50, params={"model_fit_kwargs": {"max_gradient_steps": 5}}, tag="smoke",
-               out=tmp_path)
+    path = run(
+        "pendulum",
+        420,
+        0,
+        starts=[150],
+        window=50,
+        params={"model_fit_kwargs": {"max_gradient_steps": 5}},
+        tag="smoke",
+        out=tmp_path,
+    )
     result = json.loads(path.read_text())
     assert path.name == "uambrl_sac-calibration-smoke_Pendulum-v1_s0_420.json"
     assert result["job"]["probe"] == "benchmarks.uncertainty_calibration.CalibrationProbe"

@@ -16,9 +16,17 @@ from sb3_uambrl.uambrl.rollouts import generate_rollouts
 from sb3_uambrl.uambrl.virtual_novelty import find_novelty_wrapper
 from sb3_uambrl.wrappers import make_shaped_env
 
-TINY = {"learning_starts": 30, "buffer_size": 300, "batch_size": 8, "ensemble_size": 2, "n_rollouts": 6,
-        "rollout_freq": 10, "model_buffer_size": 200, "model_train_freq": 40,
-        "model_fit_kwargs": {"max_gradient_steps": 2}}
+TINY = {
+    "learning_starts": 30,
+    "buffer_size": 300,
+    "batch_size": 8,
+    "ensemble_size": 2,
+    "n_rollouts": 6,
+    "rollout_freq": 10,
+    "model_buffer_size": 200,
+    "model_train_freq": 40,
+    "model_fit_kwargs": {"max_gradient_steps": 2},
+}
 NGU = {"seed": 0, "train_freq": 1, "learning_starts": 1, "batch_size": 4, "learning_rate": 1e-2}
 
 
@@ -93,8 +101,16 @@ def test_virtual_rewards_add_the_live_novelty_of_the_predicted_state(trained):
 
     def rollouts(reward_term):
         th.manual_seed(1)
-        return generate_rollouts(model.ensemble, starts, model._rollout_action, truncation, model.model_noise_std,
-                                 model._observation_bounds, None, reward_term=reward_term)
+        return generate_rollouts(
+            model.ensemble,
+            starts,
+            model._rollout_action,
+            truncation,
+            model.model_noise_std,
+            model._observation_bounds,
+            None,
+            reward_term=reward_term,
+        )
 
     plain, with_novelty = rollouts(None), rollouts(novelty)
     for key in plain.next_observations:
@@ -106,7 +122,8 @@ def test_virtual_rewards_add_the_live_novelty_of_the_predicted_state(trained):
     assert model.last_rollouts["lengths"].sum() > 0
     assert model.last_rollouts["novelty_term_mean"] >= 1.0  # every stored virtual row got r_NGU >= 1 (eq. 26)
     assert model.last_rollouts["real_novelty_term_mean"] == pytest.approx(
-        model.replay_buffer.novelty_rewards[model.replay_buffer.pos - model.rollout_freq : model.replay_buffer.pos].mean())
+        model.replay_buffer.novelty_rewards[model.replay_buffer.pos - model.rollout_freq : model.replay_buffer.pos].mean()
+    )
 
 
 def test_model_mode_keeps_the_stored_reward():
@@ -136,7 +153,9 @@ def test_an_ngu_wrapper_in_another_process_is_refused_unless_the_model_predicts_
     try:
         with pytest.raises(ValueError, match="DummyVecEnv"):
             UAMBRLSAC("CnnPolicy", env, **TINY)
-        model = UAMBRLSAC("CnnPolicy", env, virtual_data_kwargs={"novelty_reward": "model"}, **TINY)  # Table I's target needs no wrapper here
+        model = UAMBRLSAC(
+            "CnnPolicy", env, virtual_data_kwargs={"novelty_reward": "model"}, **TINY
+        )  # Table I's target needs no wrapper here
         model.save(tmp_path / "agent.zip")
         loaded = UAMBRLSAC.load(tmp_path / "agent.zip", env=env)  # the saved mode, not the default, is checked
         assert loaded.novelty_reward == "model" and loaded.virtual_novelty() is None

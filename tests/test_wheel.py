@@ -12,16 +12,30 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def test_the_wheel_installs_imports_and_carries_the_yaml_files(tmp_path):
-    subprocess.run([sys.executable, "-m", "pip", "wheel", str(REPO), "--no-deps", "-q", "-w", str(tmp_path / "dist")],
-                   check=True, capture_output=True)
+    subprocess.run(
+        [sys.executable, "-m", "pip", "wheel", str(REPO), "--no-deps", "-q", "-w", str(tmp_path / "dist")],
+        check=True,
+        capture_output=True,
+    )
     (wheel,) = (tmp_path / "dist").glob("sb3_uambrl-*.whl")
     names = zipfile.ZipFile(wheel).namelist()
     shipped = sorted(p.relative_to(REPO).as_posix() for p in (REPO / "sb3_uambrl" / "hyperparams").rglob("*.yml"))
     assert shipped and set(shipped) <= set(names)
-    subprocess.run([sys.executable, "-m", "pip", "install", str(wheel), "--no-deps", "-q", "--target", str(tmp_path / "site")],
-                   check=True, capture_output=True)
-    probe = ("import sb3_uambrl, sb3_uambrl.zoo as zoo; print(sb3_uambrl.__file__); "
-             "print(zoo.hyperparams_file('uambrl_sac'), zoo.hyperparams_file('uambrl_sac', 'paper'))")
-    out = subprocess.run([sys.executable, "-c", probe], check=True, capture_output=True, text=True, cwd=tmp_path,
-                         env={"PYTHONPATH": str(tmp_path / "site"), "PATH": "/usr/bin:/bin"}).stdout.split()
+    subprocess.run(
+        [sys.executable, "-m", "pip", "install", str(wheel), "--no-deps", "-q", "--target", str(tmp_path / "site")],
+        check=True,
+        capture_output=True,
+    )
+    probe = (
+        "import sb3_uambrl, sb3_uambrl.zoo as zoo; print(sb3_uambrl.__file__); "
+        "print(zoo.hyperparams_file('uambrl_sac'), zoo.hyperparams_file('uambrl_sac', 'paper'))"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", probe],
+        check=True,
+        capture_output=True,
+        text=True,
+        cwd=tmp_path,
+        env={"PYTHONPATH": str(tmp_path / "site"), "PATH": "/usr/bin:/bin"},
+    ).stdout.split()
     assert all(path.startswith(str(tmp_path / "site")) for path in out), out  # the wheel's files, not the tree's

@@ -25,12 +25,15 @@ def test_check_env_passes_on_the_shaped_env(env_id):
     check_env(make_shaped_env(gym.make(env_id)), skip_render_check=True)
 
 
-@pytest.mark.parametrize("wrap", [
-    lambda env: ObjectiveReward(env, weight=0.5),
-    lambda env: PotentialShaping(env, gamma=0.9, scale=50.0),
-    lambda env: NGUReward(env, weight=0.3, seed=4, train_freq=1),
-    lambda env: make_shaped_env(env, ngu_weight=0.5),
-])
+@pytest.mark.parametrize(
+    "wrap",
+    [
+        lambda env: ObjectiveReward(env, weight=0.5),
+        lambda env: PotentialShaping(env, gamma=0.9, scale=50.0),
+        lambda env: NGUReward(env, weight=0.3, seed=4, train_freq=1),
+        lambda env: make_shaped_env(env, ngu_weight=0.5),
+    ],
+)
 def test_a_wrapper_rebuilt_from_its_spec_gives_the_same_rewards(wrap):
     env = wrap(gym.make("uambrl/Urban-v0"))
     rebuilt = gym.make(env.spec)

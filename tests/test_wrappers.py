@@ -53,9 +53,7 @@ class FakeDrivingEnv(gym.Env):
         shape = (64, 64, 1) if channels_last else (1, 64, 64)
         image_space = spaces.Box(0, 255, shape, np.uint8)
         physical_space = spaces.Box(-np.inf, np.inf, (3,), np.float32)
-        self.observation_space = (
-            image_space if image_only else spaces.Dict({"image": image_space, "physical": physical_space})
-        )
+        self.observation_space = image_space if image_only else spaces.Dict({"image": image_space, "physical": physical_space})
         self.action_space = spaces.Box(-1.0, 1.0, (1,), np.float32)
         patterns = np.random.default_rng(12345).integers(0, 256, (N_PATTERNS, 1, 64, 64), dtype=np.uint8)
         self._patterns = np.transpose(patterns, (0, 2, 3, 1)) if channels_last else patterns
@@ -313,8 +311,13 @@ def test_ngu_save_restore_round_trips(tmp_path) -> None:
 # ---------------------------------------------------------------- eq. (27), composition
 def test_make_shaped_env_sums_weighted_terms() -> None:
     env = make_shaped_env(
-        FakeDrivingEnv(x_tar=80.0), objective_weight=2.0, potential_weight=0.5, ngu_weight=0.25,
-        gamma=GAMMA, scale=SCALE, ngu_kwargs={"seed": 0, "batch_size": 8, "memory_size": 64},
+        FakeDrivingEnv(x_tar=80.0),
+        objective_weight=2.0,
+        potential_weight=0.5,
+        ngu_weight=0.25,
+        gamma=GAMMA,
+        scale=SCALE,
+        ngu_kwargs={"seed": 0, "batch_size": 8, "memory_size": 64},
     )
     assert isinstance(env, NGUReward) and isinstance(env.env, PotentialShaping)
     assert isinstance(env.env.env, ObjectiveReward)
@@ -500,7 +503,9 @@ def make_urban(**kwargs: Any) -> gym.Env:
 def test_on_urban_scenario(image_only: bool) -> None:
     L = 4.0
     env = make_shaped_env(
-        make_urban(image_only=image_only), gamma=GAMMA, scale=SCALE,
+        make_urban(image_only=image_only),
+        gamma=GAMMA,
+        scale=SCALE,
         ngu_kwargs={"L": L, "seed": 0, "batch_size": 16, "memory_size": 512},
     )
     assert isinstance(env.observation_space, spaces.Box) is image_only

@@ -52,8 +52,14 @@ class Demonstrations:
         return len(self.actions)
 
 
-def collect_demonstrations(env_id: str = "uambrl/Urban-v0", episodes: int = 20, seed: int = 0, noise_std: float = 0.0,
-                           expert: PIExpert | None = None, progress_bar: bool = False) -> Demonstrations:
+def collect_demonstrations(
+    env_id: str = "uambrl/Urban-v0",
+    episodes: int = 20,
+    seed: int = 0,
+    noise_std: float = 0.0,
+    expert: PIExpert | None = None,
+    progress_bar: bool = False,
+) -> Demonstrations:
     """Drive ``episodes`` episodes with the expert and record (observation, expert action) pairs.
 
     :param env_id: scenario (the paper: scenario (a), ``uambrl/Urban-v0``)
@@ -88,10 +94,18 @@ def collect_demonstrations(env_id: str = "uambrl/Urban-v0", episodes: int = 20, 
     return Demonstrations(stack_observations(observations), np.stack(actions).astype(np.float32), successes, lengths)
 
 
-def behaviour_cloning(demonstrations: Demonstrations, observation_space: gym.Space, action_space: gym.Space,
-                      epochs: int = 20, batch_size: int = 64, learning_rate: float = 3e-4, seed: int = 0,
-                      policy_kwargs: dict | None = None, device: str = "cpu",
-                      progress_bar: bool = False) -> tuple[PaperCnnPolicy, list[float]]:
+def behaviour_cloning(
+    demonstrations: Demonstrations,
+    observation_space: gym.Space,
+    action_space: gym.Space,
+    epochs: int = 20,
+    batch_size: int = 64,
+    learning_rate: float = 3e-4,
+    seed: int = 0,
+    policy_kwargs: dict | None = None,
+    device: str = "cpu",
+    progress_bar: bool = False,
+) -> tuple[PaperCnnPolicy, list[float]]:
     """Fit the Table III actor to the demonstrations (MSE on the deterministic action).
 
     :param demonstrations: from :func:`collect_demonstrations`
@@ -110,7 +124,9 @@ def behaviour_cloning(demonstrations: Demonstrations, observation_space: gym.Spa
         raise ValueError(f"epochs and batch_size must be >= 1 and learning_rate > 0, got {epochs}, {batch_size}, {learning_rate}")
     th.manual_seed(seed)
     rng = np.random.default_rng(seed)
-    policy = PaperCnnPolicy(observation_space, cast(gym.spaces.Box, action_space), ConstantSchedule(learning_rate), **(policy_kwargs or {})).to(device)
+    policy = PaperCnnPolicy(
+        observation_space, cast(gym.spaces.Box, action_space), ConstantSchedule(learning_rate), **(policy_kwargs or {})
+    ).to(device)
     optimizer = th.optim.Adam(policy.actor.parameters(), lr=learning_rate)
     targets = th.as_tensor(policy.scale_action(demonstrations.actions), device=device)  # [-1, 1]
     n = len(demonstrations)

@@ -82,21 +82,37 @@ class MABSAC(UAMBRLSAC):
         **kwargs: Any,
     ) -> None:
         require(_is_int(n_heads) and n_heads >= 2, f"n_heads must be an int >= 2 (a variance needs two heads), got {n_heads!r}")
-        require(_is_finite_number(mask_probability) and 0.0 < mask_probability <= 1.0,
-                f"mask_probability must be in (0, 1], got {mask_probability!r}")
-        require(imagined_gradient_steps is None or (_is_int(imagined_gradient_steps) and imagined_gradient_steps >= 0),
-                f"imagined_gradient_steps must be None or an int >= 0, got {imagined_gradient_steps!r}")
-        require(_is_int(rollout_horizon) and rollout_horizon >= 1,
-                f"MABSAC's rollout_horizon is the fixed depth D (an int >= 1), got {rollout_horizon!r}")
+        require(
+            _is_finite_number(mask_probability) and 0.0 < mask_probability <= 1.0,
+            f"mask_probability must be in (0, 1], got {mask_probability!r}",
+        )
+        require(
+            imagined_gradient_steps is None or (_is_int(imagined_gradient_steps) and imagined_gradient_steps >= 0),
+            f"imagined_gradient_steps must be None or an int >= 0, got {imagined_gradient_steps!r}",
+        )
+        require(
+            _is_int(rollout_horizon) and rollout_horizon >= 1,
+            f"MABSAC's rollout_horizon is the fixed depth D (an int >= 1), got {rollout_horizon!r}",
+        )
         policy_kwargs = dict(kwargs.pop("policy_kwargs", None) or {})
-        require(policy_kwargs.setdefault("n_critics", n_heads) == n_heads,
-                f"policy_kwargs n_critics={policy_kwargs['n_critics']} contradicts n_heads={n_heads}: pass n_heads only")
+        require(
+            policy_kwargs.setdefault("n_critics", n_heads) == n_heads,
+            f"policy_kwargs n_critics={policy_kwargs['n_critics']} contradicts n_heads={n_heads}: pass n_heads only",
+        )
         self.n_heads = n_heads
         self.mask_probability = float(mask_probability)
         self.imagined_gradient_steps = imagined_gradient_steps
         # one dict: mypy would let *args fill these parameters too (kwargs holds none of them)
-        super().__init__(*args, **{**kwargs, "rollout_horizon": rollout_horizon, "n_rollouts": n_rollouts, "rollout_freq": rollout_freq,
-                                   "policy_kwargs": policy_kwargs})
+        super().__init__(
+            *args,
+            **{
+                **kwargs,
+                "rollout_horizon": rollout_horizon,
+                "n_rollouts": n_rollouts,
+                "rollout_freq": rollout_freq,
+                "policy_kwargs": policy_kwargs,
+            },
+        )
         #: running sums of the current episode's head variance and its steps, per env (sized at the first step)
         self.head_variance_sum = np.zeros(0)
         self.head_variance_steps = np.zeros(0, dtype=np.int64)
@@ -179,7 +195,9 @@ class MABSAC(UAMBRLSAC):
         log_prob = log_prob.reshape(-1, 1)
         if self.ent_coef_optimizer is not None and self.log_ent_coef is not None:
             ent_coef = th.exp(self.log_ent_coef.detach())
-            ent_coef_loss = -(self.log_ent_coef * (log_prob + cast(float, self.target_entropy)).detach()).mean()  # a float after SAC's setup
+            ent_coef_loss = -(
+                self.log_ent_coef * (log_prob + cast(float, self.target_entropy)).detach()
+            ).mean()  # a float after SAC's setup
             losses["ent_coef_loss"].append(ent_coef_loss.item())
             self.ent_coef_optimizer.zero_grad()
             ent_coef_loss.backward()

@@ -69,7 +69,11 @@ class _ValueExpansionSampler:
         agent = self.agent
         real = agent.replay_buffer_real.sample(batch_size)  # raw observations: the model's units
         gamma, horizon = agent.gamma, agent.mve_horizon
-        alpha = th.exp(cast(th.Tensor, agent.log_ent_coef).detach()) if agent.ent_coef_optimizer is not None else agent.ent_coef_tensor
+        alpha = (
+            th.exp(cast(th.Tensor, agent.log_ent_coef).detach())
+            if agent.ent_coef_optimizer is not None
+            else agent.ent_coef_tensor
+        )
         novelty = agent.virtual_novelty()  # eq. (26) of imagined states from the live wrapper (UAMBRLSAC)
         states, actions, rewards, log_probs = [real.observations], [real.actions], [real.rewards.flatten()], []
         alive = real.dones.flatten() == 0  # a real terminal transition has nothing to expand
@@ -81,8 +85,17 @@ class _ValueExpansionSampler:
             log_probs.append(log_prob.flatten())
             prediction = agent.ensemble(state, action)
             next_state, reward, done, finite = sample_transition(
-                agent.ensemble, prediction, state, action, agent.model_noise_std, agent._observation_bounds, agent.termination_fn,
-                reward_term=novelty, frames=agent.virtual_frames, start=real.next_observations, steps=expansion_step + 1,
+                agent.ensemble,
+                prediction,
+                state,
+                action,
+                agent.model_noise_std,
+                agent._observation_bounds,
+                agent.termination_fn,
+                reward_term=novelty,
+                frames=agent.virtual_frames,
+                start=real.next_observations,
+                steps=expansion_step + 1,
             )
             step_alive = alive & finite
             states.append(state)
@@ -124,8 +137,11 @@ class _ValueExpansionSampler:
         mean_target = (targets * kept).sum(dim=0) / kept.sum(dim=0)
         agent.last_target_spread = float((((targets - mean_target) ** 2 * kept).sum(dim=0) / kept.sum(dim=0)).sqrt().mean())
         samples = ReplayBufferSamples(
-            agent.policy_observation(batch_obs), th.stack(actions).flatten(0, 1)[flat],
-            agent.policy_observation(batch_next), dones.flatten()[flat, None], targets.flatten()[flat, None],
+            agent.policy_observation(batch_obs),
+            th.stack(actions).flatten(0, 1)[flat],
+            agent.policy_observation(batch_next),
+            dones.flatten()[flat, None],
+            targets.flatten()[flat, None],
             discounts.flatten()[flat, None],
         )
         return samples

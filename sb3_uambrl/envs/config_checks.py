@@ -65,15 +65,31 @@ def _records(key: str, value: Any, fields: dict[str, Callable[[str, Any], None]]
 
 #: keys that must be finite numbers: (low, strict, high); None = unbounded
 NUMBERS: dict[str, tuple[float | None, bool, float | None]] = {
-    "simulation_frequency": (0, True, None), "policy_frequency": (0, True, None), "duration": (0, True, None),
-    "lane_width": (0, True, None), "road_length": (0, True, None), "x_tar": (0, True, None),
-    "ego_x": (0, False, None), "initial_speed": (0, False, None), "steering_max": (0, True, math.pi / 2),
-    "target_speed": (0, True, None), "kp": (0, False, None), "ki": (0, False, None),
-    "max_acceleration": (0, True, None), "pedestrian_sidewalk": (0, False, None),
-    "w_colli": (0, False, None), "w_jerk": (0, False, None), "w_lane": (0, False, None),
-    "reward_bias": (None, False, None), "front_risk_scale": (0, True, None), "side_risk_scale": (0, True, None),
-    "crash_cost": (0, False, None), "success_reward": (0, False, None),
-    "view_scale": (0, True, None), "view_behind": (0, False, None), "render_scale": (0, True, None),
+    "simulation_frequency": (0, True, None),
+    "policy_frequency": (0, True, None),
+    "duration": (0, True, None),
+    "lane_width": (0, True, None),
+    "road_length": (0, True, None),
+    "x_tar": (0, True, None),
+    "ego_x": (0, False, None),
+    "initial_speed": (0, False, None),
+    "steering_max": (0, True, math.pi / 2),
+    "target_speed": (0, True, None),
+    "kp": (0, False, None),
+    "ki": (0, False, None),
+    "max_acceleration": (0, True, None),
+    "pedestrian_sidewalk": (0, False, None),
+    "w_colli": (0, False, None),
+    "w_jerk": (0, False, None),
+    "w_lane": (0, False, None),
+    "reward_bias": (None, False, None),
+    "front_risk_scale": (0, True, None),
+    "side_risk_scale": (0, True, None),
+    "crash_cost": (0, False, None),
+    "success_reward": (0, False, None),
+    "view_scale": (0, True, None),
+    "view_behind": (0, False, None),
+    "render_scale": (0, True, None),
 }
 #: keys that must be integers >= the bound
 INTEGERS = {"lanes_count": 1, "image_size": 8, "render_size": 8}
@@ -107,13 +123,23 @@ def validate_config(c: dict[str, Any]) -> None:
             _fail(f"stationary_cars[{index}]", "an [x, lane] pair", car)
         _number(f"stationary_cars[{index}] x", car[0])
         _lane(f"stationary_cars[{index}] lane", car[1], lanes)
-    _records("pedestrians", c["pedestrians"], {
-        "x": lambda k, v: _number(k, v),
-        "half_length": lambda k, v: _number(k, v, 0, strict=True),
-        "max_speed": lambda k, v: _number(k, v, 0, strict=True),
-    }, required={"x"})
-    _records("moving_cars", c["moving_cars"], {
-        "x": lambda k, v: _number(k, v),
-        "lane": lambda k, v: _lane(k, v, lanes),
-        "speed": lambda k, v: _number(k, v, 0),
-    }, required={"x", "lane", "speed"})
+    _records(
+        "pedestrians",
+        c["pedestrians"],
+        {
+            "x": lambda k, v: _number(k, v),
+            "half_length": lambda k, v: _number(k, v, 0, strict=True),
+            "max_speed": lambda k, v: _number(k, v, 0, strict=True),
+        },
+        required={"x"},
+    )
+    _records(
+        "moving_cars",
+        c["moving_cars"],
+        {
+            "x": lambda k, v: _number(k, v),
+            "lane": lambda k, v: _lane(k, v, lanes),
+            "speed": lambda k, v: _number(k, v, 0),
+        },
+        required={"x", "lane", "speed"},
+    )

@@ -172,8 +172,7 @@ class UrbanDrivingEnv(AbstractEnv):
         unknown = sorted(set(config) - set(self.default_config()))
         if unknown:
             raise ValueError(
-                f"{type(self).__name__}: unknown config keys {unknown}; "
-                f"valid keys are {sorted(self.default_config())}"
+                f"{type(self).__name__}: unknown config keys {unknown}; valid keys are {sorted(self.default_config())}"
             )
         new = dict(self.config)
         new.update(copy.deepcopy(config))
@@ -211,15 +210,22 @@ class UrbanDrivingEnv(AbstractEnv):
         self._control_dt = 1.0 / c["policy_frequency"]
         self._frames = int(c["simulation_frequency"]) // int(c["policy_frequency"])
         self._weights = ObjectiveWeights(
-            c["w_colli"], c["w_jerk"], c["w_lane"], c["reward_bias"], c["front_risk_scale"],
-            c["side_risk_scale"], c["crash_cost"], c["success_reward"],
+            c["w_colli"],
+            c["w_jerk"],
+            c["w_lane"],
+            c["reward_bias"],
+            c["front_risk_scale"],
+            c["side_risk_scale"],
+            c["crash_cost"],
+            c["success_reward"],
         )
-        controller = PIController(
-            c["kp"], c["ki"], c["target_speed"], self._dt, c["max_acceleration"]
-        )
+        controller = PIController(c["kp"], c["ki"], c["target_speed"], self._dt, c["max_acceleration"])
         ego = EgoVehicle(
-            self.road, np.array([c["ego_x"], g.lane_y(c["ego_lane"])]), 0.0,
-            float(c["initial_speed"]), controller,
+            self.road,
+            np.array([c["ego_x"], g.lane_y(c["ego_lane"])]),
+            0.0,
+            float(c["initial_speed"]),
+            controller,
         )
         self.road.vehicles.append(ego)
         self.vehicle = ego
@@ -227,8 +233,7 @@ class UrbanDrivingEnv(AbstractEnv):
             self.road.objects.append(StationaryCar(self.road, [float(x), g.lane_y(lane)]))
         for m in c["moving_cars"]:
             self.road.vehicles.append(
-                TrafficCar(self.road, np.array([float(m["x"]), g.lane_y(m["lane"])]),
-                           float(m["speed"]), float(m["speed"]))
+                TrafficCar(self.road, np.array([float(m["x"]), g.lane_y(m["lane"])]), float(m["speed"]), float(m["speed"]))
             )
         side = float(c["pedestrian_sidewalk"])
         for p in c["pedestrians"]:
@@ -237,12 +242,13 @@ class UrbanDrivingEnv(AbstractEnv):
             y_range = (g.y_left - side, g.y_right + side)
             start = np.array([self.np_random.uniform(*x_range), self.np_random.uniform(*y_range)])
             self.road.vehicles.append(
-                Pedestrian(self.road, start, self.np_random, x_range, y_range,
-                           max_speed=float(p.get("max_speed", 1.5)))
+                Pedestrian(self.road, start, self.np_random, x_range, y_range, max_speed=float(p.get("max_speed", 1.5)))
             )
         self.view = SemanticView(
-            g.y_left, g.y_right,
-            [(k + 0.5) * g.lane_width for k in range(g.lanes_count - 1)], g.length,
+            g.y_left,
+            g.y_right,
+            [(k + 0.5) * g.lane_width for k in range(g.lanes_count - 1)],
+            g.length,
         )
         self._yaw = self._yaw_of(ego)
         self._yaw_rate = 0.0
@@ -255,9 +261,7 @@ class UrbanDrivingEnv(AbstractEnv):
         return -float(utils.wrap_to_pi(vehicle.heading)) + 0.0  # + 0.0: no negative zero
 
     # ------------------------------------------------------------------ gym API
-    def reset(
-        self, *, seed: int | None = None, options: dict | None = None
-    ) -> tuple[Any, dict]:
+    def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[Any, dict]:
         """Start an episode from the fixed spawn state; pedestrians are placed by the seeded RNG."""
         gym.Env.reset(self, seed=seed)
         if options and "config" in options:
@@ -310,9 +314,7 @@ class UrbanDrivingEnv(AbstractEnv):
         ego = self.vehicle
         ego_box = rectangle(ego.position, ego.heading, ego.LENGTH, ego.WIDTH)
         others = [
-            rectangle(o.position, o.heading, o.LENGTH, o.WIDTH)
-            for o in (*self.road.vehicles, *self.road.objects)
-            if o is not ego
+            rectangle(o.position, o.heading, o.LENGTH, o.WIDTH) for o in (*self.road.vehicles, *self.road.objects) if o is not ego
         ]
         front, side = frontal_and_side_clearance(ego_box, others, g.y_left, g.y_right)
         self._off_road = ego_box[:, 1].min() <= g.y_left or ego_box[:, 1].max() >= g.y_right
@@ -331,9 +333,7 @@ class UrbanDrivingEnv(AbstractEnv):
         ego = self.vehicle
         g = self._geometry
         course = ego.heading + ego.slip_angle  # direction of travel of the bicycle model
-        return np.array(
-            [self._yaw, g.lateral(ego.position[1]), -ego.speed * np.sin(course)], dtype=np.float32
-        )
+        return np.array([self._yaw, g.lateral(ego.position[1]), -ego.speed * np.sin(course)], dtype=np.float32)
 
     def _scene(self) -> list[SceneObject]:
         objs = [SceneObject("vehicle", o.position, o.heading, o.LENGTH, o.WIDTH) for o in self.road.objects]
@@ -358,17 +358,24 @@ class UrbanDrivingEnv(AbstractEnv):
         (``UAMBRLSAC(virtual_image="ego_motion")``): this view's geometry, and the distance the PI
         controller's target speed covers in one env step."""
         n, scale = int(self.config["image_size"]), float(self.config["view_scale"])
-        return EgoMotionFrames(scale, self._anchor(n, scale),
-                               float(self.config["target_speed"]) / float(self.config["policy_frequency"]))
+        return EgoMotionFrames(
+            scale, self._anchor(n, scale), float(self.config["target_speed"]) / float(self.config["policy_frequency"])
+        )
 
     def footprint_crash(self) -> FootprintCrash:
         """The virtual crash rule of this view and road (``UAMBRLSAC(termination_fn="footprint_crash")``):
         the ego's box at a predicted pose against the start frame's road users and the road edges."""
         n, scale = int(self.config["image_size"]), float(self.config["view_scale"])
         g = self.geometry
-        return FootprintCrash(scale, self._anchor(n, scale),
-                              float(self.config["target_speed"]) / float(self.config["policy_frequency"]),
-                              EgoVehicle.LENGTH, EgoVehicle.WIDTH, g.lateral(g.y_left), g.lateral(g.y_right))
+        return FootprintCrash(
+            scale,
+            self._anchor(n, scale),
+            float(self.config["target_speed"]) / float(self.config["policy_frequency"]),
+            EgoVehicle.LENGTH,
+            EgoVehicle.WIDTH,
+            g.lateral(g.y_left),
+            g.lateral(g.y_right),
+        )
 
     def semantic_image(self) -> np.ndarray:
         """The (1, N, N) uint8 semantic view of eq. (28)."""

@@ -58,11 +58,19 @@ class EgoMotionFrames:
         """Raise :class:`ValueError` unless the observation is a Dict with this rule's two keys."""
         keys = getattr(observation_space, "spaces", {})
         if self.image_key not in keys or self.physical_key not in keys:
-            raise ValueError(f"virtual_image='ego_motion' needs a Dict observation with {self.image_key!r} and "
-                             f"{self.physical_key!r} keys (the driving envs'), got {observation_space}")
+            raise ValueError(
+                f"virtual_image='ego_motion' needs a Dict observation with {self.image_key!r} and "
+                f"{self.physical_key!r} keys (the driving envs'), got {observation_space}"
+            )
 
-    def __call__(self, model: Any, start: dict[str, th.Tensor], observations: dict[str, th.Tensor],
-                 next_observations: dict[str, th.Tensor], steps: int) -> dict[str, th.Tensor]:
+    def __call__(
+        self,
+        model: Any,
+        start: dict[str, th.Tensor],
+        observations: dict[str, th.Tensor],
+        next_observations: dict[str, th.Tensor],
+        steps: int,
+    ) -> dict[str, th.Tensor]:
         """``next_observations`` with its newest frame the start frame seen from its predicted pose.
 
         :param model: the ensemble (unused; the frame-rule signature)
@@ -73,16 +81,19 @@ class EgoMotionFrames:
         """
         frames = start[self.image_key]
         newest = frames[:, -1].float()  # (B, H, W)
-        pose0 = start[self.physical_key].reshape(len(newest), -1)[:, -self.physical_size:].float()
-        pose1 = next_observations[self.physical_key].reshape(len(newest), -1)[:, -self.physical_size:].float()
+        pose0 = start[self.physical_key].reshape(len(newest), -1)[:, -self.physical_size :].float()
+        pose1 = next_observations[self.physical_key].reshape(len(newest), -1)[:, -self.physical_size :].float()
         warped = self.warp(newest, pose0[:, 0], pose0[:, 1], pose1[:, 0], pose1[:, 1], steps * self.forward_step)
         current = observations[self.image_key]
         moved = dict(next_observations)
-        moved[self.image_key] = th.cat([current[:, 1:].float(), warped[:, None]], dim=1).to(next_observations[self.image_key].dtype)
+        moved[self.image_key] = th.cat([current[:, 1:].float(), warped[:, None]], dim=1).to(
+            next_observations[self.image_key].dtype
+        )
         return moved
 
-    def warp(self, frames: th.Tensor, yaw0: th.Tensor, lateral0: th.Tensor, yaw1: th.Tensor, lateral1: th.Tensor,
-             forward: float) -> th.Tensor:
+    def warp(
+        self, frames: th.Tensor, yaw0: th.Tensor, lateral0: th.Tensor, yaw1: th.Tensor, lateral1: th.Tensor, forward: float
+    ) -> th.Tensor:
         """``(B, H, W)`` frames seen from the pose ``(forward, lateral1, yaw1)`` instead of ``(0, lateral0, yaw0)``."""
         n, height, width = frames.shape
         ego = frames > (GRAY["pedestrian"] + GRAY["ego"]) / 2  # the ego's fixed pixels

@@ -76,7 +76,7 @@ class FootprintCrash:
         return contacts["off_road"] | contacts["vehicle"] | contacts["pedestrian"]
 
     def _pose(self, observations: Any, n: int) -> tuple[th.Tensor, th.Tensor]:
-        physical = observations[self.physical_key].reshape(n, -1)[:, -self.physical_size:].float()
+        physical = observations[self.physical_key].reshape(n, -1)[:, -self.physical_size :].float()
         return physical[:, 0], physical[:, 1]
 
     def contacts(self, start: Any, next_observations: Any, steps: int) -> dict[str, th.Tensor]:
@@ -108,10 +108,12 @@ class FootprintCrash:
             return vector[:, i].view(n, 1, 1)
 
         # separating axes of a rotated rectangle and an axis-aligned square: the two image axes, the ego's two
-        overlap = ((d_col.abs() <= h + a * axis(ahead, 0).abs() + b * axis(right, 0).abs())
-                   & (d_row.abs() <= h + a * axis(ahead, 1).abs() + b * axis(right, 1).abs())
-                   & ((d_col * axis(ahead, 0) + d_row * axis(ahead, 1)).abs() <= a + h * (axis(ahead, 0).abs() + axis(ahead, 1).abs()))
-                   & ((d_col * axis(right, 0) + d_row * axis(right, 1)).abs() <= b + h * (axis(right, 0).abs() + axis(right, 1).abs())))
+        overlap = (
+            (d_col.abs() <= h + a * axis(ahead, 0).abs() + b * axis(right, 0).abs())
+            & (d_row.abs() <= h + a * axis(ahead, 1).abs() + b * axis(right, 1).abs())
+            & ((d_col * axis(ahead, 0) + d_row * axis(ahead, 1)).abs() <= a + h * (axis(ahead, 0).abs() + axis(ahead, 1).abs()))
+            & ((d_col * axis(right, 0) + d_row * axis(right, 1)).abs() <= b + h * (axis(right, 0).abs() + axis(right, 1).abs()))
+        )
         out = {"off_road": off_road}
         for name, gray in _OBSTACLE_GRAYS.items():
             out[name] = (overlap & ((frames - gray).abs() < 16)).flatten(1).any(dim=1)

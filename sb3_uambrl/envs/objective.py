@@ -49,9 +49,7 @@ def rectangle(position: np.ndarray, heading: float, length: float, width: float)
     """The four corners (4, 2) of a vehicle's footprint in the highway-env road frame."""
     c, s = np.cos(heading), np.sin(heading)
     along, across = np.array([c, s]) * 0.5 * length, np.array([-s, c]) * 0.5 * width
-    return np.array(position, dtype=float) + np.array(
-        [along + across, along - across, -along - across, -along + across]
-    )
+    return np.array(position, dtype=float) + np.array([along + across, along - across, -along - across, -along + across])
 
 
 def _overlap(a: np.ndarray, b: np.ndarray) -> bool:
@@ -81,9 +79,7 @@ def clearance(a: np.ndarray, b: np.ndarray) -> float:
     return min(_points_to_edges(a, b), _points_to_edges(b, a))
 
 
-def frontal_and_side_clearance(
-    ego: np.ndarray, others: list[np.ndarray], y_left: float, y_right: float
-) -> tuple[float, float]:
+def frontal_and_side_clearance(ego: np.ndarray, others: list[np.ndarray], y_left: float, y_right: float) -> tuple[float, float]:
     """Clearances used by eqs. (21a) and (21b), from the exact (rotated) footprints.
 
     An object is *frontal* when its lateral extent overlaps the ego's (its corridor) and it lies

@@ -40,8 +40,13 @@ def _nearest_class(frames: th.Tensor) -> th.Tensor:
     return (frames.float().unsqueeze(-1) - grays).abs().argmin(dim=-1)
 
 
-def semantic_crash(observations: Any, actions: th.Tensor, next_observations: Any, image_key: str = "image",
-                   contact_classes: Sequence[str] = CONTACT_CLASSES) -> th.Tensor:
+def semantic_crash(
+    observations: Any,
+    actions: th.Tensor,
+    next_observations: Any,
+    image_key: str = "image",
+    contact_classes: Sequence[str] = CONTACT_CLASSES,
+) -> th.Tensor:
     """``termination_fn`` of the driving scenarios: True where the newest frame of ``next_observations``
     shows an off-road, vehicle or pedestrian pixel in the 8-neighbourhood of the ego's pixels.
 

@@ -60,8 +60,9 @@ def _write_synced(path: Path, write: Callable[[Any], None], mode: str = "wb") ->
         os.fsync(file.fileno())
 
 
-def write_checkpoint(folder: str | os.PathLike, settings: dict[str, Any], step: int, state: dict[str, Any],
-                     code: dict[str, Any] | None = None) -> Path:
+def write_checkpoint(
+    folder: str | os.PathLike, settings: dict[str, Any], step: int, state: dict[str, Any], code: dict[str, Any] | None = None
+) -> Path:
     """Write a checkpoint atomically (see the module docstring) and return its folder.
 
     :param folder: the checkpoint folder (:func:`checkpoint_folder`)
@@ -98,14 +99,21 @@ def read_checkpoint(folder: str | os.PathLike, settings: dict[str, Any]) -> tupl
         return None
     meta = json.loads((candidate / "job.json").read_text())
     if meta.get("format") != CHECKPOINT_FORMAT:
-        raise ValueError(f"checkpoint {candidate} has format {meta.get('format')!r}, this code reads {CHECKPOINT_FORMAT}: "
-                         "remove the folder to start the job again")
+        raise ValueError(
+            f"checkpoint {candidate} has format {meta.get('format')!r}, this code reads {CHECKPOINT_FORMAT}: "
+            "remove the folder to start the job again"
+        )
     saved, current = meta["settings"], _normalized(settings)
-    differ = [f"{key}={saved.get(key)!r} there, {current.get(key)!r} here" for key in sorted(set(saved) | set(current))
-              if saved.get(key) != current.get(key)]
+    differ = [
+        f"{key}={saved.get(key)!r} there, {current.get(key)!r} here"
+        for key in sorted(set(saved) | set(current))
+        if saved.get(key) != current.get(key)
+    ]
     if differ:
-        raise ValueError(f"checkpoint {candidate} was written by the same job name with other settings ({'; '.join(differ)}): "
-                         "call with its settings to resume, or remove the folder to start the job again")
+        raise ValueError(
+            f"checkpoint {candidate} was written by the same job name with other settings ({'; '.join(differ)}): "
+            "call with its settings to resume, or remove the folder to start the job again"
+        )
     with open(candidate / "state.pkl", "rb") as file:
         state = cloudpickle.load(file)
     return meta, state

@@ -90,16 +90,22 @@ from sb3_uambrl.uambrl.model_buffer import to_numpy
 from sb3_uambrl.wrappers import make_shaped_env
 from sb3_uambrl.zoo import shipped_entry
 
-ALGORITHMS: dict[str, type[BaseAlgorithm]] = {"sac": SAC, "uambrl_sac": UAMBRLSAC, "uambrl_sac_exact": ExactModelUAMBRLSAC,
-                                               "mab_sac": MABSAC, "mve_sac": MVESAC}
+ALGORITHMS: dict[str, type[BaseAlgorithm]] = {
+    "sac": SAC,
+    "uambrl_sac": UAMBRLSAC,
+    "uambrl_sac_exact": ExactModelUAMBRLSAC,
+    "mab_sac": MABSAC,
+    "mve_sac": MVESAC,
+}
 #: the shipped YAML each algorithm reads (the exact-model ceiling runs UA-MBRL's settings)
 YAML_OF = {"uambrl_sac_exact": "uambrl_sac"}
 #: entries over a driving YAML's, the settings of the ceiling's committed untagged runs: the simulator's frames, not
 #: the YAML's ego-motion ones; an ensemble (read only by ``learned_parts``) with a decoder, so every part can be swapped
 #: in; rollouts that start anywhere in its history, not in the YAML's last 1,000 states. ``--params`` overrides them.
 #: A vector task's ceiling runs its YAML entry as it is.
-ALGORITHM_DEFAULTS = {"uambrl_sac_exact": {"virtual_image": "predicted", "model_kwargs": {"residual_image": True},
-                                           "rollout_start_window": None}}
+ALGORITHM_DEFAULTS = {
+    "uambrl_sac_exact": {"virtual_image": "predicted", "model_kwargs": {"residual_image": True}, "rollout_start_window": None}
+}
 RESULTS_DIR = Path("benchmarks/results/driving_crn")  # the common-random-numbers generation (archive/: older ones)
 URBAN_TESTS = ("uambrl/Urban-v0", "uambrl/UrbanShifted-v0", "uambrl/UrbanDense-v0")
 STRAIGHT = "uambrl/Straight-v0"
@@ -130,8 +136,9 @@ def _resolve(dotted: str) -> Any:
     return getattr(importlib.import_module(module), name)
 
 
-def make_training_env(env_id: str, wrappers: list, env_config: dict | None, shaping: dict | None,
-                      seed: int | None = None) -> gym.Env:
+def make_training_env(
+    env_id: str, wrappers: list, env_config: dict | None, shaping: dict | None, seed: int | None = None
+) -> gym.Env:
     """The scenario with the YAML's reward wrappers (eq. (27)); ``shaping`` overrides their arguments.
 
     :param seed: seed Python's, NumPy's and torch's generators first (SB3's ``set_random_seed``, as rl-zoo3
@@ -204,15 +211,23 @@ def cars_passed(x_ego: float, car_xs: list[float], margin: float = 5.0) -> int:
     return int(sum(x_ego > x + margin for x in car_xs))
 
 
-def drive(model: BaseAlgorithm | None, env: gym.Env, seed: int, noise_std: float = 0.0,
-          trace: bool = False, policy: Callable | None = None) -> dict[str, Any]:
+def drive(
+    model: BaseAlgorithm | None,
+    env: gym.Env,
+    seed: int,
+    noise_std: float = 0.0,
+    trace: bool = False,
+    policy: Callable | None = None,
+) -> dict[str, Any]:
     """One episode of the deterministic policy (plus Gaussian action noise) on an unshaped scenario."""
     obs, info = env.reset(seed=seed)
     x0, x_tar = info["x_ego"], cast(Any, env.unwrapped).config["x_tar"]
     rng = np.random.default_rng(seed)
     objective, steps, physical, yaw_rate = 0.0, 0, [], []
     while True:
-        action = policy(env) if policy is not None else cast(BaseAlgorithm, model).predict(obs, deterministic=True)[0]  # one of them is given
+        action = (
+            policy(env) if policy is not None else cast(BaseAlgorithm, model).predict(obs, deterministic=True)[0]
+        )  # one of them is given
         if noise_std:
             action = np.clip(action + rng.normal(0.0, noise_std, np.shape(action)), -1.0, 1.0)
         obs, reward, terminated, truncated, info = env.step(np.asarray(action, dtype=np.float32))
@@ -224,16 +239,25 @@ def drive(model: BaseAlgorithm | None, env: gym.Env, seed: int, noise_std: float
         if terminated or truncated:
             break
     out = {
-        "steps": steps, "duration_s": steps / cast(Any, env.unwrapped).config["policy_frequency"],
-        "success": bool(info["success"]), "crashed": bool(info["crashed"]),
-        "progress": float((info["x_ego"] - x0) / (x_tar - x0)), "objective": objective,
+        "steps": steps,
+        "duration_s": steps / cast(Any, env.unwrapped).config["policy_frequency"],
+        "success": bool(info["success"]),
+        "crashed": bool(info["crashed"]),
+        "progress": float((info["x_ego"] - x0) / (x_tar - x0)),
+        "objective": objective,
     }
     if trace:
         p = np.array(physical)
-        out["trace"] = {"lateral_position": p[:, 1].round(4).tolist(), "lateral_velocity": p[:, 2].round(4).tolist(),
-                        "yaw_rate": np.round(yaw_rate, 4).tolist()}
-        out["mean_abs"] = {"lateral_velocity": float(np.abs(p[:, 2]).mean()), "yaw_rate": float(np.abs(yaw_rate).mean()),
-                           "lateral_position_offset": float(np.abs(p[:, 1] - p[0, 1]).mean())}
+        out["trace"] = {
+            "lateral_position": p[:, 1].round(4).tolist(),
+            "lateral_velocity": p[:, 2].round(4).tolist(),
+            "yaw_rate": np.round(yaw_rate, 4).tolist(),
+        }
+        out["mean_abs"] = {
+            "lateral_velocity": float(np.abs(p[:, 2]).mean()),
+            "yaw_rate": float(np.abs(yaw_rate).mean()),
+            "lateral_position_offset": float(np.abs(p[:, 1] - p[0, 1]).mean()),
+        }
     return out
 
 
@@ -265,7 +289,9 @@ class JobRecorder(BaseCallback):
         self.eval_freq = eval_freq
         self.eval_episodes = eval_episodes
         self.eval_env = gym.make(env_id, config=env_config or {})
-        self.car_xs = [float(x) for x, _ in cast(Any, self.eval_env.unwrapped).config["stationary_cars"]]  # a driving env's config
+        self.car_xs = [
+            float(x) for x, _ in cast(Any, self.eval_env.unwrapped).config["stationary_cars"]
+        ]  # a driving env's config
         self.x_tar = float(cast(Any, self.eval_env.unwrapped).config["x_tar"])
         self.x0 = float(cast(Any, self.eval_env.unwrapped).config["ego_x"])
         self.episodes: list[dict] = []
@@ -288,10 +314,19 @@ class JobRecorder(BaseCallback):
             action = model._rollout_action(tensor)
             prediction = model.ensemble(tensor, action)
             raw = model.ensemble.uncertainty(prediction, model.model_noise_std**2)  # eq. (16)
-            sigma2, k_star = model._truncation.at_start(model.ensemble, prediction, model.model_noise_std, tensor, action)  # as the rollouts
+            sigma2, k_star = model._truncation.at_start(
+                model.ensemble, prediction, model.model_noise_std, tensor, action
+            )  # as the rollouts
         k = int(k_star[0])
-        self.spawn.append({"step": self.num_timesteps, "episode": len(self.episodes), "k_star": k,
-                           "sigma2": float(sigma2[0]), "raw_sigma2": float(raw[0])})
+        self.spawn.append(
+            {
+                "step": self.num_timesteps,
+                "episode": len(self.episodes),
+                "k_star": k,
+                "sigma2": float(sigma2[0]),
+                "raw_sigma2": float(raw[0]),
+            }
+        )
 
     def _on_step(self) -> bool:
         info = self.locals["infos"][0]
@@ -299,13 +334,18 @@ class JobRecorder(BaseCallback):
         self._shaped += float(self.locals["rewards"][0])
         self._length += 1
         if self.locals["dones"][0]:
-            self.episodes.append({
-                "step": self.num_timesteps, "length": self._length,
-                "objective": round(self._objective, 4), "shaped": round(self._shaped, 4),
-                "success": bool(info["success"]), "crashed": bool(info["crashed"]),
-                "progress": round((info["x_ego"] - self.x0) / (self.x_tar - self.x0), 4),
-                "cars_passed": cars_passed(info["x_ego"], self.car_xs),
-            })
+            self.episodes.append(
+                {
+                    "step": self.num_timesteps,
+                    "length": self._length,
+                    "objective": round(self._objective, 4),
+                    "shaped": round(self._shaped, 4),
+                    "success": bool(info["success"]),
+                    "crashed": bool(info["crashed"]),
+                    "progress": round((info["x_ego"] - self.x0) / (self.x_tar - self.x0), 4),
+                    "cars_passed": cars_passed(info["x_ego"], self.car_xs),
+                }
+            )
             self._objective = self._shaped = 0.0
             self._length = 0
             self._spawn_horizon()
@@ -313,12 +353,14 @@ class JobRecorder(BaseCallback):
             started = time.process_time()
             runs = [drive(self.model, self.eval_env, 500 + k) for k in range(self.eval_episodes)]
             self.eval_cpu_s += time.process_time() - started
-            self.evals.append({
-                "step": self.num_timesteps,
-                "success_rate": float(np.mean([r["success"] for r in runs])),
-                "progress": float(np.mean([r["progress"] for r in runs])),
-                "objective": float(np.mean([r["objective"] for r in runs])),
-            })
+            self.evals.append(
+                {
+                    "step": self.num_timesteps,
+                    "success_rate": float(np.mean([r["success"] for r in runs])),
+                    "progress": float(np.mean([r["progress"] for r in runs])),
+                    "objective": float(np.mean([r["objective"] for r in runs])),
+                }
+            )
             if self.job:
                 print(self.progress_line(), flush=True)
         return True
@@ -326,9 +368,11 @@ class JobRecorder(BaseCallback):
     def progress_line(self) -> str:
         """Where the job stands: episodes, smoothed training progress, the last evaluation and k* at the spawn state."""
         recent = [e["progress"] for e in self.episodes[-10:]]
-        line = (f"{self.job}: step {self.num_timesteps}/{self.model._total_timesteps}, {len(self.episodes)} episodes, "
-                f"progress (last 10) {np.mean(recent) if recent else float('nan'):.2f}, "
-                f"eval success {self.evals[-1]['success_rate']:.2f}")
+        line = (
+            f"{self.job}: step {self.num_timesteps}/{self.model._total_timesteps}, {len(self.episodes)} episodes, "
+            f"progress (last 10) {np.mean(recent) if recent else float('nan'):.2f}, "
+            f"eval success {self.evals[-1]['success_rate']:.2f}"
+        )
         spawn = [s["k_star"] for s in self.spawn[-10:]]  # one per episode once the model is fitted
         return line + (f", k* at spawn (last 10) {np.mean(spawn):.1f}" if spawn else "")
 
@@ -369,12 +413,18 @@ def holdout_diagnostics(model: UAMBRLSAC, max_rows: int = 256) -> dict[str, floa
     calibration = calibrate(model.ensemble, held_out, model.model_noise_std**2)
     out = {f"holdout_{name}": float(value.mean()) for name, value in parts.items()}
     if hasattr(model.ensemble, "no_change_image_mse"):  # the image MSE of a model that predicts no change
-        out["holdout_image_mse_no_change"] = float(model.ensemble.no_change_image_mse(held_out.observations, held_out.next_observations).mean())
+        out["holdout_image_mse_no_change"] = float(
+            model.ensemble.no_change_image_mse(held_out.observations, held_out.next_observations).mean()
+        )
     out.update(sigma2=calibration.disagreement, error=calibration.error, calibration_factor=model.uncertainty_calibration)
     if model.error_model is not None:  # uncertainty="error_model": the uncalibrated σ² the rollouts read
-        out["predicted_error"] = calibrate(model.ensemble, held_out, model.model_noise_std**2, error_model=model.error_model).disagreement
+        out["predicted_error"] = calibrate(
+            model.ensemble, held_out, model.model_noise_std**2, error_model=model.error_model
+        ).disagreement
     if model.last_multistep is not None:  # k-step error and kept fraction of rollouts, k = 1..K
-        cast("dict[str, Any]", out).update(k_step_error=model.last_multistep.error, k_step_kept=model.last_multistep.kept)  # lists
+        cast("dict[str, Any]", out).update(
+            k_step_error=model.last_multistep.error, k_step_kept=model.last_multistep.kept
+        )  # lists
     return out
 
 
@@ -502,9 +552,18 @@ def run_job(
         return path
     th.set_num_threads(1)
     started_wall, started_cpu = time.perf_counter(), time.process_time()
-    job = {"algo": algo, "env_id": env_id, "seed": seed, "steps": steps, "tag": tag,
-           "overrides": overrides or {}, "env_config": env_config or {}, "shaping": shaping or {}, **({"conf": conf} if conf else {}),
-           **({"probe": probe, "probe_kwargs": probe_kwargs or {}} if probe else {})}
+    job = {
+        "algo": algo,
+        "env_id": env_id,
+        "seed": seed,
+        "steps": steps,
+        "tag": tag,
+        "overrides": overrides or {},
+        "env_config": env_config or {},
+        "shaping": shaping or {},
+        **({"conf": conf} if conf else {}),
+        **({"probe": probe, "probe_kwargs": probe_kwargs or {}} if probe else {}),
+    }
     # what the result depends on: a checkpoint resumes only a call with the same
     settings = {**job, "eval_freq": eval_freq, "eval_episodes": eval_episodes, "final_episodes": final_episodes, "device": device}
     checkpoint = checkpoints.read_checkpoint(folder, settings)
@@ -515,8 +574,11 @@ def run_job(
         env = make_training_env(env_id, wrappers, env_config, shaping, seed)
         env.reset(seed=seed)
         model = ALGORITHMS[algo](env=env, device=device, verbose=0, **kwargs)
-        recorder = (JobRecorder(env_id, eval_freq, eval_episodes, env_config) if is_driving(env_id)  # the unshaped scenario
-                    else VectorTaskRecorder(env_id, eval_freq, eval_episodes, make_training_env(env_id, wrappers, env_config, None)))
+        recorder = (
+            JobRecorder(env_id, eval_freq, eval_episodes, env_config)
+            if is_driving(env_id)  # the unshaped scenario
+            else VectorTaskRecorder(env_id, eval_freq, eval_episodes, make_training_env(env_id, wrappers, env_config, None))
+        )
         refits: list[dict] = []
         injections: list[dict] = []
         resumes: list[dict] = []
@@ -526,8 +588,9 @@ def run_job(
     else:
         _, state = checkpoint
         model = checkpoints.restore_object(state["model_class"], state["model"])
-        recorder = checkpoints.restore_object(state.get("recorder_class", JobRecorder), state["recorder"],
-                                              **checkpoints.CALLBACK_REFERENCES)
+        recorder = checkpoints.restore_object(
+            state.get("recorder_class", JobRecorder), state["recorder"], **checkpoints.CALLBACK_REFERENCES
+        )
         refits, injections, code, hyperparams = state["refits"], state["injections"], state["code"], state["hyperparams"]
         resumes = [*state["resumes"], {"step": model.num_timesteps, "code": code_version()}]
         earlier = {key: state[key] for key in ("cpu_s", "checkpoint_cpu_s", "wall_s")}
@@ -551,16 +614,19 @@ def run_job(
             last = model.last_rollouts
             if not last:  # MVE-SAC draws its expansion per batch: no injection
                 return
-            injections.append({
-                "step": model.num_timesteps,
-                "k_star_counts": np.bincount(last["k_star"], minlength=model.k_max + 1).tolist(),
-                "mean_length": float(np.mean(last["lengths"])),
-                "cut_by_uncertainty": int(last["cut_by_uncertainty"]),
-                # stored virtual steps that end an episode (a crash, for the driving termination rule)
-                "terminal": int(last.get("terminal", 0)), "stored": int(np.sum(last["lengths"])),
-                "sigma2": float(np.nanmean(last["start_sigma2"])),
-                **{key: last[key] for key in ("novelty_term_mean", "real_novelty_term_mean") if key in last},
-            })
+            injections.append(
+                {
+                    "step": model.num_timesteps,
+                    "k_star_counts": np.bincount(last["k_star"], minlength=model.k_max + 1).tolist(),
+                    "mean_length": float(np.mean(last["lengths"])),
+                    "cut_by_uncertainty": int(last["cut_by_uncertainty"]),
+                    # stored virtual steps that end an episode (a crash, for the driving termination rule)
+                    "terminal": int(last.get("terminal", 0)),
+                    "stored": int(np.sum(last["lengths"])),
+                    "sigma2": float(np.nanmean(last["start_sigma2"])),
+                    **{key: last[key] for key in ("novelty_term_mean", "real_novelty_term_mean") if key in last},
+                }
+            )
 
         after = {"model_fits": after_fit, "rollouts": after_rollouts}
         if isinstance(model, ExactModelUAMBRLSAC):
@@ -579,20 +645,32 @@ def run_job(
         started = time.process_time()
         job_state = {
             # the timed wrappers are this call's closures: a resume wraps the methods again
-            "model_class": type(model), "model": checkpoints.object_state(model, ["_logger", *timer.methods]),
-            "recorder_class": type(recorder), "recorder": checkpoints.object_state(recorder, checkpoints.CALLBACK_REFERENCES),
-            "refits": refits, "injections": injections, "part_seconds": timer.seconds, "code": code,
-            "hyperparams": hyperparams, "resumes": resumes, "cpu_s": train_cpu(),
+            "model_class": type(model),
+            "model": checkpoints.object_state(model, ["_logger", *timer.methods]),
+            "recorder_class": type(recorder),
+            "recorder": checkpoints.object_state(recorder, checkpoints.CALLBACK_REFERENCES),
+            "refits": refits,
+            "injections": injections,
+            "part_seconds": timer.seconds,
+            "code": code,
+            "hyperparams": hyperparams,
+            "resumes": resumes,
+            "cpu_s": train_cpu(),
             "checkpoint_cpu_s": earlier["checkpoint_cpu_s"] + io_cpu,
-            "wall_s": earlier["wall_s"] + time.perf_counter() - started_wall, "random": checkpoints.random_states(),
+            "wall_s": earlier["wall_s"] + time.perf_counter() - started_wall,
+            "random": checkpoints.random_states(),
         }
         checkpoints.write_checkpoint(folder, settings, model.num_timesteps, job_state, code)
         io_cpu += time.process_time() - started
 
     checkpointer = checkpoints.Checkpointer(checkpoint_freq, save_checkpoint, resume)
     riding = [] if probe is None else [_resolve(probe)(**(probe_kwargs or {}))]
-    model.learn(steps - model.num_timesteps, callback=[checkpointer, recorder, *riding], progress_bar=progress_bar,
-                reset_num_timesteps=checkpoint is None)
+    model.learn(
+        steps - model.num_timesteps,
+        callback=[checkpointer, recorder, *riding],
+        progress_bar=progress_bar,
+        reset_num_timesteps=checkpoint is None,
+    )
     train_total = train_cpu()
     if save_agent is not None:
         Path(save_agent).mkdir(parents=True, exist_ok=True)
@@ -607,15 +685,20 @@ def run_job(
         "format": FORMAT_VERSION,
         "job": job,
         "hyperparams": hyperparams,
-        "train_freq": repr(cast(SAC, model).train_freq), "gradient_steps": cast(SAC, model).gradient_steps,  # ALGORITHMS: SACs
+        "train_freq": repr(cast(SAC, model).train_freq),
+        "gradient_steps": cast(SAC, model).gradient_steps,  # ALGORITHMS: SACs
         # library defaults the YAML does not name, as the model ran them
         "uambrl": {key: getattr(model, key) for key in UAMBRL_SETTINGS} if isinstance(model, UAMBRLSAC) else {},
         "episodes": recorder.episodes,
         "evals": recorder.evals,
         "final": final,
         "model": {"refits": refits, "injections": injections, "spawn": recorder.spawn, **({"strips": strips} if strips else {})},
-        "cpu_s": {"train_total": train_total, **timer.seconds, "evaluation": recorder.eval_cpu_s,
-                  "checkpoints": earlier["checkpoint_cpu_s"] + io_cpu},
+        "cpu_s": {
+            "train_total": train_total,
+            **timer.seconds,
+            "evaluation": recorder.eval_cpu_s,
+            "checkpoints": earlier["checkpoint_cpu_s"] + io_cpu,
+        },
         "wall_s": earlier["wall_s"] + time.perf_counter() - started_wall,
         "machine": machine_record(model.device),
         "code": code,
@@ -638,7 +721,9 @@ def code_version() -> dict[str, Any]:
     root = Path(__file__).resolve().parents[2]
 
     def git(*args: str) -> str:
-        return subprocess.run(["git", "-C", str(root), *args], capture_output=True, text=True, timeout=30, check=True).stdout.strip()
+        return subprocess.run(
+            ["git", "-C", str(root), *args], capture_output=True, text=True, timeout=30, check=True
+        ).stdout.strip()
 
     try:
         if Path(git("rev-parse", "--show-toplevel")).resolve() != root:  # a repository around an installed copy
@@ -707,7 +792,7 @@ def final_level(runs: list[dict], key: str) -> float:
     finals = []
     for r in runs:
         values = [float(e[key]) for e in r["episodes"]]
-        finals.append(np.mean(values[-max(1, len(values) // 10):]))
+        finals.append(np.mean(values[-max(1, len(values) // 10) :]))
     return float(np.mean(finals))
 
 
@@ -728,8 +813,9 @@ def steps_to_reach(runs: list[dict], key: str, level: float, window: int = 10) -
     return [episodes_to_level(r, key, level, window)[1] or math.inf for r in runs]
 
 
-def episodes_ratio(baseline_runs: list[dict], runs: list[dict], key: str = "progress", window: int = 10,
-                   level_scale: float = 1.0) -> float:
+def episodes_ratio(
+    baseline_runs: list[dict], runs: list[dict], key: str = "progress", window: int = 10, level_scale: float = 1.0
+) -> float:
     """Median episodes of the baseline to its final level (times ``level_scale``) / median episodes of
     ``runs`` (> 1: faster; nan if never)."""
     level = level_scale * final_level(baseline_runs, key)
@@ -744,8 +830,9 @@ def update_setting(result: dict) -> str:
     return f"{result['job']['steps']} env steps, train_freq {train_freq}, gradient_steps {result.get('gradient_steps', 1)}"
 
 
-def _resampled_seeds(baseline_episodes: list[float], episodes: list[float], draws: int, seed: int,
-                     seeds: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+def _resampled_seeds(
+    baseline_episodes: list[float], episodes: list[float], draws: int, seed: int, seeds: int | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """``draws`` resamplings, with replacement, of each side's seeds: arrays (draws, seeds of that side),
     or (draws, ``seeds``) for both sides: a rerun with that many seeds a side drawn like the observed ones."""
     if seeds is not None and seeds < 1:
@@ -755,8 +842,9 @@ def _resampled_seeds(baseline_episodes: list[float], episodes: list[float], draw
     return rng.choice(base, (draws, seeds or len(base))), rng.choice(side, (draws, seeds or len(side)))
 
 
-def bootstrap_ratio_interval(baseline_episodes: list[float], episodes: list[float], draws: int = 10000,
-                             seed: int = 0, seeds: int | None = None) -> tuple[float, float]:
+def bootstrap_ratio_interval(
+    baseline_episodes: list[float], episodes: list[float], draws: int = 10000, seed: int = 0, seeds: int | None = None
+) -> tuple[float, float]:
     """95% interval of the median episodes ratio when the seeds of both sides are resampled with
     replacement (a seed that never reached the level counts as infinitely many episodes); ``seeds``
     draws that many a side instead of as many as each has."""
@@ -768,8 +856,14 @@ def bootstrap_ratio_interval(baseline_episodes: list[float], episodes: list[floa
     return float(np.quantile(ratios, 0.025, method="nearest")), float(np.quantile(ratios, 0.975, method="nearest"))
 
 
-def bootstrap_target_pass(baseline_episodes: list[float], episodes: list[float], target: float = PAPER_EPISODES_RATIO,
-                          draws: int = 10000, seed: int = 0, seeds: int | None = None) -> tuple[float, float, float]:
+def bootstrap_target_pass(
+    baseline_episodes: list[float],
+    episodes: list[float],
+    target: float = PAPER_EPISODES_RATIO,
+    draws: int = 10000,
+    seed: int = 0,
+    seeds: int | None = None,
+) -> tuple[float, float, float]:
     """How often a rerun on seeds like these would meet issue 16's two targets: the fractions of
     resamplings (both sides' seeds, with replacement, as :func:`bootstrap_ratio_interval`; ``seeds`` a
     side if given) whose median episodes ratio is >= ``target``, in which no seed of the side needs more
@@ -798,8 +892,13 @@ def same_seed_ratio(baseline_episodes: dict[int, float], episodes: dict[int, flo
     return (float(np.median(ratios)) if ratios else math.nan), len(ratios)
 
 
-def summarize(results: list[dict], baseline: str = "sac", window: int = 10, env_id: str = "uambrl/Urban-v0",
-              seed_counts: Sequence[int] | None = None) -> str:
+def summarize(
+    results: list[dict],
+    baseline: str = "sac",
+    window: int = 10,
+    env_id: str = "uambrl/Urban-v0",
+    seed_counts: Sequence[int] | None = None,
+) -> str:
     """The learning-efficiency table (Fig. 5's metric) from result files alone, one per update setting.
 
     Sides (algorithm and tag) are compared only with the ``baseline`` algorithm's runs of the same
@@ -820,9 +919,12 @@ def summarize(results: list[dict], baseline: str = "sac", window: int = 10, env_
             problem = f"no {baseline}" if not baselines else f"several {baseline} sides ({', '.join(baselines)})"
             notes += [f"{side}: {problem} at {setting}" for side in others]
             continue
-        tag = baselines[0][len(baseline):]  # "" or "-<tag>"
-        table = (seed_count_table(runs, baselines[0], window, env_id, setting, seed_counts) if seed_counts else
-                 summarize_setting(runs, baselines[0], window, env_id, setting, baseline.upper()))
+        tag = baselines[0][len(baseline) :]  # "" or "-<tag>"
+        table = (
+            seed_count_table(runs, baselines[0], window, env_id, setting, seed_counts)
+            if seed_counts
+            else summarize_setting(runs, baselines[0], window, env_id, setting, baseline.upper())
+        )
         blocks.append((tag == "", table))
     if not blocks:
         return "\n".join(notes) if notes else f"no {baseline} results for {env_id}"
@@ -830,8 +932,9 @@ def summarize(results: list[dict], baseline: str = "sac", window: int = 10, env_
     return "\n\n".join([*(["\n".join(notes)] if notes else []), *(text for _, text in blocks)])
 
 
-def seed_count_table(results: list[dict], baseline: str, window: int, env_id: str, setting: str,
-                     seed_counts: Sequence[int]) -> str:
+def seed_count_table(
+    results: list[dict], baseline: str, window: int, env_id: str, setting: str, seed_counts: Sequence[int]
+) -> str:
     """What a rerun with more seeds would show: per side and seed count n, drawing n seeds a side from
     the observed ones (:func:`bootstrap_target_pass`), the 95% interval of the median episodes ratio and
     how often it meets issue 16's targets. The interval narrows as 1/sqrt(n) while "no seed below 1.0"
@@ -841,16 +944,20 @@ def seed_count_table(results: list[dict], baseline: str, window: int, env_id: st
     sides = runs_by_side(results)
     level = final_level(sides[baseline], "progress")
     episodes = {side: episodes_to_reach(runs, "progress", level, window) for side, runs in sides.items()}
-    lines = [f"# {env_id}, {setting}: median episodes ratio with n seeds a side drawn from the observed ones "
-             f"(progress level {level:.3f}, trailing {window} episodes)", "",
-             "| side | observed seeds | n | 95% interval | median ≥ "
-             f"{PAPER_EPISODES_RATIO:.2f} / no seed below 1.0 / both |", "|---|---|---|---|---|"]
+    lines = [
+        f"# {env_id}, {setting}: median episodes ratio with n seeds a side drawn from the observed ones "
+        f"(progress level {level:.3f}, trailing {window} episodes)",
+        "",
+        f"| side | observed seeds | n | 95% interval | median ≥ {PAPER_EPISODES_RATIO:.2f} / no seed below 1.0 / both |",
+        "|---|---|---|---|---|",
+    ]
     for side in sorted(sides):
         for n in seed_counts:
             low, high = bootstrap_ratio_interval(episodes[baseline], episodes[side], seeds=n)
             passes = bootstrap_target_pass(episodes[baseline], episodes[side], seeds=n)
-            lines.append(f"| {side} | {len(sides[side])} | {n} | {low:.2f}-{high:.2f} | "
-                         + " / ".join(f"{p:.2f}" for p in passes) + " |")
+            lines.append(
+                f"| {side} | {len(sides[side])} | {n} | {low:.2f}-{high:.2f} | " + " / ".join(f"{p:.2f}" for p in passes) + " |"
+            )
     return "\n".join(lines)
 
 
@@ -881,12 +988,15 @@ def summarize_setting(results: list[dict], baseline: str, window: int, env_id: s
     def reach(r: dict, name: str) -> tuple[int | None, int | None]:
         return episodes_to_level(r, metrics[name], levels[name], window)
 
-    lines = [f"# {env_id}, {setting}: episodes until the trailing {window}-episode mean reaches {baseline}'s final level",
-             f"levels ({baseline}, mean of its last 10% of episodes over its seeds): "
-             + ", ".join(f"{k} {v:.3f}" for k, v in levels.items()), "",
-             "| side | seed | steps | episodes | progress: episodes (steps) | return: episodes | success: episodes "
-             "| first success (episode) | deterministic eval success by step | final eval success | CPU ms/step (SAC / fit / rollouts) |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    lines = [
+        f"# {env_id}, {setting}: episodes until the trailing {window}-episode mean reaches {baseline}'s final level",
+        f"levels ({baseline}, mean of its last 10% of episodes over its seeds): "
+        + ", ".join(f"{k} {v:.3f}" for k, v in levels.items()),
+        "",
+        "| side | seed | steps | episodes | progress: episodes (steps) | return: episodes | success: episodes "
+        "| first success (episode) | deterministic eval success by step | final eval success | CPU ms/step (SAC / fit / rollouts) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
     medians: dict[str, dict[str, float]] = {}
     episodes_per_seed: dict[str, dict[int, float]] = {}
     steps_per_seed: dict[str, list[float]] = {}
@@ -913,17 +1023,20 @@ def summarize_setting(results: list[dict], baseline: str, window: int, env_id: s
                 f"| {side} | {r['job']['seed']} | {steps} | {len(eps)} | {fmt(reached['progress'][0])} "
                 f"({fmt(reached['progress'][1])}) | {fmt(reached['return'][0])} | {fmt(reached['success'][0])} "
                 f"| {fmt(first_success)} | {eval_curve} | {final_success:.2f} | {1000 * cpu['train_total'] / steps:.1f} "
-                f"({ms('sac_updates'):.1f} / {ms('model_fits'):.1f} / {ms('rollouts'):.1f}) |")
+                f"({ms('sac_updates'):.1f} / {ms('model_fits'):.1f} / {ms('rollouts'):.1f}) |"
+            )
         medians[side] = {name: float(np.median(v)) for name, v in per_metric.items()}
         medians[side]["steps"] = float(np.median(steps_to_level))
         steps_per_seed[side] = steps_to_level
         medians[side]["cpu"] = float(np.median([r["cpu_s"]["train_total"] / r["job"]["steps"] for r in runs]))
         medians[side]["cpu_own"] = float(np.median([own_cpu_ratio(r["cpu_s"]) for r in runs]))
     lines.append("")
-    lines.append("| side | seeds | ratio progress | 95% interval (seed bootstrap) | per seed (vs the median) "
-                 f"| seed bootstrap: median ≥ {PAPER_EPISODES_RATIO:.2f} / no seed below 1.0 / both "
-                 "| same-seed ratio, median (seeds) | at 0.95 / 1.05 × the level | ratio env steps (progress) | its 95% interval "
-                 "| ratio return | ratio success | CPU per step vs " + baseline + " | CPU vs its own run without the model |")
+    lines.append(
+        "| side | seeds | ratio progress | 95% interval (seed bootstrap) | per seed (vs the median) "
+        f"| seed bootstrap: median ≥ {PAPER_EPISODES_RATIO:.2f} / no seed below 1.0 / both "
+        "| same-seed ratio, median (seeds) | at 0.95 / 1.05 × the level | ratio env steps (progress) | its 95% interval "
+        "| ratio return | ratio success | CPU per step vs " + baseline + " | CPU vs its own run without the model |"
+    )
     lines.append("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     base = medians[baseline]
     ratio = lambda a, b: (a / b) if math.isfinite(a) and math.isfinite(b) and b > 0 else math.nan  # noqa: E731
@@ -934,15 +1047,19 @@ def summarize_setting(results: list[dict], baseline: str, window: int, env_id: s
         steps_low, steps_high = bootstrap_ratio_interval(steps_per_seed[baseline], steps_per_seed[side])
         paired, pairs = same_seed_ratio(episodes_per_seed[baseline], episodes_per_seed[side])
         # each seed against the baseline's median: the issue's "no seed below 1.0"
-        per_seed = ", ".join(f"{seed}: " + ("never" if math.isinf(k) else f"{ratio(base['progress'], k):.2f}")
-                             for seed, k in sorted(episodes_per_seed[side].items()))
+        per_seed = ", ".join(
+            f"{seed}: " + ("never" if math.isinf(k) else f"{ratio(base['progress'], k):.2f}")
+            for seed, k in sorted(episodes_per_seed[side].items())
+        )
         passes = bootstrap_target_pass(list(episodes_per_seed[baseline].values()), list(episodes_per_seed[side].values()))
-        lines.append(f"| {side} | {len(sides[side])} | {ratio(base['progress'], m['progress']):.2f} | {low:.2f}-{high:.2f} "
-                     f"| {per_seed} | {' / '.join(f'{p:.2f}' for p in passes)} | {paired:.2f} ({pairs}) "
-                     f"| {progress_ratio_at(side, 0.95):.2f} / {progress_ratio_at(side, 1.05):.2f} "
-                     f"| {ratio(base['steps'], m['steps']):.2f} | {steps_low:.2f}-{steps_high:.2f} "
-                     f"| {ratio(base['return'], m['return']):.2f} | {ratio(base['success'], m['success']):.2f} "
-                     f"| {m['cpu'] / base['cpu']:.2f} | {m['cpu_own']:.2f} |")
+        lines.append(
+            f"| {side} | {len(sides[side])} | {ratio(base['progress'], m['progress']):.2f} | {low:.2f}-{high:.2f} "
+            f"| {per_seed} | {' / '.join(f'{p:.2f}' for p in passes)} | {paired:.2f} ({pairs}) "
+            f"| {progress_ratio_at(side, 0.95):.2f} / {progress_ratio_at(side, 1.05):.2f} "
+            f"| {ratio(base['steps'], m['steps']):.2f} | {steps_low:.2f}-{steps_high:.2f} "
+            f"| {ratio(base['return'], m['return']):.2f} | {ratio(base['success'], m['success']):.2f} "
+            f"| {m['cpu'] / base['cpu']:.2f} | {m['cpu_own']:.2f} |"
+        )
     lines.append("")
     for side, m in sorted(medians.items()):
         if side != baseline:
@@ -953,16 +1070,19 @@ def summarize_setting(results: list[dict], baseline: str, window: int, env_id: s
         m, side = medians[shipped[0]], shipped[0]
         low, high = bootstrap_ratio_interval(list(episodes_per_seed[baseline].values()), list(episodes_per_seed[side].values()))
         steps_low, steps_high = bootstrap_ratio_interval(steps_per_seed[baseline], steps_per_seed[side])
-        lines.append(f"median episodes ratio {label}/UA-MBRL (driving YAML, {len(sides[side])} seeds): "
-                     f"{ratio(base['progress'], m['progress']):.2f} ({low:.2f}-{high:.2f}); env steps "
-                     f"{ratio(base['steps'], m['steps']):.2f} ({steps_low:.2f}-{steps_high:.2f})")
+        lines.append(
+            f"median episodes ratio {label}/UA-MBRL (driving YAML, {len(sides[side])} seeds): "
+            f"{ratio(base['progress'], m['progress']):.2f} ({low:.2f}-{high:.2f}); env steps "
+            f"{ratio(base['steps'], m['steps']):.2f} ({steps_low:.2f}-{steps_high:.2f})"
+        )
     else:
         lines.append(f"median episodes ratio {label}/UA-MBRL (driving YAML): no run of the shipped {env_id} entry here")
     return "\n".join(lines)
 
 
-def learning_by_step(results: list[dict], at_steps: Sequence[int], window: int = 10, env_id: str = "uambrl/Urban-v0",
-                     cars: int = 2) -> str:
+def learning_by_step(
+    results: list[dict], at_steps: Sequence[int], window: int = 10, env_id: str = "uambrl/Urban-v0", cars: int = 2
+) -> str:
     """Per job: the training episodes used by each env step of ``at_steps`` and the trailing
     ``window``-episode progress there, and per bin between them the virtual transitions stored and
     the share of them that end an episode (a virtual crash; files from before that record show "–"), and
@@ -974,9 +1094,13 @@ def learning_by_step(results: list[dict], at_steps: Sequence[int], window: int =
     bins = list(zip(bounds, bounds[1:]))
     virtual = " | ".join(f"{a:,}-{b:,}: virtual / ending" for a, b in bins)
     passed = " | ".join(f"{a:,}-{b:,}: past ≥ {cars} cars" for a, b in bins)
-    lines = [f"# {env_id}: episodes used and trailing {window}-episode progress by env step; virtual transitions "
-             f"and episodes past {cars} parked cars per bin",
-             "", f"| job | {header} | {virtual} | {passed} |", "|---|" + "---|" * (3 * len(at_steps))]
+    lines = [
+        f"# {env_id}: episodes used and trailing {window}-episode progress by env step; virtual transitions "
+        f"and episodes past {cars} parked cars per bin",
+        "",
+        f"| job | {header} | {virtual} | {passed} |",
+        "|---|" + "---|" * (3 * len(at_steps)),
+    ]
     for r in sorted((r for r in results if r["job"]["env_id"] == env_id), key=lambda r: (side_name(r), r["job"]["seed"])):
         cells = []
         for step in at_steps:
@@ -1013,7 +1137,9 @@ def main(argv: list[str] | None = None) -> None:
     run.add_argument("--steps", type=int, default=20000)
     run.add_argument("--tag", default="")
     run.add_argument("--params", type=json.loads, default=None, help="constructor overrides (JSON)")
-    run.add_argument("-conf", "--conf", default=None, help="a shipped configuration instead of the YAML (paper: hyperparams/paper/)")
+    run.add_argument(
+        "-conf", "--conf", default=None, help="a shipped configuration instead of the YAML (paper: hyperparams/paper/)"
+    )
     run.add_argument("--env-config", type=json.loads, default=None, help="scenario config overrides (JSON)")
     run.add_argument("--shaping", type=json.loads, default=None, help="reward-wrapper overrides (JSON)")
     run.add_argument("--eval-freq", type=int, default=2000)
@@ -1022,10 +1148,14 @@ def main(argv: list[str] | None = None) -> None:
     run.add_argument("--out", default=str(RESULTS_DIR))
     run.add_argument("--device", default="auto")
     run.add_argument("--save-agent", default=None, help="folder to save each trained agent in (<job name>.zip)")
-    run.add_argument("--checkpoint-freq", type=int, default=10_000,
-                     help="env steps between checkpoints (<out>/<job name>.checkpoint/, 0: none): a job stopped part-way "
-                          "resumes from its last one when the same command runs again, with the same result file as "
-                          "without the stop (timing aside); deleted once the result file is written")
+    run.add_argument(
+        "--checkpoint-freq",
+        type=int,
+        default=10_000,
+        help="env steps between checkpoints (<out>/<job name>.checkpoint/, 0: none): a job stopped part-way "
+        "resumes from its last one when the same command runs again, with the same result file as "
+        "without the stop (timing aside); deleted once the result file is written",
+    )
     mujoco = sub.add_parser("mujoco", help="run the MuJoCo comparison's three sides (experiments/vector_tasks.py)")
     mujoco.add_argument("--env", default="Hopper-v5", choices=MUJOCO_TASKS)
     mujoco.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3])
@@ -1039,8 +1169,13 @@ def main(argv: list[str] | None = None) -> None:
     summary.add_argument("--env", default="uambrl/Urban-v0")
     summary.add_argument("--baseline", default="sac")
     summary.add_argument("--window", type=int, default=10)
-    summary.add_argument("--seed-counts", type=int, nargs="+", default=None,
-                         help="instead of the table: the ratio's interval and targets met with n seeds a side")
+    summary.add_argument(
+        "--seed-counts",
+        type=int,
+        nargs="+",
+        default=None,
+        help="instead of the table: the ratio's interval and targets met with n seeds a side",
+    )
     curves = sub.add_parser("curves", help="episodes used and progress by env step, virtual crashes per bin, per job")
     curves.add_argument("folder", nargs="?", default=str(RESULTS_DIR))
     curves.add_argument("--env", default="uambrl/Urban-v0")
@@ -1057,14 +1192,39 @@ def main(argv: list[str] | None = None) -> None:
     if args.command == "mujoco":
         for seed in args.seeds:
             for algo, tag, overrides in mujoco_sides(args.env):
-                _run_reported(algo, args.env, seed, args.steps, args.out, tag, overrides, eval_freq=args.eval_freq,
-                              eval_episodes=args.eval_episodes, checkpoint_freq=args.checkpoint_freq)
+                _run_reported(
+                    algo,
+                    args.env,
+                    seed,
+                    args.steps,
+                    args.out,
+                    tag,
+                    overrides,
+                    eval_freq=args.eval_freq,
+                    eval_episodes=args.eval_episodes,
+                    checkpoint_freq=args.checkpoint_freq,
+                )
         return
     for seed in args.seeds:
         for algo in args.algo:
-            _run_reported(algo, args.env, seed, args.steps, args.out, args.tag, args.params, args.env_config, args.shaping,
-                          args.eval_freq, args.eval_episodes, args.final_episodes, args.device, save_agent=args.save_agent,
-                          checkpoint_freq=args.checkpoint_freq, conf=args.conf)
+            _run_reported(
+                algo,
+                args.env,
+                seed,
+                args.steps,
+                args.out,
+                args.tag,
+                args.params,
+                args.env_config,
+                args.shaping,
+                args.eval_freq,
+                args.eval_episodes,
+                args.final_episodes,
+                args.device,
+                save_agent=args.save_agent,
+                checkpoint_freq=args.checkpoint_freq,
+                conf=args.conf,
+            )
 
 
 def _run_reported(algo: str, env_id: str, seed: int, steps: int, out: str, tag: str, *args: Any, **kwargs: Any) -> None:
@@ -1074,7 +1234,9 @@ def _run_reported(algo: str, env_id: str, seed: int, steps: int, out: str, tag: 
         print(f"{name}: result exists, skipped", flush=True)
         return
     print(f"{name}: running", flush=True)
-    path = run_job(algo, env_id, seed, steps, out, tag, *args, **{**kwargs, "report": True})  # one dict: mypy lets *args fill report
+    path = run_job(
+        algo, env_id, seed, steps, out, tag, *args, **{**kwargs, "report": True}
+    )  # one dict: mypy lets *args fill report
     print(f"{name}: wrote {path}", flush=True)
 
 

@@ -101,8 +101,10 @@ def _check_learned_parts(parts: Sequence[str], frozen_image: bool, moved_image: 
     if frozen_image and "image" in parts:
         raise ValueError("frozen_image and a learned 'image' part both set the virtual frame: choose one")
     if moved_image and (frozen_image or "image" in parts):
-        raise ValueError("virtual_image='ego_motion' sets the virtual frame from the step's pose: frozen_image and a learned "
-                         f"'image' would set it too; got frozen_image={frozen_image}, learned_parts={parts!r}")
+        raise ValueError(
+            "virtual_image='ego_motion' sets the virtual frame from the step's pose: frozen_image and a learned "
+            f"'image' would set it too; got frozen_image={frozen_image}, learned_parts={parts!r}"
+        )
     return parts
 
 
@@ -165,8 +167,14 @@ class ExactModelUAMBRLSAC(UAMBRLSAC):
     excludes ``frozen_image`` and a learned ``"image"``; a learned ``"crash"`` then reads the moved frame.
     """
 
-    def __init__(self, *args: Any, snapshot_capacity: int = 2000, frozen_image: bool = False,
-                 learned_parts: Sequence[str] = (), **kwargs: Any) -> None:
+    def __init__(
+        self,
+        *args: Any,
+        snapshot_capacity: int = 2000,
+        frozen_image: bool = False,
+        learned_parts: Sequence[str] = (),
+        **kwargs: Any,
+    ) -> None:
         self.snapshot_capacity = snapshot_capacity
         self.frozen_image = bool(frozen_image) or kwargs.get("virtual_image") == "held"  # the same idea, the simulator's way
         self.learned_parts = _check_learned_parts(learned_parts, self.frozen_image, kwargs.get("virtual_image") == "ego_motion")
@@ -177,16 +185,22 @@ class ExactModelUAMBRLSAC(UAMBRLSAC):
             wrapper = self.env
             while isinstance(wrapper, VecEnvWrapper):  # snapshots hold raw env observations
                 if not isinstance(wrapper, (VecNormalize, VecMonitor)):
-                    raise ValueError(f"ExactModelUAMBRLSAC cannot snapshot through {type(wrapper).__name__}: "
-                                     "the copies' observations would not be the buffer's")
+                    raise ValueError(
+                        f"ExactModelUAMBRLSAC cannot snapshot through {type(wrapper).__name__}: "
+                        "the copies' observations would not be the buffer's"
+                    )
                 wrapper = wrapper.venv
-        if self.frozen_image and not (isinstance(self.observation_space, gym.spaces.Dict) and "image" in self.observation_space.spaces):
-            raise ValueError("frozen_image needs a Dict observation with an 'image' key (the driving envs'), "
-                             f"got {self.observation_space}")
+        if self.frozen_image and not (
+            isinstance(self.observation_space, gym.spaces.Dict) and "image" in self.observation_space.spaces
+        ):
+            raise ValueError(
+                f"frozen_image needs a Dict observation with an 'image' key (the driving envs'), got {self.observation_space}"
+            )
         keys = [part for part in self.learned_parts if part in ("image", "physical")]
         if keys and not (isinstance(self.observation_space, gym.spaces.Dict) and set(keys) <= set(self.observation_space.spaces)):
-            raise ValueError(f"learned_parts {keys} need a Dict observation with those keys (the driving envs'), "
-                             f"got {self.observation_space}")
+            raise ValueError(
+                f"learned_parts {keys} need a Dict observation with those keys (the driving envs'), got {self.observation_space}"
+            )
 
     @property
     def virtual_frames(self) -> FrameRule | None:
@@ -197,7 +211,9 @@ class ExactModelUAMBRLSAC(UAMBRLSAC):
         super()._setup_model()
         # rollout_start_window: the last N real states, as UAMBRLSAC draws its starts from D_E's last N rows
         window = self.rollout_start_window
-        self.snapshots = SimulatorSnapshots(window or self.snapshot_capacity, seed=self.seed, recent=window is not None)  # rebuilt empty on load
+        self.snapshots = SimulatorSnapshots(
+            window or self.snapshot_capacity, seed=self.seed, recent=window is not None
+        )  # rebuilt empty on load
 
     def _excluded_save_params(self) -> list[str]:
         return [*super()._excluded_save_params(), "snapshots"]
@@ -228,14 +244,18 @@ class ExactModelUAMBRLSAC(UAMBRLSAC):
         frames the ``termination_fn`` reads the moved frame later (:meth:`_learned_end`), not the decoder's here."""
         prediction = self.ensemble(observations, actions)
         on_decoded = None if self.virtual_image == "ego_motion" else self.termination_fn
-        return sample_step(self.ensemble, prediction, observations, actions, self.model_noise_std,
-                           self._observation_bounds, on_decoded)
+        return sample_step(
+            self.ensemble, prediction, observations, actions, self.model_noise_std, self._observation_bounds, on_decoded
+        )
 
     def _swap_observation(self, next_obs: dict, learned: SampledStep, row: int) -> dict:
         """The exact next observation with its learned keys replaced by ``learned``'s ``row``."""
         for key in ("image", "physical"):
             if key in self.learned_parts:
-                next_obs = {**next_obs, key: cast(dict, learned.next_observations)[key][row].cpu().numpy().astype(next_obs[key].dtype)}
+                next_obs = {
+                    **next_obs,
+                    key: cast(dict, learned.next_observations)[key][row].cpu().numpy().astype(next_obs[key].dtype),
+                }
         return next_obs
 
     def _learned_end(self, obs: dict, action: np.ndarray, next_obs: dict, learned: SampledStep, row: int) -> bool:
@@ -245,8 +265,9 @@ class ExactModelUAMBRLSAC(UAMBRLSAC):
             return bool(self.termination_fn(obs_tensor, th.as_tensor(action, device=self.device)[None], next_tensor)[0])
         return bool(learned.dones[row])
 
-    def _swap_outcome(self, obs: dict, action: np.ndarray, next_obs: dict, reward: float, terminated: bool,
-                      learned: SampledStep, row: int) -> tuple[float, bool]:
+    def _swap_outcome(
+        self, obs: dict, action: np.ndarray, next_obs: dict, reward: float, terminated: bool, learned: SampledStep, row: int
+    ) -> tuple[float, bool]:
         """The exact step's reward and end with ``learned_parts`` ("crash", "reward") taken from ``learned``'s ``row``."""
         done = self._learned_end(obs, action, next_obs, learned, row) if "crash" in self.learned_parts else bool(terminated)
         if "reward" in self.learned_parts:
@@ -311,11 +332,20 @@ class ExactModelUAMBRLSAC(UAMBRLSAC):
                     still.append(i)
             active = still
         if not rows["rewards"]:  # every prediction was non-finite
-            return {"obs": None, "actions": np.zeros((0, *cast("tuple[int, ...]", self.action_space.shape)), dtype=np.float32), "next_obs": None,
-                    "rewards": np.zeros(0, dtype=np.float32), "dones": np.zeros(0, dtype=np.float32), "lengths": lengths}
+            return {
+                "obs": None,
+                "actions": np.zeros((0, *cast("tuple[int, ...]", self.action_space.shape)), dtype=np.float32),
+                "next_obs": None,
+                "rewards": np.zeros(0, dtype=np.float32),
+                "dones": np.zeros(0, dtype=np.float32),
+                "lengths": lengths,
+            }
         return {
-            "obs": stack_observations(rows["obs"]), "actions": np.stack(rows["actions"]), "next_obs": stack_observations(rows["next_obs"]),
-            "rewards": np.asarray(rows["rewards"], dtype=np.float32), "dones": np.asarray(rows["dones"], dtype=np.float32),
+            "obs": stack_observations(rows["obs"]),
+            "actions": np.stack(rows["actions"]),
+            "next_obs": stack_observations(rows["next_obs"]),
+            "rewards": np.asarray(rows["rewards"], dtype=np.float32),
+            "dones": np.asarray(rows["dones"], dtype=np.float32),
             "lengths": lengths,
         }
 
@@ -327,13 +357,20 @@ class ExactModelUAMBRLSAC(UAMBRLSAC):
         horizons = self._truncation.start_horizons(th.zeros(self.n_rollouts))
         virtual = self.simulate(self.snapshots.sample(self.n_rollouts), horizons)
         if len(virtual["rewards"]):
-            self.model_buffer.extend(virtual["obs"], virtual["next_obs"], virtual["actions"], virtual["rewards"], virtual["dones"])
+            self.model_buffer.extend(
+                virtual["obs"], virtual["next_obs"], virtual["actions"], virtual["rewards"], virtual["dones"]
+            )
         self.counts["virtual_transitions"] += len(virtual["rewards"])
         self.counts["rollouts"] += self.n_rollouts
         self.counts["terminal"] += int(virtual["dones"].sum())
         self.time_spent["rollouts"] += time.perf_counter() - started
-        self.last_rollouts = {"k_star": horizons, "start_sigma2": np.zeros(self.n_rollouts),
-                              "lengths": virtual["lengths"], "cut_by_uncertainty": 0, "terminal": int(virtual["dones"].sum())}
+        self.last_rollouts = {
+            "k_star": horizons,
+            "start_sigma2": np.zeros(self.n_rollouts),
+            "lengths": virtual["lengths"],
+            "cut_by_uncertainty": 0,
+            "terminal": int(virtual["dones"].sum()),
+        }
         self.logger.record("uambrl/rollout_length_mean", float(virtual["lengths"].mean()))
         for name, value in self.counts.items():
             self.logger.record(f"uambrl/{name}", value)

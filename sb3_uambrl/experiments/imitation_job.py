@@ -28,7 +28,9 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--env", default="uambrl/Urban-v0", help="training scenario (the paper: scenario (a))")
     parser.add_argument("--episodes", type=int, default=20, help="expert episodes")
-    parser.add_argument("--noise-std", type=float, default=0.1, help="executed-action noise of the demonstrations (DART; 0: plain BC)")
+    parser.add_argument(
+        "--noise-std", type=float, default=0.1, help="executed-action noise of the demonstrations (DART; 0: plain BC)"
+    )
     parser.add_argument("--epochs", type=int, default=20)
     parser.add_argument("--batch-size", type=int, default=64)
     parser.add_argument("--learning-rate", type=float, default=3e-4)
@@ -39,23 +41,44 @@ def main(argv: list[str] | None = None) -> None:
     th.set_num_threads(1)
     started = time.perf_counter()
     demonstrations = collect_demonstrations(args.env, args.episodes, args.seed, args.noise_std, progress_bar=True)
-    print(f"expert: {np.mean(demonstrations.successes):.0%} of {args.episodes} episodes reached the target; "
-          f"{len(demonstrations)} (observation, action) pairs")
+    print(
+        f"expert: {np.mean(demonstrations.successes):.0%} of {args.episodes} episodes reached the target; "
+        f"{len(demonstrations)} (observation, action) pairs"
+    )
     env = gym.make(args.env)
-    policy, losses = behaviour_cloning(demonstrations, env.observation_space, env.action_space, args.epochs, args.batch_size,
-                                       args.learning_rate, args.seed, progress_bar=True)
+    policy, losses = behaviour_cloning(
+        demonstrations,
+        env.observation_space,
+        env.action_space,
+        args.epochs,
+        args.batch_size,
+        args.learning_rate,
+        args.seed,
+        progress_bar=True,
+    )
     error = action_error(policy, demonstrations)
-    print(f"behaviour cloning: training MSE {losses[-1]:.5f} (first epoch {losses[0]:.5f}); action MSE on the demonstrations {error:.5f}")
+    print(
+        f"behaviour cloning: training MSE {losses[-1]:.5f} (first epoch {losses[0]:.5f}); action MSE on the demonstrations {error:.5f}"
+    )
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     policy.save(out / "bc_policy.zip")  # type: ignore[arg-type]  # SB3 annotates str; th.save takes a Path
-    result: dict[str, Any] = {"args": vars(args), "expert_success": demonstrations.successes, "lengths": demonstrations.lengths,
-                              "losses": losses, "action_mse": error}
+    result: dict[str, Any] = {
+        "args": vars(args),
+        "expert_success": demonstrations.successes,
+        "lengths": demonstrations.lengths,
+        "losses": losses,
+        "action_mse": error,
+    }
     if args.eval_episodes:
-        result["final"] = final_evaluation(cast(Any, policy), args.eval_episodes)  # annotated BaseAlgorithm; it calls predict() only
+        result["final"] = final_evaluation(
+            cast(Any, policy), args.eval_episodes
+        )  # annotated BaseAlgorithm; it calls predict() only
         for key, runs in result["final"].items():
             if isinstance(runs, list):
-                print(f"  {key:32s} success {np.mean([r['success'] for r in runs]):.0%}  duration {np.mean([r['duration_s'] for r in runs]):5.1f} s")
+                print(
+                    f"  {key:32s} success {np.mean([r['success'] for r in runs]):.0%}  duration {np.mean([r['duration_s'] for r in runs]):5.1f} s"
+                )
     result["wall_s"] = time.perf_counter() - started
     (out / "il_result.json").write_text(json.dumps(result, separators=(",", ":")))
     print(f"saved the policy to {out / 'bc_policy.zip'} (load: PaperCnnPolicy.load) and the results to {out / 'il_result.json'}")

@@ -24,8 +24,15 @@ def measurement_path(out_dir: str | os.PathLike, name: str, seed: int, tag: str 
     return Path(out_dir) / f"{name}{'-' + tag if tag else ''}_s{seed}.json"
 
 
-def run_measurement(name: str, measure: Callable[..., dict[str, Any]], settings: dict[str, Any], seed: int,
-                    out_dir: str | os.PathLike, tag: str = "", device: str = "cpu") -> Path:
+def run_measurement(
+    name: str,
+    measure: Callable[..., dict[str, Any]],
+    settings: dict[str, Any],
+    seed: int,
+    out_dir: str | os.PathLike,
+    tag: str = "",
+    device: str = "cpu",
+) -> Path:
     """Call ``measure(seed=seed, **settings)`` and write its result file; return the path (an existing file is kept).
 
     :param name: the measurement (the file name's stem)

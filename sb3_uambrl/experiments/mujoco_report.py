@@ -104,8 +104,11 @@ def draw_curves(task: str, sides: dict[str, list[dict]], path: Path) -> None:
             ax.fill_between(steps, low, high, alpha=0.2)
     for step, value, source in MBPO_PUBLISHED.get(task, []):
         ax.plot([step], [value], "k*", markersize=10, label=f"MBPO, published ({source})")
-    ax.set(title=f"{task}: deterministic evaluation (mean over seeds, 95% interval)", xlabel="env steps",
-           ylabel="return (10 episodes per evaluation)")
+    ax.set(
+        title=f"{task}: deterministic evaluation (mean over seeds, 95% interval)",
+        xlabel="env steps",
+        ylabel="return (10 episodes per evaluation)",
+    )
     ax.legend(fontsize=8)
     figure.tight_layout()
     figure.savefig(path, dpi=110)
@@ -114,9 +117,14 @@ def draw_curves(task: str, sides: dict[str, list[dict]], path: Path) -> None:
 
 def task_section(task: str, sides: dict[str, list[dict]], figure_name: str) -> list[str]:
     """The page's section of one task: figure, returns, env steps to the references, CPU, MBPO."""
-    lines = [f"## {task}", "", f"![{task}]({figure_name})", "",
-             "| side | seeds | " + " | ".join(f"return at {s // 1000}k" for s in TABLE_STEPS) + " | CPU s per env step |",
-             "|---|---|" + "---|" * len(TABLE_STEPS) + "---|"]
+    lines = [
+        f"## {task}",
+        "",
+        f"![{task}]({figure_name})",
+        "",
+        "| side | seeds | " + " | ".join(f"return at {s // 1000}k" for s in TABLE_STEPS) + " | CPU s per env step |",
+        "|---|---|" + "---|" * len(TABLE_STEPS) + "---|",
+    ]
     for side, runs in sides.items():
         returns = [mean_and_interval([return_at(r, s) for r in runs]) for s in TABLE_STEPS]
         cpu = float(np.mean([cpu_per_step(r) for r in runs]))
@@ -130,15 +138,23 @@ def task_section(task: str, sides: dict[str, list[dict]], figure_name: str) -> l
         if not math.isfinite(level):
             continue
         steps = ", ".join(f"{steps_to_reach(r, level):.0f}" for r in ours)
-        lines.append(f"- To {SIDES[reference]}'s return at its budget ({level:.0f}): UA-MBRL's seeds take {steps} env steps; "
-                     f"median ratio {SIDES[reference]} / UA-MBRL {steps_ratio(sides[reference], ours, level):.2f}.")
+        lines.append(
+            f"- To {SIDES[reference]}'s return at its budget ({level:.0f}): UA-MBRL's seeds take {steps} env steps; "
+            f"median ratio {SIDES[reference]} / UA-MBRL {steps_ratio(sides[reference], ours, level):.2f}."
+        )
     published = MBPO_PUBLISHED.get(task, [])
     if published:
-        lines.append("- MBPO, published: " + "; ".join(f"{value:.0f} at {step // 1000}k ({source})" for step, value, source in published) + ".")
+        lines.append(
+            "- MBPO, published: "
+            + "; ".join(f"{value:.0f} at {step // 1000}k ({source})" for step, value, source in published)
+            + "."
+        )
     else:
-        lines.append("- MBPO's published values: not drawn. Janner et al. (2019) give MBPO on this task as a curve only (Fig. 2); "
-                     "the data behind it is in the folder their repository's README links, out of this machine's reach "
-                     "(`mujoco_report.MBPO_PUBLISHED`).")
+        lines.append(
+            "- MBPO's published values: not drawn. Janner et al. (2019) give MBPO on this task as a curve only (Fig. 2); "
+            "the data behind it is in the folder their repository's README links, out of this machine's reach "
+            "(`mujoco_report.MBPO_PUBLISHED`)."
+        )
     return [*lines, ""]
 
 
@@ -147,9 +163,13 @@ def write_page(results_folder: str | Path, out_dir: str | Path) -> Path:
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     runs = mujoco_runs(runner.load_results(results_folder)) if Path(results_folder).is_dir() else {}
-    lines = ["# MuJoCo: UA-MBRL against SB3's SAC", "",
-             f"Drawn by `python -m sb3_uambrl.experiments.mujoco_report {results_folder}` from the result files; "
-             "the jobs and their settings: docs/mujoco.md.", ""]
+    lines = [
+        "# MuJoCo: UA-MBRL against SB3's SAC",
+        "",
+        f"Drawn by `python -m sb3_uambrl.experiments.mujoco_report {results_folder}` from the result files; "
+        "the jobs and their settings: docs/mujoco.md.",
+        "",
+    ]
     if not runs:
         lines.append(f"No MuJoCo result file in `{results_folder}` yet.")
     for task, sides in runs.items():

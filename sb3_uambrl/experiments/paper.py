@@ -89,9 +89,18 @@ PAPER: dict[str, Any] = {
 }
 
 SMOKE_SAC = {"learning_starts": 75, "buffer_size": 400, "batch_size": 8}
-SMOKE_MODEL = {**SMOKE_SAC, "model_train_freq": 25, "model_fit_kwargs": {"max_gradient_steps": 2, "batch_size": 16},
-               "n_rollouts": 8, "rollout_freq": 20, "model_buffer_size": 200, "ensemble_size": 2}
+SMOKE_MODEL = {
+    **SMOKE_SAC,
+    "model_train_freq": 25,
+    "model_fit_kwargs": {"max_gradient_steps": 2, "batch_size": 16},
+    "n_rollouts": 8,
+    "rollout_freq": 20,
+    "model_buffer_size": 200,
+    "ensemble_size": 2,
+}
 SMOKE_MVE = {**SMOKE_MODEL, "mve_horizon": 2}  # H = 10 costs 10 imagined CNN steps per update: the smoke checks mechanics
+#: the smoke profile's overrides by algorithm (the rest: SMOKE_MODEL)
+SMOKE_OVERRIDES: dict[str, dict[str, Any]] = {"il": {}, "sac": SMOKE_SAC, "mve_sac": SMOKE_MVE}
 
 
 @dataclass
@@ -127,8 +136,12 @@ class Profile:
     covers: str = ""
 
 
-def _jobs(labels: Iterable[str], seeds: Iterable[int], steps: int | Callable[[Variant], int],
-          overrides: Callable[[Variant], dict] = lambda v: {}) -> list[Job]:
+def _jobs(
+    labels: Iterable[str],
+    seeds: Iterable[int],
+    steps: int | Callable[[Variant], int],
+    overrides: Callable[[Variant], dict] = lambda v: {},
+) -> list[Job]:
     out = []
     for label in labels:
         variant = BY_LABEL[label]
@@ -141,26 +154,51 @@ def make_profile(name: str, results_dir: str | os.PathLike | None = None) -> Pro
     """The ``smoke``, ``cpu`` or ``paper`` profile (module docstring)."""
     everything = [v.label for v in VARIANTS]
     if name == "smoke":
-        jobs = _jobs(everything, [0], lambda v: 1 if v.algo == "il" else 100,
-                     lambda v: {"il": {}, "sac": SMOKE_SAC, "mve_sac": SMOKE_MVE}.get(v.algo, SMOKE_MODEL))
-        return Profile(name, jobs, Path(results_dir or "docs/results/smoke"), eval_freq=50, eval_episodes=1, final_episodes=1,
-                       il={"epochs": 1, "noise_std": 0.1}, covers="every variant, one seed, 100 env steps: mechanics only")
+        jobs = _jobs(
+            everything,
+            [0],
+            lambda v: 1 if v.algo == "il" else 100,
+            lambda v: SMOKE_OVERRIDES.get(v.algo, SMOKE_MODEL),
+        )
+        return Profile(
+            name,
+            jobs,
+            Path(results_dir or "docs/results/smoke"),
+            eval_freq=50,
+            eval_episodes=1,
+            final_episodes=1,
+            il={"epochs": 1, "noise_std": 0.1},
+            covers="every variant, one seed, 100 env steps: mechanics only",
+        )
     if name == "cpu":
         five = ("SAC", "UA-MBRL", "UA-MBRL (paper conf)")
         headline = _jobs(five, [1, 2, 3, 4, 5], 20000)
-        others = _jobs([label for label in everything if label not in five], [1, 2, 3],
-                       lambda v: 40 if v.algo == "il" else (5000 if v.algo == "mve_sac" else 20000))
-        return Profile(name, headline + others, Path(results_dir or "docs/results/cpu"),
-                       shared_dirs=(runner.RESULTS_DIR,), jobs_dir=None if results_dir else runner.RESULTS_DIR,
-                       covers="SAC, UA-MBRL (the driving YAML) and UA-MBRL with -conf paper: seeds 1-5 at 20k env steps; "
-                              "every other variant: seeds "
-                              "1-3 at 20k (MVE-SAC: a 5k prefix, for its cost: docs/research/pendulum_sample_efficiency.md); IL: 40 expert "
-                              "episodes. The jobs share benchmarks/results/driving_crn/ with the driving comparison. "
-                              "Not covered: the paper's 500 episodes.")
+        others = _jobs(
+            [label for label in everything if label not in five],
+            [1, 2, 3],
+            lambda v: 40 if v.algo == "il" else (5000 if v.algo == "mve_sac" else 20000),
+        )
+        return Profile(
+            name,
+            headline + others,
+            Path(results_dir or "docs/results/cpu"),
+            shared_dirs=(runner.RESULTS_DIR,),
+            jobs_dir=None if results_dir else runner.RESULTS_DIR,
+            covers="SAC, UA-MBRL (the driving YAML) and UA-MBRL with -conf paper: seeds 1-5 at 20k env steps; "
+            "every other variant: seeds "
+            "1-3 at 20k (MVE-SAC: a 5k prefix, for its cost: docs/research/pendulum_sample_efficiency.md); IL: 40 expert "
+            "episodes. The jobs share benchmarks/results/driving_crn/ with the driving comparison. "
+            "Not covered: the paper's 500 episodes.",
+        )
     if name == "paper":
         jobs = _jobs(everything, [1, 2, 3], lambda v: 40 if v.algo == "il" else 200_000)
-        return Profile(name, jobs, Path(results_dir or "docs/results/paper"), eval_freq=10000,
-                       covers="500 episodes (~200k env steps), seeds 1-3, every variant")
+        return Profile(
+            name,
+            jobs,
+            Path(results_dir or "docs/results/paper"),
+            eval_freq=10000,
+            covers="500 episodes (~200k env steps), seeds 1-3, every variant",
+        )
     raise ValueError(f"profile must be one of smoke, cpu, paper; got {name!r}")
 
 
@@ -179,8 +217,9 @@ def is_current(result: dict[str, Any]) -> bool:
     return result["job"]["algo"] == "il" or runner.runs_current_settings(result)
 
 
-def execute_job(job: Job, eval_freq: int, eval_episodes: int, final_episodes: int, il: dict[str, int],
-                progress_bar: bool = False) -> dict[str, Any]:
+def execute_job(
+    job: Job, eval_freq: int, eval_episodes: int, final_episodes: int, il: dict[str, int], progress_bar: bool = False
+) -> dict[str, Any]:
     """Run one job in a scratch folder and return its result (the caller writes the file)."""
     import torch as th
 
@@ -189,15 +228,41 @@ def execute_job(job: Job, eval_freq: int, eval_episodes: int, final_episodes: in
         if job.variant.algo == "il":
             from sb3_uambrl.experiments import imitation_job
 
-            imitation_job.main(["--env", ENV_ID, "--episodes", str(job.steps), "--epochs", str(il["epochs"]),
-                            "--noise-std", str(il["noise_std"]), "--seed", str(job.seed),
-                            "--eval-episodes", str(final_episodes), "--out", scratch])
+            imitation_job.main(
+                [
+                    "--env",
+                    ENV_ID,
+                    "--episodes",
+                    str(job.steps),
+                    "--epochs",
+                    str(il["epochs"]),
+                    "--noise-std",
+                    str(il["noise_std"]),
+                    "--seed",
+                    str(job.seed),
+                    "--eval-episodes",
+                    str(final_episodes),
+                    "--out",
+                    scratch,
+                ]
+            )
             result = json.loads((Path(scratch) / "il_result.json").read_text())
             result["job"] = {"algo": "il", "env_id": ENV_ID, "seed": job.seed, "steps": job.steps, "tag": job.variant.tag}
             return result
-        path = runner.run_job(job.variant.algo, ENV_ID, job.seed, job.steps, scratch, job.variant.tag,
-                              job.all_overrides() or None, eval_freq=eval_freq, eval_episodes=eval_episodes,
-                              final_episodes=final_episodes, progress_bar=progress_bar, conf=job.variant.conf)
+        path = runner.run_job(
+            job.variant.algo,
+            ENV_ID,
+            job.seed,
+            job.steps,
+            scratch,
+            job.variant.tag,
+            job.all_overrides() or None,
+            eval_freq=eval_freq,
+            eval_episodes=eval_episodes,
+            final_episodes=final_episodes,
+            progress_bar=progress_bar,
+            conf=job.variant.conf,
+        )
         return json.loads(path.read_text())
 
 
@@ -208,8 +273,11 @@ def write_result(profile: Profile, job: Job, result: dict[str, Any]) -> Path:
 def run_profile(profile: Profile, workers: int = 1, launcher: str = "local", only: Iterable[str] | None = None) -> list[Path]:
     """Run every job of ``profile`` that has no result file yet; return the files written."""
     wanted = set(only) if only else None
-    todo = [job for job in profile.jobs if find_result(profile, job) is None
-            and (wanted is None or job.variant.label in wanted or job.name in wanted)]
+    todo = [
+        job
+        for job in profile.jobs
+        if find_result(profile, job) is None and (wanted is None or job.variant.label in wanted or job.name in wanted)
+    ]
     settings = (profile.eval_freq, profile.eval_episodes, profile.final_episodes, profile.il)
     written: list[Path] = []
     bar = tqdm(total=len(todo), desc=f"{profile.name} profile: jobs", unit="job")
@@ -315,8 +383,11 @@ def figure4(results: dict[str, list[dict]], path: Path) -> None:
     strips = next((r["model"]["strips"] for r in decoder + default if "strips" in r.get("model", {})), None)
     fig = plt.figure(figsize=(12, 7 if strips else 3))
     grid = fig.add_gridspec(3 if strips else 1, 4)
-    parts = ((decoder, "holdout_image_mse", f"image ({FIG4[1]})"), (default, "holdout_state_mse", f"physical state ({FIG4[0]})"),
-             (default, "holdout_reward_mse", f"reward ({FIG4[0]})"))
+    parts = (
+        (decoder, "holdout_image_mse", f"image ({FIG4[1]})"),
+        (default, "holdout_state_mse", f"physical state ({FIG4[0]})"),
+        (default, "holdout_reward_mse", f"reward ({FIG4[0]})"),
+    )
     for column, (part_runs, key, title) in enumerate(parts):
         ax = fig.add_subplot(grid[0, column])
         for r in part_runs:
@@ -328,8 +399,11 @@ def figure4(results: dict[str, list[dict]], path: Path) -> None:
     ax = fig.add_subplot(grid[0, 3])
     for r in runs:
         refits = r["model"]["refits"]
-        ax.plot([f["step"] for f in refits], [math.sqrt(max(f.get("sigma2", math.nan), 0.0)) for f in refits],
-                label=f"seed {r['job']['seed']}")
+        ax.plot(
+            [f["step"] for f in refits],
+            [math.sqrt(max(f.get("sigma2", math.nan), 0.0)) for f in refits],
+            label=f"seed {r['job']['seed']}",
+        )
     ax.set(title="ensemble std (eq. 16, raw)", xlabel="env step", ylabel="σ [standardised units]")
     if runs:
         ax.legend(fontsize=7)
@@ -339,8 +413,11 @@ def figure4(results: dict[str, list[dict]], path: Path) -> None:
             ax = fig.add_subplot(grid[1 + row, :])
             top, bottom = np.concatenate(list(real), axis=1), np.concatenate(list(predicted), axis=1)
             ax.imshow(np.concatenate([top, bottom], axis=0), cmap="gray", vmin=0, vmax=255)
-            ax.set(title=f"constant {side} steering: real (top) and predicted (bottom) frames, t = 0..{len(real) - 1}",
-                   xticks=[], yticks=[])
+            ax.set(
+                title=f"constant {side} steering: real (top) and predicted (bottom) frames, t = 0..{len(real) - 1}",
+                xticks=[],
+                yticks=[],
+            )
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -350,8 +427,10 @@ def figure5(results: dict[str, list[dict]], path: Path, window: int = 10) -> Non
     plt = _plt()
     fig, axes = plt.subplots(1, 2, figsize=(12, 4))
     _training_curves(axes[0], results, FIG5, "shaped", window)
-    axes[0].set(title=f"training return (eq. 27), trailing {window}-episode mean, 95% interval over seeds",
-                ylabel="return per episode (eq. 27)")
+    axes[0].set(
+        title=f"training return (eq. 27), trailing {window}-episode mean, 95% interval over seeds",
+        ylabel="return per episode (eq. 27)",
+    )
     _training_curves(axes[1], results, FIG5, "progress", window)
     ratio = efficiency_ratio(results)
     sac = [r for r in results.get("SAC", []) if r.get("episodes")]
@@ -361,12 +440,15 @@ def figure5(results: dict[str, list[dict]], path: Path, window: int = 10) -> Non
         sac_episodes = float(np.median(reached or [math.nan]))
         axes[1].axhline(level, color="grey", lw=0.8, ls=":")
         axes[1].axvline(sac_episodes, color="C0", lw=0.8, ls="--", label="SAC reaches its final level (median)")
-        axes[1].axvline(sac_episodes / PAPER["ratio"], color="k", lw=0.8, ls="--",
-                        label=f"the same / {PAPER['ratio']:.2f}: the paper's ratio")
+        axes[1].axvline(
+            sac_episodes / PAPER["ratio"], color="k", lw=0.8, ls="--", label=f"the same / {PAPER['ratio']:.2f}: the paper's ratio"
+        )
         axes[1].legend(fontsize=7)
     shown = "n/a" if math.isnan(ratio) else f"{ratio:.2f}"
-    axes[1].set(title=f"progress; episodes ratio SAC/UA-MBRL {shown} (paper {PAPER['ratio']:.2f})",
-                ylabel="progress x / x_tar [fraction of the route]")
+    axes[1].set(
+        title=f"progress; episodes ratio SAC/UA-MBRL {shown} (paper {PAPER['ratio']:.2f})",
+        ylabel="progress x / x_tar [fraction of the route]",
+    )
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -395,8 +477,15 @@ def _duration_bars(ax, results, noises: tuple[str, ...]) -> None:
                 x = i + (j * len(noises) + n) * width
                 low, high = seed_interval(values[:, None])
                 error = None if np.isnan(low[0]) else [[values.mean() - low[0]], [high[0] - values.mean()]]
-                ax.bar(x, values.mean(), width, yerr=error, color=f"C{j}", hatch="//" if noise == "noise" else None,
-                       label=seeds_label(f"{label}{' + noise' if noise == 'noise' else ''}", len(values)) if i == 0 else None)
+                ax.bar(
+                    x,
+                    values.mean(),
+                    width,
+                    yerr=error,
+                    color=f"C{j}",
+                    hatch="//" if noise == "noise" else None,
+                    label=seeds_label(f"{label}{' + noise' if noise == 'noise' else ''}", len(values)) if i == 0 else None,
+                )
     ax.set_xticks([i + 0.4 - width / 2 for i in range(len(runner.URBAN_TESTS))], [s.split("/")[1] for s in runner.URBAN_TESTS])
     ax.set_ylabel("episode duration [s] (mean over seeds, 95% interval)")
     ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
@@ -430,7 +519,9 @@ def straight_drive(results, label: str) -> dict | None:
 
 def straight_means(results, label: str, name: str) -> np.ndarray:
     """Per seed: the mean absolute ``name`` (lateral velocity, yaw rate) of the drive on the straight road."""
-    return np.array([r["final"][runner.STRAIGHT]["mean_abs"][name] for r in results.get(label, []) if runner.STRAIGHT in r.get("final", {})])
+    return np.array(
+        [r["final"][runner.STRAIGHT]["mean_abs"][name] for r in results.get(label, []) if runner.STRAIGHT in r.get("final", {})]
+    )
 
 
 def figure8(results, path: Path) -> None:
@@ -467,12 +558,14 @@ def figure9(results, path: Path) -> None:
     if spawn:
         episodes, k = np.array(spawn).T
         k_max = max(int(k.max()), 1)
-        *_, image = axes[0].hist2d(episodes, k, bins=[max(10, int(episodes.max()) // 10 + 1), np.arange(-0.5, k_max + 1.5)],
-                                   cmap="Blues")
+        *_, image = axes[0].hist2d(
+            episodes, k, bins=[max(10, int(episodes.max()) // 10 + 1), np.arange(-0.5, k_max + 1.5)], cmap="Blues"
+        )
         fig.colorbar(image, ax=axes[0], label="spawn states per bin (all seeds)")
         axes[0].scatter(episodes, k + np.random.default_rng(0).uniform(-0.15, 0.15, len(k)), s=4, c="k", alpha=0.5)
-    axes[0].set(title=f"Fig. 9: k* (eq. 18) at each episode's spawn state ({len(runs)} seeds)", xlabel="episode",
-                ylabel="k* [steps]")
+    axes[0].set(
+        title=f"Fig. 9: k* (eq. 18) at each episode's spawn state ({len(runs)} seeds)", xlabel="episode", ylabel="k* [steps]"
+    )
     cut_axis = axes[1].twinx()
     for r in runs:
         injections = r["model"]["injections"]
@@ -482,8 +575,11 @@ def figure9(results, path: Path) -> None:
         cut = [i["cut_by_uncertainty"] / m for i, m in zip(injections, n)]
         axes[1].plot(steps, mean_k, label=f"seed {r['job']['seed']}: mean k*")
         cut_axis.scatter(steps, cut, s=6, marker="x", label=f"seed {r['job']['seed']}: cut by uncertainty")
-    axes[1].set(title="injections: mean k* (lines) and rollouts cut mid-way (crosses)", xlabel="env step",
-                ylabel="mean k* per injection [steps]")
+    axes[1].set(
+        title="injections: mean k* (lines) and rollouts cut mid-way (crosses)",
+        xlabel="env step",
+        ylabel="mean k* per injection [steps]",
+    )
     cut_axis.set_ylabel("fraction of rollouts cut by the per-step threshold")
     axes[1].legend(fontsize=7, loc="upper left")
     cut_axis.legend(fontsize=7, loc="lower right")
@@ -496,21 +592,33 @@ def figure10(results, path: Path, window: int = 10) -> None:
     plt = _plt()
     fig, ax = plt.subplots(figsize=(7, 4))
     _training_curves(ax, results, FIG10, "progress", window)
-    ax.set(title="Fig. 10: fixed horizons against UA-MBRL and SAC (95% interval over seeds)",
-           ylabel="progress x / x_tar [fraction of the route]")
+    ax.set(
+        title="Fig. 10: fixed horizons against UA-MBRL and SAC (95% interval over seeds)",
+        ylabel="progress x / x_tar [fraction of the route]",
+    )
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
 
 FIGURES: dict[str, Callable[[dict, Path], None]] = {
-    "fig4_model.png": figure4, "fig5_training.png": figure5, "fig6_duration.png": figure6, "fig7_noise.png": figure7,
-    "fig8_straight.png": figure8, "fig9_horizon.png": figure9, "fig10_fixed_horizons.png": figure10,
+    "fig4_model.png": figure4,
+    "fig5_training.png": figure5,
+    "fig6_duration.png": figure6,
+    "fig7_noise.png": figure7,
+    "fig8_straight.png": figure8,
+    "fig9_horizon.png": figure9,
+    "fig10_fixed_horizons.png": figure10,
 }
 #: the variants each figure draws
 FIGURE_LABELS: dict[str, tuple[str, ...]] = {
-    "fig4_model.png": FIG4, "fig5_training.png": FIG5, "fig6_duration.png": FIG6, "fig7_noise.png": FIG6,
-    "fig8_straight.png": FIG8, "fig9_horizon.png": (FIG9,), "fig10_fixed_horizons.png": FIG10,
+    "fig4_model.png": FIG4,
+    "fig5_training.png": FIG5,
+    "fig6_duration.png": FIG6,
+    "fig7_noise.png": FIG6,
+    "fig8_straight.png": FIG8,
+    "fig9_horizon.png": (FIG9,),
+    "fig10_fixed_horizons.png": FIG10,
 }
 
 
@@ -543,8 +651,12 @@ def iqm_table(results: dict[str, list[dict]]) -> list[str]:
     for label in FIG6:
         runs = [r for r in results.get(label, []) if r.get("final")]
         if runs:
-            scores[label] = np.array([[np.mean([d["success"] for d in r["final"].get(f"{s}|clean", [])] or [math.nan])
-                                       for s in runner.URBAN_TESTS] for r in runs])
+            scores[label] = np.array(
+                [
+                    [np.mean([d["success"] for d in r["final"].get(f"{s}|clean", [])] or [math.nan]) for s in runner.URBAN_TESTS]
+                    for r in runs
+                ]
+            )
     if not scores:
         return ["(no final evaluations yet)"]
     lines = ["| policy | runs | IQM success (3 scenarios) | 95% CI |", "|---|---|---|---|"]
@@ -574,8 +686,9 @@ def ratio_with_interval(results: dict[str, list[dict]], label: str, window: int 
     if not sac or not runs:
         return math.nan, math.nan, math.nan, len(runs)
     level = runner.final_level(sac, "progress")
-    low, high = runner.bootstrap_ratio_interval(runner.episodes_to_reach(sac, "progress", level, window),
-                                                runner.episodes_to_reach(runs, "progress", level, window))
+    low, high = runner.bootstrap_ratio_interval(
+        runner.episodes_to_reach(sac, "progress", level, window), runner.episodes_to_reach(runs, "progress", level, window)
+    )
     return efficiency_ratio(results, label), low, high, len(runs)
 
 
@@ -603,56 +716,92 @@ def claims_table(results: dict[str, list[dict]]) -> list[str]:
     """One row per Sec. VI claim: the paper's statement and number, ours with seeds and interval, the verdict."""
     lines = ["| claim (Sec. VI) | paper | ours (seeds; 95% seed-bootstrap interval) | verdict |", "|---|---|---|---|"]
     ratio, low, high, n = ratio_with_interval(results, "UA-MBRL")
-    lines.append(f"| Fig. 5: UA-MBRL learns more efficiently than SAC (episodes to SAC's final progress, SAC / UA-MBRL) "
-                 f"| {PAPER['ratio']:.2f} | {_fmt_interval(ratio, low, high)} ({len(results.get('SAC', []))} / {n}) "
-                 f"| {ratio_verdict(ratio, low, high, n, 'above')} |")
+    lines.append(
+        f"| Fig. 5: UA-MBRL learns more efficiently than SAC (episodes to SAC's final progress, SAC / UA-MBRL) "
+        f"| {PAPER['ratio']:.2f} | {_fmt_interval(ratio, low, high)} ({len(results.get('SAC', []))} / {n}) "
+        f"| {ratio_verdict(ratio, low, high, n, 'above')} |"
+    )
     ratio, low, high, n = ratio_with_interval(results, "UA-MBRL (paper conf)")
-    lines.append(f"| Fig. 5, the paper's configuration (`-conf paper`) | {PAPER['ratio']:.2f} | {_fmt_interval(ratio, low, high)} ({n}) "
-                 f"| {ratio_verdict(ratio, low, high, n, 'above')} |")
+    lines.append(
+        f"| Fig. 5, the paper's configuration (`-conf paper`) | {PAPER['ratio']:.2f} | {_fmt_interval(ratio, low, high)} ({n}) "
+        f"| {ratio_verdict(ratio, low, high, n, 'above')} |"
+    )
     for label in ("MAB-SAC (5)", "MAB-SAC (10)", "MVE-SAC (10)"):
         ratio, low, high, n = ratio_with_interval(results, label)
-        lines.append(f"| Fig. 5: {label} learns no faster than SAC | below 1 | {_fmt_interval(ratio, low, high)} ({n}) "
-                     f"| {ratio_verdict(ratio, low, high, n, 'below')} |")
+        lines.append(
+            f"| Fig. 5: {label} learns no faster than SAC | below 1 | {_fmt_interval(ratio, low, high)} ({n}) "
+            f"| {ratio_verdict(ratio, low, high, n, 'below')} |"
+        )
     for label in FIG10[2:]:
         ratio, low, high, n = ratio_with_interval(results, label)
         best, *_ = ratio_with_interval(results, "UA-MBRL")
-        verdict = ratio_verdict(ratio, low, high, n, "below") if n < CLAIM_SEEDS else (
-            "reproduced: below the adaptive horizon's ratio" if high < best else "not reproduced: its interval reaches the adaptive ratio")
-        lines.append(f"| Fig. 10: {label} learns slower than the adaptive horizon | below UA-MBRL | {_fmt_interval(ratio, low, high)} ({n}) "
-                     f"| {verdict} |")
+        verdict = (
+            ratio_verdict(ratio, low, high, n, "below")
+            if n < CLAIM_SEEDS
+            else (
+                "reproduced: below the adaptive horizon's ratio"
+                if high < best
+                else "not reproduced: its interval reaches the adaptive ratio"
+            )
+        )
+        lines.append(
+            f"| Fig. 10: {label} learns slower than the adaptive horizon | below UA-MBRL | {_fmt_interval(ratio, low, high)} ({n}) "
+            f"| {verdict} |"
+        )
     il = [seed_durations(results, "IL", scenario, "clean") for scenario in runner.URBAN_TESTS]
     il_n = min(len(d) for d in il)
-    il_ours = ", ".join(f"{s.split('/')[1]} {d.mean():.1f} s" if len(d) else f"{s.split('/')[1]} n/a" for s, d in zip(runner.URBAN_TESTS, il))
-    il_verdict = (f"not measured yet: {il_n} of {CLAIM_SEEDS} seeds" if il_n < CLAIM_SEEDS else
-                  "reproduced: shorter on both unseen layouts" if all(d.mean() < il[0].mean() for d in il[1:]) else
-                  "not reproduced: not shorter on every unseen layout")
-    lines.append(f"| Fig. 6: IL drives well on scenario (a) and drops on the unseen (b), (c) | high on (a), lower on (b), (c) "
-                 f"| {il_ours} ({il_n}) | {il_verdict} |")
+    il_ours = ", ".join(
+        f"{s.split('/')[1]} {d.mean():.1f} s" if len(d) else f"{s.split('/')[1]} n/a" for s, d in zip(runner.URBAN_TESTS, il)
+    )
+    il_verdict = (
+        f"not measured yet: {il_n} of {CLAIM_SEEDS} seeds"
+        if il_n < CLAIM_SEEDS
+        else "reproduced: shorter on both unseen layouts"
+        if all(d.mean() < il[0].mean() for d in il[1:])
+        else "not reproduced: not shorter on every unseen layout"
+    )
+    lines.append(
+        f"| Fig. 6: IL drives well on scenario (a) and drops on the unseen (b), (c) | high on (a), lower on (b), (c) "
+        f"| {il_ours} ({il_n}) | {il_verdict} |"
+    )
     clean, noisy = (seed_durations(results, "UA-MBRL", ENV_ID, noise) for noise in ("clean", "noise"))
     if min(len(clean), len(noisy)) >= CLAIM_SEEDS:
         change = noisy / clean - 1.0
         change_low, change_high = seed_interval(change[:, None])
         noise_ours = f"{change.mean():+.0%} [{change_low[0]:+.0%}, {change_high[0]:+.0%}] ({len(change)})"
-        noise_verdict = ("reproduced: the interval is within ±20% (our reading of \"small\")" if -0.2 <= change_low[0] and change_high[0] <= 0.2
-                         else "not reproduced: the interval leaves ±20% (our reading of \"small\")")
+        noise_verdict = (
+            'reproduced: the interval is within ±20% (our reading of "small")'
+            if -0.2 <= change_low[0] and change_high[0] <= 0.2
+            else 'not reproduced: the interval leaves ±20% (our reading of "small")'
+        )
     else:
-        noise_ours, noise_verdict = f"n/a ({min(len(clean), len(noisy))})", f"not measured yet: {min(len(clean), len(noisy))} of {CLAIM_SEEDS} seeds"
-    lines.append(f"| Fig. 7: action noise changes UA-MBRL's episode duration on (a) little | small | {noise_ours} | {noise_verdict} |")
+        noise_ours, noise_verdict = (
+            f"n/a ({min(len(clean), len(noisy))})",
+            f"not measured yet: {min(len(clean), len(noisy))} of {CLAIM_SEEDS} seeds",
+        )
+    lines.append(
+        f"| Fig. 7: action noise changes UA-MBRL's episode duration on (a) little | small | {noise_ours} | {noise_verdict} |"
+    )
     for name, unit in (("lateral_velocity", "m/s"), ("yaw_rate", "rad/s")):
         ours, sac = straight_means(results, "UA-MBRL", name), straight_means(results, "SAC", name)
         if min(len(ours), len(sac)) >= CLAIM_SEEDS:
             ours_low, ours_high = seed_interval(ours[:, None])
-            verdict = (f"consistent: the interval holds the paper's value (SAC {sac.mean():.2f})" if ours_low[0] <= PAPER[name]["UA-MBRL"] <= ours_high[0]
-                       else f"not reproduced: {ours.mean() / PAPER[name]['UA-MBRL']:.1f}x the paper's (SAC {sac.mean():.2f})")
+            verdict = (
+                f"consistent: the interval holds the paper's value (SAC {sac.mean():.2f})"
+                if ours_low[0] <= PAPER[name]["UA-MBRL"] <= ours_high[0]
+                else f"not reproduced: {ours.mean() / PAPER[name]['UA-MBRL']:.1f}x the paper's (SAC {sac.mean():.2f})"
+            )
             shown = _fmt_interval(float(ours.mean()), float(ours_low[0]), float(ours_high[0])) + f" ({len(ours)})"
         else:
             shown, verdict = f"n/a ({len(ours)})", f"not measured yet: {len(ours)} of {CLAIM_SEEDS} seeds"
-        lines.append(f"| Fig. 8: UA-MBRL drives the straight road smoothly: mean abs {name.replace('_', ' ')} [{unit}] "
-                     f"| {PAPER[name]['UA-MBRL']} | {shown} | {verdict} |")
+        lines.append(
+            f"| Fig. 8: UA-MBRL drives the straight road smoothly: mean abs {name.replace('_', ' ')} [{unit}] "
+            f"| {PAPER[name]['UA-MBRL']} | {shown} | {verdict} |"
+        )
     spawn = [[s["k_star"] for s in r["model"]["spawn"]] for r in results.get(FIG9, [])]
     if len(spawn) >= CLAIM_SEEDS and all(spawn):
         first = np.array([np.mean(k[: max(1, len(k) // 10)]) for k in spawn])
-        last = np.array([np.mean(k[-max(1, len(k) // 10):]) for k in spawn])
+        last = np.array([np.mean(k[-max(1, len(k) // 10) :]) for k in spawn])
         rise_low, rise_high = seed_interval((last - first)[:, None])
         k_ours = f"{first.mean():.1f} to {last.mean():.1f} (rise [{rise_low[0]:.1f}, {rise_high[0]:.1f}]; {len(spawn)})"
         k_verdict = "reproduced in direction: k* rises" if rise_low[0] > 0 else "not reproduced: no rise"
@@ -666,61 +815,105 @@ def results_table(profile: Profile, results: dict[str, list[dict]]) -> str:
     """``results.md``: each metric next to the paper's value, what the profile covers, the IQM table."""
     fmt = lambda v: "n/a" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.3f}"  # noqa: E731
     seeds = {label: len(runs) for label, runs in results.items()}
-    lines = [f"# Sec. VI reproduced: profile `{profile.name}`", "",
-             f"Made by `sb3-uambrl-paper --profile {profile.name}` from the result files in `{profile.results_dir}`"
-             + (f" and {', '.join(f'`{d}`' for d in profile.shared_dirs)}" if profile.shared_dirs else "") + ".",
-             f"Covers: {profile.covers}", "", "## Claims", "", *claims_table(results), "", "## Metrics", "",
-             "| figure | metric | ours | paper |", "|---|---|---|---|"]
+    lines = [
+        f"# Sec. VI reproduced: profile `{profile.name}`",
+        "",
+        f"Made by `sb3-uambrl-paper --profile {profile.name}` from the result files in `{profile.results_dir}`"
+        + (f" and {', '.join(f'`{d}`' for d in profile.shared_dirs)}" if profile.shared_dirs else "")
+        + ".",
+        f"Covers: {profile.covers}",
+        "",
+        "## Claims",
+        "",
+        *claims_table(results),
+        "",
+        "## Metrics",
+        "",
+        "| figure | metric | ours | paper |",
+        "|---|---|---|---|",
+    ]
     for key, name in (("progress", "progress"), ("shaped", "training return (eq. 27)")):
-        lines.append(f"| Fig. 5 | learning-efficiency ratio SAC/UA-MBRL, episodes to SAC's final {name} "
-                     f"({seeds.get('SAC', 0)} / {seeds.get('UA-MBRL', 0)} seeds) | {fmt(efficiency_ratio(results, 'UA-MBRL', key))} "
-                     f"| {PAPER['ratio']:.3f} (42.8% better) |")
+        lines.append(
+            f"| Fig. 5 | learning-efficiency ratio SAC/UA-MBRL, episodes to SAC's final {name} "
+            f"({seeds.get('SAC', 0)} / {seeds.get('UA-MBRL', 0)} seeds) | {fmt(efficiency_ratio(results, 'UA-MBRL', key))} "
+            f"| {PAPER['ratio']:.3f} (42.8% better) |"
+        )
     for label in FIG5[2:]:
-        paper = (f"{PAPER['ratio']:.3f} (the paper's own configuration)" if label == "UA-MBRL (paper conf)"
-                 else "below SAC (MAB-SAC (5) slightly, the others never improve)")
-        lines.append(f"| Fig. 5 | ratio SAC/{label} (progress, {seeds.get(label, 0)} seeds) | {fmt(efficiency_ratio(results, label))} "
-                     f"| {paper} |")
+        paper = (
+            f"{PAPER['ratio']:.3f} (the paper's own configuration)"
+            if label == "UA-MBRL (paper conf)"
+            else "below SAC (MAB-SAC (5) slightly, the others never improve)"
+        )
+        lines.append(
+            f"| Fig. 5 | ratio SAC/{label} (progress, {seeds.get(label, 0)} seeds) | {fmt(efficiency_ratio(results, label))} "
+            f"| {paper} |"
+        )
     for scenario in runner.URBAN_TESTS:
         cells = []
         for label in FIG6:
             values = durations(results, label, scenario, "clean")
             cells.append(f"{label} {values.mean():.1f}" if len(values) else f"{label} n/a")
-        lines.append(f"| Fig. 6 | mean episode duration [s] on {scenario.split('/')[1]}: {', '.join(cells)} | see cell "
-                     "| UA-MBRL ≈ SAC high everywhere; IL high on (a), drops on (b), (c) |")
+        lines.append(
+            f"| Fig. 6 | mean episode duration [s] on {scenario.split('/')[1]}: {', '.join(cells)} | see cell "
+            "| UA-MBRL ≈ SAC high everywhere; IL high on (a), drops on (b), (c) |"
+        )
     for name in ("lateral_velocity", "yaw_rate"):
         for label in ("UA-MBRL", "SAC"):
             values = straight_means(results, label, name)
             low, high = seed_interval(values[:, None]) if len(values) else (np.array([math.nan]), np.array([math.nan]))
-            ours = "n/a" if not len(values) else fmt(float(values.mean())) + (
-                "" if np.isnan(low[0]) else f" [{fmt(float(low[0]))}, {fmt(float(high[0]))}]")
-            lines.append(f"| Fig. 8 | mean abs {name.replace('_', ' ')}, {seeds_label(label, len(values))}, 95% interval | "
-                         f"{ours} | {PAPER[name][label]} |")
+            ours = (
+                "n/a"
+                if not len(values)
+                else fmt(float(values.mean())) + ("" if np.isnan(low[0]) else f" [{fmt(float(low[0]))}, {fmt(float(high[0]))}]")
+            )
+            lines.append(
+                f"| Fig. 8 | mean abs {name.replace('_', ' ')}, {seeds_label(label, len(values))}, 95% interval | "
+                f"{ours} | {PAPER[name][label]} |"
+            )
     spawn = [s["k_star"] for r in results.get(FIG9, []) for s in r["model"]["spawn"]]
     if spawn:
         tenth = max(1, len(spawn) // 10)
-        lines.append(f"| Fig. 9 | k* at the spawn state, {FIG9}, first / last 10% of episodes | "
-                     f"{np.mean(spawn[:tenth]):.2f} / {np.mean(spawn[-tenth:]):.2f} | rises from ~0 to ~6 |")
+        lines.append(
+            f"| Fig. 9 | k* at the spawn state, {FIG9}, first / last 10% of episodes | "
+            f"{np.mean(spawn[:tenth]):.2f} / {np.mean(spawn[-tenth:]):.2f} | rises from ~0 to ~6 |"
+        )
     for label in FIG10[2:]:
         lines.append(f"| Fig. 10 | ratio SAC/{label} (progress) | {fmt(efficiency_ratio(results, label))} | below UA-MBRL |")
-    lines += ["", "## Figures", "", "Each drawn by the same command from these result files; the test suite fails when a",
-              "file changed and the figures were not redrawn.", "", "| figure | variants | files | inputs (SHA-256) |",
-              "|---|---|---|---|"]
+    lines += [
+        "",
+        "## Figures",
+        "",
+        "Each drawn by the same command from these result files; the test suite fails when a",
+        "file changed and the figures were not redrawn.",
+        "",
+        "| figure | variants | files | inputs (SHA-256) |",
+        "|---|---|---|---|",
+    ]
     for name, labels in FIGURE_LABELS.items():
         count, digest = inputs_hash(results, labels)
         lines.append(f"| [{name}]({name}) | {', '.join(labels)} | {count} | `{digest}` |")
-    lines += ["", "## Aggregate (rliable)", "", *iqm_table(results), "", "## Jobs", "",
-              "| job | result file |", "|---|---|"]
+    lines += ["", "## Aggregate (rliable)", "", *iqm_table(results), "", "## Jobs", "", "| job | result file |", "|---|---|"]
     drawn = {result["file"] for runs in results.values() for result in runs}
     for job in profile.jobs:
         path = find_result(profile, job)
-        state = ("missing (run the command again)" if path is None else str(path) if str(path) in drawn
-                 else f"stale, not drawn: {path} ran other settings (move it to benchmarks/results/archive/, run again)")
-        lines.append(f"| {job.variant.label}, seed {job.seed}, {job.steps} {'episodes' if job.variant.algo == 'il' else 'steps'} "
-                     f"| {state} |")
+        state = (
+            "missing (run the command again)"
+            if path is None
+            else str(path)
+            if str(path) in drawn
+            else f"stale, not drawn: {path} ran other settings (move it to benchmarks/results/archive/, run again)"
+        )
+        lines.append(
+            f"| {job.variant.label}, seed {job.seed}, {job.steps} {'episodes' if job.variant.algo == 'il' else 'steps'} "
+            f"| {state} |"
+        )
     return "\n".join(lines) + "\n"
 
 
-README_START, README_END = "<!-- results table: sb3-uambrl-paper --profile cpu --figures-only -->", "<!-- end of results table -->"
+README_START, README_END = (
+    "<!-- results table: sb3-uambrl-paper --profile cpu --figures-only -->",
+    "<!-- end of results table -->",
+)
 
 
 def steps_ratio_with_interval(results: dict[str, list[dict]], label: str, window: int = 10) -> tuple[float, float, float]:
@@ -742,11 +935,14 @@ def readme_table(profile: Profile, results: dict[str, list[dict]]) -> str:
     ratio, low, high, n = ratio_with_interval(results, "UA-MBRL")
     steps, steps_low, steps_high = steps_ratio_with_interval(results, "UA-MBRL")
     pair = f"({seeds.get('SAC', 0)} / {n} seeds)"
-    lines = ["| Sec. VI, scenario (a), 20k env steps | paper | ours (95% seed-bootstrap interval) | verdict |", "|---|---|---|---|",
-             f"| episodes to SAC's final progress, SAC / UA-MBRL (Fig. 5; above 1: UA-MBRL needs fewer) | {PAPER['ratio']:.2f} | "
-             f"{_fmt_interval(ratio, low, high)} {pair} | {ratio_verdict(ratio, low, high, n, 'above')} |",
-             f"| env steps to SAC's final progress, SAC / UA-MBRL (above 1: UA-MBRL needs fewer) | not given | "
-             f"{_fmt_interval(steps, steps_low, steps_high)} {pair} | - |"]
+    lines = [
+        "| Sec. VI, scenario (a), 20k env steps | paper | ours (95% seed-bootstrap interval) | verdict |",
+        "|---|---|---|---|",
+        f"| episodes to SAC's final progress, SAC / UA-MBRL (Fig. 5; above 1: UA-MBRL needs fewer) | {PAPER['ratio']:.2f} | "
+        f"{_fmt_interval(ratio, low, high)} {pair} | {ratio_verdict(ratio, low, high, n, 'above')} |",
+        f"| env steps to SAC's final progress, SAC / UA-MBRL (above 1: UA-MBRL needs fewer) | not given | "
+        f"{_fmt_interval(steps, steps_low, steps_high)} {pair} | - |",
+    ]
     for label in ("SAC", "UA-MBRL"):
         values = seed_durations(results, label, ENV_ID, "clean")
         if len(values) >= 2:
@@ -754,8 +950,10 @@ def readme_table(profile: Profile, results: dict[str, list[dict]]) -> str:
             shown = _fmt_interval(float(values.mean()), float(values_low[0]), float(values_high[0]))
         else:
             shown = f"{values.mean():.2f}" if len(values) else "n/a"
-        lines.append(f"| mean episode duration of {label}'s final policy on (a) [s] (Fig. 6; longer: more of the road driven) "
-                     f"| bars, no number | {shown} ({len(values)} seeds) | - |")
+        lines.append(
+            f"| mean episode duration of {label}'s final policy on (a) [s] (Fig. 6; longer: more of the road driven) "
+            f"| bars, no number | {shown} ({len(values)} seeds) | - |"
+        )
     return "\n".join(lines)
 
 
@@ -784,8 +982,12 @@ def draw(profile: Profile) -> list[Path]:
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(prog="sb3-uambrl-paper", description=__doc__.split("\n\n")[0],
-                                     formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__.split("\n\n", 1)[1])
+    parser = argparse.ArgumentParser(
+        prog="sb3-uambrl-paper",
+        description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog=__doc__.split("\n\n", 1)[1],
+    )
     parser.add_argument("--profile", default="smoke", choices=("smoke", "cpu", "paper"))
     parser.add_argument("--out", default=None, help="results folder (default docs/results/<profile>)")
     parser.add_argument("--workers", type=int, default=1, help="parallel jobs of the local launcher (one torch thread each)")

@@ -105,9 +105,22 @@ def run_episode(
     obj_r, sh_r = np.array(obj_r), np.array(sh_r)
     discounts = gamma ** np.arange(len(obj_r))
     return EpisodeReturns(
-        env_id, policy, seed, len(obj_r), bool(info["success"]), bool(info["crashed"]),
-        float((info["x_ego"] - x0) / (x_tar - x0)), float(obj_r.sum()), float(discounts @ obj_r),
-        float(sh_r.sum()), float(discounts @ sh_r), gain, potential_gain, np.array(xs), obj_r, sh_r,
+        env_id,
+        policy,
+        seed,
+        len(obj_r),
+        bool(info["success"]),
+        bool(info["crashed"]),
+        float((info["x_ego"] - x0) / (x_tar - x0)),
+        float(obj_r.sum()),
+        float(discounts @ obj_r),
+        float(sh_r.sum()),
+        float(discounts @ sh_r),
+        gain,
+        potential_gain,
+        np.array(xs),
+        obj_r,
+        sh_r,
     )
 
 
@@ -143,8 +156,10 @@ def ranking_violations(episodes: list[EpisodeReturns], gamma: float = 0.97) -> l
                 w = min(wins, key=lambda e: getattr(e, key))
                 c = max(crashes, key=lambda e: getattr(e, key))
                 if getattr(w, key) <= getattr(c, key):
-                    bad.append(f"{env_id} {key}: success {w.policy}/{w.seed} {getattr(w, key):.3f} <= "
-                               f"crash {c.policy}/{c.seed} {getattr(c, key):.3f}")
+                    bad.append(
+                        f"{env_id} {key}: success {w.policy}/{w.seed} {getattr(w, key):.3f} <= "
+                        f"crash {c.policy}/{c.seed} {getattr(c, key):.3f}"
+                    )
             for c in crashes:
                 start = max(0, c.steps - horizon)
                 x_start = c.x[start - 1] if start else -np.inf
@@ -153,24 +168,30 @@ def ranking_violations(episodes: list[EpisodeReturns], gamma: float = 0.97) -> l
                     w_start = int(np.searchsorted(w.x, x_start)) + 1 if start else 0
                     win_value = return_to_go(getattr(w, f"{key}_rewards"), w_start, gamma)
                     if win_value <= crash_value:
-                        bad.append(f"{env_id} {key}_discounted from x={x_start:.0f}: success "
-                                   f"{w.policy}/{w.seed} {win_value:.3f} <= crash {c.policy}/{c.seed} {crash_value:.3f}")
+                        bad.append(
+                            f"{env_id} {key}_discounted from x={x_start:.0f}: success "
+                            f"{w.policy}/{w.seed} {win_value:.3f} <= crash {c.policy}/{c.seed} {crash_value:.3f}"
+                        )
         for policy in POLICIES:
             cs = sorted((e for e in crashes if e.policy == policy), key=lambda e: e.progress)
             for a, b in zip(cs, cs[1:]):
                 if b.progress > a.progress + 0.02 and b.objective < a.objective:
-                    bad.append(f"{env_id} {policy}: crash at progress {b.progress:.2f} ({b.objective:.3f}) "
-                               f"scores below one at {a.progress:.2f} ({a.objective:.3f})")
+                    bad.append(
+                        f"{env_id} {policy}: crash at progress {b.progress:.2f} ({b.objective:.3f}) "
+                        f"scores below one at {a.progress:.2f} ({a.objective:.3f})"
+                    )
         for smooth in (e for e in eps if e.policy == "scripted"):
             for twitchy in (e for e in eps if e.policy == "scripted_noise" and e.seed == smooth.seed):
                 same = twitchy.success == smooth.success and abs(twitchy.steps - smooth.steps) <= 2
                 if same and twitchy.objective >= smooth.objective:
-                    bad.append(f"{env_id} seed {smooth.seed}: twitchy drive {twitchy.objective:.3f} >= "
-                               f"smooth {smooth.objective:.3f}")
+                    bad.append(
+                        f"{env_id} seed {smooth.seed}: twitchy drive {twitchy.objective:.3f} >= smooth {smooth.objective:.3f}"
+                    )
         for e in crashes:
             if e.max_crash_step_gain > 1e-9:
-                bad.append(f"{env_id} {e.policy}/{e.seed}: crash step earns {e.max_crash_step_gain:+.3f} "
-                           "more than the step before")
+                bad.append(
+                    f"{env_id} {e.policy}/{e.seed}: crash step earns {e.max_crash_step_gain:+.3f} more than the step before"
+                )
     return bad
 
 

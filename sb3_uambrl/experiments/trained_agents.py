@@ -29,8 +29,9 @@ def run_folder(algo: str, env_id: str, root: Path = TRAINED_AGENTS, exp_id: int 
     return Path(root) / algo / f"{env_id.replace('/', '-')}_{exp_id}"
 
 
-def export_agent(agent_zip: str | Path, algo: str, env_id: str, root: Path = TRAINED_AGENTS, exp_id: int = 1,
-                 seed: int = 0) -> Path:
+def export_agent(
+    agent_zip: str | Path, algo: str, env_id: str, root: Path = TRAINED_AGENTS, exp_id: int = 1, seed: int = 0
+) -> Path:
     """Write the agent of ``agent_zip`` (saved by ``save`` or ``driving_jobs run --save-agent``) in the zoo's layout.
 
     :param algo: the ``--algo`` it was trained as (rl-zoo3's, or one of :data:`sb3_uambrl.zoo.ALGORITHMS`)

@@ -87,15 +87,23 @@ class VectorTaskRecorder(BaseCallback):
             runs = [play(self.model, self.eval_env, EVAL_SEED + k) for k in range(self.eval_episodes)]
             self.eval_cpu_s += time.process_time() - started
             returns = [run["return"] for run in runs]
-            self.evals.append({"step": self.num_timesteps, "return_mean": float(np.mean(returns)),
-                               "return_std": float(np.std(returns)), "returns": returns,
-                               "length_mean": float(np.mean([run["length"] for run in runs]))})
+            self.evals.append(
+                {
+                    "step": self.num_timesteps,
+                    "return_mean": float(np.mean(returns)),
+                    "return_std": float(np.std(returns)),
+                    "returns": returns,
+                    "length_mean": float(np.mean([run["length"] for run in runs])),
+                }
+            )
             if self.job:
                 print(self.progress_line(), flush=True)
         return True
 
     def progress_line(self) -> str:
         recent = [e["return"] for e in self.episodes[-10:]]
-        return (f"{self.job}: step {self.num_timesteps}/{self.model._total_timesteps}, {len(self.episodes)} episodes, "
-                f"return (last 10) {np.mean(recent) if recent else float('nan'):.1f}, "
-                f"eval return {self.evals[-1]['return_mean']:.1f}")
+        return (
+            f"{self.job}: step {self.num_timesteps}/{self.model._total_timesteps}, {len(self.episodes)} episodes, "
+            f"return (last 10) {np.mean(recent) if recent else float('nan'):.1f}, "
+            f"eval return {self.evals[-1]['return_mean']:.1f}"
+        )

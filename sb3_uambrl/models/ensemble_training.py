@@ -63,7 +63,9 @@ def draw_bootstrap_counts(rng: np.random.Generator, n_slots: int, ensemble_size:
     return np.minimum(rng.poisson(1.0, size=(n_slots, ensemble_size)), 255).astype(np.uint8)
 
 
-def member_batch_indices(counts: np.ndarray, n_batches: int, batch_size: int, rng: np.random.Generator | None = None) -> np.ndarray:
+def member_batch_indices(
+    counts: np.ndarray, n_batches: int, batch_size: int, rng: np.random.Generator | None = None
+) -> np.ndarray:
     """For each member, ``n_batches * batch_size`` rows drawn from its bootstrap.
 
     Drawing uniformly from the multiset in which row ``i`` appears ``counts[i, n]`` times.
@@ -157,7 +159,8 @@ def fit_ensemble(
         batches = th.as_tensor(train_rows[local], device=device)
         if out_of_bag:
             variance_batches = th.as_tensor(
-                train_rows[member_batch_indices(out_of_bag_counts, steps_per_epoch, batch_size, out_of_bag_rng)], device=device)
+                train_rows[member_batch_indices(out_of_bag_counts, steps_per_epoch, batch_size, out_of_bag_rng)], device=device
+            )
         parts_sum = {}
         for step in range(steps_per_epoch):
             loss, parts = model.loss(*data.select(batches[step]))

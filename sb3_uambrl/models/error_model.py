@@ -46,8 +46,15 @@ LOG_FLOOR = 1e-10
 #: floor on each feature's std (features: pixels in [0, 1], actions in [-1, 1], log σ², the vector parts)
 FEATURE_MIN_STD = 1e-2
 #: ``uncertainty_kwargs['error_model']`` of :class:`~sb3_uambrl.UAMBRLSAC`: the network, and how each refit trains it
-ERROR_MODEL_DEFAULTS: dict[str, Any] = {"hidden_sizes": (64, 64), "pooled_size": 16, "gradient_steps": 500,
-                                        "batch_size": 256, "learning_rate": 1e-3, "max_rows": 2048, "horizon": 1}
+ERROR_MODEL_DEFAULTS: dict[str, Any] = {
+    "hidden_sizes": (64, 64),
+    "pooled_size": 16,
+    "gradient_steps": 500,
+    "batch_size": 256,
+    "learning_rate": 1e-3,
+    "max_rows": 2048,
+    "horizon": 1,
+}
 
 
 def error_model_settings(kwargs: dict[str, Any] | None) -> dict[str, Any]:
@@ -70,15 +77,27 @@ def error_model_settings(kwargs: dict[str, Any] | None) -> dict[str, Any]:
 
 def members_prediction(prediction: Any, members: list[int]) -> Any:
     """The part of an ``EnsemblePrediction`` made by ``members`` (every per-member field indexed along its first axis)."""
-    return prediction._replace(**{name: value[members] for name, value in prediction._asdict().items() if isinstance(value, th.Tensor)})
+    return prediction._replace(
+        **{name: value[members] for name, value in prediction._asdict().items() if isinstance(value, th.Tensor)}
+    )
 
 
 def member_errors(ensemble, prediction: Any, data: TransitionData) -> th.Tensor:
     """Each member's own squared error per row, ``(B, N)``, in the units of the ensemble's
     ``prediction_error`` (the units of σ²)."""
-    return th.stack([ensemble.prediction_error(members_prediction(prediction, [m]), data.observations, data.next_observations,
-                                               data.rewards, terminals=data.terminals)
-                     for m in range(prediction.normalized.shape[0])], dim=1)
+    return th.stack(
+        [
+            ensemble.prediction_error(
+                members_prediction(prediction, [m]),
+                data.observations,
+                data.next_observations,
+                data.rewards,
+                terminals=data.terminals,
+            )
+            for m in range(prediction.normalized.shape[0])
+        ],
+        dim=1,
+    )
 
 
 def _is_image(space: spaces.Space) -> bool:
@@ -96,13 +115,24 @@ class ErrorModel(nn.Module):
     :param horizon: outputs, the log error of open-loop steps 1..horizon (module docstring)
     """
 
-    def __init__(self, observation_space: spaces.Space, action_dim: int, hidden_sizes: tuple[int, ...] = (64, 64),
-                 pooled_size: int = 16, horizon: int = 1) -> None:
+    def __init__(
+        self,
+        observation_space: spaces.Space,
+        action_dim: int,
+        hidden_sizes: tuple[int, ...] = (64, 64),
+        pooled_size: int = 16,
+        horizon: int = 1,
+    ) -> None:
         super().__init__()
-        parts: dict[Any, Any] = dict(observation_space.spaces) if isinstance(observation_space, spaces.Dict) else {None: observation_space}
+        parts: dict[Any, Any] = (
+            dict(observation_space.spaces) if isinstance(observation_space, spaces.Dict) else {None: observation_space}
+        )
         # non-image keys as the ensembles read them (discrete ones one-hot); a key it cannot read raises there
-        self.codecs = {key: ObservationCodec(observation_space, None if key is None else [key]) for key, space in parts.items()
-                       if not _is_image(space)}
+        self.codecs = {
+            key: ObservationCodec(observation_space, None if key is None else [key])
+            for key, space in parts.items()
+            if not _is_image(space)
+        }
         if not (isinstance(pooled_size, int) and pooled_size >= 1):
             raise ValueError(f"pooled_size must be an int >= 1, got {pooled_size!r}")
         if not (len(hidden_sizes) >= 1 and all(isinstance(h, int) and h >= 1 for h in hidden_sizes)):
@@ -115,8 +145,12 @@ class ErrorModel(nn.Module):
         self.image_keys = {key for key, space in parts.items() if _is_image(space)}
         # scaled by the space, not the tensor: the image model's decode gives float frames valued 0..255
         self.uint8_keys = {key for key, space in parts.items() if space.dtype == np.uint8}
-        sizes = [space.shape[0] * min(pooled_size, space.shape[1]) * min(pooled_size, space.shape[2]) if key in self.image_keys
-                 else self.codecs[key].dim for key, space in parts.items()]
+        sizes = [
+            space.shape[0] * min(pooled_size, space.shape[1]) * min(pooled_size, space.shape[2])
+            if key in self.image_keys
+            else self.codecs[key].dim
+            for key, space in parts.items()
+        ]
         feature_dim = sum(sizes) + action_dim + 1  # + log sigma^2 of eq. (16)
         # a column constant on the fitted rows (a static pooled patch) must not turn a rollout's
         # one-grey-level change into hundreds of stds: its std is floored at 0.01
@@ -154,8 +188,15 @@ class ErrorModel(nn.Module):
         """The predicted squared error of open-loop steps 1..horizon ``(B, horizon)`` (uncalibrated)."""
         return self(self.features(observations, actions, disagreement)).exp()
 
-    def fit(self, optimizer: th.optim.Optimizer, features: th.Tensor, log_errors: th.Tensor, gradient_steps: int,
-            batch_size: int, rng: np.random.Generator) -> float:
+    def fit(
+        self,
+        optimizer: th.optim.Optimizer,
+        features: th.Tensor,
+        log_errors: th.Tensor,
+        gradient_steps: int,
+        batch_size: int,
+        rng: np.random.Generator,
+    ) -> float:
         """Refit the normaliser on ``features`` and take ``gradient_steps`` Adam steps of MSE on ``log_errors``
         (``(B,)`` or ``(B, horizon)``; a NaN is a step without a target and is left out), warm-started: the
         network keeps what earlier refits learned.
@@ -175,13 +216,14 @@ class ErrorModel(nn.Module):
             loss.backward()
             optimizer.step()
             losses.append(float(loss.detach()))
-        tail = losses[-max(1, len(losses) // 10):]
+        tail = losses[-max(1, len(losses) // 10) :]
         return float(np.mean(tail)) if tail else float("nan")
 
 
 @th.no_grad()
-def out_of_bag_targets(ensemble, error_model: ErrorModel, data: TransitionData, counts: np.ndarray, member_variance: float,
-                       chunk_size: int = 256) -> tuple[th.Tensor, th.Tensor]:
+def out_of_bag_targets(
+    ensemble, error_model: ErrorModel, data: TransitionData, counts: np.ndarray, member_variance: float, chunk_size: int = 256
+) -> tuple[th.Tensor, th.Tensor]:
     """Features and log targets of the rows of ``data`` that some member left out of its bootstrap.
 
     :param data: training rows of D_E (no holdout row: those calibrate)
@@ -205,4 +247,3 @@ def out_of_bag_targets(ensemble, error_model: ErrorModel, data: TransitionData, 
     if not features:
         return data.rewards.new_zeros((0, error_model.normalizer.mean.shape[0])), data.rewards.new_zeros(0)
     return th.cat(features), th.cat(targets)
-

@@ -96,8 +96,9 @@ ImageShape = tuple[int, int, int]
 ALL_GROUPS = ("image", "physical", "reward")
 
 
-def grouped_convolutions(layers: nn.Sequential, prefix: str, x: th.Tensor, params: dict[str, th.Tensor],
-                         first_groups: int) -> th.Tensor:
+def grouped_convolutions(
+    layers: nn.Sequential, prefix: str, x: th.Tensor, params: dict[str, th.Tensor], first_groups: int
+) -> th.Tensor:
     """:meth:`ImageEnsembleModel._convolve` as one grouped convolution per layer (members stacked on the channel
     axis, ``groups=N``): the 0.1 implementation, kept as the reference the member-by-member one is checked and
     timed against (``tests/test_member_convolutions.py``, ``benchmarks/refit_cost.py``)."""
@@ -108,8 +109,14 @@ def grouped_convolutions(layers: nn.Sequential, prefix: str, x: th.Tensor, param
         elif not isinstance(layer, nn.Flatten):
             weight, bias = params[f"{prefix}.{index}.weight"], params[f"{prefix}.{index}.bias"]
             convolve: Callable[..., th.Tensor] = F.conv_transpose2d if isinstance(layer, nn.ConvTranspose2d) else F.conv2d
-            x = convolve(x.contiguous(memory_format=th.channels_last), weight.flatten(0, 1), bias.flatten(),
-                         stride=layer.stride, padding=layer.padding, groups=groups)
+            x = convolve(
+                x.contiguous(memory_format=th.channels_last),
+                weight.flatten(0, 1),
+                bias.flatten(),
+                stride=layer.stride,
+                padding=layer.padding,
+                groups=groups,
+            )
             groups = weight.shape[0]
     return x
 
@@ -227,7 +234,9 @@ class ImageMember(nn.Module):
         self.variance_head = None
         if learn_variance:  # built last and from a forked generator: everything else draws as without it
             with th.random.fork_rng(devices=[]):
-                self.variance_head = nn.Sequential(nn.Linear(posterior_dim, variance_hidden), nn.ReLU(), nn.Linear(variance_hidden, 3))
+                self.variance_head = nn.Sequential(
+                    nn.Linear(posterior_dim, variance_hidden), nn.ReLU(), nn.Linear(variance_hidden, 3)
+                )
 
     def crop(self, index: int, maps: th.Tensor) -> th.Tensor:
         """The centre H x W of decoder ``index``'s output (all of it at Table I's 64x64)."""
@@ -249,7 +258,11 @@ class ImageMember(nn.Module):
             seed = decoder_input(posterior).view(-1, self.decoder_seed_channels, *self.seed_shapes[index])
             image_logits.append(self.crop(index, decoder(seed)))
         reward = self.reward_head(posterior).squeeze(-1)
-        terminal = self.termination_head(posterior) if self.termination_head is not None else th.zeros_like(reward).unsqueeze(-1).expand(-1, 2)
+        terminal = (
+            self.termination_head(posterior)
+            if self.termination_head is not None
+            else th.zeros_like(reward).unsqueeze(-1).expand(-1, 2)
+        )
         log_variance = self.variance_head(posterior.detach()) if self.variance_head is not None else None
         return image_logits, self.next_physical(code), reward, terminal[..., 0], terminal[..., 1], log_variance
 
@@ -320,7 +333,9 @@ class ImageEnsembleModel(nn.Module):
         self.variance_rows = variance_rows if learn_variance else None
         self.residual_image = bool(residual_image)
         self.is_dict = isinstance(observation_space, spaces.Dict)
-        subspaces: dict[Any, Any] = dict(cast(spaces.Dict, observation_space).spaces) if self.is_dict else {None: observation_space}
+        subspaces: dict[Any, Any] = (
+            dict(cast(spaces.Dict, observation_space).spaces) if self.is_dict else {None: observation_space}
+        )
         self.image_keys = [key for key, space in subspaces.items() if is_image_space(space, check_channels=False)]
         self.vector_keys = [key for key in subspaces if key not in self.image_keys]
         if not self.image_keys:
@@ -331,7 +346,9 @@ class ImageEnsembleModel(nn.Module):
             )
         # the other keys as one flat physical vector, discrete ones one-hot (SB3's CombinedExtractor reads them so)
         self.codec = ObservationCodec(observation_space, self.vector_keys) if self.vector_keys else None
-        self.image_shapes = [cast(ImageShape, tuple(int(d) for d in subspaces[key].shape)) for key in self.image_keys]  # (C, H, W)
+        self.image_shapes = [
+            cast(ImageShape, tuple(int(d) for d in subspaces[key].shape)) for key in self.image_keys
+        ]  # (C, H, W)
         if isinstance(frame_stack, bool) or not isinstance(frame_stack, (int, np.integer)) or frame_stack < 1:
             raise ValueError(f"frame_stack must be an integer >= 1, got {frame_stack!r}")
         for key, (channels, _, _) in zip(self.image_keys, self.image_shapes):
@@ -350,13 +367,23 @@ class ImageEnsembleModel(nn.Module):
         members = []
         for member in range(ensemble_size):
             th.manual_seed(seed + member)  # Sec. III-B: each member from its own random seed
-            members.append(ImageMember(
-                self.image_shapes, [shape[0] for shape in self.predicted_shapes], max(self.physical_dim, 1), action_dim,
-                learn_termination=learn_termination, learn_variance=learn_variance, decode_images=image_head, **member_kwargs,
-            ))
+            members.append(
+                ImageMember(
+                    self.image_shapes,
+                    [shape[0] for shape in self.predicted_shapes],
+                    max(self.physical_dim, 1),
+                    action_dim,
+                    learn_termination=learn_termination,
+                    learn_variance=learn_variance,
+                    decode_images=image_head,
+                    **member_kwargs,
+                )
+            )
         self._template = [copy.deepcopy(members[0]).to("meta")]  # stateless skeleton, kept out of state_dict
         stacked, _ = stack_module_state(members)
-        self.member_parameters = nn.ParameterDict({name.replace(".", ":"): nn.Parameter(value) for name, value in stacked.items()})
+        self.member_parameters = nn.ParameterDict(
+            {name.replace(".", ":"): nn.Parameter(value) for name, value in stacked.items()}
+        )
         self.physical_normalizer = Normalizer(max(self.physical_dim, 1))
         self.target_normalizer = Normalizer(max(self.physical_dim, 1) + 1)  # physical change, (continuation) reward
         self.terminal_reward_normalizer = Normalizer(1)  # reward of terminal transitions (module docstring)
@@ -403,8 +430,13 @@ class ImageEnsembleModel(nn.Module):
         for index, image in enumerate(images):
             if not shared:  # (N, B, C, H, W) -> (B, N*C, H, W)
                 image = image.transpose(0, 1).flatten(1, 2)
-            maps = self._convolve(cast(nn.Sequential, template.encoders[index]), f"encoders.{index}", image.contiguous(memory_format=th.channels_last),
-                                 params, first_groups=1 if shared else size)
+            maps = self._convolve(
+                cast(nn.Sequential, template.encoders[index]),
+                f"encoders.{index}",
+                image.contiguous(memory_format=th.channels_last),
+                params,
+                first_groups=1 if shared else size,
+            )
             latents.append(maps.reshape(batch, size, -1).transpose(0, 1))  # (N, B, latent), each member's Flatten order
         code = self._dense(template.physical_embedding, "physical_embedding", physical, params) * self._dense(
             template.action_embedding, "action_embedding", actions, params
@@ -415,7 +447,12 @@ class ImageEnsembleModel(nn.Module):
             seed = self._dense(template.decoder_inputs[index], f"decoder_inputs.{index}", posterior, params)
             seed = seed.view(size, batch, template.decoder_seed_channels * seed_h * seed_w).transpose(0, 1)
             seed = seed.reshape(batch, -1, seed_h, seed_w).contiguous(memory_format=th.channels_last)
-            maps = template.crop(index, self._convolve(cast(nn.Sequential, template.decoders[index]), f"decoders.{index}", seed, params, first_groups=size))
+            maps = template.crop(
+                index,
+                self._convolve(
+                    cast(nn.Sequential, template.decoders[index]), f"decoders.{index}", seed, params, first_groups=size
+                ),
+            )
             image_logits.append(maps.reshape(batch, size, *self.predicted_shapes[index]).transpose(0, 1))
         reward = self._dense(template.reward_head, "reward_head", posterior, params).squeeze(-1)
         if template.termination_head is not None:
@@ -439,8 +476,11 @@ class ImageEnsembleModel(nn.Module):
         their maps on the channel axis. One member at a time: oneDNN's grouped convolution (``groups=N``) was
         slower on CPU in training steps, for the same values (docs/research/ensemble_throughput.md,
         ``tests/test_member_convolutions.py``)."""
-        size = next(params[f"{prefix}.{index}.weight"].shape[0] for index, layer in enumerate(layers)
-                    if isinstance(layer, (nn.Conv2d, nn.ConvTranspose2d)))
+        size = next(
+            params[f"{prefix}.{index}.weight"].shape[0]
+            for index, layer in enumerate(layers)
+            if isinstance(layer, (nn.Conv2d, nn.ConvTranspose2d))
+        )
         inputs = x.chunk(size, dim=1) if first_groups > 1 else [x] * size
         outputs = []
         for member, h in enumerate(inputs):
@@ -450,8 +490,13 @@ class ImageEnsembleModel(nn.Module):
                     h = F.relu(h)
                 elif not isinstance(layer, nn.Flatten):
                     convolve: Callable[..., th.Tensor] = F.conv_transpose2d if isinstance(layer, nn.ConvTranspose2d) else F.conv2d
-                    h = convolve(h, params[f"{prefix}.{index}.weight"][member], params[f"{prefix}.{index}.bias"][member],
-                                 stride=layer.stride, padding=layer.padding)
+                    h = convolve(
+                        h,
+                        params[f"{prefix}.{index}.weight"][member],
+                        params[f"{prefix}.{index}.bias"][member],
+                        stride=layer.stride,
+                        padding=layer.padding,
+                    )
             outputs.append(h)
         return th.cat(outputs, dim=1)
 
@@ -474,8 +519,10 @@ class ImageEnsembleModel(nn.Module):
         physical = self.physical_normalizer.normalize(physical)
         image_logits, *rest = self._run_members(images, physical, actions.float(), shared)
         if self.residual_image:  # the decoder predicts the change of the (newest) frame, in logit space
-            image_logits = [logits + th.logit(self._newest_frames(image, index).clamp(RESIDUAL_EPS, 1.0 - RESIDUAL_EPS))
-                            for index, (logits, image) in enumerate(zip(image_logits, images))]
+            image_logits = [
+                logits + th.logit(self._newest_frames(image, index).clamp(RESIDUAL_EPS, 1.0 - RESIDUAL_EPS))
+                for index, (logits, image) in enumerate(zip(image_logits, images))
+            ]
         return (image_logits, *rest)
 
     def _normalized(self, image_logits: list[th.Tensor], physical: th.Tensor, reward: th.Tensor) -> th.Tensor:
@@ -486,7 +533,9 @@ class ImageEnsembleModel(nn.Module):
     def _target_pixels(self, next_obs) -> th.Tensor:
         """The real next frames the members predict, in [0, 1], flattened and concatenated ``(..., n_pixels)``."""
         images, _ = self._split_obs(next_obs)
-        return th.cat([self._newest_frames(image, index).float().flatten(-3) / 255.0 for index, image in enumerate(images)], dim=-1)
+        return th.cat(
+            [self._newest_frames(image, index).float().flatten(-3) / 255.0 for index, image in enumerate(images)], dim=-1
+        )
 
     def no_change_image_mse(self, obs, next_obs) -> th.Tensor:
         """Per row ``(B,)``, the pixel MSE (in [0, 1]) of predicting that the newest frame does not change:
@@ -566,7 +615,11 @@ class ImageEnsembleModel(nn.Module):
 
     def _group_means(self, per_output: th.Tensor) -> th.Tensor:
         """Each group's mean, stacked (``(..., D) -> (G, ...)``, groups as :meth:`group_names`)."""
-        groups = {"image": per_output[..., : self.n_pixels], "physical": per_output[..., self.n_pixels : -1], "reward": per_output[..., -1:]}
+        groups = {
+            "image": per_output[..., : self.n_pixels],
+            "physical": per_output[..., self.n_pixels : -1],
+            "reward": per_output[..., -1:],
+        }
         return th.stack([groups[name].mean(dim=-1) for name in self.group_names()])
 
     def _uncertainty_mean(self, group_means: th.Tensor) -> th.Tensor:
@@ -592,8 +645,15 @@ class ImageEnsembleModel(nn.Module):
         _, next_physical = self._split_obs(next_obs)
         return self.target_normalizer.normalize(th.cat([next_physical - physical, rewards.float().unsqueeze(-1)], dim=-1))
 
-    def prediction_error(self, prediction: EnsemblePrediction, obs, next_obs, rewards: th.Tensor, by_group: bool = False,
-                         terminals: th.Tensor | None = None) -> th.Tensor:
+    def prediction_error(
+        self,
+        prediction: EnsemblePrediction,
+        obs,
+        next_obs,
+        rewards: th.Tensor,
+        by_group: bool = False,
+        terminals: th.Tensor | None = None,
+    ) -> th.Tensor:
         """Squared error of the ensemble mean (eq. 15) per row, in the units of :meth:`uncertainty` (``(B,)``;
         ``by_group``: per group of :meth:`group_names`, ``(G, B)``). With ``terminals``, the reward of a
         terminal row is scored against the terminal-reward output, in its own units."""
@@ -601,8 +661,15 @@ class ImageEnsembleModel(nn.Module):
         squared = self._squared_residuals(prediction.normalized.mean(dim=0), terminal_rewards, obs, next_obs, rewards, terminals)
         return self._group_means(squared) if by_group else self._group_mean(squared)
 
-    def _squared_residuals(self, normalized: th.Tensor, terminal_rewards: th.Tensor | None, obs, next_obs, rewards: th.Tensor,
-                           terminals: th.Tensor | None) -> th.Tensor:
+    def _squared_residuals(
+        self,
+        normalized: th.Tensor,
+        terminal_rewards: th.Tensor | None,
+        obs,
+        next_obs,
+        rewards: th.Tensor,
+        terminals: th.Tensor | None,
+    ) -> th.Tensor:
         """Per-output squared error of a standardised prediction ``(..., B, D)`` (the ensemble mean, or
         each member's on its own rows), a terminal row's reward against ``terminal_rewards`` in its units."""
         change = self._change_target(obs, next_obs, rewards)
@@ -623,7 +690,10 @@ class ImageEnsembleModel(nn.Module):
         images, physical = self._split_obs(obs)
         if self.image_head:
             pixels = th.round((normalized[:, : self.n_pixels] * self.image_scale).clamp(0.0, 1.0) * 255.0)
-            newest = [frames.reshape(len(normalized), *shape) for frames, shape in zip(pixels.split(self.pixel_counts, dim=1), self.predicted_shapes)]
+            newest = [
+                frames.reshape(len(normalized), *shape)
+                for frames, shape in zip(pixels.split(self.pixel_counts, dim=1), self.predicted_shapes)
+            ]
         else:  # no decoder: the newest frames are held
             newest = [self._newest_frames(image, index).float() for index, image in enumerate(images)]
         next_images = []
@@ -637,7 +707,9 @@ class ImageEnsembleModel(nn.Module):
         next_obs = dict(zip(self.image_keys, next_images))
         if self.vector_keys:
             blocks = []
-            for values, current in zip((physical + change[:, :-1]).split(self.vector_dims, dim=1), physical.split(self.vector_dims, dim=1)):
+            for values, current in zip(
+                (physical + change[:, :-1]).split(self.vector_dims, dim=1), physical.split(self.vector_dims, dim=1)
+            ):
                 newest = values.shape[1] // self.frame_stack
                 if self.frame_stack > 1 and values.shape[1] % self.frame_stack == 0:  # VecFrameStack stacks (Box) vectors too
                     values = th.cat([current[:, newest:], values[:, values.shape[1] - newest :]], dim=1)
@@ -664,7 +736,9 @@ class ImageEnsembleModel(nn.Module):
             held[key] = th.cat([kept, newest], dim=1).to(next_obs[key].dtype)
         return held
 
-    def loss(self, obs, actions: th.Tensor, next_obs, rewards: th.Tensor, terminals: th.Tensor) -> tuple[th.Tensor, dict[str, th.Tensor]]:
+    def loss(
+        self, obs, actions: th.Tensor, next_obs, rewards: th.Tensor, terminals: th.Tensor
+    ) -> tuple[th.Tensor, dict[str, th.Tensor]]:
         """Eq. (4) per member on ``(N, B, ...)`` batches: image, physical and reward MSE (+ BCE); with the
         termination head the reward MSE covers the continuing rows and ``terminal_reward_mse`` the terminal ones.
         With ``learn_variance`` and ``variance_rows="in_bag"`` it adds the variance NLL on the same rows;
@@ -685,15 +759,18 @@ class ImageEnsembleModel(nn.Module):
             parts["state_mse"] = ((physical_change - target[..., :-1]) ** 2).mean(dim=(1, 2))
             total = total + parts["state_mse"]
         if self.learn_termination:
-            parts["terminal_bce"] = F.binary_cross_entropy_with_logits(terminal_logits, terminals.float(), reduction="none").mean(dim=1)
+            parts["terminal_bce"] = F.binary_cross_entropy_with_logits(terminal_logits, terminals.float(), reduction="none").mean(
+                dim=1
+            )
             terminal_target = self.terminal_reward_normalizer.normalize(rewards.float().unsqueeze(-1)).squeeze(-1)
             parts["terminal_reward_mse"] = masked_mean((terminal_reward - terminal_target) ** 2, terminal)
             total = total + parts["terminal_bce"] + parts["terminal_reward_mse"]
         if log_variance is not None:
             parts["eq4_loss"] = total  # what early stopping reads (evaluate_loss)
             if self.variance_rows == "in_bag":
-                parts["variance_nll"] = self._group_variance_nll(image_logits, physical_change, reward, log_variance, obs, next_obs,
-                                                                 rewards, continuing)
+                parts["variance_nll"] = self._group_variance_nll(
+                    image_logits, physical_change, reward, log_variance, obs, next_obs, rewards, continuing
+                )
                 total = total + parts["variance_nll"]
         return total, parts
 
@@ -703,16 +780,19 @@ class ImageEnsembleModel(nn.Module):
         with th.no_grad():  # the means' outputs only feed the detached residual
             image_logits, physical_change, reward, _, _, posterior = self._raw_outputs(obs, actions)
         continuing = 1.0 - self._terminal_rows(terminals, rewards.float()).float()
-        return self._group_variance_nll(image_logits, physical_change, reward, self._variance_head(posterior), obs, next_obs,
-                                        rewards, continuing)
+        return self._group_variance_nll(
+            image_logits, physical_change, reward, self._variance_head(posterior), obs, next_obs, rewards, continuing
+        )
 
-    def _group_variance_nll(self, image_logits, physical_change, reward, log_variance, obs, next_obs, rewards: th.Tensor,
-                            continuing: th.Tensor) -> th.Tensor:
+    def _group_variance_nll(
+        self, image_logits, physical_change, reward, log_variance, obs, next_obs, rewards: th.Tensor, continuing: th.Tensor
+    ) -> th.Tensor:
         """Gaussian NLL of each group's detached mean squared residual, per member ``(N,)``; the reward
         group covers continuing rows only, as the continuation reward and calibration do."""
         with th.no_grad():
-            squared = self._squared_residuals(self._normalized(image_logits, physical_change, reward), None, obs, next_obs,
-                                              rewards, None)
+            squared = self._squared_residuals(
+                self._normalized(image_logits, physical_change, reward), None, obs, next_obs, rewards, None
+            )
             residual = self._group_means(squared).permute(1, 2, 0)  # (N, B, G)
         nll = variance_nll(cast(th.Tensor, self._group_log_variances(log_variance)), residual)  # a model with the variance head
         weight = th.ones_like(nll)

@@ -53,13 +53,19 @@ class ObservationCodec:
     def __init__(self, space: spaces.Space, keys: list[str] | None = None) -> None:
         self.is_dict = isinstance(space, spaces.Dict)
         dict_space = cast(spaces.Dict, space)  # read only where is_dict
-        subspaces = {key: dict_space[key] for key in (keys if keys is not None else list(dict_space.spaces))} if self.is_dict else {None: space}
+        subspaces = (
+            {key: dict_space[key] for key in (keys if keys is not None else list(dict_space.spaces))}
+            if self.is_dict
+            else {None: space}
+        )
         for key, subspace in subspaces.items():
             if not isinstance(subspace, VECTOR_SPACES):
                 where = f"Dict key {key!r}" if key is not None else "the observation space"
                 raise ValueError(f"{where} must be a Box, Discrete, MultiDiscrete or MultiBinary space, got {subspace}")
             if isinstance(subspace, spaces.MultiDiscrete) and subspace.nvec.ndim != 1:
-                raise ValueError(f"a MultiDiscrete observation must be 1-D (as SB3's policies read it), got nvec {subspace.nvec.shape}")
+                raise ValueError(
+                    f"a MultiDiscrete observation must be 1-D (as SB3's policies read it), got nvec {subspace.nvec.shape}"
+                )
         self.parts = [Part(key, subspace, stored_shape(subspace), encoded_width(subspace)) for key, subspace in subspaces.items()]
         self.widths = [part.width for part in self.parts]
         self.dim = sum(self.widths)

@@ -114,9 +114,17 @@ class VectorEnsembleModel(nn.Module):
             seed=seed,
         )
         # its own seeds (BatchedLinear draws from private generators): the mean network is unchanged
-        self.variance_network = BatchedMLP(
-            ensemble_size, self.obs_dim + self.action_dim, self.target_dim, hidden_sizes=variance_hidden_sizes, seed=seed + 500,
-        ) if learn_variance else None
+        self.variance_network = (
+            BatchedMLP(
+                ensemble_size,
+                self.obs_dim + self.action_dim,
+                self.target_dim,
+                hidden_sizes=variance_hidden_sizes,
+                seed=seed + 500,
+            )
+            if learn_variance
+            else None
+        )
 
     def _inputs(self, obs, actions: th.Tensor) -> th.Tensor:
         return self.input_normalizer.normalize(th.cat([self.codec.encode(obs), actions.float()], dim=-1))
@@ -126,8 +134,9 @@ class VectorEnsembleModel(nn.Module):
         return th.cat([delta, rewards.float().reshape(*delta.shape[:-1], 1)], dim=-1)
 
     @th.no_grad()
-    def fit_normalizers(self, obs: th.Tensor, actions: th.Tensor, next_obs: th.Tensor, rewards: th.Tensor,
-                        terminals: th.Tensor | None = None) -> None:
+    def fit_normalizers(
+        self, obs: th.Tensor, actions: th.Tensor, next_obs: th.Tensor, rewards: th.Tensor, terminals: th.Tensor | None = None
+    ) -> None:
         """Standardise inputs and targets by the statistics of the real data (batch ``(B, ...)``);
         ``terminals``: whether the termination head predicts (class docstring)."""
         self.input_normalizer.fit(th.cat([self.codec.encode(obs), actions.float()], dim=-1))
@@ -141,8 +150,9 @@ class VectorEnsembleModel(nn.Module):
 
     def _split(self, outputs: th.Tensor, log_variances: th.Tensor | None) -> EnsemblePrediction:
         if self.learn_termination:
-            return EnsemblePrediction(outputs[..., :-1], outputs[..., -1] if self.terminals_seen else None,
-                                      log_variances=log_variances)
+            return EnsemblePrediction(
+                outputs[..., :-1], outputs[..., -1] if self.terminals_seen else None, log_variances=log_variances
+            )
         return EnsemblePrediction(outputs, None, log_variances=log_variances)
 
     def forward(self, obs: th.Tensor, actions: th.Tensor) -> EnsemblePrediction:
@@ -158,8 +168,14 @@ class VectorEnsembleModel(nn.Module):
             return ensemble_uncertainty(prediction.normalized, prediction.log_variances.exp())
         return ensemble_uncertainty(prediction.normalized, member_variance)
 
-    def prediction_error(self, prediction: EnsemblePrediction, obs: th.Tensor, next_obs: th.Tensor, rewards: th.Tensor,
-                         terminals: th.Tensor | None = None) -> th.Tensor:
+    def prediction_error(
+        self,
+        prediction: EnsemblePrediction,
+        obs: th.Tensor,
+        next_obs: th.Tensor,
+        rewards: th.Tensor,
+        terminals: th.Tensor | None = None,
+    ) -> th.Tensor:
         """Squared error of the ensemble mean (eq. 15) per row, in the units of :meth:`uncertainty` (``(B,)``;
         ``terminals`` unused: one reward head for all rows)."""
         target = self.target_normalizer.normalize(self._targets(obs, next_obs, rewards))
@@ -197,7 +213,9 @@ class VectorEnsembleModel(nn.Module):
         }
         total = squared_error.mean(dim=(1, 2))  # eq. (4)
         if self.learn_termination:
-            parts["terminal_bce"] = F.binary_cross_entropy_with_logits(outputs[..., -1], terminals.float(), reduction="none").mean(dim=1)
+            parts["terminal_bce"] = F.binary_cross_entropy_with_logits(
+                outputs[..., -1], terminals.float(), reduction="none"
+            ).mean(dim=1)
             total = total + parts["terminal_bce"]
         if self.variance_network is not None:
             parts["eq4_loss"] = total  # what early stopping reads (evaluate_loss)
@@ -206,12 +224,15 @@ class VectorEnsembleModel(nn.Module):
                 total = total + parts["variance_nll"]
         return total, parts
 
-    def variance_loss(self, obs: th.Tensor, actions: th.Tensor, next_obs: th.Tensor, rewards: th.Tensor,
-                      terminals: th.Tensor) -> th.Tensor:
+    def variance_loss(
+        self, obs: th.Tensor, actions: th.Tensor, next_obs: th.Tensor, rewards: th.Tensor, terminals: th.Tensor
+    ) -> th.Tensor:
         """The variance network's Gaussian NLL of the members' (detached) residuals on ``(N, B, ...)``
         rows, per member ``(N,)``: with ``variance_rows="out_of_bag"``, rows each member never trained on."""
         inputs = self._inputs(obs, actions)
         with th.no_grad():
             outputs = self.network(inputs)[..., : self.target_dim]
         target = self.target_normalizer.normalize(self._targets(obs, next_obs, rewards))
-        return variance_nll(cast(th.Tensor, self._log_variances(inputs)), (outputs - target) ** 2).mean(dim=(1, 2))  # a variance network
+        return variance_nll(cast(th.Tensor, self._log_variances(inputs)), (outputs - target) ** 2).mean(
+            dim=(1, 2)
+        )  # a variance network

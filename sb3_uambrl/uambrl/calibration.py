@@ -44,8 +44,9 @@ class Calibration(NamedTuple):
 
 
 @th.no_grad()
-def sigma2_and_error(ensemble, data: TransitionData, member_variance: float, chunk_size: int = 256,
-                     error_model: ErrorModel | None = None) -> tuple[th.Tensor, th.Tensor]:
+def sigma2_and_error(
+    ensemble, data: TransitionData, member_variance: float, chunk_size: int = 256, error_model: ErrorModel | None = None
+) -> tuple[th.Tensor, th.Tensor]:
     """Per row of ``data``: uncalibrated σ² (eq. 16, or the error model's) and the squared error of the
     ensemble mean (eq. 15), in the same units.
 
@@ -69,8 +70,9 @@ def sigma2_and_error(ensemble, data: TransitionData, member_variance: float, chu
     return th.cat(sigma2), th.cat(error)
 
 
-def calibrate(ensemble, data: TransitionData, member_variance: float, chunk_size: int = 256,
-              error_model: ErrorModel | None = None) -> Calibration:
+def calibrate(
+    ensemble, data: TransitionData, member_variance: float, chunk_size: int = 256, error_model: ErrorModel | None = None
+) -> Calibration:
     """Mean prediction error and mean σ² (eq. 16, or the error model's) of ``ensemble`` on ``data``, and their
     ratio, over the rows where both are finite (none: the largest factor, so no rollout starts).
 

@@ -45,8 +45,9 @@ def default_threshold(rollout_horizon: str | int, k_base: float, omega: float) -
     return max(k_base - 0.5, 0.0) / omega if adaptive else math.inf
 
 
-def uncalibrated_sigma2(ensemble, prediction, observations, actions: th.Tensor, member_variance: float,
-                        error_model: ErrorModel | None = None) -> th.Tensor:
+def uncalibrated_sigma2(
+    ensemble, prediction, observations, actions: th.Tensor, member_variance: float, error_model: ErrorModel | None = None
+) -> th.Tensor:
     """σ² per row before the calibration factor: eq. (16), or the error model's prediction (which reads it).
 
     :param prediction: ``ensemble(observations, actions)``
@@ -144,7 +145,9 @@ class Truncation:
             return adaptive_horizon(sigma2, self.k_base, self.omega, self.k_max)
         return np.full(len(sigma2), int(self.horizon), dtype=np.int64)
 
-    def at_start(self, model, prediction, noise_std: float, observations: Any, actions: th.Tensor) -> tuple[th.Tensor, np.ndarray]:
+    def at_start(
+        self, model, prediction, noise_std: float, observations: Any, actions: th.Tensor
+    ) -> tuple[th.Tensor, np.ndarray]:
         """sigma^2 (:meth:`sigma2`) and k* at start states, the error model evaluated once."""
         if not self.reads_step_errors:
             sigma2 = self.sigma2(model, prediction, noise_std, observations, actions)

@@ -70,9 +70,13 @@ class RolloutInjection(_Base):
             try:
                 self.ego_motion_frames = self.env.env_method("ego_motion_frames", indices=0)[0]
             except AttributeError as error:
-                raise ValueError("virtual_image='ego_motion' needs an env with an ego_motion_frames() method "
-                                 f"(the driving envs' UrbanDrivingEnv): {error}") from error
-        require(self.ego_motion_frames is not None, "virtual_image='ego_motion' needs an env to read the ego-motion frame rule from")
+                raise ValueError(
+                    "virtual_image='ego_motion' needs an env with an ego_motion_frames() method "
+                    f"(the driving envs' UrbanDrivingEnv): {error}"
+                ) from error
+        require(
+            self.ego_motion_frames is not None, "virtual_image='ego_motion' needs an env to read the ego-motion frame rule from"
+        )
         self.ego_motion_frames.check_space(self.observation_space)
 
     @property
@@ -114,8 +118,15 @@ class RolloutInjection(_Base):
         self.policy.set_training_mode(False)
         novelty = self.virtual_novelty()
         rollouts = generate_rollouts(
-            self.ensemble, self.rollout_start_states(), self._rollout_action, self._truncation, self.model_noise_std,
-            self._observation_bounds, self.termination_fn, reward_term=novelty, frames=self.virtual_frames,
+            self.ensemble,
+            self.rollout_start_states(),
+            self._rollout_action,
+            self._truncation,
+            self.model_noise_std,
+            self._observation_bounds,
+            self.termination_fn,
+            reward_term=novelty,
+            frames=self.virtual_frames,
         )
         self.model_buffer.extend(
             rollouts.observations, rollouts.next_observations, rollouts.actions, rollouts.rewards, rollouts.dones
@@ -130,8 +141,11 @@ class RolloutInjection(_Base):
         self.time_spent["rollouts"] += time.perf_counter() - started
         self._warn_if_no_virtual_data(len(rollouts.rewards), rollouts.start_sigma2)
         self.last_rollouts = {
-            "k_star": rollouts.start_horizons, "start_sigma2": rollouts.start_sigma2,
-            "lengths": rollouts.lengths, "cut_by_uncertainty": rollouts.n_uncertain, "terminal": rollouts.n_terminal,
+            "k_star": rollouts.start_horizons,
+            "start_sigma2": rollouts.start_sigma2,
+            "lengths": rollouts.lengths,
+            "cut_by_uncertainty": rollouts.n_uncertain,
+            "terminal": rollouts.n_terminal,
         }
         record = self.logger.record
         record("uambrl/k_star_mean", float(rollouts.start_horizons.mean()))

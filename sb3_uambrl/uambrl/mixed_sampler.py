@@ -41,8 +41,14 @@ class MixedSampler:
     :param rng: generator of the binomial draws (``"proportional"``)
     """
 
-    def __init__(self, real_buffer: ReplayBuffer, model_buffer: ReplayBuffer, real_ratio: float,
-                 mixing: str = "proportional", rng: np.random.Generator | None = None) -> None:
+    def __init__(
+        self,
+        real_buffer: ReplayBuffer,
+        model_buffer: ReplayBuffer,
+        real_ratio: float,
+        mixing: str = "proportional",
+        rng: np.random.Generator | None = None,
+    ) -> None:
         if mixing not in MIXING_RULES:
             raise ValueError(f"mixing must be one of {MIXING_RULES}, got {mixing!r}")
         self.real_buffer = real_buffer

@@ -85,7 +85,9 @@ class ModelReplayBuffer(_BatchExtend, ReplayBuffer):
     """D_M for Box observations: an SB3 ``ReplayBuffer`` (``n_envs=1``) with a batched :meth:`extend`.
     Constructor arguments are those of ``ReplayBuffer``."""
 
-    def __init__(self, buffer_size: int, observation_space: spaces.Space, action_space: spaces.Space, device="auto", **kwargs) -> None:
+    def __init__(
+        self, buffer_size: int, observation_space: spaces.Space, action_space: spaces.Space, device="auto", **kwargs
+    ) -> None:
         super().__init__(buffer_size, observation_space, action_space, device, n_envs=1, **_check_single_env(kwargs))
 
     def _write_observations(self, slots: np.ndarray, obs: np.ndarray, next_obs: np.ndarray) -> None:
@@ -97,7 +99,9 @@ class DictModelReplayBuffer(_BatchExtend, DictReplayBuffer):
     """D_M for Dict observations (image + physical): an SB3 ``DictReplayBuffer`` (``n_envs=1``) with a
     batched :meth:`extend`. Constructor arguments are those of ``DictReplayBuffer``."""
 
-    def __init__(self, buffer_size: int, observation_space: spaces.Dict, action_space: spaces.Space, device="auto", **kwargs) -> None:
+    def __init__(
+        self, buffer_size: int, observation_space: spaces.Dict, action_space: spaces.Space, device="auto", **kwargs
+    ) -> None:
         super().__init__(buffer_size, observation_space, action_space, device, n_envs=1, **_check_single_env(kwargs))
 
     def _write_observations(self, slots: np.ndarray, obs: dict, next_obs: dict) -> None:

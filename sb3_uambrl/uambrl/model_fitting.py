@@ -167,9 +167,16 @@ class EnsembleFitting(_Base):
         if self.measures_rollout_error and self.last_refit_diagnosed:
             holdout = np.flatnonzero(self._holdout_slots)
             self.last_multistep = multistep_error(
-                self.ensemble, self.replay_buffer, self._truncation, self.model_noise_std, max_steps=self._truncation.max_steps,
-                rng=np.random.default_rng(self._model_seed + self.model_fits), start_slots=holdout if len(holdout) else None,
-                device=self.device, observation_bounds=self._observation_bounds, rewards=self.model_rewards(),
+                self.ensemble,
+                self.replay_buffer,
+                self._truncation,
+                self.model_noise_std,
+                max_steps=self._truncation.max_steps,
+                rng=np.random.default_rng(self._model_seed + self.model_fits),
+                start_slots=holdout if len(holdout) else None,
+                device=self.device,
+                observation_bounds=self._observation_bounds,
+                rewards=self.model_rewards(),
                 frames=self.virtual_frames,
             )
         self._model_fitted = True
@@ -184,7 +191,9 @@ class EnsembleFitting(_Base):
         self.logger.record("model/gradient_steps", report.gradient_steps)
         self.logger.record("model/fits", self.model_fits)
         if calibration is not None:  # uncalibrated sigma^2 (eq. 16's, or the error model's) and the squared error, on holdout
-            self.logger.record("model/predicted_error" if self.error_model is not None else "model/disagreement", calibration.disagreement)
+            self.logger.record(
+                "model/predicted_error" if self.error_model is not None else "model/disagreement", calibration.disagreement
+            )
             self.logger.record("model/holdout_error", calibration.error)
             self.logger.record("model/calibration_factor", self.uncertainty_calibration)
         if self.last_multistep is not None:  # k-step error of the rollouts truncation would keep (real sub-trajectories)
@@ -206,18 +215,32 @@ class EnsembleFitting(_Base):
         rows = rng.permutation(rows)[: settings["max_rows"]]
         assert self.error_model is not None and self.error_model_optimizer is not None  # fit_model calls it with one
         if self.error_model.horizon > 1:  # k-step targets along the runs of D_E that start at these rows
-            features, log_errors = out_of_bag_run_targets(self.ensemble, self.error_model, self.replay_buffer, slots[rows],
-                                                          self._bootstrap_counts[slots][rows], self.model_noise_std**2,
-                                                          self.model_rewards(), self._observation_bounds, frames=self.virtual_frames)
+            features, log_errors = out_of_bag_run_targets(
+                self.ensemble,
+                self.error_model,
+                self.replay_buffer,
+                slots[rows],
+                self._bootstrap_counts[slots][rows],
+                self.model_noise_std**2,
+                self.model_rewards(),
+                self._observation_bounds,
+                frames=self.virtual_frames,
+            )
         else:
-            features, log_errors = out_of_bag_targets(self.ensemble, self.error_model, data.select(th.as_tensor(rows, device=self.device)),
-                                                      self._bootstrap_counts[slots][rows], self.model_noise_std**2)
+            features, log_errors = out_of_bag_targets(
+                self.ensemble,
+                self.error_model,
+                data.select(th.as_tensor(rows, device=self.device)),
+                self._bootstrap_counts[slots][rows],
+                self.model_noise_std**2,
+            )
         self.logger.record("model/error_model_rows", len(log_errors))
         if len(log_errors) == 0:  # no member left any of these rows out (tiny D_E): the model stays as it is
             return
         self.error_model.train()
-        loss = self.error_model.fit(self.error_model_optimizer, features, log_errors, settings["gradient_steps"],
-                                    settings["batch_size"], rng)
+        loss = self.error_model.fit(
+            self.error_model_optimizer, features, log_errors, settings["gradient_steps"], settings["batch_size"], rng
+        )
         self.error_model.eval()
         self.logger.record("model/error_model_loss", loss)
 
@@ -229,17 +252,27 @@ class EnsembleFitting(_Base):
         if len(rows) == 0:  # no holdout (ratio 0 or a tiny D_E): the training rows, an optimistic error
             rows = np.arange(len(slots))
         rows = np.random.permutation(rows)[:max_rows]
-        calibration = calibrate(self.ensemble, data.select(th.as_tensor(rows, device=self.device)), self.model_noise_std**2,
-                                error_model=self.error_model)
+        calibration = calibrate(
+            self.ensemble,
+            data.select(th.as_tensor(rows, device=self.device)),
+            self.model_noise_std**2,
+            error_model=self.error_model,
+        )
         if self.uncertainty != "disagreement":
             self.uncertainty_calibration = calibration.factor
             self._truncation = dataclasses.replace(self._truncation, scale=calibration.factor)
         if self.error_model is not None and self.error_model.horizon > 1:  # a factor per open-loop step
             continuing = rows[data.terminals.cpu().numpy().reshape(-1)[rows] < 0.5]
-            runs = real_runs(self.replay_buffer, slots[continuing if len(continuing) else rows], self.error_model.horizon,
-                             self.device, self.model_rewards())
-            self.step_uncertainty_calibration = step_calibration(self.ensemble, self.error_model, runs, self.model_noise_std**2,
-                                                                 self._observation_bounds, self.virtual_frames)
+            runs = real_runs(
+                self.replay_buffer,
+                slots[continuing if len(continuing) else rows],
+                self.error_model.horizon,
+                self.device,
+                self.model_rewards(),
+            )
+            self.step_uncertainty_calibration = step_calibration(
+                self.ensemble, self.error_model, runs, self.model_noise_std**2, self._observation_bounds, self.virtual_frames
+            )
             self._truncation = dataclasses.replace(self._truncation, step_scales=tuple(self.step_uncertainty_calibration))
             for k, factor in enumerate(self.step_uncertainty_calibration, start=1):
                 self.logger.record(f"model/step_calibration_factor_{k}", factor)
@@ -265,12 +298,16 @@ class EnsembleFitting(_Base):
         optimiser, the error model, and the persistent bootstraps and holdout slots of D_E."""
         with th.random.fork_rng(devices=self._generator_devices()):  # members seed themselves; SAC's stream stays
             self.ensemble = self._make_ensemble()
-        require(self.virtual_image != "held" or getattr(self.ensemble, "can_hold_frames", False),
-                "virtual_image='held' needs a Dict observation with image and vector keys (the driving envs'): the "
-                f"held frames stay fixed, so only the vector keys can change; got {self.observation_space}")
-        require(getattr(self.ensemble, "image_head", True) or self.virtual_image == "ego_motion",
-                f"an image model without a decoder (image_head=False) needs virtual_image='ego_motion', which draws the "
-                f"virtual frames itself; virtual_image={self.virtual_image!r} stores or reads the decoder's frame")
+        require(
+            self.virtual_image != "held" or getattr(self.ensemble, "can_hold_frames", False),
+            "virtual_image='held' needs a Dict observation with image and vector keys (the driving envs'): the "
+            f"held frames stay fixed, so only the vector keys can change; got {self.observation_space}",
+        )
+        require(
+            getattr(self.ensemble, "image_head", True) or self.virtual_image == "ego_motion",
+            f"an image model without a decoder (image_head=False) needs virtual_image='ego_motion', which draws the "
+            f"virtual frames itself; virtual_image={self.virtual_image!r} stores or reads the decoder's frame",
+        )
         if self.virtual_image == "ego_motion":
             self._read_ego_motion_frames()
         self.model_optimizer = th.optim.Adam(self.ensemble.parameters(), lr=self.model_learning_rate)
@@ -297,7 +334,9 @@ class EnsembleFitting(_Base):
             if self.virtual_image == "ego_motion":  # nothing reads the decoder's frame: sigma^2 leaves it out
                 kwargs["uncertainty_groups"] = ("physical", "reward")
         kwargs.update({key: value for key, value in self.model_kwargs.items() if key != "seed"})  # seed: _model_seed
-        model = model_class(self.observation_space, self.action_space, ensemble_size=self.ensemble_size, seed=self._model_seed, **kwargs)
+        model = model_class(
+            self.observation_space, self.action_space, ensemble_size=self.ensemble_size, seed=self._model_seed, **kwargs
+        )
         return model.to(self.device)
 
     def _bounds(self, space: spaces.Space) -> tuple[Any, Any] | None:
@@ -311,7 +350,10 @@ class EnsembleFitting(_Base):
             return {key: bound[0] for key, bound in bounds.items()}, {key: bound[1] for key, bound in bounds.items()}
         if not isinstance(space, spaces.Box):
             return None
-        return cast("tuple[Any, Any]", tuple(th.as_tensor(bound, dtype=th.float32, device=self.device) for bound in (space.low, space.high)))
+        return cast(
+            "tuple[Any, Any]",
+            tuple(th.as_tensor(bound, dtype=th.float32, device=self.device) for bound in (space.low, space.high)),
+        )
 
     def _make_error_model(self) -> None:
         """The error model and its optimiser with ``uncertainty="error_model"``, else ``None``; its weights
@@ -322,7 +364,12 @@ class EnsembleFitting(_Base):
         settings = error_model_settings(self.error_model_kwargs)
         with th.random.fork_rng(devices=[]):
             th.manual_seed(self._model_seed + 2)
-            self.error_model = ErrorModel(self.observation_space, get_action_dim(self.action_space), settings["hidden_sizes"],
-                                          settings["pooled_size"], settings["horizon"]).to(self.device)
+            self.error_model = ErrorModel(
+                self.observation_space,
+                get_action_dim(self.action_space),
+                settings["hidden_sizes"],
+                settings["pooled_size"],
+                settings["horizon"],
+            ).to(self.device)
         self.error_model.eval()
         self.error_model_optimizer = th.optim.Adam(self.error_model.parameters(), lr=settings["learning_rate"])

@@ -50,8 +50,9 @@ def run_rows(buffer: ReplayBuffer, starts: np.ndarray, envs: np.ndarray, length:
     return rows, valid
 
 
-def sample_subtrajectories(buffer: ReplayBuffer, length: int, n: int, rng: np.random.Generator,
-                           start_slots: np.ndarray | None = None, tries: int = 8) -> tuple[np.ndarray, np.ndarray] | None:
+def sample_subtrajectories(
+    buffer: ReplayBuffer, length: int, n: int, rng: np.random.Generator, start_slots: np.ndarray | None = None, tries: int = 8
+) -> tuple[np.ndarray, np.ndarray] | None:
     """Rows ``(m, length)`` and env columns ``(m,)``, m <= n, of runs of ``length`` consecutive
     transitions of one episode in ``buffer`` (no episode end before the last row, no wrap past the
     write position: :func:`run_rows`); ``start_slots`` (flat ``row * n_envs + env``) restricts the first transitions.
@@ -101,8 +102,13 @@ def weighted_prediction(prediction, weights: th.Tensor):
         shaped = w.reshape(*w.shape, *([1] * (value.dim() - 2)))
         return th.where(shaped > 0, shaped * value, 0.0).sum(dim=0, keepdim=True)
 
-    return prediction._replace(**{name: mean(value) for name, value in prediction._asdict().items()
-                                  if isinstance(value, th.Tensor) and value.shape[:2] == w.shape})
+    return prediction._replace(
+        **{
+            name: mean(value)
+            for name, value in prediction._asdict().items()
+            if isinstance(value, th.Tensor) and value.shape[:2] == w.shape
+        }
+    )
 
 
 class RealRuns(NamedTuple):
@@ -116,8 +122,9 @@ class RealRuns(NamedTuple):
     valid: th.Tensor  # (m, K) bool: step k is a real continuation of the start
 
 
-def real_runs(buffer: ReplayBuffer, slots: np.ndarray, length: int, device: th.device | str = "cpu",
-              rewards: np.ndarray | None = None) -> RealRuns:
+def real_runs(
+    buffer: ReplayBuffer, slots: np.ndarray, length: int, device: th.device | str = "cpu", rewards: np.ndarray | None = None
+) -> RealRuns:
     """The runs of ``length`` steps that start at the flat ``slots`` (``row * n_envs + env``) of ``buffer``
     (:func:`run_rows`); ``rewards`` as in :func:`multistep_error`."""
     starts, envs = np.asarray(slots) // buffer.n_envs, np.asarray(slots) % buffer.n_envs
@@ -127,10 +134,14 @@ def real_runs(buffer: ReplayBuffer, slots: np.ndarray, length: int, device: th.d
     if kept is not None:  # optimize_memory_usage: a run stops before a row that lost its next observation
         valid &= np.cumprod(kept[rows, columns], axis=1, dtype=bool)
     terminals = buffer.dones[rows, columns] * (1.0 - buffer.timeouts[rows, columns])
-    return RealRuns(gather(buffer.observations, starts, envs, device), cast(th.Tensor, gather(buffer.actions, rows, columns, device)).float(),
-                    gather(real_rows.next_observations(buffer), rows, columns, device),
-                    cast(th.Tensor, gather(buffer.rewards if rewards is None else rewards, rows, columns, device)).float(),
-                    th.as_tensor(terminals, device=device).float(), th.as_tensor(valid, device=device))
+    return RealRuns(
+        gather(buffer.observations, starts, envs, device),
+        cast(th.Tensor, gather(buffer.actions, rows, columns, device)).float(),
+        gather(real_rows.next_observations(buffer), rows, columns, device),
+        cast(th.Tensor, gather(buffer.rewards if rewards is None else rewards, rows, columns, device)).float(),
+        th.as_tensor(terminals, device=device).float(),
+        th.as_tensor(valid, device=device),
+    )
 
 
 @th.no_grad()
@@ -150,25 +161,41 @@ def open_loop(model, runs: RealRuns, weights: th.Tensor | None = None, observati
     for step in range(runs.actions.shape[1]):
         prediction = model(observations, runs.actions[:, step])
         followed = prediction if weights is None else weighted_prediction(prediction, weights)
-        error = model.prediction_error(followed, observations, select_rows(runs.next_observations, (slice(None), step)),
-                                       runs.rewards[:, step], terminals=runs.terminals[:, step])
+        error = model.prediction_error(
+            followed,
+            observations,
+            select_rows(runs.next_observations, (slice(None), step)),
+            runs.rewards[:, step],
+            terminals=runs.terminals[:, step],
+        )
         yield observations, prediction, th.where(runs.valid[:, step], error, th.nan)
         decoded, _ = model.decode(observations, followed.normalized.mean(dim=0))
         decoded = clip_observations(decoded, observation_bounds)
         observations = decoded if frames is None else frames(model, runs.observations, observations, decoded, step + 1)
 
 
-def open_loop_errors(model, runs: RealRuns, weights: th.Tensor | None = None, observation_bounds=None,
-                     frames: FrameRule | None = None) -> th.Tensor:
+def open_loop_errors(
+    model, runs: RealRuns, weights: th.Tensor | None = None, observation_bounds=None, frames: FrameRule | None = None
+) -> th.Tensor:
     """The squared error ``(m, K)`` at each step of :func:`open_loop`."""
     return th.stack([error for _, _, error in open_loop(model, runs, weights, observation_bounds, frames)], dim=1)
 
 
 @th.no_grad()
-def multistep_error(model, buffer: ReplayBuffer, truncation: Truncation, noise_std: float, n: int = 64,
-                    max_steps: int = 10, rng: np.random.Generator | None = None,
-                    start_slots: np.ndarray | None = None, device: th.device | str = "cpu",
-                    observation_bounds=None, rewards: np.ndarray | None = None, frames: FrameRule | None = None) -> MultistepError | None:
+def multistep_error(
+    model,
+    buffer: ReplayBuffer,
+    truncation: Truncation,
+    noise_std: float,
+    n: int = 64,
+    max_steps: int = 10,
+    rng: np.random.Generator | None = None,
+    start_slots: np.ndarray | None = None,
+    device: th.device | str = "cpu",
+    observation_bounds=None,
+    rewards: np.ndarray | None = None,
+    frames: FrameRule | None = None,
+) -> MultistepError | None:
     """The k-step error of kept rollouts (module docstring) on ``n`` real sub-trajectories of ``buffer``.
 
     :param model: an ensemble model
@@ -193,7 +220,9 @@ def multistep_error(model, buffer: ReplayBuffer, truncation: Truncation, noise_s
     runs = real_runs(buffer, rows[:, 0] * buffer.n_envs + envs, length, device, rewards)
     alive = th.ones(len(envs), dtype=th.bool, device=device)
     errors, kept = [], []
-    for step, (observations, prediction, error) in enumerate(open_loop(model, runs, observation_bounds=observation_bounds, frames=frames)):
+    for step, (observations, prediction, error) in enumerate(
+        open_loop(model, runs, observation_bounds=observation_bounds, frames=frames)
+    ):
         actions = runs.actions[:, step]
         if step == 0:
             sigma2, start_horizons = truncation.at_start(model, prediction, noise_std, observations, actions)
@@ -208,9 +237,18 @@ def multistep_error(model, buffer: ReplayBuffer, truncation: Truncation, noise_s
 
 
 @th.no_grad()
-def out_of_bag_run_targets(ensemble, error_model: ErrorModel, buffer: ReplayBuffer, slots: np.ndarray, counts: np.ndarray, member_variance: float,
-                           rewards: np.ndarray | None = None, observation_bounds=None, chunk_size: int = 256,
-                           frames: FrameRule | None = None) -> tuple[th.Tensor, th.Tensor]:
+def out_of_bag_run_targets(
+    ensemble,
+    error_model: ErrorModel,
+    buffer: ReplayBuffer,
+    slots: np.ndarray,
+    counts: np.ndarray,
+    member_variance: float,
+    rewards: np.ndarray | None = None,
+    observation_bounds=None,
+    chunk_size: int = 256,
+    frames: FrameRule | None = None,
+) -> tuple[th.Tensor, th.Tensor]:
     """Features and log targets ``(m, horizon)`` of the error model's k-step outputs
     (:mod:`sb3_uambrl.models.error_model`) on the runs of D_E that start at ``slots``:
     the error of each open-loop step of the mean of the members that left the start out; NaN where the
@@ -243,22 +281,34 @@ def out_of_bag_run_targets(ensemble, error_model: ErrorModel, buffer: ReplayBuff
         features.append(row_features[finite])
         targets.append(th.where(th.isfinite(errors[finite]), th.log(errors[finite].clamp_min(LOG_FLOOR)), th.nan))
     if not features:
-        return th.zeros((0, error_model.normalizer.mean.shape[0]), device=device), th.zeros((0, error_model.horizon), device=device)
+        return th.zeros((0, error_model.normalizer.mean.shape[0]), device=device), th.zeros(
+            (0, error_model.horizon), device=device
+        )
     return th.cat(features), th.cat(targets)
 
 
 @th.no_grad()
-def step_calibration(ensemble, error_model: ErrorModel, runs: RealRuns, member_variance: float,
-                     observation_bounds=None, frames: FrameRule | None = None) -> list[float]:
+def step_calibration(
+    ensemble,
+    error_model: ErrorModel,
+    runs: RealRuns,
+    member_variance: float,
+    observation_bounds=None,
+    frames: FrameRule | None = None,
+) -> list[float]:
     """The calibration factor of each of the k-step error model's outputs: over the ``runs`` (held-out
     starts of D_E) that reach step k with finite values, the mean error of eq. (15)'s mean rolled
     open-loop along the real actions / the mean predicted error of step k at the start
     (:func:`~sb3_uambrl.uambrl.calibration.calibrate`, per step); no such run: the largest factor. ``frames``:
     the agent's virtual frame rule (:func:`open_loop`)."""
     steps = []
-    for step, (_, prediction, error) in enumerate(open_loop(ensemble, runs, observation_bounds=observation_bounds, frames=frames)):
+    for step, (_, prediction, error) in enumerate(
+        open_loop(ensemble, runs, observation_bounds=observation_bounds, frames=frames)
+    ):
         if step == 0:
-            predicted = error_model.step_sigma2(runs.observations, runs.actions[:, 0], ensemble.uncertainty(prediction, member_variance))
+            predicted = error_model.step_sigma2(
+                runs.observations, runs.actions[:, 0], ensemble.uncertainty(prediction, member_variance)
+            )
         steps.append(error)
     errors = th.stack(steps, dim=1)
     factors = []

@@ -57,14 +57,14 @@ class PaperCnnExtractor(BaseFeaturesExtractor):
         if is_dict and image_key not in dict_space.spaces:
             raise ValueError(
                 f"the paper's CnnPolicy reads the {image_key!r} key of a Dict observation, and this Dict has keys "
-                f"{list(dict_space.spaces)}: use \"MultiInputPolicy\" (SB3's CombinedExtractor) for other Dicts, "
+                f'{list(dict_space.spaces)}: use "MultiInputPolicy" (SB3\'s CombinedExtractor) for other Dicts, '
                 f"or pass policy_kwargs=dict(features_extractor_kwargs=dict(image_key=...))"
             )
         image_space = dict_space[image_key] if is_dict else observation_space
         if not is_image_space(image_space, check_channels=False, normalized_image=normalized_image):  # as SB3's NatureCNN
             raise ValueError(
                 f"the paper's CnnPolicy needs an image (a uint8 Box (C, H, W) in [0, 255]), got {image_space}: "
-                "use \"MlpPolicy\" for vectors and \"MultiInputPolicy\" for Dicts"
+                'use "MlpPolicy" for vectors and "MultiInputPolicy" for Dicts'
             )
         self.image_key = image_key if is_dict else None
         self.extra_keys = [key for key in dict_space.spaces if key != image_key] if (is_dict and use_physical) else []
@@ -99,7 +99,9 @@ class ActionEmbeddingQNetwork(nn.Module):
     :param activation_fn: activation function
     """
 
-    def __init__(self, features_dim: int, action_dim: int, action_embedding_dim: int, net_arch: list[int], activation_fn: type[nn.Module]) -> None:
+    def __init__(
+        self, features_dim: int, action_dim: int, action_embedding_dim: int, net_arch: list[int], activation_fn: type[nn.Module]
+    ) -> None:
         super().__init__()
         self.action_embedding = nn.Sequential(nn.Linear(action_dim, action_embedding_dim), activation_fn())
         self.head = nn.Sequential(*create_mlp(features_dim + action_embedding_dim, 1, net_arch, activation_fn))
@@ -138,7 +140,9 @@ class ActionEmbeddingCritic(BaseModel):
         share_features_extractor: bool = False,
         action_embedding_dim: int = 64,
     ) -> None:
-        super().__init__(observation_space, action_space, features_extractor=features_extractor, normalize_images=normalize_images)
+        super().__init__(
+            observation_space, action_space, features_extractor=features_extractor, normalize_images=normalize_images
+        )
         self.share_features_extractor = share_features_extractor
         self.n_critics = n_critics
         action_dim = get_action_dim(action_space)

@@ -60,7 +60,9 @@ class HeldFrames:
 
     termination_reads_them = False
 
-    def __call__(self, model, start: Observation, observations: Observation, next_observations: Observation, steps: int) -> Observation:
+    def __call__(
+        self, model, start: Observation, observations: Observation, next_observations: Observation, steps: int
+    ) -> Observation:
         return model.hold_frames(observations, next_observations)
 
 
@@ -80,7 +82,10 @@ def clip_observations(observations: Observation, bounds: tuple[Observation, Obse
         return observations
     low, high = cast("tuple[Any, Any]", bounds)  # dicts of the Box keys for a Dict observation
     if isinstance(observations, dict):  # the Box keys (discrete ones have no bounds to clip to)
-        return {key: th.maximum(th.minimum(value, high[key]), low[key]) if key in low else value for key, value in observations.items()}
+        return {
+            key: th.maximum(th.minimum(value, high[key]), low[key]) if key in low else value
+            for key, value in observations.items()
+        }
     return th.maximum(th.minimum(observations, high), low)
 
 
@@ -170,7 +175,9 @@ def sample_transition(
         termination_fn = partial(termination_fn, start=start, steps=steps)
     rule = None if frames is None else (lambda decoded: frames(model, start, observations, decoded, steps))
     rule_first = rule is not None and cast(Any, frames).termination_reads_them  # else the termination reads the decoder's frame
-    step = sample_step(model, prediction, observations, actions, noise_std, observation_bounds, termination_fn, rule if rule_first else None)
+    step = sample_step(
+        model, prediction, observations, actions, noise_std, observation_bounds, termination_fn, rule if rule_first else None
+    )
     rewards, finite = step.rewards, step.finite
     next_observations = rule(step.next_observations) if rule is not None and not rule_first else step.next_observations
     if step.terminal_rewards is not None:  # a virtual crash costs what the model learned crashes cost
@@ -235,8 +242,17 @@ def generate_rollouts(
         certain = sigma2 <= truncation.threshold  # per-step cut (conclusion)
 
         next_observations, rewards, dones, finite = sample_transition(
-            model, prediction, observations, actions, noise_std, observation_bounds, termination_fn, reward_term,
-            frames, select_rows(start_observations, rows) if frames is not None or reads_start else None, step + 1,
+            model,
+            prediction,
+            observations,
+            actions,
+            noise_std,
+            observation_bounds,
+            termination_fn,
+            reward_term,
+            frames,
+            select_rows(start_observations, rows) if frames is not None or reads_start else None,
+            step + 1,
         )
         finite &= th.isfinite(sigma2)
         n_nonfinite += int((alive & ~finite).sum())
@@ -244,13 +260,23 @@ def generate_rollouts(
         keep = alive & certain & finite
         n_terminal += int((keep & dones).sum())
 
-        stored.append((select_rows(observations, keep), actions[keep], select_rows(next_observations, keep), rewards[keep], dones[keep].float()))
+        stored.append(
+            (
+                select_rows(observations, keep),
+                actions[keep],
+                select_rows(next_observations, keep),
+                rewards[keep],
+                dones[keep].float(),
+            )
+        )
         lengths[rows[keep].cpu().numpy()] += 1
         carry_on = keep & ~dones & (step + 1 < horizons)  # a rollout at its k* needs no further prediction
         observations, rows, horizons = select_rows(next_observations, carry_on), rows[carry_on], horizons[carry_on]
 
     if not stored:  # no step at all (a fixed horizon of 0)
         raise ValueError("rollouts need at least one step (max_steps >= 1)")
-    columns = cast("tuple[Observation, th.Tensor, Observation, th.Tensor, th.Tensor]",  # the five fields of each stored step
-                   tuple(_concatenate(list(column)) for column in zip(*stored)))
+    columns = cast(
+        "tuple[Observation, th.Tensor, Observation, th.Tensor, th.Tensor]",  # the five fields of each stored step
+        tuple(_concatenate(list(column)) for column in zip(*stored)),
+    )
     return Rollouts(*columns, start_horizons, start_sigma2, lengths, n_uncertain, n_nonfinite, n_terminal)

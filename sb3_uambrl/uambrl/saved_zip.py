@@ -35,8 +35,9 @@ def require_ensemble_in_zip(path: str | pathlib.Path | io.BufferedIOBase) -> dic
             names = archive.namelist()
             saved = json.loads(archive.read("data")) if "data" in names else {}
     except zipfile.BadZipFile as error:  # truncated (an interrupted save or copy) or not a zip at all
-        raise ValueError(f"{getattr(file, 'name', path)} is not a readable zip file ({error}): it is truncated or "
-                         "was not written by save()") from error
+        raise ValueError(
+            f"{getattr(file, 'name', path)} is not a readable zip file ({error}): it is truncated or was not written by save()"
+        ) from error
     finally:
         if position is None:
             file.close()

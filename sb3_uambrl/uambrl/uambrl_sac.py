@@ -234,8 +234,20 @@ class UAMBRLSAC(EnsembleFitting, RolloutInjection, SAC):
     ):
         refuse_renamed(renamed)  # a 0.1 name gets a TypeError naming its new home
         model_kwargs = dict(model_kwargs or {})
-        check_top_level(ensemble_size, real_ratio, k_base, omega, rollout_horizon, model_train_freq, rollout_freq, n_rollouts,
-                        model_buffer_size, virtual_image, rollout_start_window, model_kwargs.get("seed"))
+        check_top_level(
+            ensemble_size,
+            real_ratio,
+            k_base,
+            omega,
+            rollout_horizon,
+            model_train_freq,
+            rollout_freq,
+            n_rollouts,
+            model_buffer_size,
+            virtual_image,
+            rollout_start_window,
+            model_kwargs.get("seed"),
+        )
         policy_name = policy  # SB3's Dict check reads the string, resolved here before SAC sees it
         if isinstance(policy, str):  # resolve here: SB3 refuses the string "CnnPolicy" for Dict observations
             policy = cast("type[SACPolicy]", self._get_policy_from_name(policy))  # SAC's aliases and PaperCnnPolicy
@@ -306,8 +318,14 @@ class UAMBRLSAC(EnsembleFitting, RolloutInjection, SAC):
         self._steps_since_model_fit = 0
         self._steps_since_rollouts = 0
         self.model_fits = 0
-        self.counts = {"virtual_transitions": 0, "rollouts": 0, "zero_horizon": 0, "truncated_uncertainty": 0,
-                       "nonfinite_dropped": 0, "terminal": 0}
+        self.counts = {
+            "virtual_transitions": 0,
+            "rollouts": 0,
+            "zero_horizon": 0,
+            "truncated_uncertainty": 0,
+            "nonfinite_dropped": 0,
+            "terminal": 0,
+        }
         self.nonfinite_rows = 0  # rows of D_E left out of the last refit for a NaN/inf value
         self._empty_injections = 0  # injections in a row that stored nothing (a warning at EMPTY_INJECTIONS_WARNING)
         self._warned_no_virtual_data = False
@@ -348,16 +366,28 @@ class UAMBRLSAC(EnsembleFitting, RolloutInjection, SAC):
         self.virtual_novelty()  # a SubprocVecEnv with an NGU wrapper is refused here
         super()._setup_model()
         self._setup_ensemble()  # the ensemble, its optimiser, the error model, bootstraps and holdout
-        buffer_class = cast("Callable[..., ModelReplayBuffer | DictModelReplayBuffer]",  # each gets the space it suits
-                            DictModelReplayBuffer if isinstance(self.observation_space, spaces.Dict) else ModelReplayBuffer)
+        buffer_class = cast(
+            "Callable[..., ModelReplayBuffer | DictModelReplayBuffer]",  # each gets the space it suits
+            DictModelReplayBuffer if isinstance(self.observation_space, spaces.Dict) else ModelReplayBuffer,
+        )
         self.model_buffer = buffer_class(
-            self.model_buffer_size, self.observation_space, self.action_space, device=self.device, handle_timeout_termination=False
+            self.model_buffer_size,
+            self.observation_space,
+            self.action_space,
+            device=self.device,
+            handle_timeout_termination=False,
         )
         threshold = self.uncertainty_threshold
         if threshold is None:
             threshold = default_threshold(self.rollout_horizon, self.k_base, self.omega)
         self._truncation = Truncation(
-            self.rollout_horizon, self.k_base, self.omega, self.k_max, threshold, self.uncertainty_calibration, self.error_model,
+            self.rollout_horizon,
+            self.k_base,
+            self.omega,
+            self.k_max,
+            threshold,
+            self.uncertainty_calibration,
+            self.error_model,
             None if self.step_uncertainty_calibration is None else tuple(self.step_uncertainty_calibration),
         )
         self._observation_bounds = self._bounds(self.observation_space)
@@ -408,9 +438,16 @@ class UAMBRLSAC(EnsembleFitting, RolloutInjection, SAC):
         return [*state_dicts, "ensemble", "model_optimizer", *extra], variables
 
     @classmethod
-    def load(cls, path: str | pathlib.Path | io.BufferedIOBase, env: GymEnv | None = None, device: th.device | str = "auto",
-             custom_objects: dict[str, Any] | None = None, print_system_info: bool = False, force_reset: bool = True,
-             **kwargs: Any) -> UAMBRLSAC:
+    def load(
+        cls,
+        path: str | pathlib.Path | io.BufferedIOBase,
+        env: GymEnv | None = None,
+        device: th.device | str = "auto",
+        custom_objects: dict[str, Any] | None = None,
+        print_system_info: bool = False,
+        force_reset: bool = True,
+        **kwargs: Any,
+    ) -> UAMBRLSAC:
         """SB3's ``load``, after checking that the zip was saved by UAMBRLSAC (it holds the ensemble); a zip saved by
         0.1 gets its flat model settings as 0.2's grouped dicts. A dict given here replaces the saved one whole."""
         for group, values in legacy_grouped_arguments(require_ensemble_in_zip(path)).items():
@@ -458,8 +495,15 @@ class UAMBRLSAC(EnsembleFitting, RolloutInjection, SAC):
             self._novelty_source = (self.env, VirtualNovelty.from_vec_env(self.env, self.device))
         return self._novelty_source[1]
 
-    def _store_transition(self, replay_buffer: ReplayBuffer, buffer_action: np.ndarray, new_obs: Any, reward: np.ndarray,
-                          dones: np.ndarray, infos: list[dict[str, Any]]) -> None:
+    def _store_transition(
+        self,
+        replay_buffer: ReplayBuffer,
+        buffer_action: np.ndarray,
+        new_obs: Any,
+        reward: np.ndarray,
+        dones: np.ndarray,
+        infos: list[dict[str, Any]],
+    ) -> None:
         record_novelty(replay_buffer, infos)  # the NGU term of this row, at buffer.pos before SB3 writes it
         super()._store_transition(replay_buffer, buffer_action, new_obs, reward, dones, infos)
 
@@ -494,4 +538,3 @@ class UAMBRLSAC(EnsembleFitting, RolloutInjection, SAC):
             reset_num_timesteps=reset_num_timesteps,
             progress_bar=progress_bar,
         )
-

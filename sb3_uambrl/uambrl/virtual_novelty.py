@@ -96,7 +96,8 @@ def record_novelty(buffer: ReplayBuffer, infos: list[dict[str, Any]]) -> None:
         if buffer.size() > 0:
             warnings.warn(
                 f"D_E holds {buffer.size()} transitions without a record of their novelty term (a buffer saved by an "
-                "older version): the model fits their reward with the stored novelty included", stacklevel=3,
+                "older version): the model fits their reward with the stored novelty included",
+                stacklevel=3,
             )
         cast(Any, buffer).novelty_rewards = terms = np.zeros_like(buffer.rewards)  # an attribute of our own on SB3's buffer
     terms[buffer.pos] = [float(info.get(NOVELTY_INFO_KEY, 0.0)) for info in infos]

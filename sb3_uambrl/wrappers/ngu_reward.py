@@ -165,9 +165,19 @@ class NGUReward(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self.last_loss = float("nan")
         # the resolved seed is recorded, so a wrapper rebuilt from env.spec has the same networks
         gym.utils.RecordConstructorArgs.__init__(
-            self, weight=weight, L=L, image_key=image_key, learning_rate=learning_rate, batch_size=batch_size,
-            memory_size=memory_size, train_freq=train_freq, gradient_steps=gradient_steps,
-            learning_starts=learning_starts, features_dim=features_dim, centered=centered, seed=self.seed,
+            self,
+            weight=weight,
+            L=L,
+            image_key=image_key,
+            learning_rate=learning_rate,
+            batch_size=batch_size,
+            memory_size=memory_size,
+            train_freq=train_freq,
+            gradient_steps=gradient_steps,
+            learning_starts=learning_starts,
+            features_dim=features_dim,
+            centered=centered,
+            seed=self.seed,
             device=str(self.device),
         )
         self._restart_state = copy.deepcopy(self.state_dict())  # what a seeded reset returns to
@@ -182,9 +192,7 @@ class NGUReward(gym.Wrapper, gym.utils.RecordConstructorArgs):
                 )
             space = space.spaces[image_key]
         if not isinstance(space, spaces.Box) or len(space.shape) != 3:
-            raise ValueError(
-                f"NGUReward needs a 3-D image Box (e.g. (1, 64, 64) uint8, Table II), got {space}"
-            )
+            raise ValueError(f"NGUReward needs a 3-D image Box (e.g. (1, 64, 64) uint8, Table II), got {space}")
         return space
 
     def _images(self, obs: Any) -> torch.Tensor:
@@ -276,7 +284,8 @@ class NGUReward(gym.Wrapper, gym.utils.RecordConstructorArgs):
             if discarded > 0:
                 warnings.warn(
                     f"NGUReward: reset(seed=...) restarts the novelty learning and discards {discarded} steps of it "
-                    "(reset without a seed keeps learning; save_state() keeps it for later)", stacklevel=2,
+                    "(reset without a seed keeps learning; save_state() keeps it for later)",
+                    stacklevel=2,
                 )
             self.load_state_dict(self._restart_state)
         if self.training:

@@ -68,7 +68,11 @@ class PotentialShaping(gym.Wrapper, gym.utils.RecordConstructorArgs):
         distance_key: str = DISTANCE_KEY,
     ) -> None:
         gym.utils.RecordConstructorArgs.__init__(
-            self, gamma=gamma, scale=scale, weight=weight, zero_terminal_potential=zero_terminal_potential,
+            self,
+            gamma=gamma,
+            scale=scale,
+            weight=weight,
+            zero_terminal_potential=zero_terminal_potential,
             distance_key=distance_key,
         )  # env.spec rebuilds the wrapper
         gym.Wrapper.__init__(self, env)

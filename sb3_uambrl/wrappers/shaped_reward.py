@@ -78,4 +78,3 @@ def make_shaped_env(
     if float(ngu_weight) != 0.0:
         env = NGUReward(env, weight=ngu_weight, **(ngu_kwargs or {}))
     return env
-
