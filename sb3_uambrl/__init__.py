@@ -7,4 +7,4 @@ from sb3_uambrl.uambrl import UAMBRLSAC
 register_envs()  # the paper's driving scenarios as gymnasium ids (idempotent)
 
 __all__ = ["MABSAC", "MVESAC", "UAMBRLSAC", "register_envs"]
-__version__ = "0.1.0"
+__version__ = "0.2.0a0"  # CHANGELOG.md's 0.2.0, in development (PEP 440)

@@ -3,10 +3,13 @@ folder, imports from there and finds its YAML files (rl-zoo3's -conf reads them 
 
 from __future__ import annotations
 
+import re
 import subprocess
 import sys
 import zipfile
 from pathlib import Path
+
+import sb3_uambrl
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -18,6 +21,7 @@ def test_the_wheel_installs_imports_and_carries_the_yaml_files(tmp_path):
         capture_output=True,
     )
     (wheel,) = (tmp_path / "dist").glob("sb3_uambrl-*.whl")
+    assert wheel.name.startswith(f"sb3_uambrl-{sb3_uambrl.__version__}-")  # setup.cfg reads the package's version
     names = zipfile.ZipFile(wheel).namelist()
     shipped = sorted(p.relative_to(REPO).as_posix() for p in (REPO / "sb3_uambrl" / "hyperparams").rglob("*.yml"))
     assert shipped and set(shipped) <= set(names)
@@ -39,3 +43,8 @@ def test_the_wheel_installs_imports_and_carries_the_yaml_files(tmp_path):
         env={"PYTHONPATH": str(tmp_path / "site"), "PATH": "/usr/bin:/bin"},
     ).stdout.split()
     assert all(path.startswith(str(tmp_path / "site")) for path in out), out  # the wheel's files, not the tree's
+
+
+def test_the_version_is_the_changelogs_newest_entry():
+    newest = re.search(r"^## (\S+)", (REPO / "CHANGELOG.md").read_text(), flags=re.M)
+    assert newest is not None and sb3_uambrl.__version__.startswith(newest.group(1))  # 0.2.0a0: 0.2.0 in development
