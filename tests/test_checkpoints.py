@@ -140,26 +140,11 @@ def test_a_stopped_sac_job_resumes_when_the_command_runs_again(sac_reference, tm
     set_random_seed(123)  # the global generators of another process: the checkpoint's are set again
     driving_jobs.main(
         [
-            "run",
-            "--algo",
-            "sac",
-            "--seeds",
-            "0",
-            "--steps",
-            "100",
-            "--params",
+            *"run --algo sac --seeds 0 --steps 100 --params".split(),
             json.dumps(SAC_JOB["overrides"]),
-            "--eval-freq",
-            "50",
-            "--eval-episodes",
-            "1",
-            "--final-episodes",
-            "1",
-            "--out",
+            *"--eval-freq 50 --eval-episodes 1 --final-episodes 1 --out".split(),
             str(out),
-            "--checkpoint-freq",
-            "50",
-            "--save-agent",
+            *"--checkpoint-freq 50 --save-agent".split(),
             str(tmp_path / "agents"),
         ]
     )

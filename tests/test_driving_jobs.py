@@ -123,22 +123,9 @@ def test_a_finished_job_is_not_run_again(smoke_results, monkeypatch):
 def test_the_command_line_prints_one_progress_line_per_evaluation(tmp_path, capsys):
     driving_jobs.main(
         [
-            "run",
-            "--algo",
-            "sac",
-            "--seeds",
-            "0",
-            "--steps",
-            "100",
-            "--params",
+            *"run --algo sac --seeds 0 --steps 100 --params".split(),
             json.dumps(SMOKE),
-            "--eval-freq",
-            "50",
-            "--eval-episodes",
-            "1",
-            "--final-episodes",
-            "1",
-            "--out",
+            *"--eval-freq 50 --eval-episodes 1 --final-episodes 1 --out".split(),
             str(tmp_path),
         ]
     )

@@ -9,22 +9,7 @@ from benchmarks.ensemble_throughput import CASES, main
 
 def test_a_smoke_run_writes_one_measurement_file_and_the_runner_jobs(tmp_path):
     main(
-        [
-            "--batch",
-            "4",
-            "--rollout-batches",
-            "8",
-            "--env-steps",
-            "30",
-            "--rounds",
-            "1",
-            "--min-seconds",
-            "0.001",
-            "--tag",
-            "smoke",
-            "--out",
-            str(tmp_path),
-        ]
+        [*"--batch 4 --rollout-batches 8 --env-steps 30 --rounds 1 --min-seconds 0.001 --tag smoke --out".split(), str(tmp_path)]
     )
     result = json.loads((tmp_path / "ensemble_throughput-smoke_s0.json").read_text())
     measured = result["measurements"]

@@ -291,17 +291,21 @@ def test_recent_snapshots_keep_the_newest_states_and_follow_the_rollout_start_wi
     assert model.snapshots.recent and len(model.snapshots.snapshots) == 8 and model.snapshots.seen == 30
 
 
+#: a 100-step runner job of the ceiling: tiny buffers, batches and rollouts
+TINY_EXACT = {
+    "learning_starts": 40,
+    "buffer_size": 300,
+    "batch_size": 8,
+    "ensemble_size": 2,
+    "n_rollouts": 4,
+    "rollout_freq": 20,
+    "model_buffer_size": 100,
+    "snapshot_capacity": 20,
+}
+
+
 def test_runner_runs_the_exact_model_ceiling(tmp_path):
-    params = {
-        "learning_starts": 40,
-        "buffer_size": 300,
-        "batch_size": 8,
-        "ensemble_size": 2,
-        "n_rollouts": 4,
-        "rollout_freq": 20,
-        "model_buffer_size": 100,
-        "snapshot_capacity": 20,
-    }
+    params = TINY_EXACT
     path = run_job(
         "uambrl_sac_exact", "uambrl/Urban-v0", 0, 100, tmp_path, overrides=params, eval_freq=0, eval_episodes=1, final_episodes=1
     )
@@ -315,14 +319,7 @@ def test_runner_runs_the_exact_model_ceiling(tmp_path):
 
 def test_runner_records_the_refits_of_a_part_swap(tmp_path):
     params = {
-        "learning_starts": 40,
-        "buffer_size": 300,
-        "batch_size": 8,
-        "ensemble_size": 2,
-        "n_rollouts": 4,
-        "rollout_freq": 20,
-        "model_buffer_size": 100,
-        "snapshot_capacity": 20,
+        **TINY_EXACT,
         "model_train_freq": 50,
         "model_fit_kwargs": {"max_gradient_steps": 1},
         "learned_parts": ["crash"],

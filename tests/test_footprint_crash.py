@@ -170,18 +170,11 @@ def test_the_offline_crash_rule_benchmark_writes_its_result_file(tmp_path):
     agent.save(tmp_path / "uambrl_agent.zip")
     termination_detection_main(
         [
-            "--offline",
-            "--random-steps",
-            "300",
-            "--agent-steps",
-            "60",
-            "--agents",
+            *"--offline --random-steps 300 --agent-steps 60 --agents".split(),
             str(tmp_path / "uambrl_agent.zip"),
             "--model",
             str(tmp_path / "uambrl_agent.zip"),
-            "--max-runs",
-            "50",
-            "--out",
+            *"--max-runs 50 --out".split(),
             str(tmp_path),
         ]
     )

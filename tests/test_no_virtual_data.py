@@ -9,18 +9,23 @@ import sb3_uambrl  # noqa: F401
 from sb3_uambrl import UAMBRLSAC
 from sb3_uambrl.uambrl.injection import EMPTY_INJECTIONS_WARNING
 
+#: Pendulum with injections every 2 steps from the first, never a second refit
+TINY = dict(
+    policy="MlpPolicy",
+    env="Pendulum-v1",
+    learning_starts=20,
+    batch_size=16,
+    n_rollouts=4,
+    rollout_freq=2,
+    model_train_freq=1000,
+    model_fit_kwargs={"max_gradient_steps": 2},
+)
+
 
 def test_zero_horizon_rollouts_are_counted_and_warned_about_once():
     # omega so large that any sigma^2 > 0 gives k* = 0 (eq. 18)
     model = UAMBRLSAC(
-        "MlpPolicy",
-        "Pendulum-v1",
-        learning_starts=20,
-        batch_size=16,
-        n_rollouts=4,
-        rollout_freq=2,
-        model_train_freq=1000,
-        model_fit_kwargs={"max_gradient_steps": 2},
+        **TINY,
         omega=1e9,
         uncertainty="disagreement",
         seed=0,
@@ -37,14 +42,7 @@ def test_zero_horizon_rollouts_are_counted_and_warned_about_once():
 
 def test_a_model_that_stores_data_does_not_warn():
     model = UAMBRLSAC(
-        "MlpPolicy",
-        "Pendulum-v1",
-        learning_starts=20,
-        batch_size=16,
-        n_rollouts=4,
-        rollout_freq=2,
-        model_train_freq=1000,
-        model_fit_kwargs={"max_gradient_steps": 2},
+        **TINY,
         rollout_horizon=1,
         seed=0,
     )

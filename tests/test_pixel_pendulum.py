@@ -18,23 +18,7 @@ def test_pixels_stack_the_newest_grayscale_render_last():
 
 
 def test_a_smoke_run_writes_one_runner_result_file_per_side(tmp_path, capsys):
-    main(
-        [
-            "run",
-            "--sizes",
-            "64",
-            "--seeds",
-            "0",
-            "--steps",
-            "210",
-            "--eval-freq",
-            "210",
-            "--eval-episodes",
-            "1",
-            "--out",
-            str(tmp_path),
-        ]
-    )
+    main([*"run --sizes 64 --seeds 0 --steps 210 --eval-freq 210 --eval-episodes 1 --out".split(), str(tmp_path)])
     results = {r["file"]: r for r in load_results(tmp_path)}
     assert sorted(results) == ["sac-pixels64_Pendulum-v1_s0_210.json", "uambrl_sac-pixels64_Pendulum-v1_s0_210.json"]
     assert all(r["job"]["env_config"] == {"render_mode": "rgb_array"} and len(r["episodes"]) == 1 for r in results.values())

@@ -52,21 +52,7 @@ def test_tags_name_the_side_and_its_variant():
 def test_a_smoke_run_writes_one_runner_result_file_per_side(tmp_path, capsys):
     main(
         [
-            "run",
-            "--sides",
-            "sac",
-            "exact",
-            "--seeds",
-            "0",
-            "--gradient-steps",
-            "1",
-            "--budget",
-            "140",
-            "--eval-freq",
-            "70",
-            "--episodes",
-            "1",
-            "--out",
+            *"run --sides sac exact --seeds 0 --gradient-steps 1 --budget 140 --eval-freq 70 --episodes 1 --out".split(),
             str(tmp_path),
         ]
     )

@@ -12,17 +12,9 @@ def test_a_smoke_run_writes_the_random_driver_and_the_probed_training_job(tmp_pa
     params = {"learning_starts": 60, "batch_size": 8, "model_fit_kwargs": {"max_gradient_steps": 2}, "buffer_size": 300}
     main(
         [
-            "--steps",
-            "100",
-            "--random-steps",
-            "60",
-            "--negatives",
-            "20",
-            "--params",
+            *"--steps 100 --random-steps 60 --negatives 20 --params".split(),
             json.dumps(params),
-            "--tag",
-            "smoke",
-            "--out",
+            *"--tag smoke --out".split(),
             str(tmp_path),
         ]
     )

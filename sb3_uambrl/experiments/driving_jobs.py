@@ -1189,41 +1189,26 @@ def main(argv: list[str] | None = None) -> None:
     if args.command == "summarize":
         print(summarize(load_results(args.folder), args.baseline, args.window, args.env, args.seed_counts))
         return
-    if args.command == "mujoco":
-        for seed in args.seeds:
-            for algo, tag, overrides in mujoco_sides(args.env):
-                _run_reported(
-                    algo,
-                    args.env,
-                    seed,
-                    args.steps,
-                    args.out,
-                    tag,
-                    overrides,
-                    eval_freq=args.eval_freq,
-                    eval_episodes=args.eval_episodes,
-                    checkpoint_freq=args.checkpoint_freq,
-                )
-        return
+    if args.command == "mujoco":  # the task's three sides: rl-zoo3's SAC, SAC at UA-MBRL's updates, UA-MBRL
+        sides, settings = mujoco_sides(args.env), {}
+    else:
+        sides = [(algo, args.tag, args.params) for algo in args.algo]
+        settings = {"env_config": args.env_config, "shaping": args.shaping, "final_episodes": args.final_episodes,
+                    "device": args.device, "save_agent": args.save_agent, "conf": args.conf}  # fmt: skip
     for seed in args.seeds:
-        for algo in args.algo:
+        for algo, tag, overrides in sides:
             _run_reported(
                 algo,
                 args.env,
                 seed,
                 args.steps,
                 args.out,
-                args.tag,
-                args.params,
-                args.env_config,
-                args.shaping,
-                args.eval_freq,
-                args.eval_episodes,
-                args.final_episodes,
-                args.device,
-                save_agent=args.save_agent,
+                tag,
+                overrides,
+                eval_freq=args.eval_freq,
+                eval_episodes=args.eval_episodes,
                 checkpoint_freq=args.checkpoint_freq,
-                conf=args.conf,
+                **settings,
             )
 
 
