@@ -41,7 +41,7 @@ QUICK_SETTINGS: dict[str, Any] = dict(
     model_buffer_size=20_000,
 )
 #: taken from the env's entry of hyperparams/uambrl_sac.yml, so the smoke run trains the model the YAML ships
-#: (on the driving envs: no decoder, ego-motion virtual frames, refits every 250 steps, the footprint crash rule,
+#: (on the driving envs: no decoder, ego-motion virtual frames, refits every 500 steps, the footprint crash rule,
 #: 5-step rollouts from the last 1,000 real states)
 YAML_MODEL_KEYS = (
     "virtual_image",

@@ -56,7 +56,7 @@ uambrl/Urban-v0: &driving
     batch_size: 128
     max_gradient_steps: 50
     diagnostics_freq: 4  # the fixed horizon reads no sigma^2: calibration and k-step errors every 4th refit
-  model_train_freq: 250  # as uambrl_sac.yml: no decoder, ego-motion virtual frames, refits every 250 steps
+  model_train_freq: 500  # as uambrl_sac.yml: no decoder, ego-motion virtual frames, refits every 500 steps
   virtual_image: ego_motion
   model_kwargs:
     image_head: false

@@ -67,8 +67,9 @@ uambrl/Urban-v0: &driving
   # Ours (docs/driving_efficiency.md): the ensemble predicts the physical state, reward and termination;
   # a virtual frame is the rollout's start frame seen from the predicted pose, so no decoder is needed;
   # a virtual step ends where the ego's box at its predicted pose touches a road user or a road edge;
-  # rollouts run 5 steps (Fig. 10's fixed horizon) from the last 1000 real states. Table I: -conf paper.
-  model_train_freq: 250
+  # rollouts run 5 steps (Fig. 10's fixed horizon) from the last 1000 real states; the model is refitted
+  # every 500 env steps (half the fits of every 250, measured to learn as well). Table I: -conf paper.
+  model_train_freq: 500
   virtual_image: ego_motion
   model_kwargs:
     image_head: false
