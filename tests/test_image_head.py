@@ -63,6 +63,21 @@ def test_without_the_decoder_the_other_outputs_and_losses_are_the_full_models(ur
     assert all(p.grad is not None and th.isfinite(p.grad).all() for p in lean.parameters() if p.requires_grad)
 
 
+def test_without_the_decoder_the_normalisers_skip_the_pixel_statistics_and_draw_as_the_full_models(urban):
+    full, lean = pair(urban)
+    data = moving_block_data(n=16)
+    after = []
+    for model in (full, lean):
+        th.manual_seed(3)
+        model.fit_normalizers(*data)
+        after.append(th.rand(4))  # the same row draw: a run's random streams do not depend on the decoder
+    th.testing.assert_close(after[0], after[1])
+    assert float(lean.image_scale) == float(lean.image_loss_scale) == 1.0  # unused without a decoder: not computed
+    assert float(full.image_scale) != 1.0
+    th.testing.assert_close(lean.physical_normalizer.mean, full.physical_normalizer.mean)
+    th.testing.assert_close(lean.target_normalizer.std, full.target_normalizer.std)
+
+
 def test_decoded_frames_are_held_and_the_vector_keys_predicted(urban):
     _, lean = pair(urban)
     data = moving_block_data(n=8)

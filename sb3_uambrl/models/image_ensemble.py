@@ -546,7 +546,7 @@ class ImageEnsembleModel(nn.Module):
     # ------------------------------------------------------------------ the ensemble-model interface
     @th.no_grad()
     def fit_normalizers(self, obs, actions: th.Tensor, next_obs, rewards: th.Tensor, terminals: th.Tensor | None = None) -> None:
-        """Statistics of the real data: physical states, their changes, rewards, pixel spread; with
+        """Statistics of the real data: physical states, their changes, rewards, pixel spread (with the decoder); with
         ``terminals`` and a termination head, the continuation reward's from the continuing rows and the
         terminal reward's from the terminal rows (module docstring)."""
         _, physical = self._split_obs(obs)
@@ -562,7 +562,9 @@ class ImageEnsembleModel(nn.Module):
             self.target_normalizer.mean[-1] = continuing.mean()
             self.target_normalizer.std[-1] = continuing.std(unbiased=False).clamp_min(self.target_normalizer.min_std)
             self.terminal_reward_normalizer.mean.fill_(float(rewards[terminal].mean()))  # unit: the std of all rewards
-        rows = th.randperm(len(rewards), device=rewards.device)[:4096]
+        rows = th.randperm(len(rewards), device=rewards.device)[:4096]  # drawn with or without a decoder: the same streams
+        if not self.image_head:  # the pixel statistics scale the decoder's output and loss only
+            return
         sample = self._target_pixels({key: value[rows] for key, value in next_obs.items()} if self.is_dict else next_obs[rows])
         self.image_scale.copy_(sample.var(dim=0, unbiased=False).mean().sqrt().clamp_min(1e-3))  # mean prediction: error 1
         self.image_loss_scale.copy_(sample.std(dim=0, unbiased=False).mean().clamp_min(1e-3))
