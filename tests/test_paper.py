@@ -55,6 +55,25 @@ def test_cpu_profile_covers_the_headline_and_every_variant():
         paper.make_profile("huge")
 
 
+def test_every_variant_runs_settings_of_its_own_and_the_horizon_variants_read_sigma2():
+    """A variant that ran what another runs would only repeat it: the driving YAML's fixed 5-step rollouts read no
+    sigma^2, so the uncertainty variants switch eq. (18) on, and fixed k = 5 is the YAML itself."""
+    settings = {}
+    for variant in paper.VARIANTS:
+        if variant.algo == "il":
+            continue
+        kwargs, _ = paper.runner.algorithm_kwargs(variant.algo, paper.ENV_ID, 1, dict(variant.overrides), variant.conf)
+        settings[variant.label] = (variant.algo, repr(sorted(kwargs.items())))
+        if "uncertainty" in kwargs or variant.label == "UA-MBRL (adaptive)":
+            assert kwargs["rollout_horizon"] == "adaptive", variant.label
+    assert len(set(settings.values())) == len(settings)
+    default, _ = paper.runner.algorithm_kwargs("uambrl_sac", paper.ENV_ID, 1, None)
+    assert {label: k for label, k in paper.FIXED_HORIZONS.items()} == {
+        label: (default if label == "UA-MBRL" else dict(paper.BY_LABEL[label].overrides))["rollout_horizon"]
+        for label in paper.FIXED_HORIZONS
+    }
+
+
 def test_the_committed_results_page_and_readme_table_are_what_the_committed_files_give(monkeypatch):
     # sb3-uambrl-paper --profile cpu --figures-only rebuilds both; a result file added or changed without that fails here
     monkeypatch.chdir(Path(paper.__file__).resolve().parents[2])

@@ -66,11 +66,15 @@ VARIANTS: tuple[Variant, ...] = (
     Variant("SAC", "sac"),
     Variant("UA-MBRL", "uambrl_sac"),
     Variant("UA-MBRL (paper conf)", "uambrl_sac", "paper-conf", conf="paper"),  # Table I's decoder, eq. (18), Table III
-    Variant("UA-MBRL (paper raw σ²)", "uambrl_sac", "raw-sigma", (("uncertainty", "disagreement"),)),
+    # the driving YAML's rollouts are 5 steps whatever sigma^2: the horizon rule's variants switch eq. (18) on
+    Variant("UA-MBRL (adaptive)", "uambrl_sac", "adaptive", (("rollout_horizon", "adaptive"),)),  # eq. (18), calibrated σ²
+    Variant(
+        "UA-MBRL (paper raw σ²)", "uambrl_sac", "raw-sigma", (("rollout_horizon", "adaptive"), ("uncertainty", "disagreement"))
+    ),
     Variant("MAB-SAC (5)", "mab_sac"),
     Variant("MAB-SAC (10)", "mab_sac", "d10", (("rollout_horizon", 10),)),
     Variant("MVE-SAC (10)", "mve_sac"),
-    *(Variant(f"fixed k = {k}", "uambrl_sac", f"k{k}", (("rollout_horizon", k),)) for k in (1, 2, 5, 10)),
+    *(Variant(f"fixed k = {k}", "uambrl_sac", f"k{k}", (("rollout_horizon", k),)) for k in (1, 2, 10)),  # k = 5: UA-MBRL
     Variant("IL", "il"),
 )
 BY_LABEL = {v.label: v for v in VARIANTS}
@@ -79,7 +83,10 @@ FIG5 = ("SAC", "UA-MBRL", "UA-MBRL (paper conf)", "MAB-SAC (5)", "MAB-SAC (10)",
 FIG9 = "UA-MBRL (paper conf)"  # where eq. (18) acts: the default's rollouts are 5 steps, whatever sigma^2
 FIG6 = ("SAC", "UA-MBRL", "MAB-SAC (5)", "MAB-SAC (10)", "MVE-SAC (10)", "IL")
 FIG8 = ("UA-MBRL", "SAC", "IL")
-FIG10 = ("SAC", "UA-MBRL", "fixed k = 1", "fixed k = 2", "fixed k = 5", "fixed k = 10")
+FIG10 = ("SAC", "UA-MBRL (adaptive)", "fixed k = 1", "fixed k = 2", "UA-MBRL", "fixed k = 10")
+FIXED_HORIZONS = {"fixed k = 1": 1, "fixed k = 2": 2, "UA-MBRL": 5, "fixed k = 10": 10}  # Fig. 10's fixed curves
+#: how a figure's legend names a variant, where its label alone does not say it
+LEGEND_NAMES = {"UA-MBRL": "UA-MBRL: fixed k = 5 (the driving YAML)"}
 
 #: the paper's numbers that ``results.md`` puts beside ours
 PAPER: dict[str, Any] = {
@@ -363,13 +370,15 @@ def seeds_label(label: str, n: int) -> str:
     return f"{label} ({n} seed{'s' * (n != 1)})"
 
 
-def _training_curves(ax, results: dict[str, list[dict]], labels: Iterable[str], key: str, window: int) -> None:
+def _training_curves(
+    ax, results: dict[str, list[dict]], labels: Iterable[str], key: str, window: int, names: dict[str, str] | None = None
+) -> None:
     for label in labels:
         runs = [r for r in results.get(label, []) if r.get("episodes")]
         if not runs:
             continue
         x, mean, low, high = _curve_band(runs, key, window)
-        ax.plot(x, mean, label=seeds_label(label, len(runs)))
+        ax.plot(x, mean, label=seeds_label((names or {}).get(label, label), len(runs)))
         ax.fill_between(x, low, high, alpha=0.2)
     ax.set_xlabel("training episode")
     ax.legend(fontsize=7)
@@ -591,9 +600,9 @@ def figure9(results, path: Path) -> None:
 def figure10(results, path: Path, window: int = 10) -> None:
     plt = _plt()
     fig, ax = plt.subplots(figsize=(7, 4))
-    _training_curves(ax, results, FIG10, "progress", window)
+    _training_curves(ax, results, FIG10, "progress", window, LEGEND_NAMES)
     ax.set(
-        title="Fig. 10: fixed horizons against UA-MBRL and SAC (95% interval over seeds)",
+        title="Fig. 10: fixed horizons against eq. (18)'s adaptive one and SAC (95% interval over seeds)",
         ylabel="progress x / x_tar [fraction of the route]",
     )
     fig.tight_layout()
@@ -732,20 +741,20 @@ def claims_table(results: dict[str, list[dict]]) -> list[str]:
             f"| Fig. 5: {label} learns no faster than SAC | below 1 | {_fmt_interval(ratio, low, high)} ({n}) "
             f"| {ratio_verdict(ratio, low, high, n, 'below')} |"
         )
-    for label in FIG10[2:]:
+    adaptive, _, _, adaptive_seeds = ratio_with_interval(results, "UA-MBRL (adaptive)")
+    for label in FIXED_HORIZONS:
         ratio, low, high, n = ratio_with_interval(results, label)
-        best, *_ = ratio_with_interval(results, "UA-MBRL")
-        verdict = (
-            ratio_verdict(ratio, low, high, n, "below")
-            if n < CLAIM_SEEDS
-            else (
-                "reproduced: below the adaptive horizon's ratio"
-                if high < best
-                else "not reproduced: its interval reaches the adaptive ratio"
-            )
-        )
+        if n < CLAIM_SEEDS or math.isnan(ratio):
+            verdict = ratio_verdict(ratio, low, high, n, "below")
+        elif adaptive_seeds < CLAIM_SEEDS or math.isnan(adaptive):
+            verdict = f"not measured yet: the adaptive horizon has {adaptive_seeds} of {CLAIM_SEEDS} seeds"
+        elif high < adaptive:
+            verdict = "reproduced: below the adaptive horizon's ratio"
+        else:
+            verdict = "not reproduced: its interval reaches the adaptive ratio"
         lines.append(
-            f"| Fig. 10: {label} learns slower than the adaptive horizon | below UA-MBRL | {_fmt_interval(ratio, low, high)} ({n}) "
+            f"| Fig. 10: {LEGEND_NAMES.get(label, label)} learns slower than the adaptive horizon | below UA-MBRL (adaptive) "
+            f"| {_fmt_interval(ratio, low, high)} ({n}) "
             f"| {verdict} |"
         )
     il = [seed_durations(results, "IL", scenario, "clean") for scenario in runner.URBAN_TESTS]
@@ -877,8 +886,9 @@ def results_table(profile: Profile, results: dict[str, list[dict]]) -> str:
             f"| Fig. 9 | k* at the spawn state, {FIG9}, first / last 10% of episodes | "
             f"{np.mean(spawn[:tenth]):.2f} / {np.mean(spawn[-tenth:]):.2f} | rises from ~0 to ~6 |"
         )
-    for label in FIG10[2:]:
-        lines.append(f"| Fig. 10 | ratio SAC/{label} (progress) | {fmt(efficiency_ratio(results, label))} | below UA-MBRL |")
+    for label in ("UA-MBRL (adaptive)", *FIXED_HORIZONS):
+        ratio = fmt(efficiency_ratio(results, label))
+        lines.append(f"| Fig. 10 | ratio SAC/{LEGEND_NAMES.get(label, label)} (progress) | {ratio} | fixed below the adaptive |")
     lines += [
         "",
         "## Figures",
