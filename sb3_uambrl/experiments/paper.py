@@ -9,7 +9,8 @@ A job is (variant, seed, budget) of the driving job runner (:mod:`sb3_uambrl.exp
 the same runner and result files as the driving-efficiency benchmark) or, for IL, the behaviour
 cloning pipeline; it writes one JSON file named after the job. A job whose file exists (in the
 profile's folder or in a folder it shares) is never run again, so a profile is completed over several
-invocations, and a job cut off mid-way leaves no file and simply runs again. Every figure and the
+invocations, and a job cut off mid-way leaves no result file and goes on from its last checkpoint (every
+10,000 env steps, the runner's default) when the profile runs again. Every figure and the
 table are drawn from the result files alone (no model file is needed).
 
 Profiles:
