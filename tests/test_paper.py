@@ -98,6 +98,14 @@ def test_a_stale_result_is_listed_and_not_drawn(smoke, tmp_path):
         assert f"stale, not drawn: {path}" in paper.results_table(profile, results)
     finally:
         path.write_text(original)
+    try:  # a reused tag: the job's name and settings, but launched with other overrides (here ones that change nothing)
+        result = json.loads(original)
+        result["job"]["overrides"] = {**result["job"]["overrides"], "gamma": result["hyperparams"]["gamma"]}
+        assert paper.runner.runs_current_settings(result)
+        path.write_text(json.dumps(result))
+        assert "UA-MBRL" not in paper.load_profile_results(profile)
+    finally:
+        path.write_text(original)
 
 
 @pytest.mark.parametrize(
@@ -110,6 +118,9 @@ def test_a_stale_result_is_listed_and_not_drawn(smoke, tmp_path):
         (1.5, 1.5, 1.5, 2, "above", "not measured yet: 2 of 3 seeds"),
         (0.7, 0.5, 0.9, 3, "below", "reproduced: slower than SAC"),
         (1.4, 1.2, 1.8, 3, "below", "not reproduced"),
+        (float("nan"), 0.0, 0.0, 3, "below", "reproduced: its median seed never reaches SAC's level"),
+        (float("nan"), 0.0, 0.0, 5, "above", "not reproduced: its median seed never reaches"),
+        (float("nan"), float("nan"), float("nan"), 0, "below", "not measured yet: 0 of 3 seeds"),
     ],
 )
 def test_a_claims_verdict_follows_its_interval(ratio, low, high, seeds, claim, verdict):

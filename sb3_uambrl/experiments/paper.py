@@ -81,7 +81,7 @@ VARIANTS: tuple[Variant, ...] = (
 BY_LABEL = {v.label: v for v in VARIANTS}
 FIG4 = ("UA-MBRL", "UA-MBRL (paper conf)")  # the default's state and reward error, the paper model's image error
 FIG5 = ("SAC", "UA-MBRL", "UA-MBRL (paper conf)", "MAB-SAC (5)", "MAB-SAC (10)", "MVE-SAC (10)")
-FIG9 = "UA-MBRL (paper conf)"  # where eq. (18) acts: the default's rollouts are 5 steps, whatever sigma^2
+FIG9 = "UA-MBRL (paper conf)"  # eq. (18) on the paper's model (the default's rollouts are 5 steps, whatever sigma^2)
 FIG6 = ("SAC", "UA-MBRL", "MAB-SAC (5)", "MAB-SAC (10)", "MVE-SAC (10)", "IL")
 FIG8 = ("UA-MBRL", "SAC", "IL")
 FIG10 = ("SAC", "UA-MBRL (adaptive)", "fixed k = 1", "fixed k = 2", "UA-MBRL", "fixed k = 10")
@@ -220,9 +220,13 @@ def find_result(profile: Profile, job: Job) -> Path | None:
     return None
 
 
-def is_current(result: dict[str, Any]) -> bool:
-    """Whether a job's result ran the settings the job runs today (an IL result has no YAML to compare)."""
-    return result["job"]["algo"] == "il" or runner.runs_current_settings(result)
+def is_current(result: dict[str, Any], job: Job) -> bool:
+    """Whether a result ran what ``job`` runs today: its overrides and configuration (a tag can be reused for
+    new settings), and the YAML's settings they give (an IL result has no YAML to compare)."""
+    if result["job"]["algo"] == "il":
+        return True
+    recorded = (result["job"].get("overrides") or {}, result["job"].get("conf"))
+    return recorded == (job.all_overrides(), job.variant.conf) and runner.runs_current_settings(result)
 
 
 def execute_job(
@@ -330,7 +334,7 @@ def load_profile_results(profile: Profile) -> dict[str, list[dict]]:
         if path is not None:
             result = json.loads(path.read_text())
             result["file"] = str(path)
-            if is_current(result):
+            if is_current(result, job):
                 out.setdefault(job.variant.label, []).append(result)
     return out
 
@@ -705,8 +709,11 @@ def ratio_with_interval(results: dict[str, list[dict]], label: str, window: int 
 def ratio_verdict(ratio: float, low: float, high: float, seeds: int, paper: str) -> str:
     """Reproduced / not reproduced / not settled for a claim on the ratio SAC/label (``paper``: ``"above"`` 1.43,
     ``"below"`` 1.0)."""
-    if seeds < CLAIM_SEEDS or math.isnan(ratio):
+    if seeds < CLAIM_SEEDS:
         return f"not measured yet: {seeds} of {CLAIM_SEEDS} seeds"
+    if math.isnan(ratio):  # its median seed never reaches SAC's level (SAC's median does)
+        never = "its median seed never reaches SAC's level"
+        return f"not reproduced: {never}" if paper == "above" else f"reproduced: {never}"
     if paper == "above":
         if low >= PAPER["ratio"]:
             return "reproduced: the interval is above the paper's 1.43"
@@ -745,10 +752,14 @@ def claims_table(results: dict[str, list[dict]]) -> list[str]:
     adaptive, _, _, adaptive_seeds = ratio_with_interval(results, "UA-MBRL (adaptive)")
     for label in FIXED_HORIZONS:
         ratio, low, high, n = ratio_with_interval(results, label)
-        if n < CLAIM_SEEDS or math.isnan(ratio):
+        if n < CLAIM_SEEDS:
             verdict = ratio_verdict(ratio, low, high, n, "below")
-        elif adaptive_seeds < CLAIM_SEEDS or math.isnan(adaptive):
+        elif adaptive_seeds < CLAIM_SEEDS:
             verdict = f"not measured yet: the adaptive horizon has {adaptive_seeds} of {CLAIM_SEEDS} seeds"
+        elif math.isnan(ratio) and not math.isnan(adaptive):
+            verdict = "reproduced: its median seed never reaches SAC's level; the adaptive horizon's does"
+        elif math.isnan(adaptive):
+            verdict = "not reproduced: the adaptive horizon's median seed never reaches SAC's level"
         elif high < adaptive:
             verdict = "reproduced: below the adaptive horizon's ratio"
         else:
@@ -889,7 +900,8 @@ def results_table(profile: Profile, results: dict[str, list[dict]]) -> str:
         )
     for label in ("UA-MBRL (adaptive)", *FIXED_HORIZONS):
         ratio = fmt(efficiency_ratio(results, label))
-        lines.append(f"| Fig. 10 | ratio SAC/{LEGEND_NAMES.get(label, label)} (progress) | {ratio} | fixed below the adaptive |")
+        paper_side = "above the fixed ones" if label == "UA-MBRL (adaptive)" else "below the adaptive"
+        lines.append(f"| Fig. 10 | ratio SAC/{LEGEND_NAMES.get(label, label)} (progress) | {ratio} | {paper_side} |")
     lines += [
         "",
         "## Figures",

@@ -55,7 +55,7 @@ uambrl/Urban-v0: &driving
     learning_rate: !!float 5e-4
     batch_size: 128
     max_gradient_steps: 50
-    diagnostics_freq: 4  # the fixed horizon reads no sigma^2: calibration and k-step errors every 4th refit
+    diagnostics_freq: 4  # calibration and k-step errors every 4th refit (every refit calibrates where eq. (18) reads sigma^2)
   model_train_freq: 500  # as uambrl_sac.yml: no decoder, ego-motion virtual frames, refits every 500 steps
   virtual_image: ego_motion
   model_kwargs:

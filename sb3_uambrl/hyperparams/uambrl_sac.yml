@@ -63,7 +63,7 @@ uambrl/Urban-v0: &driving
     learning_rate: !!float 5e-4
     batch_size: 128
     max_gradient_steps: 50
-    diagnostics_freq: 4  # the fixed horizon reads no sigma^2: calibration and k-step errors every 4th refit
+    diagnostics_freq: 4  # calibration and k-step errors every 4th refit (every refit calibrates where eq. (18) reads sigma^2)
   # Ours (docs/driving_efficiency.md): the ensemble predicts the physical state, reward and termination;
   # a virtual frame is the rollout's start frame seen from the predicted pose, so no decoder is needed;
   # a virtual step ends where the ego's box at its predicted pose touches a road user or a road edge;
