@@ -234,20 +234,8 @@ class UAMBRLSAC(EnsembleFitting, RolloutInjection, SAC):
     ):
         refuse_renamed(renamed)  # a 0.1 name gets a TypeError naming its new home
         model_kwargs = dict(model_kwargs or {})
-        check_top_level(
-            ensemble_size,
-            real_ratio,
-            k_base,
-            omega,
-            rollout_horizon,
-            model_train_freq,
-            rollout_freq,
-            n_rollouts,
-            model_buffer_size,
-            virtual_image,
-            rollout_start_window,
-            model_kwargs.get("seed"),
-        )
+        check_top_level(ensemble_size, real_ratio, k_base, omega, rollout_horizon, model_train_freq, rollout_freq, n_rollouts,
+                        model_buffer_size, virtual_image, rollout_start_window, model_kwargs.get("seed"))  # fmt: skip
         policy_name = policy  # SB3's Dict check reads the string, resolved here before SAC sees it
         if isinstance(policy, str):  # resolve here: SB3 refuses the string "CnnPolicy" for Dict observations
             policy = cast("type[SACPolicy]", self._get_policy_from_name(policy))  # SAC's aliases and PaperCnnPolicy
@@ -318,14 +306,9 @@ class UAMBRLSAC(EnsembleFitting, RolloutInjection, SAC):
         self._steps_since_model_fit = 0
         self._steps_since_rollouts = 0
         self.model_fits = 0
-        self.counts = {
-            "virtual_transitions": 0,
-            "rollouts": 0,
-            "zero_horizon": 0,
-            "truncated_uncertainty": 0,
-            "nonfinite_dropped": 0,
-            "terminal": 0,
-        }
+        self.counts = dict.fromkeys(
+            ("virtual_transitions", "rollouts", "zero_horizon", "truncated_uncertainty", "nonfinite_dropped", "terminal"), 0
+        )
         self.nonfinite_rows = 0  # rows of D_E left out of the last refit for a NaN/inf value
         self._empty_injections = 0  # injections in a row that stored nothing (a warning at EMPTY_INJECTIONS_WARNING)
         self._warned_no_virtual_data = False
@@ -380,16 +363,9 @@ class UAMBRLSAC(EnsembleFitting, RolloutInjection, SAC):
         threshold = self.uncertainty_threshold
         if threshold is None:
             threshold = default_threshold(self.rollout_horizon, self.k_base, self.omega)
-        self._truncation = Truncation(
-            self.rollout_horizon,
-            self.k_base,
-            self.omega,
-            self.k_max,
-            threshold,
-            self.uncertainty_calibration,
-            self.error_model,
-            None if self.step_uncertainty_calibration is None else tuple(self.step_uncertainty_calibration),
-        )
+        step_calibration = None if self.step_uncertainty_calibration is None else tuple(self.step_uncertainty_calibration)
+        self._truncation = Truncation(self.rollout_horizon, self.k_base, self.omega, self.k_max, threshold,
+                                      self.uncertainty_calibration, self.error_model, step_calibration)  # fmt: skip
         self._observation_bounds = self._bounds(self.observation_space)
         self._mixing_rng = np.random.default_rng(self._model_seed + 1)  # binomial splits of "proportional" mixing
         self._model_draw_seeds = np.random.default_rng([self._model_seed, 3])  # see _model_draws
@@ -438,16 +414,9 @@ class UAMBRLSAC(EnsembleFitting, RolloutInjection, SAC):
         return [*state_dicts, "ensemble", "model_optimizer", *extra], variables
 
     @classmethod
-    def load(
-        cls,
-        path: str | pathlib.Path | io.BufferedIOBase,
-        env: GymEnv | None = None,
-        device: th.device | str = "auto",
-        custom_objects: dict[str, Any] | None = None,
-        print_system_info: bool = False,
-        force_reset: bool = True,
-        **kwargs: Any,
-    ) -> UAMBRLSAC:
+    def load(cls, path: str | pathlib.Path | io.BufferedIOBase, env: GymEnv | None = None, device: th.device | str = "auto",
+             custom_objects: dict[str, Any] | None = None, print_system_info: bool = False, force_reset: bool = True,
+             **kwargs: Any) -> UAMBRLSAC:  # fmt: skip
         """SB3's ``load``, after checking that the zip was saved by UAMBRLSAC (it holds the ensemble); a zip saved by
         0.1 gets its flat model settings as 0.2's grouped dicts. A dict given here replaces the saved one whole."""
         for group, values in legacy_grouped_arguments(require_ensemble_in_zip(path)).items():
@@ -495,15 +464,8 @@ class UAMBRLSAC(EnsembleFitting, RolloutInjection, SAC):
             self._novelty_source = (self.env, VirtualNovelty.from_vec_env(self.env, self.device))
         return self._novelty_source[1]
 
-    def _store_transition(
-        self,
-        replay_buffer: ReplayBuffer,
-        buffer_action: np.ndarray,
-        new_obs: Any,
-        reward: np.ndarray,
-        dones: np.ndarray,
-        infos: list[dict[str, Any]],
-    ) -> None:
+    def _store_transition(self, replay_buffer: ReplayBuffer, buffer_action: np.ndarray, new_obs: Any, reward: np.ndarray,
+                          dones: np.ndarray, infos: list[dict[str, Any]]) -> None:  # fmt: skip
         record_novelty(replay_buffer, infos)  # the NGU term of this row, at buffer.pos before SB3 writes it
         super()._store_transition(replay_buffer, buffer_action, new_obs, reward, dones, infos)
 
@@ -530,11 +492,4 @@ class UAMBRLSAC(EnsembleFitting, RolloutInjection, SAC):
         reset_num_timesteps: bool = True,
         progress_bar: bool = False,
     ) -> SelfUAMBRLSAC:
-        return super().learn(
-            total_timesteps=total_timesteps,
-            callback=callback,
-            log_interval=log_interval,
-            tb_log_name=tb_log_name,
-            reset_num_timesteps=reset_num_timesteps,
-            progress_bar=progress_bar,
-        )
+        return super().learn(total_timesteps, callback, log_interval, tb_log_name, reset_num_timesteps, progress_bar)
