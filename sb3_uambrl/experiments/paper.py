@@ -578,7 +578,9 @@ def figure9(results, path: Path) -> None:
         fig.colorbar(image, ax=axes[0], label="spawn states per bin (all seeds)")
         axes[0].scatter(episodes, k + np.random.default_rng(0).uniform(-0.15, 0.15, len(k)), s=4, c="k", alpha=0.5)
     axes[0].set(
-        title=f"Fig. 9: k* (eq. 18) at each episode's spawn state ({len(runs)} seeds)", xlabel="episode", ylabel="k* [steps]"
+        title=f"Fig. 9: k* (eq. 18) at each episode's spawn state, {seeds_label(FIG9, len(runs))}",
+        xlabel="episode",
+        ylabel="k* [steps]",
     )
     cut_axis = axes[1].twinx()
     for r in runs:
@@ -866,7 +868,7 @@ def results_table(profile: Profile, results: dict[str, list[dict]]) -> str:
             else "below SAC (MAB-SAC (5) slightly, the others never improve)"
         )
         lines.append(
-            f"| Fig. 5 | ratio SAC/{label} (progress, {seeds.get(label, 0)} seeds) | {fmt(efficiency_ratio(results, label))} "
+            f"| Fig. 5 | ratio SAC/{label} (progress, {seeds.get(label, 0)} seed{'s' * (seeds.get(label, 0) != 1)}) | {fmt(efficiency_ratio(results, label))} "
             f"| {paper} |"
         )
     for scenario in runner.URBAN_TESTS:
@@ -975,7 +977,7 @@ def readme_table(profile: Profile, results: dict[str, list[dict]]) -> str:
             shown = f"{values.mean():.2f}" if len(values) else "n/a"
         lines.append(
             f"| mean episode duration of {label}'s final policy on (a) [s] (Fig. 6; longer: more of the road driven) "
-            f"| bars, no number | {shown} ({len(values)} seeds) | - |"
+            f"| bars, no number | {shown} ({len(values)} seed{'s' * (len(values) != 1)}) | - |"
         )
     return "\n".join(lines)
 
