@@ -102,3 +102,16 @@ def test_the_committed_mujoco_page_is_what_the_committed_files_give(tmp_path, mo
     assert page.read_text() == (root / "docs" / "results" / "mujoco" / "results.md").read_text(), (
         "redraw: python -m sb3_uambrl.experiments.mujoco_report"
     )
+
+
+def test_the_mujoco_command_runs_each_side_of_each_seed_with_the_tasks_evaluation(monkeypatch):
+    calls = []
+    monkeypatch.setattr(driving_jobs, "_run_reported", lambda *args, **kwargs: calls.append((args, kwargs)))
+    driving_jobs.main(["mujoco", "--env", "Hopper-v5", "--seeds", "1", "2", "--steps", "100"])
+    sides = mujoco_sides("Hopper-v5")
+    expected_kwargs = {"eval_freq": 5000, "eval_episodes": 10, "checkpoint_freq": 10_000}  # 10 episodes every 5k steps
+    assert calls == [
+        ((algo, "Hopper-v5", seed, 100, "benchmarks/results/mujoco", tag, overrides), expected_kwargs)
+        for seed in (1, 2)
+        for algo, tag, overrides in sides
+    ]
