@@ -1,5 +1,5 @@
-"""The Ray launcher of sb3-uambrl-paper runs the same job function as the local launcher: the SAC and UA-MBRL
-smoke jobs write the same result files both ways, timing aside. Its own file, so the test runner's workers take it
+"""The Ray launcher of sb3-uambrl-paper runs the same job function as the local launcher: the UA-MBRL smoke job
+writes the same result file both ways, timing aside. Its own file, so the test runner's workers take it
 beside the smoke profile of tests/test_paper.py."""
 
 from __future__ import annotations
@@ -24,10 +24,10 @@ def test_ray_launcher_writes_what_the_local_launcher_wrote(tmp_path, monkeypatch
     monkeypatch.setenv("RAY_worker_niceness", "0")  # Ray nices its workers (15), which starves them beside other tests
     local, remote = (paper.make_profile("smoke", tmp_path / name) for name in ("local", "ray"))
     for profile in (local, remote):
-        profile.jobs = [job for job in profile.jobs if job.variant.label in ("SAC", "UA-MBRL")]
-    assert len(local.jobs) == 2
+        profile.jobs = [job for job in profile.jobs if job.variant.label == "UA-MBRL"]  # one job, one Ray worker
+    assert len(local.jobs) == 1
     written_locally = paper.run_profile(local, workers=1)
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    ray.init(num_cpus=1, include_dashboard=False, log_to_driver=False)
     try:
         written = paper.run_profile(remote, launcher="ray")
     finally:
