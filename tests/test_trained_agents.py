@@ -62,13 +62,18 @@ def test_an_exported_agent_loads_and_enjoy_runs_it(algo, cls, extra, tmp_path, m
     assert f"Loading {path}" in capsys.readouterr().out
 
 
-COMMITTED = sorted((REPO / TRAINED_AGENTS).glob("*/*_1/*.zip"))
+#: the shipped run folders, found by their args.yml: each one's zip must be there too (a clone has what git tracks)
+SHIPPED = sorted(args.parent.parent / f"{args.parent.name}.zip" for args in (REPO / TRAINED_AGENTS).glob("*/*_1/*/args.yml"))
 
 
-@pytest.mark.skipif(not COMMITTED, reason="no trained agent committed")
-@pytest.mark.parametrize("path", COMMITTED, ids=lambda p: p.parts[-3])
+def test_the_uambrl_and_sac_agents_ship():
+    assert {path.parts[-3] for path in SHIPPED} == {"sac", "uambrl_sac"}
+
+
+@pytest.mark.parametrize("path", SHIPPED, ids=lambda p: p.parts[-3])
 def test_a_committed_agent_runs_in_enjoy(path, tmp_path, monkeypatch, capsys):
     algo = path.parts[-3]
+    assert path.is_file(), f"{path} is not in the repository: commit it with its run folder"
     with zipfile.ZipFile(path) as archive:
         assert "policy.pth" in archive.namelist()
     assert path.stat().st_size < 20e6  # weights only

@@ -16,7 +16,7 @@ model_fit_kwargs:
   max_gradient_steps: 50
 model_kwargs:
   image_head: false
-model_train_freq: 250
+model_train_freq: 500
 n_rollouts: 64
 n_timesteps: 200000.0
 policy: CnnPolicy
