@@ -26,7 +26,7 @@ SAC_JOB = {
     "steps": 100,
     "eval_freq": 50,
     "eval_episodes": 1,
-    "final_episodes": 1,
+    "final_episodes": 0,  # the straight road only: the final evaluation is not what these tests check
     "overrides": {"learning_starts": 50, "batch_size": 8, "buffer_size": 1000},
 }
 UAMBRL_JOB = {
@@ -142,7 +142,7 @@ def test_a_stopped_sac_job_resumes_when_the_command_runs_again(sac_reference, tm
         [
             *"run --algo sac --seeds 0 --steps 100 --params".split(),
             json.dumps(SAC_JOB["overrides"]),
-            *"--eval-freq 50 --eval-episodes 1 --final-episodes 1 --out".split(),
+            *"--eval-freq 50 --eval-episodes 1 --final-episodes 0 --out".split(),
             str(out),
             *"--checkpoint-freq 50 --save-agent".split(),
             str(tmp_path / "agents"),

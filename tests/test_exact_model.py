@@ -307,7 +307,7 @@ TINY_EXACT = {
 def test_runner_runs_the_exact_model_ceiling(tmp_path):
     params = TINY_EXACT
     path = run_job(
-        "uambrl_sac_exact", "uambrl/Urban-v0", 0, 100, tmp_path, overrides=params, eval_freq=0, eval_episodes=1, final_episodes=1
+        "uambrl_sac_exact", "uambrl/Urban-v0", 0, 100, tmp_path, overrides=params, eval_freq=0, eval_episodes=1, final_episodes=0
     )
     assert path.name == job_name("uambrl_sac_exact", "uambrl/Urban-v0", 0, 100) + ".json"
     result = json.loads(path.read_text())
@@ -334,7 +334,7 @@ def test_runner_records_the_refits_of_a_part_swap(tmp_path):
         tag="swap",
         eval_freq=0,
         eval_episodes=1,
-        final_episodes=1,
+        final_episodes=0,
     )
     result = json.loads(path.read_text())
     refits = result["model"]["refits"]

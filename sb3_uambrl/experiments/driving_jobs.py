@@ -524,7 +524,7 @@ def run_job(
     :param shaping: arguments of the YAML's reward wrapper over its own
     :param eval_freq: env steps between deterministic evaluations (0: none)
     :param eval_episodes: episodes per evaluation
-    :param final_episodes: episodes per scenario and noise level in the final evaluation
+    :param final_episodes: episodes per scenario and noise level in the final evaluation (0: the straight road only)
     :param device: torch device
     :param progress_bar: show SB3's progress bar while training
     :param report: print one progress line per evaluation (the command line does)

@@ -677,18 +677,23 @@ def iqm_table(results: dict[str, list[dict]]) -> list[str]:
         return ["(no final evaluations yet)"]
     lines = ["| policy | runs | IQM success (3 scenarios) | 95% CI |", "|---|---|---|---|"]
     for label, runs_by_task in scores.items():
-        low, high = stratified_interval(runs_by_task, metrics.aggregate_iqm)
+        low, high = stratified_iqm_interval(runs_by_task)
         lines.append(f"| {label} | {len(runs_by_task)} | {metrics.aggregate_iqm(runs_by_task):.2f} | [{low:.2f}, {high:.2f}] |")
     return lines
 
 
-def stratified_interval(scores: np.ndarray, statistic: Callable[[np.ndarray], float], draws: int = 2000) -> tuple[float, float]:
-    """95% percentile interval of ``statistic`` under rliable's stratified bootstrap (runs resampled within each task,
-    the columns of ``scores``), from a fixed generator: rliable's own ``get_interval_estimates`` draws differently in
-    every process (arch ignores its deprecated ``random_state``), and ``results.md`` is rebuilt byte for byte."""
+def stratified_iqm_interval(scores: np.ndarray, draws: int = 2000) -> tuple[float, float]:
+    """95% percentile interval of the interquartile mean (rliable's ``aggregate_iqm``: scipy's 25% ``trim_mean``)
+    under rliable's stratified bootstrap (runs resampled within each task, the columns of ``scores``), from a fixed
+    generator: rliable's own ``get_interval_estimates`` draws differently in every process (arch ignores its
+    deprecated ``random_state``), and ``results.md`` is rebuilt byte for byte."""
+    from scipy.stats import trim_mean  # a dependency of rliable
+
     n_runs, n_tasks = scores.shape
     rng = np.random.default_rng(0)
-    values = [statistic(scores[rng.integers(n_runs, size=(n_runs, n_tasks)), np.arange(n_tasks)]) for _ in range(draws)]
+    rows = np.stack([rng.integers(n_runs, size=(n_runs, n_tasks)) for _ in range(draws)])  # one (runs, tasks) draw per call
+    resampled = scores[rows, np.arange(n_tasks)]
+    values = trim_mean(resampled.reshape(draws, -1), proportiontocut=0.25, axis=1)  # every draw's IQM in one call
     return float(np.percentile(values, 2.5)), float(np.percentile(values, 97.5))
 
 
