@@ -55,10 +55,14 @@ def test_a_smoke_job_of_each_side_writes_a_complete_result_file(env_id, tmp_path
     episodes = 1 if env_id == "HalfCheetah-v5" else 2  # HalfCheetah's run 1,000 steps; Hopper's check the mean
     for algo, tag, overrides in mujoco_sides(env_id):
         tiny = {**overrides, **TINY, **(TINY_MODEL if algo == "uambrl_sac" else {})}
-        path = driving_jobs.run_job(algo, env_id, 0, 200, tmp_path, tag, tiny, eval_freq=100, eval_episodes=episodes, checkpoint_freq=0)
+        path = driving_jobs.run_job(
+            algo, env_id, 0, 200, tmp_path, tag, tiny, eval_freq=100, eval_episodes=episodes, checkpoint_freq=0
+        )
         result = json.loads(path.read_text())
         assert [e["step"] for e in result["evals"]] == [100, 200]
-        assert all(len(e["returns"]) == episodes and e["return_mean"] == pytest.approx(np.mean(e["returns"])) for e in result["evals"])
+        assert all(
+            len(e["returns"]) == episodes and e["return_mean"] == pytest.approx(np.mean(e["returns"])) for e in result["evals"]
+        )
         assert all({"step", "length", "return"} <= set(e) for e in result["episodes"])
         assert result["episodes"] or env_id == "HalfCheetah-v5"  # its episodes run 1,000 steps, past the smoke budget
         assert result["final"] == {} and result["cpu_s"]["train_total"] > 0
