@@ -30,7 +30,10 @@ as in training), per contact class (off-road, vehicle, pedestrian):
 * open-loop rollouts of ``--horizon`` steps from the same start states with the same actions, the pose the
   real one (frames moved by the real pose) or the learned one (``--model``: a ``UAMBRLSAC`` zip whose
   ensemble predicts the pose, sampled as rollouts sample it): each rule's terminations, false ones included,
-  per virtual step, next to the simulator's.
+  per virtual step, next to the simulator's;
+* the simulator's exact geometry: the gap between the ego's box and the nearest road user's at each road-user crash
+  (the simulator pushes the boxes apart as it flags one), how often crash-free steps pass closer than 0.1, 0.2 and
+  0.4 m (the view's pixel is 0.4 m), and the real gap where the real-pose rules end a run falsely.
 
     python -m benchmarks.termination_detection --offline --random-steps 4000 --agent-steps 4000 \
         --agents sac.zip uambrl_sac.zip --model uambrl_sac.zip --seed 1
@@ -60,6 +63,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 import sb3_uambrl  # noqa: F401  (registers the driving ids)
 from sb3_uambrl import UAMBRLSAC
 from sb3_uambrl.envs.footprint_crash import FootprintCrash
+from sb3_uambrl.envs.objective import clearance, rectangle
 from sb3_uambrl.envs.semantic_crash import CONTACT_CLASSES, semantic_crash
 from sb3_uambrl.experiments.driving_jobs import run_job
 from sb3_uambrl.experiments.measurement_jobs import run_measurement
@@ -143,20 +147,39 @@ def drive_transitions(env: gym.Env, act: Any, steps: int, seed: int) -> dict[str
     observations, actions, the crash and its class (``none``, ``off_road``, ``vehicle``, ``pedestrian``)
     and where each episode starts."""
     obs, _ = env.reset(seed=seed)
-    observations, actions, kinds, episode = [obs], [], [], []
+    observations, actions, kinds, episode, gaps = [obs], [], [], [], []
     index = 0
     for _ in range(steps):
         action = act(obs)
         obs, _, terminated, truncated, info = env.step(action)
         actions.append(np.asarray(action, dtype=np.float32))
         kinds.append(crash_kind(env, info))
+        gaps.append(road_user_gap(env))
         episode.append(index)
         observations.append(obs)
         if terminated or truncated:
             obs, _ = env.reset()
             observations[-1] = {"end": observations[-1], "reset": obs}  # the step's next state, then the new start
             index += 1
-    return {"observations": observations, "actions": actions, "kinds": kinds, "episode": np.asarray(episode)}
+    return {"observations": observations, "actions": actions, "kinds": kinds, "episode": np.asarray(episode), "gaps": np.asarray(gaps)}
+
+
+def road_user_gap(env: gym.Env) -> float:
+    """The exact gap [m] between the ego's box and the nearest road user's (0: touching or overlapping)."""
+    u = env.unwrapped
+    ego = u.vehicle
+    box = rectangle(ego.position, ego.heading, ego.LENGTH, ego.WIDTH)
+    others = [o for o in (*u.road.vehicles, *u.road.objects) if o is not ego]
+    return min((clearance(box, rectangle(o.position, o.heading, o.LENGTH, o.WIDTH)) for o in others), default=np.inf)
+
+
+#: the gaps [m] whose share of crash-free steps the offline scores report: the view's half pixel and pixel among them
+GAP_LEVELS = (0.1, 0.2, 0.4)
+
+
+def gap_quantiles(gaps: np.ndarray) -> list[float] | None:
+    """Minimum, quartiles and maximum [m] (None: no gaps)."""
+    return [float(q) for q in np.quantile(gaps, [0.0, 0.25, 0.5, 0.75, 1.0])] if len(gaps) else None
 
 
 def crash_kind(env: gym.Env, info: dict) -> str:
@@ -213,9 +236,15 @@ def one_step_scores(record: dict[str, Any], moved_rule: Any, footprint: Footprin
     kinds = np.asarray(record["kinds"])
     moved = moved_rule(None, start, start, {"image": start["image"], "physical": nexts["physical"]}, 1)
     footprint_flags = {kind: flag.numpy() for kind, flag in footprint.contacts(start, nexts, 1).items()}
+    quiet_gaps = record["gaps"][kinds == "none"]
     out = {
         "steps": len(kinds),
         "crashes": {kind: int((kinds == kind).sum()) for kind in CONTACT_CLASSES},
+        # the simulator's geometry: a crash ends with the boxes pushed apart, and trained drivers pass that close
+        "gaps_m": {
+            "road_user_crashes": gap_quantiles(record["gaps"][(kinds == "vehicle") | (kinds == "pedestrian")]),
+            "crash_free_steps_within": {str(level): float((quiet_gaps < level).mean()) for level in GAP_LEVELS},
+        },
         "semantic_crash_next_frame": class_rates(semantic_flags(nexts), kinds),
         "semantic_crash_moved_frame": class_rates(semantic_flags(moved), kinds),
         "footprint_crash": class_rates(footprint_flags, kinds),
@@ -320,6 +349,9 @@ def open_loop_scores(
                 "false_rate_per_step": float(false.sum() / max(1, steps.sum())),
                 "tpr": float((ends & ~false).sum() / max(1, sim_end.sum())),
             }
+            if agent is None:  # the real pose: how close the ego really was to a road user where the rule ended it
+                flagged = [t + first[i] - 1 for i, (t, _) in enumerate(runs) if false[i]]
+                out[f"{pose}_{rule}"]["false_end_gaps_m"] = gap_quantiles(record["gaps"][flagged])
     return out
 
 
@@ -377,17 +409,29 @@ def print_offline(out: dict[str, Any]) -> None:
                 f"{r['off_road']['tpr']:.3f} | {r['vehicle']['tpr']:.3f} / {r['vehicle']['precision']:.3f} | "
                 f"{r['pedestrian']['tpr']:.3f} / {r['pedestrian']['precision']:.3f} |"
             )
+        gaps = one["gaps_m"]
+        print(
+            f"exact gap to a road user [m]: at its crashes (min, quartiles, max) {fmt_gaps(gaps['road_user_crashes'])}; "
+            "crash-free steps closer than " + ", ".join(f"{k} m: {v:.4f}" for k, v in gaps["crash_free_steps_within"].items())
+        )
         loop = scores["open_loop"]
         sim = loop["simulator"]
         print(
             f"\n{name}: {loop['runs']} open-loop runs of up to {loop['horizon']} steps; the simulator ends "
             f"{sim['rate_per_step']:.4f} of its steps\n| pose, rule | ends per virtual step | false ends per step | "
-            "x simulator's rate | crashes caught |\n|---|---|---|---|---|"
+            "false ends x simulator's rate | crashes caught |\n|---|---|---|---|---|"
         )
         for key, r in loop.items():
             if isinstance(r, dict) and "false_rate_per_step" in r:
-                ratio = r["rate_per_step"] / sim["rate_per_step"] if sim["rate_per_step"] else float("nan")
+                ratio = r["false_rate_per_step"] / sim["rate_per_step"] if sim["rate_per_step"] else float("nan")
                 print(f"| {key} | {r['rate_per_step']:.4f} | {r['false_rate_per_step']:.4f} | {ratio:.2f} | {r['tpr']:.3f} |")
+        for key, r in loop.items():
+            if isinstance(r, dict) and "false_end_gaps_m" in r:
+                print(f"{key}: exact gap at its false ends [m] (min, quartiles, max) {fmt_gaps(r['false_end_gaps_m'])}")
+
+
+def fmt_gaps(quantiles: list[float] | None) -> str:
+    return "none" if quantiles is None else " / ".join(f"{q:.3f}" for q in quantiles)
 
 
 @th.no_grad()

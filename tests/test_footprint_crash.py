@@ -185,8 +185,11 @@ def test_the_offline_crash_rule_benchmark_writes_its_result_file(tmp_path):
     for scores in measured["drivers"].values():
         for rule in ("semantic_crash_next_frame", "semantic_crash_moved_frame", "footprint_crash"):
             assert set(scores["one_step"][rule]) == {"all", "off_road", "vehicle", "pedestrian"}
+        gaps = scores["one_step"]["gaps_m"]["crash_free_steps_within"]
+        assert list(gaps) == ["0.1", "0.2", "0.4"] and all(0.0 <= share <= 1.0 for share in gaps.values())
         loop = scores["open_loop"]
         assert {"real_footprint_crash", "learned_footprint_crash", "learned_semantic_crash_moved_frame"} <= set(loop)
+        assert "false_end_gaps_m" in loop["real_footprint_crash"] and "false_end_gaps_m" not in loop["learned_footprint_crash"]
         assert (
             0 <= loop["learned_footprint_crash"]["false_rate_per_step"] <= loop["learned_footprint_crash"]["rate_per_step"] <= 1
         )
