@@ -161,7 +161,13 @@ def drive_transitions(env: gym.Env, act: Any, steps: int, seed: int) -> dict[str
             obs, _ = env.reset()
             observations[-1] = {"end": observations[-1], "reset": obs}  # the step's next state, then the new start
             index += 1
-    return {"observations": observations, "actions": actions, "kinds": kinds, "episode": np.asarray(episode), "gaps": np.asarray(gaps)}
+    return {
+        "observations": observations,
+        "actions": actions,
+        "kinds": kinds,
+        "episode": np.asarray(episode),
+        "gaps": np.asarray(gaps),
+    }
 
 
 def road_user_gap(env: gym.Env) -> float:
