@@ -8,8 +8,7 @@ import inspect
 import pathlib
 import pkgutil
 import re
-import subprocess
-import sys
+from warnings import catch_warnings, filterwarnings
 
 import pytest
 
@@ -38,14 +37,15 @@ def public_names(module_name: str) -> list[str]:
 
 @pytest.fixture(scope="module")
 def built_site(tmp_path_factory: pytest.TempPathFactory) -> pathlib.Path:
+    """``sphinx-build -W`` in this process: the package it documents is imported already."""
+    from sphinx.cmd.build import build_main
+
     out = tmp_path_factory.mktemp("html")
-    result = subprocess.run(
-        [sys.executable, "-m", "sphinx", "-W", "--keep-going", "-E", "-q", "-b", "html", str(DOCS), str(out)],
-        capture_output=True,
-        text=True,
-        cwd=ROOT,
-    )
-    assert result.returncode == 0, f"sphinx-build -W failed:\n{result.stderr[-5000:]}"
+    warnings = out.parent / "sphinx-warnings.txt"
+    with catch_warnings():  # myst-parser's use of Sphinx APIs that Sphinx deprecates: theirs to change, not the site's
+        filterwarnings("ignore", module=r"myst_parser\.")
+        status = build_main(["-W", "--keep-going", "-E", "-q", "-w", str(warnings), "-b", "html", str(DOCS), str(out)])
+    assert status == 0, f"sphinx-build -W failed:\n{warnings.read_text()[-5000:]}"
     return out
 
 
