@@ -16,7 +16,19 @@ REPO = Path(__file__).resolve().parents[1]
 
 def test_the_wheel_installs_imports_and_carries_the_yaml_files(tmp_path):
     subprocess.run(
-        [sys.executable, "-m", "pip", "wheel", str(REPO), "--no-deps", "-q", "-w", str(tmp_path / "dist")],
+        # the installed setuptools builds it (pyproject.toml's backend); an isolated build would install another copy first
+        [
+            sys.executable,
+            "-m",
+            "pip",
+            "wheel",
+            str(REPO),
+            "--no-deps",
+            "--no-build-isolation",
+            "-q",
+            "-w",
+            str(tmp_path / "dist"),
+        ],
         check=True,
         capture_output=True,
     )
