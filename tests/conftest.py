@@ -23,7 +23,6 @@ LONG_FILES = (
     "test_footprint_crash.py",
     "test_wrappers.py",
     "test_mab_sac.py",
-    "test_paper_ray.py",
     "test_wheel.py",
 )
 

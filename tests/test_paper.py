@@ -1,5 +1,6 @@
 """sb3-uambrl-paper: the smoke profile runs every variant, draws every figure and the table from the
-result files alone, and a second invocation runs nothing; the cpu profile covers what its issue asks."""
+result files alone, a second invocation runs nothing, and the Ray launcher writes what the local one wrote; the cpu
+profile covers what its issue asks."""
 
 from __future__ import annotations
 
@@ -32,6 +33,31 @@ def test_smoke_profile_writes_every_figure_and_the_table(smoke):
     result = paper.load_profile_results(profile)["UA-MBRL"][0]
     strips = result["model"]["strips"]
     assert paper.runner.decode_frames(strips["left"]["predicted"]).shape == (6, 64, 64)
+
+
+#: what two runs of one job may differ in: the time they took and where they ran
+TIMING = ("cpu_s", "wall_s", "machine")
+
+
+def without_timing(path: Path) -> dict:
+    return {key: value for key, value in json.loads(path.read_text()).items() if key not in TIMING}
+
+
+def test_the_ray_launcher_writes_what_the_local_launcher_wrote(smoke, tmp_path, monkeypatch):
+    """The Ray launcher runs the local launcher's job function: its UA-MBRL smoke job writes the smoke profile's
+    file (run by the local pool), timing aside."""
+    ray = pytest.importorskip("ray", reason="ray is in the [test] extra")
+    monkeypatch.setenv("RAY_worker_niceness", "0")  # Ray nices its workers (15), which starves them beside other tests
+    remote = paper.make_profile("smoke", tmp_path)
+    remote.jobs = [job for job in remote.jobs if job.variant.label == "UA-MBRL"]  # one job, one Ray worker
+    assert len(remote.jobs) == 1
+    ray.init(num_cpus=1, include_dashboard=False, log_to_driver=False)
+    try:
+        written = paper.run_profile(remote, launcher="ray")
+    finally:
+        ray.shutdown()
+    assert [path.name for path in written] == [f"{remote.jobs[0].name}.json"]
+    assert without_timing(written[0]) == without_timing(smoke / written[0].name)
 
 
 def test_a_second_invocation_runs_no_job_and_redraws(smoke, capsys):
