@@ -32,7 +32,7 @@ as in training), per contact class (off-road, vehicle, pedestrian):
   ensemble predicts the pose, sampled as rollouts sample it): each rule's terminations, false ones included,
   per virtual step, next to the simulator's;
 * the simulator's exact geometry: the gap between the ego's box and the nearest road user's at each road-user crash
-  (the simulator pushes the boxes apart as it flags one), how often crash-free steps pass closer than 0.1, 0.2 and
+  (the simulator pushes overlapping boxes apart to touching), how often crash-free steps pass closer than 0.1, 0.2 and
   0.4 m (the view's pixel is 0.4 m), and the real gap where the real-pose rules end a run falsely.
 
     python -m benchmarks.termination_detection --offline --random-steps 4000 --agent-steps 4000 \
@@ -246,7 +246,7 @@ def one_step_scores(record: dict[str, Any], moved_rule: Any, footprint: Footprin
     out = {
         "steps": len(kinds),
         "crashes": {kind: int((kinds == kind).sum()) for kind in CONTACT_CLASSES},
-        # the simulator's geometry: a crash ends with the boxes pushed apart, and trained drivers pass that close
+        # the simulator's geometry: a crash leaves the boxes touching (it pushes them apart), and drivers pass close by
         "gaps_m": {
             "road_user_crashes": gap_quantiles(record["gaps"][(kinds == "vehicle") | (kinds == "pedestrian")]),
             "crash_free_steps_within": {str(level): float((quiet_gaps < level).mean()) for level in GAP_LEVELS},
