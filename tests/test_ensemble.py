@@ -5,6 +5,7 @@ import torch as th
 from gymnasium import spaces
 
 from sb3_uambrl.models import BatchedMLP, TransitionData, VectorEnsembleModel, fit_ensemble
+from sb3_uambrl.models.batched_mlp import ROWS_PER_CHUNK
 from sb3_uambrl.models.ensemble_training import draw_bootstrap_counts, member_batch_indices
 
 
@@ -16,6 +17,21 @@ def test_batched_ensemble_equals_loop_over_members():
     assert th.allclose(batched, looped, atol=1e-6)
     shared = network(x[0])  # one batch fed to every member
     assert th.allclose(shared, th.stack([network.member(n)(x[0]) for n in range(5)]), atol=1e-6)
+
+
+def test_a_gradient_free_forward_in_row_chunks_gives_the_same_numbers(monkeypatch):
+    """Rollouts and holdout errors run the rows in chunks (``ROWS_PER_CHUNK``): bit for bit what one pass gives."""
+    network = BatchedMLP(5, 14, 24, hidden_sizes=(200, 200), seed=0)
+    x = th.randn(2 * ROWS_PER_CHUNK + 300, 14)  # two whole chunks and a part
+    passes = []
+    layers = network._layers
+    monkeypatch.setattr(network, "_layers", lambda rows: (passes.append(rows.shape[1]), layers(rows))[1])
+    whole = network(x).detach()  # with gradients: one pass
+    with th.no_grad():
+        chunked = network(x)
+        assert th.equal(network(x.expand(5, -1, -1)), chunked)  # the (N, B, in) form too
+    assert passes == [len(x)] + 2 * [ROWS_PER_CHUNK, ROWS_PER_CHUNK, 300]
+    assert th.equal(chunked, whole)
 
 
 def test_members_start_different_and_are_reproducible():

@@ -47,6 +47,12 @@ class BatchedLinear(nn.Module):
         return f"ensemble_size={self.weight.shape[0]}, in_features={self.in_features}, out_features={self.out_features}"
 
 
+#: rows per chunk of a gradient-free forward on the CPU: a chunk's activations (a few MB) stay in cache, where a whole
+#: batch of rollouts (``(N, 100000, 200)`` per layer) is allocated afresh, page by page, at every layer; the outputs
+#: are the same numbers (a row's result does not depend on the rows beside it)
+ROWS_PER_CHUNK = 1024
+
+
 class BatchedMLP(nn.Module):
     """N MLPs ``in -> hidden... -> out`` with SiLU activations, evaluated in one batched call.
 
@@ -84,6 +90,12 @@ class BatchedMLP(nn.Module):
         """:param x: ``(N, B, in)``, or ``(B, in)`` to feed the same batch to every member -> ``(N, B, out)``"""
         if x.dim() == 2:
             x = x.unsqueeze(0).expand(self.ensemble_size, -1, -1)
+        rows = x.shape[1]
+        if rows > ROWS_PER_CHUNK and x.device.type == "cpu" and not th.is_grad_enabled():  # rollouts, holdout errors
+            return th.cat([self._layers(x[:, i : i + ROWS_PER_CHUNK]) for i in range(0, rows, ROWS_PER_CHUNK)], dim=1)
+        return self._layers(x)
+
+    def _layers(self, x: th.Tensor) -> th.Tensor:
         for layer in self.layers[:-1]:
             x = self.activation(layer(x))
         return self.layers[-1](x)
