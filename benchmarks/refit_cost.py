@@ -1,14 +1,20 @@
-"""What a refit and an injection of the driving YAML cost, part by part (not a test).
+"""What a refit and an injection of a shipped YAML entry cost, part by part (not a test).
 
-Builds UAMBRLSAC from the shipped ``uambrl/Urban-v0`` entry, fills D_E with ``--rows`` steps of random
-actions (``learning_starts`` above them: no SAC update, no fit), then times, in one process and
+Builds UAMBRLSAC from the shipped ``--env`` entry (``uambrl/Urban-v0`` by default), fills D_E with ``--rows``
+steps of random actions (``learning_starts`` above them: no SAC update, no fit), then times, in one process and
 interleaved round by round, a refit split into its parts (the batched gradient steps of eq. (4), the
 normalisers, the calibration on held-out rows, the k-step diagnostics, and the job runner's holdout
-diagnostics) and an injection (Table I lines 7-12), for two ways to run the members' convolutions:
-one grouped convolution (``groups=N``, the 0.1 implementation, kept here as the baseline) and one
-member at a time (the library's). CPU seconds of this process, the minimum over ``--rounds``.
+diagnostics) and an injection (Table I lines 7-12), for two implementations of the same numbers:
+
+* the image model (driving): the members' convolutions as one grouped convolution (``groups=N``, the 0.1
+  implementation, kept here as the baseline) and one member at a time (the library's);
+* the vector model (MuJoCo): the gradient-free forward over the whole batch in one pass, and in chunks of
+  ``ROWS_PER_CHUNK`` rows (the library's).
+
+CPU seconds of this process, the minimum over ``--rounds``.
 
     python benchmarks/refit_cost.py --rows 15000 --rounds 3
+    python benchmarks/refit_cost.py --env Hopper-v5 --rows 5000 --rounds 1
 """
 
 from __future__ import annotations
@@ -25,12 +31,26 @@ import torch as th
 import sb3_uambrl.uambrl.model_fitting as algorithm_module
 from sb3_uambrl import UAMBRLSAC
 from sb3_uambrl.experiments.driving_jobs import algorithm_kwargs, holdout_diagnostics, make_training_env
+from sb3_uambrl.models import batched_mlp
 from sb3_uambrl.models.image_ensemble import ImageEnsembleModel, grouped_convolutions
 
 PER_MEMBER = ImageEnsembleModel.__dict__["_convolve"]
+CHUNK = batched_mlp.ROWS_PER_CHUNK
 
 
-IMPLEMENTATIONS = {"grouped (0.1)": staticmethod(grouped_convolutions), "per member": PER_MEMBER}
+def use_convolutions(implementation: Any) -> Callable[[], None]:
+    return lambda: setattr(ImageEnsembleModel, "_convolve", implementation)
+
+
+def use_chunks(rows: int) -> Callable[[], None]:
+    return lambda: setattr(batched_mlp, "ROWS_PER_CHUNK", rows)
+
+
+#: per kind of model: the baseline, then the library's implementation (each sets itself up when called)
+IMPLEMENTATIONS = {
+    "image": {"grouped (0.1)": use_convolutions(staticmethod(grouped_convolutions)), "per member": use_convolutions(PER_MEMBER)},
+    "vector": {"one pass": use_chunks(10**12), f"{CHUNK}-row chunks": use_chunks(CHUNK)},
+}
 
 
 def timed(seconds: dict[str, float], name: str, function: Callable) -> Callable:
@@ -49,10 +69,12 @@ def main() -> None:
     parser.add_argument("--rows", type=int, default=15000, help="random-action steps in D_E")
     parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--seed", type=int, default=1)
+    parser.add_argument("--env", default="uambrl/Urban-v0", help="a task with a shipped uambrl_sac.yml entry")
     args = parser.parse_args()
     th.set_num_threads(1)
-    kwargs, wrappers = algorithm_kwargs("uambrl_sac", "uambrl/Urban-v0", args.seed, {"learning_starts": args.rows + 1})
-    model = UAMBRLSAC(env=make_training_env("uambrl/Urban-v0", wrappers, None, None, args.seed), **kwargs)
+    kwargs, wrappers = algorithm_kwargs("uambrl_sac", args.env, args.seed, {"learning_starts": args.rows + 1})
+    model = UAMBRLSAC(env=make_training_env(args.env, wrappers, None, None, args.seed), **kwargs)
+    implementations = IMPLEMENTATIONS["image" if isinstance(model.ensemble, ImageEnsembleModel) else "vector"]
     model.learn(args.rows)
     model.model_diagnostics_freq = 1  # every refit runs every part here
     model.fit_model()
@@ -67,8 +89,8 @@ def main() -> None:
     for owner, attribute in parts.values():
         setattr(owner, attribute, timed(seconds, attribute, getattr(owner, attribute)))
     for _ in range(args.rounds):
-        for name, implementation in IMPLEMENTATIONS.items():
-            ImageEnsembleModel._convolve = implementation
+        for name, use in implementations.items():
+            use()
             seconds.clear()
             seconds.update({attribute: 0.0 for _, attribute in parts.values()})
             started = time.process_time()
@@ -82,10 +104,10 @@ def main() -> None:
             seconds["injection"] = time.process_time() - started
             for key, value in seconds.items():
                 best[name][key] = min(best[name][key], value)
-    ImageEnsembleModel._convolve = PER_MEMBER
+    list(implementations.values())[-1]()  # the library's again
     rows = ["refit", *(attribute for _, attribute in parts.values()), "job's holdout diagnostics", "injection"]
     labels = {attribute: label for label, (_, attribute) in parts.items()}
-    names = list(IMPLEMENTATIONS)
+    names = list(implementations)
     print(
         f"\nD_E {model.replay_buffer.size()} rows, {model.model_gradient_step_cap()} gradient steps per refit, "
         f"{model.n_rollouts} rollouts of {model._truncation.max_steps} steps per injection; CPU s, min of {args.rounds}\n"
