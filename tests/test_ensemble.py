@@ -19,19 +19,20 @@ def test_batched_ensemble_equals_loop_over_members():
     assert th.allclose(shared, th.stack([network.member(n)(x[0]) for n in range(5)]), atol=1e-6)
 
 
-def test_a_gradient_free_forward_in_row_chunks_gives_the_same_numbers(monkeypatch):
-    """Rollouts and holdout errors run the rows in chunks (``ROWS_PER_CHUNK``): bit for bit what one pass gives."""
+def test_a_gradient_free_forward_in_row_chunks_gives_one_pass_numbers(monkeypatch):
+    """Rollouts and holdout errors run the rows in chunks (``ROWS_PER_CHUNK``): one pass's numbers, to float rounding."""
     network = BatchedMLP(5, 14, 24, hidden_sizes=(200, 200), seed=0)
-    x = th.randn(2 * ROWS_PER_CHUNK + 300, 14)  # two whole chunks and a part
+    rows = 2 * ROWS_PER_CHUNK + 1  # two whole chunks and a one-row remainder
     passes = []
     layers = network._layers
-    monkeypatch.setattr(network, "_layers", lambda rows: (passes.append(rows.shape[1]), layers(rows))[1])
-    whole = network(x).detach()  # with gradients: one pass
-    with th.no_grad():
-        chunked = network(x)
-        assert th.equal(network(x.expand(5, -1, -1)), chunked)  # the (N, B, in) form too
-    assert passes == [len(x)] + 2 * [ROWS_PER_CHUNK, ROWS_PER_CHUNK, 300]
-    assert th.equal(chunked, whole)
+    monkeypatch.setattr(network, "_layers", lambda x: (passes.append(x.shape[1]), layers(x))[1])
+    for x in (th.randn(rows, 14), th.randn(5, rows, 14)):  # one batch for every member, and one per member
+        passes.clear()
+        whole = network(x).detach()  # with gradients: one pass
+        with th.no_grad():
+            chunked = network(x)
+        assert passes == [rows, ROWS_PER_CHUNK, ROWS_PER_CHUNK, 1]
+        assert th.allclose(chunked, whole, rtol=1e-5, atol=1e-6)
 
 
 def test_members_start_different_and_are_reproducible():

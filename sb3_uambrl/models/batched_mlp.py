@@ -48,8 +48,9 @@ class BatchedLinear(nn.Module):
 
 
 #: rows per chunk of a gradient-free forward on the CPU: a chunk's activations (a few MB) stay in cache, where a whole
-#: batch of rollouts (``(N, 100000, 200)`` per layer) is allocated afresh, page by page, at every layer; the outputs
-#: are the same numbers (a row's result does not depend on the rows beside it)
+#: batch of rollouts (``(N, 100000, 200)`` per layer) is allocated afresh, page by page, at every layer. The outputs
+#: agree with one pass to float rounding: MKL may pick another kernel for a chunk's row count (one pass is no more
+#: bit-stable than that: its last bits follow the thread count too)
 ROWS_PER_CHUNK = 1024
 
 
