@@ -20,6 +20,7 @@ CPU seconds of this process, the minimum over ``--rounds``.
 from __future__ import annotations
 
 import argparse
+import copy
 import time
 from collections import defaultdict
 from collections.abc import Callable
@@ -64,6 +65,13 @@ def timed(seconds: dict[str, float], name: str, function: Callable) -> Callable:
     return run
 
 
+def stored_next_states(buffer: Any) -> np.ndarray:
+    """D_M's next states, one flat row per stored transition (every key of a Dict buffer)."""
+    n, states = buffer.size(), buffer.next_observations
+    parts = states.values() if isinstance(states, dict) else [states]
+    return np.concatenate([part[:n].reshape(n, -1).astype(np.float64) for part in parts], axis=1)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--rows", type=int, default=15000, help="random-action steps in D_E")
@@ -79,6 +87,7 @@ def main() -> None:
     model.model_diagnostics_freq = 1  # every refit runs every part here
     model.fit_model()
     seconds: dict[str, float] = {}
+    stored: dict[str, Any] = {}
     best: dict[str, dict[str, float]] = defaultdict(lambda: defaultdict(lambda: np.inf))
     parts = {
         "gradient steps (eq. 4)": (algorithm_module, "fit_ensemble"),
@@ -99,11 +108,19 @@ def main() -> None:
             started = time.process_time()
             holdout_diagnostics(model)
             seconds["job's holdout diagnostics"] = time.process_time() - started
-            started = time.process_time()
-            model.inject_rollouts()
-            seconds["injection"] = time.process_time() - started
             for key, value in seconds.items():
                 best[name][key] = min(best[name][key], value)
+        # the injections like for like: the same model, D_M and random state for each implementation
+        generators, model_buffer = (th.get_rng_state(), np.random.get_state()), copy.deepcopy(model.model_buffer)
+        for name, use in implementations.items():
+            use()
+            th.set_rng_state(generators[0])
+            np.random.set_state(generators[1])
+            model.model_buffer = copy.deepcopy(model_buffer)
+            started = time.process_time()
+            model.inject_rollouts()
+            best[name]["injection"] = min(best[name]["injection"], time.process_time() - started)
+            stored[name] = stored_next_states(model.model_buffer)
     list(implementations.values())[-1]()  # the library's again
     rows = ["refit", *(attribute for _, attribute in parts.values()), "job's holdout diagnostics", "injection"]
     labels = {attribute: label for label, (_, attribute) in parts.items()}
@@ -116,6 +133,13 @@ def main() -> None:
     for row in rows:
         a, b = best[names[0]][row], best[names[1]][row]
         print(f"| {labels.get(row, row)} | {a:.3f} | {b:.3f} | {b / a:.2f} |")
+    first, second = (stored[name] for name in names)
+    same = first.shape == second.shape and bool(np.array_equal(first, second))
+    print(
+        "\nRefits follow one another (each starts from the last one's weights, and early stopping sees that). The "
+        f"injections start from the same state: their stored next states are {'the same, bit for bit' if same else 'not the same'}"
+        + ("" if same or first.shape != second.shape else f" (largest difference {float(np.abs(first - second).max()):.2e})")
+    )
 
 
 if __name__ == "__main__":
