@@ -33,7 +33,10 @@ as in training), per contact class (off-road, vehicle, pedestrian):
   per virtual step, next to the simulator's;
 * the simulator's exact geometry: the gap between the ego's box and the nearest road user's at each road-user crash
   (the simulator pushes overlapping boxes apart to touching), how often crash-free steps pass closer than 0.1, 0.2 and
-  0.4 m (the view's pixel is 0.4 m), and the real gap where the real-pose rules end a run falsely.
+  0.4 m (the view's pixel is 0.4 m), and the real gap where the real-pose rules end a run falsely;
+* the rule a finer check could run (``exact_boxes``): the ego's exact box at the real pose against the road users'
+  exact boxes at the step's (or run's) start, without and with the simulator's 0.2 m look-ahead, one-step and
+  open-loop with the real pose.
 
     python -m benchmarks.termination_detection --offline --random-steps 4000 --agent-steps 4000 \
         --agents sac.zip uambrl_sac.zip --model uambrl_sac.zip --seed 1
@@ -147,14 +150,16 @@ def drive_transitions(env: gym.Env, act: Any, steps: int, seed: int) -> dict[str
     observations, actions, the crash and its class (``none``, ``off_road``, ``vehicle``, ``pedestrian``)
     and where each episode starts."""
     obs, _ = env.reset(seed=seed)
-    observations, actions, kinds, episode, gaps = [obs], [], [], [], []
+    observations, actions, kinds, episode, gaps, users, egos = [obs], [], [], [], [], [], []
     index = 0
     for _ in range(steps):
         action = act(obs)
+        users.append(road_user_boxes(env))  # where the road users stand at the step's start
         obs, _, terminated, truncated, info = env.step(action)
         actions.append(np.asarray(action, dtype=np.float32))
         kinds.append(crash_kind(env, info))
         gaps.append(road_user_gap(env))
+        egos.append((env.unwrapped.vehicle.position.copy(), float(env.unwrapped.vehicle.heading)))
         episode.append(index)
         observations.append(obs)
         if terminated or truncated:
@@ -167,7 +172,44 @@ def drive_transitions(env: gym.Env, act: Any, steps: int, seed: int) -> dict[str
         "kinds": kinds,
         "episode": np.asarray(episode),
         "gaps": np.asarray(gaps),
+        "road_users": users,
+        "egos": egos,
+        "ego_size": (env.unwrapped.vehicle.LENGTH, env.unwrapped.vehicle.WIDTH),
     }
+
+
+def road_user_boxes(env: gym.Env) -> list[tuple[str, np.ndarray]]:
+    """Every road user's kind and exact box (corners, highway-env's frame)."""
+    u = env.unwrapped
+    return [
+        ("pedestrian" if type(o).__name__ == "Pedestrian" else "vehicle", rectangle(o.position, o.heading, o.LENGTH, o.WIDTH))
+        for o in (*u.road.vehicles, *u.road.objects)
+        if o is not u.vehicle
+    ]
+
+
+#: metres the exact-box rule stretches the ego forward: highway-env ends a step when the boxes *will* meet within
+#: one simulation step at constant velocity (``speed / simulation_frequency``: 8 m/s at 40 Hz)
+LOOK_AHEAD = 0.2
+
+
+def exact_box_contacts(record: dict[str, Any], start: int, end: int, look_ahead: float) -> dict[str, bool]:
+    """The rule a finer check could run: the ego's exact box after step ``end`` (stretched ``look_ahead`` forward)
+    against the road users' exact boxes at the start of step ``start`` (a rollout knows only its start), per kind."""
+    position, heading = record["egos"][end]
+    length, width = record["ego_size"]
+    direction = np.array([np.cos(heading), np.sin(heading)])
+    box = rectangle(position + 0.5 * look_ahead * direction, heading, length + look_ahead, width)
+    touching = {"vehicle": False, "pedestrian": False}
+    for kind, other in record["road_users"][start]:
+        touching[kind] = touching[kind] or clearance(box, other) == 0.0
+    return touching
+
+
+def exact_box_flags(record: dict[str, Any], pairs: list[tuple[int, int]], look_ahead: float) -> dict[str, np.ndarray]:
+    """:func:`exact_box_contacts` of each ``(start, end)`` pair, as ``(len(pairs),)`` flags per kind."""
+    contacts = [exact_box_contacts(record, start, end, look_ahead) for start, end in pairs]
+    return {kind: np.array([c[kind] for c in contacts], dtype=bool) for kind in ("vehicle", "pedestrian")}
 
 
 def road_user_gap(env: gym.Env) -> float:
@@ -233,6 +275,8 @@ def semantic_flags(frames: dict[str, th.Tensor]) -> dict[str, np.ndarray]:
 
 #: margins [m] of the footprint against road users scored beside the rule's own (0)
 MARGINS = (0.1, 0.2)
+#: the exact-box rules scored beside the frame's: without and with the simulator's look-ahead
+EXACT_RULES = {"exact_boxes": 0.0, "exact_boxes_look_ahead": LOOK_AHEAD}
 
 
 def one_step_scores(record: dict[str, Any], moved_rule: Any, footprint: FootprintCrash) -> dict[str, Any]:
@@ -255,6 +299,9 @@ def one_step_scores(record: dict[str, Any], moved_rule: Any, footprint: Footprin
         "semantic_crash_moved_frame": class_rates(semantic_flags(moved), kinds),
         "footprint_crash": class_rates(footprint_flags, kinds),
     }
+    for name, look_ahead in EXACT_RULES.items():  # the road users' exact boxes instead of the frame's pixels
+        exact = exact_box_flags(record, [(t, t) for t in range(len(kinds))], look_ahead)
+        out[name] = class_rates({"off_road": footprint_flags["off_road"], **exact}, kinds)
     for margin in MARGINS:  # the box grown against road users: contacts the simulator's impact pushed apart
         grown = dataclasses.replace(footprint, margin=margin)
         out[f"footprint_crash_margin_{margin}"] = class_rates(
@@ -314,6 +361,7 @@ def open_loop_scores(
         flags = {
             "semantic_crash_moved_frame": np.zeros((len(runs), horizon), bool),
             "footprint_crash": np.zeros((len(runs), horizon), bool),
+            **({name: np.zeros((len(runs), horizon), bool) for name in EXACT_RULES} if agent is None else {}),
         }
         current = starts
         for j in range(1, horizon + 1):
@@ -341,6 +389,12 @@ def open_loop_scores(
             flags["footprint_crash"][:, j - 1] = (
                 footprint(current, None, {"image": moved["image"], "physical": physical}, start=starts, steps=j).numpy() & active
             )
+            if agent is None:  # the real pose against the road users' exact boxes at the run's start
+                off_road = footprint.contacts(starts, {"image": moved["image"], "physical": physical}, j)["off_road"].numpy()
+                pairs = [(t, t + min(j, n) - 1) for t, n in runs]
+                for name, look_ahead in EXACT_RULES.items():
+                    exact = exact_box_flags(record, pairs, look_ahead)
+                    flags[name][:, j - 1] = (off_road | exact["vehicle"] | exact["pedestrian"]) & active
             current = {"image": moved["image"], "physical": physical}
         for rule, flag in flags.items():
             first = np.where(flag.any(axis=1), flag.argmax(axis=1) + 1, horizon + 1)
@@ -408,6 +462,7 @@ def print_offline(out: dict[str, Any]) -> None:
             "semantic_crash_moved_frame",
             "footprint_crash",
             *(f"footprint_crash_margin_{margin}" for margin in MARGINS),
+            *EXACT_RULES,
         ):
             r = one[rule]
             print(

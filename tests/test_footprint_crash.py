@@ -190,6 +190,9 @@ def test_the_offline_crash_rule_benchmark_writes_its_result_file(tmp_path):
         loop = scores["open_loop"]
         assert {"real_footprint_crash", "learned_footprint_crash", "learned_semantic_crash_moved_frame"} <= set(loop)
         assert "false_end_gaps_m" in loop["real_footprint_crash"] and "false_end_gaps_m" not in loop["learned_footprint_crash"]
+        for rule in ("exact_boxes", "exact_boxes_look_ahead"):
+            assert set(scores["one_step"][rule]) == {"all", "off_road", "vehicle", "pedestrian"} and f"real_{rule}" in loop
+            assert f"learned_{rule}" not in loop
         assert (
             0 <= loop["learned_footprint_crash"]["false_rate_per_step"] <= loop["learned_footprint_crash"]["rate_per_step"] <= 1
         )
