@@ -45,7 +45,8 @@ def built_site(tmp_path_factory: pytest.TempPathFactory) -> pathlib.Path:
     with catch_warnings():  # myst-parser's use of Sphinx APIs that Sphinx deprecates: theirs to change, not the site's
         filterwarnings("ignore", module=r"myst_parser\.")
         status = build_main(["-W", "--keep-going", "-E", "-q", "-w", str(warnings), "-b", "html", str(DOCS), str(out)])
-    assert status == 0, f"sphinx-build -W failed:\n{warnings.read_text()[-5000:]}"
+    written = warnings.read_text()[-5000:] if warnings.exists() else ""
+    assert status == 0, f"sphinx-build -W failed:\n{written or '(no warning written: Sphinx stopped on an error, printed above)'}"
     return out
 
 
