@@ -214,11 +214,9 @@ def exact_box_flags(record: dict[str, Any], pairs: list[tuple[int, int]], look_a
 
 def road_user_gap(env: gym.Env) -> float:
     """The exact gap [m] between the ego's box and the nearest road user's (0: touching or overlapping)."""
-    u = env.unwrapped
-    ego = u.vehicle
+    ego = env.unwrapped.vehicle
     box = rectangle(ego.position, ego.heading, ego.LENGTH, ego.WIDTH)
-    others = [o for o in (*u.road.vehicles, *u.road.objects) if o is not ego]
-    return min((clearance(box, rectangle(o.position, o.heading, o.LENGTH, o.WIDTH)) for o in others), default=np.inf)
+    return min((clearance(box, other) for _, other in road_user_boxes(env)), default=np.inf)
 
 
 #: the gaps [m] whose share of crash-free steps the offline scores report: the view's half pixel and pixel among them
