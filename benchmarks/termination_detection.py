@@ -26,7 +26,9 @@ random driver and of trained agents (``--agents``: SB3 zips of ``SAC``/``UAMBRLS
 as in training), per contact class (off-road, vehicle, pedestrian):
 
 * one-step transitions: ``semantic_crash`` on the real next frame and on the start frame moved by the real
-  next pose, and ``footprint_crash`` (:mod:`sb3_uambrl.envs.footprint_crash`) from the start frame and that pose;
+  next pose, and ``footprint_crash`` (:mod:`sb3_uambrl.envs.footprint_crash`) from the start frame and that pose,
+  against the frame's pixels and (``footprint_crash_boxes``) against the road users' boxes the env observes with
+  ``config["road_users"]`` (the drives record them; the agents read the image and the pose only);
 * open-loop rollouts of ``--horizon`` steps from the same start states with the same actions, the pose the
   real one (frames moved by the real pose) or the learned one (``--model``: a ``UAMBRLSAC`` zip whose
   ensemble predicts the pose, sampled as rollouts sample it): each rule's terminations, false ones included,
@@ -83,7 +85,16 @@ def rates(flags: np.ndarray, terminal: np.ndarray) -> dict[str, float]:
 
 
 def stacked(observations: list[dict]) -> dict[str, th.Tensor]:
-    return {key: th.as_tensor(np.stack([obs[key] for obs in observations])).float() for key in ("image", "physical")}
+    return {key: th.as_tensor(np.stack([obs[key] for obs in observations])).float() for key in observations[0]}
+
+
+#: road users whose boxes the offline drives observe (the env's ``config["road_users"]``), for ``footprint_crash_boxes``
+ROAD_USERS = 4
+
+
+def frame_and_pose(observations: dict[str, th.Tensor]) -> dict[str, th.Tensor]:
+    """The keys an agent trained on the paper's observation reads (the image and the physical state)."""
+    return {key: observations[key] for key in ("image", "physical")}
 
 
 def random_driver(steps: int, seed: int) -> dict[str, float]:
@@ -277,7 +288,7 @@ MARGINS = (0.1, 0.2)
 EXACT_RULES = {"exact_boxes": 0.0, "exact_boxes_look_ahead": LOOK_AHEAD}
 
 
-def one_step_scores(record: dict[str, Any], moved_rule: Any, footprint: FootprintCrash) -> dict[str, Any]:
+def one_step_scores(record: dict[str, Any], moved_rule: Any, footprint: FootprintCrash, boxes: FootprintCrash) -> dict[str, Any]:
     """The rules on every recorded one-step transition."""
     before, after = transition_pairs(record)
     start, nexts = stacked(before), stacked(after)
@@ -296,6 +307,9 @@ def one_step_scores(record: dict[str, Any], moved_rule: Any, footprint: Footprin
         "semantic_crash_next_frame": class_rates(semantic_flags(nexts), kinds),
         "semantic_crash_moved_frame": class_rates(semantic_flags(moved), kinds),
         "footprint_crash": class_rates(footprint_flags, kinds),
+        "footprint_crash_boxes": class_rates(
+            {kind: flag.numpy() for kind, flag in boxes.contacts(start, nexts, 1).items()}, kinds
+        ),
     }
     for name, look_ahead in EXACT_RULES.items():  # the road users' exact boxes instead of the frame's pixels
         exact = exact_box_flags(record, [(t, t) for t in range(len(kinds))], look_ahead)
@@ -330,6 +344,7 @@ def open_loop_scores(
     horizon: int,
     moved_rule: Any,
     footprint: FootprintCrash,
+    boxes: FootprintCrash,
     model: UAMBRLSAC | None,
     max_runs: int,
     rng: np.random.Generator,
@@ -359,9 +374,10 @@ def open_loop_scores(
         flags = {
             "semantic_crash_moved_frame": np.zeros((len(runs), horizon), bool),
             "footprint_crash": np.zeros((len(runs), horizon), bool),
+            "footprint_crash_boxes": np.zeros((len(runs), horizon), bool),
             **({name: np.zeros((len(runs), horizon), bool) for name in EXACT_RULES} if agent is None else {}),
         }
-        current = starts
+        current = frame_and_pose(starts)
         for j in range(1, horizon + 1):
             active = lengths >= j
             if agent is None:
@@ -384,9 +400,10 @@ def open_loop_scores(
                 physical = predicted["physical"].float()
             moved = moved_rule(None, starts, current, {"image": current["image"], "physical": physical}, j)
             flags["semantic_crash_moved_frame"][:, j - 1] = semantic_crash(None, None, moved).numpy() & active
-            flags["footprint_crash"][:, j - 1] = (
-                footprint(current, None, {"image": moved["image"], "physical": physical}, start=starts, steps=j).numpy() & active
-            )
+            for name, rule in (("footprint_crash", footprint), ("footprint_crash_boxes", boxes)):
+                flags[name][:, j - 1] = (
+                    rule(current, None, {"image": moved["image"], "physical": physical}, start=starts, steps=j).numpy() & active
+                )
             if agent is None:  # the real pose against the road users' exact boxes at the run's start
                 off_road = footprint.contacts(starts, {"image": moved["image"], "physical": physical}, j)["off_road"].numpy()
                 pairs = [(t, t + min(j, n) - 1) for t, n in runs]
@@ -417,21 +434,22 @@ def offline(
     seed: int, random_steps: int, agent_steps: int, agents: list[str], model: str | None, horizon: int, max_runs: int
 ) -> dict[str, Any]:
     """The ``--offline`` measurement (module docstring): ``agents`` and ``model`` are paths of SB3 zips."""
-    env = gym.make("uambrl/Urban-v0")
-    moved_rule, footprint = env.unwrapped.ego_motion_frames(), env.unwrapped.footprint_crash()
+    env = gym.make("uambrl/Urban-v0", config={"road_users": ROAD_USERS})  # the agents read the image and pose only
+    moved_rule, boxes = env.unwrapped.ego_motion_frames(), env.unwrapped.footprint_crash()
+    footprint = dataclasses.replace(boxes, road_users_key=None)  # the start frame's pixels
     pose_model = UAMBRLSAC.load(model, device="cpu") if model else None
     drivers: dict[str, Any] = {"random": random_steering(seed)}
     for path in agents:
         agent = (UAMBRLSAC if "uambrl" in Path(path).name else SAC).load(path, device="cpu")
-        drivers[Path(path).stem] = lambda obs, agent=agent: agent.predict(obs, deterministic=False)[0]
+        drivers[Path(path).stem] = lambda obs, agent=agent: agent.predict(frame_and_pose(obs), deterministic=False)[0]
     rng = np.random.default_rng(seed)
     out: dict[str, Any] = {"seed": seed, "horizon": horizon, "model": model, "drivers": {}}
     for name, act in drivers.items():
         steps = random_steps if name == "random" else agent_steps
         record = drive_transitions(env, act, steps, seed)
         out["drivers"][name] = {
-            "one_step": one_step_scores(record, moved_rule, footprint),
-            "open_loop": open_loop_scores(record, horizon, moved_rule, footprint, pose_model, max_runs, rng),
+            "one_step": one_step_scores(record, moved_rule, footprint, boxes),
+            "open_loop": open_loop_scores(record, horizon, moved_rule, footprint, boxes, pose_model, max_runs, rng),
         }
     return out
 
@@ -459,6 +477,7 @@ def print_offline(out: dict[str, Any]) -> None:
             "semantic_crash_next_frame",
             "semantic_crash_moved_frame",
             "footprint_crash",
+            "footprint_crash_boxes",
             *(f"footprint_crash_margin_{margin}" for margin in MARGINS),
             *EXACT_RULES,
         ):

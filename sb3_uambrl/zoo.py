@@ -18,6 +18,11 @@ Three defaults differ from plain rl-zoo3 (an explicit flag always wins):
 * ``enjoy`` and ``record_video`` default ``-f`` to ``logs`` (rl-zoo3: ``rl-trained-agents``,
   which downloads from the Hugging Face hub, where this project's algorithms are not).
 
+One rl-zoo3 behaviour is filled in: an entry's ``env_kwargs`` reach rl-zoo3's training env but not its
+evaluation env (``ExperimentManager`` copies them only where ``--env-kwargs`` is given too), so ``train``
+passes them as ``--eval-env-kwargs`` when neither option is given. The driving entries' ``road_users``
+change the observation, which the evaluation env must match.
+
 Before rl-zoo3 parses the command line, :func:`check_command_line` reports what rl-zoo3 would report
 badly, naming the option, key and value: a ``key:value`` of ``-params`` / ``--env-kwargs`` /
 ``--eval-env-kwargs`` that rl-zoo3's ``eval`` would reject (``k_base:nan``: numbers must be finite; a
@@ -117,8 +122,11 @@ def shipped_entry(algo: str, env_id: str, missing_ok: bool = False, conf: str | 
 
 def _preparse(argv: Sequence[str]) -> argparse.Namespace:
     # only the flags this module looks at; everything else is left to rl-zoo3's parser
-    parser = argparse.ArgumentParser(add_help=False)
+    parser = argparse.ArgumentParser(add_help=False, allow_abbrev=False)
     parser.add_argument("--algo", default=None)
+    parser.add_argument("--env", default=None)
+    parser.add_argument("--env-kwargs", dest="env_kwargs", nargs="+", default=None)
+    parser.add_argument("--eval-env-kwargs", dest="eval_env_kwargs", nargs="+", default=None)
     parser.add_argument("-conf", "--conf-file", dest="conf_file", default=None)
     parser.add_argument("-f", "--log-folder", "--folder", dest="folder", default=None)
     parser.add_argument("-optimize", "--optimize-hyperparameters", dest="optimize", action="store_true")
@@ -168,6 +176,7 @@ def prepare_argv(script: str, argv: Sequence[str]) -> list[str]:
             named = hyperparams_file(algo, namespace.conf_file)
             if named is not None:
                 argv = _replace_option(argv, ("-conf", "--conf-file"), str(named))
+        argv = [*argv, *_eval_env_kwargs(argv, namespace)]
         if namespace.optimize:
             from rl_zoo3.hyperparams_opt import HYPERPARAMS_SAMPLER
 
@@ -178,6 +187,21 @@ def prepare_argv(script: str, argv: Sequence[str]) -> list[str]:
     elif namespace.folder is None:
         argv = [*argv, "-f", DEFAULT_LOG_FOLDER]
     return argv
+
+
+def _eval_env_kwargs(argv: list[str], namespace: argparse.Namespace) -> list[str]:
+    """``--eval-env-kwargs`` with the ``-conf`` entry's ``env_kwargs`` where the command line sets neither option."""
+    if namespace.env is None or namespace.env_kwargs is not None or namespace.eval_env_kwargs is not None:
+        return []
+    conf = _preparse(argv).conf_file
+    if conf is None or not Path(conf).exists():
+        return []
+    with open(conf) as f:
+        entry = (yaml.safe_load(f) or {}).get(namespace.env) or {}
+    env_kwargs = entry.get("env_kwargs") if isinstance(entry, dict) else None
+    if not env_kwargs:
+        return []
+    return ["--eval-env-kwargs", *(f"{key}:{value!r}" for key, value in env_kwargs.items())]
 
 
 #: rl-zoo3's ``key:value`` options (its ``StoreDict``, which evaluates each value), per script

@@ -210,7 +210,8 @@ def test_sac_yaml_has_the_same_sac_settings_as_uambrl_sac() -> None:
         assert set(sac) == set(uambrl)
         for env_id, entry in uambrl.items():
             # on the driving ids SAC names by its class the policy UAMBRLSAC names "CnnPolicy"
-            skip = UAMBRL_KEYS | ({"policy"} if env_id in DRIVING_IDS else set())
+            # and the env_kwargs whose road users only UA-MBRL's crash rule reads (SAC's policy never sees them)
+            skip = UAMBRL_KEYS | ({"policy", "env_kwargs"} if env_id in DRIVING_IDS else set())
             expected = {k: v for k, v in entry.items() if k not in skip}
             assert {k: v for k, v in sac[env_id].items() if k not in skip} == expected, (conf, env_id)
             if env_id in DRIVING_IDS:
@@ -492,3 +493,14 @@ def test_shipped_entry_reads_one_entry_and_names_what_is_missing():
     assert zoo.shipped_entry("uambrl_sac", "CartPole-v1", missing_ok=True) == {}
     with pytest.raises(ValueError, match="no shipped hyperparameter file for 'no_such_algo'"):
         zoo.shipped_entry("no_such_algo", "CartPole-v1", missing_ok=True)  # a missing file is never ok
+
+
+def test_train_passes_the_entrys_env_kwargs_to_rl_zoos_evaluation_env_too() -> None:
+    # rl-zoo3 gives a YAML entry's env_kwargs to its training env only; the driving entries' road users change the
+    # observation, which the evaluation env must match
+    argv = zoo.prepare_argv("train", ["--env", "uambrl/Urban-v0"])
+    assert argv[argv.index("--eval-env-kwargs") + 1 :] == ["config:{'road_users': 4}"]
+    for given in (["--env-kwargs", "config:{}"], ["--eval-env-kwargs", "config:{}"]):  # the user's own: left as given
+        assert zoo.prepare_argv("train", ["--env", "uambrl/Urban-v0", *given]).count("--eval-env-kwargs") <= 1
+        assert "config:{'road_users': 4}" not in zoo.prepare_argv("train", ["--env", "uambrl/Urban-v0", *given])
+    assert "--eval-env-kwargs" not in zoo.prepare_argv("train", ["--env", "Pendulum-v1"])  # no env_kwargs

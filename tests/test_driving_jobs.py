@@ -196,8 +196,8 @@ def test_summarize_prints_the_ratio_table_from_files():
     assert table.strip().endswith(
         "median episodes ratio SAC/UA-MBRL (driving YAML): no run of the shipped uambrl/Urban-v0 entry here"
     )
-    kwargs, _ = driving_jobs.algorithm_kwargs("uambrl_sac", "uambrl/Urban-v0", 1, None)
-    shipped = {**uambrl, "hyperparams": driving_jobs.recorded_hyperparams(kwargs), "job": {**uambrl["job"], "overrides": {}}}
+    recorded = driving_jobs.recorded_settings("uambrl_sac", "uambrl/Urban-v0", 1, None)
+    shipped = {**uambrl, "hyperparams": recorded, "job": {**uambrl["job"], "overrides": {}}}
     table = summarize([fixture_result("sac", 1, slow), shipped], window=1)
     assert table.strip().endswith(
         f"median episodes ratio SAC/UA-MBRL (driving YAML, 1 seeds): {31 / 6:.2f} "

@@ -50,6 +50,7 @@ OUT_OF_RANGE = {
     "image_only": None,
     "render_size": 4,
     "render_scale": -8.0,
+    "road_users": -1,
 }
 
 
@@ -84,6 +85,8 @@ def test_bad_values_raise_a_value_error_naming_the_key(key, kind):
         {"image_only": "no"},
         {"image_size": True},
         {"initial_speed": None},
+        {"road_users": 2.5},
+        {"road_users": 4, "image_only": True},
     ],
 )
 def test_malformed_scene_entries_are_refused(bad):

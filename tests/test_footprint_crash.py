@@ -206,3 +206,111 @@ def test_a_margin_grows_the_box_against_road_users_not_against_the_road_edges():
     assert grown(start, None, state(beside), start=start, steps=1)[0]
     road = frame_with([])
     assert not grown(state(road), None, state(road, lateral=2.9))[0]  # the edges keep the env's exact box
+
+
+# ----------------------------------------------------------------- the road users' exact boxes (config["road_users"])
+BOX_RULE = gym.make("uambrl/Urban-v0", config={"road_users": 2}).unwrapped.footprint_crash()
+
+
+def users(*rows: tuple[float, ...]) -> th.Tensor:
+    """A (1, 2, 9) ``road_users`` value: rows of (pedestrian, forward, lateral, yaw, length, width, v_forward,
+    v_lateral), present; missing rows are padding."""
+    table = th.zeros(1, 2, 9)
+    for index, row in enumerate(rows):
+        table[0, index] = th.tensor([1.0, *row])
+    return table
+
+
+def box_crash(table: th.Tensor, yaw: float = 0.0, lateral: float = 0.0, steps: int = 1) -> dict[str, bool]:
+    start = {"image": frame_with([]), "physical": th.tensor([[0.0, 0.0, 0.0]]), "road_users": table}
+    following = {**start, "physical": th.tensor([[yaw, lateral, 0.0]])}
+    return {kind: bool(flag[0]) for kind, flag in BOX_RULE.contacts(start, following, steps).items()}
+
+
+def test_the_env_names_its_boxes_for_the_rule_and_the_model():
+    assert BOX_RULE == dataclasses.replace(RULE, road_users_key="road_users")
+    assert BOX_RULE.carried_keys == ("road_users",) and RULE.carried_keys == ()
+
+
+def test_a_parked_car_a_few_centimetres_clear_is_no_crash_and_an_overlap_is():
+    # the ego (5 m x 2 m) moves 0.4 m forward in one step; a 5 m x 2 m car beside it, 2.05 m centre to centre
+    assert not box_crash(users((0.0, 0.4, -2.05, 0.0, 5.0, 2.0, 0.0, 0.0)))["vehicle"]
+    assert box_crash(users((0.0, 0.4, -1.95, 0.0, 5.0, 2.0, 0.0, 0.0)))["vehicle"]
+    ahead = (0.0, 5.45, 0.0, 0.0, 5.0, 2.0, 0.0, 0.0)  # rear edge 2.95 m ahead of the centre; front after a step 2.9
+    assert not box_crash(users(ahead))["vehicle"] and box_crash(users(ahead), steps=2)["vehicle"]
+
+
+def test_a_lane_change_heading_swings_the_front_corner_into_a_boxed_car():
+    front_left = (0.0, 4.4, 2.0, 0.0, 5.0, 2.0, 0.0, 0.0)  # rear-right corner at (1.9, 1.0): 0 m beside the box's edge
+    clear = users((0.0, 4.4, 2.1, 0.0, 5.0, 2.0, 0.0, 0.0))
+    assert not box_crash(clear)["vehicle"]
+    assert box_crash(clear, yaw=0.3)["vehicle"]  # turned left the front-left corner reaches lateral 1.69 m
+    assert not box_crash(clear, yaw=-0.3)["vehicle"]
+    assert box_crash(users(front_left))["vehicle"]  # touching counts, as the simulator's overlap test
+
+
+def test_a_walking_pedestrian_is_where_its_velocity_takes_it():
+    # 1 m x 1 m, 2 m ahead and 1.8 m to the left of the ego's centre (0.3 m clear of its left edge), walking right at
+    # 1.5 m/s: 0.075 m per step, so after 5 steps (the ego 2 m ahead, level with it) it is 0.075 m into the ego's box
+    walking = users((1.0, 2.0, 1.8, 0.0, 1.0, 1.0, 0.0, -1.5))
+    assert not box_crash(walking, steps=1)["pedestrian"]
+    assert box_crash(walking, steps=5)["pedestrian"] and not box_crash(walking, steps=5)["vehicle"]
+    assert not box_crash(users((1.0, 2.0, 1.8, 0.0, 1.0, 1.0, 0.0, 0.0)), steps=5)["pedestrian"]  # standing: clear
+
+
+def test_padding_rows_are_not_road_users():
+    assert not any(box_crash(th.zeros(1, 2, 9)).values())
+
+
+def test_the_box_rule_agrees_with_the_simulator_on_a_random_drive():
+    env = gym.make("uambrl/Urban-v0", config={"road_users": 4})
+    rule = env.unwrapped.footprint_crash()
+    rng = np.random.default_rng(0)
+    obs, _ = env.reset(seed=0)
+    agree = crashes_seen = 0
+    steering = 0.0
+    for _ in range(600):
+        steering = 0.9 * steering + 0.3 * rng.normal()
+        next_obs, _, terminated, truncated, info = env.step(np.array([np.clip(steering, -1, 1)], np.float32))
+        start = {key: th.as_tensor(value)[None] for key, value in obs.items()}
+        following = {key: th.as_tensor(value)[None] for key, value in next_obs.items()}
+        agree += bool(rule(start, None, following)[0]) == info["crashed"]
+        crashes_seen += info["crashed"]
+        obs = env.reset()[0] if terminated or truncated else next_obs
+    assert crashes_seen >= 3 and agree >= 598
+
+
+def test_the_ensemble_carries_the_boxes_from_the_rollouts_start_and_never_predicts_them(tmp_path):
+    model = UAMBRLSAC(
+        "CnnPolicy",
+        gym.make("uambrl/Urban-v0", config={"road_users": 4}),
+        termination_fn="footprint_crash",
+        ensemble_size=2,
+        buffer_size=200,
+        learning_starts=40,
+        batch_size=8,
+        virtual_image="ego_motion",
+        rollout_horizon=3,
+        model_kwargs={"image_head": False},
+        model_fit_kwargs={"max_gradient_steps": 2},
+        seed=0,
+    )
+    model.learn(60)
+    assert model.ensemble.carried_keys == ["road_users"] and model.ensemble.physical_dim == 3  # the physical state alone
+    starts = model.replay_buffer.sample(16).observations
+    rollouts = generate_rollouts(
+        model.ensemble,
+        starts,
+        model._rollout_action,
+        model._truncation,
+        model.model_noise_std,
+        model._observation_bounds,
+        model.termination_fn,
+        frames=model.virtual_frames,
+    )
+    carried = rollouts.next_observations["road_users"]
+    assert th.equal(carried, rollouts.observations["road_users"])  # every virtual state holds its start's boxes
+    assert any(th.equal(row, start) for row in carried for start in starts["road_users"])
+    model.save(tmp_path / "agent.zip")
+    loaded = UAMBRLSAC.load(tmp_path / "agent.zip", device="cpu")
+    assert loaded.ensemble.carried_keys == ["road_users"] and loaded.termination_fn == model.termination_fn

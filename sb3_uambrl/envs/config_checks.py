@@ -92,7 +92,7 @@ NUMBERS: dict[str, tuple[float | None, bool, float | None]] = {
     "render_scale": (0, True, None),
 }
 #: keys that must be integers >= the bound
-INTEGERS = {"lanes_count": 1, "image_size": 8, "render_size": 8}
+INTEGERS = {"lanes_count": 1, "image_size": 8, "render_size": 8, "road_users": 0}
 
 
 def validate_config(c: dict[str, Any]) -> None:
@@ -111,6 +111,8 @@ def validate_config(c: dict[str, Any]) -> None:
         _fail("x_tar", f"in (ego_x, road_length] = ({c['ego_x']!r}, {c['road_length']!r}]", c["x_tar"])
     if not isinstance(c["image_only"], (bool, np.bool_)):
         _fail("image_only", "True or False", c["image_only"])
+    if c["image_only"] and c["road_users"]:
+        _fail("road_users", "0 with image_only=True (the road users' boxes are a key of the Dict observation)", c["road_users"])
     lanes = int(c["lanes_count"])
     _lane("ego_lane", c["ego_lane"], lanes)
     if c["target_lane"] is not None:

@@ -7,7 +7,11 @@ Fig. 3 (and the straight road of Fig. 8) are configurations of it (:mod:`sb3_uam
   ``Dict(image=Box(0, 255, (1, 64, 64), uint8), physical=Box((3,), float32))``; ``physical`` is
   ``[yaw, lateral position, lateral velocity]`` in the right-handed road frame (x forward,
   lateral positive to the left, as in Fig. 8; lateral position measured from the road centreline).
-  With ``image_only=True`` the observation is the image Box alone.
+  With ``image_only=True`` the observation is the image Box alone. With ``config["road_users"] = n > 0`` (ours)
+  the Dict also holds ``road_users=Box((n, 9), float32)``: the n nearest road users' exact boxes and velocities
+  relative to the ego (:data:`ROAD_USER_COLUMNS`), which the virtual crash rule reads
+  (:class:`~sb3_uambrl.envs.footprint_crash.FootprintCrash`) as a perception stack's object list; the paper's
+  policy and the ensemble do not read them.
 * Action (eq. (29)): ``Box(-1, 1, (1,))`` scaled to a steering angle δ ∈ [−δ_max, δ_max];
   negative steers left, positive right.
 * Longitudinal control: the PI controller of eq. (30) (sign corrected, see
@@ -48,6 +52,31 @@ from sb3_uambrl.envs.pi_controller import PIController
 from sb3_uambrl.envs.road import RoadGeometry, make_road
 from sb3_uambrl.envs.semantic_view import COLOUR, GRAY, Camera, SceneObject, SemanticView
 from sb3_uambrl.envs.traffic import StationaryCar, TrafficCar
+
+#: the Dict key of the road users' boxes (``config["road_users"] > 0``)
+ROAD_USERS_KEY = "road_users"
+#: one row of ``road_users``, in the road frame relative to the ego's centre (forward, lateral left positive):
+#: present (1; 0 pads a row), pedestrian (1) or vehicle (0), centre [m], yaw [rad], length and width [m], velocity [m/s]
+ROAD_USER_COLUMNS = (
+    "present",
+    "pedestrian",
+    "forward",
+    "lateral",
+    "yaw",
+    "length",
+    "width",
+    "forward_velocity",
+    "lateral_velocity",
+)
+
+
+def observation_config(observation_space: spaces.Space) -> dict[str, Any]:
+    """The config keys that give a driving env ``observation_space`` (an agent's): ``image_only`` and
+    ``road_users``, for an evaluation env that an agent trained with either can read."""
+    if not isinstance(observation_space, spaces.Dict):
+        return {"image_only": True}
+    users = observation_space.spaces.get(ROAD_USERS_KEY)
+    return {"road_users": int(users.shape[0])} if users is not None and users.shape is not None else {}
 
 
 def missing_display() -> str:
@@ -123,6 +152,8 @@ class UrbanDrivingEnv(AbstractEnv):
         centre is the target of eq. (23); an int fixes the lane).
         View: ``image_size`` [px], ``view_scale`` [px/m], ``view_behind`` (road shown behind the ego
         centre) [m], ``image_only``, ``render_size`` [px], ``render_scale`` [px/m].
+        Object list (ours): ``road_users`` (how many of the nearest road users' boxes the observation holds; 0: no
+        ``road_users`` key).
         """
         return {
             "simulation_frequency": 40,
@@ -159,6 +190,7 @@ class UrbanDrivingEnv(AbstractEnv):
             "image_only": False,
             "render_size": 384,
             "render_scale": 8.0,
+            "road_users": 0,
         }
 
     def configure(self, config: dict | None) -> None:
@@ -197,8 +229,12 @@ class UrbanDrivingEnv(AbstractEnv):
         if self.config["image_only"]:
             self.observation_space: spaces.Space = image
         else:
-            physical = spaces.Box(-np.inf, np.inf, (3,), np.float32)
-            self.observation_space = spaces.Dict({"image": image, "physical": physical})
+            parts: dict[str, spaces.Space] = {"image": image, "physical": spaces.Box(-np.inf, np.inf, (3,), np.float32)}
+            if self.config["road_users"]:
+                parts[ROAD_USERS_KEY] = spaces.Box(
+                    -np.inf, np.inf, (int(self.config["road_users"]), len(ROAD_USER_COLUMNS)), np.float32
+                )
+            self.observation_space = spaces.Dict(parts)
         self.action_space = spaces.Box(-1.0, 1.0, (1,), np.float32)
 
     # ------------------------------------------------------------------ scene
@@ -335,6 +371,28 @@ class UrbanDrivingEnv(AbstractEnv):
         course = ego.heading + ego.slip_angle  # direction of travel of the bicycle model
         return np.array([self._yaw, g.lateral(ego.position[1]), -ego.speed * np.sin(course)], dtype=np.float32)
 
+    def road_user_boxes(self) -> np.ndarray:
+        """``(road_users, 9)`` float32: the nearest road users (by centre distance) as rows of
+        :data:`ROAD_USER_COLUMNS`, relative to the ego in the road frame; rows past the last road user are zeros."""
+        ego, g = self.vehicle, self._geometry
+        users = [o for o in (*self.road.vehicles, *self.road.objects) if o is not ego]
+        users.sort(key=lambda o: float(np.linalg.norm(o.position - ego.position)))
+        rows = np.zeros((int(self.config["road_users"]), len(ROAD_USER_COLUMNS)), np.float32)
+        for row, o in zip(rows, users):
+            velocity = o.velocity  # highway-env frame: y to the right
+            row[:] = (
+                1.0,
+                float(isinstance(o, Pedestrian)),
+                o.position[0] - ego.position[0],
+                g.lateral(o.position[1]) - g.lateral(ego.position[1]),
+                self._yaw_of(o),
+                o.LENGTH,
+                o.WIDTH,
+                velocity[0],
+                -velocity[1],
+            )
+        return rows
+
     def _scene(self) -> list[SceneObject]:
         objs = [SceneObject("vehicle", o.position, o.heading, o.LENGTH, o.WIDTH) for o in self.road.objects]
         for v in self.road.vehicles:
@@ -364,7 +422,8 @@ class UrbanDrivingEnv(AbstractEnv):
 
     def footprint_crash(self) -> FootprintCrash:
         """The virtual crash rule of this view and road (``UAMBRLSAC(termination_fn="footprint_crash")``):
-        the ego's box at a predicted pose against the start frame's road users and the road edges."""
+        the ego's box at a predicted pose against the road edges and the start's road users: their exact boxes
+        where the observation holds them (``config["road_users"] > 0``), else the start frame's pixels."""
         n, scale = int(self.config["image_size"]), float(self.config["view_scale"])
         g = self.geometry
         return FootprintCrash(
@@ -375,6 +434,8 @@ class UrbanDrivingEnv(AbstractEnv):
             EgoVehicle.WIDTH,
             g.lateral(g.y_left),
             g.lateral(g.y_right),
+            road_users_key=ROAD_USERS_KEY if self.config["road_users"] else None,
+            step_time=1.0 / float(self.config["policy_frequency"]),
         )
 
     def semantic_image(self) -> np.ndarray:
@@ -387,7 +448,10 @@ class UrbanDrivingEnv(AbstractEnv):
         image = self.semantic_image()
         if self.config["image_only"]:
             return image
-        return {"image": image, "physical": self.physical_state()}
+        obs = {"image": image, "physical": self.physical_state()}
+        if self.config["road_users"]:
+            obs[ROAD_USERS_KEY] = self.road_user_boxes()
+        return obs
 
     def _info(self, obs: Any = None, action: Any = None) -> dict:
         t = cast(ObjectiveTerms, self._terms)  # set by _evaluate

@@ -10,6 +10,12 @@ a square of the pixel's size: a pixel is painted where its centre lies inside an
 is the object's extent to within half a pixel either way. The road edges are straight lines of the
 scenario, so leaving the road is tested on the footprint's corners in the road frame, as the env does.
 
+Where the observation holds the road users' exact boxes (the env's ``road_users`` key, ``config["road_users"] > 0``),
+the footprint is tested against those boxes instead (separating axes of two rectangles), each moved along its start
+velocity for the rollout's elapsed time, so a walking pedestrian is where it will be. The view's 0.4 m pixels place
+an edge to within 0.2 m, and trained drivers pass parked cars closer than that (docs/driving_efficiency.md); the boxes
+are exact. A driving stack's perception gives such an object list; the policy and the ensemble do not read it.
+
 Reading the newest frame instead (:func:`~sb3_uambrl.envs.semantic_crash.semantic_crash`) cannot see a
 contact: the ego is painted over whatever it overlaps, so a gap under one pixel and an overlap look the
 same. Moving road users are where the start frame shows them (a few steps of a pedestrian's walk).
@@ -46,6 +52,9 @@ class FootprintCrash:
         ``[yaw, lateral position, ...]``
     :param physical_size: entries of one physical state (a frame stack concatenates them)
     :param margin: metres added around the ego's box on every side against road users (not the road edges)
+    :param road_users_key: the key of the road users' boxes (rows of
+        :data:`~sb3_uambrl.envs.driving_env.ROAD_USER_COLUMNS`); None tests the start frame's pixels
+    :param step_time: seconds per env step, over which the road users move at their start velocity
     """
 
     scale: float
@@ -59,6 +68,8 @@ class FootprintCrash:
     physical_key: str = "physical"
     physical_size: int = 3
     margin: float = 0.0
+    road_users_key: str | None = None
+    step_time: float = 0.05
 
     #: rollouts pass the rollout's real start states and the steps since them (``start=``, ``steps=``)
     reads_rollout_start = True
@@ -75,14 +86,19 @@ class FootprintCrash:
         contacts = self.contacts(observations if start is None else start, next_observations, steps)
         return contacts["off_road"] | contacts["vehicle"] | contacts["pedestrian"]
 
+    @property
+    def carried_keys(self) -> tuple[str, ...]:
+        """Observation keys the rule reads at the rollout's start and no model predicts: a virtual state carries
+        the start's value (:class:`~sb3_uambrl.models.ImageEnsembleModel`'s ``carried_keys``)."""
+        return (self.road_users_key,) if self.road_users_key else ()
+
     def _pose(self, observations: Any, n: int) -> tuple[th.Tensor, th.Tensor]:
         physical = observations[self.physical_key].reshape(n, -1)[:, -self.physical_size :].float()
         return physical[:, 0], physical[:, 1]
 
     def contacts(self, start: Any, next_observations: Any, steps: int) -> dict[str, th.Tensor]:
         """Per kind of contact (:data:`CONTACT_CLASSES`), ``(B,)`` bool."""
-        frames = start[self.image_key][:, -1].float()  # (B, H, W), the newest start frame
-        n, height, width = frames.shape
+        n = len(start[self.physical_key])
         yaw0, lateral0 = self._pose(start, n)
         yaw1, lateral1 = self._pose(next_observations, n)
         half_length, half_width = 0.5 * self.ego_length, 0.5 * self.ego_width
@@ -90,8 +106,15 @@ class FootprintCrash:
         reach = half_length * th.sin(yaw1).abs() + half_width * th.cos(yaw1).abs()
         half_length, half_width = half_length + self.margin, half_width + self.margin
         off_road = (lateral1 + reach >= self.road_left) | (lateral1 - reach <= self.road_right)
-        # the ego's centre and axes at the new pose, in the start frame's pixels (column, row)
         forward, lateral = steps * self.forward_step, lateral1 - lateral0
+        if self.road_users_key is not None:
+            touching = self._box_contacts(
+                start[self.road_users_key].float(), forward, lateral, yaw1, half_length, half_width, steps
+            )
+            return {"off_road": off_road, **touching}
+        # the ego's centre and axes at the new pose, in the start frame's pixels (column, row)
+        frames = start[self.image_key][:, -1].float()  # (B, H, W), the newest start frame
+        height, width = frames.shape[1:]
         c0, s0 = th.cos(yaw0), th.sin(yaw0)
         centre_col = self.anchor[0] + self.scale * (forward * s0 - lateral * c0)
         centre_row = self.anchor[1] - self.scale * (forward * c0 + lateral * s0)
@@ -118,3 +141,44 @@ class FootprintCrash:
         for name, gray in _OBSTACLE_GRAYS.items():
             out[name] = (overlap & ((frames - gray).abs() < 16)).flatten(1).any(dim=1)
         return out
+
+    def _box_contacts(
+        self,
+        users: th.Tensor,
+        forward: float,
+        lateral: th.Tensor,
+        yaw: th.Tensor,
+        half_length: float,
+        half_width: float,
+        steps: int,
+    ) -> dict[str, th.Tensor]:
+        """Vehicle and pedestrian contacts of the ego's box at ``(forward, lateral, yaw)`` (road frame, from the
+        start's centre) against the start's road-user rows ``(B, n, 9)``, moved ``steps`` env steps along their
+        velocities: separating axes of two rectangles (touching counts)."""
+        elapsed = steps * self.step_time
+        ego_centre = th.stack([th.full_like(lateral, forward), lateral], -1)[:, None]  # (B, 1, 2)
+        offset = users[..., 2:4] + elapsed * users[..., 7:9] - ego_centre  # (B, n, 2): the other's centre from the ego's
+
+        def axes(angle: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+            along = th.stack([th.cos(angle), th.sin(angle)], -1)
+            return along, th.stack([-along[..., 1], along[..., 0]], -1)
+
+        ego_along, ego_across = axes(yaw[:, None])  # (B, 1, 2)
+        other_along, other_across = axes(users[..., 4])  # (B, n, 2)
+        other_length, other_width = 0.5 * users[..., 5], 0.5 * users[..., 6]
+
+        def dot(a: th.Tensor, b: th.Tensor) -> th.Tensor:
+            return (a * b).sum(-1)
+
+        separated = th.zeros(offset.shape[:2], dtype=th.bool, device=offset.device)
+        for axis in (ego_along, ego_across, other_along, other_across):  # separating axes: both boxes' edges
+            reach = (
+                half_length * dot(ego_along, axis).abs()
+                + half_width * dot(ego_across, axis).abs()
+                + other_length * dot(other_along, axis).abs()
+                + other_width * dot(other_across, axis).abs()
+            )
+            separated |= dot(offset, axis).abs() > reach
+        touching = ~separated & (users[..., 0] > 0.5)  # padding rows have present = 0
+        pedestrian = users[..., 1] > 0.5
+        return {"vehicle": (touching & ~pedestrian).any(1), "pedestrian": (touching & pedestrian).any(1)}

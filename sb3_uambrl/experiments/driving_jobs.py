@@ -78,6 +78,7 @@ from stable_baselines3.common.utils import set_random_seed
 
 import sb3_uambrl  # noqa: F401  (registers the driving ids)
 from sb3_uambrl.baselines import MABSAC, MVESAC
+from sb3_uambrl.envs.driving_env import observation_config
 from sb3_uambrl.experiments import checkpoints
 from sb3_uambrl.experiments.exact_model import ExactModelUAMBRLSAC
 from sb3_uambrl.experiments.vector_tasks import MUJOCO_TASKS, VectorTaskRecorder, is_driving, mujoco_sides
@@ -184,17 +185,32 @@ def algorithm_kwargs(algo: str, env_id: str, seed: int, overrides: dict | None, 
     return {"policy": policy, "seed": seed, **params}, wrappers
 
 
-def recorded_hyperparams(kwargs: dict[str, Any]) -> dict[str, Any]:
-    """Constructor arguments as a result file records them (plain values as they are, the rest as ``repr``)."""
-    return {k: (v if isinstance(v, (int, float, str, bool, type(None))) else repr(v)) for k, v in kwargs.items()}
+def yaml_env_config(algo: str, env_id: str, conf: str | None = None) -> dict[str, Any]:
+    """The scenario config the YAML entry sets (rl-zoo3's ``env_kwargs: {config: ...}``; a vector task's ``env_kwargs``):
+    a job's ``env_config`` goes over it."""
+    env_kwargs = dict(yaml_hyperparams(algo, env_id, conf).get("env_kwargs") or {})
+    return dict(env_kwargs.get("config") or {}) if is_driving(env_id) else env_kwargs
+
+
+def recorded_hyperparams(kwargs: dict[str, Any], env_config: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Constructor arguments as a result file records them (plain values as they are, the rest as ``repr``), and
+    the YAML's scenario config (:func:`yaml_env_config`) as ``"env_kwargs"`` where it sets one."""
+    recorded = {k: (v if isinstance(v, (int, float, str, bool, type(None))) else repr(v)) for k, v in kwargs.items()}
+    return {**recorded, "env_kwargs": repr(env_config)} if env_config else recorded
+
+
+def recorded_settings(algo: str, env_id: str, seed: int, overrides: dict | None, conf: str | None = None) -> dict[str, Any]:
+    """What a result file records as its ``"hyperparams"``: the constructor arguments and the YAML's scenario config."""
+    kwargs, _ = algorithm_kwargs(algo, env_id, seed, overrides, conf)
+    return recorded_hyperparams(kwargs, yaml_env_config(algo, env_id, conf))
 
 
 def runs_current_settings(result: dict) -> bool:
     """Whether a result file recorded exactly the settings its job (algorithm, env, seed, overrides) runs today: a
     file made before the shipped YAML changed is not current."""
     job = result["job"]
-    kwargs, _ = algorithm_kwargs(job["algo"], job["env_id"], job["seed"], job.get("overrides"), job.get("conf"))
-    return result.get("hyperparams") == recorded_hyperparams(kwargs)
+    recorded = recorded_settings(job["algo"], job["env_id"], job["seed"], job.get("overrides"), job.get("conf"))
+    return result.get("hyperparams") == recorded
 
 
 def runs_the_shipped_yaml(result: dict) -> bool:
@@ -261,16 +277,17 @@ def drive(
     return out
 
 
-def final_evaluation(model: BaseAlgorithm, episodes: int, env_kwargs: dict | None = None) -> dict[str, Any]:
-    """Figs. 6-8 of the trained policy: the urban scenarios with and without noise, the straight road."""
+def final_evaluation(model: BaseAlgorithm, episodes: int) -> dict[str, Any]:
+    """Figs. 6-8 of the trained policy: the urban scenarios with and without noise, the straight road (each
+    observed as the policy was trained: :func:`~sb3_uambrl.envs.driving_env.observation_config`)."""
     final: dict[str, Any] = {}
-    image_only = bool((env_kwargs or {}).get("image_only", False))
+    config = observation_config(model.observation_space)
     for env_id in URBAN_TESTS:
-        env = gym.make(env_id, image_only=image_only)
+        env = gym.make(env_id, config=config)
         for label, noise in (("clean", 0.0), ("noise", ACTION_NOISE_STD)):
             final[f"{env_id}|{label}"] = [drive(model, env, 1000 + k, noise) for k in range(episodes)]
         env.close()
-    env = gym.make(STRAIGHT, image_only=image_only)
+    env = gym.make(STRAIGHT, config=config)
     final[STRAIGHT] = drive(model, env, 1000, trace=True)
     env.close()
     return final
@@ -451,7 +468,7 @@ def rollout_strips(model: UAMBRLSAC, env_id: str = "uambrl/Urban-v0", steps: int
     strips: dict[str, Any] = {}
     frames = model.virtual_frames
     for label, steering in (("left", -1.0), ("right", 1.0)):
-        env = gym.make(env_id)
+        env = gym.make(env_id, config=observation_config(model.observation_space))
         obs, _ = env.reset(seed=seed)
         real, predicted = [_newest_frame(obs)], [_newest_frame(obs)]
         state = start = model.policy.obs_to_tensor(obs)[0]
@@ -570,14 +587,15 @@ def run_job(
     if checkpoint is None:
         code = code_version()  # what runs, read before a checkout can move on under the job
         kwargs, wrappers = algorithm_kwargs(algo, env_id, seed, overrides, conf)
-        hyperparams = recorded_hyperparams(kwargs)
-        env = make_training_env(env_id, wrappers, env_config, shaping, seed)
+        hyperparams = recorded_settings(algo, env_id, seed, overrides, conf)
+        config = {**yaml_env_config(algo, env_id, conf), **(env_config or {})}
+        env = make_training_env(env_id, wrappers, config, shaping, seed)
         env.reset(seed=seed)
         model = ALGORITHMS[algo](env=env, device=device, verbose=0, **kwargs)
         recorder = (
-            JobRecorder(env_id, eval_freq, eval_episodes, env_config)
+            JobRecorder(env_id, eval_freq, eval_episodes, config)
             if is_driving(env_id)  # the unshaped scenario
-            else VectorTaskRecorder(env_id, eval_freq, eval_episodes, make_training_env(env_id, wrappers, env_config, None))
+            else VectorTaskRecorder(env_id, eval_freq, eval_episodes, make_training_env(env_id, wrappers, config, None))
         )
         refits: list[dict] = []
         injections: list[dict] = []

@@ -35,12 +35,15 @@ def export_agent(
     """Write the agent of ``agent_zip`` (saved by ``save`` or ``driving_jobs run --save-agent``) in the zoo's layout.
 
     :param algo: the ``--algo`` it was trained as (rl-zoo3's, or one of :data:`sb3_uambrl.zoo.ALGORITHMS`)
-    :param env_id: the env it was trained on; its shipped YAML entry becomes ``config.yml``
+    :param env_id: the env it was trained on; its shipped YAML entry becomes ``config.yml`` (a driving env's
+        ``env_kwargs`` the observation the agent was trained on)
     :param seed: the training seed, recorded in ``args.yml``
     :return: the zip written
     """
     from rl_zoo3 import ALGOS
 
+    from sb3_uambrl.envs.driving_env import observation_config
+    from sb3_uambrl.experiments.vector_tasks import is_driving
     from sb3_uambrl.zoo import register, shipped_entry
 
     register()  # rl-zoo3's algorithms and this project's, as --algo names them
@@ -58,7 +61,12 @@ def export_agent(
     (folder / env_name).mkdir(parents=True, exist_ok=True)
     path = folder / f"{env_name}.zip"
     model.save(path)
-    (folder / env_name / "config.yml").write_text(yaml.safe_dump(shipped_entry(algo, env_id), sort_keys=True))
+    entry = shipped_entry(algo, env_id)
+    if is_driving(env_id):  # the observation the agent reads (road users or not), whatever the YAML says now
+        entry.pop("env_kwargs", None)
+        observed = observation_config(model.observation_space)
+        entry.update({"env_kwargs": {"config": observed}} if observed else {})
+    (folder / env_name / "config.yml").write_text(yaml.safe_dump(entry, sort_keys=True))
     (folder / env_name / "args.yml").write_text(yaml.safe_dump({"algo": algo, "env": env_id, "env_kwargs": None, "seed": seed}))
     return path
 

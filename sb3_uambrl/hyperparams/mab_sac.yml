@@ -61,6 +61,9 @@ uambrl/Urban-v0: &driving
   model_kwargs:
     image_head: false
   termination_fn: footprint_crash  # as uambrl_sac.yml
+  env_kwargs:  # as uambrl_sac.yml
+    config:
+      road_users: 4
   # Fig. 5: MAB-SAC (1) with 5-step rollouts (2: -params rollout_horizon:10); 4 rollouts from the
   # current state every step (~20 image-model predictions per step)
   rollout_horizon: 5

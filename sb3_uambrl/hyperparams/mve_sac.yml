@@ -58,6 +58,9 @@ uambrl/Urban-v0: &driving
   model_kwargs:
     image_head: false
   termination_fn: footprint_crash  # as uambrl_sac.yml
+  env_kwargs:  # as uambrl_sac.yml
+    config:
+      road_users: 4
   # Fig. 5: MVE-SAC with a 10-step prediction: every SAC batch of 64 is expanded by 10 model steps
   # (640 predictions of all 5 members, each with its ego-motion frame)
   mve_horizon: 10

@@ -66,7 +66,8 @@ uambrl/Urban-v0: &driving
     diagnostics_freq: 4  # calibration and k-step errors every 4th refit (every refit calibrates where eq. (18) reads sigma^2)
   # Ours (docs/driving_efficiency.md): the ensemble predicts the physical state, reward and termination;
   # a virtual frame is the rollout's start frame seen from the predicted pose, so no decoder is needed;
-  # a virtual step ends where the ego's box at its predicted pose touches a road user or a road edge;
+  # a virtual step ends where the ego's box at its predicted pose touches a road user's box (the env's
+  # object list, moved by its velocity) or a road edge;
   # rollouts run 5 steps (Fig. 10's fixed horizon) from the last 1000 real states; the model is refitted
   # every 500 env steps (half the fits of every 250, measured to learn as well). Table I: -conf paper.
   model_train_freq: 500
@@ -74,6 +75,9 @@ uambrl/Urban-v0: &driving
   model_kwargs:
     image_head: false
   termination_fn: footprint_crash
+  env_kwargs:  # the observation also holds the 4 nearest road users' boxes, read by the crash rule alone
+    config:
+      road_users: 4
   n_rollouts: 64
   rollout_freq: 25
   model_buffer_size: 50000

@@ -300,6 +300,9 @@ class ImageEnsembleModel(nn.Module):
         without a decoder predict the physical state and the reward only (groups ``physical`` and
         ``reward``) and :meth:`decode` holds the frames, for rollouts whose frames come from elsewhere
         (``virtual_image="ego_motion"``); it needs vector keys and refuses ``residual_image``
+    :param carried_keys: Dict keys the members neither read nor predict (ours): a virtual next state carries the
+        current state's value, so a rollout carries its start's, as the crash rule that reads them needs (the driving
+        env's ``road_users`` boxes, :attr:`~sb3_uambrl.envs.footprint_crash.FootprintCrash.carried_keys`)
     :param member_kwargs: further :class:`ImageMember` arguments (layer sizes)
     """
 
@@ -320,6 +323,7 @@ class ImageEnsembleModel(nn.Module):
         variance_rows: str = "in_bag",
         uncertainty_groups: Sequence[str] | None = None,
         image_head: bool = True,
+        carried_keys: Sequence[str] = (),
         **member_kwargs,
     ) -> None:
         super().__init__()
@@ -336,8 +340,13 @@ class ImageEnsembleModel(nn.Module):
         subspaces: dict[Any, Any] = (
             dict(cast(spaces.Dict, observation_space).spaces) if self.is_dict else {None: observation_space}
         )
+        unknown = sorted(set(carried_keys) - set(subspaces))
+        if unknown:
+            raise ValueError(f"carried_keys {unknown} are not keys of the observation space {observation_space}")
+        self.carried_keys = list(carried_keys)
         self.image_keys = [key for key, space in subspaces.items() if is_image_space(space, check_channels=False)]
-        self.vector_keys = [key for key in subspaces if key not in self.image_keys]
+        self.image_keys = [key for key in self.image_keys if key not in self.carried_keys]
+        self.vector_keys = [key for key in subspaces if key not in self.image_keys and key not in self.carried_keys]
         if not self.image_keys:
             raise ValueError(
                 f"ImageEnsembleModel needs an image (a uint8 Box (C, H, W) in [0, 255]) or a Dict holding one, got "
@@ -718,6 +727,7 @@ class ImageEnsembleModel(nn.Module):
                 blocks.append(values)
             assert self.codec is not None  # set wherever there are vector keys
             next_obs.update(self.codec.decode(th.cat(blocks, dim=1)))  # a discrete key: its best-scoring category
+        next_obs.update({key: obs[key] for key in self.carried_keys})
         return {key: next_obs[key] for key in obs}, reward
 
     @property

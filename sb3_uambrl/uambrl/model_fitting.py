@@ -333,6 +333,9 @@ class EnsembleFitting(_Base):
             kwargs["frame_stack"] = self.frame_stack  # predict the newest frame only
             if self.virtual_image == "ego_motion":  # nothing reads the decoder's frame: sigma^2 leaves it out
                 kwargs["uncertainty_groups"] = ("physical", "reward")
+            carried = getattr(self.termination_fn, "carried_keys", ())
+            if carried:  # what the crash rule reads at the start (the road users' boxes): carried, not predicted
+                kwargs["carried_keys"] = tuple(carried)
         kwargs.update({key: value for key, value in self.model_kwargs.items() if key != "seed"})  # seed: _model_seed
         model = model_class(
             self.observation_space, self.action_space, ensemble_size=self.ensemble_size, seed=self._model_seed, **kwargs
