@@ -31,7 +31,7 @@ import torch as th
 
 import sb3_uambrl.uambrl.model_fitting as algorithm_module
 from sb3_uambrl import UAMBRLSAC
-from sb3_uambrl.experiments.driving_jobs import algorithm_kwargs, holdout_diagnostics, make_training_env
+from sb3_uambrl.experiments.driving_jobs import algorithm_kwargs, holdout_diagnostics, make_training_env, yaml_env_config
 from sb3_uambrl.models import batched_mlp
 from sb3_uambrl.models.image_ensemble import ImageEnsembleModel, grouped_convolutions
 
@@ -81,7 +81,8 @@ def main() -> None:
     args = parser.parse_args()
     th.set_num_threads(1)
     kwargs, wrappers = algorithm_kwargs("uambrl_sac", args.env, args.seed, {"learning_starts": args.rows + 1})
-    model = UAMBRLSAC(env=make_training_env(args.env, wrappers, None, None, args.seed), **kwargs)
+    env = make_training_env(args.env, wrappers, yaml_env_config("uambrl_sac", args.env), None, args.seed)
+    model = UAMBRLSAC(env=env, **kwargs)
     implementations = IMPLEMENTATIONS["image" if isinstance(model.ensemble, ImageEnsembleModel) else "vector"]
     model.learn(args.rows)
     model.model_diagnostics_freq = 1  # every refit runs every part here

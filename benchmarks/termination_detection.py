@@ -97,6 +97,13 @@ def frame_and_pose(observations: dict[str, th.Tensor]) -> dict[str, th.Tensor]:
     return {key: observations[key] for key in ("image", "physical")}
 
 
+def model_keys(observations: dict[str, th.Tensor], agent: UAMBRLSAC | None) -> dict[str, th.Tensor]:
+    """The keys ``agent``'s ensemble takes: the image and pose, and the keys it carries (the road users' boxes of an
+    agent trained with them)."""
+    carried = getattr(agent.ensemble, "carried_keys", []) if agent is not None else []
+    return {**frame_and_pose(observations), **{key: observations[key] for key in carried}}
+
+
 def random_driver(steps: int, seed: int) -> dict[str, float]:
     """The rule on frames of a random steering driver (AR(1) steering, resets at episode ends): the real
     next frame (``tpr``/``fpr``), the held start frame and the start frame moved by the real next pose,
@@ -377,7 +384,7 @@ def open_loop_scores(
             "footprint_crash_boxes": np.zeros((len(runs), horizon), bool),
             **({name: np.zeros((len(runs), horizon), bool) for name in EXACT_RULES} if agent is None else {}),
         }
-        current = frame_and_pose(starts)
+        current = model_keys(starts, agent)
         for j in range(1, horizon + 1):
             active = lengths >= j
             if agent is None:
@@ -410,7 +417,7 @@ def open_loop_scores(
                 for name, look_ahead in EXACT_RULES.items():
                     exact = exact_box_flags(record, pairs, look_ahead)
                     flags[name][:, j - 1] = (off_road | exact["vehicle"] | exact["pedestrian"]) & active
-            current = {"image": moved["image"], "physical": physical}
+            current = {**model_keys(starts, agent), "image": moved["image"], "physical": physical}
         for rule, flag in flags.items():
             first = np.where(flag.any(axis=1), flag.argmax(axis=1) + 1, horizon + 1)
             ends = first <= lengths

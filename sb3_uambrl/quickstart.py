@@ -41,7 +41,8 @@ QUICK_SETTINGS: dict[str, Any] = dict(
     model_buffer_size=20_000,
 )
 #: taken from the env's entry of hyperparams/uambrl_sac.yml, so the smoke run trains the model the YAML ships
-#: (on the driving envs: no decoder, ego-motion virtual frames, refits every 500 steps, the footprint crash rule,
+#: (on the driving envs: no decoder, ego-motion virtual frames, refits every 500 steps, the footprint crash rule
+#: against the road users' boxes, which `yaml_env_kwargs` has the env observe,
 #: 5-step rollouts from the last 1,000 real states)
 YAML_MODEL_KEYS = (
     "virtual_image",
@@ -69,6 +70,12 @@ def yaml_model_settings(env_id: str) -> dict:
     return {key: entry[key] for key in YAML_MODEL_KEYS if key in entry}
 
 
+def yaml_env_kwargs(env_id: str) -> dict:
+    """The env arguments of ``env_id``'s entry (the driving entries observe the road users' boxes their crash rule
+    reads)."""
+    return dict(shipped_entry("uambrl_sac", env_id, missing_ok=True).get("env_kwargs") or {})
+
+
 def build_agent(env: gym.Env, env_id: str, seed: int) -> UAMBRLSAC:
     """The main job's agent: ``QUICK_SETTINGS`` and the YAML's model choices for ``env_id``."""
     return UAMBRLSAC("CnnPolicy", env, seed=seed, verbose=1, **QUICK_SETTINGS, **yaml_model_settings(env_id))
@@ -89,14 +96,14 @@ def main() -> None:
     out = args.out or Path("runs") / f"quickstart-{time.strftime('%Y%m%d-%H%M%S')}"
     out.mkdir(parents=True, exist_ok=True)
 
-    env = Monitor(gym.make(args.env), str(out / "monitor"))
+    env = Monitor(gym.make(args.env, **yaml_env_kwargs(args.env)), str(out / "monitor"))
     model = build_agent(env, args.env, args.seed)
     model.set_logger(configure(str(out), ["stdout", "csv", "tensorboard"]))
     print(f"UA-MBRL on {args.env} for {args.steps} steps; logs in {out}", flush=True)
     model.learn(args.steps, progress_bar=True, log_interval=5)
     model.save(out / "uambrl_sac")
 
-    eval_env = gym.make(args.env)
+    eval_env = gym.make(args.env, **yaml_env_kwargs(args.env))
     for episode in range(args.eval_episodes):
         obs, info = eval_env.reset(seed=10_000 + episode)
         done, total, steps = False, 0.0, 0

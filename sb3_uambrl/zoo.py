@@ -18,10 +18,11 @@ Three defaults differ from plain rl-zoo3 (an explicit flag always wins):
 * ``enjoy`` and ``record_video`` default ``-f`` to ``logs`` (rl-zoo3: ``rl-trained-agents``,
   which downloads from the Hugging Face hub, where this project's algorithms are not).
 
-One rl-zoo3 behaviour is filled in: an entry's ``env_kwargs`` reach rl-zoo3's training env but not its
-evaluation env (``ExperimentManager`` copies them only where ``--env-kwargs`` is given too), so ``train``
-passes them as ``--eval-env-kwargs`` when neither option is given. The driving entries' ``road_users``
-change the observation, which the evaluation env must match.
+One rl-zoo3 behaviour is filled in: an entry's ``env_kwargs`` reach rl-zoo3's training env but neither its
+evaluation env nor the run's ``args.yml``, which ``record_video`` reads (``ExperimentManager`` copies them only
+where ``--env-kwargs`` is given), so ``train`` passes them as ``--env-kwargs`` when the command line sets no
+``env_kwargs`` of its own (``--env-kwargs``, ``--eval-env-kwargs`` or ``-params env_kwargs:...``). The driving
+entries' ``road_users`` change the observation, which every env an agent meets must match.
 
 Before rl-zoo3 parses the command line, :func:`check_command_line` reports what rl-zoo3 would report
 badly, naming the option, key and value: a ``key:value`` of ``-params`` / ``--env-kwargs`` /
@@ -176,7 +177,7 @@ def prepare_argv(script: str, argv: Sequence[str]) -> list[str]:
             named = hyperparams_file(algo, namespace.conf_file)
             if named is not None:
                 argv = _replace_option(argv, ("-conf", "--conf-file"), str(named))
-        argv = [*argv, *_eval_env_kwargs(argv, namespace)]
+        argv = [*argv, *_entry_env_kwargs(argv, namespace)]
         if namespace.optimize:
             from rl_zoo3.hyperparams_opt import HYPERPARAMS_SAMPLER
 
@@ -189,9 +190,10 @@ def prepare_argv(script: str, argv: Sequence[str]) -> list[str]:
     return argv
 
 
-def _eval_env_kwargs(argv: list[str], namespace: argparse.Namespace) -> list[str]:
-    """``--eval-env-kwargs`` with the ``-conf`` entry's ``env_kwargs`` where the command line sets neither option."""
-    if namespace.env is None or namespace.env_kwargs is not None or namespace.eval_env_kwargs is not None:
+def _entry_env_kwargs(argv: list[str], namespace: argparse.Namespace) -> list[str]:
+    """``--env-kwargs`` with the ``-conf`` entry's ``env_kwargs`` where the command line sets none of its own."""
+    given = namespace.env_kwargs is not None or namespace.eval_env_kwargs is not None
+    if namespace.env is None or given or any(arg.startswith("env_kwargs:") for arg in argv):
         return []
     conf = _preparse(argv).conf_file
     if conf is None or not Path(conf).exists():
@@ -201,7 +203,7 @@ def _eval_env_kwargs(argv: list[str], namespace: argparse.Namespace) -> list[str
     env_kwargs = entry.get("env_kwargs") if isinstance(entry, dict) else None
     if not env_kwargs:
         return []
-    return ["--eval-env-kwargs", *(f"{key}:{value!r}" for key, value in env_kwargs.items())]
+    return ["--env-kwargs", *(f"{key}:{value!r}" for key, value in env_kwargs.items())]
 
 
 #: rl-zoo3's ``key:value`` options (its ``StoreDict``, which evaluates each value), per script

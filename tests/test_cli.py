@@ -495,12 +495,19 @@ def test_shipped_entry_reads_one_entry_and_names_what_is_missing():
         zoo.shipped_entry("no_such_algo", "CartPole-v1", missing_ok=True)  # a missing file is never ok
 
 
-def test_train_passes_the_entrys_env_kwargs_to_rl_zoos_evaluation_env_too() -> None:
-    # rl-zoo3 gives a YAML entry's env_kwargs to its training env only; the driving entries' road users change the
-    # observation, which the evaluation env must match
+def test_train_passes_the_entrys_env_kwargs_to_every_env_rl_zoo_makes() -> None:
+    # rl-zoo3 gives a YAML entry's env_kwargs to its training env only, and records none in args.yml (record_video's
+    # source); the driving entries' road users change the observation, which every env must match
     argv = zoo.prepare_argv("train", ["--env", "uambrl/Urban-v0"])
-    assert argv[argv.index("--eval-env-kwargs") + 1 :] == ["config:{'road_users': 4}"]
-    for given in (["--env-kwargs", "config:{}"], ["--eval-env-kwargs", "config:{}"]):  # the user's own: left as given
-        assert zoo.prepare_argv("train", ["--env", "uambrl/Urban-v0", *given]).count("--eval-env-kwargs") <= 1
-        assert "config:{'road_users': 4}" not in zoo.prepare_argv("train", ["--env", "uambrl/Urban-v0", *given])
-    assert "--eval-env-kwargs" not in zoo.prepare_argv("train", ["--env", "Pendulum-v1"])  # no env_kwargs
+    assert argv[argv.index("--env-kwargs") + 1 :] == ["config:{'road_users': 4}"]
+    for given in (["--env-kwargs", "config:{}"], ["--eval-env-kwargs", "config:{}"], ["-params", "env_kwargs:{}"]):
+        assert zoo.prepare_argv("train", ["--env", "uambrl/Urban-v0", *given]) == [
+            "--algo",
+            "uambrl_sac",
+            "--env",
+            "uambrl/Urban-v0",
+            *given,
+            "-conf",
+            str(zoo.HYPERPARAMS_DIR / "uambrl_sac.yml"),
+        ]  # the user's own
+    assert "--env-kwargs" not in zoo.prepare_argv("train", ["--env", "Pendulum-v1"])  # no env_kwargs

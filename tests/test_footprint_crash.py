@@ -262,22 +262,51 @@ def test_padding_rows_are_not_road_users():
     assert not any(box_crash(th.zeros(1, 2, 9)).values())
 
 
-def test_the_box_rule_agrees_with_the_simulator_on_a_random_drive():
+def test_the_box_rule_agrees_with_highway_envs_polygons_at_random_poses_near_each_road_user():
+    from highway_env.utils import are_polygons_intersecting
+
     env = gym.make("uambrl/Urban-v0", config={"road_users": 4})
-    rule = env.unwrapped.footprint_crash()
+    env.reset(seed=0)
+    u = env.unwrapped
+    rule, g, ego = u.footprint_crash(), u.geometry, u.vehicle
+    others = [o for o in (*u.road.vehicles, *u.road.objects) if o is not ego]
     rng = np.random.default_rng(0)
-    obs, _ = env.reset(seed=0)
-    agree = crashes_seen = 0
-    steering = 0.0
-    for _ in range(600):
-        steering = 0.9 * steering + 0.3 * rng.normal()
-        next_obs, _, terminated, truncated, info = env.step(np.array([np.clip(steering, -1, 1)], np.float32))
-        start = {key: th.as_tensor(value)[None] for key, value in obs.items()}
-        following = {key: th.as_tensor(value)[None] for key, value in next_obs.items()}
-        agree += bool(rule(start, None, following)[0]) == info["crashed"]
-        crashes_seen += info["crashed"]
-        obs = env.reset()[0] if terminated or truncated else next_obs
-    assert crashes_seen >= 3 and agree >= 598
+    agree = {"vehicle": [0, 0], "pedestrian": [0, 0]}  # [agreements, contacts]
+    for _ in range(400):
+        near = others[rng.integers(len(others))]
+        ego.position = near.position + rng.uniform(-5.0, 5.0, 2) * np.array([1.0, 0.6])
+        ego.heading = float(rng.uniform(-0.5, 0.5))
+        users = th.as_tensor(u.road_user_boxes())[None]
+        pose = th.tensor([[-ego.heading, g.lateral(ego.position[1]), 0.0]])
+        obs = {"image": frame_with([]), "physical": pose, "road_users": users}
+        flags = rule.contacts(obs, obs, 0)  # no step: the ego where it stands
+        for kind in agree:
+            truth = any(
+                are_polygons_intersecting(ego.polygon(), o.polygon(), np.zeros(2), np.zeros(2))[0]
+                for o in others
+                if (type(o).__name__ == "Pedestrian") == (kind == "pedestrian")
+            )
+            agree[kind][0] += bool(flags[kind][0]) == truth
+            agree[kind][1] += truth
+    assert agree["vehicle"][1] >= 50 and agree["pedestrian"][1] >= 20  # real contacts among the poses
+    assert agree["vehicle"][0] == agree["pedestrian"][0] == 400
+
+
+def test_the_boxes_velocities_are_where_the_road_users_go():
+    env = gym.make("uambrl/Urban-v0", config={"road_users": 4, "pedestrians": [{"x": 30.0}, {"x": 35.0}]})
+    obs, _ = env.reset(seed=1)
+    errors = []
+    for _ in range(40):
+        ego_before = env.unwrapped.vehicle.position.copy()
+        following, *_ = env.step(np.zeros(1, np.float32))
+        moved = following["road_users"][:, 2:4] - obs["road_users"][:, 2:4]
+        ego_moved = env.unwrapped.vehicle.position - ego_before
+        ego_moved = np.array([ego_moved[0], -ego_moved[1]])  # the road frame: lateral to the left
+        walking = obs["road_users"][:, 1] > 0.5
+        predicted = 0.05 * obs["road_users"][walking, 7:9]
+        errors.extend(np.abs(moved[walking] + ego_moved - predicted).max(axis=1))  # rows sorted by distance may swap
+        obs = following
+    assert np.median(errors) < 1e-4  # a pedestrian redraws its heading now and then; between redraws it is exact
 
 
 def test_the_ensemble_carries_the_boxes_from_the_rollouts_start_and_never_predicts_them(tmp_path):
@@ -314,3 +343,17 @@ def test_the_ensemble_carries_the_boxes_from_the_rollouts_start_and_never_predic
     model.save(tmp_path / "agent.zip")
     loaded = UAMBRLSAC.load(tmp_path / "agent.zip", device="cpu")
     assert loaded.ensemble.carried_keys == ["road_users"] and loaded.termination_fn == model.termination_fn
+
+
+def test_the_error_model_leaves_the_carried_boxes_out():
+    model = UAMBRLSAC(
+        "CnnPolicy",
+        gym.make("uambrl/Urban-v0", config={"road_users": 4}),
+        termination_fn="footprint_crash",
+        uncertainty="error_model",
+        ensemble_size=2,
+        buffer_size=50,
+        virtual_image="ego_motion",
+        model_kwargs={"image_head": False},
+    )
+    assert model.error_model.keys == ["image", "physical"]  # a virtual state's boxes are its rollout start's

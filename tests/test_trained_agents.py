@@ -101,3 +101,18 @@ def test_a_record_video_clip_becomes_the_readme_gif(tmp_path):
     gif = video_to_gif(video, tmp_path / "clip.gif", every=2, width=48)
     with Image.open(gif) as image:
         assert image.n_frames == 5 and image.size == (48, 32)
+
+
+def test_an_agent_that_observes_the_road_users_exports_the_env_it_reads(tmp_path, monkeypatch, capsys):
+    import yaml
+
+    agent = SAC("MultiInputPolicy", gym.make(ENV_ID, config={"road_users": 4}), buffer_size=50, learning_starts=10, seed=0)
+    agent.learn(12)
+    agent.save(tmp_path / "agent")
+    path = export_agent(tmp_path / "agent.zip", "sac", ENV_ID, tmp_path / "agents")
+    for name in ("config.yml", "args.yml"):  # enjoy reads the first, record_video the second
+        saved = yaml.safe_load((path.parent / "uambrl-Urban-v0" / name).read_text())
+        assert dict(saved)["env_kwargs"] == {"config": {"road_users": 4}}, name
+    monkeypatch.chdir(tmp_path)
+    zoo.run("enjoy", ["--algo", "sac", "--env", ENV_ID, "-f", str(tmp_path / "agents"), "--no-render", "-n", "10"])
+    assert f"Loading {path}" in capsys.readouterr().out

@@ -9,7 +9,7 @@ Fig. 3 (and the straight road of Fig. 8) are configurations of it (:mod:`sb3_uam
   lateral positive to the left, as in Fig. 8; lateral position measured from the road centreline).
   With ``image_only=True`` the observation is the image Box alone. With ``config["road_users"] = n > 0`` (ours)
   the Dict also holds ``road_users=Box((n, 9), float32)``: the n nearest road users' exact boxes and velocities
-  relative to the ego (:data:`ROAD_USER_COLUMNS`), which the virtual crash rule reads
+  relative to the ego (:data:`~sb3_uambrl.envs.footprint_crash.ROAD_USER_COLUMNS`), which the virtual crash rule reads
   (:class:`~sb3_uambrl.envs.footprint_crash.FootprintCrash`) as a perception stack's object list; the paper's
   policy and the ensemble do not read them.
 * Action (eq. (29)): ``Box(-1, 1, (1,))`` scaled to a steering angle δ ∈ [−δ_max, δ_max];
@@ -39,7 +39,7 @@ from highway_env.envs.common.abstract import AbstractEnv
 from sb3_uambrl.envs.config_checks import validate_config
 from sb3_uambrl.envs.ego import EgoVehicle
 from sb3_uambrl.envs.ego_motion_frames import EgoMotionFrames
-from sb3_uambrl.envs.footprint_crash import FootprintCrash
+from sb3_uambrl.envs.footprint_crash import ROAD_USER_COLUMNS, FootprintCrash
 from sb3_uambrl.envs.objective import (
     ObjectiveTerms,
     ObjectiveWeights,
@@ -55,19 +55,6 @@ from sb3_uambrl.envs.traffic import StationaryCar, TrafficCar
 
 #: the Dict key of the road users' boxes (``config["road_users"] > 0``)
 ROAD_USERS_KEY = "road_users"
-#: one row of ``road_users``, in the road frame relative to the ego's centre (forward, lateral left positive):
-#: present (1; 0 pads a row), pedestrian (1) or vehicle (0), centre [m], yaw [rad], length and width [m], velocity [m/s]
-ROAD_USER_COLUMNS = (
-    "present",
-    "pedestrian",
-    "forward",
-    "lateral",
-    "yaw",
-    "length",
-    "width",
-    "forward_velocity",
-    "lateral_velocity",
-)
 
 
 def observation_config(observation_space: spaces.Space) -> dict[str, Any]:

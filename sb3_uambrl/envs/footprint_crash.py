@@ -1,4 +1,4 @@
-"""A virtual crash from geometry: the ego's footprint at its predicted pose against the start frame (ours).
+"""A virtual crash from geometry: the ego's footprint at its predicted pose against the rollout's start (ours).
 
 The scenarios end an episode when the ego's box touches another road user or a road edge
 (:class:`~sb3_uambrl.envs.driving_env.DrivingEnv`). A virtual step knows the rollout's real start frame
@@ -18,7 +18,8 @@ are exact. A driving stack's perception gives such an object list; the policy an
 
 Reading the newest frame instead (:func:`~sb3_uambrl.envs.semantic_crash.semantic_crash`) cannot see a
 contact: the ego is painted over whatever it overlaps, so a gap under one pixel and an overlap look the
-same. Moving road users are where the start frame shows them (a few steps of a pedestrian's walk).
+same. Without the boxes, moving road users are where the start frame shows them (a few steps of a pedestrian's
+walk).
 """
 
 from __future__ import annotations
@@ -32,6 +33,20 @@ from sb3_uambrl.envs.semantic_view import GRAY
 
 #: the kinds of contact that end an episode, as :meth:`FootprintCrash.contacts` names them
 CONTACT_CLASSES = ("off_road", "vehicle", "pedestrian")
+#: one row of the env's ``road_users`` key, in the road frame relative to the ego's centre (forward, lateral left
+#: positive): present (1; 0 pads a row), pedestrian (1) or vehicle (0), centre [m], yaw [rad], length and width [m],
+#: velocity [m/s]
+ROAD_USER_COLUMNS = (
+    "present",
+    "pedestrian",
+    "forward",
+    "lateral",
+    "yaw",
+    "length",
+    "width",
+    "forward_velocity",
+    "lateral_velocity",
+)
 _OBSTACLE_GRAYS = {"vehicle": GRAY["vehicle"], "pedestrian": GRAY["pedestrian"]}
 
 
@@ -53,7 +68,7 @@ class FootprintCrash:
     :param physical_size: entries of one physical state (a frame stack concatenates them)
     :param margin: metres added around the ego's box on every side against road users (not the road edges)
     :param road_users_key: the key of the road users' boxes (rows of
-        :data:`~sb3_uambrl.envs.driving_env.ROAD_USER_COLUMNS`); None tests the start frame's pixels
+        :data:`ROAD_USER_COLUMNS`); None tests the start frame's pixels
     :param step_time: seconds per env step, over which the road users move at their start velocity
     """
 
@@ -155,6 +170,7 @@ class FootprintCrash:
         """Vehicle and pedestrian contacts of the ego's box at ``(forward, lateral, yaw)`` (road frame, from the
         start's centre) against the start's road-user rows ``(B, n, 9)``, moved ``steps`` env steps along their
         velocities: separating axes of two rectangles (touching counts)."""
+        users = users[..., -len(ROAD_USER_COLUMNS) :]  # a frame stack appends each step's columns: the newest
         elapsed = steps * self.step_time
         ego_centre = th.stack([th.full_like(lateral, forward), lateral], -1)[:, None]  # (B, 1, 2)
         offset = users[..., 2:4] + elapsed * users[..., 7:9] - ego_centre  # (B, n, 2): the other's centre from the ego's

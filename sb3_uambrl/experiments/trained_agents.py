@@ -62,12 +62,15 @@ def export_agent(
     path = folder / f"{env_name}.zip"
     model.save(path)
     entry = shipped_entry(algo, env_id)
+    env_kwargs = entry.pop("env_kwargs", None)
     if is_driving(env_id):  # the observation the agent reads (road users or not), whatever the YAML says now
-        entry.pop("env_kwargs", None)
         observed = observation_config(model.observation_space)
-        entry.update({"env_kwargs": {"config": observed}} if observed else {})
+        env_kwargs = {"config": observed} if observed else None
+    entry.update({"env_kwargs": env_kwargs} if env_kwargs else {})
     (folder / env_name / "config.yml").write_text(yaml.safe_dump(entry, sort_keys=True))
-    (folder / env_name / "args.yml").write_text(yaml.safe_dump({"algo": algo, "env": env_id, "env_kwargs": None, "seed": seed}))
+    # enjoy reads config.yml's env_kwargs, record_video args.yml's
+    args = {"algo": algo, "env": env_id, "env_kwargs": env_kwargs, "seed": seed}
+    (folder / env_name / "args.yml").write_text(yaml.safe_dump(args))
     return path
 
 

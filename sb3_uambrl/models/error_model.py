@@ -113,6 +113,8 @@ class ErrorModel(nn.Module):
     :param hidden_sizes: widths of the MLP's hidden layers
     :param pooled_size: images are average-pooled to ``pooled_size x pooled_size`` per channel
     :param horizon: outputs, the log error of open-loop steps 1..horizon (module docstring)
+    :param ignored_keys: Dict keys it does not read (the ensemble's ``carried_keys``: a virtual state holds its
+        rollout's start value there, which no real state at that pose has)
     """
 
     def __init__(
@@ -122,11 +124,13 @@ class ErrorModel(nn.Module):
         hidden_sizes: tuple[int, ...] = (64, 64),
         pooled_size: int = 16,
         horizon: int = 1,
+        ignored_keys: tuple[str, ...] = (),
     ) -> None:
         super().__init__()
         parts: dict[Any, Any] = (
             dict(observation_space.spaces) if isinstance(observation_space, spaces.Dict) else {None: observation_space}
         )
+        parts = {key: space for key, space in parts.items() if key not in ignored_keys}
         # non-image keys as the ensembles read them (discrete ones one-hot); a key it cannot read raises there
         self.codecs = {
             key: ObservationCodec(observation_space, None if key is None else [key])

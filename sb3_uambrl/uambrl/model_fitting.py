@@ -373,6 +373,7 @@ class EnsembleFitting(_Base):
                 settings["hidden_sizes"],
                 settings["pooled_size"],
                 settings["horizon"],
+                tuple(getattr(self.ensemble, "carried_keys", ())),
             ).to(self.device)
         self.error_model.eval()
         self.error_model_optimizer = th.optim.Adam(self.error_model.parameters(), lr=settings["learning_rate"])

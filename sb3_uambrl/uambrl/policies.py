@@ -35,7 +35,8 @@ class PaperCnnExtractor(BaseFeaturesExtractor):
     :param stride: convolution stride (2)
     :param image_key: key of the image in a Dict observation
     :param use_physical: also concatenate the other (vector) keys of a Dict observation before the
-        dense layer (the paper's policy sees the image only: default False)
+        dense layer, the driving env's ``road_users`` boxes among them where it observes them (the paper's policy
+        sees the image only: default False)
     :param normalized_image: the image is already float in [0, 1] (SB3's ``normalize_images=False``
         case, as ``NatureCNN``); otherwise a uint8 image in [0, 255] is required
     """
