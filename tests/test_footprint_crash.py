@@ -41,6 +41,26 @@ def crashes(frame: th.Tensor, yaw: float = 0.0, lateral: float = 0.0, steps: int
     return bool(RULE(start, None, state(frame, yaw, lateral), start=start, steps=steps)[0])
 
 
+def footprint_agent(env, **settings) -> UAMBRLSAC:
+    """A small agent with the driving YAML's model and rule on ``env``."""
+    model_settings = {"termination_fn": "footprint_crash", "virtual_image": "ego_motion", "model_kwargs": {"image_head": False}}
+    return UAMBRLSAC("CnnPolicy", env, ensemble_size=2, **model_settings, **settings)
+
+
+def model_rollouts(model: UAMBRLSAC, starts: dict, truncation=None):
+    """The agent's virtual rollouts from ``starts``, as its injections run them (``truncation``: another horizon rule)."""
+    return generate_rollouts(
+        model.ensemble,
+        starts,
+        model._rollout_action,
+        truncation or model._truncation,
+        model.model_noise_std,
+        model._observation_bounds,
+        model.termination_fn,
+        frames=model.virtual_frames,
+    )
+
+
 def test_the_env_gives_its_geometry():
     assert RULE == FootprintCrash(2.5, (31.5, 53.5), 0.4, 5.0, 2.0, 4.0, -4.0)
 
@@ -91,17 +111,7 @@ def test_it_agrees_with_the_simulator_on_a_random_drive():
 
 
 def test_a_termination_fn_named_by_an_env_method_is_read_from_the_env_and_saved(tmp_path):
-    model = UAMBRLSAC(
-        "CnnPolicy",
-        "uambrl/Urban-v0",
-        termination_fn="footprint_crash",
-        ensemble_size=2,
-        buffer_size=100,
-        learning_starts=10,
-        batch_size=8,
-        virtual_image="ego_motion",
-        model_kwargs={"image_head": False},
-    )
+    model = footprint_agent("uambrl/Urban-v0", buffer_size=100, learning_starts=10, batch_size=8)
     assert model.termination_fn == RULE
     path = tmp_path / "agent.zip"
     model.save(path)
@@ -128,30 +138,12 @@ def test_virtual_rollouts_of_the_driving_yaml_stay_finite_and_end_where_the_rule
     model.learn(150)
     starts = model.replay_buffer.sample(64).observations
     assert model.termination_fn == RULE and model._truncation.max_steps == 5
-    rollouts = generate_rollouts(
-        model.ensemble,
-        starts,
-        model._rollout_action,
-        model._truncation,
-        model.model_noise_std,
-        model._observation_bounds,
-        model.termination_fn,
-        frames=model.virtual_frames,
-    )
+    rollouts = model_rollouts(model, starts)
     assert rollouts.lengths.sum() > 64
     assert th.isfinite(rollouts.next_observations["physical"]).all() and th.isfinite(rollouts.rewards).all()
     # one-step rollouts start at the stored observations: their ends are the rule's verdict on each row
     one_step = dataclasses.replace(model._truncation, horizon=1)
-    rollouts = generate_rollouts(
-        model.ensemble,
-        starts,
-        model._rollout_action,
-        one_step,
-        model.model_noise_std,
-        model._observation_bounds,
-        model.termination_fn,
-        frames=model.virtual_frames,
-    )
+    rollouts = model_rollouts(model, starts, one_step)
     verdict = RULE(rollouts.observations, None, rollouts.next_observations)
     assert th.equal(rollouts.dones.bool(), verdict)
 
@@ -310,33 +302,19 @@ def test_the_boxes_velocities_are_where_the_road_users_go():
 
 
 def test_the_ensemble_carries_the_boxes_from_the_rollouts_start_and_never_predicts_them(tmp_path):
-    model = UAMBRLSAC(
-        "CnnPolicy",
+    model = footprint_agent(
         gym.make("uambrl/Urban-v0", config={"road_users": 4}),
-        termination_fn="footprint_crash",
-        ensemble_size=2,
         buffer_size=200,
         learning_starts=40,
         batch_size=8,
-        virtual_image="ego_motion",
         rollout_horizon=3,
-        model_kwargs={"image_head": False},
         model_fit_kwargs={"max_gradient_steps": 2},
         seed=0,
     )
     model.learn(60)
     assert model.ensemble.carried_keys == ["road_users"] and model.ensemble.physical_dim == 3  # the physical state alone
     starts = model.replay_buffer.sample(16).observations
-    rollouts = generate_rollouts(
-        model.ensemble,
-        starts,
-        model._rollout_action,
-        model._truncation,
-        model.model_noise_std,
-        model._observation_bounds,
-        model.termination_fn,
-        frames=model.virtual_frames,
-    )
+    rollouts = model_rollouts(model, starts)
     carried = rollouts.next_observations["road_users"]
     assert th.equal(carried, rollouts.observations["road_users"])  # every virtual state holds its start's boxes
     assert any(th.equal(row, start) for row in carried for start in starts["road_users"])
@@ -346,14 +324,5 @@ def test_the_ensemble_carries_the_boxes_from_the_rollouts_start_and_never_predic
 
 
 def test_the_error_model_leaves_the_carried_boxes_out():
-    model = UAMBRLSAC(
-        "CnnPolicy",
-        gym.make("uambrl/Urban-v0", config={"road_users": 4}),
-        termination_fn="footprint_crash",
-        uncertainty="error_model",
-        ensemble_size=2,
-        buffer_size=50,
-        virtual_image="ego_motion",
-        model_kwargs={"image_head": False},
-    )
+    model = footprint_agent(gym.make("uambrl/Urban-v0", config={"road_users": 4}), uncertainty="error_model", buffer_size=50)
     assert model.error_model.keys == ["image", "physical"]  # a virtual state's boxes are its rollout start's
