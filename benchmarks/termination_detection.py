@@ -172,7 +172,7 @@ def drive_transitions(env: gym.Env, act: Any, steps: int, seed: int) -> dict[str
     index = 0
     for _ in range(steps):
         action = act(obs)
-        users.append(road_user_boxes(env))  # where the road users stand at the step's start
+        users.append(road_user_corners(env))  # where the road users stand at the step's start
         obs, _, terminated, truncated, info = env.step(action)
         actions.append(np.asarray(action, dtype=np.float32))
         kinds.append(crash_kind(env, info))
@@ -196,7 +196,7 @@ def drive_transitions(env: gym.Env, act: Any, steps: int, seed: int) -> dict[str
     }
 
 
-def road_user_boxes(env: gym.Env) -> list[tuple[str, np.ndarray]]:
+def road_user_corners(env: gym.Env) -> list[tuple[str, np.ndarray]]:
     """Every road user's kind and exact box (corners, highway-env's frame)."""
     u = env.unwrapped
     return [
@@ -234,7 +234,7 @@ def road_user_gap(env: gym.Env) -> float:
     """The exact gap [m] between the ego's box and the nearest road user's (0: touching or overlapping)."""
     ego = env.unwrapped.vehicle
     box = rectangle(ego.position, ego.heading, ego.LENGTH, ego.WIDTH)
-    return min((clearance(box, other) for _, other in road_user_boxes(env)), default=np.inf)
+    return min((clearance(box, other) for _, other in road_user_corners(env)), default=np.inf)
 
 
 #: the gaps [m] whose share of crash-free steps the offline scores report: the view's half pixel and pixel among them

@@ -587,8 +587,9 @@ def run_job(
     if checkpoint is None:
         code = code_version()  # what runs, read before a checkout can move on under the job
         kwargs, wrappers = algorithm_kwargs(algo, env_id, seed, overrides, conf)
-        hyperparams = recorded_settings(algo, env_id, seed, overrides, conf)
-        config = {**yaml_env_config(algo, env_id, conf), **(env_config or {})}
+        shipped_config = yaml_env_config(algo, env_id, conf)
+        hyperparams = recorded_hyperparams(kwargs, shipped_config)  # as recorded_settings gives them
+        config = {**shipped_config, **(env_config or {})}
         env = make_training_env(env_id, wrappers, config, shaping, seed)
         env.reset(seed=seed)
         model = ALGORITHMS[algo](env=env, device=device, verbose=0, **kwargs)
