@@ -155,7 +155,7 @@ class RolloutInjection(_Base):
         record("uambrl/sigma2_start_mean", float(finite_sigma2.mean()) if len(finite_sigma2) else math.nan)
         record("uambrl/rollout_length_mean", float(rollouts.lengths.mean()))
         if novelty is not None:  # eq. (26) of the stored virtual next states next to the real ones' recent terms
-            stored = novelty(rollouts.next_observations) if len(rollouts.rewards) else th.zeros(0)
+            stored = rollouts.reward_terms if rollouts.reward_terms is not None else th.zeros(0)
             self.last_rollouts["novelty_term_mean"] = float(stored.mean()) if len(stored) else math.nan
             self.last_rollouts["real_novelty_term_mean"] = self._recent_real_novelty()
             record("uambrl/virtual_novelty_mean", self.last_rollouts["novelty_term_mean"])

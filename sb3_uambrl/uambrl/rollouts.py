@@ -45,6 +45,7 @@ class Rollouts(NamedTuple):
     n_uncertain: int  # rollouts cut by the per-step threshold
     n_nonfinite: int  # predictions dropped because they were NaN/inf
     n_terminal: int  # rollouts ended at a predicted terminal state
+    reward_terms: th.Tensor | None = None  # the stored rows' ``reward_term`` (part of ``rewards``); None without one
 
 
 Observation = th.Tensor | dict[str, th.Tensor]
@@ -210,7 +211,8 @@ def generate_rollouts(
     :param noise_std: the fixed std of eqs. (2-3), in standardised target units
     :param observation_bounds: ``(low, high)``: predicted states are clipped to the observation space
     :param termination_fn: ``(obs, action, next_obs) -> bool (B,)``; overrides the learned head
-    :param reward_term: ``next_obs -> (B,)`` added to the model's reward (:func:`sample_transition`)
+    :param reward_term: ``next_obs -> (B,)`` added to the model's reward (:func:`sample_transition`); the stored
+        rows' terms are returned too (``Rollouts.reward_terms``)
     :param frames: the virtual frame rule (:func:`sample_transition`); default the decoder's frames
     """
     first = next(iter(start_observations.values())) if isinstance(start_observations, dict) else start_observations
@@ -223,6 +225,7 @@ def generate_rollouts(
     start_horizons = np.zeros(n_rollouts, dtype=np.int64)
     start_sigma2 = np.zeros(n_rollouts)
     horizons = th.zeros(n_rollouts, dtype=th.long, device=device)
+    stored_terms: list[th.Tensor] = []
     reads_start = getattr(termination_fn, "reads_rollout_start", False)
 
     for step in range(truncation.max_steps):
@@ -249,16 +252,21 @@ def generate_rollouts(
             noise_std,
             observation_bounds,
             termination_fn,
-            reward_term,
+            None,
             frames,
             select_rows(start_observations, rows) if frames is not None or reads_start else None,
             step + 1,
         )
+        if reward_term is not None:  # added here, as sample_transition adds it, to keep the stored rows' terms
+            terms = reward_term(next_observations).to(rewards)
+            rewards = rewards + terms
         finite &= th.isfinite(sigma2)
         n_nonfinite += int((alive & ~finite).sum())
         n_uncertain += int((alive & finite & ~certain).sum())
         keep = alive & certain & finite
         n_terminal += int((keep & dones).sum())
+        if reward_term is not None:
+            stored_terms.append(terms[keep])
 
         stored.append(
             (
@@ -279,4 +287,5 @@ def generate_rollouts(
         "tuple[Observation, th.Tensor, Observation, th.Tensor, th.Tensor]",  # the five fields of each stored step
         tuple(_concatenate(list(column)) for column in zip(*stored)),
     )
-    return Rollouts(*columns, start_horizons, start_sigma2, lengths, n_uncertain, n_nonfinite, n_terminal)
+    reward_terms = th.cat(stored_terms) if stored_terms else None
+    return Rollouts(*columns, start_horizons, start_sigma2, lengths, n_uncertain, n_nonfinite, n_terminal, reward_terms)
