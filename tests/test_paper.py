@@ -60,6 +60,31 @@ def test_the_ray_launcher_writes_what_the_local_launcher_wrote(smoke, tmp_path, 
     assert without_timing(written[0]) == without_timing(smoke / written[0].name)
 
 
+def test_a_local_job_runs_where_its_checkpoints_stay(tmp_path, monkeypatch):
+    """The local launcher runs each job in the folder its result file goes to, so a stopped job's checkpoint
+    (the runner's ``<job>.checkpoint/``) is found by the next invocation; the runner then resumes from it."""
+    profile = paper.make_profile("smoke", tmp_path / "profile")
+    profile.jobs = [job for job in profile.jobs if job.variant.label in ("UA-MBRL", "IL")]
+    folders = []
+
+    def runner_job(algo, env_id, seed, steps, out_dir, tag="", *args, **kwargs):
+        folders.append(Path(out_dir))
+        path = Path(out_dir) / f"{paper.runner.job_name(algo, env_id, seed, steps, tag)}.json"
+        path.write_text(json.dumps({"job": {"algo": algo, "seed": seed}}))
+        return path
+
+    monkeypatch.setattr(paper.runner, "run_job", runner_job)
+    monkeypatch.setattr("sb3_uambrl.experiments.imitation_job.main", _write_il_result)
+    written = paper.run_profile(profile)
+    assert folders == [tmp_path / "profile"]  # the UA-MBRL job; IL has no checkpoints
+    assert sorted(path.name for path in written) == sorted(f"{job.name}.json" for job in profile.jobs)
+
+
+def _write_il_result(argv: list[str]) -> None:
+    out = Path(argv[argv.index("--out") + 1])
+    (out / "il_result.json").write_text(json.dumps({"final": {}}))
+
+
 def test_a_second_invocation_runs_no_job_and_redraws(smoke, capsys):
     (smoke / "results.md").unlink()
     paper.main(["--profile", "smoke", "--out", str(smoke)])

@@ -10,7 +10,8 @@ the same runner and result files as the driving-efficiency benchmark) or, for IL
 cloning pipeline; it writes one JSON file named after the job. A job whose file exists (in the
 profile's folder or in a folder it shares) is never run again, so a profile is completed over several
 invocations, and a job cut off mid-way leaves no result file and goes on from its last checkpoint (every
-10,000 env steps, the runner's default) when the profile runs again. Every figure and the
+10,000 env steps, the runner's default, in the folder new files go to) when the profile runs again (the ``local``
+launcher; a Ray task runs in a scratch folder and starts again). Every figure and the
 table are drawn from the result files alone (no model file is needed).
 
 Profiles:
@@ -230,13 +231,27 @@ def is_current(result: dict[str, Any], job: Job) -> bool:
 
 
 def execute_job(
-    job: Job, eval_freq: int, eval_episodes: int, final_episodes: int, il: dict[str, int], progress_bar: bool = False
+    job: Job,
+    eval_freq: int,
+    eval_episodes: int,
+    final_episodes: int,
+    il: dict[str, int],
+    progress_bar: bool = False,
+    resume_dir: str | os.PathLike | None = None,
 ) -> dict[str, Any]:
-    """Run one job in a scratch folder and return its result (the caller writes the file)."""
+    """Run one job and return its result (the caller writes the file).
+
+    :param resume_dir: the folder of the job's checkpoints (the runner's, every 10,000 env steps) and result file, so
+        that a stopped job goes on from its last checkpoint when the profile runs again; None: a scratch folder
+        (a job on a ray worker, which may not share this file system)
+    """
     import torch as th
 
     th.set_num_threads(1)
     with tempfile.TemporaryDirectory() as scratch:
+        if resume_dir is not None and job.variant.algo != "il":
+            Path(resume_dir).mkdir(parents=True, exist_ok=True)
+            scratch = str(resume_dir)
         if job.variant.algo == "il":
             from sb3_uambrl.experiments import imitation_job
 
@@ -291,6 +306,7 @@ def run_profile(profile: Profile, workers: int = 1, launcher: str = "local", onl
         if find_result(profile, job) is None and (wanted is None or job.variant.label in wanted or job.name in wanted)
     ]
     settings = (profile.eval_freq, profile.eval_episodes, profile.final_episodes, profile.il)
+    resume_dir = Path(profile.jobs_dir or profile.results_dir)  # a local job's checkpoints: it resumes from them
     written: list[Path] = []
     bar = tqdm(total=len(todo), desc=f"{profile.name} profile: jobs", unit="job")
     if not todo:
@@ -310,14 +326,14 @@ def run_profile(profile: Profile, workers: int = 1, launcher: str = "local", onl
             bar.update()
     elif launcher == "local" and workers > 1:
         with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
-            futures = {pool.submit(execute_job, job, *settings): job for job in todo}
+            futures = {pool.submit(execute_job, job, *settings, False, resume_dir): job for job in todo}
             for future in as_completed(futures):
                 written.append(write_result(profile, futures[future], future.result()))
                 bar.update()
     elif launcher == "local":
         for job in todo:
             bar.set_postfix_str(job.name)
-            written.append(write_result(profile, job, execute_job(job, *settings, progress_bar=True)))  # one job's bar too
+            written.append(write_result(profile, job, execute_job(job, *settings, progress_bar=True, resume_dir=resume_dir)))  # one job's bar too
             bar.update()
     else:
         raise ValueError(f"launcher must be 'local' or 'ray', got {launcher!r}")
