@@ -333,7 +333,9 @@ def run_profile(profile: Profile, workers: int = 1, launcher: str = "local", onl
     elif launcher == "local":
         for job in todo:
             bar.set_postfix_str(job.name)
-            written.append(write_result(profile, job, execute_job(job, *settings, progress_bar=True, resume_dir=resume_dir)))  # one job's bar too
+            written.append(
+                write_result(profile, job, execute_job(job, *settings, progress_bar=True, resume_dir=resume_dir))
+            )  # one job's bar too
             bar.update()
     else:
         raise ValueError(f"launcher must be 'local' or 'ray', got {launcher!r}")
