@@ -321,6 +321,8 @@ def test_the_ensemble_carries_the_boxes_from_the_rollouts_start_and_never_predic
     model.save(tmp_path / "agent.zip")
     loaded = UAMBRLSAC.load(tmp_path / "agent.zip", device="cpu")
     assert loaded.ensemble.carried_keys == ["road_users"] and loaded.termination_fn == model.termination_fn
+    with pytest.raises(ValueError, match=r"load\(\) builds with \['termination_fn'\].*carried_keys"):
+        UAMBRLSAC.load(tmp_path / "agent.zip", device="cpu", termination_fn=None)  # the boxes would be predicted
 
 
 def test_the_error_model_leaves_the_carried_boxes_out():

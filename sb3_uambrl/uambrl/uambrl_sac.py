@@ -418,10 +418,24 @@ class UAMBRLSAC(EnsembleFitting, RolloutInjection, SAC):
              custom_objects: dict[str, Any] | None = None, print_system_info: bool = False, force_reset: bool = True,
              **kwargs: Any) -> UAMBRLSAC:  # fmt: skip
         """SB3's ``load``, after checking that the zip was saved by UAMBRLSAC (it holds the ensemble); a zip saved by
-        0.1 gets its flat model settings as 0.2's grouped dicts. A dict given here replaces the saved one whole."""
+        0.1 gets its flat model settings as 0.2's grouped dicts. A dict given here replaces the saved one whole.
+
+        :raises ValueError: if a keyword argument builds networks of other shapes than the saved ones (a
+            ``termination_fn`` without the saved rule's ``carried_keys``, other ``model_kwargs``, ...)"""
+        given = sorted(kwargs)
         for group, values in legacy_grouped_arguments(require_ensemble_in_zip(path)).items():
             kwargs.setdefault(group, values)  # a 0.1 zip: its flat settings, as 0.2's dicts
-        model = super().load(path, env, device, custom_objects, print_system_info, force_reset, **kwargs)
+        try:
+            model = super().load(path, env, device, custom_objects, print_system_info, force_reset, **kwargs)
+        except RuntimeError as error:  # load_state_dict: the networks these arguments build have other shapes
+            if "size mismatch" not in str(error) or not given:
+                raise
+            raise ValueError(
+                f"the networks saved in {path} do not fit the ones load() builds with {given}: an argument that shapes the "
+                "ensemble (termination_fn, whose carried_keys the ensemble neither reads nor predicts, model_kwargs, "
+                "ensemble_size, virtual_image) must keep its saved value; load without it. "
+                f"{str(error).splitlines()[1].strip() if len(str(error).splitlines()) > 1 else error}"
+            ) from error
         for param_group in model.model_optimizer.param_groups:  # the saved optimiser's state holds the saved rate
             param_group["lr"] = model.model_learning_rate
         return model
