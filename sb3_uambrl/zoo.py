@@ -22,7 +22,8 @@ One rl-zoo3 behaviour is filled in: an entry's ``env_kwargs`` reach rl-zoo3's tr
 evaluation env nor the run's ``args.yml``, which ``record_video`` reads (``ExperimentManager`` copies them only
 where ``--env-kwargs`` is given), so ``train`` passes them as ``--env-kwargs`` when the command line sets no
 ``env_kwargs`` of its own (``--env-kwargs``, ``--eval-env-kwargs`` or ``-params env_kwargs:...``). The driving
-entries' ``road_users`` change the observation, which every env an agent meets must match.
+entries' ``road_users`` change the observation, which every env an agent meets must match. A ``--env-kwargs``
+replaces the entry's whole, as in rl-zoo3, and ``train`` names on stderr what of the entry's it drops.
 
 Before rl-zoo3 parses the command line, :func:`check_command_line` reports what rl-zoo3 would report
 badly, naming the option, key and value: a ``key:value`` of ``-params`` / ``--env-kwargs`` /
@@ -191,9 +192,10 @@ def prepare_argv(script: str, argv: Sequence[str]) -> list[str]:
 
 
 def _entry_env_kwargs(argv: list[str], namespace: argparse.Namespace) -> list[str]:
-    """``--env-kwargs`` with the ``-conf`` entry's ``env_kwargs`` where the command line sets none of its own."""
-    given = namespace.env_kwargs is not None or namespace.eval_env_kwargs is not None
-    if namespace.env is None or given or any(arg.startswith("env_kwargs:") for arg in argv):
+    """``--env-kwargs`` with the ``-conf`` entry's ``env_kwargs`` where the command line sets none of its own.
+    Where ``--env-kwargs`` is given, it replaces the entry's (rl-zoo3's rule): the entry's settings it drops are
+    named on stderr."""
+    if namespace.env is None:
         return []
     conf = _preparse(argv).conf_file
     if conf is None or not Path(conf).exists():
@@ -203,7 +205,39 @@ def _entry_env_kwargs(argv: list[str], namespace: argparse.Namespace) -> list[st
     env_kwargs = entry.get("env_kwargs") if isinstance(entry, dict) else None
     if not env_kwargs:
         return []
+    if namespace.env_kwargs is not None:
+        _warn_dropped_env_kwargs(env_kwargs, namespace.env_kwargs)
+    if (
+        namespace.env_kwargs is not None
+        or namespace.eval_env_kwargs is not None
+        or any(arg.startswith("env_kwargs:") for arg in argv)
+    ):
+        return []
     return ["--env-kwargs", *(f"{key}:{value!r}" for key, value in env_kwargs.items())]
+
+
+def _warn_dropped_env_kwargs(entry: dict[str, Any], items: Sequence[str]) -> None:
+    """Name on stderr the entry's ``env_kwargs`` (and their ``config`` keys) that the command line's replace."""
+    given: dict[str, Any] = {}
+    for item in items:
+        key, _, value = item.partition(":")
+        try:
+            given[key] = ast.literal_eval(value)
+        except (ValueError, SyntaxError, TypeError, MemoryError, RecursionError):
+            given[key] = None  # evaluated by rl-zoo3 alone (check_command_line reports what fails)
+    dropped = []
+    for key, value in entry.items():
+        if key not in given:
+            dropped.append(f"{key}={value!r}")
+        elif isinstance(value, dict) and isinstance(given[key], dict):
+            dropped += [f"{key}.{name}={setting!r}" for name, setting in value.items() if name not in given[key]]
+    if dropped:
+        print(
+            f"sb3-uambrl-train: --env-kwargs replaces the entry's env_kwargs (rl-zoo3's rule), which drops "
+            f"{', '.join(dropped)}; add them to --env-kwargs to keep them (the driving entries' road_users are the "
+            "boxes footprint_crash tests: without them it tests the start frame's pixels)",
+            file=sys.stderr,
+        )
 
 
 #: rl-zoo3's ``key:value`` options (its ``StoreDict``, which evaluates each value), per script
