@@ -135,6 +135,17 @@ def test_the_committed_results_page_and_readme_table_are_what_the_committed_file
     assert paper.with_readme_table(readme, paper.readme_table(profile, results)) == readme
 
 
+def test_the_readme_table_gives_the_cpu_against_sac_and_against_its_own_run(smoke):
+    results = paper.load_profile_results(paper.make_profile("smoke", smoke))
+    (sac,), (uambrl,) = results["SAC"], results["UA-MBRL"]
+    per_step = [r["cpu_s"]["train_total"] / r["job"]["steps"] for r in (uambrl, sac)]
+    own = uambrl["cpu_s"]["train_total"] / (
+        uambrl["cpu_s"]["train_total"] - uambrl["cpu_s"]["model_fits"] - uambrl["cpu_s"]["rollouts"]
+    )
+    row = f"| not given | {per_step[0] / per_step[1]:.2f}x ({own:.2f}x) (1 / 1 seeds) | - |"
+    assert row in paper.readme_table(paper.make_profile("smoke", smoke), results)
+
+
 def test_a_stale_result_is_listed_and_not_drawn(smoke, tmp_path):
     profile = paper.make_profile("smoke", smoke)
     job = next(job for job in profile.jobs if job.variant.label == "UA-MBRL")

@@ -991,6 +991,13 @@ def readme_table(profile: Profile, results: dict[str, list[dict]]) -> str:
         f"| env steps to SAC's final progress, SAC / UA-MBRL (above 1: UA-MBRL needs fewer) | not given | "
         f"{_fmt_interval(steps, steps_low, steps_high)} {pair} | - |",
     ]
+    cpu = {label: [r["cpu_s"]["train_total"] / r["job"]["steps"] for r in results.get(label, [])] for label in ("SAC", "UA-MBRL")}
+    if cpu["SAC"] and cpu["UA-MBRL"]:  # as driving_jobs summarize gives them: medians over the runs
+        own = float(np.median([runner.own_cpu_ratio(r["cpu_s"]) for r in results["UA-MBRL"]]))
+        lines.append(
+            "| CPU per env step, UA-MBRL / SAC (against its own run without the model: the same SAC updates) | not given | "
+            f"{np.median(cpu['UA-MBRL']) / np.median(cpu['SAC']):.2f}x ({own:.2f}x) {pair} | - |"
+        )
     for label in ("SAC", "UA-MBRL"):
         values = seed_durations(results, label, ENV_ID, "clean")
         if len(values) >= 2:
