@@ -1,12 +1,15 @@
 """What ``UAMBRLSAC.load`` checks in a zip before SB3 reads it: that it exists and holds an ensemble, and
-the settings of a zip saved by 0.1 (flat names) as 0.2's grouped dicts."""
+the settings of a zip saved by 0.1 (flat names) as 0.2's grouped dicts; and, while SB3 reads it, that the
+networks its keyword arguments build fit the saved ones."""
 
 from __future__ import annotations
 
+import contextlib
 import io
 import json
 import pathlib
 import zipfile
+from collections.abc import Iterator, Sequence
 from typing import Any
 
 from stable_baselines3.common.save_util import open_path
@@ -61,3 +64,21 @@ def legacy_grouped_arguments(saved: dict[str, Any]) -> dict[str, dict[str, Any]]
         if group != "model_kwargs" and group not in saved and isinstance(saved.get(name), (int, float, str, type(None))):
             groups.setdefault(group, {})[key] = saved[name]
     return groups
+
+
+@contextlib.contextmanager
+def networks_fit_the_saved_ones(path: Any, given: Sequence[str]) -> Iterator[None]:
+    """Turn torch's size mismatch of ``load_state_dict`` into a ``ValueError`` naming the keyword arguments ``given``
+    to ``load()``, one of which built networks of other shapes than the saved ones."""
+    try:
+        yield
+    except RuntimeError as error:
+        if "size mismatch" not in str(error) or not given:
+            raise
+        lines = str(error).splitlines()
+        first = lines[1] if len(lines) > 1 else lines[0]  # torch: a heading, then one line per mismatched tensor
+        raise ValueError(
+            f"the networks saved in {path} do not fit the ones load() builds with {sorted(given)}: an argument that "
+            "shapes the ensemble (termination_fn, whose carried_keys the ensemble neither reads nor predicts, "
+            f"model_kwargs, ensemble_size, virtual_image) must keep its saved value; load without it. {first.strip()}"
+        ) from error

@@ -40,7 +40,7 @@ from sb3_uambrl.uambrl.model_fitting import EnsembleFitting
 from sb3_uambrl.uambrl.multistep_error import MultistepError
 from sb3_uambrl.uambrl.policies import PaperCnnPolicy
 from sb3_uambrl.uambrl.rollouts import TerminationFn
-from sb3_uambrl.uambrl.saved_zip import legacy_grouped_arguments, require_ensemble_in_zip
+from sb3_uambrl.uambrl.saved_zip import legacy_grouped_arguments, networks_fit_the_saved_ones, require_ensemble_in_zip
 from sb3_uambrl.uambrl.virtual_novelty import VirtualNovelty, record_novelty
 
 SelfUAMBRLSAC = TypeVar("SelfUAMBRLSAC", bound="UAMBRLSAC")
@@ -420,22 +420,12 @@ class UAMBRLSAC(EnsembleFitting, RolloutInjection, SAC):
         """SB3's ``load``, after checking that the zip was saved by UAMBRLSAC (it holds the ensemble); a zip saved by
         0.1 gets its flat model settings as 0.2's grouped dicts. A dict given here replaces the saved one whole.
 
-        :raises ValueError: if a keyword argument builds networks of other shapes than the saved ones (a
-            ``termination_fn`` without the saved rule's ``carried_keys``, other ``model_kwargs``, ...)"""
+        :raises ValueError: if a keyword argument builds networks of other shapes than the saved ones"""
         given = sorted(kwargs)
         for group, values in legacy_grouped_arguments(require_ensemble_in_zip(path)).items():
             kwargs.setdefault(group, values)  # a 0.1 zip: its flat settings, as 0.2's dicts
-        try:
+        with networks_fit_the_saved_ones(path, given):
             model = super().load(path, env, device, custom_objects, print_system_info, force_reset, **kwargs)
-        except RuntimeError as error:  # load_state_dict: the networks these arguments build have other shapes
-            if "size mismatch" not in str(error) or not given:
-                raise
-            raise ValueError(
-                f"the networks saved in {path} do not fit the ones load() builds with {given}: an argument that shapes the "
-                "ensemble (termination_fn, whose carried_keys the ensemble neither reads nor predicts, model_kwargs, "
-                "ensemble_size, virtual_image) must keep its saved value; load without it. "
-                f"{str(error).splitlines()[1].strip() if len(str(error).splitlines()) > 1 else error}"
-            ) from error
         for param_group in model.model_optimizer.param_groups:  # the saved optimiser's state holds the saved rate
             param_group["lr"] = model.model_learning_rate
         return model
