@@ -218,13 +218,15 @@ def _entry_env_kwargs(argv: list[str], namespace: argparse.Namespace) -> list[st
 
 def _warn_dropped_env_kwargs(entry: dict[str, Any], items: Sequence[str]) -> None:
     """Name on stderr the entry's ``env_kwargs`` (and their ``config`` keys) that the command line's replace."""
+    from rl_zoo3 import utils as zoo_utils
+
     given: dict[str, Any] = {}
     for item in items:
         key, _, value = item.partition(":")
         try:
-            given[key] = ast.literal_eval(value)
-        except (ValueError, SyntaxError, TypeError, MemoryError, RecursionError):
-            given[key] = None  # evaluated by rl-zoo3 alone (check_command_line reports what fails)
+            given[key] = eval(value, dict(vars(zoo_utils)))  # rl-zoo3's StoreDict evaluates it so
+        except Exception:
+            given[key] = None  # check_command_line reports it
     dropped = []
     for key, value in entry.items():
         if key not in given:
@@ -232,10 +234,15 @@ def _warn_dropped_env_kwargs(entry: dict[str, Any], items: Sequence[str]) -> Non
         elif isinstance(value, dict) and isinstance(given[key], dict):
             dropped += [f"{key}.{name}={setting!r}" for name, setting in value.items() if name not in given[key]]
     if dropped:
+        boxes = any(name.startswith("config.road_users") or name.startswith("config=") for name in dropped)
         print(
             f"sb3-uambrl-train: --env-kwargs replaces the entry's env_kwargs (rl-zoo3's rule), which drops "
-            f"{', '.join(dropped)}; add them to --env-kwargs to keep them (the driving entries' road_users are the "
-            "boxes footprint_crash tests: without them it tests the start frame's pixels)",
+            f"{', '.join(dropped)}; add them to --env-kwargs to keep them"
+            + (
+                " (road_users are the boxes footprint_crash tests: without them it tests the start frame's pixels)"
+                if boxes
+                else ""
+            ),
             file=sys.stderr,
         )
 

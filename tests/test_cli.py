@@ -514,8 +514,9 @@ def test_train_passes_the_entrys_env_kwargs_to_every_env_rl_zoo_makes() -> None:
 
 
 def test_train_names_the_entrys_env_kwargs_that_a_command_lines_replace(capsys) -> None:
-    zoo.prepare_argv("train", ["--env", "uambrl/Urban-v0", "--env-kwargs", "config:{'lanes': 3}"])
-    assert "drops config.road_users=4" in capsys.readouterr().err  # rl-zoo3 replaces the entry's env_kwargs whole
+    for config in ("config:{'lanes': 3}", "config:dict(lanes=3)"):  # rl-zoo3 evaluates either
+        zoo.prepare_argv("train", ["--env", "uambrl/Urban-v0", "--env-kwargs", config])
+        assert "drops config.road_users=4" in capsys.readouterr().err  # rl-zoo3 replaces the entry's env_kwargs whole
     zoo.prepare_argv("train", ["--env", "uambrl/Urban-v0", "--env-kwargs", "config:{'lanes': 3, 'road_users': 4}"])
     zoo.prepare_argv("train", ["--env", "Pendulum-v1", "--env-kwargs", "g:9.81"])  # an entry without env_kwargs
     assert capsys.readouterr().err == ""

@@ -142,7 +142,7 @@ def test_the_readme_table_gives_the_cpu_against_sac_and_against_its_own_run(smok
     own = uambrl["cpu_s"]["train_total"] / (
         uambrl["cpu_s"]["train_total"] - uambrl["cpu_s"]["model_fits"] - uambrl["cpu_s"]["rollouts"]
     )
-    row = f"| not given | {per_step[0] / per_step[1]:.2f}x ({own:.2f}x) (1 / 1 seeds) | - |"
+    row = f"| not given | {per_step[0] / per_step[1]:.2f}x ({own:.2f}x) (1 / 1 runs) | - |"
     assert row in paper.readme_table(paper.make_profile("smoke", smoke), results)
 
 

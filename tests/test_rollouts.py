@@ -87,14 +87,17 @@ def test_reward_term_is_added_and_kept_for_the_stored_rows():
     truncation = Truncation(3, k_base=0.0, omega=0.0, k_max=0, threshold=math.inf)
     ends_above_two = lambda obs, act, next_obs: next_obs[:, 0] > 2.0  # noqa: E731
     term = lambda next_obs: 10.0 * next_obs[:, 0]  # noqa: E731
-    start = th.tensor([[0.5], [1.5], [-3.0]])
+    start = th.tensor([[0.5], [1.5], [-3.0], [0.2]])
+    nan_at = lambda obs: (obs[:, 0] > 0.15) & (obs[:, 0] < 0.25)  # noqa: E731  (row 3's first step is dropped)
     rollouts = generate_rollouts(
-        SpreadModel(), start, zero_policy, truncation, 0.0, termination_fn=ends_above_two, reward_term=term
+        SpreadModel(nan_at), start, zero_policy, truncation, 0.0, termination_fn=ends_above_two, reward_term=term
     )
-    assert rollouts.lengths.tolist() == [2, 1, 3]  # row 1 ends at 2.5, row 0 at 2.5 a step later
-    assert th.equal(rollouts.reward_terms, term(rollouts.next_observations))
+    assert rollouts.lengths.tolist() == [2, 1, 3, 0]  # row 1 ends at 2.5, row 0 at 2.5 a step later
+    assert th.equal(rollouts.reward_terms, term(rollouts.next_observations))  # the stored rows' terms alone
     assert th.equal(rollouts.rewards, rollouts.reward_terms)  # SpreadModel's own reward is 0
     assert generate_rollouts(SpreadModel(), start, zero_policy, truncation, 0.0).reward_terms is None
+    nothing = generate_rollouts(SpreadModel(lambda obs: obs[:, 0] < 9), start, zero_policy, truncation, 0.0, reward_term=term)
+    assert nothing.reward_terms.shape == (0,) and len(nothing.rewards) == 0
 
 
 def _spaces():

@@ -242,8 +242,9 @@ def execute_job(
     """Run one job and return its result (the caller writes the file).
 
     :param resume_dir: the folder of the job's checkpoints (the runner's, every 10,000 env steps) and result file, so
-        that a stopped job goes on from its last checkpoint when the profile runs again; None: a scratch folder
-        (a job on a ray worker, which may not share this file system)
+        that a stopped job goes on from its last checkpoint when the profile runs again (one written there with other
+        settings stops the job with the runner's ``ValueError``); None: a scratch folder (a job on a ray worker,
+        which may not share this file system)
     """
     import torch as th
 
@@ -995,8 +996,9 @@ def readme_table(profile: Profile, results: dict[str, list[dict]]) -> str:
     if cpu["SAC"] and cpu["UA-MBRL"]:  # as driving_jobs summarize gives them: medians over the runs
         own = float(np.median([runner.own_cpu_ratio(r["cpu_s"]) for r in results["UA-MBRL"]]))
         lines.append(
-            "| CPU per env step, UA-MBRL / SAC (against its own run without the model: the same SAC updates) | not given | "
-            f"{np.median(cpu['UA-MBRL']) / np.median(cpu['SAC']):.2f}x ({own:.2f}x) {pair} | - |"
+            "| CPU per env step, UA-MBRL / SAC, medians over the runs (against its own run without the model: the same SAC "
+            f"updates) | not given | {np.median(cpu['UA-MBRL']) / np.median(cpu['SAC']):.2f}x ({own:.2f}x) "
+            f"({len(cpu['SAC'])} / {len(cpu['UA-MBRL'])} runs) | - |"
         )
     for label in ("SAC", "UA-MBRL"):
         values = seed_durations(results, label, ENV_ID, "clean")

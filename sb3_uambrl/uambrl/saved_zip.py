@@ -75,8 +75,7 @@ def networks_fit_the_saved_ones(path: Any, given: Sequence[str]) -> Iterator[Non
     except RuntimeError as error:
         if "size mismatch" not in str(error) or not given:
             raise
-        lines = str(error).splitlines()
-        first = lines[1] if len(lines) > 1 else lines[0]  # torch: a heading, then one line per mismatched tensor
+        first = next(line for line in str(error).splitlines() if "size mismatch" in line)  # torch: one line a tensor
         raise ValueError(
             f"the networks saved in {path} do not fit the ones load() builds with {sorted(given)}: an argument that "
             "shapes the ensemble (termination_fn, whose carried_keys the ensemble neither reads nor predicts, "

@@ -421,7 +421,7 @@ class UAMBRLSAC(EnsembleFitting, RolloutInjection, SAC):
         0.1 gets its flat model settings as 0.2's grouped dicts. A dict given here replaces the saved one whole.
 
         :raises ValueError: if a keyword argument builds networks of other shapes than the saved ones"""
-        given = sorted(kwargs)
+        given = [*kwargs, *(custom_objects or {})]
         for group, values in legacy_grouped_arguments(require_ensemble_in_zip(path)).items():
             kwargs.setdefault(group, values)  # a 0.1 zip: its flat settings, as 0.2's dicts
         with networks_fit_the_saved_ones(path, given):
