@@ -218,13 +218,11 @@ def _entry_env_kwargs(argv: list[str], namespace: argparse.Namespace) -> list[st
 
 def _warn_dropped_env_kwargs(entry: dict[str, Any], items: Sequence[str]) -> None:
     """Name on stderr the entry's ``env_kwargs`` (and their ``config`` keys) that the command line's replace."""
-    from rl_zoo3 import utils as zoo_utils
-
     given: dict[str, Any] = {}
     for item in items:
         key, _, value = item.partition(":")
         try:
-            given[key] = eval(value, dict(vars(zoo_utils)))  # rl-zoo3's StoreDict evaluates it so
+            given[key] = _store_dict_value(value)
         except Exception:
             given[key] = None  # check_command_line reports it
     dropped = []
@@ -269,6 +267,13 @@ def _preparse_checked(script: str, argv: Sequence[str]) -> argparse.Namespace:
     return namespace
 
 
+def _store_dict_value(value: str) -> Any:
+    """``value`` evaluated as rl-zoo3's ``StoreDict`` evaluates it, in the namespace it runs in (nn, th, gym, ...)."""
+    from rl_zoo3 import utils as zoo_utils
+
+    return eval(value, dict(vars(zoo_utils)))
+
+
 def _check_dict_value(option: str, item: str) -> None:
     """Evaluate one ``key:value`` of ``option`` as rl-zoo3's ``StoreDict`` will, and say what is wrong if it fails."""
     key, colon, value = item.partition(":")
@@ -279,10 +284,8 @@ def _check_dict_value(option: str, item: str) -> None:
         return
     except (ValueError, SyntaxError, TypeError, MemoryError, RecursionError):
         pass
-    from rl_zoo3 import utils as zoo_utils
-
     try:
-        eval(value, dict(vars(zoo_utils)))  # StoreDict's eval, in the namespace it runs in (nn, th, gym, ...)
+        _store_dict_value(value)
     except Exception as error:
         if value.strip().lower() in _NON_FINITE:
             raise SystemExit(

@@ -32,6 +32,7 @@ result and the driver writes the file, so workers need no shared disk).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import hashlib
 import json
 import math
@@ -42,7 +43,7 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from multiprocessing import get_context
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 from tqdm.auto import tqdm
@@ -249,10 +250,10 @@ def execute_job(
     import torch as th
 
     th.set_num_threads(1)
-    with tempfile.TemporaryDirectory() as scratch:
-        if resume_dir is not None and job.variant.algo != "il":
-            Path(resume_dir).mkdir(parents=True, exist_ok=True)
-            scratch = str(resume_dir)
+    resumable = resume_dir is not None and job.variant.algo != "il"
+    if resumable:
+        Path(cast(str, resume_dir)).mkdir(parents=True, exist_ok=True)
+    with contextlib.nullcontext(str(resume_dir)) if resumable else tempfile.TemporaryDirectory() as scratch:
         if job.variant.algo == "il":
             from sb3_uambrl.experiments import imitation_job
 
