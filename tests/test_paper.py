@@ -187,3 +187,22 @@ def test_a_stale_result_is_listed_and_not_drawn(smoke, tmp_path):
 )
 def test_a_claims_verdict_follows_its_interval(ratio, low, high, seeds, claim, verdict):
     assert paper.ratio_verdict(ratio, low, high, seeds, claim).startswith(verdict)
+
+
+@pytest.mark.parametrize(
+    "ratio, low, high, seeds, adaptive, adaptive_seeds, verdict",
+    [
+        (0.6, 0.4, 0.8, 3, 1.2, 3, "reproduced: below the adaptive horizon's ratio"),
+        (1.42, 0.95, 2.26, 5, 0.87, 3, "not reproduced: faster than the adaptive horizon (0.87)"),
+        (1.42, 0.874, 2.26, 5, 0.873, 3, "not reproduced: its interval reaches the adaptive ratio (0.87; its median above"),
+        (0.9, 0.6, 1.5, 3, 1.0, 3, "not reproduced: its interval reaches the adaptive ratio (1.00; its median at or below"),
+        (float("nan"), 0.0, 0.0, 3, 1.0, 3, "reproduced: its median seed never reaches"),
+        (1.0, 0.8, 1.2, 3, float("nan"), 3, "not reproduced: the adaptive horizon's median seed never"),
+        (1.0, 0.8, 1.2, 3, 1.0, 2, "not measured yet: the adaptive horizon has 2 of 3 seeds"),
+        (1.0, 0.8, 1.2, 1, 1.0, 3, "not measured yet: 1 of 3 seeds"),
+    ],
+)
+def test_a_fixed_horizons_verdict_reads_its_interval_against_the_adaptive_ratio(
+    ratio, low, high, seeds, adaptive, adaptive_seeds, verdict
+):
+    assert paper.horizon_verdict(ratio, low, high, seeds, adaptive, adaptive_seeds).startswith(verdict)

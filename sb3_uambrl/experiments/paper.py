@@ -752,6 +752,24 @@ def ratio_verdict(ratio: float, low: float, high: float, seeds: int, paper: str)
     return "not reproduced: faster than SAC, interval above 1.0" if low > 1.0 else "not settled: the interval holds 1.0"
 
 
+def horizon_verdict(ratio: float, low: float, high: float, seeds: int, adaptive: float, adaptive_seeds: int) -> str:
+    """Fig. 10's claim for one fixed horizon: its ratio SAC/k (interval ``low``-``high``) below the adaptive one's."""
+    if seeds < CLAIM_SEEDS:
+        return ratio_verdict(ratio, low, high, seeds, "below")
+    if adaptive_seeds < CLAIM_SEEDS:
+        return f"not measured yet: the adaptive horizon has {adaptive_seeds} of {CLAIM_SEEDS} seeds"
+    if math.isnan(ratio) and not math.isnan(adaptive):
+        return "reproduced: its median seed never reaches SAC's level; the adaptive horizon's does"
+    if math.isnan(adaptive):
+        return "not reproduced: the adaptive horizon's median seed never reaches SAC's level"
+    if high < adaptive:
+        return "reproduced: below the adaptive horizon's ratio"
+    if round(low, 2) > round(adaptive, 2):  # at the table's precision
+        return f"not reproduced: faster than the adaptive horizon ({adaptive:.2f}), its interval above it"
+    side = "above" if ratio > adaptive else "at or below"
+    return f"not reproduced: its interval reaches the adaptive ratio ({adaptive:.2f}; its median {side} it)"
+
+
 def _fmt_interval(value: float, low: float, high: float) -> str:
     return "n/a" if math.isnan(value) else f"{value:.2f} [{low:.2f}, {high:.2f}]"
 
@@ -779,18 +797,7 @@ def claims_table(results: dict[str, list[dict]]) -> list[str]:
     adaptive, _, _, adaptive_seeds = ratio_with_interval(results, "UA-MBRL (adaptive)")
     for label in FIXED_HORIZONS:
         ratio, low, high, n = ratio_with_interval(results, label)
-        if n < CLAIM_SEEDS:
-            verdict = ratio_verdict(ratio, low, high, n, "below")
-        elif adaptive_seeds < CLAIM_SEEDS:
-            verdict = f"not measured yet: the adaptive horizon has {adaptive_seeds} of {CLAIM_SEEDS} seeds"
-        elif math.isnan(ratio) and not math.isnan(adaptive):
-            verdict = "reproduced: its median seed never reaches SAC's level; the adaptive horizon's does"
-        elif math.isnan(adaptive):
-            verdict = "not reproduced: the adaptive horizon's median seed never reaches SAC's level"
-        elif high < adaptive:
-            verdict = "reproduced: below the adaptive horizon's ratio"
-        else:
-            verdict = "not reproduced: its interval reaches the adaptive ratio"
+        verdict = horizon_verdict(ratio, low, high, n, adaptive, adaptive_seeds)
         lines.append(
             f"| Fig. 10: {LEGEND_NAMES.get(label, label)} learns slower than the adaptive horizon | below UA-MBRL (adaptive) "
             f"| {_fmt_interval(ratio, low, high)} ({n}) "
