@@ -71,6 +71,17 @@ def test_the_uambrl_and_sac_agents_ship():
 
 
 @pytest.mark.parametrize("path", SHIPPED, ids=lambda p: p.parts[-3])
+def test_a_committed_agent_was_trained_with_the_shipped_entry(path):
+    import yaml
+
+    from sb3_uambrl.zoo import shipped_entry
+
+    # a change to the YAML entry (its crash rule's observation included) stales the shipped agent: retrain, re-export
+    saved = yaml.safe_load((path.parent / path.stem / "config.yml").read_text())
+    assert saved == shipped_entry(path.parts[-3], ENV_ID), f"{path} was trained with another entry: export a new agent"
+
+
+@pytest.mark.parametrize("path", SHIPPED, ids=lambda p: p.parts[-3])
 def test_a_committed_agent_runs_in_enjoy(path, tmp_path, monkeypatch, capsys):
     algo = path.parts[-3]
     assert path.is_file(), f"{path} is not in the repository: commit it with its run folder"

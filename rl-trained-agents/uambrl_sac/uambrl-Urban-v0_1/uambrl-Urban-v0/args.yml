@@ -1,4 +1,6 @@
 algo: uambrl_sac
 env: uambrl/Urban-v0
-env_kwargs: null
+env_kwargs:
+  config:
+    road_users: 4
 seed: 3

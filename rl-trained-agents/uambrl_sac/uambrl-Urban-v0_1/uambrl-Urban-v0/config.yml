@@ -2,6 +2,9 @@ batch_size: 64
 buffer_size: 100000
 ensemble_size: 5
 ent_coef: 0.005
+env_kwargs:
+  config:
+    road_users: 4
 env_wrapper:
 - sb3_uambrl.wrappers.make_shaped_env:
     gamma: 0.97
