@@ -198,6 +198,8 @@ def test_a_claims_verdict_follows_its_interval(ratio, low, high, seeds, claim, v
         (0.9, 0.6, 1.5, 3, 1.0, 3, "not reproduced: its interval reaches the adaptive ratio (1.00; its median at or below"),
         (float("nan"), 0.0, 0.0, 3, 1.0, 3, "reproduced: its median seed never reaches"),
         (1.0, 0.8, 1.2, 3, float("nan"), 3, "not reproduced: the adaptive horizon's median seed never"),
+        (float("nan"), 0.0, 0.0, 3, float("nan"), 3, "not settled: neither median seed"),
+        (0.6, 0.4, 0.8741, 3, 0.8749, 3, "not reproduced: its interval reaches"),
         (1.0, 0.8, 1.2, 3, 1.0, 2, "not measured yet: the adaptive horizon has 2 of 3 seeds"),
         (1.0, 0.8, 1.2, 1, 1.0, 3, "not measured yet: 1 of 3 seeds"),
     ],

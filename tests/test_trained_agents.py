@@ -71,14 +71,15 @@ def test_the_uambrl_and_sac_agents_ship():
 
 
 @pytest.mark.parametrize("path", SHIPPED, ids=lambda p: p.parts[-3])
-def test_a_committed_agent_was_trained_with_the_shipped_entry(path):
+def test_a_committed_agent_carries_the_shipped_entry(path):
     import yaml
 
     from sb3_uambrl.zoo import shipped_entry
 
-    # a change to the YAML entry (its crash rule's observation included) stales the shipped agent: retrain, re-export
+    # config.yml is the entry at export time (env_kwargs: what the agent observes): after a change to the YAML entry,
+    # retrain the agent with it and export it again
     saved = yaml.safe_load((path.parent / path.stem / "config.yml").read_text())
-    assert saved == shipped_entry(path.parts[-3], ENV_ID), f"{path} was trained with another entry: export a new agent"
+    assert saved == shipped_entry(path.parts[-3], ENV_ID), f"{path} was exported with another entry: retrain and export"
 
 
 @pytest.mark.parametrize("path", SHIPPED, ids=lambda p: p.parts[-3])

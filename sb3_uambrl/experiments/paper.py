@@ -758,13 +758,16 @@ def horizon_verdict(ratio: float, low: float, high: float, seeds: int, adaptive:
         return ratio_verdict(ratio, low, high, seeds, "below")
     if adaptive_seeds < CLAIM_SEEDS:
         return f"not measured yet: the adaptive horizon has {adaptive_seeds} of {CLAIM_SEEDS} seeds"
-    if math.isnan(ratio) and not math.isnan(adaptive):
+    if math.isnan(ratio) and math.isnan(adaptive):
+        return "not settled: neither median seed reaches SAC's level"
+    if math.isnan(ratio):
         return "reproduced: its median seed never reaches SAC's level; the adaptive horizon's does"
     if math.isnan(adaptive):
         return "not reproduced: the adaptive horizon's median seed never reaches SAC's level"
+    high, low, adaptive = round(high, 2), round(low, 2), round(adaptive, 2)  # a gap the table cannot show is no side
     if high < adaptive:
         return "reproduced: below the adaptive horizon's ratio"
-    if round(low, 2) > round(adaptive, 2):  # at the table's precision
+    if low > adaptive:
         return f"not reproduced: faster than the adaptive horizon ({adaptive:.2f}), its interval above it"
     side = "above" if ratio > adaptive else "at or below"
     return f"not reproduced: its interval reaches the adaptive ratio ({adaptive:.2f}; its median {side} it)"
