@@ -284,6 +284,7 @@ def test_bootstrap_interval_of_the_episodes_ratio():
     # a side whose resampled median is a seed that never got there has ratio 0
     low, high = bootstrap_ratio_interval([100.0, 100.0, 100.0], [50.0, 50.0, float("inf")])
     assert (low, high) == (0.0, 2.0)
+    assert bootstrap_ratio_interval([float("inf")] * 3, [float("inf")] * 3) == (1.0, 1.0)  # neither gets there: a tie
     low, high = bootstrap_ratio_interval([90.0, 100.0, 110.0], [40.0, 50.0, 60.0])
     assert 90 / 60 <= low < 2.0 < high <= 110 / 40
 

@@ -5,6 +5,7 @@ profile covers what its issue asks."""
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import pytest
@@ -190,21 +191,36 @@ def test_a_claims_verdict_follows_its_interval(ratio, low, high, seeds, claim, v
 
 
 @pytest.mark.parametrize(
-    "ratio, low, high, seeds, adaptive, adaptive_seeds, verdict",
+    "low, high, seeds, adaptive_seeds, verdict",
     [
-        (0.6, 0.4, 0.8, 3, 1.2, 3, "reproduced: below the adaptive horizon's ratio"),
-        (1.42, 0.95, 2.26, 5, 0.87, 3, "not reproduced: faster than the adaptive horizon (0.87)"),
-        (1.42, 0.874, 2.26, 5, 0.873, 3, "not reproduced: its interval reaches the adaptive ratio (0.87; its median above"),
-        (0.9, 0.6, 1.5, 3, 1.0, 3, "not reproduced: its interval reaches the adaptive ratio (1.00; its median at or below"),
-        (float("nan"), 0.0, 0.0, 3, 1.0, 3, "reproduced: its median seed never reaches"),
-        (1.0, 0.8, 1.2, 3, float("nan"), 3, "not reproduced: the adaptive horizon's median seed never"),
-        (float("nan"), 0.0, 0.0, 3, float("nan"), 3, "not settled: neither median seed"),
-        (0.6, 0.4, 0.8741, 3, 0.8749, 3, "not reproduced: its interval reaches"),
-        (1.0, 0.8, 1.2, 3, 1.0, 2, "not measured yet: the adaptive horizon has 2 of 3 seeds"),
-        (1.0, 0.8, 1.2, 1, 1.0, 3, "not measured yet: 1 of 3 seeds"),
+        (0.4, 0.8, 3, 3, "reproduced: slower than the adaptive horizon"),
+        (0.0, 0.0, 3, 3, "reproduced: slower"),  # k's seeds never reach SAC's level, the adaptive ones do
+        (1.2, 2.5, 5, 3, "not reproduced: faster than the adaptive horizon"),
+        (float("inf"), float("inf"), 3, 3, "not reproduced: faster"),  # the adaptive horizon's seeds never reach it
+        (0.6, 1.4, 3, 3, "not settled: the interval holds 1.0"),
+        (1.0, 1.0, 3, 3, "not settled"),  # neither side's seeds reach it: a tie
+        (0.6, 0.996, 3, 3, "not settled"),  # a gap the table's two decimals cannot show
+        (0.4, 0.8, 3, 2, "not measured yet: the adaptive horizon has 2 of 3 seeds"),
+        (0.4, 0.8, 1, 3, "not measured yet: 1 of 3 seeds"),
     ],
 )
-def test_a_fixed_horizons_verdict_reads_its_interval_against_the_adaptive_ratio(
-    ratio, low, high, seeds, adaptive, adaptive_seeds, verdict
+def test_a_fixed_horizons_verdict_reads_the_interval_of_its_ratio_to_the_adaptive_horizon(
+    low, high, seeds, adaptive_seeds, verdict
 ):
-    assert paper.horizon_verdict(ratio, low, high, seeds, adaptive, adaptive_seeds).startswith(verdict)
+    assert paper.horizon_verdict(low, high, seeds, adaptive_seeds).startswith(verdict)
+
+
+def _progress_run(progress: list[float]) -> dict:
+    return {"episodes": [{"progress": p, "step": 100 * (i + 1)} for i, p in enumerate(progress)]}
+
+
+def test_the_fixed_horizons_ratio_resamples_both_sides_seeds_at_sacs_level():
+    sac = [_progress_run([0.0] * 20 + [1.0] * 20)] * 3  # SAC's final level 1.0; its trailing mean gets there at 30
+    fast, slow, never = _progress_run([0.0] * 5 + [1.0] * 40), _progress_run([0.0] * 20 + [1.0] * 20), _progress_run([0.0] * 40)
+    results = {"SAC": sac, "UA-MBRL (adaptive)": [slow] * 3, "fixed k = 1": [fast, fast, never], "fixed k = 2": [never] * 3}
+    assert paper.ratio_with_interval(results, "fixed k = 1", baseline="UA-MBRL (adaptive)") == (2.0, 0.0, 2.0, 3)  # 30 / 15
+    assert paper.ratio_with_interval(results, "fixed k = 1") == (2.0, 0.0, 2.0, 3)  # SAC also takes 30
+    ratio, low, high, _ = paper.ratio_with_interval(results, "fixed k = 2", baseline="UA-MBRL (adaptive)")
+    assert math.isnan(ratio) and (low, high) == (0.0, 0.0)
+    results["UA-MBRL (adaptive)"] = [never] * 3
+    assert paper.ratio_with_interval(results, "fixed k = 2", baseline="UA-MBRL (adaptive)")[1:3] == (1.0, 1.0)  # a tie

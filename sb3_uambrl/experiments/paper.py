@@ -721,16 +721,20 @@ def stratified_iqm_interval(scores: np.ndarray, draws: int = 2000) -> tuple[floa
 CLAIM_SEEDS = 3
 
 
-def ratio_with_interval(results: dict[str, list[dict]], label: str, window: int = 10) -> tuple[float, float, float, int]:
-    """Median episodes ratio SAC/``label`` to SAC's final progress, its 95% seed-bootstrap interval and ``label``'s seeds."""
-    sac, runs = results.get("SAC", []), results.get(label, [])
-    if not sac or not runs:
+def ratio_with_interval(
+    results: dict[str, list[dict]], label: str, window: int = 10, baseline: str = "SAC"
+) -> tuple[float, float, float, int]:
+    """Median episodes ratio ``baseline``/``label`` to SAC's final progress (> 1: ``label`` is faster; nan when a
+    median seed never gets there), its 95% seed-bootstrap interval and ``label``'s seeds."""
+    sac, base, runs = results.get("SAC", []), results.get(baseline, []), results.get(label, [])
+    if not sac or not base or not runs:
         return math.nan, math.nan, math.nan, len(runs)
     level = runner.final_level(sac, "progress")
-    low, high = runner.bootstrap_ratio_interval(
-        runner.episodes_to_reach(sac, "progress", level, window), runner.episodes_to_reach(runs, "progress", level, window)
-    )
-    return efficiency_ratio(results, label), low, high, len(runs)
+    base_episodes, episodes = (runner.episodes_to_reach(rs, "progress", level, window) for rs in (base, runs))
+    low, high = runner.bootstrap_ratio_interval(base_episodes, episodes)
+    base_median, median = float(np.median(base_episodes)), float(np.median(episodes))
+    ratio = base_median / median if math.isfinite(base_median) and math.isfinite(median) else math.nan
+    return ratio, low, high, len(runs)
 
 
 def ratio_verdict(ratio: float, low: float, high: float, seeds: int, paper: str) -> str:
@@ -752,25 +756,19 @@ def ratio_verdict(ratio: float, low: float, high: float, seeds: int, paper: str)
     return "not reproduced: faster than SAC, interval above 1.0" if low > 1.0 else "not settled: the interval holds 1.0"
 
 
-def horizon_verdict(ratio: float, low: float, high: float, seeds: int, adaptive: float, adaptive_seeds: int) -> str:
-    """Fig. 10's claim for one fixed horizon: its ratio SAC/k (interval ``low``-``high``) below the adaptive one's."""
+def horizon_verdict(low: float, high: float, seeds: int, adaptive_seeds: int) -> str:
+    """Fig. 10's claim for one fixed horizon k, read off the interval ``low``-``high`` of the episodes ratio
+    adaptive/k (both sides' seeds resampled; below 1: k needs more episodes than the adaptive horizon)."""
     if seeds < CLAIM_SEEDS:
-        return ratio_verdict(ratio, low, high, seeds, "below")
+        return f"not measured yet: {seeds} of {CLAIM_SEEDS} seeds"
     if adaptive_seeds < CLAIM_SEEDS:
         return f"not measured yet: the adaptive horizon has {adaptive_seeds} of {CLAIM_SEEDS} seeds"
-    if math.isnan(ratio) and math.isnan(adaptive):
-        return "not settled: neither median seed reaches SAC's level"
-    if math.isnan(ratio):
-        return "reproduced: its median seed never reaches SAC's level; the adaptive horizon's does"
-    if math.isnan(adaptive):
-        return "not reproduced: the adaptive horizon's median seed never reaches SAC's level"
-    high, low, adaptive = round(high, 2), round(low, 2), round(adaptive, 2)  # a gap the table cannot show is no side
-    if high < adaptive:
-        return "reproduced: below the adaptive horizon's ratio"
-    if low > adaptive:
-        return f"not reproduced: faster than the adaptive horizon ({adaptive:.2f}), its interval above it"
-    side = "above" if ratio > adaptive else "at or below"
-    return f"not reproduced: its interval reaches the adaptive ratio ({adaptive:.2f}; its median {side} it)"
+    low, high = round(low, 2), round(high, 2)  # a gap the table cannot show is no side
+    if high < 1.0:
+        return "reproduced: slower than the adaptive horizon, interval below 1.0"
+    if low > 1.0:
+        return "not reproduced: faster than the adaptive horizon, interval above 1.0"
+    return "not settled: the interval holds 1.0"
 
 
 def _fmt_interval(value: float, low: float, high: float) -> str:
@@ -797,14 +795,14 @@ def claims_table(results: dict[str, list[dict]]) -> list[str]:
             f"| Fig. 5: {label} learns no faster than SAC | below 1 | {_fmt_interval(ratio, low, high)} ({n}) "
             f"| {ratio_verdict(ratio, low, high, n, 'below')} |"
         )
-    adaptive, _, _, adaptive_seeds = ratio_with_interval(results, "UA-MBRL (adaptive)")
+    adaptive_seeds = len(results.get("UA-MBRL (adaptive)", []))
     for label in FIXED_HORIZONS:
         ratio, low, high, n = ratio_with_interval(results, label)
-        verdict = horizon_verdict(ratio, low, high, n, adaptive, adaptive_seeds)
+        versus, versus_low, versus_high, _ = ratio_with_interval(results, label, baseline="UA-MBRL (adaptive)")
         lines.append(
             f"| Fig. 10: {LEGEND_NAMES.get(label, label)} learns slower than the adaptive horizon | below UA-MBRL (adaptive) "
-            f"| {_fmt_interval(ratio, low, high)} ({n}) "
-            f"| {verdict} |"
+            f"| SAC/k {_fmt_interval(ratio, low, high)}; adaptive/k {_fmt_interval(versus, versus_low, versus_high)} "
+            f"({n} / {adaptive_seeds}) | {horizon_verdict(versus_low, versus_high, n, adaptive_seeds)} |"
         )
     il = [seed_durations(results, "IL", scenario, "clean") for scenario in runner.URBAN_TESTS]
     il_n = min(len(d) for d in il)
