@@ -216,11 +216,13 @@ def _progress_run(progress: list[float]) -> dict:
 
 def test_the_fixed_horizons_ratio_resamples_both_sides_seeds_at_sacs_level():
     sac = [_progress_run([0.0] * 20 + [1.0] * 20)] * 3  # SAC's final level 1.0; its trailing mean gets there at 30
-    fast, slow, never = _progress_run([0.0] * 5 + [1.0] * 40), _progress_run([0.0] * 20 + [1.0] * 20), _progress_run([0.0] * 40)
-    results = {"SAC": sac, "UA-MBRL (adaptive)": [slow] * 3, "fixed k = 1": [fast, fast, never], "fixed k = 2": [never] * 3}
-    assert paper.ratio_with_interval(results, "fixed k = 1", baseline="UA-MBRL (adaptive)") == (2.0, 0.0, 2.0, 3)  # 30 / 15
-    assert paper.ratio_with_interval(results, "fixed k = 1") == (2.0, 0.0, 2.0, 3)  # SAC also takes 30
+    fast, never = _progress_run([0.0] * 5 + [1.0] * 40), _progress_run([0.0] * 40)  # at 15; never
+    adaptive = _progress_run([0.0] * 10 + [1.0] * 20 + [0.5] * 10)  # at 20 (its own final level 0.5 at 15)
+    results = {"SAC": sac, "UA-MBRL (adaptive)": [adaptive] * 3, "fixed k = 1": [fast, fast, never], "fixed k = 2": [never] * 3}
+    assert paper.ratio_with_interval(results, "fixed k = 1", baseline="UA-MBRL (adaptive)") == (20 / 15, 0.0, 20 / 15, 3)
+    assert paper.ratio_with_interval(results, "fixed k = 1") == (2.0, 0.0, 2.0, 3)  # SAC takes 30
     ratio, low, high, _ = paper.ratio_with_interval(results, "fixed k = 2", baseline="UA-MBRL (adaptive)")
     assert math.isnan(ratio) and (low, high) == (0.0, 0.0)
     results["UA-MBRL (adaptive)"] = [never] * 3
     assert paper.ratio_with_interval(results, "fixed k = 2", baseline="UA-MBRL (adaptive)")[1:3] == (1.0, 1.0)  # a tie
+    assert paper.ratio_with_interval(results, "fixed k = 1", baseline="UA-MBRL (adaptive)")[1:3] == (1.0, math.inf)

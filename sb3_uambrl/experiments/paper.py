@@ -772,7 +772,10 @@ def horizon_verdict(low: float, high: float, seeds: int, adaptive_seeds: int) ->
 
 
 def _fmt_interval(value: float, low: float, high: float) -> str:
-    return "n/a" if math.isnan(value) else f"{value:.2f} [{low:.2f}, {high:.2f}]"
+    """``value [low, high]``; a ratio whose median seed never gets there reads n/a, its interval is still shown."""
+    if math.isnan(low):
+        return "n/a"
+    return f"{'n/a' if math.isnan(value) else f'{value:.2f}'} [{low:.2f}, {high:.2f}]".replace("inf", "∞")
 
 
 def claims_table(results: dict[str, list[dict]]) -> list[str]:
@@ -800,9 +803,10 @@ def claims_table(results: dict[str, list[dict]]) -> list[str]:
         ratio, low, high, n = ratio_with_interval(results, label)
         versus, versus_low, versus_high, _ = ratio_with_interval(results, label, baseline="UA-MBRL (adaptive)")
         lines.append(
-            f"| Fig. 10: {LEGEND_NAMES.get(label, label)} learns slower than the adaptive horizon | below UA-MBRL (adaptive) "
-            f"| SAC/k {_fmt_interval(ratio, low, high)}; adaptive/k {_fmt_interval(versus, versus_low, versus_high)} "
-            f"({n} / {adaptive_seeds}) | {horizon_verdict(versus_low, versus_high, n, adaptive_seeds)} |"
+            f"| Fig. 10: {LEGEND_NAMES.get(label, label)} learns slower than the adaptive horizon "
+            f"| below UA-MBRL (adaptive): adaptive/k < 1 "
+            f"| adaptive/k {_fmt_interval(versus, versus_low, versus_high)}; SAC/k {_fmt_interval(ratio, low, high)} "
+            f"(k {n}, adaptive {adaptive_seeds} seeds) | {horizon_verdict(versus_low, versus_high, n, adaptive_seeds)} |"
         )
     il = [seed_durations(results, "IL", scenario, "clean") for scenario in runner.URBAN_TESTS]
     il_n = min(len(d) for d in il)
