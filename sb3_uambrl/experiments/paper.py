@@ -902,7 +902,7 @@ def results_table(profile: Profile, results: dict[str, list[dict]]) -> str:
         paper = (
             f"{PAPER['ratio']:.3f} (the paper's own configuration)"
             if label == "UA-MBRL (paper conf)"
-            else "below SAC (MAB-SAC (5) slightly, the others never improve)"
+            else "below SAC (MAB-SAC (5) slightly lower reward, the others never improve)"
         )
         lines.append(
             f"| Fig. 5 | ratio SAC/{label} (progress, {seeds.get(label, 0)} seed{'s' * (seeds.get(label, 0) != 1)}) | {fmt(efficiency_ratio(results, label))} "
