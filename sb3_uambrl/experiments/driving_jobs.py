@@ -871,8 +871,7 @@ def bootstrap_ratio_interval(
     base_medians, side_medians = np.median(base_draws, axis=1), np.median(side_draws, axis=1)
     with np.errstate(invalid="ignore", divide="ignore"):
         ratios = np.where(np.isinf(side_medians), 0.0, base_medians / side_medians)  # never reached: ratio 0
-    ratios = np.where(np.isinf(base_medians) & np.isinf(side_medians), 1.0, ratios)  # neither reached: a tie
-    ratios = np.nan_to_num(ratios, nan=0.0, posinf=np.inf)
+    ratios = np.where(np.isinf(base_medians) & np.isinf(side_medians), 1.0, ratios)  # neither reached: a tie (inf/inf)
     return float(np.quantile(ratios, 0.025, method="nearest")), float(np.quantile(ratios, 0.975, method="nearest"))
 
 
