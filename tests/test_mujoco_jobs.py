@@ -120,3 +120,12 @@ def test_the_mujoco_command_runs_each_side_of_each_seed_with_the_tasks_evaluatio
         for seed in (1, 2)
         for algo, tag, overrides in sides
     ]
+
+
+def test_the_mujoco_command_runs_only_the_sides_it_is_given(monkeypatch):
+    calls = []
+    monkeypatch.setattr(driving_jobs, "_run_reported", lambda *args, **kwargs: calls.append(args))
+    driving_jobs.main(["mujoco", "--env", "HalfCheetah-v5", "--seeds", "1", "--sides", "uambrl", "zoo"])
+    assert [(algo, tag) for algo, _, _, _, _, tag, _ in calls] == [("sac", "zoo"), ("uambrl_sac", "")]  # the sides' order
+    with pytest.raises(ValueError, match="no MuJoCo side"):
+        mujoco_sides("Hopper-v5", ("zoo", "mbpo"))

@@ -81,7 +81,7 @@ from sb3_uambrl.baselines import MABSAC, MVESAC
 from sb3_uambrl.envs.driving_env import observation_config
 from sb3_uambrl.experiments import checkpoints
 from sb3_uambrl.experiments.exact_model import ExactModelUAMBRLSAC
-from sb3_uambrl.experiments.vector_tasks import MUJOCO_TASKS, VectorTaskRecorder, is_driving, mujoco_sides
+from sb3_uambrl.experiments.vector_tasks import MUJOCO_SIDES, MUJOCO_TASKS, VectorTaskRecorder, is_driving, mujoco_sides
 from sb3_uambrl.models.ensemble_training import select_rows
 from sb3_uambrl.models.image_ensemble import ImageEnsembleModel
 from sb3_uambrl.uambrl import UAMBRLSAC
@@ -1183,6 +1183,7 @@ def main(argv: list[str] | None = None) -> None:
     mujoco.add_argument("--eval-episodes", type=int, default=10)
     mujoco.add_argument("--out", default="benchmarks/results/mujoco")
     mujoco.add_argument("--checkpoint-freq", type=int, default=10_000)
+    mujoco.add_argument("--sides", nargs="+", choices=MUJOCO_SIDES, default=list(MUJOCO_SIDES), help="run only these sides")
     summary = sub.add_parser("summarize", help="print the efficiency table from result files")
     summary.add_argument("folder", nargs="?", default=str(RESULTS_DIR))
     summary.add_argument("--env", default="uambrl/Urban-v0")
@@ -1209,7 +1210,7 @@ def main(argv: list[str] | None = None) -> None:
         print(summarize(load_results(args.folder), args.baseline, args.window, args.env, args.seed_counts))
         return
     if args.command == "mujoco":  # the task's three sides: rl-zoo3's SAC, SAC at UA-MBRL's updates, UA-MBRL
-        sides, settings = mujoco_sides(args.env), {}
+        sides, settings = mujoco_sides(args.env, tuple(args.sides)), {}
     else:
         sides = [(algo, args.tag, args.params) for algo in args.algo]
         settings = {"env_config": args.env_config, "shaping": args.shaping, "final_episodes": args.final_episodes,

@@ -6,7 +6,7 @@ a vector-task job records its training episodes' returns and, every ``eval_freq`
 ``eval_episodes`` deterministic episodes on a separate env, episode ``k`` reset with seed ``500 + k`` at every
 evaluation, so all sides and seeds are scored on the same starts. There is no final evaluation beyond the last one.
 
-Sides (:data:`MUJOCO_SIDES`), each ``(algo, tag, overrides)`` for ``driving_jobs run``:
+Sides (:data:`MUJOCO_SIDES` names them), each ``(algo, tag, overrides)`` for ``driving_jobs run``:
 
 - ``sac`` with tag ``zoo``: SB3's SAC with rl-baselines3-zoo's settings for the task (MlpPolicy, 10,000 random steps,
   SAC's defaults otherwise): what a user picks;
@@ -30,6 +30,8 @@ MUJOCO_TASKS = ("Hopper-v5", "HalfCheetah-v5")
 #: 10,000 random steps, SB3's defaults otherwise, one update per env step)
 ZOO_SAC = {"learning_starts": 10_000, "gradient_steps": 1}
 EVAL_SEED = 500
+#: the comparison's sides, by name: rl-zoo3's SAC, SAC at UA-MBRL's updates per env step, UA-MBRL
+MUJOCO_SIDES = ("zoo", "matched", "uambrl")
 
 
 def is_driving(env_id: str) -> bool:
@@ -37,14 +39,20 @@ def is_driving(env_id: str) -> bool:
     return env_id.startswith("uambrl/")
 
 
-def mujoco_sides(env_id: str) -> list[tuple[str, str, dict[str, Any]]]:
-    """The three sides of a MuJoCo comparison on ``env_id``: ``(algo, tag, overrides)`` (module docstring)."""
+def mujoco_sides(env_id: str, names: tuple[str, ...] = MUJOCO_SIDES) -> list[tuple[str, str, dict[str, Any]]]:
+    """The sides ``names`` (all three by default) of a MuJoCo comparison on ``env_id``, in :data:`MUJOCO_SIDES`'
+    order: ``(algo, tag, overrides)`` (module docstring)."""
     from sb3_uambrl.experiments.driving_jobs import yaml_hyperparams
 
     if env_id not in MUJOCO_TASKS:
         raise ValueError(f"no MuJoCo job spec for {env_id!r}; specs: {MUJOCO_TASKS}")
+    unknown = set(names) - set(MUJOCO_SIDES)
+    if unknown:
+        raise ValueError(f"no MuJoCo side {sorted(unknown)}; sides: {MUJOCO_SIDES}")
     updates = int(yaml_hyperparams("uambrl_sac", env_id).get("gradient_steps", 1))
-    return [("sac", "zoo", dict(ZOO_SAC)), ("sac", "matched", {"gradient_steps": updates}), ("uambrl_sac", "", {})]
+    sides = {"zoo": ("sac", "zoo", dict(ZOO_SAC)), "matched": ("sac", "matched", {"gradient_steps": updates}),
+             "uambrl": ("uambrl_sac", "", {})}  # fmt: skip
+    return [sides[name] for name in MUJOCO_SIDES if name in names]
 
 
 def play(model: BaseAlgorithm, env: gym.Env, seed: int) -> dict[str, Any]:
