@@ -838,7 +838,12 @@ def episodes_ratio(
     """Median episodes of the baseline to its final level (times ``level_scale``) / median episodes of
     ``runs`` (> 1: faster; nan if never)."""
     level = level_scale * final_level(baseline_runs, key)
-    base, side = (float(np.median(episodes_to_reach(rs, key, level, window))) for rs in (baseline_runs, runs))
+    return median_ratio(*(episodes_to_reach(rs, key, level, window) for rs in (baseline_runs, runs)))
+
+
+def median_ratio(baseline_episodes: list[float], episodes: list[float]) -> float:
+    """Median of ``baseline_episodes`` / median of ``episodes`` (nan where either median never reached the level)."""
+    base, side = float(np.median(baseline_episodes)), float(np.median(episodes))
     return base / side if math.isfinite(base) and math.isfinite(side) and side > 0 else math.nan
 
 

@@ -731,10 +731,7 @@ def ratio_with_interval(
         return math.nan, math.nan, math.nan, len(runs)
     level = runner.final_level(sac, "progress")
     base_episodes, episodes = (runner.episodes_to_reach(rs, "progress", level, window) for rs in (base, runs))
-    low, high = runner.bootstrap_ratio_interval(base_episodes, episodes)
-    base_median, median = float(np.median(base_episodes)), float(np.median(episodes))
-    ratio = base_median / median if math.isfinite(base_median) and math.isfinite(median) else math.nan
-    return ratio, low, high, len(runs)
+    return runner.median_ratio(base_episodes, episodes), *runner.bootstrap_ratio_interval(base_episodes, episodes), len(runs)
 
 
 def ratio_verdict(ratio: float, low: float, high: float, seeds: int, paper: str) -> str:
