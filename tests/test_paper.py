@@ -226,3 +226,12 @@ def test_the_fixed_horizons_ratio_resamples_both_sides_seeds_at_sacs_level():
     results["UA-MBRL (adaptive)"] = [never] * 3
     assert paper.ratio_with_interval(results, "fixed k = 2", baseline="UA-MBRL (adaptive)")[1:3] == (1.0, 1.0)  # a tie
     assert paper.ratio_with_interval(results, "fixed k = 1", baseline="UA-MBRL (adaptive)")[1:3] == (1.0, math.inf)
+
+
+def test_missing_lists_the_jobs_without_a_result_file_and_runs_nothing(smoke, tmp_path, capsys):
+    paper.main(["--profile", "smoke", "--out", str(smoke), "--missing"])
+    jobs = paper.make_profile("smoke", smoke).jobs
+    assert capsys.readouterr().out.splitlines() == [f"0 of {len(jobs)} jobs to run (--only takes labels or job names)"]
+    paper.main(["--profile", "smoke", "--out", str(tmp_path), "--missing"])
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[:-1] == [f"{job.variant.label}: {job.name}" for job in jobs] and list(tmp_path.iterdir()) == []

@@ -4,6 +4,7 @@
     sb3-uambrl-paper --profile cpu --workers 2                 # this machine, over several runs
     sb3-uambrl-paper --profile paper --launcher ray            # 500 episodes, 3 seeds: a cluster
     sb3-uambrl-paper --profile cpu --figures-only              # redraw from the result files
+    sb3-uambrl-paper --profile cpu --missing                   # the jobs still to run
 
 A job is (variant, seed, budget) of the driving job runner (:mod:`sb3_uambrl.experiments.driving_jobs`,
 the same runner and result files as the driving-efficiency benchmark) or, for IL, the behaviour
@@ -1061,10 +1062,17 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--launcher", default="local", choices=("local", "ray"))
     parser.add_argument("--only", nargs="+", default=None, help="run only these variants (labels) or job names")
     parser.add_argument("--figures-only", action="store_true", help="run no job; redraw the figures and the table")
+    parser.add_argument("--missing", action="store_true", help="list the jobs with no result file; run and draw nothing")
     args = parser.parse_args(argv)
     if args.workers < 1:
         parser.error("--workers must be >= 1")
     profile = make_profile(args.profile, args.out)
+    if args.missing:
+        todo = [job for job in profile.jobs if find_result(profile, job) is None]
+        for job in todo:
+            print(f"{job.variant.label}: {job.name}")
+        print(f"{len(todo)} of {len(profile.jobs)} jobs to run (--only takes labels or job names)")
+        return
     if not args.figures_only:
         written = run_profile(profile, args.workers, args.launcher, args.only)
         print(f"{len(written)} job(s) run; result files in {profile.results_dir}")
