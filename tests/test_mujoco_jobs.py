@@ -126,6 +126,12 @@ def test_the_mujoco_command_runs_only_the_sides_it_is_given(monkeypatch):
     calls = []
     monkeypatch.setattr(driving_jobs, "_run_reported", lambda *args, **kwargs: calls.append(args))
     driving_jobs.main(["mujoco", "--env", "HalfCheetah-v5", "--seeds", "1", "--sides", "uambrl", "zoo"])
-    assert [(algo, tag) for algo, _, _, _, _, tag, _ in calls] == [("sac", "zoo"), ("uambrl_sac", "")]  # the sides' order
+    out = "benchmarks/results/mujoco"
+    assert calls == [  # in the sides' order
+        ("sac", "HalfCheetah-v5", 1, 100_000, out, "zoo", {"learning_starts": 10_000, "gradient_steps": 1}),
+        ("uambrl_sac", "HalfCheetah-v5", 1, 100_000, out, "", {}),
+    ]
+    with pytest.raises(SystemExit):
+        driving_jobs.main(["mujoco", "--sides", "mbpo"])
     with pytest.raises(ValueError, match="no MuJoCo side"):
         mujoco_sides("Hopper-v5", ("zoo", "mbpo"))

@@ -228,10 +228,27 @@ def test_the_fixed_horizons_ratio_resamples_both_sides_seeds_at_sacs_level():
     assert paper.ratio_with_interval(results, "fixed k = 1", baseline="UA-MBRL (adaptive)")[1:3] == (1.0, math.inf)
 
 
-def test_missing_lists_the_jobs_without_a_result_file_and_runs_nothing(smoke, tmp_path, capsys):
-    paper.main(["--profile", "smoke", "--out", str(smoke), "--missing"])
+def test_missing_lists_the_jobs_without_a_result_file_and_the_stale_ones_and_runs_nothing(smoke, tmp_path, capsys):
     jobs = paper.make_profile("smoke", smoke).jobs
-    assert capsys.readouterr().out.splitlines() == [f"0 of {len(jobs)} jobs to run (--only takes labels or job names)"]
+    summary = f"{{}} of {len(jobs)} jobs to run (--only takes labels or job names)"
+    paper.main(["--profile", "smoke", "--out", str(smoke), "--missing"])
+    assert capsys.readouterr().out.splitlines() == [summary.format(0)]
+    for job in jobs[1:]:  # a folder where the first job has no file and the second ran other settings
+        (tmp_path / f"{job.name}.json").write_bytes((smoke / f"{job.name}.json").read_bytes())
+    stale = json.loads((tmp_path / f"{jobs[1].name}.json").read_text())
+    stale["job"]["overrides"] = {**stale["job"]["overrides"], "gamma": 0.5}
+    (tmp_path / f"{jobs[1].name}.json").write_text(json.dumps(stale))
+    before = sorted(tmp_path.iterdir())
     paper.main(["--profile", "smoke", "--out", str(tmp_path), "--missing"])
-    lines = capsys.readouterr().out.splitlines()
-    assert lines[:-1] == [f"{job.variant.label}: {job.name}" for job in jobs] and list(tmp_path.iterdir()) == []
+    assert capsys.readouterr().out.splitlines() == [
+        f"{jobs[0].variant.label}: {jobs[0].name}",
+        f"stale, not drawn: {jobs[1].variant.label}: {tmp_path / jobs[1].name}.json "
+        "(move it to benchmarks/results/archive/ to rerun)",
+        summary.format(1),
+    ]
+    assert sorted(tmp_path.iterdir()) == before  # nothing run, nothing drawn
+    other = next(job.variant.label for job in jobs if job.variant.label != jobs[0].variant.label)
+    paper.main(["--profile", "smoke", "--out", str(tmp_path), "--missing", "--only", other])
+    assert capsys.readouterr().out.splitlines()[0].startswith("stale, not drawn")  # the first job is not of --only
+    with pytest.raises(SystemExit):
+        paper.main(["--profile", "smoke", "--missing", "--figures-only"])

@@ -38,6 +38,7 @@ Command line (also ``benchmarks/driving_efficiency.py``)::
 
     python -m sb3_uambrl.experiments.driving_jobs run --algo sac uambrl_sac --seeds 1 2 3 --steps 20000
     python -m sb3_uambrl.experiments.driving_jobs summarize benchmarks/results/driving
+    python -m sb3_uambrl.experiments.driving_jobs mujoco --env Hopper-v5 --seeds 1 --sides zoo
 
 A job stopped part-way (a session's time limit) goes on from where it was when the same command runs
 again: every ``--checkpoint-freq`` env steps (default 10,000; 0: none) it writes a checkpoint beside its
@@ -842,7 +843,8 @@ def episodes_ratio(
 
 
 def median_ratio(baseline_episodes: list[float], episodes: list[float]) -> float:
-    """Median of ``baseline_episodes`` / median of ``episodes`` (nan where either median never reached the level)."""
+    """Median of ``baseline_episodes`` / median of ``episodes`` (nan where either median never reached the level or a
+    side has no runs)."""
     base, side = float(np.median(baseline_episodes)), float(np.median(episodes))
     return base / side if math.isfinite(base) and math.isfinite(side) and side > 0 else math.nan
 
@@ -1180,7 +1182,7 @@ def main(argv: list[str] | None = None) -> None:
         "resumes from its last one when the same command runs again, with the same result file as "
         "without the stop (timing aside); deleted once the result file is written",
     )
-    mujoco = sub.add_parser("mujoco", help="run the MuJoCo comparison's three sides (experiments/vector_tasks.py)")
+    mujoco = sub.add_parser("mujoco", help="run the MuJoCo comparison's sides (experiments/vector_tasks.py)")
     mujoco.add_argument("--env", default="Hopper-v5", choices=MUJOCO_TASKS)
     mujoco.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3])
     mujoco.add_argument("--steps", type=int, default=100_000)
@@ -1214,7 +1216,7 @@ def main(argv: list[str] | None = None) -> None:
     if args.command == "summarize":
         print(summarize(load_results(args.folder), args.baseline, args.window, args.env, args.seed_counts))
         return
-    if args.command == "mujoco":  # the task's three sides: rl-zoo3's SAC, SAC at UA-MBRL's updates, UA-MBRL
+    if args.command == "mujoco":  # the sides --sides names (default all three): zoo SAC, matched SAC, UA-MBRL
         sides, settings = mujoco_sides(args.env, tuple(args.sides)), {}
     else:
         sides = [(algo, args.tag, args.params) for algo in args.algo]

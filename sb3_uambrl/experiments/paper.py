@@ -39,7 +39,7 @@ import json
 import math
 import os
 import tempfile
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from multiprocessing import get_context
@@ -300,14 +300,24 @@ def write_result(profile: Profile, job: Job, result: dict[str, Any]) -> Path:
     return runner.write_result_file(Path(profile.jobs_dir or profile.results_dir) / f"{job.name}.json", result)
 
 
-def run_profile(profile: Profile, workers: int = 1, launcher: str = "local", only: Iterable[str] | None = None) -> list[Path]:
-    """Run every job of ``profile`` that has no result file yet; return the files written."""
+def jobs_to_run(profile: Profile, only: Iterable[str] | None = None) -> list[Job]:
+    """The jobs of ``profile`` with no result file, of the variants (labels) or job names ``only`` (None: all)."""
     wanted = set(only) if only else None
-    todo = [
+    return [
         job
         for job in profile.jobs
         if find_result(profile, job) is None and (wanted is None or job.variant.label in wanted or job.name in wanted)
     ]
+
+
+def stale_jobs(profile: Profile) -> list[tuple[Job, Path]]:
+    """The jobs whose result file ran other settings than today's (:func:`is_current`): listed, never drawn."""
+    return [(job, path) for job, path, result in _job_results(profile) if not is_current(result, job)]
+
+
+def run_profile(profile: Profile, workers: int = 1, launcher: str = "local", only: Iterable[str] | None = None) -> list[Path]:
+    """Run every job of ``profile`` that has no result file yet; return the files written."""
+    todo = jobs_to_run(profile, only)
     settings = (profile.eval_freq, profile.eval_episodes, profile.final_episodes, profile.il)
     resume_dir = Path(profile.jobs_dir or profile.results_dir)  # a local job's checkpoints: it resumes from them
     written: list[Path] = []
@@ -350,14 +360,20 @@ def load_profile_results(profile: Profile) -> dict[str, list[dict]]:
     """label -> result dicts (one per seed) of the jobs of ``profile`` whose file ran today's settings
     (:func:`is_current`; a stale one is listed in ``results.md`` and not drawn)."""
     out: dict[str, list[dict]] = {}
+    for job, _, result in _job_results(profile):
+        if is_current(result, job):
+            out.setdefault(job.variant.label, []).append(result)
+    return out
+
+
+def _job_results(profile: Profile) -> Iterator[tuple[Job, Path, dict[str, Any]]]:
+    """(job, its result file, the result with its ``file``) of every job of ``profile`` that has a result file."""
     for job in profile.jobs:
         path = find_result(profile, job)
         if path is not None:
             result = json.loads(path.read_text())
             result["file"] = str(path)
-            if is_current(result, job):
-                out.setdefault(job.variant.label, []).append(result)
-    return out
+            yield job, path, result
 
 
 # ---------------------------------------------------------------------------------- figures
@@ -1061,16 +1077,21 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--workers", type=int, default=1, help="parallel jobs of the local launcher (one torch thread each)")
     parser.add_argument("--launcher", default="local", choices=("local", "ray"))
     parser.add_argument("--only", nargs="+", default=None, help="run only these variants (labels) or job names")
-    parser.add_argument("--figures-only", action="store_true", help="run no job; redraw the figures and the table")
-    parser.add_argument("--missing", action="store_true", help="list the jobs with no result file; run and draw nothing")
+    listing = parser.add_mutually_exclusive_group()
+    listing.add_argument("--figures-only", action="store_true", help="run no job; redraw the figures and the table")
+    listing.add_argument(
+        "--missing", action="store_true", help="list the jobs with no result file (of --only) and the stale ones; run nothing"
+    )
     args = parser.parse_args(argv)
     if args.workers < 1:
         parser.error("--workers must be >= 1")
     profile = make_profile(args.profile, args.out)
     if args.missing:
-        todo = [job for job in profile.jobs if find_result(profile, job) is None]
+        todo = jobs_to_run(profile, args.only)
         for job in todo:
             print(f"{job.variant.label}: {job.name}")
+        for job, path in stale_jobs(profile):  # another settings' file blocks the job: archive it to rerun
+            print(f"stale, not drawn: {job.variant.label}: {path} (move it to benchmarks/results/archive/ to rerun)")
         print(f"{len(todo)} of {len(profile.jobs)} jobs to run (--only takes labels or job names)")
         return
     if not args.figures_only:
