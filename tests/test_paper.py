@@ -242,13 +242,13 @@ def test_missing_lists_the_jobs_without_a_result_file_and_the_stale_ones_and_run
     paper.main(["--profile", "smoke", "--out", str(tmp_path), "--missing"])
     assert capsys.readouterr().out.splitlines() == [
         f"{jobs[0].variant.label}: {jobs[0].name}",
-        f"stale, not drawn: {jobs[1].variant.label}: {tmp_path / jobs[1].name}.json "
-        "(move it to benchmarks/results/archive/ to rerun)",
+        f"{jobs[1].variant.label}: stale, not drawn: {tmp_path / jobs[1].name}.json ran other settings "
+        "(move it to benchmarks/results/archive/, run again)",
         summary.format(1),
     ]
     assert sorted(tmp_path.iterdir()) == before  # nothing run, nothing drawn
     other = next(job.variant.label for job in jobs if job.variant.label != jobs[0].variant.label)
     paper.main(["--profile", "smoke", "--out", str(tmp_path), "--missing", "--only", other])
-    assert capsys.readouterr().out.splitlines()[0].startswith("stale, not drawn")  # the first job is not of --only
+    assert "stale, not drawn" in capsys.readouterr().out.splitlines()[0]  # the first job is not of --only
     with pytest.raises(SystemExit):
         paper.main(["--profile", "smoke", "--missing", "--figures-only"])

@@ -315,6 +315,11 @@ def stale_jobs(profile: Profile) -> list[tuple[Job, Path]]:
     return [(job, path) for job, path, result in _job_results(profile) if not is_current(result, job)]
 
 
+def stale_note(path: Path) -> str:
+    """What ``results.md`` and ``--missing`` say of a stale result file."""
+    return f"stale, not drawn: {path} ran other settings (move it to benchmarks/results/archive/, run again)"
+
+
 def run_profile(profile: Profile, workers: int = 1, launcher: str = "local", only: Iterable[str] | None = None) -> list[Path]:
     """Run every job of ``profile`` that has no result file yet; return the files written."""
     todo = jobs_to_run(profile, only)
@@ -972,13 +977,7 @@ def results_table(profile: Profile, results: dict[str, list[dict]]) -> str:
     drawn = {result["file"] for runs in results.values() for result in runs}
     for job in profile.jobs:
         path = find_result(profile, job)
-        state = (
-            "missing (run the command again)"
-            if path is None
-            else str(path)
-            if str(path) in drawn
-            else f"stale, not drawn: {path} ran other settings (move it to benchmarks/results/archive/, run again)"
-        )
+        state = "missing (run the command again)" if path is None else str(path) if str(path) in drawn else stale_note(path)
         lines.append(
             f"| {job.variant.label}, seed {job.seed}, {job.steps} {'episodes' if job.variant.algo == 'il' else 'steps'} "
             f"| {state} |"
@@ -1091,7 +1090,7 @@ def main(argv: list[str] | None = None) -> None:
         for job in todo:
             print(f"{job.variant.label}: {job.name}")
         for job, path in stale_jobs(profile):  # another settings' file blocks the job: archive it to rerun
-            print(f"stale, not drawn: {job.variant.label}: {path} (move it to benchmarks/results/archive/ to rerun)")
+            print(f"{job.variant.label}: {stale_note(path)}")
         print(f"{len(todo)} of {len(profile.jobs)} jobs to run (--only takes labels or job names)")
         return
     if not args.figures_only:
