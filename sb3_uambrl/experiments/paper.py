@@ -437,7 +437,7 @@ def figure4(results: dict[str, list[dict]], path: Path) -> None:
     default, decoder = (results.get(label, []) for label in FIG4)
     runs = default
     strips = next((r["model"]["strips"] for r in decoder + default if "strips" in r.get("model", {})), None)
-    fig = plt.figure(figsize=(12, 7 if strips else 3))
+    fig = plt.figure(figsize=(13, 7.5 if strips else 3.5))
     grid = fig.add_gridspec(3 if strips else 1, 4)
     parts = (
         (decoder, "holdout_image_mse", f"image ({FIG4[1]})"),
@@ -449,7 +449,7 @@ def figure4(results: dict[str, list[dict]], path: Path) -> None:
         for r in part_runs:
             refits = r["model"]["refits"]
             ax.plot([f["step"] for f in refits], [f.get(key, math.nan) for f in refits], label=f"seed {r['job']['seed']}")
-        ax.set(title=f"holdout MSE: {title}", xlabel="env step", ylabel="MSE [standardised units²]", yscale="log")
+        ax.set(title=f"holdout MSE:\n{title}", xlabel="env step", ylabel="MSE [standardised units²]", yscale="log")
         if runs:
             ax.legend(fontsize=7)
     ax = fig.add_subplot(grid[0, 3])
@@ -460,7 +460,7 @@ def figure4(results: dict[str, list[dict]], path: Path) -> None:
             [math.sqrt(max(f.get("sigma2", math.nan), 0.0)) for f in refits],
             label=f"seed {r['job']['seed']}",
         )
-    ax.set(title="ensemble std (eq. 16, raw)", xlabel="env step", ylabel="σ [standardised units]")
+    ax.set(title="ensemble std\n(eq. 16, raw)", xlabel="env step", ylabel="σ [standardised units]")
     if runs:
         ax.legend(fontsize=7)
     if strips:  # result files written before the runner stored them have none
@@ -600,7 +600,7 @@ def figure8(results, path: Path) -> None:
         ax.legend(fontsize=6, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     axes[-1].set_xlabel("time [s]")
     seeds = ", ".join(f"{label} {len(straight_means(results, label, 'yaw_rate'))}" for label in FIG8)
-    axes[0].set_title(f"Fig. 8: smoothness on the straight road (traces: the first seed; seeds: {seeds})")
+    axes[0].set_title(f"Fig. 8: smoothness on the straight road\n(traces: the first seed; seeds: {seeds})")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -620,7 +620,7 @@ def figure9(results, path: Path) -> None:
         fig.colorbar(image, ax=axes[0], label="spawn states per bin (all seeds)")
         axes[0].scatter(episodes, k + np.random.default_rng(0).uniform(-0.15, 0.15, len(k)), s=4, c="k", alpha=0.5)
     axes[0].set(
-        title=f"Fig. 9: k* (eq. 18) at each episode's spawn state, {seeds_label(FIG9, len(runs))}",
+        title=f"Fig. 9: k* (eq. 18) at each episode's spawn state\n{seeds_label(FIG9, len(runs))}",
         xlabel="episode",
         ylabel="k* [steps]",
     )
@@ -634,13 +634,13 @@ def figure9(results, path: Path) -> None:
         axes[1].plot(steps, mean_k, label=f"seed {r['job']['seed']}: mean k*")
         cut_axis.scatter(steps, cut, s=6, marker="x", label=f"seed {r['job']['seed']}: cut by uncertainty")
     axes[1].set(
-        title="injections: mean k* (lines) and rollouts cut mid-way (crosses)",
+        title="injections: mean k* (lines)\nand rollouts cut mid-way (crosses)",
         xlabel="env step",
         ylabel="mean k* per injection [steps]",
     )
     cut_axis.set_ylabel("fraction of rollouts cut by the per-step threshold")
     axes[1].legend(fontsize=7, loc="upper left")
-    cut_axis.legend(fontsize=7, loc="lower right")
+    cut_axis.legend(fontsize=7, loc="upper right")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -651,7 +651,7 @@ def figure10(results, path: Path, window: int = 10) -> None:
     fig, ax = plt.subplots(figsize=(7, 4))
     _training_curves(ax, results, FIG10, "progress", window, LEGEND_NAMES)
     ax.set(
-        title="Fig. 10: fixed horizons against eq. (18)'s adaptive one and SAC (95% interval over seeds)",
+        title="Fig. 10: fixed horizons against eq. (18)'s adaptive one\nand SAC (95% interval over seeds)",
         ylabel="progress x / x_tar [fraction of the route]",
     )
     fig.tight_layout()
