@@ -252,3 +252,15 @@ def test_missing_lists_the_jobs_without_a_result_file_and_the_stale_ones_and_run
     assert "stale, not drawn" in capsys.readouterr().out.splitlines()[0]  # the first job is not of --only
     with pytest.raises(SystemExit):
         paper.main(["--profile", "smoke", "--missing", "--figures-only"])
+
+
+def test_fig9s_start_and_end_of_training_are_each_seeds_own_episodes():
+    def run(k_star: list[int]) -> dict:
+        return {"model": {"spawn": [{"episode": i, "k_star": k} for i, k in enumerate(k_star)]}}
+
+    # seed 1 stays at 0, seed 2 at 5: pooled, the first tenth is seed 1's and the last seed 2's (a false rise)
+    results = {paper.FIG9: [run([0] * 20), run([5] * 20), run([1] * 10 + [3] * 10)]}
+    first, last = paper.spawn_k_star_ends(results)
+    assert first.tolist() == [0.0, 5.0, 1.0] and last.tolist() == [0.0, 5.0, 3.0]
+    claim = next(line for line in paper.claims_table(results) if line.startswith("| Fig. 9"))
+    assert "2.0 to 2.7" in claim and "not reproduced: no rise" in claim  # the rise's interval holds 0

@@ -797,6 +797,15 @@ def _fmt_interval(value: float, low: float, high: float) -> str:
     return f"{'n/a' if math.isnan(value) else f'{value:.2f}'} [{low:.2f}, {high:.2f}]".replace("inf", "∞")
 
 
+def spawn_k_star_ends(results: dict[str, list[dict]]) -> tuple[np.ndarray, np.ndarray]:
+    """Per seed of Fig. 9's variant with spawn states: mean k* at the spawn state over its first and its last 10%
+    of episodes (each seed on its own episodes: pooled seeds would set one seed's start against another's end)."""
+    spawn = [k for k in ([s["k_star"] for s in r["model"]["spawn"]] for r in results.get(FIG9, [])) if k]
+    first = np.array([np.mean(k[: max(1, len(k) // 10)]) for k in spawn])
+    last = np.array([np.mean(k[-max(1, len(k) // 10) :]) for k in spawn])
+    return first, last
+
+
 def claims_table(results: dict[str, list[dict]]) -> list[str]:
     """One row per Sec. VI claim: the paper's statement and number, ours with seeds and interval, the verdict."""
     lines = ["| claim (Sec. VI) | paper | ours (seeds; 95% seed-bootstrap interval) | verdict |", "|---|---|---|---|"]
@@ -877,15 +886,13 @@ def claims_table(results: dict[str, list[dict]]) -> list[str]:
             f"| Fig. 8: UA-MBRL drives the straight road smoothly: mean abs {name.replace('_', ' ')} [{unit}] "
             f"| {PAPER[name]['UA-MBRL']} | {shown} | {verdict} |"
         )
-    spawn = [[s["k_star"] for s in r["model"]["spawn"]] for r in results.get(FIG9, [])]
-    if len(spawn) >= CLAIM_SEEDS and all(spawn):
-        first = np.array([np.mean(k[: max(1, len(k) // 10)]) for k in spawn])
-        last = np.array([np.mean(k[-max(1, len(k) // 10) :]) for k in spawn])
+    first, last = spawn_k_star_ends(results)
+    if len(first) >= CLAIM_SEEDS:
         rise_low, rise_high = seed_interval((last - first)[:, None])
-        k_ours = f"{first.mean():.1f} to {last.mean():.1f} (rise [{rise_low[0]:.1f}, {rise_high[0]:.1f}]; {len(spawn)})"
+        k_ours = f"{first.mean():.1f} to {last.mean():.1f} (rise [{rise_low[0]:.1f}, {rise_high[0]:.1f}]; {len(first)})"
         k_verdict = "reproduced in direction: k* rises" if rise_low[0] > 0 else "not reproduced: no rise"
     else:
-        k_ours, k_verdict = f"n/a ({len(spawn)})", f"not measured yet: {len(spawn)} of {CLAIM_SEEDS} seeds"
+        k_ours, k_verdict = f"n/a ({len(first)})", f"not measured yet: {len(first)} of {CLAIM_SEEDS} seeds"
     lines.append(f"| Fig. 9: k* at the spawn state rises as the model learns ({FIG9}) | ~0 to ~6 | {k_ours} | {k_verdict} |")
     return lines
 
@@ -949,12 +956,11 @@ def results_table(profile: Profile, results: dict[str, list[dict]]) -> str:
                 f"| Fig. 8 | mean abs {name.replace('_', ' ')}, {seeds_label(label, len(values))}, 95% interval | "
                 f"{ours} | {PAPER[name][label]} |"
             )
-    spawn = [s["k_star"] for r in results.get(FIG9, []) for s in r["model"]["spawn"]]
-    if spawn:
-        tenth = max(1, len(spawn) // 10)
+    first, last = spawn_k_star_ends(results)
+    if len(first):
         lines.append(
-            f"| Fig. 9 | k* at the spawn state, {FIG9}, first / last 10% of episodes | "
-            f"{np.mean(spawn[:tenth]):.2f} / {np.mean(spawn[-tenth:]):.2f} | rises from ~0 to ~6 |"
+            f"| Fig. 9 | k* at the spawn state, {seeds_label(FIG9, len(first))}, first / last 10% of each seed's "
+            f"episodes (mean over seeds) | {first.mean():.2f} / {last.mean():.2f} | rises from ~0 to ~6 |"
         )
     for label in ("UA-MBRL (adaptive)", *FIXED_HORIZONS):
         ratio = fmt(efficiency_ratio(results, label))
