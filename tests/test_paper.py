@@ -183,6 +183,9 @@ def test_a_stale_result_is_listed_and_not_drawn(smoke, tmp_path):
         (1.4, 1.2, 1.8, 3, "below", "not reproduced"),
         (float("nan"), 0.0, 0.0, 3, "below", "reproduced: its median seed never reaches SAC's level"),
         (float("nan"), 0.0, 0.0, 5, "above", "not reproduced: its median seed never reaches"),
+        (float("nan"), 0.0, 2.2, 5, "above", "not settled"),  # the median seed never gets there, but some resamples do
+        (float("nan"), 0.0, 2.2, 3, "below", "not settled"),
+        (1.42, 1.004, 2.2, 5, "above", "not settled"),  # 1.00 as the table shows it
         (float("nan"), float("nan"), float("nan"), 0, "below", "not measured yet: 0 of 3 seeds"),
     ],
 )
@@ -263,4 +266,26 @@ def test_fig9s_start_and_end_of_training_are_each_seeds_own_episodes():
     first, last = paper.spawn_k_star_ends(results)
     assert first.tolist() == [0.0, 5.0, 1.0] and last.tolist() == [0.0, 5.0, 3.0]
     claim = next(line for line in paper.claims_table(results) if line.startswith("| Fig. 9"))
-    assert "2.0 to 2.7" in claim and "not reproduced: no rise" in claim  # the rise's interval holds 0
+    assert "2.0 to 2.7" in claim and "not settled: the interval holds 0" in claim  # seeds rise by 0, 0 and 2
+    results = {paper.FIG9: [run([0] * 20)] * 3}
+    assert "not reproduced: no rise" in next(line for line in paper.claims_table(results) if line.startswith("| Fig. 9"))
+
+
+def _final(durations: dict[str, float]) -> dict:
+    return {"final": {key: [{"duration_s": d, "success": False}] for key, d in durations.items()}}
+
+
+def test_ils_drop_and_the_noise_effect_pair_each_seed_with_itself():
+    a, b, c = (f"{scenario}|clean" for scenario in paper.runner.URBAN_TESTS)
+    il = [_final({a: 10.0, b: 6.0, c: 9.0}), _final({a: 20.0, b: 15.0, c: 18.0}), _final({a: 14.0, b: 10.0, c: 12.0})]
+    noisy = f"{paper.ENV_ID}|noise"
+    clean = f"{paper.ENV_ID}|clean"
+    uambrl = [_final({clean: 10.0, noisy: 9.0}), _final({clean: 20.0}), _final({clean: 20.0, noisy: 19.0})]
+    uambrl += [_final({clean: 30.0, noisy: 30.0})]
+    table = paper.seed_duration_table({"UA-MBRL": uambrl}, "UA-MBRL", [clean, noisy])
+    assert table.tolist() == [[10.0, 9.0], [20.0, 19.0], [30.0, 30.0]]  # the seed without a noisy run is left out
+    rows = paper.claims_table({"IL": il, "UA-MBRL": uambrl})
+    il_row = next(line for line in rows if line.startswith("| Fig. 6"))
+    assert "Urban-v0 14.7 s; UrbanShifted-v0 -4.3 s" in il_row and "reproduced: shorter on both" in il_row
+    noise_row = next(line for line in rows if line.startswith("| Fig. 7"))
+    assert "-5% [" in noise_row and "(3)" in noise_row and "reproduced: the interval is within" in noise_row

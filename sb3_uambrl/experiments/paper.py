@@ -510,15 +510,17 @@ def figure5(results: dict[str, list[dict]], path: Path, window: int = 10) -> Non
     plt.close(fig)
 
 
-def durations(results: dict[str, list[dict]], label: str, scenario: str, noise: str) -> np.ndarray:
-    """Episode durations [s] of the final evaluation, pooled over seeds."""
-    return np.array([d["duration_s"] for r in results.get(label, []) for d in r.get("final", {}).get(f"{scenario}|{noise}", [])])
+def seed_duration_table(results: dict[str, list[dict]], label: str, keys: list[str]) -> np.ndarray:
+    """Per seed (rows), the mean final-evaluation episode duration [s] of each ``scenario|noise`` key (columns):
+    a seed's values side by side, so differences and ratios pair a seed with itself; a seed lacking a key is left
+    out."""
+    rows = [[[d["duration_s"] for d in r.get("final", {}).get(key, [])] for key in keys] for r in results.get(label, [])]
+    return np.array([[np.mean(v) for v in row] for row in rows if all(row)]).reshape(-1, len(keys))
 
 
 def seed_durations(results: dict[str, list[dict]], label: str, scenario: str, noise: str) -> np.ndarray:
     """Mean episode duration [s] of the final evaluation per seed."""
-    per_seed = [[d["duration_s"] for d in r.get("final", {}).get(f"{scenario}|{noise}", [])] for r in results.get(label, [])]
-    return np.array([np.mean(values) for values in per_seed if values])
+    return seed_duration_table(results, label, [f"{scenario}|{noise}"])[:, 0]
 
 
 def _duration_bars(ax, results, noises: tuple[str, ...]) -> None:
@@ -761,7 +763,8 @@ def ratio_verdict(ratio: float, low: float, high: float, seeds: int, paper: str)
     ``"below"`` 1.0)."""
     if seeds < CLAIM_SEEDS:
         return f"not measured yet: {seeds} of {CLAIM_SEEDS} seeds"
-    if math.isnan(ratio):  # its median seed never reaches SAC's level (SAC's median does)
+    low, high = round(low, 2), round(high, 2)  # a gap the table cannot show is no side
+    if math.isnan(ratio) and high == 0.0:  # its median seed never reaches SAC's level, in every resample
         never = "its median seed never reaches SAC's level"
         return f"not reproduced: {never}" if paper == "above" else f"reproduced: {never}"
     if paper == "above":
@@ -798,8 +801,9 @@ def _fmt_interval(value: float, low: float, high: float) -> str:
 
 
 def spawn_k_star_ends(results: dict[str, list[dict]]) -> tuple[np.ndarray, np.ndarray]:
-    """Per seed of Fig. 9's variant with spawn states: mean k* at the spawn state over its first and its last 10%
-    of episodes (each seed on its own episodes: pooled seeds would set one seed's start against another's end)."""
+    """Per seed of Fig. 9's variant: mean k* at the spawn state over the first and the last 10% of its spawn states
+    (recorded from its first model fit on; each seed on its own: pooled seeds would set one seed's start against
+    another's end)."""
     spawn = [k for k in ([s["k_star"] for s in r["model"]["spawn"]] for r in results.get(FIG9, [])) if k]
     first = np.array([np.mean(k[: max(1, len(k) // 10)]) for k in spawn])
     last = np.array([np.mean(k[-max(1, len(k) // 10) :]) for k in spawn])
@@ -817,13 +821,15 @@ def claims_table(results: dict[str, list[dict]]) -> list[str]:
     )
     ratio, low, high, n = ratio_with_interval(results, "UA-MBRL (paper conf)")
     lines.append(
-        f"| Fig. 5, the paper's configuration (`-conf paper`) | {PAPER['ratio']:.2f} | {_fmt_interval(ratio, low, high)} ({n}) "
+        f"| Fig. 5, the paper's configuration (`-conf paper`) | {PAPER['ratio']:.2f} | {_fmt_interval(ratio, low, high)} "
+        f"({len(results.get('SAC', []))} / {n}) "
         f"| {ratio_verdict(ratio, low, high, n, 'above')} |"
     )
     for label in ("MAB-SAC (5)", "MAB-SAC (10)", "MVE-SAC (10)"):
         ratio, low, high, n = ratio_with_interval(results, label)
         lines.append(
-            f"| Fig. 5: {label} learns no faster than SAC | below 1 | {_fmt_interval(ratio, low, high)} ({n}) "
+            f"| Fig. 5: {label} learns no faster than SAC | below 1 | {_fmt_interval(ratio, low, high)} "
+            f"({len(results.get('SAC', []))} / {n}) "
             f"| {ratio_verdict(ratio, low, high, n, 'below')} |"
         )
     adaptive_seeds = len(results.get("UA-MBRL (adaptive)", []))
@@ -836,37 +842,42 @@ def claims_table(results: dict[str, list[dict]]) -> list[str]:
             f"| adaptive/k {_fmt_interval(versus, versus_low, versus_high)}; SAC/k {_fmt_interval(ratio, low, high)} "
             f"(k {n}, adaptive {adaptive_seeds} seeds) | {horizon_verdict(versus_low, versus_high, n, adaptive_seeds)} |"
         )
-    il = [seed_durations(results, "IL", scenario, "clean") for scenario in runner.URBAN_TESTS]
-    il_n = min(len(d) for d in il)
-    il_ours = ", ".join(
-        f"{s.split('/')[1]} {d.mean():.1f} s" if len(d) else f"{s.split('/')[1]} n/a" for s, d in zip(runner.URBAN_TESTS, il)
-    )
-    il_verdict = (
-        f"not measured yet: {il_n} of {CLAIM_SEEDS} seeds"
-        if il_n < CLAIM_SEEDS
-        else "reproduced: shorter on both unseen layouts"
-        if all(d.mean() < il[0].mean() for d in il[1:])
-        else "not reproduced: not shorter on every unseen layout"
-    )
+    il = seed_duration_table(results, "IL", [f"{scenario}|clean" for scenario in runner.URBAN_TESTS])
+    names = [scenario.split("/")[1] for scenario in runner.URBAN_TESTS]
+    if len(il) >= CLAIM_SEEDS:
+        drops = il[:, 1:] - il[:, :1]  # each seed's unseen layouts against its own scenario (a)
+        drop_low, drop_high = seed_interval(drops)
+        il_ours = f"{names[0]} {il[:, 0].mean():.1f} s; " + ", ".join(
+            f"{name} {d:+.1f} s [{lo:+.1f}, {hi:+.1f}]"
+            for name, d, lo, hi in zip(names[1:], drops.mean(axis=0), drop_low, drop_high)
+        )
+        il_verdict = (
+            "reproduced: shorter on both unseen layouts, both intervals below 0"
+            if (drop_high < 0).all()
+            else "not reproduced: longer on an unseen layout, its interval above 0"
+            if (drop_low > 0).any()
+            else "not settled: an interval holds 0"
+        )
+    else:
+        il_ours, il_verdict = "n/a", f"not measured yet: {len(il)} of {CLAIM_SEEDS} seeds"
     lines.append(
         f"| Fig. 6: IL drives well on scenario (a) and drops on the unseen (b), (c) | high on (a), lower on (b), (c) "
-        f"| {il_ours} ({il_n}) | {il_verdict} |"
+        f"| {il_ours} ({len(il)}) | {il_verdict} |"
     )
-    clean, noisy = (seed_durations(results, "UA-MBRL", ENV_ID, noise) for noise in ("clean", "noise"))
-    if min(len(clean), len(noisy)) >= CLAIM_SEEDS:
-        change = noisy / clean - 1.0
+    paired = seed_duration_table(results, "UA-MBRL", [f"{ENV_ID}|clean", f"{ENV_ID}|noise"])
+    if len(paired) >= CLAIM_SEEDS:
+        change = paired[:, 1] / paired[:, 0] - 1.0
         change_low, change_high = seed_interval(change[:, None])
         noise_ours = f"{change.mean():+.0%} [{change_low[0]:+.0%}, {change_high[0]:+.0%}] ({len(change)})"
         noise_verdict = (
             'reproduced: the interval is within ±20% (our reading of "small")'
             if -0.2 <= change_low[0] and change_high[0] <= 0.2
-            else 'not reproduced: the interval leaves ±20% (our reading of "small")'
+            else 'not reproduced: the interval is beyond ±20% (our reading of "small")'
+            if change_low[0] > 0.2 or change_high[0] < -0.2
+            else 'not settled: the interval crosses ±20% (our reading of "small")'
         )
     else:
-        noise_ours, noise_verdict = (
-            f"n/a ({min(len(clean), len(noisy))})",
-            f"not measured yet: {min(len(clean), len(noisy))} of {CLAIM_SEEDS} seeds",
-        )
+        noise_ours, noise_verdict = f"n/a ({len(paired)})", f"not measured yet: {len(paired)} of {CLAIM_SEEDS} seeds"
     lines.append(
         f"| Fig. 7: action noise changes UA-MBRL's episode duration on (a) little | small | {noise_ours} | {noise_verdict} |"
     )
@@ -890,7 +901,13 @@ def claims_table(results: dict[str, list[dict]]) -> list[str]:
     if len(first) >= CLAIM_SEEDS:
         rise_low, rise_high = seed_interval((last - first)[:, None])
         k_ours = f"{first.mean():.1f} to {last.mean():.1f} (rise [{rise_low[0]:.1f}, {rise_high[0]:.1f}]; {len(first)})"
-        k_verdict = "reproduced in direction: k* rises" if rise_low[0] > 0 else "not reproduced: no rise"
+        k_verdict = (
+            "reproduced in direction: k* rises"
+            if rise_low[0] > 0
+            else "not reproduced: no rise"
+            if rise_high[0] <= 0
+            else "not settled: the interval holds 0"
+        )
     else:
         k_ours, k_verdict = f"n/a ({len(first)})", f"not measured yet: {len(first)} of {CLAIM_SEEDS} seeds"
     lines.append(f"| Fig. 9: k* at the spawn state rises as the model learns ({FIG9}) | ~0 to ~6 | {k_ours} | {k_verdict} |")
@@ -937,10 +954,10 @@ def results_table(profile: Profile, results: dict[str, list[dict]]) -> str:
     for scenario in runner.URBAN_TESTS:
         cells = []
         for label in FIG6:
-            values = durations(results, label, scenario, "clean")
-            cells.append(f"{label} {values.mean():.1f}" if len(values) else f"{label} n/a")
+            values = seed_durations(results, label, scenario, "clean")
+            cells.append(f"{label} {values.mean():.1f} ({len(values)})" if len(values) else f"{label} n/a")
         lines.append(
-            f"| Fig. 6 | mean episode duration [s] on {scenario.split('/')[1]}: {', '.join(cells)} | see cell "
+            f"| Fig. 6 | episode duration [s] on {scenario.split('/')[1]}, mean over seeds (seeds): {', '.join(cells)} | see cell "
             "| UA-MBRL ≈ SAC high everywhere; IL high on (a), drops on (b), (c) |"
         )
     for name in ("lateral_velocity", "yaw_rate"):
@@ -960,12 +977,15 @@ def results_table(profile: Profile, results: dict[str, list[dict]]) -> str:
     if len(first):
         lines.append(
             f"| Fig. 9 | k* at the spawn state, {seeds_label(FIG9, len(first))}, first / last 10% of each seed's "
-            f"episodes (mean over seeds) | {first.mean():.2f} / {last.mean():.2f} | rises from ~0 to ~6 |"
+            f"spawn states from its first model fit on (mean over seeds) | {first.mean():.2f} / {last.mean():.2f} | rises from ~0 to ~6 |"
         )
     for label in ("UA-MBRL (adaptive)", *FIXED_HORIZONS):
         ratio = fmt(efficiency_ratio(results, label))
         paper_side = "above the fixed ones" if label == "UA-MBRL (adaptive)" else "below the adaptive"
-        lines.append(f"| Fig. 10 | ratio SAC/{LEGEND_NAMES.get(label, label)} (progress) | {ratio} | {paper_side} |")
+        lines.append(
+            f"| Fig. 10 | ratio SAC/{LEGEND_NAMES.get(label, label)} (progress, {seeds.get('SAC', 0)} / {seeds.get(label, 0)} seeds) "
+            f"| {ratio} | {paper_side} |"
+        )
     lines += [
         "",
         "## Figures",
