@@ -289,3 +289,14 @@ def test_ils_drop_and_the_noise_effect_pair_each_seed_with_itself():
     assert "Urban-v0 14.7 s; UrbanShifted-v0 -4.3 s" in il_row and "reproduced: shorter on both" in il_row
     noise_row = next(line for line in rows if line.startswith("| Fig. 7"))
     assert "-5% [" in noise_row and "(3)" in noise_row and "reproduced: the interval is within" in noise_row
+
+
+def test_a_seed_band_is_the_mean_over_seeds_where_every_seed_has_a_value():
+    assert paper._binned([(0, 1.0), (9, 3.0), (10, 5.0)], 10) == {5.0: 2.0, 15.0: 5.0}
+    plt = paper._plt()
+    figure, ax = plt.subplots()
+    paper._seed_band(ax, [{1: 1.0, 2: 2.0, 3: 9.0}, {1: 3.0, 2: float("nan"), 3: 11.0}], "side")
+    (line,) = ax.get_lines()
+    assert line.get_xdata().tolist() == [1, 3] and line.get_ydata().tolist() == [2.0, 10.0]  # step 2: one seed's
+    assert line.get_label() == "side (2 seeds)" and len(ax.collections) == 1  # the interval's band
+    plt.close(figure)

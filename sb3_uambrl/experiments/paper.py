@@ -417,6 +417,20 @@ def seeds_label(label: str, n: int) -> str:
     return f"{label} ({n} seed{'s' * (n != 1)})"
 
 
+def _seed_band(ax, per_seed: list[dict[float, float]], label: str, **style) -> None:
+    """The mean over seeds of ``x -> y`` with its 95% interval over seeds, at the x every seed has."""
+    per_seed = [{x: y for x, y in points.items() if math.isfinite(y)} for points in per_seed]
+    per_seed = [points for points in per_seed if points]
+    if not per_seed:
+        return
+    xs = sorted(set.intersection(*(set(points) for points in per_seed)))
+    stacked = np.array([[points[x] for x in xs] for points in per_seed]).reshape(len(per_seed), len(xs))
+    (line,) = ax.plot(xs, stacked.mean(axis=0), label=seeds_label(label, len(per_seed)), **style)
+    low, high = seed_interval(stacked)
+    if len(xs) and np.isfinite(low).all():
+        ax.fill_between(xs, low, high, alpha=0.2, color=line.get_color())
+
+
 def _training_curves(
     ax, results: dict[str, list[dict]], labels: Iterable[str], key: str, window: int, names: dict[str, str] | None = None
 ) -> None:
@@ -446,20 +460,15 @@ def figure4(results: dict[str, list[dict]], path: Path) -> None:
     )
     for column, (part_runs, key, title) in enumerate(parts):
         ax = fig.add_subplot(grid[0, column])
-        for r in part_runs:
-            refits = r["model"]["refits"]
-            ax.plot([f["step"] for f in refits], [f.get(key, math.nan) for f in refits], label=f"seed {r['job']['seed']}")
+        label = FIG4[1] if key == "holdout_image_mse" else FIG4[0]
+        _seed_band(ax, [{f["step"]: f.get(key, math.nan) for f in r["model"]["refits"]} for r in part_runs], label)
         ax.set(title=f"holdout MSE:\n{title}", xlabel="env step", ylabel="MSE [standardised units²]", yscale="log")
-        if runs:
+        if part_runs:
             ax.legend(fontsize=7)
     ax = fig.add_subplot(grid[0, 3])
-    for r in runs:
-        refits = r["model"]["refits"]
-        ax.plot(
-            [f["step"] for f in refits],
-            [math.sqrt(max(f.get("sigma2", math.nan), 0.0)) for f in refits],
-            label=f"seed {r['job']['seed']}",
-        )
+    _seed_band(
+        ax, [{f["step"]: math.sqrt(max(f.get("sigma2", math.nan), 0.0)) for f in r["model"]["refits"]} for r in runs], FIG4[0]
+    )
     ax.set(title="ensemble std\n(eq. 16, raw)", xlabel="env step", ylabel="σ [standardised units]")
     if runs:
         ax.legend(fontsize=7)
@@ -490,10 +499,9 @@ def figure5(results: dict[str, list[dict]], path: Path, window: int = 10) -> Non
     _training_curves(axes[1], results, FIG5, "progress", window)
     ratio = efficiency_ratio(results)
     sac = [r for r in results.get("SAC", []) if r.get("episodes")]
-    if sac and not math.isnan(ratio):  # the paper's ratio as a reference: where UA-MBRL would reach SAC's final level
-        level = runner.final_level(sac, "progress")
-        reached = [e for e in runner.episodes_to_reach(sac, "progress", level, window) if math.isfinite(e)]
-        sac_episodes = float(np.median(reached or [math.nan]))
+    level = runner.final_level(sac, "progress") if sac else math.nan
+    sac_episodes = float(np.median(runner.episodes_to_reach(sac, "progress", level, window))) if sac else math.inf
+    if math.isfinite(sac_episodes):  # the paper's ratio as a reference: where UA-MBRL would reach SAC's final level
         axes[1].axhline(level, color="grey", lw=0.8, ls=":")
         axes[1].axvline(sac_episodes, color="C0", lw=0.8, ls="--", label="SAC reaches its final level (median)")
         axes[1].axvline(
@@ -569,10 +577,17 @@ def figure7(results, path: Path) -> None:
     plt.close(fig)
 
 
-def straight_drive(results, label: str) -> dict | None:
-    """The first seed's drive on the straight road (its trace)."""
+def straight_drive(results, label: str) -> tuple[int, dict] | None:
+    """The first seed's number and its drive on the straight road (its trace)."""
     runs = [r for r in results.get(label, []) if runner.STRAIGHT in r.get("final", {})]
-    return runs[0]["final"][runner.STRAIGHT] if runs else None
+    return (runs[0]["job"]["seed"], runs[0]["final"][runner.STRAIGHT]) if runs else None
+
+
+def _mean_over_seeds(values: np.ndarray) -> str:
+    """``mean [low, high] (n seeds)`` of per-seed values (one seed: no interval)."""
+    low, high = seed_interval(values[:, None])
+    interval = "" if np.isnan(low[0]) else f" [{low[0]:.2f}, {high[0]:.2f}]"
+    return f"{values.mean():.2f}{interval} ({len(values)} seed{'s' * (len(values) != 1)})"
 
 
 def straight_means(results, label: str, name: str) -> np.ndarray:
@@ -586,14 +601,14 @@ def figure8(results, path: Path) -> None:
     plt = _plt()
     fig, axes = plt.subplots(3, 1, figsize=(8, 7), sharex=True)
     for label in FIG8:
-        drive = straight_drive(results, label)
-        if drive is None:
+        first = straight_drive(results, label)
+        if first is None:
             continue
+        seed, drive = first
         t = np.arange(len(drive["trace"]["lateral_position"])) / 20.0  # policy frequency 20 Hz
-        mean_abs = drive["mean_abs"]
-        axes[0].plot(t, drive["trace"]["lateral_position"], label=label)
-        axes[1].plot(t, drive["trace"]["lateral_velocity"], label=f"{label}: mean |v_y| {mean_abs['lateral_velocity']:.4f}")
-        axes[2].plot(t, drive["trace"]["yaw_rate"], label=f"{label}: mean |yaw rate| {mean_abs['yaw_rate']:.4f}")
+        axes[0].plot(t, drive["trace"]["lateral_position"], label=f"{label}: trace of seed {seed}")
+        for ax, name in zip(axes[1:], ("lateral_velocity", "yaw_rate")):
+            ax.plot(t, drive["trace"][name], label=f"{label}: mean |.| {_mean_over_seeds(straight_means(results, label, name))}")
     for ax, name in zip(axes[1:], ("lateral_velocity", "yaw_rate")):  # the paper's mean |.| as a reference band
         for j, label in enumerate(("UA-MBRL", "SAC")):
             ax.axhline(PAPER[name][label], color=f"C{j}", lw=0.8, ls="--", label=f"paper, {label}: mean |.| {PAPER[name][label]}")
@@ -601,48 +616,56 @@ def figure8(results, path: Path) -> None:
         ax.set_ylabel(name)
         ax.legend(fontsize=6, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     axes[-1].set_xlabel("time [s]")
-    seeds = ", ".join(f"{label} {len(straight_means(results, label, 'yaw_rate'))}" for label in FIG8)
-    axes[0].set_title(f"Fig. 8: smoothness on the straight road\n(traces: the first seed; seeds: {seeds})")
+    axes[0].set_title("Fig. 8: smoothness on the straight road\n(traces: one seed; legends: mean |.| over seeds [95% interval])")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
 
-def figure9(results, path: Path) -> None:
+def _binned(points: list[tuple[float, float]], width: float) -> dict[float, float]:
+    """The mean y of ``(x, y)`` points per x bin of ``width``, keyed by the bin's centre."""
+    bins: dict[float, list[float]] = {}
+    for x, y in points:
+        bins.setdefault((x // width) * width + width / 2, []).append(y)
+    return {x: float(np.mean(ys)) for x, ys in bins.items()}
+
+
+def figure9(results, path: Path, episodes_per_bin: int = 10, steps_per_bin: int = 500) -> None:
     plt = _plt()
     runs = results.get(FIG9, [])
     fig, axes = plt.subplots(1, 2, figsize=(12, 4))
-    spawn = [(s["episode"], s["k_star"]) for r in runs for s in r["model"]["spawn"]]
-    if spawn:
-        episodes, k = np.array(spawn).T
-        k_max = max(int(k.max()), 1)
-        *_, image = axes[0].hist2d(
-            episodes, k, bins=[max(10, int(episodes.max()) // 10 + 1), np.arange(-0.5, k_max + 1.5)], cmap="Blues"
-        )
-        fig.colorbar(image, ax=axes[0], label="spawn states per bin (all seeds)")
-        axes[0].scatter(episodes, k + np.random.default_rng(0).uniform(-0.15, 0.15, len(k)), s=4, c="k", alpha=0.5)
+    spawn = [[(s["episode"], s["k_star"]) for s in r["model"]["spawn"]] for r in runs]
+    pooled = [point for points in spawn for point in points]
+    if pooled:  # the raw spawn states under the per-seed mean
+        episodes, k = np.array(pooled).T
+        jitter = np.random.default_rng(0).uniform(-0.15, 0.15, len(k))
+        axes[0].scatter(episodes, k + jitter, s=4, c="grey", alpha=0.3, label="spawn states, every seed's (jittered)")
+    _seed_band(axes[0], [_binned(points, episodes_per_bin) for points in spawn], f"mean k* per {episodes_per_bin} episodes")
     axes[0].set(
-        title=f"Fig. 9: k* (eq. 18) at each episode's spawn state\n{seeds_label(FIG9, len(runs))}",
+        title=f"Fig. 9: k* (eq. 18) at each episode's spawn state\n{FIG9}: mean over seeds, 95% interval",
         xlabel="episode",
         ylabel="k* [steps]",
     )
-    cut_axis = axes[1].twinx()
+    mean_k, cut = [], []
     for r in runs:
-        injections = r["model"]["injections"]
-        steps = [i["step"] for i in injections]
-        n = [max(1, sum(i["k_star_counts"])) for i in injections]
-        mean_k = [sum(k * c for k, c in enumerate(i["k_star_counts"])) / m for i, m in zip(injections, n)]
-        cut = [i["cut_by_uncertainty"] / m for i, m in zip(injections, n)]
-        axes[1].plot(steps, mean_k, label=f"seed {r['job']['seed']}: mean k*")
-        cut_axis.scatter(steps, cut, s=6, marker="x", label=f"seed {r['job']['seed']}: cut by uncertainty")
+        injections = [(i, max(1, sum(i["k_star_counts"]))) for i in r["model"]["injections"]]
+        mean_k.append(
+            _binned([(i["step"], sum(k * c for k, c in enumerate(i["k_star_counts"])) / n) for i, n in injections], steps_per_bin)
+        )
+        cut.append(_binned([(i["step"], i["cut_by_uncertainty"] / n) for i, n in injections], steps_per_bin))
+    cut_axis = axes[1].twinx()
+    _seed_band(axes[1], mean_k, "mean k*", color="C0")
+    _seed_band(cut_axis, cut, "rollouts cut mid-way", color="C3", ls="--")
     axes[1].set(
-        title="injections: mean k* (lines)\nand rollouts cut mid-way (crosses)",
+        title=f"injections, per {steps_per_bin} env steps: mean k* and the\nrollouts cut mid-way (mean over seeds, 95% interval)",
         xlabel="env step",
         ylabel="mean k* per injection [steps]",
     )
     cut_axis.set_ylabel("fraction of rollouts cut by the per-step threshold")
-    axes[1].legend(fontsize=7, loc="upper left")
-    cut_axis.legend(fontsize=7, loc="upper right")
+    if runs:
+        axes[0].legend(fontsize=7, loc="upper left")
+        axes[1].legend(fontsize=7, loc="upper left")
+        cut_axis.legend(fontsize=7, loc="upper right")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
