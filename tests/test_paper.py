@@ -300,3 +300,13 @@ def test_a_seed_band_is_the_mean_over_seeds_where_every_seed_has_a_value():
     assert line.get_xdata().tolist() == [1, 3] and line.get_ydata().tolist() == [2.0, 10.0]  # step 2: one seed's
     assert line.get_label() == "side (2 seeds)" and len(ax.collections) == 1  # the interval's band
     plt.close(figure)
+
+
+def test_a_variant_run_at_a_smaller_budget_is_set_against_the_same_prefix_of_sacs_runs():
+    sac = {**_progress_run([0.0] * 10 + [0.5] * 10 + [1.0] * 20), "job": {"steps": 4000}}  # 0.5 within 2k steps
+    short = {**_progress_run([0.0] * 5 + [0.5] * 15), "job": {"steps": 2000}}  # its trailing mean at 0.5 by 15
+    results = {"SAC": [sac] * 3, "MVE-SAC (10)": [short] * 3}
+    assert paper.efficiency_ratio(results, "MVE-SAC (10)") == 20 / 15  # SAC's level at 2k, reached at 20
+    assert paper.ratio_with_interval(results, "MVE-SAC (10)")[0] == 20 / 15  # not nan: SAC's 1.0 at 4k is out of reach
+    row = next(line for line in paper.claims_table(results) if "MVE-SAC (10) learns" in line)
+    assert "(3 / 3, both sides' first 2k env steps)" in row and "not reproduced: faster than SAC" in row

@@ -197,7 +197,8 @@ def make_profile(name: str, results_dir: str | os.PathLike | None = None) -> Pro
             jobs_dir=None if results_dir else runner.RESULTS_DIR,
             covers="SAC, UA-MBRL (the driving YAML) and UA-MBRL with -conf paper: seeds 1-5 at 20k env steps; "
             "every other variant: seeds "
-            "1-3 at 20k (MVE-SAC: a 5k prefix, for its cost: docs/research/pendulum_sample_efficiency.md); IL: 40 expert "
+            "1-3 at 20k (MVE-SAC: a 5k prefix, for its cost, 0.76 CPU s per env step with updates on one core, set against SAC's first 5k steps); "
+            "IL: 40 expert "
             "episodes. The jobs share benchmarks/results/driving_crn/ with the driving comparison. "
             "Not covered: the paper's 500 episodes.",
         )
@@ -716,11 +717,29 @@ def inputs_hash(results: dict[str, list[dict]], labels: Iterable[str]) -> tuple[
 
 
 # ---------------------------------------------------------------------------------- results table
+def budget(runs: list[dict]) -> int:
+    """The env steps the runs share: the smallest job budget (a run without its job: its last episode's step)."""
+    return min(r["job"]["steps"] if "job" in r else (r["episodes"][-1]["step"] if r["episodes"] else 0) for r in runs)
+
+
+def prefix(runs: list[dict], steps: int) -> list[dict]:
+    """The runs cut to the episodes that ended within their first ``steps`` env steps: a variant run at a smaller
+    budget (MVE-SAC's 5k) is set against the same prefix of SAC's runs, not against SAC's level at 20k."""
+    return [{**r, "episodes": [e for e in r["episodes"] if e["step"] <= steps]} for r in runs]
+
+
+def within_budget(results: dict[str, list[dict]], label: str) -> str:
+    """What a ratio row adds when ``label`` ran a smaller budget than SAC (:func:`prefix`)."""
+    runs, sac = results.get(label, []), results.get("SAC", [])
+    return f", both sides' first {budget(runs) // 1000}k env steps" if runs and sac and budget(runs) < budget(sac) else ""
+
+
 def efficiency_ratio(results: dict[str, list[dict]], label: str = "UA-MBRL", key: str = "progress") -> float:
-    """Median SAC episodes / median ``label`` episodes to SAC's final level (the driving benchmark's metric)."""
+    """Median SAC episodes / median ``label`` episodes to SAC's final level (the driving benchmark's metric), both
+    within ``label``'s budget."""
     if not results.get("SAC") or not results.get(label):
         return math.nan
-    return runner.episodes_ratio(results["SAC"], results[label], key)
+    return runner.episodes_ratio(prefix(results["SAC"], budget(results[label])), results[label], key)
 
 
 def iqm_table(results: dict[str, list[dict]]) -> list[str]:
@@ -776,6 +795,7 @@ def ratio_with_interval(
     sac, base, runs = results.get("SAC", []), results.get(baseline, []), results.get(label, [])
     if not sac or not base or not runs:
         return math.nan, math.nan, math.nan, len(runs)
+    sac, base = prefix(sac, budget(runs)), prefix(base, budget(runs))  # both sides within ``label``'s budget
     level = runner.final_level(sac, "progress")
     base_episodes, episodes = (runner.episodes_to_reach(rs, "progress", level, window) for rs in (base, runs))
     return runner.median_ratio(base_episodes, episodes), *runner.bootstrap_ratio_interval(base_episodes, episodes), len(runs)
@@ -852,7 +872,7 @@ def claims_table(results: dict[str, list[dict]]) -> list[str]:
         ratio, low, high, n = ratio_with_interval(results, label)
         lines.append(
             f"| Fig. 5: {label} learns no faster than SAC | below 1 | {_fmt_interval(ratio, low, high)} "
-            f"({len(results.get('SAC', []))} / {n}) "
+            f"({len(results.get('SAC', []))} / {n}{within_budget(results, label)}) "
             f"| {ratio_verdict(ratio, low, high, n, 'below')} |"
         )
     adaptive_seeds = len(results.get("UA-MBRL (adaptive)", []))
@@ -971,7 +991,8 @@ def results_table(profile: Profile, results: dict[str, list[dict]]) -> str:
             else "below SAC (MAB-SAC (5) slightly lower reward, the others never improve)"
         )
         lines.append(
-            f"| Fig. 5 | ratio SAC/{label} (progress, {seeds.get(label, 0)} seed{'s' * (seeds.get(label, 0) != 1)}) | {fmt(efficiency_ratio(results, label))} "
+            f"| Fig. 5 | ratio SAC/{label} (progress, {seeds.get('SAC', 0)} / {seeds.get(label, 0)} seeds"
+            f"{within_budget(results, label)}) | {fmt(efficiency_ratio(results, label))} "
             f"| {paper} |"
         )
     for scenario in runner.URBAN_TESTS:
