@@ -414,8 +414,17 @@ def _curve_band(runs: list[dict], key: str, window: int) -> tuple[np.ndarray, np
     return np.arange(1, length + 1), stacked.mean(axis=0), low, high
 
 
-def seeds_label(label: str, n: int) -> str:
-    return f"{label} ({n} seed{'s' * (n != 1)})"
+def seeds_label(label: str, n: int, steps: int | None = None) -> str:
+    """``label (n seeds)``, with the budget when it is not the profile's (``steps``: MVE-SAC's 5k prefix)."""
+    return f"{label} ({n} seed{'s' * (n != 1)}{'' if steps is None else f', {steps // 1000}k env steps'})"
+
+
+def short_budget(results: dict[str, list[dict]], label: str) -> int | None:
+    """``label``'s budget in env steps where it is below SAC's (None otherwise; IL's budget is episodes)."""
+    runs, sac = results.get(label, []), results.get("SAC", [])
+    if not runs or not sac or any(r.get("job", {}).get("algo") == "il" for r in runs):
+        return None
+    return budget(runs) if budget(runs) < budget(sac) else None
 
 
 def _seed_band(ax, per_seed: list[dict[float, float]], label: str, **style) -> None:
@@ -440,7 +449,7 @@ def _training_curves(
         if not runs:
             continue
         x, mean, low, high = _curve_band(runs, key, window)
-        ax.plot(x, mean, label=seeds_label((names or {}).get(label, label), len(runs)))
+        ax.plot(x, mean, label=seeds_label((names or {}).get(label, label), len(runs), short_budget(results, label)))
         ax.fill_between(x, low, high, alpha=0.2)
     ax.set_xlabel("training episode")
     ax.legend(fontsize=7)
@@ -551,7 +560,11 @@ def _duration_bars(ax, results, noises: tuple[str, ...]) -> None:
                     yerr=error,
                     color=f"C{j}",
                     hatch="//" if noise == "noise" else None,
-                    label=seeds_label(f"{label}{' + noise' if noise == 'noise' else ''}", len(values)) if i == 0 else None,
+                    label=seeds_label(
+                        f"{label}{' + noise' if noise == 'noise' else ''}", len(values), short_budget(results, label)
+                    )
+                    if i == 0
+                    else None,
                 )
     ax.set_xticks([i + 0.4 - width / 2 for i in range(len(runner.URBAN_TESTS))], [s.split("/")[1] for s in runner.URBAN_TESTS])
     ax.set_ylabel("episode duration [s] (mean over seeds, 95% interval)")
@@ -562,7 +575,7 @@ def figure6(results, path: Path) -> None:
     plt = _plt()
     fig, ax = plt.subplots(figsize=(9, 4))
     _duration_bars(ax, results, ("clean",))
-    ax.set_title("Fig. 6: episode duration of each trained policy (longer = drove further without a crash)")
+    ax.set_title("Fig. 6: episode duration of each trained policy\n(longer = drove further without a crash)")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -730,8 +743,8 @@ def prefix(runs: list[dict], steps: int) -> list[dict]:
 
 def within_budget(results: dict[str, list[dict]], label: str) -> str:
     """What a ratio row adds when ``label`` ran a smaller budget than SAC (:func:`prefix`)."""
-    runs, sac = results.get(label, []), results.get("SAC", [])
-    return f", both sides' first {budget(runs) // 1000}k env steps" if runs and sac and budget(runs) < budget(sac) else ""
+    steps = short_budget(results, label)
+    return "" if steps is None else f", both sides' first {steps // 1000}k env steps"
 
 
 def efficiency_ratio(results: dict[str, list[dict]], label: str = "UA-MBRL", key: str = "progress") -> float:
