@@ -174,7 +174,7 @@ def test_a_stale_result_is_listed_and_not_drawn(smoke, tmp_path):
 @pytest.mark.parametrize(
     "ratio, low, high, seeds, claim, verdict",
     [
-        (1.6, 1.5, 2.0, 5, "above", "reproduced: the interval is above"),
+        (1.6, 1.5, 2.0, 5, "above", "reproduced: the interval is at or above"),
         (1.3, 1.1, 1.6, 5, "above", "reproduced in direction"),
         (1.2, 0.8, 1.3, 5, "above", "not reproduced"),
         (1.5, 0.7, 2.4, 5, "above", "not settled"),
@@ -310,3 +310,29 @@ def test_a_variant_run_at_a_smaller_budget_is_set_against_the_same_prefix_of_sac
     assert paper.ratio_with_interval(results, "MVE-SAC (10)")[0] == 20 / 15  # not nan: SAC's 1.0 at 4k is out of reach
     row = next(line for line in paper.claims_table(results) if "MVE-SAC (10) learns" in line)
     assert "(3 / 3, both sides' first 2k env steps)" in row and "not reproduced: faster than SAC" in row
+
+
+@pytest.mark.parametrize(
+    "changes, verdict",
+    [
+        ([0.2004] * 3, "reproduced: the interval is within ±20%"),  # +20% as the row prints it
+        ([0.1, 0.3, 0.5], "not settled: the interval crosses ±20%"),
+        ([0.3, 0.35, 0.4], "not reproduced: the interval is beyond ±20%"),
+    ],
+)
+def test_the_noise_verdict_reads_its_interval_at_the_printed_precision(changes, verdict):
+    clean, noisy = f"{paper.ENV_ID}|clean", f"{paper.ENV_ID}|noise"
+    results = {"UA-MBRL": [_final({clean: 10.0, noisy: 10.0 * (1 + c)}) for c in changes]}
+    assert verdict in next(line for line in paper.claims_table(results) if line.startswith("| Fig. 7"))
+
+
+def test_the_rise_and_the_ratio_verdicts_compare_at_the_printed_precision_and_budgets_tolerate_missing_jobs():
+    spawn = [{"model": {"spawn": [{"episode": i, "k_star": int(i == 299)} for i in range(300)]}}] * 3  # +0.03
+    assert "not reproduced: no rise" in next(line for line in paper.claims_table({paper.FIG9: spawn}) if "Fig. 9" in line)
+    assert paper.ratio_verdict(1.5, 1.426, 2.0, 5, "above").startswith("reproduced: the interval is at or above")
+    assert paper.ratio_verdict(1.5, 1.424, 2.0, 5, "above").startswith("reproduced in direction")
+    mixed = [{**_progress_run([0.5] * 30), "job": {"steps": 3000}}, {**_progress_run([0.5] * 20), "job": {"steps": 2000}}]
+    _, _, cut = paper.same_budget({"X": mixed}, "X")
+    assert [len(r["episodes"]) for r in cut] == [20, 20]  # the variant's own seeds are cut to its shared budget too
+    assert paper.budget([{"episodes": []}, {"job": {}, "episodes": [{"step": 700}]}]) == 700
+    assert paper.short_budget({"SAC": mixed, "IL": [{"job": {"algo": "il", "steps": 40}, "episodes": []}]}, "IL") is None

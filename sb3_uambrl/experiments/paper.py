@@ -416,15 +416,7 @@ def _curve_band(runs: list[dict], key: str, window: int) -> tuple[np.ndarray, np
 
 def seeds_label(label: str, n: int, steps: int | None = None) -> str:
     """``label (n seeds)``, with the budget when it is not the profile's (``steps``: MVE-SAC's 5k prefix)."""
-    return f"{label} ({n} seed{'s' * (n != 1)}{'' if steps is None else f', {steps // 1000}k env steps'})"
-
-
-def short_budget(results: dict[str, list[dict]], label: str) -> int | None:
-    """``label``'s budget in env steps where it is below SAC's (None otherwise; IL's budget is episodes)."""
-    runs, sac = results.get(label, []), results.get("SAC", [])
-    if not runs or not sac or any(r.get("job", {}).get("algo") == "il" for r in runs):
-        return None
-    return budget(runs) if budget(runs) < budget(sac) else None
+    return f"{label} ({n} seed{'s' * (n != 1)}{'' if steps is None else f', {steps / 1000:g}k env steps'})"
 
 
 def _seed_band(ax, per_seed: list[dict[float, float]], label: str, **style) -> None:
@@ -594,14 +586,14 @@ def figure7(results, path: Path) -> None:
 def straight_drive(results, label: str) -> tuple[int, dict] | None:
     """The first seed's number and its drive on the straight road (its trace)."""
     runs = [r for r in results.get(label, []) if runner.STRAIGHT in r.get("final", {})]
-    return (runs[0]["job"]["seed"], runs[0]["final"][runner.STRAIGHT]) if runs else None
+    return (runs[0].get("job", {}).get("seed", 0), runs[0]["final"][runner.STRAIGHT]) if runs else None
 
 
 def _mean_over_seeds(values: np.ndarray) -> str:
     """``mean [low, high] (n seeds)`` of per-seed values (one seed: no interval)."""
     low, high = seed_interval(values[:, None])
-    interval = "" if np.isnan(low[0]) else f" [{low[0]:.2f}, {high[0]:.2f}]"
-    return f"{values.mean():.2f}{interval} ({len(values)} seed{'s' * (len(values) != 1)})"
+    interval = "" if np.isnan(low[0]) else f" [{low[0]:.3f}, {high[0]:.3f}]"
+    return f"{values.mean():.3f}{interval} ({len(values)} seed{'s' * (len(values) != 1)})"
 
 
 def straight_means(results, label: str, name: str) -> np.ndarray:
@@ -731,28 +723,48 @@ def inputs_hash(results: dict[str, list[dict]], labels: Iterable[str]) -> tuple[
 
 # ---------------------------------------------------------------------------------- results table
 def budget(runs: list[dict]) -> int:
-    """The env steps the runs share: the smallest job budget (a run without its job: its last episode's step)."""
-    return min(r["job"]["steps"] if "job" in r else (r["episodes"][-1]["step"] if r["episodes"] else 0) for r in runs)
+    """The env steps the runs share: the smallest job budget (a run without one: its last episode's step)."""
+    steps = [r.get("job", {}).get("steps") or (r["episodes"][-1]["step"] if r.get("episodes") else 0) for r in runs]
+    return min((s for s in steps if s), default=0)
 
 
 def prefix(runs: list[dict], steps: int) -> list[dict]:
     """The runs cut to the episodes that ended within their first ``steps`` env steps: a variant run at a smaller
     budget (MVE-SAC's 5k) is set against the same prefix of SAC's runs, not against SAC's level at 20k."""
-    return [{**r, "episodes": [e for e in r["episodes"] if e["step"] <= steps]} for r in runs]
+    return [{**r, "episodes": [e for e in r.get("episodes", []) if e["step"] <= steps]} for r in runs]
 
 
-def within_budget(results: dict[str, list[dict]], label: str) -> str:
-    """What a ratio row adds when ``label`` ran a smaller budget than SAC (:func:`prefix`)."""
+def same_budget(results: dict[str, list[dict]], label: str, baseline: str = "SAC") -> tuple[list[dict], ...]:
+    """SAC's, ``baseline``'s and ``label``'s runs, each cut to ``label``'s budget (:func:`prefix`)."""
+    steps = budget(results.get(label, []))
+    return tuple(prefix(results.get(name, []), steps) for name in ("SAC", baseline, label))
+
+
+def short_budget(results: dict[str, list[dict]], label: str) -> int | None:
+    """``label``'s budget in env steps where it is below SAC's (None otherwise; IL's budget is episodes)."""
+    runs, sac = results.get(label, []), results.get("SAC", [])
+    if not runs or not sac or any(r.get("job", {}).get("algo") == "il" for r in runs):
+        return None
+    return budget(runs) if 0 < budget(runs) < budget(sac) else None
+
+
+#: a ratio row's note where ``label`` ran a smaller budget than SAC (:func:`same_budget`)
+PREFIX_NOTE = "both sides' first {}k env steps"
+
+
+def budget_note(results: dict[str, list[dict]], label: str, text: str = "{}k env steps") -> str:
+    """``, <text>`` with ``label``'s budget in thousands where it is below SAC's (:func:`short_budget`), else ``""``."""
     steps = short_budget(results, label)
-    return "" if steps is None else f", both sides' first {steps // 1000}k env steps"
+    return "" if steps is None else ", " + text.format(f"{steps / 1000:g}")
 
 
 def efficiency_ratio(results: dict[str, list[dict]], label: str = "UA-MBRL", key: str = "progress") -> float:
     """Median SAC episodes / median ``label`` episodes to SAC's final level (the driving benchmark's metric), both
     within ``label``'s budget."""
-    if not results.get("SAC") or not results.get(label):
+    sac, _, runs = same_budget(results, label)
+    if not sac or not runs:
         return math.nan
-    return runner.episodes_ratio(prefix(results["SAC"], budget(results[label])), results[label], key)
+    return runner.episodes_ratio(sac, runs, key)
 
 
 def iqm_table(results: dict[str, list[dict]]) -> list[str]:
@@ -805,10 +817,9 @@ def ratio_with_interval(
 ) -> tuple[float, float, float, int]:
     """Median episodes ratio ``baseline``/``label`` to SAC's final progress (> 1: ``label`` is faster; nan when a
     median seed never gets there), its 95% seed-bootstrap interval and ``label``'s seeds."""
-    sac, base, runs = results.get("SAC", []), results.get(baseline, []), results.get(label, [])
+    sac, base, runs = same_budget(results, label, baseline)
     if not sac or not base or not runs:
         return math.nan, math.nan, math.nan, len(runs)
-    sac, base = prefix(sac, budget(runs)), prefix(base, budget(runs))  # both sides within ``label``'s budget
     level = runner.final_level(sac, "progress")
     base_episodes, episodes = (runner.episodes_to_reach(rs, "progress", level, window) for rs in (base, runs))
     return runner.median_ratio(base_episodes, episodes), *runner.bootstrap_ratio_interval(base_episodes, episodes), len(runs)
@@ -824,8 +835,8 @@ def ratio_verdict(ratio: float, low: float, high: float, seeds: int, paper: str)
         never = "its median seed never reaches SAC's level"
         return f"not reproduced: {never}" if paper == "above" else f"reproduced: {never}"
     if paper == "above":
-        if low >= PAPER["ratio"]:
-            return "reproduced: the interval is above the paper's 1.43"
+        if low >= round(PAPER["ratio"], 2):
+            return "reproduced: the interval is at or above the paper's 1.43"
         if low > 1.0:
             return "reproduced in direction: faster than SAC, interval above 1.0"
         return "not reproduced: the interval is below 1.43" if high < PAPER["ratio"] else "not settled: the interval holds 1.0"
@@ -885,7 +896,7 @@ def claims_table(results: dict[str, list[dict]]) -> list[str]:
         ratio, low, high, n = ratio_with_interval(results, label)
         lines.append(
             f"| Fig. 5: {label} learns no faster than SAC | below 1 | {_fmt_interval(ratio, low, high)} "
-            f"({len(results.get('SAC', []))} / {n}{within_budget(results, label)}) "
+            f"({len(results.get('SAC', []))} / {n}{budget_note(results, label, PREFIX_NOTE)}) "
             f"| {ratio_verdict(ratio, low, high, n, 'below')} |"
         )
     adaptive_seeds = len(results.get("UA-MBRL (adaptive)", []))
@@ -902,7 +913,7 @@ def claims_table(results: dict[str, list[dict]]) -> list[str]:
     names = [scenario.split("/")[1] for scenario in runner.URBAN_TESTS]
     if len(il) >= CLAIM_SEEDS:
         drops = il[:, 1:] - il[:, :1]  # each seed's unseen layouts against its own scenario (a)
-        drop_low, drop_high = seed_interval(drops)
+        drop_low, drop_high = (np.round(bound, 1) for bound in seed_interval(drops))  # at the printed precision
         il_ours = f"{names[0]} {il[:, 0].mean():.1f} s; " + ", ".join(
             f"{name} {d:+.1f} s [{lo:+.1f}, {hi:+.1f}]"
             for name, d, lo, hi in zip(names[1:], drops.mean(axis=0), drop_low, drop_high)
@@ -923,7 +934,7 @@ def claims_table(results: dict[str, list[dict]]) -> list[str]:
     paired = seed_duration_table(results, "UA-MBRL", [f"{ENV_ID}|clean", f"{ENV_ID}|noise"])
     if len(paired) >= CLAIM_SEEDS:
         change = paired[:, 1] / paired[:, 0] - 1.0
-        change_low, change_high = seed_interval(change[:, None])
+        change_low, change_high = (np.round(bound, 2) for bound in seed_interval(change[:, None]))  # whole percent
         noise_ours = f"{change.mean():+.0%} [{change_low[0]:+.0%}, {change_high[0]:+.0%}] ({len(change)})"
         noise_verdict = (
             'reproduced: the interval is within ±20% (our reading of "small")'
@@ -955,7 +966,7 @@ def claims_table(results: dict[str, list[dict]]) -> list[str]:
         )
     first, last = spawn_k_star_ends(results)
     if len(first) >= CLAIM_SEEDS:
-        rise_low, rise_high = seed_interval((last - first)[:, None])
+        rise_low, rise_high = (np.round(bound, 1) for bound in seed_interval((last - first)[:, None]))
         k_ours = f"{first.mean():.1f} to {last.mean():.1f} (rise [{rise_low[0]:.1f}, {rise_high[0]:.1f}]; {len(first)})"
         k_verdict = (
             "reproduced in direction: k* rises"
@@ -1005,14 +1016,16 @@ def results_table(profile: Profile, results: dict[str, list[dict]]) -> str:
         )
         lines.append(
             f"| Fig. 5 | ratio SAC/{label} (progress, {seeds.get('SAC', 0)} / {seeds.get(label, 0)} seeds"
-            f"{within_budget(results, label)}) | {fmt(efficiency_ratio(results, label))} "
+            f"{budget_note(results, label, PREFIX_NOTE)}) | {fmt(efficiency_ratio(results, label))} "
             f"| {paper} |"
         )
     for scenario in runner.URBAN_TESTS:
         cells = []
         for label in FIG6:
             values = seed_durations(results, label, scenario, "clean")
-            cells.append(f"{label} {values.mean():.1f} ({len(values)})" if len(values) else f"{label} n/a")
+            cells.append(
+                f"{label} {values.mean():.1f} ({len(values)}{budget_note(results, label)})" if len(values) else f"{label} n/a"
+            )
         lines.append(
             f"| Fig. 6 | episode duration [s] on {scenario.split('/')[1]}, mean over seeds (seeds): {', '.join(cells)} | see cell "
             "| UA-MBRL ≈ SAC high everywhere; IL high on (a), drops on (b), (c) |"
