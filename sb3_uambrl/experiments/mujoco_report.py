@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from sb3_uambrl.experiments import driving_jobs as runner
-from sb3_uambrl.experiments.paper import seed_interval
+from sb3_uambrl.experiments.paper import seed_interval, seeds_label
 from sb3_uambrl.experiments.vector_tasks import MUJOCO_TASKS
 
 #: side name (:func:`~sb3_uambrl.experiments.driving_jobs.side_name`) -> its label, in the page's order
@@ -98,7 +98,7 @@ def draw_curves(task: str, sides: dict[str, list[dict]], path: Path) -> None:
     for side, runs in sides.items():
         steps = sorted(set.intersection(*({e["step"] for e in r["evals"]} for r in runs)))
         per_seed = np.array([[return_at(r, s) for s in steps] for r in runs])
-        ax.plot(steps, per_seed.mean(axis=0), label=f"{SIDES[side]} ({len(runs)} seeds)")
+        ax.plot(steps, per_seed.mean(axis=0), label=seeds_label(SIDES[side], len(runs)))
         low, high = seed_interval(per_seed)
         if np.isfinite(low).all():
             ax.fill_between(steps, low, high, alpha=0.2)
