@@ -287,6 +287,9 @@ def test_ils_drop_and_the_noise_effect_pair_each_seed_with_itself():
     rows = paper.claims_table({"IL": il, "UA-MBRL": uambrl})
     il_row = next(line for line in rows if line.startswith("| Fig. 6"))
     assert "Urban-v0 14.7 s; UrbanShifted-v0 -4.3 s" in il_row and "reproduced: shorter on both" in il_row
+    longer = [_final({a: 10.0, b: 12.0, c: 9.0}), _final({a: 20.0, b: 23.0, c: 18.0}), _final({a: 14.0, b: 16.0, c: 12.0})]
+    longer_row = next(line for line in paper.claims_table({"IL": longer}) if line.startswith("| Fig. 6"))
+    assert "not reproduced: longer on an unseen layout" in longer_row  # UrbanShifted: +2 to +3 s on every seed
     noise_row = next(line for line in rows if line.startswith("| Fig. 7"))
     assert "-5% [" in noise_row and "(3)" in noise_row and "reproduced: the interval is within" in noise_row
 

@@ -746,7 +746,8 @@ def short_budget(results: dict[str, list[dict]], label: str) -> int | None:
     runs, sac = results.get(label, []), results.get("SAC", [])
     if not runs or not sac or any(r.get("job", {}).get("algo") == "il" for r in runs):
         return None
-    return budget(runs) if 0 < budget(runs) < budget(sac) else None
+    steps = budget(runs)
+    return steps if 0 < steps < budget(sac) else None
 
 
 #: a ratio row's note where ``label`` ran a smaller budget than SAC (:func:`same_budget`)
